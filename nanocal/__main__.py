@@ -1,0 +1,3 @@
+from nanocal.cli import main
+
+main()

@@ -1,0 +1,842 @@
+"""Reading, validating and writing data records (CSV, Parquet, MATLAB ``.mat``).
+
+A *record* is a table of uniformly sampled signals with a ``time_s`` column (contract, section
+"Data files"):
+
+* open-loop records: ``time_s, voltage_V, position_m``;
+* closed-loop records: ``time_s, reference_m, position_m, voltage_V``;
+* extra numeric columns (``position_y_m``, ``force_N``, ...) are kept and ignored.
+
+Every rule below is enforced with :class:`~nanocal.errors.InputError` (exit code 2) whose message
+is one line that starts with the file path (or the ``source`` name for in-memory data) and says
+what is wrong and, where it helps, what to do:
+
+* the file exists, is readable, not empty, not binary, UTF-8 text (a BOM is accepted; CRLF line
+  endings are accepted; ``;``- or tab-separated files are refused with a hint);
+* one header row with unique, non-empty names; the required columns of the kind are present;
+* every cell is a finite number (empty cells, NaN, +/-inf and text are refused, naming the
+  column and the first bad row: data rows count from 1, and for CSV the file line is given too);
+* at least :data:`MIN_ROWS` samples;
+* time strictly increasing and uniformly sampled (see :func:`_check_time` for the tolerance);
+* unit slips (unless ``generic``): ``|position_m|`` or ``|reference_m|`` above
+  :data:`POSITION_LIMIT_M` and ``|voltage_V|`` above :data:`VOLTAGE_LIMIT_V`.
+
+Writing (:func:`write_record`) is deterministic: the same data give byte-identical CSV (shortest
+round-trip float text, ``\\n`` line endings) or Parquet files, written atomically and never over an
+existing file unless asked.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import re
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from nanocal.errors import InputError
+
+__all__ = [
+    "OPEN_COLUMNS",
+    "CLOSED_COLUMNS",
+    "MIN_ROWS",
+    "POSITION_LIMIT_M",
+    "VOLTAGE_LIMIT_V",
+    "READ_EXTENSIONS",
+    "WRITE_EXTENSIONS",
+    "Record",
+    "read_record",
+    "record_from_arrays",
+    "write_record",
+    "sha256_file",
+    "required_columns",
+]
+
+OPEN_COLUMNS = ("time_s", "voltage_V", "position_m")
+CLOSED_COLUMNS = ("time_s", "reference_m", "position_m", "voltage_V")
+KINDS = ("open", "closed", "auto")
+
+#: fewest samples a record may have
+MIN_ROWS = 10
+#: |position| above this (in metres) is taken for a unit slip (micrometres or millimetres)
+POSITION_LIMIT_M = 0.01
+#: |voltage| above this is refused: the rig's DAC spans -10 V .. +10 V
+VOLTAGE_LIMIT_V = 10.5
+#: uniform-sampling tolerance on each time step: TIME_RTOL * period + TIME_ATOL (+ rounding)
+TIME_RTOL = 1e-6
+TIME_ATOL = 1e-9
+#: the allowance for time stamps rounded to a decimal resolution is capped at this fraction of
+#: the sampling period (coarser time columns are refused)
+TIME_ROUNDING_CAP = 0.01
+
+READ_EXTENSIONS = (".csv", ".parquet", ".mat")
+WRITE_EXTENSIONS = (".csv", ".parquet")
+
+_NAN_TEXT = {"nan", "+nan", "-nan"}
+# Columns that hold positions in metres and so get the unit-slip check (the contract names
+# position_m and reference_m; second-axis variants such as position_y_m are checked as well).
+_POSITION_NAME = re.compile(r"^(position|reference)(_[A-Za-z0-9]+)*_m$")
+_MAT_REFUSED_CLASSES = {"cell", "struct", "object", "opaque", "function_handle"}
+
+
+def required_columns(kind: str) -> tuple[str, ...]:
+    """The columns a record of ``kind`` ("open" or "closed") must have."""
+    if kind == "open":
+        return OPEN_COLUMNS
+    if kind == "closed":
+        return CLOSED_COLUMNS
+    raise ValueError(f"kind must be 'open' or 'closed', not {kind!r}")
+
+
+def _kind_label(kind: str) -> str:
+    return "open-loop" if kind == "open" else "closed-loop"
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _fail(source: str, message: str) -> InputError:
+    return InputError(f"{source}: {_one_line(message)}")
+
+
+def _where(index: int, line_offset: int | None) -> str:
+    """'row N' (1-based data row), plus the file line when the data row maps onto one."""
+    row = index + 1
+    if line_offset is None:
+        return f"row {row}"
+    return f"row {row} (line {row + line_offset})"
+
+
+def _fmt(value: float) -> str:
+    return f"{value:.6g}"
+
+
+# --------------------------------------------------------------------------------------------
+# The record
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class Record:
+    """A validated record.
+
+    ``frame`` holds every column of the file as float64, in file order, with a RangeIndex.
+    The signal properties return fresh (writable) float64 copies.
+    ``sample_rate_Hz`` is (n - 1) / (t[-1] - t[0]): the mean rate, which equals 1 / median step
+    for exact time stamps and is more accurate when the time column was rounded on writing.
+    """
+
+    path: Path | None
+    frame: pd.DataFrame = field(repr=False)
+    kind: str
+    sample_rate_Hz: float
+    generic: bool = False
+    source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        if self.source == "<memory>" and self.path is not None:
+            self.source = str(self.path)
+
+    # ---- columns --------------------------------------------------------------------------
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return tuple(str(c) for c in self.frame.columns)
+
+    def has_column(self, name: str) -> bool:
+        return name in self.frame.columns
+
+    def column(self, name: str) -> np.ndarray:
+        """The column ``name`` as a float64 array; InputError naming the file and column if absent."""
+        if name not in self.frame.columns:
+            have = ", ".join(self.columns)
+            raise _fail(self.source, f"column '{name}' is missing (this file has {have})")
+        return self.frame[name].to_numpy(dtype=np.float64, copy=True)
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.column("time_s")
+
+    @property
+    def voltage_V(self) -> np.ndarray:
+        return self.column("voltage_V")
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.column("position_m")
+
+    @property
+    def reference_m(self) -> np.ndarray:
+        if "reference_m" not in self.frame.columns:
+            raise _fail(
+                self.source,
+                "column 'reference_m' is missing: this is an open-loop record "
+                f"(closed-loop records need {', '.join(CLOSED_COLUMNS)})",
+            )
+        return self.column("reference_m")
+
+    # ---- size -----------------------------------------------------------------------------
+    @property
+    def n_samples(self) -> int:
+        return int(len(self.frame))
+
+    @property
+    def sample_time_s(self) -> float:
+        return 1.0 / self.sample_rate_Hz
+
+    @property
+    def duration_s(self) -> float:
+        """Span of the time column, t[-1] - t[0] (not n / rate)."""
+        t = self.frame["time_s"].to_numpy()
+        return float(t[-1] - t[0])
+
+    def __repr__(self) -> str:
+        return (
+            f"Record(source={self.source!r}, kind={self.kind!r}, n_samples={self.n_samples}, "
+            f"sample_rate_Hz={self.sample_rate_Hz!r}, generic={self.generic}, "
+            f"columns={list(self.columns)})"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Shared validation
+# --------------------------------------------------------------------------------------------
+
+
+def _resolve_kind(kind: str, names: list[str]) -> str:
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+    if kind == "auto":
+        return "closed" if "reference_m" in names else "open"
+    return kind
+
+
+def _check_required(source: str, names: list[str], kind: str) -> None:
+    need = required_columns(kind)
+    missing = [c for c in need if c not in names]
+    if not missing:
+        return
+    quoted = ", ".join(f"'{c}'" for c in missing)
+    what = f"column {quoted} is missing" if len(missing) == 1 else f"columns {quoted} are missing"
+    msg = f"{what} ({_kind_label(kind)} records need {', '.join(need)})"
+    lower = {n.lower(): n for n in names}
+    near = [lower[c.lower()] for c in missing if c.lower() in lower]
+    if near:
+        msg += "; found " + ", ".join(f"'{n}'" for n in near) + " (names are case-sensitive)"
+    raise _fail(source, msg)
+
+
+def _check_duplicates(source: str, names: list[str]) -> None:
+    seen: dict[str, int] = {}
+    for j, name in enumerate(names):
+        if name in seen:
+            raise _fail(
+                source,
+                f"duplicate column name '{name}' (columns {seen[name] + 1} and {j + 1}); "
+                "every column needs its own name",
+            )
+        seen[name] = j
+
+
+def _check_finite(source: str, name: str, a: np.ndarray, line_offset: int | None) -> None:
+    bad = ~np.isfinite(a)
+    if not bad.any():
+        return
+    i = int(np.argmax(bad))
+    if np.isnan(a[i]):
+        raise _fail(source, f"column '{name}' has NaN at {_where(i, line_offset)}; every cell must be a finite number")
+    raise _fail(
+        source,
+        f"column '{name}' has an infinite value ({a[i]}) at {_where(i, line_offset)}; "
+        "every cell must be a finite number",
+    )
+
+
+def _decimal_quantum(t: np.ndarray) -> float:
+    """The coarsest decimal step 10**-d (d = 0..12) on which every time stamp lies, else 0.
+
+    Time stamps written with a fixed number of decimals (e.g. ``%.6f``) lie on such a grid; the
+    steps between them then differ from the true period by up to one grid step.
+    """
+    scale = float(max(abs(t[0]), abs(t[-1])))  # t is increasing: the extremes are at the ends
+    head = t[:4096]
+    for d in range(13):
+        m = 10.0**d
+        if scale * m >= 1e12:  # beyond this the float products are too coarse to tell
+            break
+        s = head * m
+        if np.max(np.abs(s - np.rint(s))) > 1e-3:
+            continue
+        s = t * m
+        if np.max(np.abs(s - np.rint(s))) <= 1e-3:
+            return 10.0**-d
+    return 0.0
+
+
+def _check_time(source: str, t: np.ndarray, line_offset: int | None) -> float:
+    """Check strict increase and uniform sampling; return the sample rate in Hz.
+
+    Tolerance on each step ``dt_k`` against the median step ``h``::
+
+        |dt_k - h| <= 1e-6 * h + 1e-9 s + min(q, 0.01 * h)
+
+    where ``q`` is the decimal resolution the time column was written with (0 for binary or
+    shortest-repr floats). The first two terms absorb floating-point error of exact time stamps;
+    the third accepts time stamps rounded to ``q`` (e.g. 6 decimals at 610 Hz give steps of
+    0.001639 s and 0.001640 s), as long as that rounding is below 1 % of the period. Real jitter
+    or a dropped or repeated sample exceeds it and is refused.
+    """
+    d = np.diff(t)
+    nonpos = d <= 0
+    if nonpos.any():
+        i = int(np.argmax(nonpos)) + 1  # index of the offending sample
+        if d[i - 1] == 0:
+            raise _fail(
+                source,
+                f"duplicate time stamp at {_where(i, line_offset)}: time_s = {float(t[i])!r} s "
+                "repeats the previous row; time must increase strictly",
+            )
+        raise _fail(
+            source,
+            f"time decreases at {_where(i, line_offset)}: time_s = {float(t[i])!r} s after {float(t[i - 1])!r} s; "
+            "time must increase strictly",
+        )
+    h = float(np.median(d))
+    q = _decimal_quantum(t)
+    allowance = min(q, TIME_ROUNDING_CAP * h)
+    tol = TIME_RTOL * h + TIME_ATOL + allowance
+    dev = np.abs(d - h)
+    if float(dev.max()) > tol:
+        i = int(np.argmax(dev > tol)) + 1
+        msg = (
+            f"time is not uniformly sampled: the step from row {i} to {_where(i, line_offset)} is "
+            f"{_fmt(d[i - 1])} s, the median step is {_fmt(h)} s (tolerance {tol:.2g} s)"
+        )
+        if q > allowance and float(dev.max()) <= q * (1 + 1e-6) + TIME_RTOL * h + TIME_ATOL:
+            msg += (
+                f"; the time column is written with only {q:g} s resolution, too coarse for a "
+                f"{_fmt(h)} s sample period: write the times with more digits"
+            )
+        else:
+            msg += "; resample the record onto a uniform time grid"
+        raise _fail(source, msg)
+    return float((len(t) - 1) / (t[-1] - t[0]))
+
+
+def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_offset: int | None) -> None:
+    for name, a in zip(names, arrays):
+        if name == "voltage_V":
+            over = np.abs(a) > VOLTAGE_LIMIT_V
+            if over.any():
+                i = int(np.argmax(over))
+                raise _fail(
+                    source,
+                    f"column 'voltage_V' reaches {_fmt(a[i])} V at {_where(i, line_offset)}; the rig's "
+                    f"DAC spans -10 V to +10 V (limit {VOLTAGE_LIMIT_V} V): check the column's units, "
+                    "or pass --generic for a non-rig record",
+                )
+        elif _POSITION_NAME.match(name):
+            over = np.abs(a) > POSITION_LIMIT_M
+            if over.any():
+                i = int(np.argmax(over))
+                raise _fail(
+                    source,
+                    f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)} (limit "
+                    f"{POSITION_LIMIT_M} m); positions must be in metres; this looks like micrometres "
+                    "or millimetres; convert, or pass --generic for a non-rig record",
+                )
+
+
+def _build(
+    source: str,
+    path: Path | None,
+    names: list[str],
+    arrays: list[np.ndarray],
+    kind: str,
+    generic: bool,
+    line_offset: int | None,
+) -> Record:
+    """Validate float64 columns and build the Record (the checks shared by every format)."""
+    _check_duplicates(source, names)
+    kind = _resolve_kind(kind, names)
+    _check_required(source, names, kind)
+    n = len(arrays[0])
+    if n == 0:
+        raise _fail(source, "the record has no data rows")
+    if n < MIN_ROWS:
+        raise _fail(source, f"only {n} data row{'s' if n != 1 else ''}; a record needs at least {MIN_ROWS} samples")
+    for name, a in zip(names, arrays):
+        _check_finite(source, name, a, line_offset)
+    rate = _check_time(source, arrays[names.index("time_s")], line_offset)
+    if not generic:
+        _check_units(source, names, arrays, line_offset)
+    frame = pd.DataFrame(dict(zip(names, arrays)), copy=False)
+    return Record(path=path, frame=frame, kind=kind, sample_rate_Hz=rate, generic=bool(generic), source=source)
+
+
+# --------------------------------------------------------------------------------------------
+# Readers
+# --------------------------------------------------------------------------------------------
+
+
+def _stat_file(path: Path, source: str) -> None:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise _fail(source, "file not found") from None
+    except OSError as exc:
+        raise _fail(source, f"cannot read the file ({exc.strerror or exc})") from None
+    if path.is_dir():
+        raise _fail(source, "is a folder, not a data file")
+    if st.st_size == 0:
+        raise _fail(source, "the file is empty")
+
+
+def _read_bytes(path: Path, source: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise _fail(source, f"cannot read the file ({exc.strerror or exc})") from None
+
+
+def _looks_binary(data: bytes) -> bool:
+    if b"\x00" in data:
+        return True
+    head = data[:4096]
+    controls = sum(1 for b in head if (b < 32 and b not in (9, 10, 13)) or b == 127)
+    return controls > 0.05 * max(len(head), 1)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
+    data = _read_bytes(path, source)
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    elif data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        raise _fail(source, "is UTF-16 text; save it as UTF-8 (comma-separated)")
+    if not data.strip():
+        raise _fail(source, "the file is empty")
+    if _looks_binary(data):
+        raise _fail(source, "holds binary data, not comma-separated text; is it the right file?")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise _fail(
+            source,
+            f"is not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}); save the file as UTF-8",
+        ) from None
+    if "\n" not in text and "\r" in text.rstrip("\r"):
+        raise _fail(source, "uses CR-only line endings; save it with LF or CRLF line endings")
+
+    nl = text.find("\n")
+    header = (text if nl < 0 else text[:nl]).rstrip("\r")
+    if not header.strip():
+        raise _fail(source, "line 1 is empty; the first line must be the header row (e.g. time_s,voltage_V,position_m)")
+    try:
+        names = [n.strip() for n in next(csv.reader([header]))]
+    except (csv.Error, StopIteration) as exc:
+        raise _fail(source, f"cannot read the header row ({exc})") from None
+    if len(names) == 1:
+        for sep, label in ((";", "';'"), ("\t", "tabs"), ("|", "'|'")):
+            if sep in header:
+                raise _fail(source, f"columns must be separated by commas; this file uses {label}")
+    if any(names) and all(_is_number(n) for n in names if n):
+        raise _fail(
+            source,
+            "line 1 holds numbers, not column names; the first line must be the header row "
+            "(e.g. time_s,voltage_V,position_m)",
+        )
+    for j, name in enumerate(names):
+        if not name:
+            hint = " (a trailing comma?)" if j == len(names) - 1 else ""
+            raise _fail(source, f"column {j + 1} of the header has no name{hint}")
+    _check_duplicates(source, names)
+
+    body = "" if nl < 0 else text[nl + 1 :]
+    if not body.strip():
+        raise _fail(source, "has a header but no data rows")
+
+    # pandas takes a first data row with more fields than the header for an implicit index (or,
+    # with index_col=False, drops the extra fields), so that row is checked here; later rows with
+    # too many fields raise a ParserError below.
+    nl2 = body.find("\n")
+    first = (body if nl2 < 0 else body[:nl2]).rstrip("\r")
+    try:
+        first_fields = next(csv.reader([first]), [])
+    except csv.Error:
+        first_fields = []
+    if len(first_fields) > len(names):
+        hint = "; columns must be separated by commas; this line uses ';'" if ";" in first else ""
+        raise _fail(source, f"line 2 has {len(first_fields)} fields but the header has {len(names)} columns{hint}")
+
+    text = text.rstrip() + "\n"  # trailing blank lines are not rows
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            frame = pd.read_csv(
+                io.StringIO(text),
+                sep=",",
+                header=0,
+                engine="c",
+                keep_default_na=False,
+                na_values=[],
+                skip_blank_lines=False,
+                low_memory=False,
+                index_col=False,
+            )
+    except pd.errors.ParserError as exc:
+        msg = str(exc)
+        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", msg)
+        if m:
+            line = int(m.group(2))
+            text_line = text.split("\n", line)[line - 1] if line > 0 else ""
+            hint = ""
+            if ";" in text_line:
+                hint = "; columns must be separated by commas; this line uses ';'"
+            raise _fail(
+                source,
+                f"line {line} has {m.group(3)} fields but the header has {len(names)} columns{hint}",
+            ) from None
+        raise _fail(source, f"cannot be parsed as CSV ({msg})") from None
+    except (ValueError, UnicodeError) as exc:
+        raise _fail(source, f"cannot be parsed as CSV ({exc})") from None
+    if frame.shape[1] != len(names):
+        raise _fail(source, f"the header has {len(names)} columns but the rows have {frame.shape[1]}")
+
+    arrays = []
+    for j, name in enumerate(names):
+        arrays.append(_csv_column(source, name, frame.iloc[:, j]))
+    return names, arrays
+
+
+def _csv_column(source: str, name: str, col: pd.Series) -> np.ndarray:
+    """Convert one parsed CSV column to float64, or refuse it naming the first bad cell."""
+    if col.dtype.kind in "fiu":
+        return col.to_numpy(dtype=np.float64)
+    raw = col.astype(str)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    bad = np.isnan(values)
+    if col.dtype.kind == "b":  # True/False parsed as booleans: every cell is text
+        bad[:] = True
+    if bad.any():
+        i = int(np.argmax(bad))
+        cell = str(raw.iloc[i])
+        where = _where(i, 1)
+        if not cell.strip():
+            raise _fail(source, f"column '{name}' has an empty cell at {where}; every cell must be a finite number")
+        if cell.strip().lower() in _NAN_TEXT:
+            raise _fail(source, f"column '{name}' has NaN at {where}; every cell must be a finite number")
+        shown = cell if len(cell) <= 40 else cell[:37] + "..."
+        hint = "; columns must be separated by commas; this line uses ';'" if ";" in cell else ""
+        raise _fail(source, f"column '{name}' has text {shown!r} at {where}, not a number{hint}")
+    return values
+
+
+def _read_parquet(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    try:
+        with pq.ParquetFile(path) as pf:
+            table = pf.read()
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        detail = re.sub(r"^Could not open Parquet input source '.*?':\s*", "", _one_line(str(exc)))
+        raise _fail(source, f"is not a readable Parquet file (truncated or corrupt: {detail})") from None
+    names = [str(n) for n in table.schema.names]
+    try:
+        meta = table.schema.pandas_metadata or {}
+    except Exception:  # malformed pandas metadata: treat as none
+        meta = {}
+    index_columns = {c for c in meta.get("index_columns", []) if isinstance(c, str)}
+    keep = [j for j, n in enumerate(names) if n not in index_columns]
+    names = [names[j] for j in keep]
+    _check_duplicates(source, names)
+    if table.num_rows == 0:
+        raise _fail(source, "has columns but no data rows")
+    arrays = []
+    for j, name in zip(keep, names):
+        col = table.column(j)
+        typ = col.type
+        if not (pa.types.is_floating(typ) or pa.types.is_integer(typ)):
+            raise _fail(source, f"column '{name}' holds {typ} values, not numbers")
+        if col.null_count:
+            i = int(np.argmax(pc.is_null(col).to_numpy(zero_copy_only=False)))
+            raise _fail(source, f"column '{name}' has an empty cell (null) at {_where(i, None)}; every cell must be a finite number")
+        arrays.append(np.asarray(col.to_numpy(), dtype=np.float64))
+    return names, arrays
+
+
+def _mat_vector(source: str, var: str, value: Any, column: str) -> np.ndarray:
+    label = f"variable '{var}'" + (f" (for column '{column}')" if var != column else "")
+    if not isinstance(value, np.ndarray) or value.ndim == 0:
+        raise _fail(source, f"{label} is a scalar or text, not a numeric vector")
+    if value.dtype.hasobject or value.dtype.kind not in "fiub":
+        if value.dtype.kind == "c":
+            raise _fail(source, f"{label} is complex; only real numeric vectors are read")
+        raise _fail(source, f"{label} is not numeric (dtype {value.dtype}); only numeric vectors are read")
+    if value.ndim != 1:
+        raise _fail(source, f"{label} has shape {value.shape}; expected a vector")
+    return np.asarray(value, dtype=np.float64)
+
+
+def _read_mat(
+    path: Path, source: str, kind: str, mat_columns: Mapping[str, str] | None
+) -> tuple[list[str], list[np.ndarray]]:
+    import scipy.io as sio
+
+    mapping = dict(mat_columns or {})
+    for col, var in mapping.items():
+        if not isinstance(col, str) or not isinstance(var, str) or not col or not var:
+            raise InputError(f"{source}: the .mat column mapping must map column names to variable names, got {col!r}: {var!r}")
+    try:
+        info = sio.whosmat(str(path), appendmat=False)
+    except NotImplementedError:
+        raise _fail(
+            source,
+            "is a MATLAB v7.3 (HDF5) file, which is not supported; save it with save(..., '-v7')",
+        ) from None
+    except Exception as exc:  # scipy raises many kinds (ValueError, OSError, IndexError, ...)
+        raise _fail(source, f"is not a readable MATLAB .mat file ({type(exc).__name__}: {exc})") from None
+    classes = {name: cls for name, _shape, cls in info}
+    for name, _shape, cls in info:
+        if cls in _MAT_REFUSED_CLASSES:
+            raise _fail(
+                source,
+                f"variable '{name}' is a MATLAB {cls} array (it would load as Python objects); "
+                ".mat records must hold plain numeric vectors only",
+            )
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            content = sio.loadmat(
+                str(path),
+                appendmat=False,
+                squeeze_me=True,
+                chars_as_strings=True,
+                struct_as_record=True,
+                mat_dtype=False,
+            )
+    except Exception as exc:
+        raise _fail(source, f"is not a readable MATLAB .mat file ({type(exc).__name__}: {exc})") from None
+    variables = [k for k in content if not k.startswith("__")]
+    for var in variables:
+        value = content[var]
+        if isinstance(value, np.ndarray) and value.dtype.hasobject:
+            raise _fail(
+                source,
+                f"variable '{var}' is an object array (MATLAB {classes.get(var, 'cell/struct')}); "
+                ".mat records must hold plain numeric vectors only",
+            )
+
+    def source_of(column: str) -> str:
+        return mapping.get(column, column)
+
+    if kind == "auto":
+        kind = "closed" if source_of("reference_m") in variables else "open"
+    need = list(required_columns(kind))
+    wanted = need + [c for c in mapping if c not in need]
+    missing = [c for c in wanted if source_of(c) not in variables]
+    if missing:
+        parts = [
+            f"'{source_of(c)}'" + (f" (for column '{c}')" if source_of(c) != c else "") for c in missing
+        ]
+        what = "variable " + parts[0] + " is missing" if len(parts) == 1 else "variables " + ", ".join(parts) + " are missing"
+        have = ", ".join(variables) if variables else "no variables"
+        raise _fail(
+            source,
+            f"{what} ({_kind_label(kind)} records need {', '.join(need)}; "
+            f"the file has {have}; map other names with mat_columns)",
+        )
+
+    used = {source_of(c): c for c in wanted}
+    time_var = source_of("time_s")
+    n = len(_mat_vector(source, time_var, content[time_var], "time_s"))
+    names: list[str] = []
+    arrays: list[np.ndarray] = []
+    for var in variables:  # file order
+        if var in used:
+            column = used[var]
+            a = _mat_vector(source, var, content[var], column)
+            if len(a) != n:
+                raise _fail(source, f"variable '{var}' has {len(a)} samples but '{time_var}' has {n}")
+        else:
+            value = content[var]
+            if var in mapping or not (
+                isinstance(value, np.ndarray)
+                and value.ndim == 1
+                and not value.dtype.hasobject
+                and value.dtype.kind in "fiub"
+                and len(value) == n
+            ):
+                continue  # scalars, text, matrices, other lengths: not columns of the record
+            column, a = var, np.asarray(value, dtype=np.float64)
+        names.append(column)
+        arrays.append(a)
+    return names, arrays
+
+
+def read_record(
+    path: str | Path,
+    kind: str = "open",
+    *,
+    generic: bool = False,
+    mat_columns: Mapping[str, str] | None = None,
+) -> Record:
+    """Read and validate a record from ``.csv``, ``.parquet`` or ``.mat``.
+
+    ``kind`` is "open", "closed" or "auto" (closed when a ``reference_m`` column is present).
+    ``generic`` accepts any scale (no unit-slip checks). ``mat_columns`` maps column names to
+    ``.mat`` variable names ({column_name: variable_name}); unmapped columns use their own name.
+    Raises InputError (one line, starting with the path) for anything that breaks the rules.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+    source = str(path)
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in READ_EXTENSIONS:
+        shown = ext or "(none)"
+        raise _fail(source, f"unknown extension '{shown}'; use .csv, .parquet or .mat")
+    if mat_columns and ext != ".mat":
+        raise _fail(source, "a .mat column mapping (mat_columns) applies to .mat files only")
+    _stat_file(path, source)
+    line_offset: int | None = None
+    if ext == ".csv":
+        names, arrays = _read_csv(path, source)
+        line_offset = 1
+    elif ext == ".parquet":
+        names, arrays = _read_parquet(path, source)
+    else:
+        names, arrays = _read_mat(path, source, kind, mat_columns)
+    if not names:
+        raise _fail(source, "has no columns")
+    return _build(source, path, names, arrays, kind, generic, line_offset)
+
+
+def record_from_arrays(
+    columns: Mapping[str, Any],
+    *,
+    kind: str,
+    generic: bool = False,
+    source: str = "<memory>",
+) -> Record:
+    """Build a Record from in-memory 1-D arrays, with the same validation as :func:`read_record`.
+
+    ``source`` names the data in error messages (e.g. "virtual rig" or an output file name).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+    names: list[str] = []
+    arrays: list[np.ndarray] = []
+    for name, value in columns.items():
+        name = str(name)
+        a = np.asarray(value)
+        if a.dtype.hasobject or a.dtype.kind not in "fiub":
+            raise _fail(source, f"column '{name}' is not numeric (dtype {a.dtype})")
+        if a.ndim != 1:
+            raise _fail(source, f"column '{name}' has shape {a.shape}; expected a 1-D array")
+        names.append(name)
+        arrays.append(np.array(a, dtype=np.float64, copy=True))
+    lengths = {len(a) for a in arrays}
+    if len(lengths) > 1:
+        desc = ", ".join(f"{n}: {len(a)}" for n, a in zip(names, arrays))
+        raise _fail(source, f"columns differ in length ({desc})")
+    return _build(source, None, names, arrays, kind, generic, None)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+
+def _frame_columns(source: str, obj: Any) -> tuple[list[str], list[np.ndarray]]:
+    if isinstance(obj, Record):
+        frame = obj.frame
+    elif isinstance(obj, pd.DataFrame):
+        frame = obj
+    elif isinstance(obj, Mapping):
+        frame = pd.DataFrame({str(k): np.asarray(v) for k, v in obj.items()})
+    else:
+        raise TypeError(f"write_record expects a Record, a DataFrame or a mapping of arrays, not {type(obj).__name__}")
+    names = [str(c) for c in frame.columns]
+    for name in names:
+        if not name or "\n" in name or "\r" in name:
+            raise ValueError(f"{source}: column name {name!r} cannot be written")
+    _check_duplicates(source, names)
+    arrays = []
+    for j, name in enumerate(names):
+        col = frame.iloc[:, j]
+        if col.dtype.kind not in "fiub":
+            raise TypeError(f"{source}: column '{name}' is not numeric (dtype {col.dtype})")
+        arrays.append(col.to_numpy(dtype=np.float64))
+    return names, arrays
+
+
+def record_bytes(obj: Any, ext: str, *, source: str = "<memory>") -> bytes:
+    """The exact bytes :func:`write_record` writes for ``obj`` as ``ext`` (".csv" or ".parquet")."""
+    names, arrays = _frame_columns(source, obj)
+    if ext == ".csv":
+        frame = pd.DataFrame(dict(zip(names, arrays)), copy=False)
+        text = frame.to_csv(index=False, lineterminator="\n", float_format=None, na_rep="NaN")
+        return text.encode("utf-8")
+    if ext == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_arrays([pa.array(a, type=pa.float64()) for a in arrays], names=names)
+        buf = pa.BufferOutputStream()
+        pq.write_table(table, buf, compression="snappy")
+        return buf.getvalue().to_pybytes()
+    raise ValueError(f"cannot encode records as {ext!r}")
+
+
+def write_record(path: str | Path, record_or_frame: Any, *, overwrite: bool = False) -> Path:
+    """Write a Record (or DataFrame / mapping of arrays) as ``.csv`` or ``.parquet``.
+
+    CSV: one header row, shortest round-trip float text, ``\\n`` line endings, no index.
+    Parquet: float64 columns, no pandas metadata, snappy. Both are deterministic (the same data
+    give byte-identical files) and read back exactly. The file is written atomically; an existing
+    file is refused with InputError unless ``overwrite``. Returns the path.
+    """
+    from nanocal.runs import atomic_write_bytes
+
+    source = str(path)
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in WRITE_EXTENSIONS:
+        shown = ext or "(none)"
+        raise _fail(source, f"unknown extension '{shown}'; records are written as .csv or .parquet")
+    data = record_bytes(record_or_frame, ext, source=source)
+    return atomic_write_bytes(path, data, overwrite=overwrite)
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes (InputError naming the file if it cannot be read)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    return h.hexdigest()

@@ -1,0 +1,384 @@
+"""The stage model: one object shared by simulator, controller, identification, tuning, diagnosis.
+
+A StageModel holds
+- ``linear``: the second-order model of eq. 3.2/3.3 (m, c, k) and the actuator chain (kf, kd);
+- ``flexure``: CBPM and XYZ-stage geometry and material (Appendix A), used by the force law;
+- ``force_law``: the correction factors errorL/errorN of eq. 5.3 for each direction;
+- ``spring``: which elastic force the *plant* has: ``"law"`` (eq. 5.3 per direction) or
+  ``"linear"`` (k*x). The controller's feedforward always evaluates ``force_law``;
+- ``rig``: the instruments that stand between the controller and the stage (DAC, amplifier,
+  encoder, sampling);
+- ``effects``: extra physics from the CONTRACT vocabulary (see nanocal.effects).
+
+Stored as a human-editable TOML file; ``save`` then ``load`` gives back an equal object.
+All values are SI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from nanocal.effects import validate_effect
+from nanocal.errors import InputError
+
+FORMAT_VERSION = 1
+SPRINGS = ("law", "linear")
+
+
+@dataclass(frozen=True)
+class Linear:
+    mass_kg: float
+    damping_Ns_per_m: float
+    stiffness_N_per_m: float
+    force_constant_N_per_A: float
+    amplifier_gain_A_per_V: float
+
+    @property
+    def gain_N_per_V(self) -> float:
+        """kf * kd: force per volt at the amplifier input (eq. 2.2)."""
+        return self.force_constant_N_per_A * self.amplifier_gain_A_per_V
+
+    @property
+    def natural_frequency_rad_s(self) -> float:
+        return math.sqrt(self.stiffness_N_per_m / self.mass_kg)  # eq. 3.4
+
+    @property
+    def damping_ratio(self) -> float:
+        return self.damping_Ns_per_m / (2.0 * math.sqrt(self.stiffness_N_per_m * self.mass_kg))
+
+
+@dataclass(frozen=True)
+class Flexure:
+    youngs_modulus_Pa: float
+    yield_strength_Pa: float
+    cbpm_sheet_width_m: float  # U
+    cbpm_sheet_thickness_m: float  # T
+    cbpm_sheet_length_m: float  # L
+    cbpm_spanning_size_m: float  # W
+    cbpm_stage_thickness_m: float  # H
+    xyz_beam_width_m: float  # U_XYZ
+    xyz_beam_thickness_m: float  # T_XYZ
+    xyz_beam_length_m: float  # L_XYZ
+    safety_factor: float  # fraction removed from the stress-limited range (0.30 in 3.2.4)
+
+    @property
+    def second_moment_m4(self) -> float:
+        return self.cbpm_sheet_width_m * self.cbpm_sheet_thickness_m**3 / 12.0  # App. A **
+
+    @property
+    def EI_Nm2(self) -> float:
+        return self.youngs_modulus_Pa * self.second_moment_m4
+
+    @property
+    def d(self) -> float:
+        return 12.0 / (self.cbpm_sheet_thickness_m / self.cbpm_sheet_length_m) ** 2  # App. A *
+
+    @property
+    def k_cbpm_N_per_m(self) -> float:
+        return 48.0 * self.EI_Nm2 / self.cbpm_sheet_length_m**3  # eq. 3.9, linear term
+
+    @property
+    def xyz_second_moment_m4(self) -> float:
+        return self.xyz_beam_width_m * self.xyz_beam_thickness_m**3 / 12.0
+
+    @property
+    def k_xyz_N_per_m(self) -> float:
+        # eq. 3.17: 24 beams of 12 E I / l^3
+        return 24.0 * 12.0 * self.youngs_modulus_Pa * self.xyz_second_moment_m4 / self.xyz_beam_length_m**3
+
+    @property
+    def cubic_denominator_m5(self) -> float:
+        """L^5/d, the x-independent part of the denominator of the cubic term (eq. 3.18)."""
+        return self.cbpm_sheet_length_m**5 / self.d
+
+    @property
+    def cubic_x2_coefficient_m3(self) -> float:
+        """L^3/700, the coefficient of x^2 in that denominator."""
+        return self.cbpm_sheet_length_m**3 / 700.0
+
+
+@dataclass(frozen=True)
+class LawSide:
+    errorL_N_per_m: float
+    errorN: float
+
+
+@dataclass(frozen=True)
+class ForceLaw:
+    positive: LawSide
+    negative: LawSide
+
+    def side(self, x_m: float) -> LawSide:
+        return self.positive if x_m >= 0 else self.negative
+
+    def averaged(self) -> LawSide:
+        """The direction average used in eq. 3.21."""
+        return LawSide(
+            0.5 * (self.positive.errorL_N_per_m + self.negative.errorL_N_per_m),
+            0.5 * (self.positive.errorN + self.negative.errorN),
+        )
+
+
+THEORETICAL_LAW = ForceLaw(LawSide(0.0, 2.88), LawSide(0.0, 2.88))  # eq. 3.18
+
+
+@dataclass(frozen=True)
+class Rig:
+    sample_rate_Hz: float
+    dac_bits: int
+    dac_range_V: float  # output spans +-dac_range_V
+    amplifier_current_limit_A: float
+    amplifier_noise_V_rms: float  # input-referred, white, held over each sample
+    encoder_resolution_m: float
+    encoder_max_speed_m_per_s: float
+
+    @property
+    def sample_time_s(self) -> float:
+        return 1.0 / self.sample_rate_Hz
+
+    @property
+    def dac_step_V(self) -> float:
+        return 2.0 * self.dac_range_V / 2**self.dac_bits
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    params: dict[str, float]
+
+    def __hash__(self) -> int:  # params is a dict; hash on its items
+        return hash((self.name, tuple(sorted(self.params.items()))))
+
+
+@dataclass(frozen=True)
+class StageModel:
+    name: str
+    linear: Linear
+    flexure: Flexure
+    force_law: ForceLaw
+    spring: str
+    rig: Rig
+    effects: tuple[Effect, ...] = field(default_factory=tuple)
+
+    # ---- convenience -------------------------------------------------------------------
+    def replace(self, **changes: Any) -> "StageModel":
+        new = dataclasses.replace(self, **changes)
+        validate(new, "model")
+        return new
+
+    def with_linear(self, **changes: float) -> "StageModel":
+        return self.replace(linear=dataclasses.replace(self.linear, **changes))
+
+    def with_rig(self, **changes: Any) -> "StageModel":
+        return self.replace(rig=dataclasses.replace(self.rig, **changes))
+
+    def with_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> "StageModel":
+        return self.replace(effects=tuple(effects))
+
+    def effect(self, name: str) -> Effect | None:
+        for e in self.effects:
+            if e.name == name:
+                return e
+        return None
+
+    def to_tf(self):
+        """Linear model X(s)/V(s) = kf kd / (m s^2 + c s + k) as control.TransferFunction (eq. 3.3)."""
+        import control
+
+        lin = self.linear
+        return control.TransferFunction(
+            [lin.gain_N_per_V], [lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m]
+        )
+
+    # ---- (de)serialisation ------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "model": {"format_version": FORMAT_VERSION, "name": self.name},
+            "linear": dataclasses.asdict(self.linear),
+            "flexure": dataclasses.asdict(self.flexure),
+            "force_law": {
+                "positive": dataclasses.asdict(self.force_law.positive),
+                "negative": dataclasses.asdict(self.force_law.negative),
+            },
+            "plant": {"spring": self.spring},
+            "rig": dataclasses.asdict(self.rig),
+        }
+        if self.effects:
+            d["effects"] = [{"effect": e.name, "params": dict(e.params)} for e in self.effects]
+        return d
+
+    def to_toml(self) -> str:
+        import tomli_w
+
+        header = (
+            "# nanocal stage model (SI units). Sections: linear (eq. 3.3), flexure (App. A),\n"
+            "# force_law (errorL [N/m] and errorN of eq. 5.3 per direction), plant.spring\n"
+            "# ('law' = eq. 5.3, 'linear' = k*x), rig (instruments), effects (extra physics).\n"
+        )
+        return header + tomli_w.dumps(self.to_dict())
+
+    def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
+        from nanocal.runs import atomic_write_text
+
+        return atomic_write_text(Path(path), self.to_toml(), overwrite=overwrite)
+
+
+# ---- parsing and validation ---------------------------------------------------------------
+
+_SECTION_CLASSES = {"linear": Linear, "flexure": Flexure, "rig": Rig}
+_INT_FIELDS = {"dac_bits"}
+# fields that must be strictly positive; the rest must be >= 0
+_NONNEGATIVE = {"damping_Ns_per_m", "amplifier_noise_V_rms", "safety_factor"}
+
+
+def _number(value: Any, where: str, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{where}.{key} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{where}.{key} must be finite, got {value!r}")
+    return value
+
+
+def _check_table(table: Any, where: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ValueError(f"[{where}] must be a table")
+    unknown = set(table) - set(allowed)
+    if unknown:
+        raise ValueError(f"[{where}] has unknown key(s) {', '.join(sorted(unknown))}; expected {', '.join(allowed)}")
+    missing = [k for k in allowed if k not in table]
+    if missing:
+        raise ValueError(f"[{where}] is missing key(s) {', '.join(missing)}")
+    return table
+
+
+def _section(cls: type, table: Any, where: str):
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    table = _check_table(table, where, names)
+    values = {}
+    for key in names:
+        v = _number(table[key], where, key)
+        if key in _INT_FIELDS:
+            if v != int(v) or not 1 <= v <= 64:
+                raise ValueError(f"{where}.{key} must be a whole number from 1 to 64, got {table[key]!r}")
+            v = int(v)
+        if key in _NONNEGATIVE:
+            if v < 0:
+                raise ValueError(f"{where}.{key} must be >= 0, got {v!r}")
+        elif v <= 0:
+            raise ValueError(f"{where}.{key} must be > 0, got {v!r}")
+        values[key] = v
+    return cls(**values)
+
+
+def from_dict(d: Any) -> StageModel:
+    """Build and validate a StageModel from the TOML structure. Raises ValueError."""
+    if not isinstance(d, dict):
+        raise ValueError("the model must be a table")
+    allowed = ("model", "linear", "flexure", "force_law", "plant", "rig", "effects")
+    unknown = set(d) - set(allowed)
+    if unknown:
+        raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; expected {', '.join(allowed)}")
+    for sec in allowed[:-1]:
+        if sec not in d:
+            raise ValueError(f"missing section [{sec}]")
+    meta = _check_table(d["model"], "model", ("format_version", "name"))
+    if meta["format_version"] != FORMAT_VERSION:
+        raise ValueError(f"model.format_version {meta['format_version']!r} is not supported (expected {FORMAT_VERSION})")
+    if not isinstance(meta["name"], str):
+        raise ValueError("model.name must be a string")
+    fl = _check_table(d["force_law"], "force_law", ("positive", "negative"))
+    sides = {}
+    for s in ("positive", "negative"):
+        t = _check_table(fl[s], f"force_law.{s}", ("errorL_N_per_m", "errorN"))
+        sides[s] = LawSide(
+            _number(t["errorL_N_per_m"], f"force_law.{s}", "errorL_N_per_m"),
+            _number(t["errorN"], f"force_law.{s}", "errorN"),
+        )
+    plant = _check_table(d["plant"], "plant", ("spring",))
+    if plant["spring"] not in SPRINGS:
+        raise ValueError(f"plant.spring must be one of {', '.join(SPRINGS)}, got {plant['spring']!r}")
+    raw_effects = d.get("effects", [])
+    if not isinstance(raw_effects, list):
+        raise ValueError("effects must be an array of tables ([[effects]])")
+    effects = []
+    for i, e in enumerate(raw_effects):
+        where = f"effects[{i}]"
+        if not isinstance(e, dict):
+            raise ValueError(f"{where} must be a table")
+        extra = set(e) - {"effect", "params"}
+        if extra:
+            raise ValueError(f"{where} has unknown key(s) {', '.join(sorted(extra))}; expected effect, params")
+        effects.append(Effect(e.get("effect"), validate_effect(e.get("effect"), e.get("params", {}), where)))
+    model = StageModel(
+        name=meta["name"],
+        linear=_section(Linear, d["linear"], "linear"),
+        flexure=_section(Flexure, d["flexure"], "flexure"),
+        force_law=ForceLaw(sides["positive"], sides["negative"]),
+        spring=plant["spring"],
+        rig=_section(Rig, d["rig"], "rig"),
+        effects=tuple(effects),
+    )
+    validate(model, "model")
+    return model
+
+
+def validate(model: StageModel, where: str) -> None:
+    """Cross-field checks that the per-field ones cannot make. Raises ValueError."""
+    if model.flexure.safety_factor >= 1:
+        raise ValueError(f"{where}: flexure.safety_factor must be below 1, got {model.flexure.safety_factor!r}")
+    names = [e.name for e in model.effects]
+    for n in set(names):
+        if n != "resonance" and names.count(n) > 1:
+            raise ValueError(f"{where}: effect {n!r} is listed more than once")
+    for e in model.effects:
+        if e.name == "resonance" and e.params["frequency_hz"] >= model.rig.sample_rate_Hz / 2:
+            raise ValueError(
+                f"{where}: resonance at {e.params['frequency_hz']:g} Hz is at or above the Nyquist "
+                f"frequency {model.rig.sample_rate_Hz / 2:g} Hz"
+            )
+
+
+def loads(text: str, source: str = "<string>") -> StageModel:
+    try:
+        import tomllib  # type: ignore[import-not-found]
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib  # type: ignore[no-redef]
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not a valid TOML model file ({exc})") from None
+    try:
+        return from_dict(data)
+    except ValueError as exc:
+        raise InputError(f"{source}: {exc}") from None
+
+
+def load(path: str | Path) -> StageModel:
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: model file not found") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read model file ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: model file is not UTF-8 text") from None
+    return loads(text, str(path))
+
+
+def default_model() -> StageModel:
+    """The thesis rig: Appendix A, kf = 35.14 N/A, kd = 1 A/V, the tuned law of chapter 5."""
+    text = resources.files("nanocal").joinpath("resources/thesis_rig.toml").read_text("utf-8")
+    return loads(text, "nanocal/resources/thesis_rig.toml")
+
+
+def load_or_default(path: str | Path | None) -> StageModel:
+    return default_model() if path is None else load(path)

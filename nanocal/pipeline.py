@@ -1,0 +1,281 @@
+"""Command pipelines: each takes typed arguments, computes with the library functions, writes
+its report folder and returns the results dict (the same as `--json` prints).
+
+The CLI (nanocal.cli) only parses and renders; everything a command does lives here so that it
+can be called from Python as well.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nanocal.errors import InputError
+from nanocal.model import StageModel, load_or_default
+
+
+def _model_input(model_file: Path | None) -> tuple[StageModel, list[Path]]:
+    model = load_or_default(model_file)
+    return model, ([Path(model_file)] if model_file is not None else [])
+
+
+# ---- range -------------------------------------------------------------------------------------
+
+
+def range_command(*, law: str, model_file: Path | None, report_dir: Path | None, argv: list[str]) -> dict:
+    from nanocal import flexure
+    from nanocal.model import THEORETICAL_LAW
+    from nanocal.runs import Run
+
+    model, inputs = _model_input(model_file)
+    run = Run("range", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
+              options={"law": law})
+    with run:
+        results = flexure.range_report(model, law)
+        used = THEORETICAL_LAW if law == "theoretical" else model.force_law
+        _range_figures(run, model, used, results)
+        run.add_table(
+            "Ranges",
+            ["quantity", "positive [mm]", "negative [mm]"],
+            [
+                ["stress limit (eq. 3.14)", results["mechanical_range_m"] * 1e3, -results["mechanical_range_m"] * 1e3],
+                ["safe range (30 % safety)", results["safe_range_m"] * 1e3, -results["safe_range_m"] * 1e3],
+                ["continuous force 133.8 N", results["actuator_range_m"]["continuous"]["positive"] * 1e3,
+                 results["actuator_range_m"]["continuous"]["negative"] * 1e3],
+                ["peak force 445 N", results["actuator_range_m"]["peak"]["positive"] * 1e3,
+                 results["actuator_range_m"]["peak"]["negative"] * 1e3],
+            ],
+        )
+        run.results = results
+        folder = run.finish()
+    results = dict(results, report=str(folder))
+    return results
+
+
+def _range_figures(run, model: StageModel, law, results: dict) -> None:
+    from nanocal import flexure
+    from nanocal.model import THEORETICAL_LAW
+    from nanocal.runs import new_figure
+
+    fx = model.flexure
+    x = np.linspace(-2.2e-3, 2.2e-3, 801)
+    fig, ax = new_figure(figsize=(7, 4.2))
+    ax.plot(x * 1e3, flexure.elastic_force(x, fx, law), label="law used")
+    if law != THEORETICAL_LAW:
+        ax.plot(x * 1e3, flexure.elastic_force(x, fx, THEORETICAL_LAW), "--", label="theoretical (eq. 3.18)")
+    for f, style in ((flexure.CONTINUOUS_FORCE_N, ":"), (flexure.PEAK_FORCE_N, "-.")):
+        ax.axhline(f, color="k", ls=style, lw=0.8)
+        ax.axhline(-f, color="k", ls=style, lw=0.8)
+    ax.set_xlabel("displacement x [mm]")
+    ax.set_ylabel("elastic force F_el [N]")
+    ax.set_title("Force law (eq. 5.3) and actuator limits (133.8 N, 445 N)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    run.add_figure(fig, "force_law", "Force law", "Elastic force against displacement with the actuator's force limits.")
+
+    xs = np.linspace(0, 2.5e-3, 400)
+    fig, ax = new_figure(figsize=(7, 4.2))
+    ax.plot(xs * 1e3, flexure.max_stress(xs, fx) / 1e6)
+    ax.axhline(fx.yield_strength_Pa / 1e6, color="r", ls="--", label="yield strength")
+    ax.axvline(results["mechanical_range_m"] * 1e3, color="k", ls=":", label="stress limit")
+    ax.axvline(results["safe_range_m"] * 1e3, color="g", ls=":", label="safe range")
+    ax.set_xlabel("displacement X_S [mm]")
+    ax.set_ylabel("max normal stress [MPa]")
+    ax.set_title("Stress in the CBPM beams (eq. 3.14)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    run.add_figure(fig, "stress", "Stress limit", "Maximum normal stress (bending + axial) against displacement.")
+
+    zeta, alpha, beta, gamma = flexure.duffing_coefficients(model, law)
+    w = np.linspace(150, 450, 1500)
+    fig, axes = new_figure(1, 2, figsize=(10, 4))
+    for ax, volts in zip(axes, (0.01, 5.7)):
+        f0 = model.linear.gain_N_per_V * volts
+        amp = flexure.duffing_amplitudes(w, f0, zeta, alpha, beta, gamma)
+        for b in range(amp.shape[1]):
+            ax.plot(w, amp[:, b] * 1e3, ".", ms=1.5)
+        ax.set_xlabel("angular frequency [rad/s]")
+        ax.set_ylabel("amplitude A [mm]")
+        ax.set_title(f"Harmonic balance (eq. 3.22), {volts:g} V ({f0:.4g} N)")
+        ax.grid(True, alpha=0.3)
+    run.add_figure(fig, "duffing", "Duffing frequency response",
+                   "All real branches of the harmonic-balance amplitude; three branches mean hysteresis (Fig. 3.10).")
+
+
+def render_range(console, r: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title="nanocal range")
+    t.add_column("quantity")
+    t.add_column("positive [mm]", justify="right")
+    t.add_column("negative [mm]", justify="right")
+    t.add_row("stress limit (eq. 3.14)", f"{r['mechanical_range_m'] * 1e3:.4f}", f"{-r['mechanical_range_m'] * 1e3:.4f}")
+    t.add_row("safe range (30 %)", f"{r['safe_range_m'] * 1e3:.4f}", f"{-r['safe_range_m'] * 1e3:.4f}")
+    for k, label in (("continuous", "continuous force 133.8 N"), ("peak", "peak force 445 N")):
+        a = r["actuator_range_m"][k]
+        t.add_row(label, f"{a['positive'] * 1e3:.4f}", f"{a['negative'] * 1e3:.4f}")
+    console.print(t)
+    console.print(f"report: {r['report']}")
+
+
+# ---- simulate ----------------------------------------------------------------------------------
+
+
+def _parse_levels(text: str) -> list[float]:
+    try:
+        levels = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise InputError(f"--levels must be numbers separated by commas, got {text!r}") from None
+    if not levels or not all(np.isfinite(levels)):
+        raise InputError(f"--levels must be finite numbers separated by commas, got {text!r}")
+    return levels
+
+
+def build_excitation(
+    signal: str, *, fs: float, duration: float, amplitude: float, f0: float, f1: float, rate: float | None,
+    direction: str, frequency: float, order: int, bit_period: float, periods: int | None, levels: str,
+    dwell: float, seed: int,
+) -> np.ndarray:
+    """The open-loop command [V] for `nanocal simulate` (validated; errors name the option)."""
+    from nanocal import signals
+
+    if not np.isfinite(duration) or duration <= 0:
+        raise InputError(f"--duration must be > 0 s, got {duration:g}")
+    if not np.isfinite(amplitude) or amplitude <= 0:
+        raise InputError(f"--amplitude must be > 0 V, got {amplitude:g}")
+    if signal == "prbs":
+        if periods is None:
+            n_bit = max(1, int(round(bit_period * fs)))
+            periods = max(1, int(duration * fs) // (n_bit * (2**order - 1))) if 2 <= order <= 31 else 1
+        return signals.prbs(order, bit_period, amplitude, fs, periods=periods, seed=seed).signal
+    if signal == "chirp":
+        if direction not in ("up", "down"):
+            raise InputError(f"--direction must be up or down, got {direction!r}")
+        r = rate if rate is not None else abs(f1 - f0) / duration
+        return signals.chirp(f0, f1, r, amplitude, fs, direction=direction).signal
+    if signal == "multisine":
+        return signals.multisine(f0, f1, duration, amplitude, fs, seed=seed).signal
+    if signal == "sine":
+        return signals.sine(frequency, amplitude, duration, fs).signal
+    if signal == "step":
+        return signals.step_sequence(_parse_levels(levels), dwell, fs).signal
+    raise InputError(f"--signal must be one of prbs, chirp, multisine, sine, step; got {signal!r}")
+
+
+def _check_out_path(out: Path) -> None:
+    if out.suffix.lower() not in (".csv", ".parquet"):
+        raise InputError(f"--out {out}: unknown extension {out.suffix!r}; use .csv or .parquet")
+    if out.exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+
+
+def simulate_command(
+    *, out: Path, signal: str, duration: float, amplitude: float, f0: float, f1: float, rate: float | None,
+    direction: str, frequency: float, order: int, bit_period: float, periods: int | None, levels: str,
+    dwell: float, ideal: bool, intersample: str, model_file: Path | None, seed: int,
+    report_dir: Path | None, argv: list[str],
+) -> dict:
+    from nanocal import data
+    from nanocal.runs import Run
+    from nanocal.simulate import simulate_open_loop
+
+    out = Path(out)
+    _check_out_path(out)
+    model, inputs = _model_input(model_file)
+    fs = model.rig.sample_rate_Hz
+    u = build_excitation(
+        signal, fs=fs, duration=duration, amplitude=amplitude, f0=f0, f1=f1, rate=rate, direction=direction,
+        frequency=frequency, order=order, bit_period=bit_period, periods=periods, levels=levels, dwell=dwell,
+        seed=seed,
+    )
+    if np.max(np.abs(u)) > model.rig.dac_range_V:
+        raise InputError(f"--amplitude: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V")
+    options = dict(signal=signal, duration_s=duration, amplitude_V=amplitude, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate,
+                   direction=direction, frequency_Hz=frequency, order=order, bit_period_s=bit_period,
+                   periods=periods, levels_V=levels, dwell_s=dwell, ideal=ideal, intersample=intersample)
+    run = Run("simulate", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
+              inputs=inputs, options=options)
+    with run:
+        sim = simulate_open_loop(model, u, seed=seed, ideal=ideal, intersample=intersample)
+        rec = data.record_from_arrays(sim.to_columns(), kind="open", generic=False, source=str(out))
+        n_over = int(np.count_nonzero(sim.overspeed))
+        if n_over:
+            run.add_warning(
+                f"the stage moved faster than the encoder's {model.rig.encoder_max_speed_m_per_s:g} m/s at {n_over} "
+                "samples (column encoder_overspeed): a real encoder would lose counts there (eq. 6.1)"
+            )
+        _simulate_figures(run, sim)
+        results = {
+            "data_file": str(out),
+            "signal": signal,
+            "n_samples": int(u.size),
+            "sample_rate_Hz": fs,
+            "duration_s": u.size / fs,
+            "max_abs_voltage_V": float(np.max(np.abs(sim.voltage_V))),
+            "max_abs_position_m": float(np.max(np.abs(sim.position_m))),
+            "max_abs_velocity_mps": float(np.max(np.abs(sim.velocity_mps))),
+            "encoder_overspeed_samples": n_over,
+            "seed": seed,
+            "ideal": ideal,
+        }
+        run.results = results
+        data.write_record(out, rec)
+        run.add_output(out, "simulated open-loop record")
+        folder = run.finish()
+    return dict(results, report=str(folder), warnings=list(run.warnings))
+
+
+def _simulate_figures(run, sim) -> None:
+    from nanocal.runs import new_figure
+
+    fig, (a1, a2) = new_figure(2, 1, figsize=(8, 5.5), sharex=True)
+    a1.plot(sim.time_s, sim.voltage_V, lw=0.6)
+    a1.set_ylabel("voltage_V [V]")
+    a1.grid(True, alpha=0.3)
+    a2.plot(sim.time_s, sim.position_m * 1e6, lw=0.6)
+    a2.set_ylabel("position_m [µm]")
+    a2.set_xlabel("time [s]")
+    a2.grid(True, alpha=0.3)
+    a1.set_title("Simulated open-loop record")
+    run.add_figure(fig, "record", "Record", "Command at the amplifier input and encoder position.")
+
+
+def render_simulate(console, r: dict) -> None:
+    console.print(
+        f"wrote {r['data_file']}: {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
+        f"({r['duration_s']:g} s), max |position| {r['max_abs_position_m'] * 1e6:.4g} µm"
+    )
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"report: {r['report']}")
+
+
+# ---- check -------------------------------------------------------------------------------------
+
+
+def check_command(*, file: Path, kind: str, generic: bool) -> dict[str, Any]:
+    from nanocal import data
+
+    rec = data.read_record(file, kind, generic=generic)
+    cols = {}
+    for name in rec.frame.columns:
+        v = rec.frame[name].to_numpy()
+        cols[name] = {"min": float(v.min()), "max": float(v.max())}
+    return {
+        "file": str(file),
+        "kind": rec.kind,
+        "generic": generic,
+        "n_samples": rec.n_samples,
+        "sample_rate_Hz": rec.sample_rate_Hz,
+        "duration_s": rec.duration_s,
+        "columns": cols,
+    }
+
+
+def render_check(console, r: dict) -> None:
+    console.print(
+        f"{r['file']}: valid {r['kind']}-loop record, {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
+        f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}"
+    )

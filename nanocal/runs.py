@@ -1,0 +1,593 @@
+"""Run records: safe file writing and the report folder of one command run.
+
+Two guarantees the rest of nanocal relies on:
+
+- ``atomic_write_bytes`` / ``atomic_write_text`` never leave a half-written file and, unless
+  asked, never replace an existing one (the check and the publication are one atomic step).
+- ``Run`` builds a report folder in a hidden ``.<name>.partial`` sibling and renames it to its
+  final name only in ``finish()``. A folder under its final name is therefore always complete
+  (``run.json`` says ``"complete": true``); an interrupted run leaves only the ``.partial`` folder,
+  with a file ``INCOMPLETE`` that says why.
+
+matplotlib and numpy are imported lazily: importing this module costs the CLI nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import enum
+import errno
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import secrets
+import sys
+import traceback
+from pathlib import Path, PurePath
+from typing import Any, Iterable
+
+from nanocal.errors import InputError
+
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "to_jsonable",
+    "sha256_file",
+    "new_figure",
+    "Run",
+    "PACKAGES",
+]
+
+# Packages whose versions every run.json records.
+PACKAGES = ("numpy", "scipy", "control", "numba", "pandas", "matplotlib", "typer")
+
+# Files that Run itself writes into a report folder; callers may not use these names.
+RESERVED_NAMES = ("run.json", "report.html", "INCOMPLETE")
+
+FIGURE_DPI = 110
+
+
+# ---- atomic file writing ---------------------------------------------------------------------
+
+
+def _exists_message(path: Path) -> str:
+    return f"{path}: already exists; nanocal never overwrites files — choose another name or remove it"
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename/link in ``folder`` durable (best effort; not possible on Windows)."""
+    if not hasattr(os, "O_DIRECTORY"):
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _open_temp(folder: Path, name: str) -> tuple[int, Path]:
+    """Create a new, empty temporary file ``.<name>.<random>.tmp`` in ``folder``.
+
+    Opened with mode 0o666 so that the published file gets the usual umask permissions.
+    """
+    for _ in range(100):
+        tmp = folder / f".{name}.{secrets.token_hex(4)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+        except FileExistsError:
+            continue
+        return fd, tmp
+    raise FileExistsError(errno.EEXIST, "could not find a free temporary file name", str(folder))
+
+
+def _publish_no_replace(tmp: Path, path: Path) -> None:
+    """Give ``tmp`` the name ``path`` without ever replacing an existing ``path``."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise InputError(_exists_message(path)) from None
+    except (OSError, NotImplementedError, AttributeError):
+        # Hard links unsupported here (FAT, some network file systems, ...): check, then move.
+        # Not race-free, but the best the file system allows.
+        if os.path.lexists(path):
+            raise InputError(_exists_message(path)) from None
+        os.replace(tmp, path)
+        return
+    # Linked: the file now has both names; drop the temporary one.
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically and return ``path``.
+
+    The bytes go to a temporary file in the same folder (flushed and fsynced) that is then
+    published under its final name. With ``overwrite=False`` (the default) an existing ``path``
+    is never touched and InputError is raised; with ``overwrite=True`` it is replaced atomically.
+    Parent folders are created. On any failure the temporary file is removed.
+    """
+    path = Path(path)
+    if not overwrite and os.path.lexists(path):  # early, friendly refusal; the publish re-checks
+        raise InputError(_exists_message(path))
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot create the folder {folder} ({exc.strerror or exc})") from None
+    try:
+        fd, tmp = _open_temp(folder, path.name)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write in {folder} ({exc.strerror or exc})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            _publish_no_replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(folder)
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
+    """``atomic_write_bytes`` for text, encoded as UTF-8 (newlines are written as given)."""
+    return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+
+
+# ---- JSON and hashing ------------------------------------------------------------------------
+
+
+def _float(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert ``obj`` recursively into plain JSON types (dict, list, str, int, float, bool, None).
+
+    numpy scalars and arrays, pandas Series, Paths, dataclasses (objects with ``to_dict()`` use
+    it), tuples and sets, enums, dates and complex numbers are converted; NaN and +-inf become
+    None so that the result passes ``json.dumps(..., allow_nan=False)``. Anything else raises
+    TypeError naming the type.
+    """
+    if obj is None or isinstance(obj, bool):
+        return obj
+    if isinstance(obj, str):
+        return str(obj)  # plain str, also for str-based enums
+    if isinstance(obj, int):
+        return int(obj)  # also turns IntEnum/bool-like subclasses into plain int
+    if isinstance(obj, float):
+        return _float(float(obj))
+    if isinstance(obj, complex):
+        return {"real": _float(obj.real), "imag": _float(obj.imag)}
+    if isinstance(obj, dict):
+        return {_json_key(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (set, frozenset)):
+        items = [to_jsonable(v) for v in obj]
+        try:
+            return sorted(items)
+        except TypeError:
+            return items
+    if isinstance(obj, PurePath):
+        return str(obj)
+    if isinstance(obj, enum.Enum):
+        return to_jsonable(obj.value)
+    if isinstance(obj, (_dt.datetime, _dt.date, _dt.time)):
+        return obj.isoformat()
+    if isinstance(obj, (bytes, bytearray)):
+        return obj.hex()
+
+    np = sys.modules.get("numpy")  # if numpy was never imported, obj cannot be a numpy object
+    if np is not None:
+        if isinstance(obj, np.ndarray):
+            return [to_jsonable(v) for v in obj.tolist()] if obj.ndim else to_jsonable(obj.item())
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+        if isinstance(obj, np.integer):
+            return int(obj)
+        if isinstance(obj, np.floating):
+            return _float(float(obj))
+        if isinstance(obj, np.complexfloating):
+            return to_jsonable(complex(obj))
+        if isinstance(obj, (np.datetime64, np.timedelta64)):
+            return str(obj)
+        if isinstance(obj, np.generic):
+            return to_jsonable(obj.item())
+
+    to_dict = getattr(obj, "to_dict", None)
+    if callable(to_dict) and not isinstance(obj, type):
+        if type(obj).__module__.startswith("pandas"):
+            if hasattr(obj, "columns"):  # DataFrame: a list of row records
+                return to_jsonable(obj.to_dict(orient="records"))
+            return to_jsonable(obj.tolist())  # Series, Index
+        return to_jsonable(to_dict())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return to_jsonable(tolist())
+    raise TypeError(f"to_jsonable: cannot convert an object of type {type(obj).__qualname__} to JSON")
+
+
+def _json_key(key: Any) -> str:
+    if isinstance(key, str):
+        return key
+    value = to_jsonable(key)
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def sha256_file(path: str | Path, *, chunk_size: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes as 64 hex digits, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk_size)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def package_versions(names: Iterable[str] = PACKAGES) -> dict[str, str | None]:
+    """Installed versions of ``names`` (None for a package that is not installed)."""
+    from importlib import metadata
+
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+# ---- figures ---------------------------------------------------------------------------------
+
+
+def new_figure(*args: Any, **kw: Any):
+    """``matplotlib.pyplot.subplots(*args, **kw)`` on the non-interactive Agg backend.
+
+    Returns (fig, axes). Uses the constrained layout unless ``layout`` is given. Pass the
+    figure to ``Run.add_figure``, which saves and closes it.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kw.setdefault("layout", "constrained")
+    return plt.subplots(*args, **kw)
+
+
+def _close_figure(fig: Any) -> None:
+    plt = sys.modules.get("matplotlib.pyplot")
+    if plt is not None:
+        try:
+            plt.close(fig)
+        except Exception:  # a Figure not managed by pyplot needs no closing
+            pass
+
+
+# ---- the report folder -----------------------------------------------------------------------
+
+
+def _model_dict(model: Any) -> Any:
+    to_dict = getattr(model, "to_dict", None)
+    return to_dict() if callable(to_dict) else model
+
+
+def _utc_now() -> _dt.datetime:
+    return _dt.datetime.now(_dt.timezone.utc)
+
+
+def _short_id() -> str:
+    return secrets.token_hex(3)
+
+
+def _iso(t: _dt.datetime) -> str:
+    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _safe_component(text: str) -> str:
+    cleaned = re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-")
+    return cleaned or "run"
+
+
+class Run:
+    """One report folder of one command run.
+
+    ``Run(...)`` checks the destination and hashes the inputs before anything is created, then
+    makes the hidden work folder ``.<final name>.partial``. Files go in with ``path_for`` and the
+    ``add_*`` methods; ``finish()`` writes ``run.json`` and ``report.html`` and renames the work
+    folder to its final name (``final_dir``), which it returns.
+
+    Used as a context manager, the run is finished only by an explicit ``finish()``; if the body
+    raises (or returns without finishing) the ``.partial`` folder stays, with a file
+    ``INCOMPLETE`` holding the reason, and the exception propagates.
+
+    Paths of files inside the folder change at ``finish()``: use ``final_path_for(name)`` for the
+    path to print or to put in results.
+    """
+
+    def __init__(
+        self,
+        command: str,
+        argv: list[str],
+        *,
+        report_dir: str | Path | None = None,
+        seed: int | None = None,
+        model: Any = None,
+        model_file: str | Path | None = None,
+        inputs: Iterable[str | Path] = (),
+        options: dict[str, Any] | None = None,
+    ) -> None:
+        self.command = command
+        self.argv = [str(a) for a in argv]
+        self.seed = seed
+        self.model = model
+        self.model_file = None if model_file is None else Path(model_file)
+        self.options = dict(options or {})
+        self.results: dict[str, Any] = {}
+        self.warnings: list[str] = []
+        self.items: list[dict[str, Any]] = []
+        self.outputs: list[dict[str, Any]] = []
+        self.cwd = Path.cwd()
+        self.finished = False
+        self._started = _utc_now()
+        self.started_utc = _iso(self._started)
+        self.finished_utc: str | None = None
+
+        # 1. the destination, checked before any work
+        if report_dir is not None:
+            given = Path(report_dir)
+            if os.path.lexists(given):
+                raise InputError(f"--report-dir {given}: already exists; nanocal never overwrites a report")
+            final = given.absolute()
+            if not final.name or final.name in (".", ".."):
+                raise InputError(f"--report-dir {given}: not a usable folder name")
+
+        # 2. the inputs, hashed now (what the run actually read)
+        self.inputs: list[dict[str, str]] = []
+        for p in inputs:
+            p = Path(p)
+            try:
+                digest = sha256_file(p)
+            except FileNotFoundError:
+                raise InputError(f"{p}: input file not found") from None
+            except IsADirectoryError:
+                raise InputError(f"{p}: is a folder, not an input file") from None
+            except OSError as exc:
+                raise InputError(f"{p}: cannot read input file ({exc.strerror or exc})") from None
+            self.inputs.append({"path": str(p), "sha256": digest})
+
+        # 3. the work folder
+        if report_dir is not None:
+            self.final_dir = final
+            self.work_dir = final.parent / f".{final.name}.partial"
+            self._mkdir_parent(final.parent, f"--report-dir {given}")
+            try:
+                self.work_dir.mkdir()
+            except FileExistsError:
+                raise InputError(
+                    f"--report-dir {given}: the work folder {self.work_dir} of another or an interrupted "
+                    "run exists; remove it or choose another folder"
+                ) from None
+            except OSError as exc:
+                raise InputError(f"--report-dir {given}: cannot create {self.work_dir} ({exc.strerror or exc})") from None
+        else:
+            root = self.cwd / "reports"
+            self._mkdir_parent(root, "reports folder")
+            stamp = self._started.strftime("%Y%m%dT%H%M%SZ")
+            for _ in range(1000):
+                name = f"{stamp}-{_safe_component(command)}-{_short_id()}"
+                final = root / name
+                work = root / f".{name}.partial"
+                if os.path.lexists(final):
+                    continue
+                try:
+                    work.mkdir()
+                except FileExistsError:
+                    continue
+                except OSError as exc:
+                    raise InputError(f"{root}: cannot create a report folder ({exc.strerror or exc})") from None
+                self.final_dir, self.work_dir = final, work
+                break
+            else:  # pragma: no cover - 16 million ids per second
+                raise RuntimeError(f"{root}: could not find a free report folder name")
+
+    @staticmethod
+    def _mkdir_parent(folder: Path, what: str) -> None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"{what}: cannot create the folder {folder} ({exc.strerror or exc})") from None
+
+    # ---- files ----------------------------------------------------------------------------
+
+    def _relative(self, filename: str | Path) -> Path:
+        rel = Path(filename)
+        if rel.is_absolute() or not rel.parts or ".." in rel.parts or rel.parts[0] in ("", "."):
+            raise ValueError(f"{filename!s}: a report file name must be a plain relative name")
+        if str(rel) in RESERVED_NAMES:
+            raise ValueError(f"{filename!s}: this name is reserved for the run record")
+        return rel
+
+    def path_for(self, filename: str | Path) -> Path:
+        """Where to write ``filename`` now (inside the work folder; sub-folders are created)."""
+        rel = self._relative(filename)
+        if self.finished:
+            return self.final_dir / rel
+        path = self.work_dir / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def final_path_for(self, filename: str | Path) -> Path:
+        """Where ``filename`` will be once the run is finished."""
+        return self.final_dir / self._relative(filename)
+
+    def add_figure(self, fig: Any, name: str, title: str, caption: str = "") -> Path:
+        """Save ``fig`` as ``<name>.png`` (dpi 110), close it, and show it in the report."""
+        filename = name if name.lower().endswith(".png") else f"{name}.png"
+        if any(it.get("file") == filename for it in self.items):
+            _close_figure(fig)
+            raise ValueError(f"{filename}: a figure with this name was already added")
+        path = self.path_for(filename)
+        try:
+            fig.savefig(path, dpi=FIGURE_DPI, format="png")
+        finally:
+            _close_figure(fig)
+        self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
+        return path
+
+    def add_table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = "") -> None:
+        """A table for the report (floats are shown with 6 significant digits)."""
+        columns = [str(c) for c in columns]
+        rows = [list(r) for r in rows]
+        for i, r in enumerate(rows):
+            if len(r) != len(columns):
+                raise ValueError(f"table {title!r}: row {i} has {len(r)} cells for {len(columns)} columns")
+        self.items.append({"kind": "table", "title": title, "columns": columns, "rows": rows, "note": note})
+
+    def add_text(self, title: str, text: str) -> None:
+        """A block of preformatted text for the report."""
+        self.items.append({"kind": "text", "title": title, "text": str(text)})
+
+    def add_warning(self, message: str) -> None:
+        """A warning: listed in run.json and highlighted in the report."""
+        message = str(message)
+        self.warnings.append(message)
+        self.items.append({"kind": "warning", "message": message})
+
+    def add_output(self, path: str | Path, description: str) -> None:
+        """Record a data or model file that the run wrote (its SHA-256 is taken at finish)."""
+        self.outputs.append({"path": Path(path), "description": description})
+
+    # ---- finishing ------------------------------------------------------------------------
+
+    def _output_record(self, entry: dict[str, Any]) -> dict[str, Any]:
+        path: Path = entry["path"]
+        shown = path
+        try:  # files inside the report are recorded by their final path
+            rel = path.absolute().relative_to(self.work_dir)
+        except ValueError:
+            pass
+        else:
+            shown = self.final_dir / rel
+        try:
+            digest = sha256_file(path)
+        except OSError:
+            digest = None
+        return {"path": str(shown), "description": entry["description"], "sha256": digest}
+
+    def metadata(self, *, complete: bool = True) -> dict[str, Any]:
+        """The run.json content (JSON types only)."""
+        from nanocal import __version__
+
+        meta = {
+            "nanocal_version": __version__,
+            "command": self.command,
+            "argv": list(self.argv),
+            "cwd": str(self.cwd),
+            "started_utc": self.started_utc,
+            "finished_utc": self.finished_utc,
+            "seed": self.seed,
+            "inputs": [dict(i) for i in self.inputs],
+            "model": None if self.model is None else _model_dict(self.model),
+            "model_file": None if self.model_file is None else str(self.model_file),
+            "options": self.options,
+            "python": platform.python_version(),
+            "packages": package_versions(),
+            "warnings": list(self.warnings),
+            "outputs": [self._output_record(o) for o in self.outputs],
+            "results": self.results,
+            "complete": complete,
+        }
+        return to_jsonable(meta)
+
+    def finish(self) -> Path:
+        """Write run.json and report.html, publish the folder under its final name, return it."""
+        if self.finished:
+            return self.final_dir
+        try:
+            from nanocal.report import render_html
+
+            self.finished_utc = _iso(_utc_now())
+            meta = self.metadata(complete=True)
+            run_json = json.dumps(meta, indent=2, sort_keys=False, allow_nan=False) + "\n"
+            items = []
+            for it in self.items:
+                if it["kind"] == "figure":
+                    it = dict(it, png=(self.work_dir / it["file"]).read_bytes())
+                items.append(it)
+            page = render_html(dict(meta, report_dir=str(self.final_dir)), items)
+            atomic_write_text(self.work_dir / "report.html", page)
+            atomic_write_text(self.work_dir / "run.json", run_json)  # last: its presence means done
+            if os.path.lexists(self.final_dir):
+                raise InputError(
+                    f"{self.final_dir}: appeared while the run was working; nanocal never overwrites a "
+                    f"report — the results are in {self.work_dir}"
+                )
+            try:
+                os.rename(self.work_dir, self.final_dir)
+            except OSError as exc:
+                if exc.errno in (errno.EEXIST, errno.ENOTEMPTY) or os.path.lexists(self.final_dir):
+                    raise InputError(
+                        f"{self.final_dir}: appeared while the run was working; nanocal never overwrites "
+                        f"a report — the results are in {self.work_dir}"
+                    ) from None
+                raise
+        except BaseException as exc:
+            self._mark_incomplete(exc)
+            raise
+        self.finished = True
+        _fsync_dir(self.final_dir.parent)
+        return self.final_dir
+
+    def _mark_incomplete(self, exc: BaseException | None) -> None:
+        if exc is None:
+            text = "The run ended without finish(); its results are not complete.\n"
+        elif isinstance(exc, KeyboardInterrupt):
+            text = "The run was interrupted (KeyboardInterrupt).\n"
+        else:
+            text = (
+                f"The run failed: {type(exc).__name__}: {exc}\n\n"
+                + "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+            )
+        text = f"nanocal {self.command}, started {self.started_utc}\n{text}"
+        try:
+            if self.work_dir.is_dir():
+                atomic_write_text(self.work_dir / "INCOMPLETE", text, overwrite=True)
+        except Exception:  # never mask the original error
+            pass
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if not self.finished and not (self.work_dir / "INCOMPLETE").exists():
+            self._mark_incomplete(exc)
+        return False
+
+    def __repr__(self) -> str:
+        state = "finished" if self.finished else "working"
+        return f"<Run {self.command} {state} {self.final_dir if self.finished else self.work_dir}>"

@@ -1,0 +1,434 @@
+"""The plant simulator: a StageModel driven through the rig's instruments at the sample rate.
+
+Signal chain (chapter 2): command voltage -> DAC (16 bit over +-10 V, zero-order hold) ->
+amplifier (input-referred white noise, gain kd, optional first-order lag, current limit) ->
+voice coil (F = kf * i, eq. 2.2; optional pure delay) -> stage (m x'' + c x' + F_spring(x)
++ friction = F, eq. 3.2 with the spring of eq. 5.3 or k*x) -> optional extra modes (modal sum)
+-> encoder (5 nm quantisation, speed limit 0.135 m/s flagged).
+
+Between samples the input is held (ZOH, the DAC) or ramped (FOH, for generator records).
+Linear plants are propagated with the exact matrix exponential; plants with a nonlinear
+element (eq. 5.3 spring, asymmetry, friction, an active current limit) are integrated with
+fixed-step RK4 on a substep small against the fastest time scale. Both paths are compiled
+with numba and share one treatment of the input (hold, ramp and fractional delay).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from nanocal.model import StageModel
+
+# --- parameter vector layout (numba-friendly) ----------------------------------------------
+P_M, P_C, P_KD, P_KF = 0, 1, 2, 3
+P_KPOS, P_KNEG, P_NPOS, P_NNEG = 4, 5, 6, 7
+P_EI, P_LDEN, P_LX2 = 8, 9, 10
+P_FRIC, P_VEPS, P_TAU, P_ILIM = 11, 12, 13, 14
+N_P = 15
+
+# Coulomb friction is smoothed as F*tanh(v/v_eps); v_eps small against any motion of interest.
+FRICTION_VEPS_MPS = 2e-5
+
+
+@dataclass(frozen=True)
+class Plant:
+    """A StageModel compiled to numbers for the kernels."""
+
+    p: np.ndarray  # shape (N_P,)
+    modes: np.ndarray  # shape (n_modes, 3): omega [rad/s], zeta [-], weight [-]
+    delay_s: float
+    linear: bool  # no nonlinear element other than the current limit
+
+    @property
+    def n_state(self) -> int:
+        return 3 + 2 * self.modes.shape[0]
+
+
+def compile_plant(model: StageModel) -> Plant:
+    lin, fx, law = model.linear, model.flexure, model.force_law
+    m, c, k = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m
+    mismatch = model.effect("linear_mismatch")
+    if mismatch is not None:
+        m = mismatch.params["mass_kg"]
+        c = mismatch.params["damping_Ns_per_m"]
+        k = mismatch.params["stiffness_N_per_m"]
+    if model.spring == "law" and mismatch is None:
+        k0 = fx.k_cbpm_N_per_m + fx.k_xyz_N_per_m  # eq. 5.3, linear term
+        kpos, kneg = k0 + law.positive.errorL_N_per_m, k0 + law.negative.errorL_N_per_m
+        npos, nneg = law.positive.errorN, law.negative.errorN
+    elif model.spring == "law":
+        kpos = kneg = k
+        npos, nneg = law.positive.errorN, law.negative.errorN
+    else:
+        kpos = kneg = k
+        npos = nneg = 0.0
+    asym = model.effect("asymmetric_stiffness")
+    if asym is not None:
+        kpos = asym.params["stiffness_positive_N_per_m"]
+        kneg = asym.params["stiffness_negative_N_per_m"]
+    cubic = model.effect("cubic_stiffness")
+    if cubic is not None:
+        npos += cubic.params["errorN"]
+        nneg += cubic.params["errorN"]
+    fric = model.effect("coulomb_friction")
+    lag = model.effect("actuator_lag")
+    sat = model.effect("saturation")
+    ilim = model.rig.amplifier_current_limit_A
+    if sat is not None:
+        ilim = min(ilim, sat.params["limit_A"])
+    delay = model.effect("time_delay")
+    p = np.zeros(N_P)
+    p[P_M], p[P_C], p[P_KD], p[P_KF] = m, c, lin.amplifier_gain_A_per_V, lin.force_constant_N_per_A
+    p[P_KPOS], p[P_KNEG], p[P_NPOS], p[P_NNEG] = kpos, kneg, npos, nneg
+    p[P_EI], p[P_LDEN], p[P_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
+    p[P_FRIC] = fric.params["force_N"] if fric is not None else 0.0
+    p[P_VEPS] = FRICTION_VEPS_MPS
+    p[P_TAU] = lag.params["time_constant_s"] if lag is not None else 0.0
+    p[P_ILIM] = ilim
+    modes = np.array(
+        [
+            [2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]]
+            for e in model.effects
+            if e.name == "resonance"
+        ],
+        dtype=float,
+    ).reshape(-1, 3)
+    linear = npos == 0 and nneg == 0 and kpos == kneg and p[P_FRIC] == 0
+    return Plant(p, modes, delay.params["delay_s"] if delay is not None else 0.0, bool(linear))
+
+
+# --- continuous-time derivative ------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _spring(x, p):
+    if x >= 0.0:
+        k, n = p[P_KPOS], p[P_NPOS]
+    else:
+        k, n = p[P_KNEG], p[P_NNEG]
+    f = k * x
+    if n != 0.0:
+        f += n * p[P_EI] * x * x * x / (p[P_LDEN] + p[P_LX2] * x * x)  # eq. 5.3
+    return f
+
+
+@njit(cache=True, inline="always")
+def _force(s, u, p):
+    """Actuator force [N] for state s and amplifier input u [V] (eq. 2.2, with lag and limit)."""
+    i = s[2] if p[P_TAU] > 0.0 else p[P_KD] * u
+    lim = p[P_ILIM]
+    if i > lim:
+        i = lim
+    elif i < -lim:
+        i = -lim
+    return p[P_KF] * i
+
+
+@njit(cache=True)
+def _deriv(s, u, p, modes, out):
+    x = s[0]
+    v = s[1]
+    f = _force(s, u, p)
+    fr = 0.0
+    if p[P_FRIC] != 0.0:
+        fr = p[P_FRIC] * math.tanh(v / p[P_VEPS])
+    out[0] = v
+    out[1] = (f - p[P_C] * v - _spring(x, p) - fr) / p[P_M]
+    if p[P_TAU] > 0.0:
+        out[2] = (p[P_KD] * u - s[2]) / p[P_TAU]
+    else:
+        out[2] = 0.0
+    for j in range(modes.shape[0]):
+        w = modes[j, 0]
+        q = s[3 + 2 * j]
+        qd = s[4 + 2 * j]
+        out[3 + 2 * j] = qd
+        out[4 + 2 * j] = modes[j, 2] * f / p[P_M] - 2.0 * modes[j, 1] * w * qd - w * w * q
+
+
+@njit(cache=True)
+def _rk4_part(s, ua, ub, T, nsub, p, modes, k1, k2, k3, k4, tmp):
+    """Integrate s over a part of duration T whose input ramps linearly from ua to ub."""
+    n = s.shape[0]
+    h = T / nsub
+    for j in range(nsub):
+        t0 = j * h
+        u0 = ua + (ub - ua) * (t0 / T)
+        um = ua + (ub - ua) * ((t0 + 0.5 * h) / T)
+        u1 = ua + (ub - ua) * ((t0 + h) / T)
+        _deriv(s, u0, p, modes, k1)
+        for i in range(n):
+            tmp[i] = s[i] + 0.5 * h * k1[i]
+        _deriv(tmp, um, p, modes, k2)
+        for i in range(n):
+            tmp[i] = s[i] + 0.5 * h * k2[i]
+        _deriv(tmp, um, p, modes, k3)
+        for i in range(n):
+            tmp[i] = s[i] + h * k3[i]
+        _deriv(tmp, u1, p, modes, k4)
+        for i in range(n):
+            s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit(cache=True, inline="always")
+def _u(u, j):
+    """Input sample j of the (already integer-delayed) sequence; rest (0 V) before the start."""
+    if j < 0:
+        return 0.0
+    if j >= u.shape[0]:
+        return u[u.shape[0] - 1]
+    return u[j]
+
+
+@njit(cache=True)
+def _part_inputs(u, k, frac, foh):
+    """Inputs over interval k = [t_k, t_k+1] delayed by a fraction `frac` of a sample.
+
+    Returns (ua1, ub1, ua2, ub2): part 1 spans frac*Ts (input of the previous sample, its
+    tail), part 2 spans (1 - frac)*Ts (input of sample k). ZOH: constant parts; FOH: ramps.
+    """
+    if not foh:
+        a = _u(u, k - 1)
+        b = _u(u, k)
+        return a, a, b, b
+    um1, u0, up1 = _u(u, k - 1), _u(u, k), _u(u, k + 1)
+    mid1 = um1 + (u0 - um1) * (1.0 - frac)
+    mid2 = u0 + (up1 - u0) * (1.0 - frac)
+    return mid1, u0, u0, mid2
+
+
+@njit(cache=True)
+def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
+    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
+    ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
+    if frac > 0.0:
+        n1 = max(1, int(math.ceil(nsub * frac)))
+        _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, k1, k2, k3, k4, tmp)
+    n2 = max(1, int(math.ceil(nsub * (1.0 - frac))))
+    _rk4_part(s, ua2, ub2, (1.0 - frac) * Ts, n2, p, modes, k1, k2, k3, k4, tmp)
+
+
+@njit(cache=True)
+def _advance_exact(s, u, k, frac, foh, mats, tmp):
+    """Exact propagation of a linear plant: s <- Phi s + G1 ua + G2 (ub - ua), per part."""
+    ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
+    n = s.shape[0]
+    start = 0 if frac > 0.0 else 1
+    for part in range(start, 2):
+        ua = ua1 if part == 0 else ua2
+        ub = ub1 if part == 0 else ub2
+        M = mats[part]
+        for i in range(n):
+            acc = M[i, n] * ua + M[i, n + 1] * (ub - ua)
+            for j in range(n):
+                acc += M[i, j] * s[j]
+            tmp[i] = acc
+        for i in range(n):
+            s[i] = tmp[i]
+
+
+@njit(cache=True)
+def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats):
+    N = u.shape[0]
+    n = s0.shape[0]
+    out = np.empty((N, n))
+    force = np.empty(N)
+    s = s0.copy()
+    work = np.empty((5, n))
+    for k in range(N):
+        for i in range(n):
+            out[k, i] = s[i]
+        ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
+        force[k] = _force(s, ua1 if frac > 0.0 else ua2, p)
+        if exact:
+            _advance_exact(s, u, k, frac, foh, mats, work[0])
+        else:
+            _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work)
+    return out, force
+
+
+# --- linear state space for the exact path -----------------------------------------------------
+
+
+def linear_state_space(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous (A, B) of a linear plant, state [x, v, i, q1, q1', ...], input u [V]."""
+    p, modes = plant.p, plant.modes
+    n = plant.n_state
+    A = np.zeros((n, n))
+    B = np.zeros(n)
+    m, c, k, kd, kf, tau = p[P_M], p[P_C], p[P_KPOS], p[P_KD], p[P_KF], p[P_TAU]
+    # force row: F = kf*i (lag) or kf*kd*u
+    fa = np.zeros(n)
+    fb = 0.0
+    if tau > 0:
+        fa[2] = kf
+        A[2, 2] = -1.0 / tau
+        B[2] = kd / tau
+    else:
+        fb = kf * kd
+    A[0, 1] = 1.0
+    A[1] = fa / m
+    A[1, 0] -= k / m
+    A[1, 1] -= c / m
+    B[1] = fb / m
+    for j, (w, z, wt) in enumerate(modes):
+        iq = 3 + 2 * j
+        A[iq, iq + 1] = 1.0
+        A[iq + 1] = wt * fa / m
+        A[iq + 1, iq] -= w * w
+        A[iq + 1, iq + 1] -= 2 * z * w
+        B[iq + 1] = wt * fb / m
+    return A, B
+
+
+def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
+    """[Phi | G1 | G2] for a part of duration T with a linearly ramping input (ZOH: G2 unused)."""
+    from scipy.linalg import expm
+
+    n = A.shape[0]
+    if T <= 0:
+        out = np.zeros((n, n + 2))
+        out[:, :n] = np.eye(n)
+        return out
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n] = A * T
+    M[:n, n] = B * T
+    M[n, n + 1] = 1.0  # the ramp (ub - ua) * t/T, scaled by T already
+    E = expm(M)
+    return E[:n, :]
+
+
+def _substeps(plant: Plant, Ts: float) -> int:
+    p = plant.p
+    rates = [math.sqrt(max(p[P_KPOS], p[P_KNEG], 1e-30) / p[P_M]), p[P_C] / p[P_M]]
+    rates += [w for w in plant.modes[:, 0]]
+    if p[P_TAU] > 0:
+        rates.append(1.0 / p[P_TAU])
+    if p[P_FRIC] > 0:
+        rates.append(p[P_FRIC] / p[P_VEPS] / p[P_M])
+    # hardening spring: stiffness at ~2 mm is at most ~4x the linear one for the thesis law
+    if p[P_NPOS] or p[P_NNEG]:
+        x = 2e-3
+        kn = max(p[P_NPOS], p[P_NNEG]) * p[P_EI] * 3 * x * x / p[P_LDEN]
+        rates.append(math.sqrt((max(p[P_KPOS], p[P_KNEG]) + kn) / p[P_M]))
+    return max(2, int(math.ceil(Ts * max(rates) / 0.05)))
+
+
+# --- public API --------------------------------------------------------------------------------
+
+
+@dataclass
+class SimResult:
+    time_s: np.ndarray
+    voltage_V: np.ndarray  # the command at the amplifier input (DAC output), as recorded
+    position_m: np.ndarray  # encoder reading
+    true_position_m: np.ndarray  # x + modal contributions, before quantisation
+    velocity_mps: np.ndarray  # true velocity of the measured point
+    force_N: np.ndarray  # actuator force at the start of each sample interval
+    overspeed: np.ndarray  # bool: |velocity| above the encoder's limit
+
+    def to_columns(self) -> dict[str, np.ndarray]:
+        """Columns of an open-loop record (CONTRACT) plus simulator extras."""
+        return {
+            "time_s": self.time_s,
+            "voltage_V": self.voltage_V,
+            "position_m": self.position_m,
+            "velocity_mps": self.velocity_mps,
+            "force_N": self.force_N,
+            "encoder_overspeed": self.overspeed.astype(float),
+        }
+
+
+def dac(voltage_V: np.ndarray, model: StageModel) -> np.ndarray:
+    """Clip to the DAC range and quantise to its step (16 bit over +-10 V)."""
+    r = model.rig
+    v = np.clip(np.asarray(voltage_V, dtype=float), -r.dac_range_V, r.dac_range_V)
+    return np.round(v / r.dac_step_V) * r.dac_step_V
+
+
+def encoder(position_m: np.ndarray, model: StageModel) -> np.ndarray:
+    res = model.rig.encoder_resolution_m
+    return np.round(np.asarray(position_m) / res) * res
+
+
+def amplifier_noise(n: int, model: StageModel, seed: int | None) -> np.ndarray:
+    sigma = model.rig.amplifier_noise_V_rms
+    if sigma == 0 or seed is None:
+        return np.zeros(n)
+    return np.random.default_rng(seed).normal(0.0, sigma, n)
+
+
+def propagate(
+    plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate the plant from rest with amplifier input u (V at the samples).
+
+    Returns (states at the sample times, shape (N, n_state); force at each sample [N]).
+    """
+    u = np.ascontiguousarray(u_V, dtype=float)
+    nd = int(math.floor(plant.delay_s / Ts + 1e-12))
+    frac = plant.delay_s / Ts - nd
+    if frac < 1e-12:
+        frac = 0.0
+    if nd:
+        u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
+    foh = intersample == "foh"
+    kd = plant.p[P_KD]
+    lim_active = np.max(np.abs(u)) * kd > plant.p[P_ILIM] if u.size else False
+    exact = plant.linear and not lim_active
+    s0 = np.zeros(plant.n_state)
+    if exact:
+        A, B = linear_state_space(plant)
+        mats = np.stack([_part_matrices(A, B, frac * Ts), _part_matrices(A, B, (1 - frac) * Ts)])
+        nsub = 1
+    else:
+        mats = np.zeros((2, plant.n_state, plant.n_state + 2))
+        nsub = substeps or _substeps(plant, Ts)
+    return _open_loop_kernel(u, s0, Ts, frac, foh, nsub, plant.p, plant.modes, exact, mats)
+
+
+def measured_point(plant: Plant, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity of the encoder's point: x + sum of modal displacements."""
+    x = states[:, 0].copy()
+    v = states[:, 1].copy()
+    for j in range(plant.modes.shape[0]):
+        x += states[:, 3 + 2 * j]
+        v += states[:, 4 + 2 * j]
+    return x, v
+
+
+def simulate_open_loop(
+    model: StageModel,
+    voltage_V: np.ndarray,
+    *,
+    seed: int | None = 0,
+    ideal: bool = False,
+    intersample: str = "zoh",
+    substeps: int | None = None,
+) -> SimResult:
+    """Drive the model open loop with a commanded voltage sequence at the rig's sample rate.
+
+    ideal=True bypasses the instruments (no DAC quantisation or clipping, no amplifier noise,
+    no encoder quantisation) — the bare plant, for tests against closed forms.
+    """
+    Ts = model.rig.sample_time_s
+    v_cmd = np.asarray(voltage_V, dtype=float) if ideal else dac(voltage_V, model)
+    u = v_cmd if ideal else v_cmd + amplifier_noise(v_cmd.size, model, seed)
+    plant = compile_plant(model)
+    states, force = propagate(plant, u, Ts, intersample=intersample, substeps=substeps)
+    y, v = measured_point(plant, states)
+    pos = y if ideal else encoder(y, model)
+    t = np.arange(v_cmd.size) * Ts
+    return SimResult(
+        time_s=t,
+        voltage_V=v_cmd,
+        position_m=pos,
+        true_position_m=y,
+        velocity_mps=v,
+        force_N=force,
+        overspeed=np.abs(v) > model.rig.encoder_max_speed_m_per_s,
+    )

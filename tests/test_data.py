@@ -1,0 +1,515 @@
+"""Tests for nanocal.data: reading, validating and writing records."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.io as sio
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from nanocal import data
+from nanocal.data import (
+    CLOSED_COLUMNS,
+    OPEN_COLUMNS,
+    Record,
+    read_record,
+    record_from_arrays,
+    sha256_file,
+    write_record,
+)
+from nanocal.errors import InputError
+
+
+def _has_atomic_write() -> bool:
+    try:
+        from nanocal.runs import atomic_write_bytes  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+needs_writer = pytest.mark.skipif(not _has_atomic_write(), reason="nanocal.runs.atomic_write_bytes not available yet")
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+
+def open_frame(n: int = 50, fs: float = 1000.0, seed: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fs
+    v = rng.uniform(-5, 5, n)
+    x = rng.uniform(-1e-4, 1e-4, n)
+    return pd.DataFrame({"time_s": t, "voltage_V": v, "position_m": x})
+
+
+def closed_frame(n: int = 50, fs: float = 1000.0, seed: int = 0) -> pd.DataFrame:
+    f = open_frame(n, fs, seed)
+    return pd.DataFrame(
+        {"time_s": f.time_s, "reference_m": np.full(n, 5e-5), "position_m": f.position_m, "voltage_V": f.voltage_V}
+    )
+
+
+def csv_text(frame: pd.DataFrame) -> str:
+    lines = [",".join(frame.columns)]
+    for row in frame.itertuples(index=False):
+        lines.append(",".join(repr(float(v)) for v in row))
+    return "\n".join(lines) + "\n"
+
+
+def put(tmp_path, name: str, content) -> str:
+    p = tmp_path / name
+    if isinstance(content, str):
+        p.write_bytes(content.encode("utf-8"))
+    else:
+        p.write_bytes(content)
+    return str(p)
+
+
+def refused(path, phrase: str, **kw) -> str:
+    with pytest.raises(InputError) as exc:
+        read_record(path, **kw)
+    msg = str(exc.value)
+    assert "\n" not in msg, msg
+    assert msg.startswith(str(path)), msg
+    assert phrase in msg, msg
+    assert exc.value.exit_code == 2
+    return msg
+
+
+# --------------------------------------------------------------------------------------------
+# round trips
+# --------------------------------------------------------------------------------------------
+
+
+@needs_writer
+@pytest.mark.parametrize("ext", [".csv", ".parquet"])
+@pytest.mark.parametrize("kind", ["open", "closed"])
+def test_round_trip_exact_and_byte_identical(tmp_path, ext, kind):
+    frame = open_frame() if kind == "open" else closed_frame()
+    frame["force_N"] = np.linspace(-1, 1, len(frame)) * np.pi  # an extra column survives
+    p1 = write_record(tmp_path / f"a{ext}", frame)
+    rec = read_record(p1, kind="auto")
+    assert rec.kind == kind
+    assert list(rec.frame.columns) == list(frame.columns)
+    for c in frame.columns:
+        assert rec.frame[c].dtype == np.float64
+        np.testing.assert_array_equal(rec.column(c), frame[c].to_numpy())
+    p2 = write_record(tmp_path / f"b{ext}", rec)
+    assert p1.read_bytes() == p2.read_bytes()
+    assert sha256_file(p1) == sha256_file(p2)
+    assert rec.sample_rate_Hz == pytest.approx(1000.0, rel=1e-12)
+    assert rec.n_samples == 50
+    assert rec.duration_s == pytest.approx(0.049)
+    assert rec.path == p1
+
+
+@needs_writer
+def test_csv_format_is_plain(tmp_path):
+    p = write_record(tmp_path / "a.csv", {"time_s": np.arange(10) / 1e3, "voltage_V": np.ones(10), "position_m": np.full(10, 0.1 + 0.2)})
+    text = p.read_bytes().decode()
+    assert "\r" not in text
+    assert text.splitlines()[0] == "time_s,voltage_V,position_m"
+    assert text.splitlines()[1] == "0.0,1.0,0.30000000000000004"
+
+
+@needs_writer
+def test_write_never_overwrites(tmp_path):
+    frame = open_frame()
+    p = write_record(tmp_path / "a.csv", frame)
+    before = p.read_bytes()
+    with pytest.raises(InputError):
+        write_record(p, frame.assign(voltage_V=0.0))
+    assert p.read_bytes() == before
+    write_record(p, frame.assign(voltage_V=0.0), overwrite=True)
+    assert read_record(p).voltage_V.tolist() == [0.0] * 50
+
+
+def test_write_unknown_extension(tmp_path):
+    with pytest.raises(InputError, match=r"unknown extension '\.xyz'"):
+        write_record(tmp_path / "a.xyz", open_frame())
+
+
+def test_mat_default_names(tmp_path):
+    f = open_frame()
+    p = tmp_path / "a.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": f.voltage_V.to_numpy()[:, None],
+                    "position_m": f.position_m.to_numpy(), "fs": 1000.0, "note": "rig 1",
+                    "position_y_m": np.zeros(50)})
+    rec = read_record(p)
+    assert rec.kind == "open"
+    np.testing.assert_array_equal(rec.voltage_V, f.voltage_V.to_numpy())
+    np.testing.assert_array_equal(rec.position_m, f.position_m.to_numpy())
+    assert "position_y_m" in rec.columns and "fs" not in rec.columns and "note" not in rec.columns
+
+
+def test_mat_with_mapping_closed_auto(tmp_path):
+    f = closed_frame()
+    p = tmp_path / "b.mat"
+    sio.savemat(p, {"t": f.time_s.to_numpy(), "u": f.voltage_V.to_numpy(), "y": f.position_m.to_numpy(),
+                    "r": f.reference_m.to_numpy()})
+    rec = read_record(p, kind="auto", mat_columns={"time_s": "t", "voltage_V": "u", "position_m": "y", "reference_m": "r"})
+    assert rec.kind == "closed"
+    assert set(CLOSED_COLUMNS) <= set(rec.columns)
+    np.testing.assert_array_equal(rec.reference_m, f.reference_m.to_numpy())
+    np.testing.assert_array_equal(rec.time_s, f.time_s.to_numpy())
+    # without the mapping the vectors are missing, and they are named
+    msg = refused(p, "missing")
+    assert "'time_s'" in msg and "'voltage_V'" in msg and "'position_m'" in msg
+
+
+def test_mat_mapped_variable_missing(tmp_path):
+    f = open_frame()
+    p = tmp_path / "c.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": f.voltage_V.to_numpy()})
+    msg = refused(p, "missing", mat_columns={"position_m": "x"})
+    assert "'x' (for column 'position_m')" in msg
+
+
+def test_mat_length_mismatch(tmp_path):
+    f = open_frame()
+    p = tmp_path / "d.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": f.voltage_V.to_numpy()[:40],
+                    "position_m": f.position_m.to_numpy()})
+    refused(p, "has 40 samples")
+
+
+# --------------------------------------------------------------------------------------------
+# accepted variants
+# --------------------------------------------------------------------------------------------
+
+
+def test_bom_and_crlf_and_spaces_accepted(tmp_path):
+    f = open_frame()
+    text = csv_text(f)
+    bom = put(tmp_path, "bom.csv", b"\xef\xbb\xbf" + text.encode())
+    crlf = put(tmp_path, "crlf.csv", text.replace("\n", "\r\n"))
+    both = put(tmp_path, "both.csv", b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode() + b"\r\n\r\n")
+    spaced = put(tmp_path, "sp.csv", text.replace(",", ", ").replace("time_s", " time_s "))
+    for p in (bom, crlf, both, spaced):
+        rec = read_record(p)
+        assert rec.columns == OPEN_COLUMNS
+        np.testing.assert_array_equal(rec.position_m, f.position_m.to_numpy())
+        np.testing.assert_array_equal(rec.time_s, f.time_s.to_numpy())
+
+
+def test_extra_columns_kept(tmp_path):
+    f = open_frame()
+    f.insert(1, "position_y_m", 1e-6)
+    f["velocity_mps"] = 3.0
+    rec = read_record(put(tmp_path, "x.csv", csv_text(f)))
+    assert rec.columns == ("time_s", "position_y_m", "voltage_V", "position_m", "velocity_mps")
+    assert rec.column("velocity_mps").tolist() == [3.0] * 50
+    with pytest.raises(InputError, match=r"x\.csv: column 'force_N' is missing"):
+        rec.column("force_N")
+    with pytest.raises(InputError, match="reference_m"):
+        rec.reference_m
+    # arrays are copies: the record cannot be changed by accident
+    a = rec.position_m
+    a += 1
+    assert rec.position_m[0] == f.position_m[0]
+
+
+def test_generic_record_in_volts_at_610_hz(tmp_path):
+    n = 300
+    t = np.arange(n) / 610.0
+    f = pd.DataFrame({"time_s": t, "voltage_V": 20 * np.sin(t), "position_m": 3 * np.cos(t)})
+    p = put(tmp_path, "bench.csv", csv_text(f))
+    rec = read_record(p, generic=True)
+    assert rec.generic
+    assert rec.sample_rate_Hz == pytest.approx(610.0, rel=1e-12)
+    np.testing.assert_array_equal(rec.position_m, f.position_m.to_numpy())
+    refused(p, "metres")  # the same file without --generic is a unit slip
+
+
+def test_six_decimals_accepted_and_jitter_refused(tmp_path):
+    n = 2000
+    for fs in (1000.0, 610.0):
+        t = 0.0003 + np.arange(n) / fs
+        text = "time_s,voltage_V,position_m\n" + "".join(f"{ti:.6f},1.0,1e-6\n" for ti in t)
+        rec = read_record(put(tmp_path, f"r{int(fs)}.csv", text))
+        assert rec.sample_rate_Hz == pytest.approx(fs, rel=1e-6)
+    rng = np.random.default_rng(3)
+    for jitter in (1e-5, 2e-6):  # 1 % and 0.2 % of a 1 ms period
+        t = np.arange(n) / 1000.0 + rng.uniform(-jitter, jitter, n)
+        f = pd.DataFrame({"time_s": t, "voltage_V": 1.0, "position_m": 1e-6})
+        refused(put(tmp_path, "jit.csv", csv_text(f)), "not uniformly sampled")
+    # a single dropped sample
+    t = np.delete(np.arange(n) / 1000.0, 700)
+    f = pd.DataFrame({"time_s": t, "voltage_V": 1.0, "position_m": 1e-6})
+    refused(put(tmp_path, "drop.csv", csv_text(f)), "step from row 700 to row 701 (line 702)")
+    # times rounded far too coarsely for the period
+    t = 100 + np.arange(n) / 610.0
+    text = "time_s,voltage_V,position_m\n" + "".join(f"{ti:.3f},1.0,1e-6\n" for ti in t)
+    refused(put(tmp_path, "coarse.csv", text), "resolution")
+
+
+def test_record_from_arrays():
+    f = closed_frame()
+    rec = record_from_arrays({c: f[c].to_numpy() for c in f.columns}, kind="auto", source="virtual rig")
+    assert isinstance(rec, Record) and rec.kind == "closed" and rec.path is None
+    with pytest.raises(InputError, match=r"^virtual rig: column 'position_m' has NaN at row 3$|^virtual rig: column 'position_m' has NaN at row 3;"):
+        x = f.position_m.to_numpy().copy()
+        x[2] = np.nan
+        record_from_arrays({"time_s": f.time_s, "voltage_V": f.voltage_V, "position_m": x}, kind="open", source="virtual rig")
+    with pytest.raises(InputError, match="differ in length"):
+        record_from_arrays({"time_s": f.time_s, "voltage_V": f.voltage_V[:10], "position_m": f.position_m}, kind="open")
+    with pytest.raises(InputError, match=r"^<memory>: column 'reference_m' is missing \(closed-loop"):
+        record_from_arrays({c: f[c] for c in OPEN_COLUMNS}, kind="closed")
+
+
+# --------------------------------------------------------------------------------------------
+# malformed files
+# --------------------------------------------------------------------------------------------
+
+GOOD = csv_text(open_frame(20))
+GOOD_LINES = GOOD.splitlines()
+
+
+def _replace_cell(text: str, row: int, col: int, value: str) -> str:
+    lines = text.splitlines()
+    cells = lines[row].split(",")
+    cells[col] = value
+    lines[row] = ",".join(cells)
+    return "\n".join(lines) + "\n"
+
+
+def _time_text(times) -> str:
+    return "time_s,voltage_V,position_m\n" + "".join(f"{t!r},0.5,1e-6\n" for t in times)
+
+
+def _parquet_bytes() -> bytes:
+    return data.record_bytes(open_frame(20), ".parquet")
+
+
+MALFORMED = [
+    ("missing.csv", "time_s,voltage_V\n" + "".join(f"{i / 1e3},1.0\n" for i in range(20)),
+     "column 'position_m' is missing (open-loop records need time_s, voltage_V, position_m)"),
+    ("nan.csv", _replace_cell(GOOD, 5, 1, "NaN"), "column 'voltage_V' has NaN at row 5 (line 6)"),
+    ("inf.csv", _replace_cell(GOOD, 7, 2, "-inf"), "column 'position_m' has an infinite value (-inf) at row 7 (line 8)"),
+    ("empty_cell.csv", _replace_cell(GOOD, 3, 2, ""), "column 'position_m' has an empty cell at row 3 (line 4)"),
+    ("nonuniform.csv", _time_text([0, 0.001, 0.002, 0.0035, 0.004, 0.005, 0.006, 0.007, 0.008, 0.009, 0.01]),
+     "not uniformly sampled"),
+    ("decreasing.csv", _time_text([i / 1e3 for i in range(10)] + [0.005] + [0.011, 0.012]), "time decreases at row 11 (line 12)"),
+    ("duplicate_time.csv", _time_text([i / 1e3 for i in range(6)] + [0.005] + [i / 1e3 for i in range(6, 15)]),
+     "duplicate time stamp at row 7 (line 8)"),
+    ("empty.csv", "", "the file is empty"),
+    ("blank.csv", "\n\n  \n", "the file is empty"),
+    ("header_only.csv", "time_s,voltage_V,position_m\n", "has a header but no data rows"),
+    ("text.csv", _replace_cell(GOOD, 9, 1, "1.2V"), "column 'voltage_V' has text '1.2V' at row 9 (line 10), not a number"),
+    ("micrometres.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},1.0,{25.0 + i}\n" for i in range(20)),
+     "positions must be in metres; this looks like micrometres or millimetres; convert, or pass --generic"),
+    ("fifty_volts.csv", _replace_cell(GOOD, 4, 1, "50"), "column 'voltage_V' reaches 50 V at row 4"),
+    ("garbage.csv", bytes(np.random.default_rng(7).integers(0, 256, 3000, dtype=np.uint8)), "binary data"),
+    ("data.xyz", GOOD, "unknown extension '.xyz'; use .csv, .parquet or .mat"),
+    ("truncated.parquet", _parquet_bytes()[:300], "not a readable Parquet file"),
+    ("semicolon.csv", GOOD.replace(",", ";"), "columns must be separated by commas; this file uses ';'"),
+    ("tabs.csv", GOOD.replace(",", "\t"), "this file uses tabs"),
+    ("few_rows.csv", "\n".join(GOOD_LINES[:6]) + "\n", "only 5 data rows; a record needs at least 10 samples"),
+    ("latin1.csv", "time_s,voltage_V,position_m,temp_°C\n".encode("latin-1") + b"0,1,1e-6,20\n" * 12,
+     "is not UTF-8 text (byte 0xb0 on line 1)"),
+    ("dup_names.csv", "time_s,voltage_V,position_m,voltage_V\n" + "".join(f"{i / 1e3},1,1e-6,2\n" for i in range(20)),
+     "duplicate column name 'voltage_V' (columns 2 and 4)"),
+    ("no_header.csv", "\n".join(GOOD_LINES[1:]) + "\n", "holds numbers, not column names"),
+    ("extra_text_column.csv", "time_s,voltage_V,position_m,note\n" + "".join(f"{i / 1e3},1,1e-6,ok\n" for i in range(20)),
+     "column 'note' has text 'ok' at row 1 (line 2), not a number"),
+    ("semicolon_rows.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3};1;0\n" for i in range(20)),
+     "this line uses ';'"),
+    ("first_row_extra.csv", GOOD.replace(GOOD_LINES[1] + "\n", GOOD_LINES[1] + ",7\n"), "line 2 has 4 fields but the header has 3"),
+    ("ragged.csv", GOOD.replace(GOOD_LINES[8] + "\n", GOOD_LINES[8] + ",7\n"), "line 9 has 4 fields but the header has 3 columns"),
+    ("short_row.csv", GOOD.replace(GOOD_LINES[8] + "\n", GOOD_LINES[8].rsplit(",", 1)[0] + "\n"),
+     "column 'position_m' has an empty cell at row 8 (line 9)"),
+    ("blank_line.csv", GOOD.replace(GOOD_LINES[8] + "\n", GOOD_LINES[8] + "\n\n"), "has an empty cell at row 9 (line 10)"),
+    ("trailing_comma.csv", "\n".join(line + "," for line in GOOD_LINES) + "\n", "column 4 of the header has no name (a trailing comma?)"),
+    ("utf16.csv", b"\xff\xfe" + GOOD.encode("utf-16-le"), "UTF-16"),
+    ("bool.csv", "time_s,voltage_V,position_m,flag\n" + "".join(f"{i / 1e3},1,1e-6,{'True' if i % 2 else 'False'}\n" for i in range(20)),
+     "column 'flag' has text 'False' at row 1"),
+    ("not_parquet.parquet", GOOD, "not a readable Parquet file"),
+    ("not_mat.mat", GOOD, "not a readable MATLAB .mat file"),
+    ("reference_mm.csv", "time_s,reference_m,position_m,voltage_V\n" + "".join(f"{i / 1e3},0.5,1e-6,1\n" for i in range(20)),
+     "column 'reference_m' reaches 0.5 at row 1"),
+]
+
+
+@pytest.mark.parametrize("name,content,phrase", MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_malformed_csv_like_files(tmp_path, name, content, phrase):
+    p = put(tmp_path, name, content)
+    kind = "auto" if name.startswith("reference") else "open"
+    msg = refused(p, phrase, kind=kind)
+    assert name in msg
+
+
+def test_missing_file(tmp_path):
+    refused(tmp_path / "nope.csv", "file not found")
+    refused(tmp_path, "unknown extension")  # a folder without extension
+    d = tmp_path / "dir.csv"
+    d.mkdir()
+    refused(d, "is a folder")
+
+
+def test_missing_columns_are_all_named(tmp_path):
+    p = put(tmp_path, "c.csv", "time_s,Voltage_V\n" + "".join(f"{i / 1e3},1\n" for i in range(20)))
+    msg = refused(p, "columns 'voltage_V', 'position_m' are missing", kind="open")
+    assert "found 'Voltage_V'" in msg
+    msg = refused(put(tmp_path, "o.csv", GOOD), "column 'reference_m' is missing (closed-loop records", kind="closed")
+
+
+def test_mat_without_named_vectors(tmp_path):
+    p = tmp_path / "novec.mat"
+    sio.savemat(p, {"t": np.arange(20) / 1e3, "u": np.ones(20)})
+    msg = refused(p, "variables 'time_s', 'voltage_V', 'position_m' are missing")
+    assert "novec.mat" in msg and "the file has t, u" in msg
+
+
+def test_mat_with_cell_array(tmp_path):
+    f = open_frame()
+    p = tmp_path / "cell.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": f.voltage_V.to_numpy(), "position_m": f.position_m.to_numpy(),
+                    "notes": np.array([np.zeros(2), "x"], dtype=object)})
+    refused(p, "variable 'notes' is a MATLAB cell array")
+    p2 = tmp_path / "struct.mat"
+    sio.savemat(p2, {"time_s": f.time_s.to_numpy(), "s": {"a": 1.0}})
+    refused(p2, "variable 's' is a MATLAB struct array")
+
+
+def test_mat_matrix_and_complex_refused(tmp_path):
+    f = open_frame()
+    p = tmp_path / "m.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": np.ones((50, 2)), "position_m": f.position_m.to_numpy()})
+    refused(p, "variable 'voltage_V' has shape (50, 2); expected a vector")
+    p = tmp_path / "z.mat"
+    sio.savemat(p, {"time_s": f.time_s.to_numpy(), "voltage_V": f.voltage_V.to_numpy() + 1j, "position_m": f.position_m.to_numpy()})
+    refused(p, "complex")
+
+
+def test_parquet_nulls_and_text_and_index(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = open_frame(20)
+    cols = {c: pa.array(f[c].to_numpy()) for c in f.columns}
+    cols["position_m"] = pa.array([1e-6] * 4 + [None] + [1e-6] * 15, type=pa.float64())
+    pq.write_table(pa.table(cols), tmp_path / "null.parquet")
+    refused(tmp_path / "null.parquet", "column 'position_m' has an empty cell (null) at row 5")
+    cols["position_m"] = pa.array(["a"] * 20)
+    pq.write_table(pa.table(cols), tmp_path / "str.parquet")
+    refused(tmp_path / "str.parquet", "column 'position_m' holds string values, not numbers")
+    g = f.copy()
+    g.index = np.arange(100, 120)
+    g.to_parquet(tmp_path / "idx.parquet")  # pandas writes its index as a column: it is dropped
+    assert read_record(tmp_path / "idx.parquet").columns == OPEN_COLUMNS
+    t = pa.Table.from_arrays([pa.array(f[c].to_numpy()) for c in f.columns] + [pa.array(np.ones(20))],
+                             names=list(f.columns) + ["time_s"])
+    pq.write_table(t, tmp_path / "dup.parquet")
+    refused(tmp_path / "dup.parquet", "duplicate column name 'time_s'")
+
+
+def test_mat_columns_only_for_mat(tmp_path):
+    refused(put(tmp_path, "a.csv", GOOD), ".mat files only", mat_columns={"time_s": "t"})
+
+
+def test_bad_kind():
+    with pytest.raises(ValueError):
+        read_record("x.csv", kind="sideways")
+
+
+# --------------------------------------------------------------------------------------------
+# property-based
+# --------------------------------------------------------------------------------------------
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def frames(draw):
+    n = draw(st.integers(10, 40))
+    kind = draw(st.sampled_from(["open", "closed"]))
+    generic = draw(st.booleans())
+    h = draw(st.floats(1e-5, 1.0, **finite))
+    t0 = draw(st.floats(-1e3, 1e3, **finite))
+    t = t0 + np.arange(n) * h
+    if generic:
+        val = st.floats(-1e300, 1e300, **finite)
+        v_el = p_el = val
+    else:
+        v_el = st.floats(-10.5, 10.5, **finite)
+        p_el = st.floats(-0.01, 0.01, **finite)
+    v = np.array(draw(st.lists(v_el, min_size=n, max_size=n)))
+    x = np.array(draw(st.lists(p_el, min_size=n, max_size=n)))
+    cols = {"time_s": t}
+    if kind == "closed":
+        cols["reference_m"] = np.array(draw(st.lists(p_el, min_size=n, max_size=n)))
+    cols["position_m"] = x
+    cols["voltage_V"] = v
+    if draw(st.booleans()):
+        cols["force_N"] = np.array(draw(st.lists(st.floats(width=64, **finite), min_size=n, max_size=n)))
+    return pd.DataFrame(cols), kind, generic
+
+
+@needs_writer
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(case=frames(), ext=st.sampled_from([".csv", ".parquet"]))
+def test_property_round_trip(tmp_path_factory, case, ext):
+    frame, kind, generic = case
+    folder = tmp_path_factory.mktemp("rt")
+    p = write_record(folder / f"r{ext}", frame)
+    rec = read_record(p, kind="auto", generic=generic)
+    assert rec.kind == kind
+    assert list(rec.frame.columns) == list(frame.columns)
+    for c in frame.columns:
+        np.testing.assert_array_equal(rec.column(c), frame[c].to_numpy())
+    p2 = write_record(folder / f"s{ext}", rec)
+    assert p.read_bytes() == p2.read_bytes()
+
+
+BAD_CELLS = ["NaN", "nan", "", "abc", "1..2", "--1", "0x1F", "1e", "inf", "-inf", "1,2"]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    n=st.integers(10, 40),
+    data_=st.data(),
+    bad=st.sampled_from(BAD_CELLS),
+)
+def test_property_corrupted_cell_is_refused_with_its_row(tmp_path_factory, n, data_, bad):
+    frame = open_frame(n, seed=n)
+    row = data_.draw(st.integers(0, n - 1))
+    col = data_.draw(st.integers(0, 2))
+    text = _replace_cell(csv_text(frame), row + 1, col, bad)
+    p = tmp_path_factory.mktemp("bad") / "corrupt.csv"
+    p.write_text(text)
+    with pytest.raises(InputError) as exc:
+        read_record(p)
+    msg = str(exc.value)
+    assert msg.startswith(str(p)) and "\n" not in msg
+    if bad == "1,2":  # an extra comma: the line has one field too many
+        assert f"line {row + 2} has 4 fields" in msg
+    else:
+        assert f"column '{OPEN_COLUMNS[col]}'" in msg, msg
+        assert re.search(rf"at row {row + 1} \(line {row + 2}\)", msg), msg
+
+
+# --------------------------------------------------------------------------------------------
+# size
+# --------------------------------------------------------------------------------------------
+
+
+def test_million_identical_rows_read_fast(tmp_path):
+    n = 1_000_000
+    t = np.arange(n) / 1000.0
+    frame = pd.DataFrame({"time_s": t, "voltage_V": np.full(n, 2.5), "position_m": np.full(n, 1e-5)})
+    p = tmp_path / "big.csv"
+    p.write_bytes(data.record_bytes(frame, ".csv"))
+    start = time.perf_counter()
+    rec = read_record(p)
+    elapsed = time.perf_counter() - start
+    assert rec.n_samples == n
+    assert rec.sample_rate_Hz == pytest.approx(1000.0, rel=1e-12)
+    np.testing.assert_array_equal(rec.time_s, t)
+    assert elapsed < 5.0, f"reading 10^6 rows took {elapsed:.2f} s"
