@@ -89,19 +89,27 @@ def _range_figures(run, model: StageModel, law, results: dict) -> None:
     run.add_figure(fig, "stress", "Stress limit", "Maximum normal stress (bending + axial) against displacement.")
 
     zeta, alpha, beta, gamma = flexure.duffing_coefficients(model, law)
-    w = np.linspace(150, 450, 1500)
     fig, axes = new_figure(1, 2, figsize=(10, 4))
-    for ax, volts in zip(axes, (0.01, 5.7)):
+    for ax, volts, w in zip(axes, (0.01, 5.7), (np.linspace(150, 450, 1500), np.linspace(150, 1200, 3000))):
         f0 = model.linear.gain_N_per_V * volts
         amp = flexure.duffing_amplitudes(w, f0, zeta, alpha, beta, gamma)
-        for b in range(amp.shape[1]):
-            ax.plot(w, amp[:, b] * 1e3, ".", ms=1.5)
+        n_real = np.sum(np.isfinite(amp), axis=1)
+        stable = np.where(n_real[:, None] == 3, amp[:, [0, 2]], np.nan)
+        single = np.where(n_real == 1, np.nanmax(amp, axis=1), np.nan)
+        ax.plot(w, single * 1e3, "k-", lw=1.2, label="single branch")
+        ax.plot(w, stable * 1e3, "b-", lw=1.2)
+        ax.plot(w, np.where(n_real == 3, amp[:, 1], np.nan) * 1e3, "r--", lw=1.0, label="unstable middle branch")
+        for wf in flexure.duffing_fold_points(f0, zeta, alpha, beta, gamma):
+            ax.axvline(wf, color="gray", ls=":", lw=0.8)
         ax.set_xlabel("angular frequency [rad/s]")
         ax.set_ylabel("amplitude A [mm]")
         ax.set_title(f"Harmonic balance (eq. 3.22), {volts:g} V ({f0:.4g} N)")
         ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
     run.add_figure(fig, "duffing", "Duffing frequency response",
-                   "All real branches of the harmonic-balance amplitude; three branches mean hysteresis (Fig. 3.10).")
+                   "All real branches of the harmonic-balance amplitude (direction-averaged law, eq. 3.21); "
+                   "between the fold points (dotted) three branches coexist: the hysteresis of Fig. 3.10. "
+                   "At 5.7 V the amplitudes reach several mm, where the neglected L^3 x^2/700 term matters.")
 
 
 def render_range(console, r: dict) -> None:
