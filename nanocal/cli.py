@@ -36,6 +36,11 @@ ReportDirOpt = typer.Option(
     None, "--report-dir", help="Report folder to create (must not exist). Default: reports/<UTC time>-<command>-<id>/.",
     file_okay=False,
 )
+MatColumnsOpt = typer.Option(
+    None, "--mat-columns",
+    help="For .mat files: which variable holds each column, e.g. time_s=t,voltage_V=u,position_m=y "
+    "(default: variables named like the columns).",
+)
 GenericOpt = typer.Option(
     False, "--generic", help="The record is not from the rig: accept any units and scale of the columns."
 )
@@ -151,12 +156,13 @@ def check_cmd(
     file: Path = typer.Argument(..., help="Data record (.csv, .parquet or .mat).", dir_okay=False),
     kind: KindChoice = typer.Option(KindChoice.auto, "--kind", help="open (time_s, voltage_V, position_m), closed (+ reference_m) or auto."),
     generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Validate a data record against the file rules and summarise it (rate [Hz], duration [s], ranges)."""
     from nanocal import pipeline
 
-    results = pipeline.check_command(file=file, kind=kind.value, generic=generic)
+    results = pipeline.check_command(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
     _emit(results, as_json, pipeline.render_check)
 
 

@@ -663,7 +663,7 @@ def _read_mat(
         raise _fail(
             source,
             f"{what} ({_kind_label(kind)} records need {', '.join(need)}; "
-            f"the file has {have}; map other names with mat_columns)",
+            f"the file has {have}; map other names with --mat-columns column=variable)",
         )
 
     used = {source_of(c): c for c in wanted}

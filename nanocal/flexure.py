@@ -202,7 +202,18 @@ def range_report(model: StageModel, law_name: str = "model") -> dict:
         "safety_factor": float(model.flexure.safety_factor),
         "stress_limit_reading": mech.reading,
         "thesis_printed_mechanical_range_m": THESIS_PRINTED_STRESS_RANGE_M,
+        "natural_frequency_Hz": model.linear.natural_frequency_rad_s / (2 * math.pi),  # eq. 3.4
+        # eq. 6.1: the highest frequency the encoder follows at a given sine amplitude
+        "encoder_frequency_limit_Hz": {
+            f"{dx * 1e6:g} um": float(encoder_frequency_limit(dx, model.rig.encoder_max_speed_m_per_s))
+            for dx in ENCODER_TABLE_AMPLITUDES_M
+        },
+        # eq. 7.5 at the largest displacements of Table 7.1
+        "cross_coupling_force_N_at_x1mm_y2mm": float(cross_coupling_force(1e-3, 2e-3, model.flexure)),
     }
+
+
+ENCODER_TABLE_AMPLITUDES_M = (1e-6, 10e-6, 33e-6, 67e-6, 100e-6, 1e-3)
 
 
 # ---- Duffing oscillator (sec. 3.2.6) ----------------------------------------------------------

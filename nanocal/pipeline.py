@@ -48,6 +48,17 @@ def range_command(*, law: str, model_file: Path | None, report_dir: Path | None,
                  results["actuator_range_m"]["peak"]["negative"] * 1e3],
             ],
         )
+        run.add_table(
+            "Encoder frequency limit (eq. 6.1, f = v_max / (4 dx))",
+            ["sine amplitude", "frequency limit [Hz]"],
+            [[k, v] for k, v in results["encoder_frequency_limit_Hz"].items()],
+        )
+        run.add_text(
+            "Other figures",
+            f"natural frequency of the linear model (eq. 3.4): {results['natural_frequency_Hz']:.4g} Hz; "
+            f"cross-coupling force increase (eq. 7.5) at X = 1 mm, Y = 2 mm: "
+            f"{results['cross_coupling_force_N_at_x1mm_y2mm']:.4g} N (Table 7.1 measured 2.74 N).",
+        )
         run.results = results
         folder = run.finish()
     results = dict(results, report=str(folder))
@@ -87,6 +98,27 @@ def _range_figures(run, model: StageModel, law, results: dict) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend()
     run.add_figure(fig, "stress", "Stress limit", "Maximum normal stress (bending + axial) against displacement.")
+
+    dx = np.logspace(-7, -2.5, 300)
+    fig, ax = new_figure(figsize=(7, 4.2))
+    ax.loglog(dx * 1e6, flexure.encoder_frequency_limit(dx, model.rig.encoder_max_speed_m_per_s), label="encoder limit")
+    ax.axhline(model.rig.sample_rate_Hz / 2, color="r", ls="--", label="Nyquist frequency")
+    ax.set_xlabel("sine amplitude dx [µm]")
+    ax.set_ylabel("frequency limit [Hz]")
+    ax.set_title("Encoder frequency limit (eq. 6.1, Fig. 6.6)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    run.add_figure(fig, "encoder_limit", "Encoder frequency limit",
+                   "Highest frequency at which a sine of the given amplitude stays under the encoder's speed limit.")
+
+    xg, yg = np.meshgrid(np.linspace(-1e-3, 1e-3, 81), np.linspace(0, 2e-3, 81))
+    fig, ax = new_figure(figsize=(7, 4.2))
+    cs = ax.contourf(xg * 1e3, yg * 1e3, flexure.cross_coupling_force(xg, yg, fx), levels=20, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="ΔF_x [N]")
+    ax.set_xlabel("X [mm]")
+    ax.set_ylabel("Y [mm]")
+    ax.set_title("Cross-coupling force increase (eq. 7.5, Fig. 7.3)")
+    run.add_figure(fig, "cross_coupling", "Cross-coupling", "Extra x-force caused by a y displacement (eq. 7.5).")
 
     zeta, alpha, beta, gamma = flexure.duffing_coefficients(model, law)
     fig, axes = new_figure(1, 2, figsize=(10, 4))
@@ -263,10 +295,29 @@ def render_simulate(console, r: dict) -> None:
 # ---- check -------------------------------------------------------------------------------------
 
 
-def check_command(*, file: Path, kind: str, generic: bool) -> dict[str, Any]:
+def parse_mat_columns(text: str | None) -> dict[str, str] | None:
+    """`--mat-columns time_s=t,voltage_V=u` -> {"time_s": "t", "voltage_V": "u"}."""
+    if not text:
+        return None
+    out = {}
+    for item in text.split(","):
+        name, sep, var = item.partition("=")
+        if not sep or not name.strip() or not var.strip():
+            raise InputError(f"--mat-columns: expected column=variable pairs separated by commas, got {item!r}")
+        out[name.strip()] = var.strip()
+    return out
+
+
+def read_records(files, kind: str, *, generic: bool, mat_columns: str | None):
     from nanocal import data
 
-    rec = data.read_record(file, kind, generic=generic)
+    mapping = parse_mat_columns(mat_columns)
+    return [data.read_record(f, kind, generic=generic, mat_columns=mapping if Path(f).suffix.lower() == ".mat" else None)
+            for f in files]
+
+
+def check_command(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None) -> dict[str, Any]:
+    (rec,) = read_records([file], kind, generic=generic, mat_columns=mat_columns)
     cols = {}
     for name in rec.frame.columns:
         v = rec.frame[name].to_numpy()

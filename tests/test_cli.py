@@ -192,3 +192,15 @@ def test_nonsense_options(tmp_path, args, phrase):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and phrase in lines[0], p.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_check_mat_file_with_mapped_variables(tmp_path):
+    import scipy.io as sio
+
+    t = np.arange(200) / 1000.0
+    sio.savemat(tmp_path / "r.mat", {"t": t, "u": 0.1 * np.sin(50 * t), "y": 1e-6 * np.sin(50 * t)})
+    p = run(["check", "r.mat"], tmp_path, 2)
+    assert "--mat-columns" in p.stderr and "r.mat" in p.stderr
+    r = json.loads(run(["check", "r.mat", "--mat-columns", "time_s=t,voltage_V=u,position_m=y", "--json"],
+                       tmp_path, 0).stdout)
+    assert r["n_samples"] == 200 and r["sample_rate_Hz"] == pytest.approx(1000.0)
