@@ -166,6 +166,89 @@ def check_cmd(
     _emit(results, as_json, pipeline.render_check)
 
 
+# ---- step ----------------------------------------------------------------------------------
+class FeedforwardChoice(str, Enum):
+    none = "none"
+    linear = "linear"
+    nonlinear = "nonlinear"
+
+
+class VelocityChoice(str, Enum):
+    derivative = "derivative"
+    observer_low = "observer-low"
+    observer_medium = "observer-medium"
+    observer_high = "observer-high"
+
+
+class StiffnessChoice(str, Enum):
+    constant = "constant"
+    position = "position"
+
+
+def _val(e):
+    return None if e is None else e.value
+
+
+@app.command("step")
+def step_cmd(
+    target: float = typer.Option(..., "--target", help="Step size [m] (e.g. 0.0001 for 0.1 mm; negative moves the other way)."),
+    rise: float = typer.Option(0.1, "--rise", help="Rise time of the s-curve reference (eq. 4.1) [s]."),
+    duration: float = typer.Option(1.0, "--duration", help="Record length [s]."),
+    start: float = typer.Option(0.05, "--start", help="Rest before the rise starts [s]."),
+    law: LawChoice = typer.Option(LawChoice.model, "--law", help="Feedforward force law: the model's errorL/errorN or theoretical (0 N/m, 2.88)."),
+    feedforward: Optional[FeedforwardChoice] = typer.Option(None, "--feedforward", help="none, linear (m a + c v + k x) or nonlinear (m a + c v + F_el(x)); default: the model's."),
+    velocity: Optional[VelocityChoice] = typer.Option(None, "--velocity", help="Velocity estimate: derivative or the observer of Table 4.3; default: the model's."),
+    newton_gain: Optional[float] = typer.Option(None, "--newton-gain", help="Scale of the Newton block's k and c [-]; default: the model's."),
+    newton_stiffness: Optional[StiffnessChoice] = typer.Option(None, "--newton-stiffness", help="Newton stiffness: constant k or position-dependent (eq. 3.19)."),
+    kp: Optional[float] = typer.Option(None, "--kp", help="PID proportional gain [Table 4.2 units, see README]."),
+    ki: Optional[float] = typer.Option(None, "--ki", help="PID integral gain [Table 4.2 units per s]."),
+    kd: Optional[float] = typer.Option(None, "--kd", help="PID derivative gain [Table 4.2 units times s]."),
+    rate_limit: Optional[float] = typer.Option(None, "--rate-limit", help="Limit the reference's speed [m/s] (section 6.1); off by default."),
+    ideal: bool = typer.Option(False, "--ideal", help="No amplifier noise, no DAC or encoder quantisation."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write the closed-loop record here (.csv or .parquet; never overwritten).", dir_okay=False),
+    model: Optional[Path] = ModelOpt,
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """A closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5 (errors in m and % of target)."""
+    from nanocal import pipeline
+
+    results = pipeline.step_command(
+        target=target, rise=rise, duration=duration, start=start, law=law.value, feedforward=_val(feedforward),
+        velocity=_val(velocity), newton_gain=newton_gain, newton_stiffness=_val(newton_stiffness), kp=kp, ki=ki,
+        kd=kd, rate_limit=rate_limit, ideal=ideal, out=out, model_file=model, seed=seed, report_dir=report_dir,
+        argv=_argv(),
+    )
+    _emit(results, as_json, pipeline.render_step)
+
+
+# ---- tune-pid ------------------------------------------------------------------------------
+class RuleChoice(str, Enum):
+    pi = "pi"
+    classic = "classic"
+    pessen = "pessen"
+    no_overshoot = "no-overshoot"
+
+
+@app.command("tune-pid")
+def tune_pid_cmd(
+    rule: RuleChoice = typer.Option(RuleChoice.no_overshoot, "--rule", help="Ziegler-Nichols rule of Table 4.1."),
+    ultimate_gain: Optional[float] = typer.Option(None, "--ultimate-gain", help="Skip the search: Ku [Table 4.2 units; 1 unit = the model's pid_unit_V_per_m V/m]."),
+    ultimate_period: Optional[float] = typer.Option(None, "--ultimate-period", help="Skip the search: Tu [s]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the model with the tuned gains to this TOML file (never overwritten).", dir_okay=False),
+    model: Optional[Path] = ModelOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Ziegler-Nichols PID tuning: find Ku [Table 4.2 units] and Tu [s] of the P-only loop, then apply a rule."""
+    from nanocal import pipeline
+
+    results = pipeline.tune_pid_command(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
+                                        out=out, model_file=model, report_dir=report_dir, argv=_argv())
+    _emit(results, as_json, pipeline.render_tune_pid)
+
+
 # ---- entry point ---------------------------------------------------------------------------
 def _click_exceptions():
     """The click exception module typer uses (recent typer vendors click as typer._click)."""

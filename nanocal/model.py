@@ -147,6 +147,28 @@ class Rig:
 
 
 @dataclass(frozen=True)
+class Controller:
+    """The controller of Fig. 4.5 (see nanocal.control for the readings of the thesis)."""
+
+    kp: float  # Table 4.2 units (1 unit = pid_unit_V_per_m)
+    ki: float  # per second
+    kd: float  # seconds
+    pid_unit_V_per_m: float  # volts at the amplifier input per metre of error, per table unit
+    newton_gain: float  # scale of the Newton block (1 = the model's k and c as gains)
+    newton_stiffness: str  # "constant" (k) or "position" (eq. 3.19 at the encoder position)
+    feedforward: str  # "none", "linear" (eq. 3.2) or "nonlinear" (eq. 5.3)
+    velocity: str  # "derivative" or "observer-low|medium|high" (Table 4.3)
+    computation_delay_samples: int  # samples between reading the encoder and the DAC update
+
+
+CONTROLLER_CHOICES = {
+    "newton_stiffness": ("constant", "position"),
+    "feedforward": ("none", "linear", "nonlinear"),
+    "velocity": ("derivative", "observer-low", "observer-medium", "observer-high"),
+}
+
+
+@dataclass(frozen=True)
 class Effect:
     name: str
     params: dict[str, float]
@@ -163,6 +185,7 @@ class StageModel:
     force_law: ForceLaw
     spring: str
     rig: Rig
+    controller: Controller
     effects: tuple[Effect, ...] = field(default_factory=tuple)
 
     # ---- convenience -------------------------------------------------------------------
@@ -176,6 +199,9 @@ class StageModel:
 
     def with_rig(self, **changes: Any) -> "StageModel":
         return self.replace(rig=dataclasses.replace(self.rig, **changes))
+
+    def with_controller(self, **changes: Any) -> "StageModel":
+        return self.replace(controller=dataclasses.replace(self.controller, **changes))
 
     def with_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> "StageModel":
         return self.replace(effects=tuple(effects))
@@ -207,6 +233,7 @@ class StageModel:
             },
             "plant": {"spring": self.spring},
             "rig": dataclasses.asdict(self.rig),
+            "controller": dataclasses.asdict(self.controller),
         }
         if self.effects:
             d["effects"] = [{"effect": e.name, "params": dict(e.params)} for e in self.effects]
@@ -276,11 +303,31 @@ def _section(cls: type, table: Any, where: str):
     return cls(**values)
 
 
+def _controller(table: Any) -> Controller:
+    names = tuple(f.name for f in dataclasses.fields(Controller))
+    table = _check_table(table, "controller", names)
+    values: dict[str, Any] = {}
+    for key in names:
+        v = table[key]
+        if key in CONTROLLER_CHOICES:
+            if v not in CONTROLLER_CHOICES[key]:
+                raise ValueError(f"controller.{key} must be one of {', '.join(CONTROLLER_CHOICES[key])}, got {v!r}")
+        elif key == "computation_delay_samples":
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 100:
+                raise ValueError(f"controller.{key} must be a whole number from 0 to 100, got {v!r}")
+        else:
+            v = _number(v, "controller", key)
+            if v < 0 or (key == "pid_unit_V_per_m" and v == 0):
+                raise ValueError(f"controller.{key} must be {'> 0' if key == 'pid_unit_V_per_m' else '>= 0'}, got {v!r}")
+        values[key] = v
+    return Controller(**values)
+
+
 def from_dict(d: Any) -> StageModel:
     """Build and validate a StageModel from the TOML structure. Raises ValueError."""
     if not isinstance(d, dict):
         raise ValueError("the model must be a table")
-    allowed = ("model", "linear", "flexure", "force_law", "plant", "rig", "effects")
+    allowed = ("model", "linear", "flexure", "force_law", "plant", "rig", "controller", "effects")
     unknown = set(d) - set(allowed)
     if unknown:
         raise ValueError(f"unknown section(s) {', '.join(sorted(unknown))}; expected {', '.join(allowed)}")
@@ -322,6 +369,7 @@ def from_dict(d: Any) -> StageModel:
         force_law=ForceLaw(sides["positive"], sides["negative"]),
         spring=plant["spring"],
         rig=_section(Rig, d["rig"], "rig"),
+        controller=_controller(d["controller"]),
         effects=tuple(effects),
     )
     validate(model, "model")

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from nanocal.errors import InputError
+from nanocal.errors import Failure, InputError
 from nanocal.model import StageModel, load_or_default
 
 
@@ -338,3 +338,205 @@ def render_check(console, r: dict) -> None:
         f"{r['file']}: valid {r['kind']}-loop record, {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
         f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}"
     )
+
+
+# ---- step --------------------------------------------------------------------------------------
+
+
+def controller_overrides(model: StageModel, **overrides) -> StageModel:
+    """The model with the controller options the user gave (None = keep the model's)."""
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    for key in ("kp", "ki", "kd", "newton_gain"):
+        if key in changes and (not np.isfinite(changes[key]) or changes[key] < 0):
+            raise InputError(f"--{key.replace('_', '-')} must be a finite number >= 0, got {changes[key]:g}")
+    return model.with_controller(**changes) if changes else model
+
+
+def run_step(model: StageModel, *, target: float, rise: float, duration: float, start: float, law: str,
+             seed: int, ideal: bool, rate_limit: float | None):
+    """One closed-loop step on the simulated rig; returns (result, metrics, warnings)."""
+    from nanocal import signals
+    from nanocal.control import require_stable, simulate_closed_loop, step_metrics, step_references
+    from nanocal.model import THEORETICAL_LAW
+
+    if not np.isfinite(rise) or rise <= 0:
+        raise InputError(f"--rise must be > 0 s, got {rise:g}")
+    if abs(target) > 0.01:
+        raise InputError(f"--target {target:g} m is beyond 10 mm; targets are in metres (1 mm = 0.001)")
+    fs = model.rig.sample_rate_Hz
+    refs = step_references(target, rise, duration, fs, start_s=start, rate_limit_mps=rate_limit)
+    warnings = []
+    vmax = model.rig.encoder_max_speed_m_per_s
+    if rate_limit is None and signals.exceeds_rate(refs.position_m, vmax, fs):
+        warnings.append(
+            f"the reference moves faster than the encoder's {vmax:g} m/s (peak {np.max(np.abs(refs.velocity_mps)):.3g} m/s); "
+            "use a longer --rise or --rate-limit"
+        )
+    res = simulate_closed_loop(model, refs, law=THEORETICAL_LAW if law == "theoretical" else None,
+                               seed=seed, ideal=ideal)
+    require_stable(res)
+    metrics = step_metrics(res, target, start + rise)
+    if np.isnan(metrics["settling_time_s"]):
+        warnings.append("the position did not settle within the record; try a longer --duration")
+    return res, metrics, warnings
+
+
+def step_command(*, target: float, rise: float, duration: float, start: float, law: str, feedforward: str | None,
+                 velocity: str | None, newton_gain: float | None, newton_stiffness: str | None, kp: float | None,
+                 ki: float | None, kd: float | None, rate_limit: float | None, ideal: bool, out: Path | None,
+                 model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str]) -> dict:
+    from nanocal import data
+    from nanocal.runs import Run
+
+    if out is not None:
+        _check_out_path(Path(out))
+    model, inputs = _model_input(model_file)
+    model = controller_overrides(model, feedforward=feedforward, velocity=velocity, newton_gain=newton_gain,
+                                 newton_stiffness=newton_stiffness, kp=kp, ki=ki, kd=kd)
+    options = dict(target_m=target, rise_s=rise, duration_s=duration, start_s=start, law=law,
+                   rate_limit_mps=rate_limit, ideal=ideal, controller=model.to_dict()["controller"])
+    run = Run("step", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file, inputs=inputs,
+              options=options)
+    with run:
+        res, metrics, warns = run_step(model, target=target, rise=rise, duration=duration, start=start, law=law,
+                                       seed=seed, ideal=ideal, rate_limit=rate_limit)
+        for w in warns:
+            run.add_warning(w)
+        rec = data.record_from_arrays(res.to_columns(), kind="closed", source="step record")
+        data.write_record(run.path_for("step.csv"), rec)
+        data_file = run.final_path_for("step.csv")
+        if out is not None:
+            data.write_record(out, rec)
+            run.add_output(out, "closed-loop step record")
+        _step_figures(run, res, metrics)
+        run.add_table(
+            "Step response",
+            ["quantity", "value"],
+            [[k, v] for k, v in metrics.items()],
+            note="errors are reference - position; percentages of |target|",
+        )
+        results = dict(metrics, law=law, controller=model.to_dict()["controller"],
+                       data_file=str(out if out is not None else data_file))
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder), warnings=list(run.warnings))
+
+
+def _step_figures(run, res, metrics) -> None:
+    from nanocal.runs import new_figure
+
+    t = res.time_s
+    fig, axes = new_figure(4, 1, figsize=(8, 9), sharex=True)
+    axes[0].plot(t, res.reference_m * 1e3, "r-", lw=1, label="reference")
+    axes[0].plot(t, res.position_m * 1e3, "b-", lw=0.8, label="position (encoder)")
+    axes[0].set_ylabel("position [mm]")
+    axes[0].legend()
+    axes[1].plot(t, (res.reference_m - res.position_m) * 1e6, lw=0.8)
+    axes[1].axhline(metrics["max_transient_error_m"] * 1e6, color="k", ls=":", lw=0.8)
+    axes[1].set_ylabel("error [µm]")
+    axes[2].plot(t, res.voltage_V, lw=0.8)
+    axes[2].set_ylabel("voltage_V [V]")
+    axes[3].plot(t, res.velocity_mps * 1e3, "k-", lw=1.0, label="true")
+    axes[3].plot(t, res.velocity_estimate_mps * 1e3, "g-", lw=0.7, label="estimate")
+    axes[3].set_ylabel("velocity [mm/s]")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend()
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    axes[0].set_title(f"Closed-loop step to {metrics['target_m'] * 1e3:g} mm: max transient error "
+                      f"{metrics['max_transient_error_percent']:+.2f} %")
+    run.add_figure(fig, "step", "Step response", "Reference and position, error, command voltage, and velocity (true and estimated).")
+
+
+def render_step(console, r: dict) -> None:
+    console.print(
+        f"step to {r['target_m'] * 1e3:g} mm: max transient error {r['max_transient_error_m'] * 1e6:+.3f} µm "
+        f"({r['max_transient_error_percent']:+.2f} %), steady-state error {r['steady_state_error_m'] * 1e9:+.2f} nm, "
+        f"noise {r['noise_std_m'] * 1e9:.2f} nm rms, overshoot {r['overshoot_percent']:.2f} %, "
+        f"settling {r['settling_time_s']:.3f} s"
+    )
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"report: {r['report']}")
+
+
+# ---- tune-pid ----------------------------------------------------------------------------------
+
+
+def tune_pid_command(*, rule: str, ultimate_gain: float | None, ultimate_period: float | None, out: Path | None,
+                     model_file: Path | None, report_dir: Path | None, argv: list[str]) -> dict:
+    from nanocal import control
+    from nanocal.runs import Run
+
+    if rule not in control.ZN_RULES:
+        raise InputError(f"--rule must be one of {', '.join(control.ZN_RULES)}, got {rule!r}")
+    if (ultimate_gain is None) != (ultimate_period is None):
+        raise InputError("--ultimate-gain and --ultimate-period go together (give both or neither)")
+    for name, v in (("--ultimate-gain", ultimate_gain), ("--ultimate-period", ultimate_period)):
+        if v is not None and (not np.isfinite(v) or v <= 0):
+            raise InputError(f"{name} must be > 0, got {v:g}")
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    model, inputs = _model_input(model_file)
+    unit = model.controller.pid_unit_V_per_m
+    run = Run("tune-pid", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
+              options=dict(rule=rule, ultimate_gain=ultimate_gain, ultimate_period_s=ultimate_period))
+    with run:
+        check = None
+        if ultimate_gain is None:
+            ku_v, tu = control.ultimate_by_simulation(model)
+            ku_m, tu_m = control.ultimate_by_margin(model)
+            check = {"ultimate_gain_V_per_m": ku_m, "ultimate_period_s": tu_m,
+                     "relative_difference_gain": abs(ku_v - ku_m) / ku_m,
+                     "relative_difference_period": abs(tu - tu_m) / tu_m}
+            if check["relative_difference_gain"] > 0.01 or check["relative_difference_period"] > 0.01:
+                raise Failure(
+                    f"tune-pid: simulation (Ku {ku_v:.6g} V/m, Tu {tu * 1e3:.4g} ms) and gain margin "
+                    f"(Ku {ku_m:.6g} V/m, Tu {tu_m * 1e3:.4g} ms) disagree by more than 1 %"
+                )
+            ku = ku_v / unit
+            _zn_figure(run, model, ku_v)
+        else:
+            ku, tu = float(ultimate_gain), float(ultimate_period)
+        kp, ki, kd = control.zn_gains(ku, tu, rule)
+        results = {
+            "ultimate_gain": ku, "ultimate_period_s": tu, "rule": rule, "kp": kp, "ki": ki, "kd": kd,
+            "gain_unit_V_per_m": unit, "ultimate_gain_V_per_m": ku * unit,
+            "kp_V_per_m": kp * unit, "ki_V_per_m_s": ki * unit, "kd_V_s_per_m": kd * unit,
+            "margin_check": check,
+        }
+        run.add_table("Ziegler-Nichols (Table 4.1)", ["quantity", "value"], [[k, v] for k, v in results.items() if k != "margin_check"],
+                      note=f"gains in Table 4.2 units: 1 unit = {unit:g} V/m of position error")
+        if out is not None:
+            tuned = model.with_controller(kp=kp, ki=ki, kd=kd)
+            tuned.save(out)
+            run.add_output(out, "model with the tuned PID gains")
+            results["model_file"] = str(out)
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder))
+
+
+def _zn_figure(run, model, ku_v: float) -> None:
+    from nanocal.control import _oscillation
+    from nanocal.runs import new_figure
+
+    fig, ax = new_figure(figsize=(8, 4))
+    for f, style in ((0.9, "-"), (1.0, "-"), (1.1, "-")):
+        t, dev = _oscillation(model, f * ku_v, seconds=1.0)
+        ax.plot(t, dev * 1e6, style, lw=0.8, label=f"kp = {f:g} Ku")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("deviation from steady state [µm]")
+    ax.set_title("P-only loop on the linear model (1 µm step): decaying, sustained, growing")
+    ax.set_ylim(-2, 2)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    run.add_figure(fig, "ultimate_gain", "Ultimate gain", "The Ziegler-Nichols experiment on the simulated loop.")
+
+
+def render_tune_pid(console, r: dict) -> None:
+    console.print(
+        f"Ku = {r['ultimate_gain']:.5g} (table units; {r['ultimate_gain_V_per_m']:.5g} V/m), Tu = {r['ultimate_period_s'] * 1e3:.4g} ms; "
+        f"rule {r['rule']}: kp = {r['kp']:.5g}, ki = {r['ki']:.5g}, kd = {r['kd']:.5g}"
+    )
+    console.print(f"report: {r['report']}")

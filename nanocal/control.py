@@ -1,0 +1,545 @@
+"""The controller of Fig. 4.5 and its closed loop with the plant simulator (chapters 4 and 5).
+
+Per sample (1 kHz), from the encoder reading y_k:
+- velocity estimate v^: backward difference (derivative) or the discrete observer of Fig. 4.12
+  (trapezoidal outer integrator, one-sample delay in the error path, feedforward input F/m);
+- feedforward force (Fig. 4.9 / 5.2): none, linear m A + c V + k X (eq. 3.2) or nonlinear
+  m A + c V + F_el(X) with the model's law (eq. 5.3, per direction);
+- Newton block (Fig. 4.7 / 5.1): newton_gain * (k e_x + c e_v), k constant or k(y) (eq. 3.19,
+  Appendix C);
+- PID (Fig. 4.8): pid_unit * (kp e_x + ki int(e_x) + kd e_v), anti-windup by conditional
+  integration while the output saturates;
+- u = (F_ff + F_N) / (kf kd) + u_PID, clipped to the DAC's +-10 V and quantised; applied after
+  `computation_delay_samples` samples.
+
+Readings of the thesis that nanocal chooses (the thesis does not state them; see README):
+- Table 4.2's gains are in an unstated unit. One unit is PID_UNIT_V_PER_M = 411.93 V/m (error
+  in metres, output in volts at the amplifier input): the factor that maps the thesis's
+  Ku = 1.0639 onto the ultimate gain of the P-only loop of eq. 3.3 with a ZOH and one sample of
+  computation delay, 438.26 V/m. That loop's ultimate period is 22.4 ms, the thesis measured
+  23 ms; without the delay it would be 20.4 ms, which is why the delay is modelled.
+- The Newton block with the model's own k (129 460 N/m) as a proportional gain makes that loop
+  unstable (gain margin 0.14), so the block is scaled by newton_gain (default 0.02, phase
+  margin about 60 deg with the Table 4.2 PID).
+- The PID's derivative term acts on the velocity error V - v^, so the velocity estimate
+  (derivative or observer) feeds both the Newton block and the PID, as in section 4.1.3.
+- The feedforward is evaluated at the references the command will meet (looked ahead by the
+  computation delay): the references are known in advance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from nanocal.errors import Failure, InputError
+from nanocal.model import Controller, StageModel
+from nanocal.simulate import (
+    Plant,
+    _advance_exact,
+    _force,
+    _advance_rk4,
+    _part_matrices,
+    _substeps,
+    amplifier_noise,
+    compile_plant,
+    linear_state_space,
+)
+
+# Table 4.3 (L1, L2)
+OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}
+VELOCITY_MODES = ("derivative", "observer-low", "observer-medium", "observer-high")
+FEEDFORWARD_MODES = ("none", "linear", "nonlinear")
+NEWTON_STIFFNESS = ("constant", "position")
+
+# Ziegler-Nichols rules of Table 4.1: (Kp/Ku, Ti/Tu, Td/Tu)
+ZN_RULES = {
+    "pi": (0.45, 1 / 1.2, 0.0),
+    "classic": (0.6, 0.5, 0.125),
+    "pessen": (0.7, 0.4, 0.15),
+    "no-overshoot": (0.2, 0.5, 1 / 3),
+}
+
+
+def zn_gains(ku: float, tu_s: float, rule: str) -> tuple[float, float, float]:
+    """(kp, ki, kd) of the parallel PID from Ku and Tu by a rule of Table 4.1 (ki = kp/Ti, kd = kp Td)."""
+    if rule not in ZN_RULES:
+        raise InputError(f"--rule must be one of {', '.join(ZN_RULES)}, got {rule!r}")
+    a, ti, td = ZN_RULES[rule]
+    kp = a * ku
+    return kp, kp / (ti * tu_s), kp * td * tu_s
+
+
+# ---- references ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class References:
+    time_s: np.ndarray
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    acceleration_mps2: np.ndarray
+
+
+def step_references(target_m: float, rise_s: float, duration_s: float, fs_Hz: float, start_s: float = 0.05,
+                    rate_limit_mps: float | None = None) -> References:
+    """An s-curve step (eq. 4.1) from 0 to target, held to `duration_s`; derivatives as Fig. 4.4."""
+    from nanocal import signals
+
+    if not math.isfinite(duration_s) or duration_s <= 0:
+        raise InputError(f"--duration must be > 0 s, got {duration_s:g}")
+    if not math.isfinite(target_m) or target_m == 0:
+        raise InputError(f"--target must be a non-zero distance in metres, got {target_m:g}")
+    if duration_s < start_s + rise_s:
+        raise InputError(f"--duration {duration_s:g} s is shorter than the start delay plus the rise ({start_s + rise_s:g} s)")
+    hold = round((duration_s - start_s - rise_s) * fs_Hz) / fs_Hz
+    sc = signals.s_curve(target_m, rise_s, fs_Hz, start_s=start_s, hold_s=hold)
+    x = sc.position_m
+    if rate_limit_mps is not None:
+        x = signals.rate_limit(x, rate_limit_mps, fs_Hz)
+    return references_from_position(x, fs_Hz)
+
+
+def references_from_position(x: np.ndarray, fs_Hz: float) -> References:
+    """Velocity and acceleration references by backward differences, last samples zeroed (Fig. 4.4)."""
+    T = 1.0 / fs_Hz
+    x = np.asarray(x, dtype=float)
+    v = np.zeros_like(x)
+    a = np.zeros_like(x)
+    v[1:] = np.diff(x) / T
+    v[-1] = 0.0
+    a[1:] = np.diff(v) / T
+    a[-2:] = 0.0
+    return References(np.arange(x.size) * T, x, v, a)
+
+
+# ---- closed-loop kernel -------------------------------------------------------------------------
+
+# controller parameter vector layout
+C_M, C_C, C_K, C_GAIN = 0, 1, 2, 3  # model m, c, k and kf*kd
+C_FFMODE, C_NEWTON, C_NSTIFF = 4, 5, 6  # feedforward 0/1/2, newton gain, 0 const / 1 position
+C_KP, C_KI, C_KD = 7, 8, 9  # PID gains already in V/m, V/(m s), V s/m
+C_VEL, C_L1, C_L2 = 10, 11, 12  # 0 derivative, 1 observer
+C_VMAX, C_DACSTEP, C_ENC = 13, 14, 15
+C_K0, C_ELP, C_ENP, C_ELN, C_ENN = 16, 17, 18, 19, 20  # law: k_cbpm + k_xyz, errorL/N per side
+C_EI, C_LDEN, C_LX2 = 21, 22, 23
+C_DELAY, C_LOOKAHEAD = 24, 25
+N_C = 26
+
+
+@njit(cache=True, inline="always")
+def _law_force(x, c):
+    if x >= 0.0:
+        el, en = c[C_ELP], c[C_ENP]
+    else:
+        el, en = c[C_ELN], c[C_ENN]
+    return (c[C_K0] + el) * x + en * c[C_EI] * x * x * x / (c[C_LDEN] + c[C_LX2] * x * x)  # eq. 5.3
+
+
+@njit(cache=True, inline="always")
+def _law_stiffness(x, ref, c):
+    """Eq. 3.19 with errorL and errorN; the side is chosen by the reference's sign (Appendix C)."""
+    if ref >= 0.0:
+        el, en = c[C_ELP], c[C_ENP]
+    else:
+        el, en = c[C_ELN], c[C_ENN]
+    D = c[C_LDEN] + c[C_LX2] * x * x
+    return c[C_K0] + el + c[C_EI] * (3.0 * en * x * x / D - 2.0 * en * c[C_LX2] * x**4 / (D * D))
+
+
+@njit(cache=True)
+def _observer_step(obs, y, a, L1, L2, Ts):
+    """One step of the discrete observer of Fig. 4.12; returns the velocity estimate [m/s].
+
+    obs = [x^_k, S_k, e_{k-1}] is updated in place to time k+1. With W = S + L2 z^-1 E,
+    S = L1 z^-1 E / (z - 1) (+ the feedforward acceleration a, T^2/2 a per sample, undelayed)
+    and X^ = (z + 1)/(z - 1) W, x^/x has the denominator z^3 + (L2-2) z^2 + (L1+1) z + L1 - L2
+    of eq. 4.5 (and the numerator L2 z^2 + L1 z + L1 - L2). The velocity estimate is the
+    trapezoid's slope 2 w_{k+1}/T, which already uses the newest error e_k.
+    """
+    xh, S, e_prev = obs[0], obs[1], obs[2]
+    e = y - xh
+    w = S + L2 * e_prev
+    S_next = S + L1 * e_prev + 0.5 * Ts * Ts * a
+    w_next = S_next + L2 * e
+    obs[0] = xh + w_next + w
+    obs[1] = S_next
+    obs[2] = e
+    return 2.0 * w_next / Ts
+
+
+@njit(cache=True)
+def _observe(y, a, L1, L2, Ts):
+    n = y.shape[0]
+    xh = np.empty(n)
+    vh = np.empty(n)
+    obs = np.zeros(3)
+    for k in range(n):
+        xh[k] = obs[0]
+        vh[k] = _observer_step(obs, y[k], a[k], L1, L2, Ts)
+    return xh, vh
+
+
+def observe(position_m: np.ndarray, gains: str = "medium", fs_Hz: float = 1000.0,
+            acceleration_mps2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Run the observer of Fig. 4.12 over a position record: (x^ [m], v^ [m/s]) per sample.
+
+    x^[k] is the estimate held at sample k (computed from samples up to k-1).
+    """
+    L1, L2 = OBSERVER_GAINS[gains]
+    y = np.ascontiguousarray(position_m, dtype=float)
+    a = np.zeros_like(y) if acceleration_mps2 is None else np.ascontiguousarray(acceleration_mps2, dtype=float)
+    return _observe(y, a, L1, L2, 1.0 / fs_Hz)
+
+
+@njit(cache=True)
+def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac):
+    N = X.shape[0]
+    n = 3 + 2 * modes.shape[0]
+    s = np.zeros(n)
+    work = np.empty((5, n))
+    d = int(c[C_DELAY])
+    look = int(c[C_LOOKAHEAD])
+    y_out = np.empty(N)
+    xtrue = np.empty(N)
+    vtrue = np.empty(N)
+    vhat_out = np.empty(N)
+    u_out = np.empty(N)
+    force = np.empty(N)
+    u_amp = np.zeros(N)  # amplifier input for each interval (command after delay + noise)
+    u_cmd = np.zeros(N)
+    obs = np.zeros(3)  # observer state: x^_k, S_k, e_{k-1}
+    y_prev = 0.0
+    integ = 0.0
+    unstable = -1
+    vmax = c[C_VMAX]
+    res = c[C_ENC]
+    dstep = c[C_DACSTEP]
+    gain = c[C_GAIN]
+    for k in range(N):
+        # measured point and encoder
+        ym = s[0]
+        vm = s[1]
+        for j in range(modes.shape[0]):
+            ym += s[3 + 2 * j]
+            vm += s[4 + 2 * j]
+        xtrue[k] = ym
+        vtrue[k] = vm
+        if not (abs(ym) < 0.01) or not math.isfinite(ym):
+            unstable = k
+            for kk in range(k, N):
+                y_out[kk] = np.nan
+                xtrue[kk] = np.nan
+                vtrue[kk] = np.nan
+                vhat_out[kk] = np.nan
+                u_out[kk] = np.nan
+                force[kk] = np.nan
+            break
+        y = math.floor(ym / res + 0.5) * res if res > 0.0 else ym
+        y_out[k] = y
+        # references the command will meet
+        kr = k + look
+        if kr > N - 1:
+            kr = N - 1
+        Xr, Vr, Ar = X[kr], V[kr], A[kr]
+        # velocity estimate
+        if c[C_VEL] == 0.0:
+            vh = (y - y_prev) / Ts if k > 0 else 0.0
+        else:
+            vh = _observer_step(obs, y, A[k], c[C_L1], c[C_L2], Ts)
+        vhat_out[k] = vh
+        y_prev = y
+        ex = X[k] - y
+        ev = V[k] - vh
+        # feedforward (eq. 3.2 / 5.3)
+        ff = 0.0
+        if c[C_FFMODE] == 1.0:
+            ff = c[C_M] * Ar + c[C_C] * Vr + c[C_K] * Xr
+        elif c[C_FFMODE] == 2.0:
+            ff = c[C_M] * Ar + c[C_C] * Vr + _law_force(Xr, c)
+        # Newton block (Fig. 4.7, eq. 5.1)
+        fn = 0.0
+        if c[C_NEWTON] != 0.0:
+            kn = c[C_K] if c[C_NSTIFF] == 0.0 else _law_stiffness(y, X[k], c)
+            fn = c[C_NEWTON] * (kn * ex + c[C_C] * ev)
+        # PID (Fig. 4.8) with conditional integration
+        u_lin = (ff + fn) / gain + c[C_KP] * ex + c[C_KD] * ev
+        u_try = u_lin + c[C_KI] * (integ + ex * Ts)
+        if abs(u_try) < 10.0 or (u_try > 0) != (ex > 0):
+            integ += ex * Ts
+        u = u_lin + c[C_KI] * integ
+        if u > 10.0:
+            u = 10.0
+        elif u < -10.0:
+            u = -10.0
+        if dstep > 0.0:
+            u = math.floor(u / dstep + 0.5) * dstep
+        u_cmd[k] = u
+        u_out[k] = u
+        # amplifier input during interval k: command of sample k - d, plus noise
+        if k - d >= 0:
+            u_amp[k] = u_cmd[k - d] + noise[k]
+        else:
+            u_amp[k] = noise[k]
+        # plant over [t_k, t_k+1]; a plant delay reads the amplifier input nd samples back
+        jj = k - nd
+        ua = 0.0
+        if frac > 0.0:
+            ua = u_amp[jj - 1] if jj - 1 >= 0 else 0.0
+        elif jj >= 0:
+            ua = u_amp[jj]
+        force[k] = _force(s, ua, p)
+        if exact:
+            _advance_exact(s, u_amp, jj, frac, False, mats, work[0])
+        else:
+            _advance_rk4(s, u_amp, jj, frac, False, Ts, nsub, p, modes, work)
+    return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable
+
+
+# ---- public API ---------------------------------------------------------------------------------
+
+
+@dataclass
+class ClosedLoopResult:
+    time_s: np.ndarray
+    reference_m: np.ndarray
+    position_m: np.ndarray  # encoder
+    voltage_V: np.ndarray  # DAC output (the command at the amplifier input)
+    true_position_m: np.ndarray
+    velocity_mps: np.ndarray  # true
+    velocity_estimate_mps: np.ndarray
+    force_N: np.ndarray
+    unstable_at: int  # sample where the loop diverged, -1 if stable
+
+    def to_columns(self) -> dict[str, np.ndarray]:
+        return {
+            "time_s": self.time_s,
+            "reference_m": self.reference_m,
+            "position_m": self.position_m,
+            "voltage_V": self.voltage_V,
+            "velocity_mps": self.velocity_mps,
+            "velocity_estimate_mps": self.velocity_estimate_mps,
+            "force_N": self.force_N,
+        }
+
+
+def controller_vector(model: StageModel, ctrl: Controller, law=None) -> np.ndarray:
+    """Numbers of the controller for the kernel; `model` is what the controller believes."""
+    lin, fx = model.linear, model.flexure
+    law = model.force_law if law is None else law
+    c = np.zeros(N_C)
+    c[C_M], c[C_C], c[C_K], c[C_GAIN] = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m, lin.gain_N_per_V
+    c[C_FFMODE] = FEEDFORWARD_MODES.index(ctrl.feedforward)
+    c[C_NEWTON] = ctrl.newton_gain
+    c[C_NSTIFF] = NEWTON_STIFFNESS.index(ctrl.newton_stiffness)
+    u = ctrl.pid_unit_V_per_m
+    c[C_KP], c[C_KI], c[C_KD] = ctrl.kp * u, ctrl.ki * u, ctrl.kd * u
+    if ctrl.velocity == "derivative":
+        c[C_VEL] = 0.0
+    else:
+        c[C_VEL] = 1.0
+        c[C_L1], c[C_L2] = OBSERVER_GAINS[ctrl.velocity.split("-", 1)[1]]
+    c[C_VMAX] = model.rig.dac_range_V
+    c[C_DACSTEP] = model.rig.dac_step_V
+    c[C_ENC] = model.rig.encoder_resolution_m
+    c[C_K0] = fx.k_cbpm_N_per_m + fx.k_xyz_N_per_m
+    c[C_ELP], c[C_ENP] = law.positive.errorL_N_per_m, law.positive.errorN
+    c[C_ELN], c[C_ENN] = law.negative.errorL_N_per_m, law.negative.errorN
+    c[C_EI], c[C_LDEN], c[C_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
+    c[C_DELAY] = ctrl.computation_delay_samples
+    c[C_LOOKAHEAD] = ctrl.computation_delay_samples
+    return c
+
+
+def simulate_closed_loop(
+    plant_model: StageModel,
+    refs: References,
+    *,
+    controller_model: StageModel | None = None,
+    controller: Controller | None = None,
+    law=None,
+    seed: int | None = 0,
+    ideal: bool = False,
+) -> ClosedLoopResult:
+    """Run the controller of Fig. 4.5 against the simulated rig `plant_model`.
+
+    controller_model: what the controller believes (its m, c, k, law); default the plant's model.
+    controller: gains and modes; default controller_model.controller.
+    law: override of the force law used by the feedforward and Newton block (e.g. THEORETICAL_LAW).
+    ideal: no amplifier noise, no DAC or encoder quantisation.
+    """
+    cm = plant_model if controller_model is None else controller_model
+    ctrl = cm.controller if controller is None else controller
+    c = controller_vector(cm, ctrl, law)
+    if ideal:
+        c[C_DACSTEP] = 0.0
+        c[C_ENC] = 0.0
+    Ts = plant_model.rig.sample_time_s
+    plant: Plant = compile_plant(plant_model)
+    N = refs.position_m.size
+    noise = np.zeros(N) if ideal else amplifier_noise(N, plant_model, seed)
+    nd = int(math.floor(plant.delay_s / Ts + 1e-12))
+    frac = plant.delay_s / Ts - nd
+    frac = 0.0 if frac < 1e-12 else frac
+    exact = plant.linear
+    if exact:
+        Aa, Bb = linear_state_space(plant)
+        mats = np.stack([_part_matrices(Aa, Bb, frac * Ts), _part_matrices(Aa, Bb, (1 - frac) * Ts)])
+        nsub = 1
+    else:
+        mats = np.zeros((2, plant.n_state, plant.n_state + 2))
+        nsub = _substeps(plant, Ts)
+    y, xt, vt, vh, u, f, unstable = _closed_loop_kernel(
+        np.ascontiguousarray(refs.position_m), np.ascontiguousarray(refs.velocity_mps),
+        np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, plant.modes, exact, mats, nsub, nd, frac,
+    )
+    return ClosedLoopResult(refs.time_s, refs.position_m, y, u, xt, vt, vh, f, int(unstable))
+
+
+def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None:
+    """Raise Failure when the loop diverged or keeps oscillating at the end."""
+    if res.unstable_at >= 0:
+        raise Failure(
+            f"{what} is unstable: the position left ±10 mm at t = {res.time_s[res.unstable_at]:.3f} s "
+            "(check the PID gains, the Newton gain and the velocity estimate)"
+        )
+    n = res.time_s.size
+    tail = res.true_position_m[int(0.8 * n):] - res.reference_m[int(0.8 * n):]
+    head = res.true_position_m[int(0.6 * n): int(0.8 * n)] - res.reference_m[int(0.6 * n): int(0.8 * n)]
+    if tail.size > 20 and np.std(tail) > 2 * np.std(head) + 1e-6:
+        raise Failure(f"{what} is unstable: its oscillation grows towards the end of the record")
+
+
+# ---- step-response metrics ----------------------------------------------------------------------
+
+
+def step_metrics(res: ClosedLoopResult, target_m: float, settle_from_s: float) -> dict:
+    """Figures of a closed-loop step (errors are reference - position, signed, in m).
+
+    max transient error: the largest-magnitude error over the record; steady-state error and
+    noise: mean and standard deviation of the error over the last 20 % (the hold); overshoot:
+    how far the position passes the target in the direction of motion; settling time: from
+    `settle_from_s` (end of the rise) until the error stays within max(2 % of target, 3 noise std).
+    """
+    e = res.reference_m - res.position_m
+    n = e.size
+    i = int(np.argmax(np.abs(e)))
+    tail = e[int(0.8 * n):]
+    noise = float(np.std(tail))
+    sgn = 1.0 if target_m > 0 else -1.0
+    over = float(max(0.0, np.max(sgn * (res.position_m - target_m))))
+    band = max(0.02 * abs(target_m), 3 * noise)
+    t = res.time_s
+    after = t >= settle_from_s
+    outside = np.nonzero(after & (np.abs(e) > band))[0]
+    if outside.size == 0:
+        settling = 0.0
+    elif outside[-1] >= n - 1:
+        settling = float("nan")  # never settled within the record
+    else:
+        settling = float(t[outside[-1] + 1] - settle_from_s)
+    return {
+        "target_m": float(target_m),
+        "max_transient_error_m": float(e[i]),
+        "max_transient_error_percent": float(100.0 * e[i] / abs(target_m)),
+        "time_of_max_error_s": float(t[i]),
+        "steady_state_error_m": float(np.mean(tail)),
+        "noise_std_m": noise,
+        "overshoot_m": over,
+        "overshoot_percent": 100.0 * over / abs(target_m),
+        "settling_time_s": settling,
+        "settling_band_m": band,
+    }
+
+
+# ---- Ziegler-Nichols: the ultimate gain and period ----------------------------------------------
+
+
+def _p_only(model: StageModel, kp_V_per_m: float) -> Controller:
+    import dataclasses
+
+    c = model.controller
+    return dataclasses.replace(c, kp=kp_V_per_m / c.pid_unit_V_per_m, ki=0.0, kd=0.0, newton_gain=0.0,
+                               feedforward="none", velocity="derivative")
+
+
+def _zn_plant(model: StageModel) -> StageModel:
+    """The linear model of eq. 3.3 with the model's rig (the thesis tuned on the linear model)."""
+    return model.replace(spring="linear", effects=())
+
+
+def _oscillation(model: StageModel, K: float, seconds: float = 3.0):
+    plant = _zn_plant(model)
+    fs = model.rig.sample_rate_Hz
+    n = int(seconds * fs)
+    X = np.full(n, 1e-6)
+    refs = References(np.arange(n) / fs, X, np.zeros(n), np.zeros(n))
+    res = simulate_closed_loop(plant, refs, controller=_p_only(model, K), ideal=True)
+    lin = model.linear
+    g = K * lin.gain_N_per_V
+    x_ss = g * 1e-6 / (lin.stiffness_N_per_m + g)
+    dev = res.true_position_m - x_ss
+    return res.time_s, dev
+
+
+def _growth(model: StageModel, K: float) -> float:
+    t, dev = _oscillation(model, K)
+    if not np.all(np.isfinite(dev)):
+        return 1.0
+    n = t.size
+    a = np.max(np.abs(dev[n // 3: 2 * n // 3]))
+    b = np.max(np.abs(dev[2 * n // 3:]))
+    return float(np.log(b / a)) if a > 0 and b > 0 else (1.0 if b > 0 else -1.0)
+
+
+def ultimate_by_simulation(model: StageModel) -> tuple[float, float]:
+    """(Ku [V/m], Tu [s]) of the P-only loop on the linear model, by simulation and bisection.
+
+    The gain is raised until a small step's oscillation neither decays nor grows (the
+    Ziegler-Nichols experiment of section 4.1.1); Tu is the period of that oscillation.
+    """
+    lin = model.linear
+    lo, hi = 0.0, lin.stiffness_N_per_m / lin.gain_N_per_V  # start: the static stiffness in V/m
+    while _growth(model, hi) < 0:
+        lo, hi = hi, 2 * hi
+        if hi > 1e9:
+            raise Failure("tune-pid: the P-only loop never became unstable; no ultimate gain")
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if _growth(model, mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-7 * hi:
+            break
+    ku = 0.5 * (lo + hi)
+    t, dev = _oscillation(model, ku)
+    half = dev[t.size // 3:]
+    s = np.signbit(half)
+    idx = np.nonzero(s[1:] != s[:-1])[0]
+    # interpolate the zero crossings; the period is twice the mean spacing
+    tz = [t[t.size // 3 + i] + (t[1] - t[0]) * half[i] / (half[i] - half[i + 1]) for i in idx]
+    tu = 2.0 * float(np.mean(np.diff(tz)))
+    return float(ku), tu
+
+
+def ultimate_by_margin(model: StageModel) -> tuple[float, float]:
+    """(Ku [V/m], Tu [s]) from the gain margin of the discrete loop: ZOH plant (eq. 3.3) and the
+    computation delay, via python-control."""
+    import warnings
+
+    import control
+
+    T = model.rig.sample_time_s
+    G = control.c2d(model.to_tf(), T, "zoh")
+    z = control.tf([1, 0], [1], T)
+    L = G * (1 / z) ** model.controller.computation_delay_samples
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gm, _pm, wcg, _wcp = control.margin(L)
+    if not np.isfinite(gm) or not np.isfinite(wcg) or wcg <= 0:
+        raise Failure("tune-pid: the discrete loop has no finite gain margin")
+    return float(gm), float(2 * np.pi / wcg)
