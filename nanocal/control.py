@@ -307,7 +307,8 @@ class ClosedLoopResult:
     time_s: np.ndarray
     reference_m: np.ndarray
     position_m: np.ndarray  # encoder
-    voltage_V: np.ndarray  # DAC output (the command at the amplifier input)
+    voltage_V: np.ndarray  # the command at the amplifier input during each sample (CONTRACT's voltage_V)
+    command_V: np.ndarray  # the command as computed at each sample (reaches the amplifier d samples later)
     true_position_m: np.ndarray
     velocity_mps: np.ndarray  # true
     velocity_estimate_mps: np.ndarray
@@ -396,7 +397,9 @@ def simulate_closed_loop(
         np.ascontiguousarray(refs.position_m), np.ascontiguousarray(refs.velocity_mps),
         np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, plant.modes, exact, mats, nsub, nd, frac,
     )
-    return ClosedLoopResult(refs.time_s, refs.position_m, y, u, xt, vt, vh, f, int(unstable))
+    d = ctrl.computation_delay_samples
+    at_amp = np.concatenate([np.zeros(d), u[: u.size - d]]) if d else u.copy()
+    return ClosedLoopResult(refs.time_s, refs.position_m, y, at_amp, u, xt, vt, vh, f, int(unstable))
 
 
 def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None:

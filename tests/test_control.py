@@ -208,3 +208,15 @@ def test_step_cli_json_and_report(tmp_path):
     assert chk["kind"] == "closed"
     assert (tmp_path / r["report"] / "step.png").is_file() if not os.path.isabs(r["report"]) else \
         (os.path.isfile(os.path.join(r["report"], "step.png")))
+
+
+def test_closed_loop_record_voltage_is_what_drives_the_plant():
+    # CONTRACT: voltage_V is the command at the amplifier input. Replaying it open loop on the
+    # same plant must give the same positions (ideal instruments, so nothing is random).
+    from nanocal.simulate import simulate_open_loop
+
+    m = default_model()
+    res = simulate_closed_loop(m, step_references(6e-4, 0.1, 0.8, FS), ideal=True)
+    replay = simulate_open_loop(m, res.voltage_V, ideal=True)
+    np.testing.assert_allclose(replay.position_m, res.true_position_m, rtol=0, atol=1e-13)
+    assert res.command_V[0 : res.time_s.size - 1] == pytest.approx(res.voltage_V[1:])

@@ -56,13 +56,13 @@ def test_kernel_matches_python_control_peer(name):
     assert peer["position_m"].shape == ours.position_m.shape == refs.position_m.shape
     np.testing.assert_array_equal(peer["time_s"], refs.time_s)
     dx = np.max(np.abs(peer["position_m"] - ours.position_m))
-    du = np.max(np.abs(peer["voltage_V"] - ours.voltage_V))
+    du = np.max(np.abs(peer["voltage_V"] - ours.command_V))
     assert dx <= POSITION_TOL_M, f"{name}: max position difference {dx:.3e} m"
     assert du <= VOLTAGE_TOL_V, f"{name}: max command difference {du:.3e} V"
     # the loop actually moved: the stage reaches the target and the command is non-trivial
     target = CASES[name][2]
     assert abs(ours.position_m[-1] - target) < 0.1 * abs(target)
-    assert np.max(np.abs(ours.voltage_V)) > 0.1
+    assert np.max(np.abs(ours.command_V)) > 0.1
     # the command is zero until the controller sees a reference; the plant input is 0 at first
     assert ours.position_m[0] == peer["position_m"][0] == 0.0
 
@@ -77,8 +77,8 @@ def test_peer_resolves_each_variant(name):
     ours, peer = _run(name)
     base, _ = _run("default")
     effect_x = np.max(np.abs(ours.position_m - base.position_m))
-    effect_u = np.max(np.abs(ours.voltage_V - base.voltage_V))
+    effect_u = np.max(np.abs(ours.command_V - base.command_V))
     dx = np.max(np.abs(peer["position_m"] - ours.position_m))
-    du = np.max(np.abs(peer["voltage_V"] - ours.voltage_V))
+    du = np.max(np.abs(peer["voltage_V"] - ours.command_V))
     assert dx < 1e-3 * effect_x, f"{name}: disagreement {dx:.3e} m vs the mode's effect {effect_x:.3e} m"
     assert du < 1e-3 * effect_u, f"{name}: disagreement {du:.3e} V vs the mode's effect {effect_u:.3e} V"
