@@ -249,6 +249,63 @@ def tune_pid_cmd(
     _emit(results, as_json, pipeline.render_tune_pid)
 
 
+# ---- tune-feedforward ----------------------------------------------------------------------
+@app.command("tune-feedforward")
+def tune_feedforward_cmd(
+    files: Optional[list[Path]] = typer.Argument(None, help="Closed-loop step records (time_s, reference_m, position_m, voltage_V).", dir_okay=False),
+    simulate: bool = typer.Option(False, "--simulate", help="Run the standard steps on the simulator, tune, and re-run them."),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="With --simulate: the simulated truth (model TOML). Default: the thesis rig.", dir_okay=False),
+    law: LawChoice = typer.Option(LawChoice.model, "--law", help="Starting law: the model's errorL/errorN or theoretical (0 N/m, 2.88)."),
+    targets: Optional[str] = typer.Option(None, "--targets", help="With --simulate: step targets [m], comma separated (default ±0.0001,±0.0005,±0.0008,±0.001)."),
+    rise: float = typer.Option(0.1, "--rise", help="Rise time of the steps [s]."),
+    duration: float = typer.Option(1.5, "--duration", help="Length of each step record [s]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the tuned model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Estimate errorL [N/m] and errorN of eq. 5.3 for each direction from settled step tests."""
+    from nanocal import pipeline
+
+    results = pipeline.tune_feedforward_command(
+        files=list(files or []), simulate=simulate, rig_file=rig, law=law.value, targets=targets, rise=rise,
+        duration=duration, out=out, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+        report_dir=report_dir, argv=_argv(),
+    )
+    _emit(results, as_json, pipeline.render_tune_feedforward)
+
+
+# ---- cross-coupling ------------------------------------------------------------------------
+@app.command("cross-coupling")
+def cross_coupling_cmd(
+    files: Optional[list[Path]] = typer.Argument(None, help="Settled closed-loop records with a position_y_m column [m].", dir_okay=False),
+    simulate: bool = typer.Option(False, "--simulate", help="Produce the records on the simulator with a cross-coupling force."),
+    table_7_1: bool = typer.Option(False, "--table-7-1", help="Analyse the thesis's Table 7.1 as shipped."),
+    coupling_scale: float = typer.Option(0.5, "--coupling-scale", help="With --simulate: the simulated coupling as a multiple of eq. 7.5 [-]."),
+    x_targets: Optional[str] = typer.Option(None, "--x-targets", help="With --simulate: x targets [m], comma separated (default those of Table 7.1)."),
+    y_values: Optional[str] = typer.Option(None, "--y-values", help="With --simulate: y displacements [m], comma separated (default 0 to 0.002)."),
+    duration: float = typer.Option(1.5, "--duration", help="With --simulate: length of each record [s]."),
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Cross-axis coupling (chapter 7): x force [N] against the y displacement [m], beside eq. 7.5."""
+    from nanocal import pipeline
+
+    results = pipeline.cross_coupling_command(
+        files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=x_targets,
+        y_values=y_values, duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+        report_dir=report_dir, argv=_argv(),
+    )
+    _emit(results, as_json, pipeline.render_cross_coupling)
+
+
 # ---- entry point ---------------------------------------------------------------------------
 def _click_exceptions():
     """The click exception module typer uses (recent typer vendors click as typer._click)."""

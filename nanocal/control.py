@@ -364,6 +364,7 @@ def simulate_closed_loop(
     law=None,
     seed: int | None = 0,
     ideal: bool = False,
+    cross_coupling: tuple[float, float] | None = None,
 ) -> ClosedLoopResult:
     """Run the controller of Fig. 4.5 against the simulated rig `plant_model`.
 
@@ -371,6 +372,7 @@ def simulate_closed_loop(
     controller: gains and modes; default controller_model.controller.
     law: override of the force law used by the feedforward and Newton block (e.g. THEORETICAL_LAW).
     ideal: no amplifier noise, no DAC or encoder quantisation.
+    cross_coupling: (y [m], scale): a second axis held at y adds scale * eq. 7.5 to the x force.
     """
     cm = plant_model if controller_model is None else controller_model
     ctrl = cm.controller if controller is None else controller
@@ -379,7 +381,7 @@ def simulate_closed_loop(
         c[C_DACSTEP] = 0.0
         c[C_ENC] = 0.0
     Ts = plant_model.rig.sample_time_s
-    plant: Plant = compile_plant(plant_model)
+    plant: Plant = compile_plant(plant_model, cross_coupling=cross_coupling)
     N = refs.position_m.size
     noise = np.zeros(N) if ideal else amplifier_noise(N, plant_model, seed)
     nd = int(math.floor(plant.delay_s / Ts + 1e-12))

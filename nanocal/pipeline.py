@@ -540,3 +540,340 @@ def render_tune_pid(console, r: dict) -> None:
         f"rule {r['rule']}: kp = {r['kp']:.5g}, ki = {r['ki']:.5g}, kd = {r['kd']:.5g}"
     )
     console.print(f"report: {r['report']}")
+
+
+# ---- tune-feedforward --------------------------------------------------------------------------
+
+
+def _target_key(t: float) -> str:
+    return f"{t * 1e3:+g}"
+
+
+def _parse_targets(text: str | None) -> tuple[float, ...]:
+    from nanocal.feedforward import STANDARD_TARGETS_M
+
+    if text is None:
+        return STANDARD_TARGETS_M
+    try:
+        vals = tuple(float(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise InputError(f"--targets must be distances in metres separated by commas, got {text!r}") from None
+    if not vals or any(not np.isfinite(v) or v == 0 or abs(v) > 0.01 for v in vals):
+        raise InputError(f"--targets must be non-zero distances within ±0.01 m, got {text!r}")
+    return vals
+
+
+def _max_error_percent(res, target: float) -> float:
+    e = res.reference_m - res.position_m
+    i = int(np.argmax(np.abs(e)))
+    return float(100.0 * e[i] / abs(target))
+
+
+def _simulate_steps(truth: StageModel, controller_model: StageModel, targets, *, rise: float, duration: float,
+                    seed: int, progress=None):
+    from nanocal.control import require_stable, simulate_closed_loop, step_references
+
+    out = []
+    for i, t in enumerate(targets):
+        res = simulate_closed_loop(truth, step_references(t, rise, duration, truth.rig.sample_rate_Hz),
+                                   controller_model=controller_model, seed=seed + i)
+        require_stable(res, f"the step to {t * 1e3:g} mm")
+        out.append(res)
+        if progress is not None:
+            progress()
+    return out
+
+
+def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str,
+                             targets: str | None, rise: float, duration: float, out: Path | None, generic: bool,
+                             mat_columns: str | None, model_file: Path | None, seed: int, report_dir: Path | None,
+                             argv: list[str]) -> dict:
+    from nanocal import data, flexure
+    from nanocal.feedforward import fit_feedforward
+    from nanocal.model import THEORETICAL_LAW, load
+    from nanocal.runs import Run
+
+    if simulate == bool(files):
+        raise InputError("give step-test record FILES or --simulate (not both, not neither)")
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    if not np.isfinite(rise) or rise <= 0:
+        raise InputError(f"--rise must be > 0 s, got {rise:g}")
+    model, inputs = _model_input(model_file)
+    start = model.replace(force_law=THEORETICAL_LAW) if law == "theoretical" else model
+    truth = None
+    if simulate:
+        truth = load(rig_file) if rig_file is not None else load_or_default(None)
+        if rig_file is not None:
+            inputs.append(Path(rig_file))
+    tlist = _parse_targets(targets) if simulate else ()
+    run = Run("tune-feedforward", argv, report_dir=report_dir, seed=seed, model=start, model_file=model_file,
+              inputs=inputs + [Path(f) for f in files],
+              options=dict(simulate=simulate, law=law, targets_m=list(tlist), rise_s=rise, duration_s=duration))
+    with run:
+        before: dict[str, float] = {}
+        after: dict[str, float] = {}
+        if simulate:
+            from rich.progress import Progress
+
+            with Progress(transient=True, console=_progress_console()) as prog:
+                task = prog.add_task("step tests", total=2 * len(tlist))
+                res_before = _simulate_steps(truth, start, tlist, rise=rise, duration=duration, seed=seed,
+                                             progress=lambda: prog.advance(task))
+                records = []
+                for t, r in zip(tlist, res_before):
+                    rec = data.record_from_arrays(r.to_columns(), kind="closed", source=f"step {t * 1e3:+g} mm")
+                    name = f"steps/step_{_target_key(t)}mm.csv"
+                    data.write_record(run.path_for(name), rec)
+                    records.append(rec)
+                    before[_target_key(t)] = _max_error_percent(r, t)
+                fit = fit_feedforward(records, start)
+                tuned = start.replace(force_law=fit.law(start.force_law))
+                res_after = _simulate_steps(truth, tuned, tlist, rise=rise, duration=duration, seed=seed + 1000,
+                                            progress=lambda: prog.advance(task))
+            for t, r in zip(tlist, res_after):
+                after[_target_key(t)] = _max_error_percent(r, t)
+        else:
+            records = read_records(files, "closed", generic=generic, mat_columns=mat_columns)
+            for rec in records:
+                if not rec.has_column("reference_m"):
+                    raise InputError(f"{rec.path}: column 'reference_m' is missing; tune-feedforward needs closed-loop step records")
+            fit = fit_feedforward(records, start)
+            tuned = start.replace(force_law=fit.law(start.force_law))
+            # after: predicted by simulating the same steps with the tuned law as truth and in the controller
+            tl = [float(r.reference_m[-1]) for r in records]
+            for rec, t in zip(records, tl):
+                from nanocal.control import simulate_closed_loop  # noqa: F401
+
+                e = rec.reference_m - rec.position_m
+                i = int(np.argmax(np.abs(e)))
+                before[_target_key(t)] = float(100 * e[i] / abs(t))
+            for t, r in zip(tl, _simulate_steps(tuned, tuned, tl, rise=rise, duration=duration, seed=seed)):
+                after[_target_key(t)] = _max_error_percent(r, t)
+        if fit.positive is None and fit.negative is None:
+            raise InputError("no settled step in either direction")
+        results = _feedforward_results(fit, tuned, before, after, simulate, truth)
+        _feedforward_report(run, fit, start, tuned, before, after, results)
+        model_path = Path(out) if out is not None else run.path_for("tuned_model.toml")
+        tuned.save(model_path)
+        results["model_file"] = str(out if out is not None else run.final_path_for("tuned_model.toml"))
+        if out is not None:
+            run.add_output(out, "model with the tuned force law")
+        results["actuator_range_m"] = flexure.range_report(tuned, "model")["actuator_range_m"]
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder))
+
+
+def _progress_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _side_dict(est) -> dict | None:
+    if est is None:
+        return None
+    d = {"errorL": est.errorL_N_per_m, "errorN": est.errorN,
+         "uncertainty": {"errorL": est.sd_errorL, "errorN": est.sd_errorN},
+         "records": est.records, "residuals_N": est.residuals_N, "errorN_identifiable": est.errorN_identifiable}
+    if est.statement:
+        d["statement"] = est.statement
+    return d
+
+
+def _feedforward_results(fit, tuned, before, after, simulate, truth) -> dict:
+    res = {
+        "positive": _side_dict(fit.positive),
+        "negative": _side_dict(fit.negative),
+        "max_transient_error_percent": {"before": before, "after": after},
+        "after_is": "re-run on the simulator" if simulate else "predicted by simulating the tuned model",
+        "law_used": {"positive": {"errorL": tuned.force_law.positive.errorL_N_per_m, "errorN": tuned.force_law.positive.errorN},
+                     "negative": {"errorL": tuned.force_law.negative.errorL_N_per_m, "errorN": tuned.force_law.negative.errorN}},
+        "settled_points": [{"record": p.source, "target_m": p.target_m, "position_m": p.position_m, "force_N": p.force_N,
+                            "force_se_N": p.force_se_N, "hold_s": p.hold_s} for p in fit.points],
+    }
+    if truth is not None:
+        res["truth"] = {"positive": {"errorL": truth.force_law.positive.errorL_N_per_m, "errorN": truth.force_law.positive.errorN},
+                        "negative": {"errorL": truth.force_law.negative.errorL_N_per_m, "errorN": truth.force_law.negative.errorN}}
+    return res
+
+
+def _feedforward_report(run, fit, start, tuned, before, after, results) -> None:
+    from nanocal import flexure
+    from nanocal.runs import new_figure
+
+    rows = []
+    mags = sorted({abs(float(k)) for k in before})
+    for mag in mags:
+        kp, kn = f"{mag:+g}", f"{-mag:+g}"
+        rows.append([mag, before.get(kp), after.get(kp), before.get(kn), after.get(kn)])
+    run.add_table("Max transient error [% of target] (layout of Table 5.1)",
+                  ["|target| [mm]", "before, positive", "after, positive", "before, negative", "after, negative"], rows,
+                  note=f"after: {results['after_is']}; error = reference - position")
+    srows = []
+    for side in ("positive", "negative"):
+        d = results[side]
+        if d is None:
+            srows.append([side, "no records", "", "", ""])
+            continue
+        srows.append([side, d["errorL"], d["uncertainty"]["errorL"],
+                      d["errorN"] if d["errorN"] is not None else "not identifiable",
+                      d["uncertainty"]["errorN"] if d["uncertainty"]["errorN"] is not None else ""])
+    run.add_table("Estimated correction factors (eq. 5.3)", ["direction", "errorL [N/m]", "sd", "errorN", "sd"], srows)
+    for side in ("positive", "negative"):
+        d = results[side]
+        if d is not None and d.get("statement"):
+            run.add_warning(f"{side}: {d['statement']}")
+    x = np.linspace(-1.1e-3, 1.1e-3, 441)
+    fig, (a1, a2) = new_figure(2, 1, figsize=(8, 7), sharex=True)
+    a1.plot(x * 1e3, np.abs(flexure.elastic_force(x, start.flexure, start.force_law)), "--", label="before")
+    a1.plot(x * 1e3, np.abs(flexure.elastic_force(x, tuned.flexure, tuned.force_law)), "-", label="after (tuned)")
+    px = np.array([p.position_m for p in fit.points])
+    pf = np.array([p.force_N for p in fit.points])
+    a1.plot(px * 1e3, np.abs(pf), "ko", label="settled records")
+    a1.set_ylabel("|force| [N]")
+    a1.set_title("Force law before and after tuning (Fig. 5.16)")
+    a1.legend()
+    a1.grid(True, alpha=0.3)
+    a2.plot(px * 1e3, pf - flexure.elastic_force(px, start.flexure, start.force_law), "s", label="before")
+    a2.plot(px * 1e3, pf - flexure.elastic_force(px, tuned.flexure, tuned.force_law), "o", label="after")
+    a2.axhline(0, color="k", lw=0.6)
+    a2.set_xlabel("settled position [mm]")
+    a2.set_ylabel("measured - law [N]")
+    a2.legend()
+    a2.grid(True, alpha=0.3)
+    run.add_figure(fig, "force_law", "Force law", "The law before and after tuning with the settled force of each record.")
+    rng = flexure.range_report(tuned, "model")["actuator_range_m"]
+    run.add_table("Actuator-limited range with the tuned law", ["force", "positive [mm]", "negative [mm]"],
+                  [["continuous 133.8 N", rng["continuous"]["positive"] * 1e3, rng["continuous"]["negative"] * 1e3],
+                   ["peak 445 N", rng["peak"]["positive"] * 1e3, rng["peak"]["negative"] * 1e3]])
+
+
+def render_tune_feedforward(console, r: dict) -> None:
+    from rich.table import Table
+
+    for side in ("positive", "negative"):
+        d = r[side]
+        if d is None:
+            console.print(f"{side}: no records")
+            continue
+        en = f"{d['errorN']:.5g} ± {d['uncertainty']['errorN']:.2g}" if d["errorN"] is not None else "not identifiable"
+        console.print(f"{side}: errorL = {d['errorL']:.6g} ± {d['uncertainty']['errorL']:.2g} N/m, errorN = {en}")
+        if d.get("statement"):
+            console.print(f"[yellow]{d['statement']}[/yellow]")
+    t = Table(title="max transient error [% of target]")
+    t.add_column("target [mm]")
+    t.add_column("before", justify="right")
+    t.add_column("after", justify="right")
+    for k, v in r["max_transient_error_percent"]["before"].items():
+        a = r["max_transient_error_percent"]["after"].get(k)
+        t.add_row(k, f"{v:+.2f}", "" if a is None else f"{a:+.2f}")
+    console.print(t)
+    console.print(f"model: {r['model_file']}")
+    console.print(f"report: {r['report']}")
+
+
+# ---- cross-coupling ----------------------------------------------------------------------------
+
+
+def cross_coupling_command(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_targets: str | None,
+                           y_values: str | None, duration: float, generic: bool, mat_columns: str | None,
+                           model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str]) -> dict:
+    from nanocal import coupling, data
+    from nanocal.control import require_stable, simulate_closed_loop, step_references
+    from nanocal.feedforward import settled_point
+    from nanocal.runs import Run
+
+    modes = sum([bool(files), simulate, table_7_1])
+    if modes != 1:
+        raise InputError("give records FILES with position_y_m, or --simulate, or --table-7-1 (exactly one)")
+    if not np.isfinite(scale) or scale < 0:
+        raise InputError(f"--coupling-scale must be >= 0, got {scale:g}")
+    model, inputs = _model_input(model_file)
+    run = Run("cross-coupling", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
+              inputs=inputs + [Path(f) for f in files],
+              options=dict(simulate=simulate, table_7_1=table_7_1, coupling_scale=scale))
+    with run:
+        scale_fit = None
+        if table_7_1:
+            lines = coupling.table_7_1_lines(model)
+            mode = "table 7.1 (thesis, as given)"
+        else:
+            if simulate:
+                xs = coupling.DEFAULT_X_TARGETS_M if x_targets is None else _parse_targets(x_targets)
+                ys = coupling.DEFAULT_Y_M if y_values is None else _parse_levels(y_values)
+                if any(abs(y) > 0.01 for y in ys):
+                    raise InputError("--y-values are displacements in metres within ±0.01 m")
+                records = []
+                for i, x in enumerate(xs):
+                    for j, y in enumerate(ys):
+                        res = simulate_closed_loop(model, step_references(x, 0.1, duration, model.rig.sample_rate_Hz),
+                                                   seed=seed + 100 * i + j, cross_coupling=(y, scale))
+                        require_stable(res, f"the step to {x * 1e3:g} mm at y = {y * 1e3:g} mm")
+                        cols = res.to_columns()
+                        cols["position_y_m"] = np.full(res.time_s.size, y)
+                        rec = data.record_from_arrays(cols, kind="closed", source=f"x {x * 1e3:+g} mm, y {y * 1e3:g} mm")
+                        data.write_record(run.path_for(f"records/x{x * 1e3:+g}mm_y{y * 1e3:g}mm.csv"), rec)
+                        records.append(rec)
+                mode = "simulated"
+            else:
+                records = read_records(files, "closed", generic=generic, mat_columns=mat_columns)
+                mode = "records"
+            points = []
+            for rec in records:
+                if not rec.has_column("position_y_m"):
+                    raise InputError(f"{rec.path or rec.source}: column 'position_y_m' is missing; cross-coupling needs the second axis's displacement")
+                p = settled_point(rec, model)
+                points.append((p.target_m, p.position_m, float(np.mean(rec.column("position_y_m"))), p.force_N))
+            lines, scale_fit = coupling.analyse_points(points, model)
+        rows = [[ln.x_m * 1e3, ln.slope_N_per_m * 1e-3, ln.intercept_N, ln.r, ln.delta_F_at_ymax_N, ln.y_max_m * 1e3,
+                 ln.theory_delta_F_N] for ln in lines]
+        run.add_table("Cross-axis coupling (Table 7.1 layout)",
+                      ["X [mm]", "slope [N/mm]", "intercept [N]", "R", "ΔF at y_max [N]", "y_max [mm]", "eq. 7.5 ΔF [N]"], rows)
+        _coupling_figure(run, model, lines)
+        results = {
+            "mode": mode,
+            "lines": [{"x_m": ln.x_m, "slope_N_per_m": ln.slope_N_per_m, "intercept_N": ln.intercept_N, "r": ln.r,
+                       "delta_F_at_ymax_N": ln.delta_F_at_ymax_N, "y_max_m": ln.y_max_m,
+                       "theory_delta_F_N": ln.theory_delta_F_N} for ln in lines],
+            "coupling_scale": scale_fit,
+            "simulated_coupling_scale": scale if simulate else None,
+        }
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder))
+
+
+def _coupling_figure(run, model, lines) -> None:
+    from nanocal import flexure
+    from nanocal.runs import new_figure
+
+    fig, ax = new_figure(figsize=(8, 4.5))
+    x = np.array([ln.x_m for ln in lines])
+    order = np.argsort(x)
+    ax.plot(x[order] * 1e3, np.array([ln.delta_F_at_ymax_N for ln in lines])[order], "o-", label="measured ΔF at y_max (line fit)")
+    xx = np.linspace(-1.1e-3, 1.1e-3, 221)
+    ymax = max(ln.y_max_m for ln in lines)
+    ax.plot(xx * 1e3, np.abs(flexure.cross_coupling_force(xx, ymax, model.flexure)), "--", label=f"eq. 7.5 at y = {ymax * 1e3:g} mm")
+    ax.set_xlabel("X [mm]")
+    ax.set_ylabel("|ΔF_x| [N]")
+    ax.set_title("Cross-axis coupling: force increase against X (Fig. 7.3 section)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    run.add_figure(fig, "cross_coupling", "Cross-coupling", "Force increase caused by the y displacement, measured and eq. 7.5.")
+
+
+def render_cross_coupling(console, r: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"cross-coupling ({r['mode']})")
+    for c in ("X [mm]", "slope [N/mm]", "R", "ΔF at y_max [N]", "eq. 7.5 [N]"):
+        t.add_column(c, justify="right")
+    for ln in r["lines"]:
+        t.add_row(f"{ln['x_m'] * 1e3:g}", f"{ln['slope_N_per_m'] * 1e-3:.3g}", f"{ln['r']:.3f}",
+                  f"{ln['delta_F_at_ymax_N']:.3g}", f"{ln['theory_delta_F_N']:.3g}")
+    console.print(t)
+    if r["coupling_scale"]:
+        console.print(f"coupling scale against eq. 7.5: {r['coupling_scale']['scale']:.4g} ± {r['coupling_scale']['scale_sd']:.2g}")
+    console.print(f"report: {r['report']}")

@@ -28,7 +28,8 @@ P_M, P_C, P_KD, P_KF = 0, 1, 2, 3
 P_KPOS, P_KNEG, P_NPOS, P_NNEG = 4, 5, 6, 7
 P_EI, P_LDEN, P_LX2 = 8, 9, 10
 P_FRIC, P_VEPS, P_TAU, P_ILIM = 11, 12, 13, 14
-N_P = 15
+P_XCS, P_XCY, P_XCK, P_XCT2 = 15, 16, 17, 18  # cross-coupling (eq. 7.5): scale, y [m], E I_xyz / l^3, T_xyz^2
+N_P = 19
 
 # Coulomb friction is smoothed as F*tanh(v/v_eps); v_eps small against any motion of interest.
 FRICTION_VEPS_MPS = 2e-5
@@ -48,7 +49,8 @@ class Plant:
         return 3 + 2 * self.modes.shape[0]
 
 
-def compile_plant(model: StageModel) -> Plant:
+def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | None = None) -> Plant:
+    """cross_coupling: (y displacement [m], scale of eq. 7.5) of a second axis held still."""
     lin, fx, law = model.linear, model.flexure, model.force_law
     m, c, k = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m
     mismatch = model.effect("linear_mismatch")
@@ -89,6 +91,10 @@ def compile_plant(model: StageModel) -> Plant:
     p[P_VEPS] = FRICTION_VEPS_MPS
     p[P_TAU] = lag.params["time_constant_s"] if lag is not None else 0.0
     p[P_ILIM] = ilim
+    if cross_coupling is not None:
+        p[P_XCY], p[P_XCS] = cross_coupling
+        p[P_XCK] = fx.youngs_modulus_Pa * fx.xyz_second_moment_m4 / fx.xyz_beam_length_m**3
+        p[P_XCT2] = fx.xyz_beam_thickness_m**2
     modes = np.array(
         [
             [2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]]
@@ -97,7 +103,7 @@ def compile_plant(model: StageModel) -> Plant:
         ],
         dtype=float,
     ).reshape(-1, 3)
-    linear = npos == 0 and nneg == 0 and kpos == kneg and p[P_FRIC] == 0
+    linear = npos == 0 and nneg == 0 and kpos == kneg and p[P_FRIC] == 0 and p[P_XCS] == 0
     return Plant(p, modes, delay.params["delay_s"] if delay is not None else 0.0, bool(linear))
 
 
@@ -113,6 +119,10 @@ def _spring(x, p):
     f = k * x
     if n != 0.0:
         f += n * p[P_EI] * x * x * x / (p[P_LDEN] + p[P_LX2] * x * x)  # eq. 5.3
+    if p[P_XCS] != 0.0:
+        y2, t2 = p[P_XCY] * p[P_XCY], p[P_XCT2]
+        # eq. 7.5: the x-force a fixed y displacement adds
+        f += p[P_XCS] * p[P_XCK] * 1058400.0 * x * y2 * t2 / ((3 * x * x + 3 * y2 + 175 * t2) * (3 * x * x + 175 * t2))
     return f
 
 

@@ -1,0 +1,183 @@
+"""Tuning errorL and errorN of eq. 5.3 from closed-loop step tests (chapter 5).
+
+Once a step has settled, the stage is at rest and the force balance is static:
+    kf kd <v> = F_el(<x>) = (k0 + errorL) <x> + errorN * EI <x>^3 / (L^5/d + L^3 <x>^2 / 700)
+(eq. 5.3, <.> = mean over the settled hold; the amplifier noise averages out). That is linear in
+errorL and errorN, one equation per record and direction, so all records are used at once by
+weighted least squares, each weighted by the standard error of its mean force. The transients
+(m a + c v) are not used: they need the model's m and c and the loop's delays, while the settled
+balance is exact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nanocal.errors import InputError
+from nanocal.model import ForceLaw, LawSide, StageModel
+
+# below this the cubic term of the CBPM law is under a few per cent of the force (section 3.1:
+# the stage is linear up to 0.2 mm); errorN needs at least one step beyond it
+LINEAR_RANGE_M = 0.2e-3
+
+
+@dataclass
+class SettledPoint:
+    source: str
+    target_m: float
+    position_m: float  # mean over the hold
+    force_N: float  # kf kd <voltage>
+    force_se_N: float  # standard error of that mean (block averaging)
+    hold_s: float
+
+
+def _block_standard_error(x: np.ndarray, n_blocks: int = 10) -> float:
+    """Standard error of the mean of a correlated series by averaging blocks."""
+    n = x.size // n_blocks
+    if n < 2:
+        return float(np.std(x) / math.sqrt(max(x.size, 1)))
+    means = x[: n * n_blocks].reshape(n_blocks, n).mean(axis=1)
+    return float(np.std(means, ddof=1) / math.sqrt(n_blocks))
+
+
+def settled_point(record, model: StageModel, *, min_hold_s: float = 0.2) -> SettledPoint:
+    """The settled force balance of one closed-loop step record (InputError names the file)."""
+    name = str(record.path or record.source)
+    if not record.has_column("reference_m"):
+        raise InputError(f"{name}: column 'reference_m' is missing; tune-feedforward needs closed-loop step records")
+    ref = record.reference_m
+    x = record.position_m
+    v = record.voltage_V
+    fs = record.sample_rate_Hz
+    target = float(ref[-1])
+    if abs(target) < 1e-9:
+        raise InputError(f"{name}: the reference ends at {target:g} m; a step test must end away from zero")
+    moving = np.nonzero(np.abs(np.diff(ref)) > 1e-12 * max(abs(target), 1e-9))[0]
+    hold_start = int(moving[-1]) + 2 if moving.size else 0
+    e = ref[hold_start:] - x[hold_start:]
+    if e.size < 10:
+        raise InputError(f"{name}: the reference never holds still; no settled part to use")
+    # settled: from where the error stays within a band around its final value
+    tail = e[int(0.5 * e.size):]
+    band = max(5 * float(np.std(tail)), 1e-3 * abs(target), 5 * 5e-9)
+    out = np.nonzero(np.abs(e - np.median(tail)) > band)[0]
+    start = hold_start + (int(out[-1]) + 1 if out.size else 0)
+    hold = (x.size - start) / fs
+    if hold < min_hold_s:
+        raise InputError(
+            f"{name}: the step never settles (settled for {hold:.3g} s at the end, need {min_hold_s:g} s); "
+            "record a longer hold"
+        )
+    # the static force: the applied force less the dynamic part m a + c v and less the local
+    # spring response to the fluctuation about the mean (the loop's ring-down and noise); what
+    # is left scatters only with the amplifier noise, so its block-averaged standard error is
+    # the uncertainty of the static balance
+    from nanocal.flexure import stiffness
+
+    T = 1.0 / fs
+    xs = x[start:]
+    f = model.linear.gain_N_per_V * v[start:]
+    vel = np.gradient(xs, T)
+    acc = np.gradient(vel, T)
+    xbar = float(np.mean(xs))
+    kt = float(stiffness(xbar, model.flexure, model.force_law))
+    r = f - model.linear.mass_kg * acc - model.linear.damping_Ns_per_m * vel - kt * (xs - xbar)
+    return SettledPoint(name, target, xbar, float(np.mean(r)), max(_block_standard_error(r), 1e-9 * abs(np.mean(f))), hold)
+
+
+def _regressors(x: np.ndarray, model: StageModel) -> tuple[np.ndarray, np.ndarray]:
+    fx = model.flexure
+    g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)  # eq. 5.3
+    return x, g
+
+
+@dataclass
+class SideEstimate:
+    errorL_N_per_m: float
+    errorN: float | None  # None: not identifiable from these records
+    sd_errorL: float
+    sd_errorN: float | None
+    records: list[str]
+    residuals_N: list[float]
+    errorN_identifiable: bool
+    statement: str = ""
+
+
+@dataclass
+class FeedforwardFit:
+    positive: SideEstimate | None
+    negative: SideEstimate | None
+    points: list[SettledPoint] = field(default_factory=list)
+
+    def law(self, start: ForceLaw) -> ForceLaw:
+        """The tuned law; a side without records (or without errorN) keeps the starting values."""
+        sides = []
+        for est, old in ((self.positive, start.positive), (self.negative, start.negative)):
+            if est is None:
+                sides.append(old)
+            else:
+                sides.append(LawSide(est.errorL_N_per_m, est.errorN if est.errorN is not None else old.errorN))
+        return ForceLaw(*sides)
+
+
+def fit_side(points: list[SettledPoint], model: StageModel, start_errorN: float) -> SideEstimate:
+    x = np.array([p.position_m for p in points])
+    F = np.array([p.force_N for p in points])
+    se = np.array([p.force_se_N for p in points])
+    fx = model.flexure
+    k0 = fx.k_cbpm_N_per_m + fx.k_xyz_N_per_m
+    rx, rg = _regressors(x, model)
+    y = F - k0 * x
+    w = 1.0 / se
+    names = [p.source for p in points]
+    identifiable = bool(np.max(np.abs(x)) > LINEAR_RANGE_M and len(points) >= 2)
+    if identifiable:
+        A = np.stack([rx, rg], axis=1)
+        sol, *_ = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)
+        resid = y - A @ sol
+        cov = np.linalg.inv((A * w[:, None]).T @ (A * w[:, None]))
+        dof = len(points) - 2
+        if dof > 0:
+            chi2 = float(np.sum((resid * w) ** 2) / dof)
+            cov *= max(chi2, 1.0)  # never claim better than the scatter of the records shows
+        sd = np.sqrt(np.diag(cov))
+        # a cubic term that the data cannot pin down is as good as unidentified
+        if not np.isfinite(sd[1]) or sd[1] > 0.25 * max(abs(sol[1]), 1.0):
+            identifiable = False
+    if not identifiable:
+        # errorN from the starting law; errorL from the remaining (linear) balance
+        yl = y - start_errorN * rg
+        A = rx[:, None]
+        sol1, *_ = np.linalg.lstsq(A * w[:, None], yl * w, rcond=None)
+        resid = yl - A @ sol1
+        cov1 = np.linalg.inv((A * w[:, None]).T @ (A * w[:, None]))
+        dof = len(points) - 1
+        if dof > 0:
+            cov1 *= max(float(np.sum((resid * w) ** 2) / dof), 1.0)
+        return SideEstimate(
+            float(sol1[0]), None, float(math.sqrt(cov1[0, 0])), None, names, resid.tolist(), False,
+            f"errorN is not identifiable from these records: every settled position is within "
+            f"{LINEAR_RANGE_M * 1e3:g} mm, where the cubic term of eq. 5.3 is negligible "
+            f"(largest |x| = {np.max(np.abs(x)) * 1e3:.3g} mm); errorL was estimated with errorN held at "
+            f"{start_errorN:g}. Add a step beyond {LINEAR_RANGE_M * 1e3:g} mm.",
+        )
+    return SideEstimate(float(sol[0]), float(sol[1]), float(sd[0]), float(sd[1]), names, resid.tolist(), True)
+
+
+def fit_feedforward(records, model: StageModel, start_law: ForceLaw | None = None) -> FeedforwardFit:
+    """errorL/errorN per direction from closed-loop step records (all records at once)."""
+    start_law = model.force_law if start_law is None else start_law
+    points = [settled_point(r, model) for r in records]
+    pos = [p for p in points if p.position_m > 0]
+    neg = [p for p in points if p.position_m < 0]
+    return FeedforwardFit(
+        fit_side(pos, model, start_law.positive.errorN) if pos else None,
+        fit_side(neg, model, start_law.negative.errorN) if neg else None,
+        points,
+    )
+
+
+STANDARD_TARGETS_M = (1e-4, -1e-4, 5e-4, -5e-4, 8e-4, -8e-4, 1e-3, -1e-3)
