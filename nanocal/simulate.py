@@ -27,12 +27,10 @@ from nanocal.model import StageModel
 P_M, P_C, P_KD, P_KF = 0, 1, 2, 3
 P_KPOS, P_KNEG, P_NPOS, P_NNEG = 4, 5, 6, 7
 P_EI, P_LDEN, P_LX2 = 8, 9, 10
-P_FRIC, P_VEPS, P_TAU, P_ILIM = 11, 12, 13, 14
+P_FRIC, P_TAU, P_ILIM = 11, 13, 14  # 12 unused
 P_XCS, P_XCY, P_XCK, P_XCT2 = 15, 16, 17, 18  # cross-coupling (eq. 7.5): scale, y [m], E I_xyz / l^3, T_xyz^2
 N_P = 19
 
-# Coulomb friction is smoothed as F*tanh(v/v_eps); v_eps small against any motion of interest.
-FRICTION_VEPS_MPS = 2e-5
 
 
 @dataclass(frozen=True)
@@ -88,7 +86,6 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
     p[P_KPOS], p[P_KNEG], p[P_NPOS], p[P_NNEG] = kpos, kneg, npos, nneg
     p[P_EI], p[P_LDEN], p[P_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
     p[P_FRIC] = fric.params["force_N"] if fric is not None else 0.0
-    p[P_VEPS] = FRICTION_VEPS_MPS
     p[P_TAU] = lag.params["time_constant_s"] if lag is not None else 0.0
     p[P_ILIM] = ilim
     if cross_coupling is not None:
@@ -138,16 +135,19 @@ def _force(s, u, p):
     return p[P_KF] * i
 
 
-@njit(cache=True)
-def _deriv(s, u, p, modes, out):
+@njit(cache=True, inline="always")
+def _deriv(s, u, p, modes, out, fric, stuck):
+    """ds/dt for amplifier input u; `fric` is the friction force held over the substep,
+    `stuck` freezes the stage (static friction holds it)."""
     x = s[0]
     v = s[1]
     f = _force(s, u, p)
-    fr = 0.0
-    if p[P_FRIC] != 0.0:
-        fr = p[P_FRIC] * math.tanh(v / p[P_VEPS])
-    out[0] = v
-    out[1] = (f - p[P_C] * v - _spring(x, p) - fr) / p[P_M]
+    if stuck:
+        out[0] = 0.0
+        out[1] = 0.0
+    else:
+        out[0] = v
+        out[1] = (f - p[P_C] * v - _spring(x, p) - fric) / p[P_M]
     if p[P_TAU] > 0.0:
         out[2] = (p[P_KD] * u - s[2]) / p[P_TAU]
     else:
@@ -160,6 +160,25 @@ def _deriv(s, u, p, modes, out):
         out[4 + 2 * j] = modes[j, 2] * f / p[P_M] - 2.0 * modes[j, 1] * w * qd - w * w * q
 
 
+@njit(cache=True, inline="always")
+def _friction_state(s, u, p):
+    """Coulomb friction over the next substep (Karnopp): (force [N], stuck).
+
+    Moving: F_c sign(v), held over the substep. At rest: stuck while the other forces stay
+    within F_c, else it breaks away opposing their resultant.
+    """
+    fc = p[P_FRIC]
+    if fc == 0.0:
+        return 0.0, False
+    v = s[1]
+    if v != 0.0:
+        return (fc if v > 0.0 else -fc), False
+    net = _force(s, u, p) - _spring(s[0], p)
+    if abs(net) <= fc:
+        return net, True
+    return (fc if net > 0.0 else -fc), False
+
+
 @njit(cache=True)
 def _rk4_part(s, ua, ub, T, nsub, p, modes, k1, k2, k3, k4, tmp):
     """Integrate s over a part of duration T whose input ramps linearly from ua to ub."""
@@ -170,18 +189,78 @@ def _rk4_part(s, ua, ub, T, nsub, p, modes, k1, k2, k3, k4, tmp):
         u0 = ua + (ub - ua) * (t0 / T)
         um = ua + (ub - ua) * ((t0 + 0.5 * h) / T)
         u1 = ua + (ub - ua) * ((t0 + h) / T)
-        _deriv(s, u0, p, modes, k1)
+        fr, stuck = _friction_state(s, u0, p)
+        v_before = s[1]
+        _deriv(s, u0, p, modes, k1, fr, stuck)
         for i in range(n):
             tmp[i] = s[i] + 0.5 * h * k1[i]
-        _deriv(tmp, um, p, modes, k2)
+        _deriv(tmp, um, p, modes, k2, fr, stuck)
         for i in range(n):
             tmp[i] = s[i] + 0.5 * h * k2[i]
-        _deriv(tmp, um, p, modes, k3)
+        _deriv(tmp, um, p, modes, k3, fr, stuck)
         for i in range(n):
             tmp[i] = s[i] + h * k3[i]
-        _deriv(tmp, u1, p, modes, k4)
+        _deriv(tmp, u1, p, modes, k4, fr, stuck)
         for i in range(n):
             s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        # the velocity changed sign within the substep: the stage passed through rest; it stays
+        # there (static friction) when the other forces cannot overcome the friction
+        if p[P_FRIC] != 0.0 and not stuck and v_before * s[1] < 0.0:
+            if abs(_force(s, u1, p) - _spring(s[0], p)) <= p[P_FRIC]:
+                s[1] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _acc_lag(x, v, i, u, p, fric, stuck):
+    """(dv/dt, di/dt) of the stage without extra modes (scalars, for the fast path)."""
+    if p[P_TAU] > 0.0:
+        cur = i
+        di = (p[P_KD] * u - i) / p[P_TAU]
+    else:
+        cur = p[P_KD] * u
+        di = 0.0
+    lim = p[P_ILIM]
+    if cur > lim:
+        cur = lim
+    elif cur < -lim:
+        cur = -lim
+    if stuck:
+        return 0.0, di
+    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - fric) / p[P_M], di
+
+
+@njit(cache=True)
+def _rk4_part_scalar(s, ua, ub, T, nsub, p):
+    """_rk4_part for the state (x, v, i) without modes, with local scalars (several times faster)."""
+    x, v, i = s[0], s[1], s[2]
+    h = T / nsub
+    for j in range(nsub):
+        t0 = j * h
+        u0 = ua + (ub - ua) * (t0 / T)
+        um = ua + (ub - ua) * ((t0 + 0.5 * h) / T)
+        u1 = ua + (ub - ua) * ((t0 + h) / T)
+        s[0], s[1], s[2] = x, v, i
+        fr, stuck = _friction_state(s, u0, p)
+        vx1 = 0.0 if stuck else v
+        a1, d1 = _acc_lag(x, v, i, u0, p, fr, stuck)
+        x2, v2, i2 = x + 0.5 * h * vx1, v + 0.5 * h * a1, i + 0.5 * h * d1
+        vx2 = 0.0 if stuck else v2
+        a2, d2 = _acc_lag(x2, v2, i2, um, p, fr, stuck)
+        x3, v3, i3 = x + 0.5 * h * vx2, v + 0.5 * h * a2, i + 0.5 * h * d2
+        vx3 = 0.0 if stuck else v3
+        a3, d3 = _acc_lag(x3, v3, i3, um, p, fr, stuck)
+        x4, v4, i4 = x + h * vx3, v + h * a3, i + h * d3
+        vx4 = 0.0 if stuck else v4
+        a4, d4 = _acc_lag(x4, v4, i4, u1, p, fr, stuck)
+        v_before = v
+        x += h / 6.0 * (vx1 + 2.0 * vx2 + 2.0 * vx3 + vx4)
+        v += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        i += h / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+        if p[P_FRIC] != 0.0 and not stuck and v_before * v < 0.0:
+            s[0], s[1], s[2] = x, v, i
+            if abs(_force(s, u1, p) - _spring(x, p)) <= p[P_FRIC]:
+                v = 0.0
+    s[0], s[1], s[2] = x, v, i
 
 
 @njit(cache=True, inline="always")
@@ -215,11 +294,18 @@ def _part_inputs(u, k, frac, foh):
 def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
+    scalar = modes.shape[0] == 0
     if frac > 0.0:
         n1 = max(1, int(math.ceil(nsub * frac)))
-        _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, k1, k2, k3, k4, tmp)
+        if scalar:
+            _rk4_part_scalar(s, ua1, ub1, frac * Ts, n1, p)
+        else:
+            _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, k1, k2, k3, k4, tmp)
     n2 = max(1, int(math.ceil(nsub * (1.0 - frac))))
-    _rk4_part(s, ua2, ub2, (1.0 - frac) * Ts, n2, p, modes, k1, k2, k3, k4, tmp)
+    if scalar:
+        _rk4_part_scalar(s, ua2, ub2, (1.0 - frac) * Ts, n2, p)
+    else:
+        _rk4_part(s, ua2, ub2, (1.0 - frac) * Ts, n2, p, modes, k1, k2, k3, k4, tmp)
 
 
 @njit(cache=True)
@@ -312,20 +398,22 @@ def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
     return E[:n, :]
 
 
+# RK4 substep: omega*h at most this for the fastest time scale (phase error ~ (omega h)^5/120 a step)
+ACCURACY_OMEGA_H = 0.1
+
+
 def _substeps(plant: Plant, Ts: float) -> int:
     p = plant.p
     rates = [math.sqrt(max(p[P_KPOS], p[P_KNEG], 1e-30) / p[P_M]), p[P_C] / p[P_M]]
     rates += [w for w in plant.modes[:, 0]]
     if p[P_TAU] > 0:
         rates.append(1.0 / p[P_TAU])
-    if p[P_FRIC] > 0:
-        rates.append(p[P_FRIC] / p[P_VEPS] / p[P_M])
     # hardening spring: stiffness at ~2 mm is at most ~4x the linear one for the thesis law
     if p[P_NPOS] or p[P_NNEG]:
         x = 2e-3
         kn = max(p[P_NPOS], p[P_NNEG]) * p[P_EI] * 3 * x * x / p[P_LDEN]
         rates.append(math.sqrt((max(p[P_KPOS], p[P_KNEG]) + kn) / p[P_M]))
-    return max(2, int(math.ceil(Ts * max(rates) / 0.05)))
+    return max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))
 
 
 # --- public API --------------------------------------------------------------------------------

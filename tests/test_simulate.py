@@ -9,7 +9,7 @@ import scipy.signal as ss
 
 from nanocal.frequency import find_resonances, h1_estimate
 from nanocal.model import Effect, default_model
-from nanocal.simulate import FRICTION_VEPS_MPS, simulate_open_loop
+from nanocal.simulate import simulate_open_loop
 
 FS = 1000.0
 TS = 1.0 / FS
@@ -70,13 +70,33 @@ def test_linear_matches_exact_zoh_discretisation():
     assert np.max(np.abs(sim.position_m - y)) <= 1e-6 * np.max(np.abs(y))
 
 
-def test_nonlinear_integrator_agrees_with_exact_path_on_a_linear_plant():
-    # a vanishing friction force forces the RK4 path; it must agree with the exact one
+def test_nonlinear_integrator_converges_to_the_exact_path_with_fourth_order():
+    # a negligible friction force forces the RK4 path on a linear plant; against the exact
+    # discretisation its error must fall ~16x per halving of the substep (RK4 is 4th order)
     m = linear_model()
     u = prbs_input(3.0)
     exact = simulate_open_loop(m, u, ideal=True).position_m
-    rk4 = simulate_open_loop(m.with_effects([Effect("coulomb_friction", {"force_N": 1e-12})]), u, ideal=True).position_m
-    assert np.max(np.abs(exact - rk4)) <= 2e-6 * np.max(np.abs(exact))
+    mf = m.with_effects([Effect("coulomb_friction", {"force_N": 1e-12})])
+    errs = [np.max(np.abs(simulate_open_loop(mf, u, ideal=True, substeps=n).position_m - exact)) for n in (2, 4, 8)]
+    peak = np.max(np.abs(exact))
+    assert errs[2] <= 1e-6 * peak
+    assert 10 < errs[0] / errs[1] < 24 and 10 < errs[1] / errs[2] < 24, errs
+    # and the default substep keeps the error small against the response
+    default = simulate_open_loop(mf, u, ideal=True).position_m
+    assert np.max(np.abs(default - exact)) <= 1e-4 * peak
+
+
+def test_coulomb_friction_holds_the_stage_when_the_drive_is_too_weak():
+    fc = 2.0
+    m = linear_model().with_effects([Effect("coulomb_friction", {"force_N": fc})])
+    weak = np.full(500, 0.9 * fc / m.linear.gain_N_per_V)  # less force than friction
+    assert np.all(simulate_open_loop(m, weak, ideal=True).position_m == 0.0)
+    strong = np.full(2000, 3 * fc / m.linear.gain_N_per_V)
+    x = simulate_open_loop(m, strong, ideal=True).position_m
+    # it moves, and comes to rest where spring + friction balance the drive: x in [(F-Fc)/k, (F+Fc)/k]
+    F, k = 3 * fc, m.linear.stiffness_N_per_m
+    assert (F - fc) / k * (1 - 1e-9) <= x[-1] <= (F + fc) / k * (1 + 1e-9)
+    assert np.all(np.diff(x[-200:]) == 0.0)  # stuck at the end
 
 
 def test_foh_converges_to_fine_grid_interpolated_input():
@@ -193,7 +213,7 @@ def test_coulomb_friction_opposes_velocity_with_its_force():
     a = np.diff(v) / TS
     vm, xm = 0.5 * (v[1:] + v[:-1]), 0.5 * (x[1:] + x[:-1])
     resid = sim.force_N[:-1] - lin.mass_kg * a - lin.damping_Ns_per_m * vm - lin.stiffness_N_per_m * xm
-    moving = (np.abs(v[1:]) > 50 * FRICTION_VEPS_MPS) & (np.abs(v[:-1]) > 50 * FRICTION_VEPS_MPS)
+    moving = (np.abs(v[1:]) > 1e-3) & (np.abs(v[:-1]) > 1e-3)
     moving[: int(0.5 * FS)] = False
     v = vm
     est = np.median(resid[moving] * np.sign(v[moving]))
