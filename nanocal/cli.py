@@ -31,7 +31,7 @@ ModelOpt = typer.Option(
     None, "--model", help="Stage model file (TOML). Default: the thesis rig shipped with nanocal.",
     dir_okay=False,
 )
-SeedOpt = typer.Option(0, "--seed", help="Seed of every random element (noise, PRBS, phases); same seed, same data.")
+SeedOpt = typer.Option(0, "--seed", min=0, help="Seed of every random element (noise, PRBS, phases), a whole number >= 0; same seed, same data.")
 ReportDirOpt = typer.Option(
     None, "--report-dir", help="Report folder to create (must not exist). Default: reports/<UTC time>-<command>-<id>/.",
     file_okay=False,
@@ -55,6 +55,17 @@ IntersampleOpt = typer.Option(
     Intersample.zoh, "--intersample",
     help="How the input moves between samples: zoh (held, the rig's DAC) or foh (ramped, smooth generators).",
 )
+
+
+def _finite(options: dict) -> None:
+    """Refuse NaN and infinite values of any numeric option, naming it."""
+    import math
+
+    from nanocal.errors import InputError
+
+    for name, value in options.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise InputError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
 
 
 def _console():
@@ -94,6 +105,7 @@ def range_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Motion range [m]: stress-limited (eq. 3.14, 30 % safety) and actuator-limited (133.8 N continuous, 445 N peak)."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.range_command(law=law.value, model_file=model, report_dir=report_dir, argv=_argv())
@@ -133,6 +145,7 @@ def simulate_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Write an open-loop record (time_s, voltage_V, position_m) of the model on the simulated rig."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.simulate_command(
@@ -160,6 +173,7 @@ def check_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Validate a data record against the file rules and summarise it (rate [Hz], duration [s], ranges)."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.check_command(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
@@ -212,6 +226,7 @@ def step_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """A closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5 (errors in m and % of target)."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.step_command(
@@ -242,6 +257,7 @@ def tune_pid_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Ziegler-Nichols PID tuning: find Ku [Table 4.2 units] and Tu [s] of the P-only loop, then apply a rule."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.tune_pid_command(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
@@ -268,6 +284,7 @@ def tune_feedforward_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Estimate errorL [N/m] and errorN of eq. 5.3 for each direction from settled step tests."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.tune_feedforward_command(
@@ -296,6 +313,7 @@ def cross_coupling_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Cross-axis coupling (chapter 7): x force [N] against the y displacement [m], beside eq. 7.5."""
+    _finite(locals())
     from nanocal import pipeline
 
     results = pipeline.cross_coupling_command(
@@ -317,8 +335,17 @@ def _click_exceptions():
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point: maps every outcome to the contract's exit codes and one `error:` line.
+
+    NANOCAL_DEBUG=1 re-raises unexpected exceptions with their traceback.
+    """
+    import os
+
     args = sys.argv[1:] if argv is None else argv
     click_exc = _click_exceptions()
+    abort = getattr(click_exc, "Abort", None) or getattr(typer, "Abort", KeyboardInterrupt)
+    if not args:
+        args = ["--help"]
     try:
         rv = app(args=args, prog_name="nanocal", standalone_mode=False)
         code = rv if isinstance(rv, int) else 0
@@ -328,12 +355,15 @@ def main(argv: list[str] | None = None) -> int:
     except click_exc.UsageError as exc:
         print(f"error: {exc.format_message()}".replace("\n", " "), file=sys.stderr)
         code = 2
-    except click_exc.Abort:
+    except (KeyboardInterrupt, abort):
         print("error: interrupted", file=sys.stderr)
         code = 130
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        code = 130
+    except Exception as exc:  # a bug: say so in one line, never a traceback
+        if os.environ.get("NANOCAL_DEBUG"):
+            raise
+        print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with NANOCAL_DEBUG=1 for the traceback"
+              .replace("\n", " "), file=sys.stderr)
+        code = 1
     if argv is None:
         sys.exit(code)
     return code

@@ -33,21 +33,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from nanocal.errors import Failure, InputError
 from nanocal.model import Controller, StageModel
-from nanocal.simulate import (
-    Plant,
-    _advance_exact,
-    _force,
-    _advance_rk4,
-    _part_matrices,
-    _substeps,
-    amplifier_noise,
-    compile_plant,
-    linear_state_space,
+from nanocal.kernels import (
+    C_DACSTEP, C_DELAY, C_EI, C_ELN, C_ELP, C_ENC, C_ENN, C_ENP, C_FFMODE, C_GAIN, C_K, C_K0, C_KD, C_KI, C_KP,
+    C_L1, C_L2, C_LDEN, C_LOOKAHEAD, C_LX2, C_M, C_C, C_NEWTON, C_NSTIFF, C_VEL, C_VMAX, N_C,
+    P_ILIM, P_KD, _closed_loop_kernel, _observe,
 )
+from nanocal.simulate import Plant, _part_matrices, _substeps, amplifier_noise, compile_plant, linear_state_space
 
 # Table 4.3 (L1, L2)
 OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}
@@ -118,71 +112,6 @@ def references_from_position(x: np.ndarray, fs_Hz: float) -> References:
 
 # ---- closed-loop kernel -------------------------------------------------------------------------
 
-# controller parameter vector layout
-C_M, C_C, C_K, C_GAIN = 0, 1, 2, 3  # model m, c, k and kf*kd
-C_FFMODE, C_NEWTON, C_NSTIFF = 4, 5, 6  # feedforward 0/1/2, newton gain, 0 const / 1 position
-C_KP, C_KI, C_KD = 7, 8, 9  # PID gains already in V/m, V/(m s), V s/m
-C_VEL, C_L1, C_L2 = 10, 11, 12  # 0 derivative, 1 observer
-C_VMAX, C_DACSTEP, C_ENC = 13, 14, 15
-C_K0, C_ELP, C_ENP, C_ELN, C_ENN = 16, 17, 18, 19, 20  # law: k_cbpm + k_xyz, errorL/N per side
-C_EI, C_LDEN, C_LX2 = 21, 22, 23
-C_DELAY, C_LOOKAHEAD = 24, 25
-N_C = 26
-
-
-@njit(cache=True, inline="always")
-def _law_force(x, c):
-    if x >= 0.0:
-        el, en = c[C_ELP], c[C_ENP]
-    else:
-        el, en = c[C_ELN], c[C_ENN]
-    return (c[C_K0] + el) * x + en * c[C_EI] * x * x * x / (c[C_LDEN] + c[C_LX2] * x * x)  # eq. 5.3
-
-
-@njit(cache=True, inline="always")
-def _law_stiffness(x, ref, c):
-    """Eq. 3.19 with errorL and errorN; the side is chosen by the reference's sign (Appendix C)."""
-    if ref >= 0.0:
-        el, en = c[C_ELP], c[C_ENP]
-    else:
-        el, en = c[C_ELN], c[C_ENN]
-    D = c[C_LDEN] + c[C_LX2] * x * x
-    return c[C_K0] + el + c[C_EI] * (3.0 * en * x * x / D - 2.0 * en * c[C_LX2] * x**4 / (D * D))
-
-
-@njit(cache=True)
-def _observer_step(obs, y, a, L1, L2, Ts):
-    """One step of the discrete observer of Fig. 4.12; returns the velocity estimate [m/s].
-
-    obs = [x^_k, S_k, e_{k-1}] is updated in place to time k+1. With W = S + L2 z^-1 E,
-    S = L1 z^-1 E / (z - 1) (+ the feedforward acceleration a, T^2/2 a per sample, undelayed)
-    and X^ = (z + 1)/(z - 1) W, x^/x has the denominator z^3 + (L2-2) z^2 + (L1+1) z + L1 - L2
-    of eq. 4.5 (and the numerator L2 z^2 + L1 z + L1 - L2). The velocity estimate is the
-    trapezoid's slope 2 w_{k+1}/T, which already uses the newest error e_k.
-    """
-    xh, S, e_prev = obs[0], obs[1], obs[2]
-    e = y - xh
-    w = S + L2 * e_prev
-    S_next = S + L1 * e_prev + 0.5 * Ts * Ts * a
-    w_next = S_next + L2 * e
-    obs[0] = xh + w_next + w
-    obs[1] = S_next
-    obs[2] = e
-    return 2.0 * w_next / Ts
-
-
-@njit(cache=True)
-def _observe(y, a, L1, L2, Ts):
-    n = y.shape[0]
-    xh = np.empty(n)
-    vh = np.empty(n)
-    obs = np.zeros(3)
-    for k in range(n):
-        xh[k] = obs[0]
-        vh[k] = _observer_step(obs, y[k], a[k], L1, L2, Ts)
-    return xh, vh
-
-
 def observe(position_m: np.ndarray, gains: str = "medium", fs_Hz: float = 1000.0,
             acceleration_mps2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run the observer of Fig. 4.12 over a position record: (x^ [m], v^ [m/s]) per sample.
@@ -193,110 +122,6 @@ def observe(position_m: np.ndarray, gains: str = "medium", fs_Hz: float = 1000.0
     y = np.ascontiguousarray(position_m, dtype=float)
     a = np.zeros_like(y) if acceleration_mps2 is None else np.ascontiguousarray(acceleration_mps2, dtype=float)
     return _observe(y, a, L1, L2, 1.0 / fs_Hz)
-
-
-@njit(cache=True)
-def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac):
-    N = X.shape[0]
-    n = 3 + 2 * modes.shape[0]
-    s = np.zeros(n)
-    work = np.empty((5, n))
-    d = int(c[C_DELAY])
-    look = int(c[C_LOOKAHEAD])
-    y_out = np.empty(N)
-    xtrue = np.empty(N)
-    vtrue = np.empty(N)
-    vhat_out = np.empty(N)
-    u_out = np.empty(N)
-    force = np.empty(N)
-    u_amp = np.zeros(N)  # amplifier input for each interval (command after delay + noise)
-    u_cmd = np.zeros(N)
-    obs = np.zeros(3)  # observer state: x^_k, S_k, e_{k-1}
-    y_prev = 0.0
-    integ = 0.0
-    unstable = -1
-    vmax = c[C_VMAX]
-    res = c[C_ENC]
-    dstep = c[C_DACSTEP]
-    gain = c[C_GAIN]
-    for k in range(N):
-        # measured point and encoder
-        ym = s[0]
-        vm = s[1]
-        for j in range(modes.shape[0]):
-            ym += s[3 + 2 * j]
-            vm += s[4 + 2 * j]
-        xtrue[k] = ym
-        vtrue[k] = vm
-        if not (abs(ym) < 0.01) or not math.isfinite(ym):
-            unstable = k
-            for kk in range(k, N):
-                y_out[kk] = np.nan
-                xtrue[kk] = np.nan
-                vtrue[kk] = np.nan
-                vhat_out[kk] = np.nan
-                u_out[kk] = np.nan
-                force[kk] = np.nan
-            break
-        y = math.floor(ym / res + 0.5) * res if res > 0.0 else ym
-        y_out[k] = y
-        # references the command will meet
-        kr = k + look
-        if kr > N - 1:
-            kr = N - 1
-        Xr, Vr, Ar = X[kr], V[kr], A[kr]
-        # velocity estimate
-        if c[C_VEL] == 0.0:
-            vh = (y - y_prev) / Ts if k > 0 else 0.0
-        else:
-            vh = _observer_step(obs, y, A[k], c[C_L1], c[C_L2], Ts)
-        vhat_out[k] = vh
-        y_prev = y
-        ex = X[k] - y
-        ev = V[k] - vh
-        # feedforward (eq. 3.2 / 5.3)
-        ff = 0.0
-        if c[C_FFMODE] == 1.0:
-            ff = c[C_M] * Ar + c[C_C] * Vr + c[C_K] * Xr
-        elif c[C_FFMODE] == 2.0:
-            ff = c[C_M] * Ar + c[C_C] * Vr + _law_force(Xr, c)
-        # Newton block (Fig. 4.7, eq. 5.1)
-        fn = 0.0
-        if c[C_NEWTON] != 0.0:
-            kn = c[C_K] if c[C_NSTIFF] == 0.0 else _law_stiffness(y, X[k], c)
-            fn = c[C_NEWTON] * (kn * ex + c[C_C] * ev)
-        # PID (Fig. 4.8) with conditional integration
-        u_lin = (ff + fn) / gain + c[C_KP] * ex + c[C_KD] * ev
-        u_try = u_lin + c[C_KI] * (integ + ex * Ts)
-        if abs(u_try) < 10.0 or (u_try > 0) != (ex > 0):
-            integ += ex * Ts
-        u = u_lin + c[C_KI] * integ
-        if u > 10.0:
-            u = 10.0
-        elif u < -10.0:
-            u = -10.0
-        if dstep > 0.0:
-            u = math.floor(u / dstep + 0.5) * dstep
-        u_cmd[k] = u
-        u_out[k] = u
-        # amplifier input during interval k: command of sample k - d, plus noise
-        if k - d >= 0:
-            u_amp[k] = u_cmd[k - d] + noise[k]
-        else:
-            u_amp[k] = noise[k]
-        # plant over [t_k, t_k+1]; a plant delay reads the amplifier input nd samples back
-        jj = k - nd
-        ua = 0.0
-        if frac > 0.0:
-            ua = u_amp[jj - 1] if jj - 1 >= 0 else 0.0
-        elif jj >= 0:
-            ua = u_amp[jj]
-        force[k] = _force(s, ua, p)
-        if exact:
-            _advance_exact(s, u_amp, jj, frac, False, mats, work[0])
-        else:
-            _advance_rk4(s, u_amp, jj, frac, False, Ts, nsub, p, modes, work)
-    return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable
 
 
 # ---- public API ---------------------------------------------------------------------------------
@@ -387,7 +212,10 @@ def simulate_closed_loop(
     nd = int(math.floor(plant.delay_s / Ts + 1e-12))
     frac = plant.delay_s / Ts - nd
     frac = 0.0 if frac < 1e-12 else frac
-    exact = plant.linear
+    # the exact path has no current limit: use it only when the DAC cannot drive the amplifier
+    # into its limit (with noise margin)
+    u_max = plant_model.rig.dac_range_V + 6 * plant_model.rig.amplifier_noise_V_rms
+    exact = plant.linear and u_max * plant.p[P_KD] <= plant.p[P_ILIM]
     if exact:
         Aa, Bb = linear_state_space(plant)
         mats = np.stack([_part_matrices(Aa, Bb, frac * Ts), _part_matrices(Aa, Bb, (1 - frac) * Ts)])

@@ -126,7 +126,10 @@ def stress_limited_range(flexure: Flexure) -> float:
     while max_stress(hi, flexure) < limit:
         hi *= 2.0
         if hi > 1e3 * flexure.cbpm_sheet_length_m:
-            raise ValueError("max_stress never reaches the yield strength")
+            raise InputError(
+                f"flexure.yield_strength_Pa = {limit:g} Pa is never reached by the beam stress (eq. 3.14) "
+                f"within {1e3 * flexure.cbpm_sheet_length_m:g} m; check the model's flexure section"
+            )
     return float(brentq(lambda X: max_stress(X, flexure) - limit, 0.0, hi, xtol=1e-15, rtol=1e-13))
 
 
@@ -158,7 +161,7 @@ def _reach(flexure: Flexure, law: ForceLaw, force_N: float, sign: float) -> floa
             break
         hi *= 2.0
     else:
-        raise ValueError(f"the force law never reaches {force_N} N")
+        raise InputError(f"the model's force law never reaches {force_N:g} N; check its force_law section")
     return sign * float(brentq(g, 0.0, hi, xtol=1e-15, rtol=1e-13))
 
 

@@ -313,8 +313,9 @@ def _controller(table: Any) -> Controller:
             if v not in CONTROLLER_CHOICES[key]:
                 raise ValueError(f"controller.{key} must be one of {', '.join(CONTROLLER_CHOICES[key])}, got {v!r}")
         elif key == "computation_delay_samples":
-            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 100:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or not 0 <= v <= 100:
                 raise ValueError(f"controller.{key} must be a whole number from 0 to 100, got {v!r}")
+            v = int(v)
         else:
             v = _number(v, "controller", key)
             if v < 0 or (key == "pid_unit_V_per_m" and v == 0):
@@ -335,7 +336,7 @@ def from_dict(d: Any) -> StageModel:
         if sec not in d:
             raise ValueError(f"missing section [{sec}]")
     meta = _check_table(d["model"], "model", ("format_version", "name"))
-    if meta["format_version"] != FORMAT_VERSION:
+    if isinstance(meta["format_version"], bool) or meta["format_version"] != FORMAT_VERSION:
         raise ValueError(f"model.format_version {meta['format_version']!r} is not supported (expected {FORMAT_VERSION})")
     if not isinstance(meta["name"], str):
         raise ValueError("model.name must be a string")
@@ -380,6 +381,15 @@ def validate(model: StageModel, where: str) -> None:
     """Cross-field checks that the per-field ones cannot make. Raises ValueError."""
     if model.flexure.safety_factor >= 1:
         raise ValueError(f"{where}: flexure.safety_factor must be below 1, got {model.flexure.safety_factor!r}")
+    k0 = model.flexure.k_cbpm_N_per_m + model.flexure.k_xyz_N_per_m
+    for name, side in (("positive", model.force_law.positive), ("negative", model.force_law.negative)):
+        if k0 + side.errorL_N_per_m <= 0:
+            raise ValueError(
+                f"{where}: force_law.{name}.errorL_N_per_m = {side.errorL_N_per_m:g} leaves the law no positive "
+                f"stiffness (48 E I / L^3 + k_XYZ = {k0:.6g} N/m, eq. 5.3)"
+            )
+        if side.errorN < 0:
+            raise ValueError(f"{where}: force_law.{name}.errorN must be >= 0 (a hardening flexure), got {side.errorN!r}")
     names = [e.name for e in model.effects]
     for n in set(names):
         if n != "resonance" and names.count(n) > 1:

@@ -231,7 +231,8 @@ def simulate_command(
         seed=seed,
     )
     if np.max(np.abs(u)) > model.rig.dac_range_V:
-        raise InputError(f"--amplitude: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V")
+        opt = "--levels" if signal == "step" else "--amplitude"
+        raise InputError(f"{opt}: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V")
     options = dict(signal=signal, duration_s=duration, amplitude_V=amplitude, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate,
                    direction=direction, frequency_Hz=frequency, order=order, bit_period_s=bit_period,
                    periods=periods, levels_V=levels, dwell_s=dwell, ideal=ideal, intersample=intersample)
@@ -239,6 +240,7 @@ def simulate_command(
               inputs=inputs, options=options)
     with run:
         sim = simulate_open_loop(model, u, seed=seed, ideal=ideal, intersample=intersample)
+        _check_motion(run, model, sim.true_position_m)
         rec = data.record_from_arrays(sim.to_columns(), kind="open", generic=False, source=str(out))
         n_over = int(np.count_nonzero(sim.overspeed))
         if n_over:
@@ -265,6 +267,24 @@ def simulate_command(
         run.add_output(out, "simulated open-loop record")
         folder = run.finish()
     return dict(results, report=str(folder), warnings=list(run.warnings))
+
+
+def _check_motion(run, model: StageModel, x: np.ndarray) -> None:
+    """A simulated motion beyond the rig is a failure (10 mm), beyond the stress limit a warning."""
+    from nanocal import flexure
+
+    peak = float(np.max(np.abs(x)))
+    if peak > 0.01:
+        raise Failure(
+            f"the simulated stage moved {peak * 1e3:.3g} mm, beyond ±10 mm: the drive is far outside the rig's range "
+            "(lower --amplitude, or move away from the resonance)"
+        )
+    limit = flexure.mechanical_range(model.flexure).stress_limit_m
+    if peak > limit:
+        run.add_warning(
+            f"the simulated stage moved {peak * 1e3:.3g} mm, beyond the flexure's stress limit of {limit * 1e3:.3g} mm "
+            "(eq. 3.14): the real stage would yield"
+        )
 
 
 def _simulate_figures(run, sim) -> None:
@@ -312,6 +332,8 @@ def read_records(files, kind: str, *, generic: bool, mat_columns: str | None):
     from nanocal import data
 
     mapping = parse_mat_columns(mat_columns)
+    if mapping and not any(Path(f).suffix.lower() == ".mat" for f in files):
+        raise InputError("--mat-columns applies to .mat files only; none was given")
     return [data.read_record(f, kind, generic=generic, mat_columns=mapping if Path(f).suffix.lower() == ".mat" else None)
             for f in files]
 
@@ -363,9 +385,24 @@ def run_step(model: StageModel, *, target: float, rise: float, duration: float, 
         raise InputError(f"--rise must be > 0 s, got {rise:g}")
     if abs(target) > 0.01:
         raise InputError(f"--target {target:g} m is beyond 10 mm; targets are in metres (1 mm = 0.001)")
+    if not np.isfinite(start) or start < 0:
+        raise InputError(f"--start must be >= 0 s, got {start:g}")
+    from nanocal import flexure
+
+    warnings = []
+    f_needed = abs(float(flexure.elastic_force(target, model.flexure, model.force_law)))
+    lin, rig = model.linear, model.rig
+    f_max = lin.force_constant_N_per_A * min(rig.dac_range_V * lin.amplifier_gain_A_per_V, rig.amplifier_current_limit_A)
+    if f_needed > f_max:
+        raise InputError(
+            f"--target {target:g} m needs {f_needed:.4g} N to hold (eq. 5.3), more than the DAC and amplifier can give "
+            f"({f_max:.4g} N)"
+        )
+    safe = flexure.mechanical_range(model.flexure).safe_range_m
+    if abs(target) > safe:
+        warnings.append(f"the target is beyond the safe range of ±{safe * 1e3:.4g} mm (eq. 3.14 with the safety factor)")
     fs = model.rig.sample_rate_Hz
     refs = step_references(target, rise, duration, fs, start_s=start, rate_limit_mps=rate_limit)
-    warnings = []
     vmax = model.rig.encoder_max_speed_m_per_s
     if rate_limit is None and signals.exceeds_rate(refs.position_m, vmax, fs):
         warnings.append(

@@ -381,10 +381,16 @@ class Run:
             self.inputs.append({"path": str(p), "sha256": digest})
 
         # 3. the work folder
+        self._created: list[Path] = []  # folders this run made (removed again if the input is refused)
         if report_dir is not None:
+            for parent in final.parents:
+                if (parent / "run.json").is_file():
+                    raise InputError(
+                        f"--report-dir {given}: lies inside the finished report {parent}; nanocal never changes a report"
+                    )
             self.final_dir = final
             self.work_dir = final.parent / f".{final.name}.partial"
-            self._mkdir_parent(final.parent, f"--report-dir {given}")
+            self._mkdir_parent(final.parent, f"--report-dir {given}", self._created)
             try:
                 self.work_dir.mkdir()
             except FileExistsError:
@@ -396,7 +402,7 @@ class Run:
                 raise InputError(f"--report-dir {given}: cannot create {self.work_dir} ({exc.strerror or exc})") from None
         else:
             root = self.cwd / "reports"
-            self._mkdir_parent(root, "reports folder")
+            self._mkdir_parent(root, "reports folder", self._created)
             stamp = self._started.strftime("%Y%m%dT%H%M%SZ")
             for _ in range(1000):
                 name = f"{stamp}-{_safe_component(command)}-{_short_id()}"
@@ -416,9 +422,12 @@ class Run:
                 raise RuntimeError(f"{root}: could not find a free report folder name")
 
     @staticmethod
-    def _mkdir_parent(folder: Path, what: str) -> None:
+    def _mkdir_parent(folder: Path, what: str, created: list[Path] | None = None) -> None:
+        missing = [p for p in [folder, *folder.parents] if not p.exists()]
         try:
             folder.mkdir(parents=True, exist_ok=True)
+            if created is not None:
+                created.extend(missing)  # deepest first
         except OSError as exc:
             raise InputError(f"{what}: cannot create the folder {folder} ({exc.strerror or exc})") from None
 
@@ -584,9 +593,22 @@ class Run:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if not self.finished and not (self.work_dir / "INCOMPLETE").exists():
+        if not self.finished and isinstance(exc, InputError):
+            # refused input: nothing was computed, so nothing is left behind
+            self._discard()
+        elif not self.finished and not (self.work_dir / "INCOMPLETE").exists():
             self._mark_incomplete(exc)
         return False
+
+    def _discard(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.work_dir, ignore_errors=True)
+        for folder in self._created:
+            try:
+                folder.rmdir()  # only if empty
+            except OSError:
+                break
 
     def __repr__(self) -> str:
         state = "finished" if self.finished else "working"

@@ -336,7 +336,7 @@ def rate_limit(signal: Any, max_rate: float, fs_Hz: float) -> np.ndarray:
         The limited signal y (float64).
     """
     u = _signal_1d(signal)
-    rate = _positive(max_rate, "--max-rate", "per s")
+    rate = _positive(max_rate, "--rate-limit", "per s")
     fs = _fs(fs_Hz)
     if u.size == 0:
         return u.copy()
@@ -365,7 +365,7 @@ def exceeds_rate(signal: Any, max_rate: float, fs_Hz: float) -> bool:
     same ``max_rate`` never exceeds it.
     """
     x = _signal_1d(signal)
-    rate = _positive(max_rate, "--max-rate", "per s")
+    rate = _positive(max_rate, "--rate-limit", "per s")
     fs = _fs(fs_Hz)
     if x.size < 2:
         return False
@@ -557,11 +557,11 @@ def multisine(
         ``excited_frequencies_Hz`` of shape (K,).
     """
     fs = _fs(fs_Hz)
-    f_min = _non_negative(f_min_Hz, "--f-min", "Hz")
-    f_max = _positive(f_max_Hz, "--f-max", "Hz")
+    f_min = _non_negative(f_min_Hz, "--f0", "Hz")
+    f_max = _positive(f_max_Hz, "--f1", "Hz")
     if f_min > f_max:
-        raise InputError(f"--f-min = {f_min:g} Hz is above --f-max = {f_max:g} Hz")
-    _below_nyquist(f_max, fs, "--f-max", strict=True)
+        raise InputError(f"--f0 = {f_min:g} Hz is above --f1 = {f_max:g} Hz")
+    _below_nyquist(f_max, fs, "--f1", strict=True)
     duration = _positive(duration_s, "--duration", "s")
     amp = _positive(amplitude, "--amplitude", "")
     s = _seed(seed)
@@ -583,7 +583,7 @@ def multisine(
     if k.size == 0:
         kind = "odd harmonic" if odd_only else "harmonic"
         raise InputError(
-            f"no {kind} of 1/--duration = {df:g} Hz lies in [--f-min, --f-max] = "
+            f"no {kind} of 1/--duration = {df:g} Hz lies in [--f0, --f1] = "
             f"[{f_min:g}, {f_max:g}] Hz; lengthen --duration or widen the band"
         )
 
@@ -694,7 +694,7 @@ def sine(
     """
     fs = _fs(fs_Hz)
     f = _non_negative(frequency_Hz, "--frequency", "Hz")
-    _below_nyquist(f, fs, "--frequency")
+    _below_nyquist(f, fs, "--frequency", strict=True)  # a sine at Nyquist samples as zeros
     amp = _positive(amplitude, "--amplitude", "")
     duration = _positive(duration_s, "--duration", "s")
     phase = _num(phase_rad, "--phase")

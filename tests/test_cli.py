@@ -184,6 +184,20 @@ def test_missing_record_and_malformed_model_files(tmp_path):
         (["simulate", "--out", "x.txt"], "--out"),
         (["simulate", "--out", "x.csv", "--duration", "abc"], "--duration"),
         (["range", "--law", "tuned"], "--law"),
+        (["simulate", "--out", "x.csv", "--bit-period", "nan"], "--bit-period"),
+        (["simulate", "--out", "x.csv", "--signal", "sine", "--frequency", "500"], "--frequency"),
+        (["simulate", "--out", "x.csv", "--signal", "step", "--levels", "11"], "--levels"),
+        (["simulate", "--out", "x.csv", "--seed", "-1"], "--seed"),
+        (["step", "--target", "0.0001", "--rise", "0"], "--rise"),
+        (["step", "--target", "0.0001", "--start", "nan"], "--start"),
+        (["step", "--target", "0.0001", "--seed", "-3"], "--seed"),
+        (["step", "--target", "0.005"], "--target"),
+        (["step", "--target", "0.0001", "--rate-limit", "-1"], "--rate-limit"),
+        (["step", "--target", "0.0001", "--newton-gain", "-1"], "--newton-gain"),
+        (["tune-pid", "--ultimate-gain", "1.0"], "--ultimate-gain"),
+        (["tune-pid", "--ultimate-gain", "-1", "--ultimate-period", "0.02"], "--ultimate-gain"),
+        (["cross-coupling", "--simulate", "--coupling-scale", "-1"], "--coupling-scale"),
+        (["range", "--report-dir", "r", "--law", "model", "--model", "nofile.toml"], "nofile.toml"),
         (["nosuchcommand"], "nosuchcommand"),
     ],
 )
@@ -191,7 +205,19 @@ def test_nonsense_options(tmp_path, args, phrase):
     p = run(args, tmp_path, 2)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and phrase in lines[0], p.stderr
-    assert list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []  # not even a reports/ folder
+
+
+def test_no_arguments_prints_help(tmp_path):
+    p = run([], tmp_path, 0)
+    assert "Usage" in p.stdout and p.stderr == ""
+
+
+def test_report_dir_inside_a_finished_report_is_refused(tmp_path):
+    run(["range", "--report-dir", "r1"], tmp_path, 0)
+    p = run(["range", "--report-dir", "r1/sub"], tmp_path, 2)
+    assert "finished report" in p.stderr
+    assert not (tmp_path / "r1" / "sub").exists()
 
 
 def test_check_mat_file_with_mapped_variables(tmp_path):

@@ -112,14 +112,20 @@ def test_observer_tracks_a_ramp_velocity():
 
 
 def test_references_as_fig_4_4():
-    r = step_references(1e-3, 0.1, 0.5, FS)
+    from nanocal.signals import s_curve_analytic
+
+    r = step_references(1e-3, 0.1, 0.5, FS, start_s=0.05)
     assert r.position_m[-1] == pytest.approx(1e-3)
     assert r.velocity_mps[-1] == 0 and r.acceleration_mps2[-2:].tolist() == [0.0, 0.0]
     np.testing.assert_allclose(np.cumsum(r.velocity_mps[:-1]) / FS, r.position_m[:-1], atol=1e-15)
-    # peak s-curve velocity pi s / (2 t_rise)
-    assert np.max(r.velocity_mps) == pytest.approx(np.pi * 1e-3 / 0.2, rel=2e-3)
-    ref2 = references_from_position(r.position_m, FS)
-    assert np.array_equal(ref2.velocity_mps, r.velocity_mps)
+    # against the exact derivatives of eq. 4.1: a backward difference is the exact derivative
+    # half a sample earlier, so it agrees to O(Ts^2) there
+    ex = s_curve_analytic(1e-3, 0.1, FS, start_s=0.05, hold_s=0.35)
+    mid = ex.velocity_mps - 0.5 / FS * ex.acceleration_mps2
+    k = np.arange(r.velocity_mps.size)
+    smooth = (np.abs(k - 50) > 1) & (np.abs(k - 150) > 1) & (k > 0) & (k < k[-1])  # eq. 4.1's acceleration jumps at 50, 150
+    np.testing.assert_allclose(r.velocity_mps[smooth], mid[smooth], atol=2e-3 * np.max(ex.velocity_mps))
+    assert np.max(r.velocity_mps) == pytest.approx(np.pi * 1e-3 / 0.2, rel=2e-3)  # pi s / (2 t_rise)
 
 
 # ---- steps on the default rig (truth: the tuned law) --------------------------------------------
@@ -193,7 +199,10 @@ def test_unstable_gains_exit_1(tmp_path):
     assert p.returncode == 1, (p.returncode, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "unstable" in lines[0]
-    assert not list((tmp_path / "reports").glob("[!.]*")) if (tmp_path / "reports").exists() else True
+    # no report that looks complete: at most a hidden .partial folder marked INCOMPLETE
+    reports = tmp_path / "reports"
+    left = list(reports.iterdir()) if reports.exists() else []
+    assert all(f.name.startswith(".") and (f / "INCOMPLETE").is_file() and not (f / "run.json").exists() for f in left)
 
 
 def test_step_cli_json_and_report(tmp_path):

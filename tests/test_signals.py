@@ -400,17 +400,17 @@ def test_export_matlab_struct_roundtrip(tmp_path):
         (lambda: sg.prbs(31, 0.01, 1, FS), "--order"),
         (lambda: sg.multisine(1, 100, 0, 1, FS), "--duration must be > 0 s"),
         (lambda: sg.multisine(1, 100, 1.0005, 1, FS), "--duration"),
-        (lambda: sg.multisine(1, 600, 1, 1, FS), "--f-max = 600 Hz is above the Nyquist"),
-        (lambda: sg.multisine(1, 500, 1, 1, FS), "--f-max"),
-        (lambda: sg.multisine(100, 10, 1, 1, FS), "--f-min"),
+        (lambda: sg.multisine(1, 600, 1, 1, FS), "--f1 = 600 Hz is above the Nyquist"),
+        (lambda: sg.multisine(1, 500, 1, 1, FS), "--f1"),
+        (lambda: sg.multisine(100, 10, 1, 1, FS), "--f0"),
         (lambda: sg.multisine(2.1, 2.9, 1, 1, FS), "--duration"),
         (lambda: sg.step_sequence([], 0.1, FS), "--levels"),
         (lambda: sg.step_sequence([0, 1], 0, FS), "--dwell"),
         (lambda: sg.step_sequence([0, 1], 0.1, FS, rise_s=0.1), "--rise"),
         (lambda: sg.sine(600, 1, 1, FS), "--frequency"),
         (lambda: sg.sine(10, 1, 0, FS), "--duration must be > 0 s"),
-        (lambda: sg.rate_limit([0.0, 1.0], 0, FS), "--max-rate"),
-        (lambda: sg.exceeds_rate([0.0, 1.0], -1, FS), "--max-rate"),
+        (lambda: sg.rate_limit([0.0, 1.0], 0, FS), "--rate-limit"),
+        (lambda: sg.exceeds_rate([0.0, 1.0], -1, FS), "--rate-limit"),
     ],
 )
 def test_invalid_arguments_name_the_option(call, option):
@@ -420,3 +420,9 @@ def test_invalid_arguments_name_the_option(call, option):
     assert option in msg
     assert "\n" not in msg
     assert info.value.exit_code == 2
+
+
+def test_sine_at_nyquist_is_refused():
+    # sampled at fs/2 with zero phase, a sine is all zeros: refuse it rather than write nothing
+    with pytest.raises(InputError, match="--frequency"):
+        sg.sine(500.0, 1.0, 1.0, FS)

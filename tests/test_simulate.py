@@ -55,9 +55,6 @@ def test_linear_matches_exact_zoh_discretisation():
     u = prbs_input(10.0)
     sim = simulate_open_loop(m, u, ideal=True)
     lin = m.linear
-    sysd = ss.cont2discrete(
-        ([lin.gain_N_per_V], [lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m]), TS, method="zoh"
-    )
     A, B, C, D, _ = ss.cont2discrete(
         ss.tf2ss([lin.gain_N_per_V], [lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m]), TS, method="zoh"
     )
@@ -66,7 +63,6 @@ def test_linear_matches_exact_zoh_discretisation():
     for k in range(u.size):
         y[k] = (C @ x).item() + D.item() * u[k]
         x = A @ x + B[:, 0] * u[k]
-    assert sysd is not None
     assert np.max(np.abs(sim.position_m - y)) <= 1e-6 * np.max(np.abs(y))
 
 
