@@ -324,6 +324,69 @@ def cross_coupling_cmd(
     _emit(results, as_json, pipeline.render_cross_coupling)
 
 
+# ---- chirp-test / prbs-test -----------------------------------------------------------------
+MeasuredOpt = typer.Option(None, "--measured", help="Analyse this measured record instead of simulating (.csv, .parquet, .mat).", dir_okay=False)
+ExportOpt = typer.Option(None, "--export-only", help="Only write the excitation for the rig: FILE.mat (Simulink structure with time, Appendix B) and a CSV beside it.", dir_okay=False)
+
+
+@app.command("chirp-test")
+def chirp_test_cmd(
+    f0: float = typer.Option(0.0, "--f0", help="Start frequency [Hz]."),
+    f1: float = typer.Option(300.0, "--f1", help="End frequency [Hz] (below the Nyquist frequency)."),
+    rate: float = typer.Option(1.0, "--rate", help="Sweep rate [Hz/s] (chapter 6: 1 Hz/s)."),
+    direction: str = typer.Option("up", "--direction", help="up (f0 -> f1) or down (f1 -> f0)."),
+    amplitude: Optional[float] = typer.Option(None, "--amplitude", help="Amplitude: of the reference [m] closed loop (default 3e-6) or of the command [V] open loop (default 0.02)."),
+    closed_loop: bool = typer.Option(False, "--closed-loop", help="Sweep the position reference through the controller (as the thesis) instead of the voltage open loop."),
+    measured: Optional[Path] = MeasuredOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the simulated record (default data/chirp-<time>-<seed>.csv; never overwritten).", dir_okay=False),
+    export_only: Optional[Path] = ExportOpt,
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Variable-frequency sine test (chapter 6): record, FRF [m/V or m/m] with coherence, resonances [Hz]."""
+    _finite(locals())
+    from nanocal import excitation
+
+    results = excitation.chirp_test_command(
+        measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
+        out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+        report_dir=report_dir, argv=_argv(),
+    )
+    _emit(results, as_json, excitation.render_chirp_test)
+
+
+@app.command("prbs-test")
+def prbs_test_cmd(
+    order: int = typer.Option(10, "--order", help="Shift-register order (period 2^order - 1 bits)."),
+    bit_period: float = typer.Option(0.002, "--bit-period", help="Bit duration [s] (a whole number of samples)."),
+    amplitude: float = typer.Option(0.05, "--amplitude", help="Command amplitude [V] (0.05 V keeps the stage within ~0.1 mm)."),
+    periods: int = typer.Option(4, "--periods", help="Number of PRBS periods."),
+    measured: Optional[Path] = MeasuredOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the simulated record (default data/prbs-<time>-<seed>.csv; never overwritten).", dir_okay=False),
+    export_only: Optional[Path] = ExportOpt,
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Open-loop maximum-length PRBS test: record, FRF [m/V] with coherence, resonances [Hz]."""
+    _finite(locals())
+    from nanocal import excitation
+
+    results = excitation.prbs_test_command(
+        measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
+        export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+        report_dir=report_dir, argv=_argv(),
+    )
+    _emit(results, as_json, excitation.render_prbs_test)
+
+
 # ---- entry point ---------------------------------------------------------------------------
 def _click_exceptions():
     """The click exception module typer uses (recent typer vendors click as typer._click)."""
