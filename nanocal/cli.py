@@ -387,6 +387,33 @@ def prbs_test_cmd(
     _emit(results, as_json, excitation.render_prbs_test)
 
 
+# ---- identify ------------------------------------------------------------------------------
+@app.command("identify")
+def identify_cmd(
+    working: Path = typer.Argument(..., help="Open-loop working record (time_s, voltage_V, position_m).", dir_okay=False),
+    validation: Optional[Path] = typer.Option(None, "--validation", help="Open-loop validation record (fit % only).", dir_okay=False),
+    keep_stiffness: bool = typer.Option(False, "--keep-stiffness", help="Keep the model's stiffness k [N/m]; estimate mass [kg] and damping [N s/m] only (Fig. 6.13)."),
+    offset: bool = typer.Option(False, "--offset", help="Also estimate a constant output offset [m]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the updated model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
+    intersample: Intersample = IntersampleOpt,
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Identify b0/(s^2 + a1 s + a0) [m/V] by output error; physical m [kg], c [N s/m], k [N/m] through kf kd."""
+    _finite(locals())
+    from nanocal import identify
+
+    results = identify.identify_command(
+        working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
+        intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
+        report_dir=report_dir, argv=_argv(), offset=offset,
+    )
+    _emit(results, as_json, identify.render_identify)
+
+
 # ---- entry point ---------------------------------------------------------------------------
 def _click_exceptions():
     """The click exception module typer uses (recent typer vendors click as typer._click)."""

@@ -197,6 +197,28 @@ class StageModel:
     def with_linear(self, **changes: float) -> "StageModel":
         return self.replace(linear=dataclasses.replace(self.linear, **changes))
 
+    def law_small_signal_stiffness(self) -> float:
+        """Mean slope at x = 0 of the force law over the two directions [N/m] (eq. 5.3)."""
+        k0 = self.flexure.k_cbpm_N_per_m + self.flexure.k_xyz_N_per_m
+        return k0 + 0.5 * (self.force_law.positive.errorL_N_per_m + self.force_law.negative.errorL_N_per_m)
+
+    def with_stiffness(self, stiffness_N_per_m: float) -> "StageModel":
+        """The model with a new small-signal stiffness, kept as one idea of the plant.
+
+        linear.stiffness_N_per_m is set; when the plant's spring is the law (spring = "law"), errorL
+        of both directions moves by the same amount so that the law's mean slope at x = 0 is the
+        new stiffness too (the asymmetry and errorN are kept).
+        """
+        new = self.with_linear(stiffness_N_per_m=stiffness_N_per_m)
+        if self.spring == "law":
+            d = stiffness_N_per_m - self.law_small_signal_stiffness()
+            fl = self.force_law
+            new = new.replace(force_law=ForceLaw(
+                LawSide(fl.positive.errorL_N_per_m + d, fl.positive.errorN),
+                LawSide(fl.negative.errorL_N_per_m + d, fl.negative.errorN),
+            ))
+        return new
+
     def with_rig(self, **changes: Any) -> "StageModel":
         return self.replace(rig=dataclasses.replace(self.rig, **changes))
 

@@ -230,3 +230,27 @@ def test_check_mat_file_with_mapped_variables(tmp_path):
     r = json.loads(run(["check", "r.mat", "--mat-columns", "time_s=t,voltage_V=u,position_m=y", "--json"],
                        tmp_path, 0).stdout)
     assert r["n_samples"] == 200 and r["sample_rate_Hz"] == pytest.approx(1000.0)
+
+
+def test_identify_chirp_and_prbs_commands_as_a_user_runs_them(tmp_path):
+    m = default_model().replace(spring="linear").with_linear(mass_kg=1.3, damping_Ns_per_m=40.0,
+                                                              stiffness_N_per_m=95000.0)
+    m.save(tmp_path / "truth.toml")
+    run(["simulate", "--model", "truth.toml", "--signal", "prbs", "--order", "11", "--bit-period", "0.002",
+         "--amplitude", "0.2", "--periods", "2", "--out", "w.csv", "--seed", "3"], tmp_path, 0)
+    run(["simulate", "--model", "truth.toml", "--signal", "chirp", "--f0", "2", "--f1", "150", "--rate", "5",
+         "--amplitude", "0.05", "--out", "v.csv", "--seed", "4"], tmp_path, 0)
+    r = json.loads(run(["identify", "w.csv", "--validation", "v.csv", "--out", "id.toml", "--json"], tmp_path, 0).stdout)
+    assert set(r) >= {"transfer_function", "physical", "fit_percent", "uncertainty", "model_file"}
+    assert r["physical"]["mass_kg"] == pytest.approx(1.3, rel=0.01)
+    assert r["physical"]["stiffness_N_per_m"] == pytest.approx(95000.0, rel=0.01)
+    assert r["fit_percent"]["validation"] >= 95.0
+    assert r["model_file"] == "id.toml" or r["model_file"].endswith("id.toml")
+    c = json.loads(run(["chirp-test", "--f0", "1", "--f1", "150", "--rate", "10", "--model", "id.toml", "--json"],
+                       tmp_path, 0).stdout)
+    assert set(c) >= {"data_file", "resonances_hz", "frf_file"}
+    f_n = (95000.0 / 1.3) ** 0.5 / (2 * np.pi)
+    assert any(abs(f - f_n) < 1.0 for f in c["resonances_hz"]), (c["resonances_hz"], f_n)
+    assert (tmp_path / c["data_file"]).is_file()  # the simulated record under data/
+    p = json.loads(run(["prbs-test", "--export-only", "ex.mat", "--json"], tmp_path, 0).stdout)
+    assert p["export_only"] is True and (tmp_path / "ex.mat").is_file() and (tmp_path / "ex.csv").is_file()

@@ -124,3 +124,17 @@ def test_not_toml_and_missing_file(tmp_path):
     p.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(InputError, match="bin.toml"):
         load(p)
+
+
+def test_with_stiffness_keeps_one_idea_of_the_stiffness():
+    m = default_model()  # spring = law: the plant's stiffness comes from the force law
+    new = m.with_stiffness(140000.0)
+    assert new.linear.stiffness_N_per_m == 140000.0
+    assert new.law_small_signal_stiffness() == pytest.approx(140000.0)
+    # the direction asymmetry is kept
+    d_old = m.force_law.positive.errorL_N_per_m - m.force_law.negative.errorL_N_per_m
+    d_new = new.force_law.positive.errorL_N_per_m - new.force_law.negative.errorL_N_per_m
+    assert d_new == pytest.approx(d_old)
+    assert new.force_law.positive.errorN == m.force_law.positive.errorN
+    lin = m.replace(spring="linear").with_stiffness(140000.0)
+    assert lin.force_law == m.force_law  # a linear spring leaves the law alone

@@ -1,0 +1,1333 @@
+"""Identification of the linear second-order model (section 6.3, eq. 6.2-6.4).
+
+The model is the continuous transfer function without zeros
+
+    X(s)/V(s) = b0 / (s^2 + a1 s + a0)        (eq. 6.3; eq. 6.4 is the same with m = kf kd / b0)
+
+fitted by the output-error criterion (the simulation error, as MATLAB's tfest with Focus
+"simulation"): the sum of squares of y - yhat, where yhat is the model's exact response to the
+recorded input from rest. "Exact" means for the input's intersample behaviour: the continuous
+state space (A, B) is discretised with the matrix exponential for a held input (ZOH, the rig's
+DAC) or for an input that ramps linearly between samples (FOH, a triangle hold: smooth generator
+signals), and the recursion is run sample by sample (a small numba loop).
+
+The output is linear in b0, so b0 (and an optional constant output offset) is solved by linear
+least squares for every (a1, a0) (variable projection, with the exact Golub-Pereyra Jacobian).
+The nonlinear parameters are log(omega_n) and log(zeta) (a0 = omega_n^2, a1 = 2 zeta omega_n):
+positive by construction and well scaled whatever the units of the data. The sensitivities
+d yhat / d a1, d yhat / d a0 are simulated with the model (the Frechet derivative of the matrix
+exponential gives the derivatives of the discrete matrices), so the Jacobian costs one pass over
+the data, not finite differences of whole simulations. Initial values need no guesses: an
+equation-error (ARX) fit of a discrete second-order model converted to continuous time, and the
+peak of the empirical frequency response as a fallback; the candidate with the lower
+simulation error is the start.
+
+All passes over the data (simulation with sensitivities, the Gram sums, the residual) are compiled
+loops; scipy.optimize.least_squares works on the compressed problem (a (p+1)-vector and matrix
+with the same J^T J, J^T r and r^T r as the N residuals, so its steps are the same), which keeps
+a fit of 300 000 samples well under a second even where BLAS calls on long vectors are slow.
+
+The covariance of the estimates is sigma^2 (J^T J)^-1 with J the Jacobian of yhat with respect to
+(b0, a1, a0[, offset]) at the optimum and sigma^2 the residual variance with the degrees-of-freedom
+correction; it assumes white residuals (see ``residual_analysis``). ``covariance_coloured`` is the
+sandwich (J^T J)^-1 J^T R J (J^T J)^-1 with R the residuals' estimated autocovariance, which stays
+honest when the noise entered before the plant (the rig's amplifier noise) and is then several
+times larger.
+
+``fit_physical`` gives the same fit in the stage's terms, m = kf kd / b0, c = a1 m, k = a0 m, or,
+with the stiffness kept (the thesis's "new model with original stiffness", section 6.3), m and c
+estimated with k fixed.
+
+``identify_command`` is the pipeline of ``nanocal identify``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from nanocal.errors import Failure, InputError
+
+__all__ = [
+    "INTERSAMPLE",
+    "Fit",
+    "PhysicalFit",
+    "check_excitation",
+    "discrete_frequency_response",
+    "discretise",
+    "fit_percent",
+    "fit_physical",
+    "fit_second_order",
+    "identify_command",
+    "render_identify",
+    "residual_analysis",
+    "simulate_tf",
+]
+
+INTERSAMPLE = ("zoh", "foh")
+
+#: a record must last at least this many periods of the identified natural frequency
+MIN_PERIODS = 5.0
+#: fewest samples a record may have for a fit of 3 parameters
+MIN_SAMPLES = 50
+#: a parameter whose standard deviation exceeds this fraction of its value is not determined
+MAX_RELATIVE_STD = 1.0 / 3.0
+#: a model that explains less than this (MATLAB fit, %) of the working output is no model
+MIN_FIT_PERCENT = 5.0
+_TF_NAMES = ("b0", "a1", "a0")
+
+
+# ============================================================================================
+# Discretisation and simulation
+# ============================================================================================
+
+
+def _check_intersample(intersample: str) -> str:
+    if intersample not in INTERSAMPLE:
+        raise InputError(f"--intersample must be zoh or foh, got {intersample!r}")
+    return intersample
+
+
+# ---- small dense algebra in numba ------------------------------------------------------------
+# The per-sample work and the small matrix exponentials run in plain compiled loops rather than
+# through BLAS: on a busy machine a multithreaded BLAS call on a long vector can cost
+# milliseconds, which would dominate a fit that needs only a few passes over the data.
+
+
+@njit(cache=True)
+def _matmul(A, B):
+    n, m = A.shape
+    p = B.shape[1]
+    C = np.zeros((n, p))
+    for i in range(n):
+        for k in range(m):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(p):
+                    C[i, j] += a * B[k, j]
+    return C
+
+
+@njit(cache=True)
+def _expm_small(A):
+    """exp(A) of a small matrix: scaling and squaring of the Taylor series (||A/2^s||_1 <= 1)."""
+    n = A.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(A[i, j])
+        norm = max(norm, col)
+    sq = 0
+    while norm > 1.0 and sq < 1000:
+        norm *= 0.5
+        sq += 1
+    As = A * (0.5**sq)
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 40):
+        term = _matmul(term, As) / k
+        E += term
+        if np.max(np.abs(term)) <= 1e-18 * np.max(np.abs(E)):
+            break
+    for _ in range(sq):
+        E = _matmul(E, E)
+    return E
+
+
+def _augmented(a1: float, a0: float, T: float) -> np.ndarray:
+    """The 4x4 generator of x' = A x + B w1, w1' = w2, w2' = 0 over one sample (time scaled by T).
+
+    A = [[0, 1], [-a0, -a1]], B = [0, 1] (b0 = 1). exp of it holds Phi, G1 (held part) and G2
+    (ramp part): x[k+1] = Phi x[k] + G1 u[k] + G2 (u[k+1] - u[k]).
+    """
+    M = np.zeros((4, 4))
+    M[0, 1] = T
+    M[1, 0] = -a0 * T
+    M[1, 1] = -a1 * T
+    M[1, 2] = T
+    M[2, 3] = 1.0
+    return M
+
+
+def discretise(a1: float, a0: float, fs_Hz: float, intersample: str = "zoh", *, derivatives: bool = False):
+    """Exact discrete matrices of 1/(s^2 + a1 s + a0) for the given intersample behaviour.
+
+    Returns (Phi, H0, H1) with x[k+1] = Phi x[k] + H0 u[k] + H1 u[k+1], y[k] = x[k][0]
+    (ZOH: H1 = 0). With ``derivatives=True`` also (dPhi, dH0, dH1), each stacked over (a1, a0):
+    the Frechet derivatives of the matrix exponential, from the exponential of the block matrix
+    [[M, dM/da1, dM/da0], [0, M, 0], [0, 0, M]].
+    """
+    T = 1.0 / fs_Hz
+    foh = _check_intersample(intersample) == "foh"
+    M = _augmented(a1, a0, T)
+
+    def split(E):
+        Phi, G1, G2 = E[:2, :2].copy(), E[:2, 2].copy(), E[:2, 3].copy()
+        if foh:
+            return Phi, G1 - G2, G2
+        return Phi, G1, np.zeros(2)
+
+    if not derivatives:
+        return split(_expm_small(M))
+    big = np.zeros((12, 12))
+    for i in range(3):
+        big[4 * i:4 * i + 4, 4 * i:4 * i + 4] = M
+    big[1, 5] = -T  # d(M[1, 1])/d a1
+    big[1, 8] = -T  # d(M[1, 0])/d a0
+    E = _expm_small(big)
+    Phi, H0, H1 = split(E[:4, :4])
+    parts = [split(E[:4, 4:8]), split(E[:4, 8:12])]
+    dPhi = np.stack([p[0] for p in parts])
+    dH0 = np.stack([p[1] for p in parts])
+    dH1 = np.stack([p[2] for p in parts])
+    return (Phi, H0, H1), (dPhi, dH0, dH1)
+
+
+@njit(cache=True)
+def _simulate_kernel(u, Phi, H0, H1, dPhi, dH0, dH1):
+    """X[:, 0] = response from rest; X[:, 1 + j] = its derivative w.r.t. parameter j of dPhi."""
+    n = u.shape[0]
+    p = dPhi.shape[0]
+    X = np.empty((n, 1 + p))
+    x0 = 0.0
+    x1 = 0.0
+    s = np.zeros((p, 2))
+    for k in range(n):
+        X[k, 0] = x0
+        for j in range(p):
+            X[k, 1 + j] = s[j, 0]
+        uk = u[k]
+        un = u[k + 1] if k + 1 < n else u[n - 1]
+        for j in range(p):
+            s0 = (Phi[0, 0] * s[j, 0] + Phi[0, 1] * s[j, 1] + dPhi[j, 0, 0] * x0 + dPhi[j, 0, 1] * x1
+                  + dH0[j, 0] * uk + dH1[j, 0] * un)
+            s1 = (Phi[1, 0] * s[j, 0] + Phi[1, 1] * s[j, 1] + dPhi[j, 1, 0] * x0 + dPhi[j, 1, 1] * x1
+                  + dH0[j, 1] * uk + dH1[j, 1] * un)
+            s[j, 0] = s0
+            s[j, 1] = s1
+        n0 = Phi[0, 0] * x0 + Phi[0, 1] * x1 + H0[0] * uk + H1[0] * un
+        n1 = Phi[1, 0] * x0 + Phi[1, 1] * x1 + H0[1] * uk + H1[1] * un
+        x0 = n0
+        x1 = n1
+    return X
+
+
+@njit(cache=True)
+def _gram_kernel(X, y):
+    """X^T X, X^T y, column sums of X, sum of y."""
+    n, q = X.shape
+    XtX = np.zeros((q, q))
+    Xty = np.zeros(q)
+    sx = np.zeros(q)
+    sy = 0.0
+    for t in range(n):
+        yt = y[t]
+        sy += yt
+        for i in range(q):
+            xi = X[t, i]
+            sx[i] += xi
+            Xty[i] += xi * yt
+            for j in range(i, q):
+                XtX[i, j] += xi * X[t, j]
+    for i in range(q):
+        for j in range(i):
+            XtX[i, j] = XtX[j, i]
+    return XtX, Xty, sx, sy
+
+
+@njit(cache=True)
+def _residual_kernel(X, y, w0, c):
+    """r = y - w0 X[:, 0] - c, with r^T r, X^T r and the sum of r."""
+    n, q = X.shape
+    r = np.empty(n)
+    Xtr = np.zeros(q)
+    rr = 0.0
+    sr = 0.0
+    for t in range(n):
+        rt = y[t] - w0 * X[t, 0] - c
+        r[t] = rt
+        rr += rt * rt
+        sr += rt
+        for i in range(q):
+            Xtr[i] += X[t, i] * rt
+    return r, rr, Xtr, sr
+
+
+_NO_D = (np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def _unit_response(u: np.ndarray, a1: float, a0: float, fs_Hz: float, intersample: str, sens: bool):
+    """g = response of 1/(s^2 + a1 s + a0) to u from rest; with sens also dg/d(a1, a0) (N x 2)."""
+    X = _unit_columns(np.ascontiguousarray(u, dtype=float), a1, a0, fs_Hz, intersample, sens)
+    return X[:, 0], (X[:, 1:] if sens else None)
+
+
+def _unit_columns(u: np.ndarray, a1: float, a0: float, fs_Hz: float, intersample: str, sens: bool) -> np.ndarray:
+    """[g, dg/da1, dg/da0] (or [g]) as one (N, 3) (or (N, 1)) array."""
+    if sens:
+        (Phi, H0, H1), (dPhi, dH0, dH1) = discretise(a1, a0, fs_Hz, intersample, derivatives=True)
+        return _simulate_kernel(u, Phi, H0, H1, dPhi, dH0, dH1)
+    Phi, H0, H1 = discretise(a1, a0, fs_Hz, intersample)
+    return _simulate_kernel(u, Phi, H0, H1, *_NO_D)
+
+
+def simulate_tf(b0: float, a1: float, a0: float, u, fs_Hz: float, intersample: str = "zoh") -> np.ndarray:
+    """Exact response of b0/(s^2 + a1 s + a0) to the sampled input u, from rest (y[0] = 0).
+
+    ``intersample`` "zoh": u held over each sample (DAC); "foh": u linear between samples.
+    """
+    u = np.ascontiguousarray(u, dtype=float)
+    return b0 * _unit_columns(u, float(a1), float(a0), float(fs_Hz), intersample, False)[:, 0]
+
+
+def discrete_frequency_response(b0: float, a1: float, a0: float, fs_Hz: float, f_Hz, intersample: str = "zoh"):
+    """H(e^{j w T}) of the sampled model (what an FRF estimated from the samples shows)."""
+    Phi, H0, H1 = discretise(a1, a0, fs_Hz, intersample)
+    z = np.exp(2j * np.pi * np.asarray(f_Hz, dtype=float) / fs_Hz)
+    # C (zI - Phi)^-1 (H0 + H1 z), C = [1, 0]; adj(zI - Phi) first row = [z - p11, p01]
+    det = (z - Phi[0, 0]) * (z - Phi[1, 1]) - Phi[0, 1] * Phi[1, 0]
+    v0 = H0[0] + H1[0] * z
+    v1 = H0[1] + H1[1] * z
+    return b0 * ((z - Phi[1, 1]) * v0 + Phi[0, 1] * v1) / det
+
+
+def fit_percent(y, yhat) -> float:
+    """MATLAB compare's fit: 100 (1 - ||y - yhat|| / ||y - mean(y)||) [%]."""
+    y = np.asarray(y, dtype=float)
+    yhat = np.asarray(yhat, dtype=float)
+    den = np.linalg.norm(y - y.mean())
+    if den == 0:
+        return float("nan")
+    return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den))
+
+
+# ============================================================================================
+# Results
+# ============================================================================================
+
+
+@dataclass
+class Fit:
+    """An output-error fit of b0/(s^2 + a1 s + a0) (+ offset)."""
+
+    b0: float
+    a1: float
+    a0: float
+    covariance: np.ndarray  # 3x3 over (b0, a1, a0), one sigma^2 (J^T J)^-1
+    offset: float  # constant output offset (0 unless estimated)
+    offset_std: float  # its standard deviation (0 unless estimated)
+    fit_percent: float
+    yhat: np.ndarray = field(repr=False)
+    residuals: np.ndarray = field(repr=False)
+    converged: bool
+    n_iterations: int
+    message: str
+    intersample: str = "zoh"
+    sample_rate_Hz: float = float("nan")
+    sigma: float = float("nan")  # residual standard deviation (dof-corrected)
+    n_parameters: int = 3
+    fixed: tuple[str, ...] = ()  # parameters held fixed (their variance is 0)
+    #: 3x3 over (b0, a1, a0) allowing for coloured residuals (see _coloured_covariance)
+    covariance_coloured: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def std(self) -> dict[str, float]:
+        d = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+        return dict(zip(_TF_NAMES, map(float, d)))
+
+    @property
+    def std_coloured(self) -> dict[str, float] | None:
+        if self.covariance_coloured is None:
+            return None
+        d = np.sqrt(np.clip(np.diag(self.covariance_coloured), 0.0, None))
+        return dict(zip(_TF_NAMES, map(float, d)))
+
+    @property
+    def natural_frequency_rad_s(self) -> float:
+        return math.sqrt(self.a0)
+
+    @property
+    def natural_frequency_Hz(self) -> float:
+        return math.sqrt(self.a0) / (2 * math.pi)
+
+    @property
+    def damping_ratio(self) -> float:
+        return self.a1 / (2.0 * math.sqrt(self.a0))
+
+    @property
+    def static_gain(self) -> float:
+        return self.b0 / self.a0
+
+    def to_tf(self):
+        import control
+
+        return control.TransferFunction([self.b0], [1.0, self.a1, self.a0])
+
+
+@dataclass
+class PhysicalFit:
+    """The fit in the stage's terms: m x'' + c x' + k x = kf kd v."""
+
+    mass_kg: float
+    damping_Ns_per_m: float
+    stiffness_N_per_m: float
+    covariance: np.ndarray  # 3x3 over (m, c, k); the row/column of a fixed k is 0
+    gain_N_per_V: float
+    stiffness_fixed: bool
+    tf: Fit  # the same model as b0, a1, a0 with their (propagated) covariance
+    covariance_coloured: np.ndarray | None = field(default=None, repr=False)
+
+    @staticmethod
+    def _std(cov) -> dict[str, float]:
+        d = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return {"mass_kg": float(d[0]), "damping_Ns_per_m": float(d[1]), "stiffness_N_per_m": float(d[2])}
+
+    @property
+    def std(self) -> dict[str, float]:
+        return self._std(self.covariance)
+
+    @property
+    def std_coloured(self) -> dict[str, float] | None:
+        return None if self.covariance_coloured is None else self._std(self.covariance_coloured)
+
+
+# ============================================================================================
+# Input checks and initial values
+# ============================================================================================
+
+
+def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
+    """Refuse (InputError naming ``source``) a record that cannot identify anything."""
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if u.shape != y.shape or u.ndim != 1:
+        raise InputError(f"{source}: input and output must be 1-D arrays of the same length")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise InputError(f"{source}: the input or the output holds non-finite values")
+    if not (np.isfinite(fs_Hz) and fs_Hz > 0):
+        raise InputError(f"{source}: the sample rate must be > 0 Hz, got {fs_Hz!r}")
+    if u.size < MIN_SAMPLES:
+        raise InputError(f"{source}: {u.size} samples are too few to identify a second-order model "
+                         f"(at least {MIN_SAMPLES})")
+    umax = float(np.max(np.abs(u)))
+    if umax == 0.0:
+        raise InputError(f"{source}: voltage_V is zero throughout; the input does not excite the system")
+    if np.ptp(u) == 0.0 or float(np.std(u)) < 1e-12 * umax:
+        raise InputError(f"{source}: voltage_V is constant ({u[0]:g}); the input does not excite the system "
+                         "(use a PRBS, chirp or multisine record)")
+    if np.ptp(y) == 0.0:
+        raise InputError(f"{source}: position_m is constant ({y[0]:g}); the output does not respond to the input")
+
+
+def _check_length(omega_n: float, n: int, fs_Hz: float, source: str) -> None:
+    duration = n / fs_Hz
+    periods = duration * omega_n / (2 * math.pi)
+    if periods < MIN_PERIODS:
+        raise InputError(
+            f"{source}: the record lasts {duration:.4g} s, {periods:.3g} periods of the main mode "
+            f"({omega_n / (2 * math.pi):.4g} Hz); at least {MIN_PERIODS:g} periods "
+            f"({MIN_PERIODS * 2 * math.pi / omega_n:.4g} s) are needed"
+        )
+
+
+def _arx_start(u: np.ndarray, y: np.ndarray, fs_Hz: float, intersample: str) -> tuple[float, float] | None:
+    """(omega_n, zeta) from an equation-error fit of a discrete second-order model, or None."""
+    n = y.size
+    cols = [-y[1:n - 1], -y[0:n - 2], u[1:n - 1], u[0:n - 2]]
+    if intersample == "foh":
+        cols.append(u[2:n])
+    X = np.stack(cols, axis=1)
+    target = y[2:n]
+    try:
+        theta, *_ = np.linalg.lstsq(X, target, rcond=None)
+    except np.linalg.LinAlgError:
+        return None
+    d1, d2 = theta[0], theta[1]
+    z = np.roots([1.0, d1, d2])
+    if not np.all(np.isfinite(z)) or np.any(np.abs(z) >= 1.0) or np.any(np.abs(z) == 0):
+        return None
+    if np.iscomplexobj(z) and abs(z[0].imag) > 0:
+        s = np.log(z[0]) * fs_Hz
+        wn = abs(s)
+        zeta = -s.real / wn
+    else:
+        zr = np.real(z)
+        if np.any(zr <= 0):
+            return None
+        s1, s2 = np.log(zr) * fs_Hz
+        a1, a0 = -(s1 + s2), s1 * s2
+        if a0 <= 0 or a1 <= 0:
+            return None
+        wn = math.sqrt(a0)
+        zeta = a1 / (2 * wn)
+    if not (np.isfinite(wn) and np.isfinite(zeta) and wn > 0 and zeta > 0):
+        return None
+    return float(wn), float(zeta)
+
+
+def _frf_starts(u: np.ndarray, y: np.ndarray, fs_Hz: float) -> list[tuple[float, float]]:
+    """(omega_n, zeta) candidates from the peak of the empirical FRF (H1, Welch)."""
+    from nanocal.frequency import h1_estimate
+
+    try:
+        frf = h1_estimate(u, y, fs_Hz, segment_s=max(256, y.size // 8) / fs_Hz)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError):  # a degenerate spectrum: no candidate
+        return []
+    mag = frf.magnitude
+    ok = np.isfinite(mag) & (frf.coherence > 0.3) & (frf.frequency_Hz < 0.45 * fs_Hz)
+    if not ok.any():
+        ok = np.isfinite(mag)
+    if not ok.any():
+        return []
+    i = int(np.argmax(np.where(ok, mag, -np.inf)))
+    f_peak = float(frf.frequency_Hz[i])
+    half = mag[i] / math.sqrt(2)
+    lo, hi = i, i
+    while lo > 0 and mag[lo] > half:
+        lo -= 1
+    while hi < mag.size - 1 and mag[hi] > half:
+        hi += 1
+    zeta_bw = max((frf.frequency_Hz[hi] - frf.frequency_Hz[lo]) / (2 * f_peak), 1e-3)
+    wn = 2 * math.pi * f_peak
+    return [(wn, z) for z in (zeta_bw, 0.02, 0.1, 0.4)]
+
+
+# ============================================================================================
+# The output-error fit
+# ============================================================================================
+
+
+class _Problem:
+    """Normalised data and the simulation of one record."""
+
+    def __init__(self, u, y, fs_Hz, intersample, offset):
+        self.su = float(np.sqrt(np.mean(np.square(u)))) or 1.0
+        self.sy = float(np.sqrt(np.mean(np.square(y - (y.mean() if offset else 0.0))))) or 1.0
+        self.u = np.ascontiguousarray(u / self.su)
+        self.y = np.ascontiguousarray(y / self.sy)
+        self.fs = fs_Hz
+        self.intersample = intersample
+        self.offset = offset
+        self.n = y.size
+
+    def columns(self, a1, a0):
+        """X = [g, dg/da1, dg/da0] and its Gram statistics against y."""
+        X = _unit_columns(self.u, a1, a0, self.fs, self.intersample, True)
+        return X, _gram_kernel(X, self.y)
+
+
+def _wz_to_a(theta):
+    """(log omega_n, log zeta) -> (a1, a0) and d(a1, a0)/d theta."""
+    wn, zeta = math.exp(theta[0]), math.exp(theta[1])
+    a1, a0 = 2 * zeta * wn, wn * wn
+    D = np.array([[a1, a1], [2 * a0, 0.0]])  # rows a1, a0; columns theta
+    return a1, a0, D
+
+
+def _compress(A: np.ndarray, b: np.ndarray, rr: float):
+    """A (p+1)-vector f and (p+1) x p matrix J with J^T J = A, J^T f = b, |f|^2 = rr.
+
+    least_squares then takes exactly the steps it would take on the N residuals (its steps depend
+    only on J^T J, J^T r and r^T r), without passing N-vectors around.
+    """
+    p = A.shape[0]
+    A = 0.5 * (A + A.T)
+    lam, V = np.linalg.eigh(A)
+    lam_max = max(float(lam.max()), 0.0)
+    keep = lam > 1e-15 * lam_max if lam_max > 0 else np.zeros(p, dtype=bool)
+    sq = np.sqrt(np.clip(lam, 0.0, None))
+    R = sq[:, None] * V.T
+    z = np.zeros(p)
+    z[keep] = (V.T @ b)[keep] / sq[keep]
+    rest = math.sqrt(max(rr - float(z @ z), 0.0))
+    return np.append(z, rest), np.vstack([R, np.zeros((1, p))])
+
+
+class _VarPro:
+    """Variable projection over the nonlinear parameters theta, b0 (and offset) linear."""
+
+    def __init__(self, prob: _Problem, mapping):
+        self.prob = prob
+        self.mapping = mapping  # theta -> (a1, a0, d(a1, a0)/d theta)
+        self._key = None
+
+    def _eval(self, theta):
+        key = tuple(np.asarray(theta, dtype=float))
+        if key == self._key:
+            return self._cache
+        prob = self.prob
+        y, n, off = prob.y, prob.n, prob.offset
+        a1, a0, D = self.mapping(theta)
+        X, (XtX, Xty, sx, sy) = prob.columns(a1, a0)
+        p = D.shape[1]
+        q = 2 if off else 1
+        S = np.array([[XtX[0, 0], sx[0]], [sx[0], float(n)]]) if off else np.array([[XtX[0, 0]]])
+        Phy = np.array([Xty[0], sy]) if off else np.array([Xty[0]])
+        finite = bool(np.all(np.isfinite(XtX)) and np.all(np.isfinite(sx)))
+        well = finite and XtX[0, 0] > 0 and (not off or np.linalg.det(S) > 1e-12 * XtX[0, 0] * n)
+        if well:
+            coef = np.linalg.solve(S, Phy)
+            b0 = float(coef[0])
+            r, rr, Xtr, sr = _residual_kernel(X, y, b0, float(coef[1]) if off else 0.0)
+            # G = [dg/da1, dg/da0] D; Golub-Pereyra Jacobian J = -(b0 G - Phi K),
+            # K = S^-1 (b0 W - v), W = Phi^T G, v = [G^T r; 0]
+            GtG = D.T @ XtX[1:, 1:] @ D
+            Gtr = D.T @ Xtr[1:]
+            W = np.vstack([XtX[0, 1:] @ D, sx[1:] @ D]) if off else (XtX[0, 1:] @ D)[None, :]
+            v = np.zeros((q, p))
+            v[0] = Gtr
+            K = np.linalg.solve(S, b0 * W - v)
+            A = b0 * b0 * GtG - b0 * (W.T @ K + K.T @ W) + K.T @ S @ K
+            Phr = np.array([Xtr[0], sr]) if off else np.array([Xtr[0]])
+            b = -(b0 * Gtr - K.T @ Phr)
+        else:  # degenerate model response (all zero or overflow): nothing explained
+            coef = np.zeros(q)
+            if off:
+                coef[1] = float(np.mean(y))
+            r = y - coef[-1] if off else y.copy()
+            rr = float(r @ r)
+            A, b = np.zeros((p, p)), np.zeros(p)
+        if not (math.isfinite(rr) and np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+            rr, A, b = math.inf, np.zeros((p, p)), np.zeros(p)
+        f, J = _compress(A, b, rr if math.isfinite(rr) else 1e300)
+        self._key = key
+        self._cache = dict(f=f, J=J, rr=rr, coef=coef, a1=a1, a0=a0, X=X, r=r, XtX=XtX, sx=sx)
+        return self._cache
+
+    def fun(self, theta):
+        return self._eval(theta)["f"]
+
+    def jac(self, theta):
+        return self._eval(theta)["J"]
+
+    def cost(self, theta) -> float:
+        return float(self._eval(theta)["rr"])
+
+
+def _least_squares(fun, jac, x0):
+    from scipy.optimize import least_squares
+
+    return least_squares(fun, x0, jac=jac, method="trf", x_scale=1.0, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+                         max_nfev=200)
+
+
+def _gram_inverse(A: np.ndarray) -> np.ndarray:
+    """A^-1 of a Gram matrix (scaled to unit diagonal first); inf where it is singular."""
+    d = np.sqrt(np.clip(np.diag(A), 0.0, None))
+    d[d == 0] = 1.0
+    As = A / np.outer(d, d)
+    lam, V = np.linalg.eigh(0.5 * (As + As.T))
+    if not np.all(np.isfinite(lam)) or lam.min() <= 1e-14 * max(lam.max(), 1e-300):
+        return np.full(A.shape, np.inf)
+    return (V / lam) @ V.T / np.outer(d, d)
+
+
+def _covariance(gram: np.ndarray, rr: float, n: int, n_free: int) -> tuple[np.ndarray, float]:
+    """sigma^2 (J^T J)^-1 with sigma^2 = r^T r / (N - p), and sigma."""
+    sigma2 = rr / max(n - n_free, 1)
+    return sigma2 * _gram_inverse(gram), math.sqrt(sigma2)
+
+
+def _coloured_covariance(J: np.ndarray, r: np.ndarray, n_free: int, max_lag: int, inv: np.ndarray) -> np.ndarray:
+    """(J^T J)^-1 J^T R J (J^T J)^-1 with R the residuals' autocovariance (Bartlett window to max_lag).
+
+    The covariance of the least-squares estimate when the residuals are not white (noise that
+    entered before the plant, unmodelled dynamics); about sigma^2 (J^T J)^-1 for white ones.
+    ``inv`` is (J^T J)^-1.
+    """
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    n = r.size
+    if not np.all(np.isfinite(inv)):
+        return inv
+    L = int(max(0, min(max_lag, n - 1)))
+    nfft = next_fast_len(n + L + 1, real=True)
+    Er = rfft(r, nfft)
+    gamma = irfft(Er.real**2 + Er.imag**2, nfft)[: L + 1] / max(n - n_free, 1)
+    wg = (1.0 - np.arange(L + 1) / (L + 1.0)) * gamma
+    F = rfft(J, nfft, axis=0)
+    p = J.shape[1]
+    B = np.empty((p, p))
+    for j in range(p):
+        for k in range(j, p):
+            c = irfft(np.conj(F[:, j]) * F[:, k], nfft)
+            v = wg[0] * c[0]
+            if L:
+                v += float(np.sum(wg[1:] * (c[1: L + 1] + c[nfft - 1: nfft - L - 1: -1])))
+            B[j, k] = B[k, j] = v
+    return inv @ B @ inv
+
+
+def _correlation_lags(a1: float, a0: float, fs_Hz: float, n: int) -> int:
+    """Lag window for the coloured-noise covariance: 10 decay times of the mode, 25 .. n/10 samples."""
+    decay_samples = 2.0 / a1 * fs_Hz if a1 > 0 else n  # 1/(zeta omega_n) = 2/a1
+    return int(min(max(25, math.ceil(10 * decay_samples)), max(n // 10, 1)))
+
+
+def _combine(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """X @ M for a thin (N, 3) X and a small M, by columns (no BLAS call on the long axis)."""
+    out = np.zeros((X.shape[0], M.shape[1]))
+    for j in range(M.shape[1]):
+        for i in range(M.shape[0]):
+            if M[i, j] != 0.0:
+                out[:, j] += X[:, i] * M[i, j]
+    return out
+
+
+def _candidates(prob: _Problem, keep_a0: float | None) -> list[tuple[float, float]]:
+    u, y = prob.u, prob.y
+    y0 = y - y.mean() if prob.offset else y
+    out = []
+    arx = _arx_start(u, y0, prob.fs, prob.intersample)
+    if arx is not None:
+        out.append(arx)
+    out += _frf_starts(u, y0, prob.fs)
+    if keep_a0 is not None:
+        wn = math.sqrt(keep_a0)
+        zetas = sorted({min(max(z, 1e-3), 5.0) for _, z in out} | {0.02, 0.1, 0.4})
+        out = [(wn, z) for z in zetas]
+    nyq = math.pi * prob.fs
+    return [(w, z) for w, z in out if 0 < w < nyq and 0 < z < 50]
+
+
+def _optimise_free(prob: _Problem, source: str, keep_a0: float | None):
+    """Variable-projection OE fit; returns (theta, sol, varpro, mapping)."""
+    if keep_a0 is None:
+        mapping = _wz_to_a
+    else:
+        def mapping(theta, a0=float(keep_a0)):
+            a1 = math.exp(theta[0])
+            return a1, a0, np.array([[a1], [0.0]])
+    vp = _VarPro(prob, mapping)
+    starts = _candidates(prob, keep_a0)
+    if not starts:
+        # no data-driven start: a coarse grid of natural frequencies up to Nyquist
+        wns = np.geomspace(2 * math.pi * MIN_PERIODS * prob.fs / prob.n, 0.9 * math.pi * prob.fs, 12)
+        starts = [(w, z) for w in wns for z in (0.05, 0.5)]
+        if keep_a0 is not None:
+            starts = [(math.sqrt(keep_a0), z) for z in (0.02, 0.1, 0.4)]
+
+    def theta_of(wz):
+        w, z = wz
+        return np.array([math.log(2 * z * w)]) if keep_a0 is not None else np.array([math.log(w), math.log(z)])
+
+    thetas = [theta_of(s) for s in starts]
+    costs = [vp.cost(t) for t in thetas]
+    order = np.argsort(costs)
+    if not math.isfinite(costs[order[0]]):
+        raise Failure(f"{source}: no initial model gives a finite simulation; the fit cannot start")
+    # the record must show a few periods of the main mode (the best start's natural frequency)
+    _, a0s, _ = mapping(thetas[order[0]])
+    _check_length(math.sqrt(a0s), prob.n, prob.fs, source)
+    # refine the best start, and the runner-up too when it is a different model (another local
+    # minimum of the simulation error) or when the best one fails; keep the lowest error
+    best = None
+    for rank, idx in enumerate(order[:2]):
+        if rank == 1 and best[1].status > 0 and np.max(np.abs(thetas[idx] - thetas[order[0]])) < 0.1:
+            break
+        if not math.isfinite(costs[idx]):
+            break
+        sol = _least_squares(vp.fun, vp.jac, thetas[idx])
+        if best is None or (sol.status > 0, -sol.cost) > (best[1].status > 0, -best[1].cost):
+            best = (sol.x, sol)
+    theta, sol = best
+    return theta, sol, vp, mapping
+
+
+def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=(), fit=100.0):
+    """Failure for a fit that did not converge or is not physical; InputError for too short a record."""
+    vals = {"b0": b0, "a1": a1, "a0": a0}
+    if not converged:
+        raise Failure(f"{source}: the output-error fit did not converge ({message})")
+    if not all(math.isfinite(v) for v in vals.values()):
+        raise Failure(f"{source}: the fit gave non-finite parameters ({', '.join(f'{k}={v}' for k, v in vals.items())})")
+    if not fit >= MIN_FIT_PERCENT:
+        raise Failure(
+            f"{source}: the fit did not find a model: it explains {fit:.3g} % of the output (fit below "
+            f"{MIN_FIT_PERCENT:g} %); the output does not respond to the input measurably (noise only?)"
+        )
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    rel = {k: (std[i] / abs(v) if v != 0 else math.inf) for i, (k, v) in enumerate(vals.items()) if k not in fixed}
+    if not (rel["b0"] <= MAX_RELATIVE_STD):
+        raise Failure(
+            f"{source}: the fit did not find a model: the output does not respond to the input measurably "
+            f"(gain b0 = {b0:.4g} with relative standard deviation {rel['b0']:.3g}); noise only?"
+        )
+    wn = math.sqrt(a0) if a0 > 0 else float("nan")
+    if a0 > 0 and wn >= math.pi * fs_Hz:
+        raise Failure(
+            f"{source}: the fit put the natural frequency at {wn / 2 / math.pi:.4g} Hz, at or above the Nyquist "
+            f"frequency {fs_Hz / 2:.4g} Hz; the record does not determine the mode"
+        )
+    loose = {k: r for k, r in rel.items() if not (r <= MAX_RELATIVE_STD)}
+    if loose:
+        raise Failure(
+            f"{source}: the fit did not converge to a determined model: the data do not determine "
+            + ", ".join(f"{k} (relative standard deviation {r:.3g})" for k, r in loose.items())
+        )
+    bad = [k for k, v in vals.items() if v <= 0]
+    if bad:
+        raise Failure(
+            f"{source}: the fit gave a non-physical model ({', '.join(f'{k} = {vals[k]:.4g}' for k in bad)} <= 0: "
+            "unstable or inverted); check the signs and columns of the record"
+        )
+    _check_length(wn, n, fs_Hz, source)
+
+
+def fit_second_order(
+    u,
+    y,
+    fs_Hz: float,
+    *,
+    intersample: str = "zoh",
+    keep_stiffness_a0: float | None = None,
+    offset: bool = False,
+    source: str = "record",
+) -> Fit:
+    """Output-error fit of b0/(s^2 + a1 s + a0) to input u and output y sampled at fs_Hz.
+
+    The model starts from rest at the first sample (y[0] = 0, plus ``offset`` if estimated) and is
+    simulated exactly for ``intersample`` ("zoh" or "foh"). ``keep_stiffness_a0`` fixes a0 (then
+    b0 and a1 are estimated). ``offset=True`` also estimates a constant output offset.
+
+    Raises InputError (naming ``source``) for a record that cannot identify the model (constant
+    input or output, fewer than MIN_PERIODS periods of the mode) and Failure for a fit that does
+    not converge or gives a non-physical or undetermined model.
+    """
+    intersample = _check_intersample(intersample)
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    fs_Hz = float(fs_Hz)
+    check_excitation(u, y, fs_Hz, source)
+    if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 > 0):
+        raise InputError(f"keep_stiffness_a0 must be > 0, got {keep_stiffness_a0!r}")
+    prob = _Problem(u, y, fs_Hz, intersample, offset)
+    theta, sol, vp, _ = _optimise_free(prob, source, keep_stiffness_a0)
+    e = vp._eval(theta)
+    coef, a1, a0, X, r, XtX, sx = e["coef"], e["a1"], e["a0"], e["X"], e["r"], e["XtX"], e["sx"]
+    b0n = float(coef[0])
+    off_n = float(coef[1]) if offset else 0.0
+    # Jacobian of yhat (normalised units) w.r.t. (b0, a1, a0[, offset]) = [g, b0 dg/da1, b0 dg/da0, 1]
+    T = np.array([1.0, b0n, b0n])
+    gram = np.zeros((4, 4)) if offset else np.zeros((3, 3))
+    gram[:3, :3] = XtX * np.outer(T, T)
+    if offset:
+        gram[3, :3] = gram[:3, 3] = sx * T
+        gram[3, 3] = prob.n
+    free = [0, 1] + ([] if keep_stiffness_a0 is not None else [2]) + ([3] if offset else [])
+    gfree = gram[np.ix_(free, free)]
+    cov_free, sigma_n = _covariance(gfree, float(e["rr"]), prob.n, len(free))
+    Jfree = _combine(X, np.diag(T)[:, [i for i in free if i < 3]])
+    if offset:
+        Jfree = np.column_stack([Jfree, np.ones(prob.n)])
+    cov_col = _coloured_covariance(Jfree, r, len(free), _correlation_lags(a1, a0, fs_Hz, prob.n),
+                                   _gram_inverse(gfree))
+    # back to the data's units: b0 = b0n sy/su, offset = off_n sy
+    S = np.array([prob.sy / prob.su, 1.0, 1.0] + ([prob.sy] if offset else []))
+
+    def embed(c):
+        out = np.zeros((gram.shape[0],) * 2)
+        out[np.ix_(free, free)] = c
+        return out * np.outer(S, S)
+
+    cov_all = embed(cov_free)
+    cov_col = embed(cov_col)
+    b0 = b0n * prob.sy / prob.su
+    off = off_n * prob.sy
+    yhat = y - r * prob.sy
+    converged = bool(sol.status > 0)
+    fixed = ("a0",) if keep_stiffness_a0 is not None else ()
+    fp = fit_percent(y, yhat)
+    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp)
+    return Fit(
+        b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_all[:3, :3],
+        offset=float(off), offset_std=float(math.sqrt(max(cov_all[3, 3], 0.0))) if offset else 0.0,
+        fit_percent=fp, yhat=yhat, residuals=y - yhat, converged=converged,
+        n_iterations=int(sol.nfev), message=str(sol.message), intersample=intersample, sample_rate_Hz=fs_Hz,
+        sigma=sigma_n * prob.sy, n_parameters=len(free), fixed=fixed, covariance_coloured=cov_col[:3, :3],
+    )
+
+
+def _tf_to_physical(b0, a1, a0, cov_tf, gain):
+    """(m, c, k) = (G/b0, a1 G/b0, a0 G/b0) with first-order propagation of the covariance."""
+    m = gain / b0
+    D = np.array([
+        [-gain / b0**2, 0.0, 0.0],
+        [-a1 * gain / b0**2, gain / b0, 0.0],
+        [-a0 * gain / b0**2, 0.0, gain / b0],
+    ])
+    return m, a1 * m, a0 * m, D @ cov_tf @ D.T
+
+
+def fit_physical(
+    u,
+    y,
+    fs_Hz: float,
+    gain_N_per_V: float,
+    *,
+    stiffness_N_per_m: float | None = None,
+    intersample: str = "zoh",
+    offset: bool = False,
+    source: str = "record",
+) -> PhysicalFit:
+    """The OE fit in the stage's terms: m x'' + c x' + k x = gain * v (gain = kf kd [N/V]).
+
+    Without ``stiffness_N_per_m``: (m, c, k) from the free fit (m = gain/b0, c = a1 m, k = a0 m),
+    covariance by first-order propagation. With it: k is kept and (m, c) are estimated (the
+    thesis's new model with the original stiffness), covariance from the Jacobian in (m, c).
+    """
+    if not (math.isfinite(gain_N_per_V) and gain_N_per_V > 0):
+        raise InputError(f"the force constant kf*kd must be > 0 N/V, got {gain_N_per_V!r}")
+    if stiffness_N_per_m is not None:
+        return _fit_keep_stiffness(u, y, fs_Hz, gain_N_per_V, float(stiffness_N_per_m), intersample, offset, source)
+    free = fit_second_order(u, y, fs_Hz, intersample=intersample, offset=offset, source=source)
+    m, c, k, cov = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance, gain_N_per_V)
+    cov_col = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance_coloured, gain_N_per_V)[3]
+    return PhysicalFit(m, c, k, cov, gain_N_per_V, False, free, cov_col)
+
+
+def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source) -> PhysicalFit:
+    if not (math.isfinite(k) and k > 0):
+        raise InputError(f"the kept stiffness must be > 0 N/m, got {k!r}")
+    intersample = _check_intersample(intersample)
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    fs_Hz = float(fs_Hz)
+    check_excitation(u, y, fs_Hz, source)
+    prob = _Problem(u, y, fs_Hz, intersample, offset)
+    n = prob.n
+    G = gain * prob.su / prob.sy  # the gain in normalised units: b0n = G / m, m in kg
+    # starts: the free fit's model matched on the resonance (m = k/a0) or on the gain (m = G/b0)
+    theta_f, _, vp, _ = _optimise_free(prob, source, None)
+    ef = vp._eval(theta_f)
+    b0f, a1f, a0f = float(ef["coef"][0]), ef["a1"], ef["a0"]
+    starts = [k / a0f] + ([G / b0f] if b0f > 0 else [])
+    cache: dict = {}
+
+    def ev(theta):
+        key = tuple(theta)
+        if cache.get("key") == key:
+            return cache
+        m, c = math.exp(theta[0]), math.exp(theta[1])
+        b0, a1, a0 = G / m, c / m, k / m
+        X, (XtX, _, sx, sy) = prob.columns(a1, a0)
+        T = np.array([1.0, b0, b0])
+        D = np.array([[-b0, 0.0], [-a1, a1], [-a0, 0.0]])  # d(b0, a1, a0)/d(log m, log c)
+        TD = T[:, None] * D
+        A = TD.T @ XtX @ TD
+        c0 = (sy - b0 * sx[0]) / n if offset else 0.0
+        r, rr, Xtr, _ = _residual_kernel(X, prob.y, b0, c0)
+        if offset:  # the residual is centred: J = -(J_yhat - mean(J_yhat))
+            mbar = (sx @ TD) / n
+            A = A - n * np.outer(mbar, mbar)
+        b = -(TD.T @ Xtr)
+        if not (math.isfinite(rr) and np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+            rr, A, b = math.inf, np.zeros((2, 2)), np.zeros(2)
+        f, J = _compress(A, b, rr if math.isfinite(rr) else 1e300)
+        cache.update(key=key, f=f, J=J, rr=rr, m=m, c=c, b0=b0, a1=a1, a0=a0, X=X, XtX=XtX, sx=sx, r=r, c0=c0)
+        return cache
+
+    thetas = [np.log([m0, max(a1f * m0, 1e-12 * m0)]) for m0 in starts if m0 > 0 and math.isfinite(m0)]
+    costs = [ev(t)["rr"] for t in thetas]
+    sol = _least_squares(lambda t: ev(t)["f"], lambda t: ev(t)["J"], thetas[int(np.argmin(costs))])
+    e = ev(sol.x)
+    m, c, b0n, a1, a0, X, XtX, sx, r = (e[key] for key in ("m", "c", "b0", "a1", "a0", "X", "XtX", "sx", "r"))
+    # covariance over (m, c[, offset]) in physical m, c and normalised offset
+    T = np.array([1.0, b0n, b0n])
+    Dp = np.array([[-b0n / m, 0.0], [-a1 / m, 1.0 / m], [-a0 / m, 0.0]])  # d(b0n, a1, a0)/d(m, c)
+    TD = T[:, None] * Dp
+    p = 3 if offset else 2
+    gram = np.zeros((p, p))
+    gram[:2, :2] = TD.T @ XtX @ TD
+    if offset:
+        gram[2, :2] = gram[:2, 2] = sx @ TD
+        gram[2, 2] = n
+    cov, sigma_n = _covariance(gram, float(e["rr"]), n, p)
+    Jmc = _combine(X, TD)
+    if offset:
+        Jmc = np.column_stack([Jmc, np.ones(n)])
+    cov_c = _coloured_covariance(Jmc, r, p, _correlation_lags(a1, a0, fs_Hz, n), _gram_inverse(gram))
+    cov_mc, cov_mc_col = cov[:2, :2], cov_c[:2, :2]
+    off = e["c0"] * prob.sy
+    off_std = math.sqrt(max(cov[2, 2], 0.0)) * prob.sy if offset else 0.0
+    b0 = gain / m
+    D = np.array([[-gain / m**2, 0.0], [-c / m**2, 1.0 / m], [-k / m**2, 0.0]])  # d(b0, a1, a0)/d(m, c)
+    cov_tf = D @ cov_mc @ D.T
+    cov_tf_col = D @ cov_mc_col @ D.T
+    converged = bool(sol.status > 0)
+    yhat = y - r * prob.sy
+    fp = fit_percent(y, yhat)
+    _validate_tf(b0, a1, a0, cov_tf, fs_Hz, y.size, source, converged, sol.message, ("a0",), fp)
+    tf = Fit(
+        b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_tf, offset=float(off), offset_std=off_std,
+        fit_percent=fp, yhat=yhat, residuals=y - yhat, converged=converged,
+        n_iterations=int(sol.nfev), message=str(sol.message), intersample=intersample, sample_rate_Hz=fs_Hz,
+        sigma=sigma_n * prob.sy, n_parameters=p, fixed=("k",), covariance_coloured=cov_tf_col,
+    )
+    cov_phys = np.zeros((3, 3))
+    cov_phys[:2, :2] = cov_mc
+    cov_phys_col = np.zeros((3, 3))
+    cov_phys_col[:2, :2] = cov_mc_col
+    return PhysicalFit(float(m), float(c), float(k), cov_phys, gain, True, tf, cov_phys_col)
+
+
+# ============================================================================================
+# Residual analysis (MATLAB resid)
+# ============================================================================================
+
+
+def residual_analysis(u, e, max_lag: int = 25) -> dict[str, Any]:
+    """Whiteness of the residuals e and their independence of the input u, as MATLAB's resid.
+
+    Autocorrelation r_ee(tau)/r_ee(0) for tau = 0..max_lag and cross-correlation
+    r_eu(tau)/sqrt(r_ee(0) r_uu(0)) for tau = -max_lag..max_lag (tau > 0: e against past inputs),
+    with the 99 % bounds +-2.58/sqrt(N); the lags outside them are listed. Pointwise 99 % bounds
+    over 3 max_lag + 1 values are exceeded somewhere about half of the time even by a perfect
+    model, so ``passed`` is decided by the portmanteau statistics (Ljung-Box for the
+    autocorrelation, the sum of squared cross-correlations for the input): both p-values >= 0.01.
+    """
+    from scipy.stats import chi2
+
+    u = np.asarray(u, dtype=float)
+    e = np.asarray(e, dtype=float)
+    n = e.size
+    max_lag = int(max(1, min(max_lag, n // 4)))
+    ec = e - e.mean()
+    uc = u - u.mean()
+    ree0 = float(ec @ ec) / n
+    ruu0 = float(uc @ uc) / n
+    lags = np.arange(0, max_lag + 1)
+    auto = np.array([float(ec[t:] @ ec[: n - t]) / n for t in lags]) / (ree0 if ree0 > 0 else 1.0)
+    xlags = np.arange(-max_lag, max_lag + 1)
+    cross = []
+    for t in xlags:
+        v = float(ec[t:] @ uc[: n - t]) if t >= 0 else float(ec[: n + t] @ uc[-t:])
+        cross.append(v / n)
+    den = math.sqrt(ree0 * ruu0) if ree0 > 0 and ruu0 > 0 else 1.0
+    cross = np.array(cross) / den
+    bound = 2.58 / math.sqrt(n)
+    bad_auto = [int(t) for t in lags[1:] if abs(auto[t]) > bound]
+    bad_cross = [int(t) for t, v in zip(xlags, cross) if abs(v) > bound]
+    q_auto = float(n * (n + 2) * np.sum(auto[1:] ** 2 / (n - lags[1:])))
+    q_cross = float(n * np.sum(cross**2))
+    return {
+        "passed": bool(chi2.sf(q_auto, max_lag) >= 0.01 and chi2.sf(q_cross, xlags.size) >= 0.01),
+        "all_lags_within_bounds": not bad_auto and not bad_cross,
+        "max_lag": max_lag,
+        "bound": bound,
+        "confidence": 0.99,
+        "lags": lags,
+        "autocorrelation": auto,
+        "cross_lags": xlags,
+        "cross_correlation": cross,
+        "failed_autocorrelation_lags": bad_auto,
+        "failed_cross_correlation_lags": bad_cross,
+        "ljung_box_Q": q_auto,
+        "ljung_box_p": float(chi2.sf(q_auto, max_lag)),
+        "cross_Q": q_cross,
+        "cross_p": float(chi2.sf(q_cross, xlags.size)),
+    }
+
+
+# ============================================================================================
+# The pipeline of `nanocal identify`
+# ============================================================================================
+
+
+def identify_command(
+    *,
+    working: Path,
+    validation: Path | None,
+    keep_stiffness: bool,
+    out: Path | None,
+    intersample: str,
+    generic: bool,
+    mat_columns: str | None,
+    model_file: Path | None,
+    report_dir: Path | None,
+    argv: list[str],
+    offset: bool = False,
+) -> dict:
+    """Identify the linear model from an open-loop working record (and check it on a validation
+    record); write the model file (the input model with its linear part replaced) and the report."""
+    from nanocal.pipeline import _model_input, read_records
+    from nanocal.runs import Run
+
+    intersample = _check_intersample(str(getattr(intersample, "value", intersample)))
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    files = [Path(working)] + ([Path(validation)] if validation is not None else [])
+    recs = read_records(files, "open", generic=generic, mat_columns=mat_columns)
+    work_rec = recs[0]
+    val_rec = recs[1] if validation is not None else None
+    model, model_inputs = _model_input(model_file)
+    gain = model.linear.gain_N_per_V
+    options = dict(working=str(working), validation=None if validation is None else str(validation),
+                   keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
+                   out=None if out is None else str(out))
+    run = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
+              inputs=files + model_inputs, options=options)
+    with run:
+        u, y, fs = work_rec.voltage_V, work_rec.position_m, work_rec.sample_rate_Hz
+        if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):
+            run.add_warning(
+                f"{working}: position_m starts at {y[0]:.4g}, not at rest at 0; the model starts from rest, "
+                "so a constant offset of the encoder biases the fit (estimate an offset)"
+            )
+        phys = fit_physical(u, y, fs, gain, stiffness_N_per_m=model.linear.stiffness_N_per_m if keep_stiffness else None,
+                            intersample=intersample, offset=offset, source=str(working))
+        fit = phys.tf
+        resid = residual_analysis(u, fit.residuals)
+        val = None
+        if val_rec is not None:
+            uv, yv = val_rec.voltage_V, val_rec.position_m
+            check_excitation(uv, yv, val_rec.sample_rate_Hz, str(validation))
+            yv_hat = simulate_tf(fit.b0, fit.a1, fit.a0, uv, val_rec.sample_rate_Hz, intersample) + fit.offset
+            val = {"u": uv, "y": yv, "yhat": yv_hat, "fs": val_rec.sample_rate_Hz,
+                   "fit": fit_percent(yv, yv_hat)}
+
+        # the model file: the input model with the identified linear part
+        new_model = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m)
+        if generic and new_model.spring == "law":
+            # not the rig: the CBPM force law says nothing about this system; its spring is k x
+            new_model = new_model.replace(spring="linear")
+            run.add_text("Spring", "--generic: the identified model's plant spring is linear (k x); the rig's "
+                                   "flexure law does not apply to another system.")
+        if not keep_stiffness:
+            new_model = new_model.with_stiffness(phys.stiffness_N_per_m)
+            if model.spring == "law":
+                run.add_text(
+                    "Stiffness and the force law",
+                    "The model's plant spring is the force law (eq. 5.3): errorL of both directions was moved by "
+                    f"{new_model.force_law.positive.errorL_N_per_m - model.force_law.positive.errorL_N_per_m:+.6g} N/m "
+                    "so that the law's small-signal stiffness equals the identified k (the asymmetry and errorN are "
+                    "kept; tune them with nanocal tune-feedforward).",
+                )
+        if new_model.effect("linear_mismatch") is not None:
+            new_model = new_model.with_effects([e for e in new_model.effects if e.name != "linear_mismatch"])
+            run.add_warning("the input model's linear_mismatch effect was removed: the identified linear part "
+                            "replaces it")
+        if out is not None:
+            new_model.save(out)
+            run.add_output(out, "identified stage model")
+            model_path = Path(out)
+        else:
+            new_model.save(run.path_for("identified_model.toml"))
+            run.add_output(run.path_for("identified_model.toml"), "identified stage model")
+            model_path = run.final_path_for("identified_model.toml")
+
+        std_tf = fit.std
+        std_ph = phys.std
+        results = {
+            "transfer_function": {"num": [fit.b0], "den": [1.0, fit.a1, fit.a0]},
+            "physical": {"mass_kg": phys.mass_kg, "damping_Ns_per_m": phys.damping_Ns_per_m,
+                         "stiffness_N_per_m": phys.stiffness_N_per_m},
+            "fit_percent": {"working": fit.fit_percent, "validation": None if val is None else val["fit"]},
+            # one standard deviation allowing for coloured residuals (the rig's amplifier noise is
+            # input-side, so the output error is coloured by the resonance); equals the white-noise
+            # formula sigma^2 (J^T J)^-1 when the residuals are white
+            "uncertainty": {**fit.std_coloured, **phys.std_coloured},
+            "uncertainty_white_noise": {"b0": std_tf["b0"], "a1": std_tf["a1"], "a0": std_tf["a0"], **std_ph},
+            "model_file": str(model_path),
+            "natural_frequency_Hz": fit.natural_frequency_Hz,
+            "damping_ratio": fit.damping_ratio,
+            "residual_test": {
+                "passed": resid["passed"],
+                "all_lags_within_bounds": resid["all_lags_within_bounds"],
+                "max_lag": resid["max_lag"],
+                "bound": resid["bound"],
+                "failed_autocorrelation_lags": resid["failed_autocorrelation_lags"],
+                "failed_cross_correlation_lags": resid["failed_cross_correlation_lags"],
+                "ljung_box_p": resid["ljung_box_p"],
+                "cross_p": resid["cross_p"],
+            },
+            "intersample": intersample,
+            "sample_rate_Hz": fs,
+            "keep_stiffness": keep_stiffness,
+            "gain_N_per_V": gain,
+            "offset": {"value": fit.offset, "std": fit.offset_std} if offset else None,
+            "residual_std": fit.sigma,
+            "n_samples": int(y.size),
+            "iterations": fit.n_iterations,
+            "generic": generic,
+        }
+        if generic:
+            run.add_text(
+                "Note on the physical values",
+                f"--generic: the record is not from the rig, but the physical values m = kf kd / b0, c = a1 m, "
+                f"k = a0 m use the model's kf kd = {gain:.6g} N/V; they mean a stage only if that force constant "
+                "applies.",
+            )
+        if keep_stiffness:
+            run.add_text("Kept stiffness", f"k = {phys.stiffness_N_per_m:.6g} N/m is the input model's; m and c were "
+                                           "estimated with k fixed (section 6.3, Fig. 6.13).")
+        if not resid["passed"]:
+            run.add_warning(
+                "the residual test failed (Ljung-Box p = "
+                f"{resid['ljung_box_p']:.3g}, input cross-correlation p = {resid['cross_p']:.3g}; lags outside the "
+                f"99 % bounds: {resid['failed_autocorrelation_lags']} and {resid['failed_cross_correlation_lags']}): "
+                "the residuals are not white. Either the model misses dynamics (nanocal diagnose tests which), or "
+                "the noise itself is coloured: the rig's amplifier noise enters at the input and the stage filters "
+                "it, which colours the output error of even a perfect model (the uncertainties allow for that)"
+            )
+        _identify_tables(run, fit, phys, results)
+        _identify_figures(run, model, fit, work_rec, val, resid, intersample, keep_stiffness, generic)
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder), warnings=list(run.warnings))
+
+
+def _identify_tables(run, fit: Fit, phys: PhysicalFit, r: dict) -> None:
+    u = r["uncertainty"]
+    rows = [
+        ["b0 [m/(V s^2) or output/(input s^2)]", fit.b0, u["b0"]],
+        ["a1 [1/s]", fit.a1, u["a1"]],
+        ["a0 [1/s^2]", fit.a0, u["a0"]],
+        ["mass m [kg]", phys.mass_kg, u["mass_kg"]],
+        ["damping c [N s/m]", phys.damping_Ns_per_m, u["damping_Ns_per_m"]],
+        ["stiffness k [N/m]" + (" (kept)" if phys.stiffness_fixed else ""), phys.stiffness_N_per_m,
+         u["stiffness_N_per_m"]],
+        ["natural frequency [Hz]", fit.natural_frequency_Hz, float("nan")],
+        ["damping ratio", fit.damping_ratio, float("nan")],
+    ]
+    run.add_table(
+        "Identified model X(s)/V(s) = b0 / (s^2 + a1 s + a0) = kf kd / (m s^2 + c s + k)",
+        ["parameter", "estimate", "standard deviation"], rows,
+        note=f"output-error fit, intersample {fit.intersample}, kf kd = {phys.gain_N_per_V:.6g} N/V",
+    )
+    fp = r["fit_percent"]
+    run.add_table("Fit (MATLAB compare)", ["record", "fit [%]"],
+                  [["working", fp["working"]], ["validation", fp["validation"] if fp["validation"] is not None else "-"]])
+
+
+def _envelope(t: np.ndarray, y: np.ndarray, buckets: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """A long trace reduced for plotting: the minimum and maximum of each of ``buckets`` slices
+    (what a screen would show of it); short traces are returned as they are."""
+    n = y.size
+    if n <= 4 * buckets:
+        return t, y
+    edges = np.linspace(0, n, buckets + 1).astype(int)
+    lo = np.minimum.reduceat(y, edges[:-1])
+    hi = np.maximum.reduceat(y, edges[:-1])
+    tt = np.repeat(t[edges[:-1]], 2)
+    yy = np.column_stack([lo, hi]).ravel()
+    return tt, yy
+
+
+def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_stiffness, generic=False) -> None:
+    from nanocal.frequency import h1_estimate
+    from nanocal.runs import new_figure
+
+    # the rig's records are in m and V; a generic record keeps its own units
+    ys, yunit, es, eunit = (1.0, "record units", 1.0, "record units") if generic else (1e6, "µm", 1e9, "nm")
+    mag_unit = "output unit / input unit" if generic else "m/V"
+
+    def record_figure(name, title, t, u, y, yhat, fp):
+        fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
+        axes[0].plot(*_envelope(t, u), lw=0.6)
+        axes[0].set_ylabel("voltage_V [V]")
+        axes[1].plot(*_envelope(t, y * ys), "b-", lw=0.7, label="measured")
+        axes[1].plot(*_envelope(t, yhat * ys), "r--", lw=0.7, label="simulated (identified model)")
+        axes[1].set_ylabel(f"position_m [{yunit}]")
+        axes[1].legend(fontsize=8)
+        axes[2].plot(*_envelope(t, (y - yhat) * es), "k-", lw=0.5)
+        axes[2].set_ylabel(f"residual [{eunit}]")
+        axes[2].set_xlabel("time [s]")
+        for a in axes:
+            a.grid(True, alpha=0.3)
+        axes[0].set_title(f"{title}: fit {fp:.2f} %")
+        run.add_figure(fig, name, title, "Input, measured and simulated output (from rest, the model's own "
+                                         "simulation) and the simulation error.")
+
+    t = rec.time_s - rec.time_s[0]
+    record_figure("working_fit", "Working data", t, rec.voltage_V, rec.position_m, fit.yhat, fit.fit_percent)
+    if val is not None:
+        tv = np.arange(val["y"].size) / val["fs"]
+        record_figure("validation_fit", "Validation data", tv, val["u"], val["y"], val["yhat"], val["fit"])
+
+    fig, (a1, a2) = new_figure(2, 1, figsize=(8, 6))
+    b = resid["bound"]
+    a1.stem(resid["lags"], resid["autocorrelation"], basefmt=" ")
+    a1.axhspan(-b, b, color="c", alpha=0.25, label="99 % bounds")
+    a1.set_xlabel("lag [samples]")
+    a1.set_ylabel("r_ee(τ) / r_ee(0)")
+    a1.set_title("Autocorrelation of the residuals")
+    a1.legend(fontsize=8)
+    a2.stem(resid["cross_lags"], resid["cross_correlation"], basefmt=" ")
+    a2.axhspan(-b, b, color="c", alpha=0.25, label="99 % bounds")
+    a2.set_xlabel("lag [samples]")
+    a2.set_ylabel("normalised r_eu(τ)")
+    a2.set_title("Cross-correlation of the residuals with the input")
+    for a in (a1, a2):
+        a.grid(True, alpha=0.3)
+    run.add_figure(fig, "residuals", "Residual analysis",
+                   "As MATLAB's resid: residuals white and independent of the input when inside the bounds "
+                   f"({'passed' if resid['passed'] else 'failed'}).")
+
+    # Bode: old model vs new (Fig. 6.14), empirical FRF overlaid
+    fs = rec.sample_rate_Hz
+    f = np.geomspace(max(fs / rec.n_samples, 0.1), fs / 2, 800)
+    s = 2j * np.pi * f
+    lin = model.linear
+    h_old = lin.gain_N_per_V / (lin.mass_kg * s**2 + lin.damping_Ns_per_m * s + lin.stiffness_N_per_m)
+    h_new = fit.b0 / (s**2 + fit.a1 * s + fit.a0)
+    h_dis = discrete_frequency_response(fit.b0, fit.a1, fit.a0, fs, f, intersample)
+    frf = h1_estimate(rec.voltage_V, rec.position_m, fs)
+    fig, (am, ap) = new_figure(2, 1, figsize=(8, 7), sharex=True)
+
+    def db(h):
+        return 20 * np.log10(np.abs(h))
+
+    good = frf.coherence > 0.5
+    ef, eh = frf.frequency_Hz, frf.response
+    am.semilogx(ef, db(eh), ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
+    am.semilogx(f, db(h_old), "b-", lw=1.2, label="old model (input model file)")
+    am.semilogx(f, db(h_new), "r-", lw=1.2, label="new model" + (" (kept stiffness)" if keep_stiffness else ""))
+    am.semilogx(f, db(h_dis), "r:", lw=1.0, label=f"new model as sampled ({intersample})")
+    am.set_ylabel(f"magnitude [dB re 1 {mag_unit}]")
+    am.legend(fontsize=8)
+    ap.semilogx(ef[good], np.degrees(np.unwrap(np.angle(eh)))[good], ".", color="0.6", ms=2)
+    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_old))), "b-", lw=1.2)
+    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_new))), "r-", lw=1.2)
+    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_dis))), "r:", lw=1.0)
+    ap.set_ylabel("phase [deg]")
+    ap.set_xlabel("frequency [Hz]")
+    for a in (am, ap):
+        a.grid(True, which="both", alpha=0.3)
+    am.set_title("Bode plot: old vs new model (Fig. 6.14)")
+    run.add_figure(fig, "bode", "Bode plot",
+                   "Magnitude (dB of m/V) and phase of the old model (eq. 6.2 form, the input model) and the "
+                   "identified one, with the measured frequency response (H1 estimate; phase where coherence > 0.5). "
+                   "The dotted line is the identified model as seen through the sampling (hold and sampling delay).")
+
+
+def render_identify(console, r: dict) -> None:
+    tf = r["transfer_function"]
+    ph = r["physical"]
+    u = r["uncertainty"]
+    fp = r["fit_percent"]
+    b0, (_, a1, a0) = tf["num"][0], tf["den"]
+    console.print(f"X(s)/V(s) = {b0:.5g} / (s^2 + {a1:.5g} s + {a0:.6g})"
+                  f"   [± {u['b0']:.2g}, ± {u['a1']:.2g}, ± {u['a0']:.2g}]")
+    console.print(
+        f"m = {ph['mass_kg']:.5g} ± {u['mass_kg']:.2g} kg, c = {ph['damping_Ns_per_m']:.5g} ± "
+        f"{u['damping_Ns_per_m']:.2g} N s/m, k = {ph['stiffness_N_per_m']:.6g} ± {u['stiffness_N_per_m']:.2g} N/m"
+        + (" (kept)" if r.get("keep_stiffness") else "")
+    )
+    console.print(f"natural frequency {r['natural_frequency_Hz']:.4g} Hz, damping ratio {r['damping_ratio']:.4g}")
+    val = "-" if fp["validation"] is None else f"{fp['validation']:.2f} %"
+    console.print(f"fit: working {fp['working']:.2f} %, validation {val}")
+    rt = r["residual_test"]
+    console.print(f"residual test (99 %): {'passed' if rt['passed'] else 'failed'}")
+    if r.get("generic"):
+        console.print(f"note: physical values use the model's kf kd = {r['gain_N_per_V']:g} N/V")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"model file: {r['model_file']}")
+    console.print(f"report: {r['report']}")
