@@ -414,6 +414,23 @@ def identify_cmd(
     _emit(results, as_json, identify.render_identify)
 
 
+# ---- rerun ---------------------------------------------------------------------------------
+@app.command("rerun")
+def rerun_cmd(
+    run_json: Path = typer.Argument(..., help="run.json of a finished report; its inputs must still have their recorded SHA-256.", dir_okay=False),
+    report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="Folder to create for the re-run (must not exist). Default: reports/<UTC time>-rerun-<id>/.", file_okay=False),
+    as_json: bool = JsonOpt,
+) -> None:
+    """Re-run a report from its run.json in a new folder and compare (numbers within 1e-12 relative, files byte for byte)."""
+    from nanocal import rerun
+
+    results = rerun.rerun_command(run_json=run_json, report_dir=report_dir, argv=_argv())
+    _emit(results, as_json, rerun.render_rerun)
+    if not results["identical"]:
+        raise NanocalError(f"{run_json}: the re-run differs from the recorded run in {len(results['differences'])} "
+                           f"place(s); see {results['report']}")
+
+
 # ---- entry point ---------------------------------------------------------------------------
 def _click_exceptions():
     """The click exception module typer uses (recent typer vendors click as typer._click)."""
@@ -431,6 +448,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     import os
 
+    from nanocal.runs import install_signal_handlers, received_signal
+
+    install_signal_handlers()  # SIGTERM/SIGHUP unwind like Ctrl-C: partial reports get INCOMPLETE
     args = sys.argv[1:] if argv is None else argv
     click_exc = _click_exceptions()
     abort = getattr(click_exc, "Abort", None) or getattr(typer, "Abort", KeyboardInterrupt)
@@ -454,6 +474,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with NANOCAL_DEBUG=1 for the traceback"
               .replace("\n", " "), file=sys.stderr)
         code = 1
+    if code == 130 and received_signal() is not None:
+        code = 128 + received_signal()  # 143 for SIGTERM, as a shell reports it
     if argv is None:
         sys.exit(code)
     return code

@@ -12,10 +12,12 @@ is one line that starts with the file path (or the ``source`` name for in-memory
 what is wrong and, where it helps, what to do:
 
 * the file exists, is readable, not empty, not binary, UTF-8 text (a BOM is accepted; CRLF line
-  endings are accepted; ``;``- or tab-separated files are refused with a hint);
+  endings are accepted, lone CRs mixed with LF are not; ``;``- or tab-separated files are refused
+  with a hint);
 * one header row with unique, non-empty names; the required columns of the kind are present;
 * every cell is a finite number (empty cells, NaN, +/-inf and text are refused, naming the
-  column and the first bad row: data rows count from 1, and for CSV the file line is given too);
+  column and the first bad row: data rows count from 1, and for CSV the file line is given too),
+  within ±:data:`MAX_ABS_VALUE` (also with ``generic``);
 * at least :data:`MIN_ROWS` samples;
 * time strictly increasing and uniformly sampled (see :func:`_check_time` for the tolerance);
 * unit slips (unless ``generic``): ``|position_m|`` or ``|reference_m|`` above
@@ -49,6 +51,7 @@ __all__ = [
     "MIN_ROWS",
     "POSITION_LIMIT_M",
     "VOLTAGE_LIMIT_V",
+    "MAX_ABS_VALUE",
     "READ_EXTENSIONS",
     "WRITE_EXTENSIONS",
     "Record",
@@ -69,6 +72,8 @@ MIN_ROWS = 10
 POSITION_LIMIT_M = 0.01
 #: |voltage| above this is refused: the rig's DAC spans -10 V .. +10 V
 VOLTAGE_LIMIT_V = 10.5
+#: |value| above this is refused in every column, even with --generic (squares would overflow)
+MAX_ABS_VALUE = 1e100
 #: uniform-sampling tolerance on each time step: TIME_RTOL * period + TIME_ATOL (+ rounding)
 TIME_RTOL = 1e-6
 TIME_ATOL = 1e-9
@@ -259,6 +264,20 @@ def _check_finite(source: str, name: str, a: np.ndarray, line_offset: int | None
     )
 
 
+def _check_magnitude(source: str, name: str, a: np.ndarray, line_offset: int | None) -> None:
+    """Refuse values beyond MAX_ABS_VALUE, also with --generic: no unit makes them meaningful and
+    the sums of their squares (fits, norms, spectra) overflow double precision."""
+    over = np.abs(a) > MAX_ABS_VALUE
+    if not over.any():
+        return
+    i = int(np.argmax(over))
+    raise _fail(
+        source,
+        f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)}; values beyond ±{MAX_ABS_VALUE:g} are "
+        "refused, whatever the units (their squares overflow double precision): rescale the column",
+    )
+
+
 def _decimal_quantum(t: np.ndarray) -> float:
     """The coarsest decimal step 10**-d (d = 0..12) on which every time stamp lies, else 0.
 
@@ -374,6 +393,7 @@ def _build(
         raise _fail(source, f"only {n} data row{'s' if n != 1 else ''}; a record needs at least {MIN_ROWS} samples")
     for name, a in zip(names, arrays):
         _check_finite(source, name, a, line_offset)
+        _check_magnitude(source, name, a, line_offset)
     rate = _check_time(source, arrays[names.index("time_s")], line_offset)
     if not generic:
         _check_units(source, names, arrays, line_offset)
@@ -442,6 +462,14 @@ def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
         ) from None
     if "\n" not in text and "\r" in text.rstrip("\r"):
         raise _fail(source, "uses CR-only line endings; save it with LF or CRLF line endings")
+    lone_cr = re.search(r"\r(?!\n)", text)
+    if lone_cr:  # LF and CR-only line endings mixed: refuse rather than guess where lines end
+        line = text.count("\n", 0, lone_cr.start()) + 1
+        raise _fail(
+            source,
+            f"line {line} holds a lone CR (an old Mac line ending) while other lines end with LF; "
+            "save it with LF or CRLF line endings",
+        )
 
     nl = text.find("\n")
     header = (text if nl < 0 else text[:nl]).rstrip("\r")

@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from nanocal.errors import Failure, InputError
+from nanocal.errors import InputError
 from nanocal.model import Effect, StageModel
 
 TRAIN_FRACTION = 0.7

@@ -140,6 +140,14 @@ def write_excitation(mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarra
     data.write_record(csv, {"time_s": np.asarray(time_s, float), column: np.asarray(values, float)})
 
 
+def _outputs(out: Path | None, export_only: Path | None) -> list[tuple[str, Path | None]]:
+    """The files written beside the report, for Run's check that none lies inside it."""
+    outs: list[tuple[str, Path | None]] = [("--out", out)]
+    if export_only is not None:
+        outs += [("--export-only", p) for p in _export_paths(Path(export_only))]
+    return outs
+
+
 def _write_sim_record(out: Path, rec) -> None:
     from nanocal import data
 
@@ -659,7 +667,7 @@ def chirp_test_command(
                    amplitude=amp, amplitude_unit=amp_unit, measured=None if measured is None else str(measured),
                    export_only=None if export_only is None else str(export_only), generic=generic)
     run = Run("chirp-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-              inputs=inputs, options=options)
+              inputs=inputs, options=options, outputs=_outputs(out, export_only))
     with run:
         for w in warnings:
             run.add_warning(w)
@@ -919,7 +927,7 @@ def prbs_test_command(
                    measured=None if measured is None else str(measured),
                    export_only=None if export_only is None else str(export_only), generic=generic)
     run = Run("prbs-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-              inputs=inputs, options=options)
+              inputs=inputs, options=options, outputs=_outputs(out, export_only))
     with run:
         base = {"loop": "open", "order": int(order), "bit_period_s": float(bit_period), "periods": int(periods),
                 "amplitude_V": amp, "seed": seed}

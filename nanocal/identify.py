@@ -1072,7 +1072,7 @@ def identify_command(
                    keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
                    out=None if out is None else str(out))
     run = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
-              inputs=files + model_inputs, options=options)
+              inputs=files + model_inputs, options=options, outputs=[("--out", out)])
     with run:
         u, y, fs = work_rec.voltage_V, work_rec.position_m, work_rec.sample_rate_Hz
         if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):

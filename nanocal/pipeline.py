@@ -181,8 +181,7 @@ def build_excitation(
     """The open-loop command [V] for `nanocal simulate` (validated; errors name the option)."""
     from nanocal import signals
 
-    if not np.isfinite(duration) or duration <= 0:
-        raise InputError(f"--duration must be > 0 s, got {duration:g}")
+    _check_duration(duration, fs)
     if not np.isfinite(amplitude) or amplitude <= 0:
         raise InputError(f"--amplitude must be > 0 V, got {amplitude:g}")
     if signal == "prbs":
@@ -237,7 +236,7 @@ def simulate_command(
                    direction=direction, frequency_Hz=frequency, order=order, bit_period_s=bit_period,
                    periods=periods, levels_V=levels, dwell_s=dwell, ideal=ideal, intersample=intersample)
     run = Run("simulate", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-              inputs=inputs, options=options)
+              inputs=inputs, options=options, outputs=[("--out", out)])
     with run:
         sim = simulate_open_loop(model, u, seed=seed, ideal=ideal, intersample=intersample)
         _check_motion(run, model, sim.true_position_m)
@@ -374,6 +373,17 @@ def controller_overrides(model: StageModel, **overrides) -> StageModel:
     return model.with_controller(**changes) if changes else model
 
 
+def _check_duration(duration: float, fs: float, option: str = "--duration") -> None:
+    """A record length that is > 0 s and within the signal generators' sample limit."""
+    from nanocal.signals import MAX_SAMPLES
+
+    if not np.isfinite(duration) or duration <= 0:
+        raise InputError(f"{option} must be > 0 s, got {duration:g}")
+    if duration * fs > MAX_SAMPLES:
+        raise InputError(f"{option} {duration:g} s is {duration * fs:.3g} samples at {fs:g} Hz, more than the limit "
+                         f"of {MAX_SAMPLES} samples")
+
+
 def run_step(model: StageModel, *, target: float, rise: float, duration: float, start: float, law: str,
              seed: int, ideal: bool, rate_limit: float | None):
     """One closed-loop step on the simulated rig; returns (result, metrics, warnings)."""
@@ -381,6 +391,7 @@ def run_step(model: StageModel, *, target: float, rise: float, duration: float, 
     from nanocal.control import require_stable, simulate_closed_loop, step_metrics, step_references
     from nanocal.model import THEORETICAL_LAW
 
+    _check_duration(duration, model.rig.sample_rate_Hz)
     if not np.isfinite(rise) or rise <= 0:
         raise InputError(f"--rise must be > 0 s, got {rise:g}")
     if abs(target) > 0.01:
@@ -433,7 +444,7 @@ def step_command(*, target: float, rise: float, duration: float, start: float, l
     options = dict(target_m=target, rise_s=rise, duration_s=duration, start_s=start, law=law,
                    rate_limit_mps=rate_limit, ideal=ideal, controller=model.to_dict()["controller"])
     run = Run("step", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file, inputs=inputs,
-              options=options)
+              options=options, outputs=[("--out", out)])
     with run:
         res, metrics, warns = run_step(model, target=target, rise=rise, duration=duration, start=start, law=law,
                                        seed=seed, ideal=ideal, rate_limit=rate_limit)
@@ -517,7 +528,8 @@ def tune_pid_command(*, rule: str, ultimate_gain: float | None, ultimate_period:
     model, inputs = _model_input(model_file)
     unit = model.controller.pid_unit_V_per_m
     run = Run("tune-pid", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
-              options=dict(rule=rule, ultimate_gain=ultimate_gain, ultimate_period_s=ultimate_period))
+              options=dict(rule=rule, ultimate_gain=ultimate_gain, ultimate_period_s=ultimate_period),
+              outputs=[("--out", out)])
     with run:
         check = None
         if ultimate_gain is None:
@@ -643,10 +655,12 @@ def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Pat
         truth = load(rig_file) if rig_file is not None else load_or_default(None)
         if rig_file is not None:
             inputs.append(Path(rig_file))
+    _check_duration(duration, (truth or model).rig.sample_rate_Hz)
     tlist = _parse_targets(targets) if simulate else ()
     run = Run("tune-feedforward", argv, report_dir=report_dir, seed=seed, model=start, model_file=model_file,
               inputs=inputs + [Path(f) for f in files],
-              options=dict(simulate=simulate, law=law, targets_m=list(tlist), rise_s=rise, duration_s=duration))
+              options=dict(simulate=simulate, law=law, targets_m=list(tlist), rise_s=rise, duration_s=duration),
+              outputs=[("--out", out)])
     with run:
         before: dict[str, float] = {}
         after: dict[str, float] = {}
@@ -828,6 +842,8 @@ def cross_coupling_command(*, files: list[Path], simulate: bool, table_7_1: bool
     if not np.isfinite(scale) or scale < 0:
         raise InputError(f"--coupling-scale must be >= 0, got {scale:g}")
     model, inputs = _model_input(model_file)
+    if simulate:
+        _check_duration(duration, model.rig.sample_rate_Hz)
     run = Run("cross-coupling", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
               inputs=inputs + [Path(f) for f in files],
               options=dict(simulate=simulate, table_7_1=table_7_1, coupling_scale=scale))

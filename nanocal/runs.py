@@ -40,6 +40,9 @@ __all__ = [
     "new_figure",
     "Run",
     "PACKAGES",
+    "Terminated",
+    "install_signal_handlers",
+    "received_signal",
 ]
 
 # Packages whose versions every run.json records.
@@ -49,6 +52,78 @@ PACKAGES = ("numpy", "scipy", "control", "numba", "pandas", "matplotlib", "typer
 RESERVED_NAMES = ("run.json", "report.html", "INCOMPLETE")
 
 FIGURE_DPI = 110
+
+
+# ---- interruption ----------------------------------------------------------------------------
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP arrived: raised in the main thread and handled exactly like Ctrl-C.
+
+    Being a KeyboardInterrupt, it unwinds through ``Run.__exit__`` (the ``.partial`` folder gets
+    its ``INCOMPLETE`` file) and ``atomic_write_bytes`` (the temporary file is removed), which a
+    process killed by the default SIGTERM action never does. ``exit_code`` is 128 + the signal
+    number, as a shell reports a process killed by that signal.
+    """
+
+    def __init__(self, signum: int) -> None:
+        import signal
+
+        try:
+            self.signal_name = signal.Signals(signum).name
+        except ValueError:
+            self.signal_name = f"signal {signum}"
+        self.signum = signum
+        self.exit_code = 128 + signum
+        super().__init__(f"received {self.signal_name}")
+
+
+_RECEIVED: int | None = None  # the signal the handler turned into Terminated
+
+
+def received_signal() -> int | None:
+    """The number of the SIGTERM/SIGHUP that interrupted this process (None if none did).
+
+    typer turns any KeyboardInterrupt into exit code 130; the CLI uses this to report
+    128 + the signal number instead (143 for SIGTERM), as a shell does.
+    """
+    return _RECEIVED
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    """The handler: the first signal raises Terminated; a second one while the first unwinds
+    falls back to the default action (the process ends at once, as a double Ctrl-C would)."""
+    global _RECEIVED
+    import signal
+
+    if _RECEIVED is not None:
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+        return
+    _RECEIVED = signum
+    raise Terminated(signum)
+
+
+def install_signal_handlers() -> None:
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` (a KeyboardInterrupt) for the CLI.
+
+    Python raises KeyboardInterrupt for SIGINT, but SIGTERM (``kill``, a batch system's time limit,
+    a closing terminal's SIGHUP) ends the process without unwinding: a report under construction
+    stays ``.partial`` without its ``INCOMPLETE`` note and temporary files stay behind. With these
+    handlers an interrupted run cleans up as for Ctrl-C. Only in the main thread; signals that are
+    ignored or already handled by the embedding program are left alone; calling it again is harmless.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is None:  # SIGHUP does not exist on Windows
+            continue
+        if signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _raise_terminated)
 
 
 # ---- atomic file writing ---------------------------------------------------------------------
@@ -340,6 +415,7 @@ class Run:
         model_file: str | Path | None = None,
         inputs: Iterable[str | Path] = (),
         options: dict[str, Any] | None = None,
+        outputs: Iterable[tuple[str, str | Path | None]] = (),
     ) -> None:
         self.command = command
         self.argv = [str(a) for a in argv]
@@ -353,6 +429,7 @@ class Run:
         self.outputs: list[dict[str, Any]] = []
         self.cwd = Path.cwd()
         self.finished = False
+        self._keep = False  # set when finish() is refused after the work: the partial folder stays
         self._started = _utc_now()
         self.started_utc = _iso(self._started)
         self.finished_utc: str | None = None
@@ -365,6 +442,14 @@ class Run:
             final = given.absolute()
             if not final.name or final.name in (".", ".."):
                 raise InputError(f"--report-dir {given}: not a usable folder name")
+            # files the command writes beside the report must not go into it: the report folder
+            # has to be new when the run publishes it
+            for option, out in outputs:
+                if out is not None and final in (Path(out).absolute(), *Path(out).absolute().parents):
+                    raise InputError(
+                        f"{option} {out}: lies inside the report folder --report-dir {given}, which the run "
+                        "creates itself; write it elsewhere"
+                    )
 
         # 2. the inputs, hashed now (what the run actually read)
         self.inputs: list[dict[str, str]] = []
@@ -461,10 +546,14 @@ class Run:
             _close_figure(fig)
             raise ValueError(f"{filename}: a figure with this name was already added")
         path = self.path_for(filename)
+        import io
+
+        buf = io.BytesIO()
         try:
-            fig.savefig(path, dpi=FIGURE_DPI, format="png")
+            fig.savefig(buf, dpi=FIGURE_DPI, format="png")
         finally:
             _close_figure(fig)
+        atomic_write_bytes(path, buf.getvalue())
         self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
         return path
 
@@ -523,6 +612,7 @@ class Run:
             "inputs": [dict(i) for i in self.inputs],
             "model": None if self.model is None else _model_dict(self.model),
             "model_file": None if self.model_file is None else str(self.model_file),
+            "report_dir": str(self.final_dir),
             "options": self.options,
             "python": platform.python_version(),
             "packages": package_versions(),
@@ -552,6 +642,7 @@ class Run:
             atomic_write_text(self.work_dir / "report.html", page)
             atomic_write_text(self.work_dir / "run.json", run_json)  # last: its presence means done
             if os.path.lexists(self.final_dir):
+                self._keep = True  # the results are complete: keep them in the work folder
                 raise InputError(
                     f"{self.final_dir}: appeared while the run was working; nanocal never overwrites a "
                     f"report — the results are in {self.work_dir}"
@@ -560,6 +651,7 @@ class Run:
                 os.rename(self.work_dir, self.final_dir)
             except OSError as exc:
                 if exc.errno in (errno.EEXIST, errno.ENOTEMPTY) or os.path.lexists(self.final_dir):
+                    self._keep = True
                     raise InputError(
                         f"{self.final_dir}: appeared while the run was working; nanocal never overwrites "
                         f"a report — the results are in {self.work_dir}"
@@ -575,6 +667,8 @@ class Run:
     def _mark_incomplete(self, exc: BaseException | None) -> None:
         if exc is None:
             text = "The run ended without finish(); its results are not complete.\n"
+        elif isinstance(exc, Terminated):
+            text = f"The run was interrupted ({exc.signal_name}).\n"
         elif isinstance(exc, KeyboardInterrupt):
             text = "The run was interrupted (KeyboardInterrupt).\n"
         else:
@@ -593,7 +687,7 @@ class Run:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if not self.finished and isinstance(exc, InputError):
+        if not self.finished and isinstance(exc, InputError) and not self._keep:
             # refused input: nothing was computed, so nothing is left behind
             self._discard()
         elif not self.finished and not (self.work_dir / "INCOMPLETE").exists():

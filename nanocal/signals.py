@@ -155,6 +155,10 @@ def _fs(fs_Hz: Any) -> float:
 def _samples(duration_s: float, fs_Hz: float, option: str) -> int:
     """Number of samples in ``duration_s`` (already validated >= 0); refuse a fraction."""
     n = duration_s * fs_Hz
+    if not math.isfinite(n) or n > MAX_SAMPLES:
+        raise InputError(
+            f"{option} = {duration_s:g} s at {fs_Hz:g} Hz is more than the limit of {MAX_SAMPLES} samples"
+        )
     r = round(n)
     if abs(n - r) > _WHOLE_TOL * max(1.0, abs(n)):
         raise InputError(
@@ -164,10 +168,16 @@ def _samples(duration_s: float, fs_Hz: float, option: str) -> int:
     return int(r)
 
 
+def _count(n: int) -> str:
+    """A sample count for a message: exact up to 10**15, else as d.dde+N (any size of int)."""
+    digits = str(int(n))
+    return digits if len(digits) <= 15 else f"{digits[0]}.{digits[1:3]}e+{len(digits) - 1}"
+
+
 def _check_size(n: int, hint: str) -> None:
     if n > MAX_SAMPLES:
         raise InputError(
-            f"the signal would have {n} samples, more than the limit {MAX_SAMPLES}; {hint}"
+            f"the signal would have {_count(n)} samples, more than the limit {MAX_SAMPLES}; {hint}"
         )
 
 

@@ -435,7 +435,7 @@ def frames(draw):
     t0 = draw(st.floats(-1e3, 1e3, **finite))
     t = t0 + np.arange(n) * h
     if generic:
-        val = st.floats(-1e300, 1e300, **finite)
+        val = st.floats(-data.MAX_ABS_VALUE, data.MAX_ABS_VALUE, **finite)  # beyond: refused, whatever the units
         v_el = p_el = val
     else:
         v_el = st.floats(-10.5, 10.5, **finite)
@@ -448,7 +448,7 @@ def frames(draw):
     cols["position_m"] = x
     cols["voltage_V"] = v
     if draw(st.booleans()):
-        cols["force_N"] = np.array(draw(st.lists(st.floats(width=64, **finite), min_size=n, max_size=n)))
+        cols["force_N"] = np.array(draw(st.lists(st.floats(-data.MAX_ABS_VALUE, data.MAX_ABS_VALUE, **finite), min_size=n, max_size=n)))
     return pd.DataFrame(cols), kind, generic
 
 

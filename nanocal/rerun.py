@@ -1,0 +1,403 @@
+"""Re-run a finished report from its run.json and say whether the results are the same.
+
+``nanocal rerun RUN_JSON`` (the CLI calls :func:`rerun_command`):
+
+1. reads the report's ``run.json`` (the command line, the inputs with their SHA-256, the seed,
+   the results) and refuses it (InputError, exit 2) if it is not a complete nanocal run record;
+2. checks that every recorded input still exists with the recorded SHA-256 (InputError naming the
+   file that is missing or has changed);
+3. re-executes the recorded command line in-process through ``nanocal.cli.main`` inside a new
+   folder (``--report-dir`` or ``reports/<UTC time>-rerun-<id>/``): the re-run's report is its
+   ``report/`` sub-folder and every output the command line names (``--out``, ``--export-only``)
+   gets the same file name inside the new folder, so nothing is overwritten and nothing is written
+   outside it (the command runs with the new folder as its working directory; the inputs are
+   passed by absolute path);
+4. compares the new results and output files with the recorded ones: numbers equal within 1e-12
+   relative, everything else equal, output files byte-identical (SHA-256), after mapping the old
+   output paths onto the new ones. The comparison is written to ``rerun.json`` in the new folder
+   (last: its presence means the re-run is complete) and returned.
+
+A run.json is treated as untrusted: it chooses which command runs and which files are read, but
+never where anything is written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from nanocal.errors import Failure, InputError
+
+__all__ = ["rerun_command", "compare_results", "REL_TOL"]
+
+#: numbers agree when |a - b| <= REL_TOL * max(|a|, |b|)
+REL_TOL = 1e-12
+
+# Options whose value is a file or folder the command writes (replaced by fresh names) ...
+_OUTPUT_OPTIONS = ("--out", "--export-only")
+# ... and options dropped from the recorded command line (the re-run chooses its own).
+_DROPPED_FLAGS = ("--json",)
+_DROPPED_OPTIONS = ("--report-dir",)
+# Commands that write a simulated record to data/<default name> when no --out is given.
+_DEFAULT_RECORD_COMMANDS = ("chirp-test", "prbs-test")
+
+
+# ---- reading and checking the record --------------------------------------------------------------
+
+
+def _load_run_json(run_json: Path) -> dict[str, Any]:
+    try:
+        text = run_json.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{run_json}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{run_json}: is a folder; give the run.json inside a report folder") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{run_json}: cannot read the run record ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{run_json}: not a JSON run record ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{run_json}: not a nanocal run record (expected a JSON object)")
+    for key, kind in (("argv", list), ("command", str), ("inputs", list), ("results", dict)):
+        if not isinstance(meta.get(key), kind):
+            raise InputError(f"{run_json}: not a nanocal run record (no '{key}' {kind.__name__})")
+    if meta.get("complete") is not True:
+        raise InputError(f"{run_json}: the run did not complete; only complete reports can be re-run")
+    argv = meta["argv"]
+    if not argv or not all(isinstance(a, str) for a in argv):
+        raise InputError(f"{run_json}: 'argv' must be the command line as a list of strings")
+    if len(argv) < 2 or argv[1] != meta["command"]:
+        raise InputError(f"{run_json}: 'argv' does not run the recorded command {meta['command']!r}")
+    if meta["command"] == "rerun":
+        raise InputError(f"{run_json}: a re-run record; re-run the original report's run.json instead")
+    return meta
+
+
+def _recorded_cwd(meta: dict[str, Any], run_json: Path) -> Path:
+    cwd = meta.get("cwd")
+    return Path(cwd) if isinstance(cwd, str) and cwd else run_json.absolute().parent
+
+
+def _check_inputs(meta: dict[str, Any], run_json: Path) -> dict[str, Path]:
+    """{recorded path: absolute path} of every input, each checked against its SHA-256."""
+    from nanocal.runs import sha256_file
+
+    cwd = _recorded_cwd(meta, run_json)
+    out: dict[str, Path] = {}
+    for entry in meta["inputs"]:
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str) or not isinstance(entry.get("sha256"), str):
+            raise InputError(f"{run_json}: an entry of 'inputs' has no path and sha256")
+        recorded = entry["path"]
+        path = Path(recorded)
+        if not path.is_absolute():
+            path = cwd / path
+        try:
+            digest = sha256_file(path)
+        except FileNotFoundError:
+            raise InputError(f"{path}: input of {run_json} is missing; it cannot be re-run") from None
+        except IsADirectoryError:
+            raise InputError(f"{path}: input of {run_json} is now a folder; it cannot be re-run") from None
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read the input of {run_json} ({exc.strerror or exc})") from None
+        if digest != entry["sha256"]:
+            raise InputError(
+                f"{path}: input of {run_json} has changed since the run (SHA-256 {digest[:12]}… instead of "
+                f"{entry['sha256'][:12]}…); the results cannot be reproduced from it"
+            )
+        out[recorded] = path.absolute()
+    return out
+
+
+# ---- the new command line -------------------------------------------------------------------------
+
+
+def _safe_name(value: str, fallback: str) -> str:
+    """A plain file name for an output: the recorded name's last component, never a path."""
+    name = Path(value).name if value else ""
+    return name if name not in ("", ".", "..") else fallback
+
+
+def _new_argv(meta: dict[str, Any], folder: Path, inputs: dict[str, Path]) -> tuple[list[str], dict[str, str]]:
+    """(argv for cli.main, {old output path text: new}) for a re-run inside ``folder``."""
+    old = meta["argv"][1:]
+    args: list[str] = []
+    mapping: dict[str, str] = {}
+    used: set[str] = set()
+
+    def fresh(value: str, fallback: str) -> str:
+        name = _safe_name(value, fallback)
+        stem, suffix, k = Path(name).stem, Path(name).suffix, 1
+        while name in used or name == "report" or name == "rerun.json":
+            k += 1
+            name = f"{stem}-{k}{suffix}"
+        used.add(name)
+        new = str(folder / name)
+        mapping[value] = new
+        return new
+
+    i = 0
+    while i < len(old):
+        a = old[i]
+        opt, eq, val = a.partition("=")
+        if a in _DROPPED_FLAGS:
+            i += 1
+            continue
+        if opt in _DROPPED_OPTIONS:
+            i += 1 if eq else 2
+            continue
+        if opt in _OUTPUT_OPTIONS:
+            if eq:
+                args.append(f"{opt}={fresh(val, 'output')}")
+                i += 1
+            else:
+                if i + 1 >= len(old):
+                    raise InputError(f"{opt}: the recorded command line ends without its value")
+                args += [opt, fresh(old[i + 1], "output")]
+                i += 2
+            continue
+        if eq and opt.startswith("--") and val in inputs:
+            args.append(f"{opt}={inputs[val]}")
+        elif a in inputs:
+            args.append(str(inputs[a]))
+        else:
+            args.append(a)
+        i += 1
+
+    command = meta["command"]
+    has = {a.partition("=")[0] for a in old}
+    if command in _DEFAULT_RECORD_COMMANDS and not has & {"--out", "--export-only", "--measured"}:
+        recorded = meta["results"].get("data_file")
+        recorded = recorded if isinstance(recorded, str) else "record.csv"
+        args += ["--out", fresh(recorded, "record.csv")]
+    for recorded, new in list(mapping.items()):  # --export-only X.mat also writes X.csv (and the reverse)
+        for ext in (".mat", ".csv"):
+            mapping.setdefault(str(Path(recorded).with_suffix(ext)), str(Path(new).with_suffix(ext)))
+    for recorded, path in inputs.items():
+        mapping.setdefault(recorded, str(path))
+    args += ["--report-dir", str(folder / "report")]
+    return args, mapping
+
+
+# ---- comparing ------------------------------------------------------------------------------------
+
+
+def _numbers_equal(a: float, b: float, rel: float) -> bool:
+    if a == b:
+        return True
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return abs(a - b) <= rel * max(abs(a), abs(b))
+
+
+def _map_text(text: str, mapping: list[tuple[str, str]]) -> str:
+    """Replace each old path by the new one where it stands as a whole path or a path's leading
+    folder (so 'a.csv' is not replaced inside 'data.csv', and '<report>/x.csv' is)."""
+    import re
+
+    for old, new in mapping:
+        if old and old in text:
+            pattern = r"(?<![\w.\-/])" + re.escape(old) + r"(?![\w\-]|\.\w)"
+            text = re.sub(pattern, lambda _m: new, text)
+    return text
+
+
+def compare_results(recorded: Any, new: Any, *, mapping: dict[str, str] | None = None,
+                    rel: float = REL_TOL, where: str = "results") -> list[dict[str, Any]]:
+    """The differences between two JSON values: numbers within ``rel`` relative, the rest equal.
+
+    Strings of ``recorded`` have every ``mapping`` key replaced by its value first (longest keys
+    first), so that old output paths compare equal to the re-run's. Returns a list of
+    ``{"where": "results.a.b[2]", "recorded": ..., "new": ...}`` (empty when they agree).
+    """
+    pairs = sorted((mapping or {}).items(), key=lambda kv: -len(kv[0]))
+    out: list[dict[str, Any]] = []
+
+    def walk(a: Any, b: Any, path: str) -> None:
+        if isinstance(a, bool) or isinstance(b, bool):
+            if a is not b:
+                out.append({"where": path, "recorded": a, "new": b})
+        elif isinstance(a, (int, float)) and isinstance(b, (int, float)):
+            if not _numbers_equal(a, b, rel):
+                out.append({"where": path, "recorded": a, "new": b})
+        elif isinstance(a, str) and isinstance(b, str):
+            if _map_text(a, pairs) != b:
+                out.append({"where": path, "recorded": a, "new": b})
+        elif isinstance(a, dict) and isinstance(b, dict):
+            for k in a:
+                if k not in b:
+                    out.append({"where": f"{path}.{k}", "recorded": a[k], "new": "<missing>"})
+                else:
+                    walk(a[k], b[k], f"{path}.{k}")
+            for k in b:
+                if k not in a:
+                    out.append({"where": f"{path}.{k}", "recorded": "<missing>", "new": b[k]})
+        elif isinstance(a, list) and isinstance(b, list):
+            if len(a) != len(b):
+                out.append({"where": f"{path}", "recorded": f"{len(a)} items", "new": f"{len(b)} items"})
+            for j, (x, y) in enumerate(zip(a, b)):
+                walk(x, y, f"{path}[{j}]")
+        elif a is None and b is None:
+            pass
+        else:
+            out.append({"where": path, "recorded": a, "new": b})
+
+    walk(recorded, new, where)
+    return out
+
+
+def _compare_outputs(recorded: Any, new: Any) -> list[dict[str, Any]]:
+    """Output files (data and model files the run wrote) must be byte-identical."""
+    rec = recorded if isinstance(recorded, list) else []
+    out: list[dict[str, Any]] = []
+    if len(rec) != len(new):
+        out.append({"where": "outputs", "recorded": f"{len(rec)} files", "new": f"{len(new)} files"})
+    for j, (a, b) in enumerate(zip(rec, new)):
+        a_sha = a.get("sha256") if isinstance(a, dict) else None
+        if a_sha != b.get("sha256"):
+            out.append({"where": f"outputs[{j}] ({b.get('description')})", "recorded": a_sha, "new": b.get("sha256"),
+                        "file": b.get("path")})
+    return out
+
+
+def _environment_changes(recorded: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    changes: dict[str, Any] = {}
+    for key in ("nanocal_version", "python"):
+        if recorded.get(key) != new.get(key):
+            changes[key] = {"recorded": recorded.get(key), "new": new.get(key)}
+    old_p = recorded.get("packages") if isinstance(recorded.get("packages"), dict) else {}
+    for name, version in (new.get("packages") or {}).items():
+        if old_p.get(name) != version:
+            changes[name] = {"recorded": old_p.get(name), "new": version}
+    return changes
+
+
+# ---- running --------------------------------------------------------------------------------------
+
+
+def _new_folder(report_dir: Path | None) -> Path:
+    """Create the re-run's folder (never an existing one) and return its absolute path."""
+    from nanocal import runs
+
+    if report_dir is not None:
+        folder = Path(report_dir).absolute()
+        if os.path.lexists(folder):
+            raise InputError(f"--report-dir {report_dir}: already exists; nanocal never overwrites a report")
+        try:
+            folder.mkdir(parents=True)
+        except OSError as exc:
+            raise InputError(f"--report-dir {report_dir}: cannot create the folder ({exc.strerror or exc})") from None
+        return folder
+    root = Path.cwd().absolute() / "reports"
+    stamp = runs._utc_now().strftime("%Y%m%dT%H%M%SZ")
+    for _ in range(1000):
+        folder = root / f"{stamp}-rerun-{runs._short_id()}"
+        try:
+            folder.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise InputError(f"{root}: cannot create a report folder ({exc.strerror or exc})") from None
+        return folder
+    raise RuntimeError(f"{root}: could not find a free report folder name")  # pragma: no cover
+
+
+def _remove_if_empty(folder: Path) -> None:
+    for p in sorted(folder.rglob("*"), key=lambda p: -len(p.parts)):
+        if p.is_dir():
+            with contextlib.suppress(OSError):
+                p.rmdir()
+    with contextlib.suppress(OSError):
+        folder.rmdir()
+    with contextlib.suppress(OSError):
+        if folder.parent.name == "reports":
+            folder.parent.rmdir()  # only if this run created it and left it empty
+
+
+def _execute(args: list[str], folder: Path) -> tuple[int, str]:
+    """cli.main(args) with the folder as working directory; (exit code, what it wrote to stderr)."""
+    from nanocal import cli
+
+    old_cwd, old_argv = os.getcwd(), sys.argv
+    err = io.StringIO()
+    try:
+        os.chdir(folder)
+        sys.argv = ["nanocal", *args]  # the re-run's run.json records its own command line
+        with contextlib.redirect_stderr(err):
+            code = cli.main(args)
+    finally:
+        sys.argv = old_argv
+        os.chdir(old_cwd)
+    return code, err.getvalue()
+
+
+def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -> dict:
+    """Re-run the report whose run.json is ``run_json`` and compare; see the module docstring.
+
+    Returns ``{"rerun_of": str, "report": str (the re-run's report folder), "folder": str,
+    "identical": bool, "differences": [...], "environment_changes": {...}, "argv": [...]}``.
+    InputError (exit 2) for a bad run.json or changed inputs; Failure (exit 1) if the recorded
+    command fails now.
+    """
+    from nanocal.runs import atomic_write_text, to_jsonable
+
+    run_json = Path(run_json)
+    meta = _load_run_json(run_json)
+    inputs = _check_inputs(meta, run_json)
+    folder = _new_folder(report_dir)
+    args, mapping = _new_argv(meta, folder, inputs)
+    report = folder / "report"
+    code, err = _execute(args, folder)
+    if code != 0:
+        lines = [ln for ln in err.strip().splitlines() if ln.startswith("error:")]
+        reason = lines[-1][len("error:"):].strip() if lines else f"exit code {code}"
+        if code == 130:
+            raise KeyboardInterrupt
+        if code == 2:
+            _remove_if_empty(folder)
+            raise InputError(f"{run_json}: the recorded command is refused now: {reason}")
+        raise Failure(f"{run_json}: the re-run of '{meta['command']}' failed: {reason} (see {folder})")
+    sys.stderr.write(err)  # the re-run's own human output
+
+    new_meta = json.loads((report / "run.json").read_text(encoding="utf-8"))
+    old_report = meta.get("report_dir")
+    if not isinstance(old_report, str):
+        old_report = str(run_json.absolute().parent)
+    mapping = {old_report: str(report), **mapping}
+    differences = compare_results(meta["results"], new_meta["results"], mapping=mapping)
+    differences += compare_results(meta.get("warnings", []), new_meta.get("warnings", []), mapping=mapping,
+                                   where="warnings")
+    differences += _compare_outputs(meta.get("outputs"), new_meta.get("outputs", []))
+    result = {
+        "rerun_of": str(run_json),
+        "report": str(report),
+        "folder": str(folder),
+        "identical": not differences,
+        "differences": differences,
+        "environment_changes": _environment_changes(meta, new_meta),
+        "argv": ["nanocal", *args],
+        "relative_tolerance": REL_TOL,
+    }
+    record = dict(result, rerun_argv=[str(a) for a in argv])
+    atomic_write_text(folder / "rerun.json", json.dumps(to_jsonable(record), indent=2, allow_nan=False) + "\n")
+    return result
+
+
+def render_rerun(console, r: dict) -> None:
+    if r["identical"]:
+        console.print(f"re-run of {r['rerun_of']}: identical results (numbers within {r['relative_tolerance']:g} relative, "
+                      "output files byte for byte)")
+    else:
+        console.print(f"[red]re-run of {r['rerun_of']}: {len(r['differences'])} difference(s)[/red]")
+        for d in r["differences"][:20]:
+            console.print(f"  {d['where']}: recorded {d['recorded']!r}, now {d['new']!r}")
+    for name, change in r["environment_changes"].items():
+        console.print(f"  environment: {name} {change['recorded']} -> {change['new']}")
+    console.print(f"report: {r['report']}")
