@@ -113,8 +113,12 @@ def _friction_state(s, u, p):
 
 
 @njit(cache=True)
-def _rk4_part(s, ua, ub, T, nsub, p, modes, k1, k2, k3, k4, tmp):
-    """Integrate s over a part of duration T whose input ramps linearly from ua to ub."""
+def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
+    """Integrate s over a part of duration T whose input ramps linearly from ua to ub.
+
+    work: (5, n) scratch rows k1, k2, k3, k4, tmp.
+    """
+    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
     n = s.shape[0]
     h = T / nsub
     for j in range(nsub):
@@ -196,6 +200,77 @@ def _rk4_part_scalar(s, ua, ub, T, nsub, p):
     s[0], s[1], s[2] = x, v, i
 
 
+# fast path: the flags of the stage integrator below. No nnan/ninf: the kernels' finiteness
+# checks must keep working. reassoc/contract let LLVM shorten the RK4 stages' dependency chain
+# (the integrator is latency-bound); the results differ from strict IEEE order by rounding only.
+_FAST = {"nsz", "arcp", "contract", "reassoc"}
+
+
+@njit(cache=True, inline="always")
+def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2):
+    """dv/dt of the bare stage for a constant force: everything pre-divided by the mass.
+
+    g = F/m, cm = c/m, kp/kn = k/m by side, np_/nn = errorN EI/m by side (eq. 5.3).
+    """
+    if x >= 0.0:
+        k, ne = kp, np_
+    else:
+        k, ne = kn, nn
+    a = g - k * x
+    if ne != 0.0:
+        a -= ne * x * x * x / (lden + lx2 * x * x)
+    return a - cm * v
+
+
+@njit(cache=True, fastmath=_FAST)
+def _rk4_hold_fast(s, u, T, nsub, p):
+    """_rk4_part_scalar for the common plant: no modes, no friction, no lag, no cross-coupling,
+    input held constant over the part. Same RK4 (same substeps), with the stages rewritten to
+    shorten the dependency chain: x3 = x2 + h^2/4 a1, x4 = x + h v + h^2/2 a2,
+    x' = x + h v + h^2/6 (a1 + a2 + a3), which is the classic RK4 update for x' = v.
+    """
+    lim = p[P_ILIM]
+    cur = p[P_KD] * u
+    if cur > lim:
+        cur = lim
+    elif cur < -lim:
+        cur = -lim
+    im = 1.0 / p[P_M]
+    g = p[P_KF] * cur * im
+    cm = p[P_C] * im
+    kp, kn = p[P_KPOS] * im, p[P_KNEG] * im
+    np_, nn = p[P_NPOS] * p[P_EI] * im, p[P_NNEG] * p[P_EI] * im
+    lden, lx2 = p[P_LDEN], p[P_LX2]
+    x, v = s[0], s[1]
+    h = T / nsub
+    hh = 0.5 * h
+    h6 = h / 6.0
+    hh2 = hh * hh
+    hhh = h * hh
+    hsq6 = h * h / 6.0
+    for _ in range(nsub):
+        a1 = _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2)
+        x2 = x + hh * v
+        v2 = v + hh * a1
+        a2 = _acc_fast(x2, v2, g, cm, kp, kn, np_, nn, lden, lx2)
+        x3 = x2 + hh2 * a1
+        v3 = v + hh * a2
+        a3 = _acc_fast(x3, v3, g, cm, kp, kn, np_, nn, lden, lx2)
+        xh = x + h * v
+        x4 = xh + hhh * a2
+        v4 = v + h * a3
+        a4 = _acc_fast(x4, v4, g, cm, kp, kn, np_, nn, lden, lx2)
+        x = xh + hsq6 * (a1 + a2 + a3)
+        v += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+    s[0], s[1] = x, v
+
+
+@njit(cache=True, inline="always")
+def _fast_plant(p, modes):
+    """True when _rk4_hold_fast applies to this plant (for held inputs)."""
+    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0
+
+
 @njit(cache=True, inline="always")
 def _u(u, j):
     """Input sample j of the (already integer-delayed) sequence; rest (0 V) before the start."""
@@ -223,41 +298,49 @@ def _part_inputs(u, k, frac, foh):
     return mid1, u0, u0, mid2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
-    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
+    # (no row views of `work` here: each view costs atomic reference counting, per sample)
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
     scalar = modes.shape[0] == 0
+    fast = _fast_plant(p, modes)
     if frac > 0.0:
         n1 = max(1, int(math.ceil(nsub * frac)))
-        if scalar:
+        if fast and ua1 == ub1:
+            _rk4_hold_fast(s, ua1, frac * Ts, n1, p)
+        elif scalar:
             _rk4_part_scalar(s, ua1, ub1, frac * Ts, n1, p)
         else:
-            _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, k1, k2, k3, k4, tmp)
+            _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, work)
     n2 = max(1, int(math.ceil(nsub * (1.0 - frac))))
-    if scalar:
+    if fast and ua2 == ub2:
+        _rk4_hold_fast(s, ua2, (1.0 - frac) * Ts, n2, p)
+    elif scalar:
         _rk4_part_scalar(s, ua2, ub2, (1.0 - frac) * Ts, n2, p)
     else:
-        _rk4_part(s, ua2, ub2, (1.0 - frac) * Ts, n2, p, modes, k1, k2, k3, k4, tmp)
+        _rk4_part(s, ua2, ub2, (1.0 - frac) * Ts, n2, p, modes, work)
 
 
 @njit(cache=True)
-def _advance_exact(s, u, k, frac, foh, mats, tmp):
-    """Exact propagation of a linear plant: s <- Phi s + G1 ua + G2 (ub - ua), per part."""
+def _advance_exact(s, u, k, frac, foh, mats, work):
+    """Exact propagation of a linear plant: s <- Phi s + G1 ua + G2 (ub - ua), per part.
+
+    work: scratch, row 0 is used. (Indexed in place: a row view per sample would cost atomic
+    reference counting.)
+    """
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
     n = s.shape[0]
     start = 0 if frac > 0.0 else 1
     for part in range(start, 2):
         ua = ua1 if part == 0 else ua2
         ub = ub1 if part == 0 else ub2
-        M = mats[part]
         for i in range(n):
-            acc = M[i, n] * ua + M[i, n + 1] * (ub - ua)
+            acc = mats[part, i, n] * ua + mats[part, i, n + 1] * (ub - ua)
             for j in range(n):
-                acc += M[i, j] * s[j]
-            tmp[i] = acc
+                acc += mats[part, i, j] * s[j]
+            work[0, i] = acc
         for i in range(n):
-            s[i] = tmp[i]
+            s[i] = work[0, i]
 
 
 @njit(cache=True)
@@ -274,7 +357,7 @@ def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats):
         ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
         force[k] = _force(s, ua1 if frac > 0.0 else ua2, p)
         if exact:
-            _advance_exact(s, u, k, frac, foh, mats, work[0])
+            _advance_exact(s, u, k, frac, foh, mats, work)
         else:
             _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work)
     return out, force
@@ -357,6 +440,7 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
     res = c[C_ENC]
     dstep = c[C_DACSTEP]
     gain = c[C_GAIN]
+    fast = frac == 0.0 and _fast_plant(p, modes)
     for k in range(N):
         # measured point and encoder
         ym = s[0]
@@ -431,7 +515,9 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
             ua = u_amp[jj]
         force[k] = _force(s, ua, p)
         if exact:
-            _advance_exact(s, u_amp, jj, frac, False, mats, work[0])
+            _advance_exact(s, u_amp, jj, frac, False, mats, work)
+        elif fast:  # = _advance_rk4 for an undelayed common plant, without its dispatch
+            _rk4_hold_fast(s, ua, Ts, nsub, p)
         else:
             _advance_rk4(s, u_amp, jj, frac, False, Ts, nsub, p, modes, work)
     return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable
