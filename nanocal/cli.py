@@ -414,6 +414,20 @@ def identify_cmd(
     _emit(results, as_json, identify.render_identify)
 
 
+# ---- bench ---------------------------------------------------------------------------------
+@app.command("bench")
+def bench_cmd(
+    quick: bool = typer.Option(False, "--quick", help="Smaller sizes (about a tenth) for a fast check."),
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Speed against the peers in one run: times [s], ratio = peer / nanocal (> 1: nanocal faster), agreement."""
+    from nanocal import bench
+
+    results = bench.bench_command(quick=quick, report_dir=report_dir, argv=_argv())
+    _emit(results, as_json, bench.render_bench)
+
+
 # ---- rerun ---------------------------------------------------------------------------------
 @app.command("rerun")
 def rerun_cmd(

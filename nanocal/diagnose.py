@@ -30,6 +30,7 @@ import numpy as np
 from nanocal.errors import InputError
 from nanocal.model import Effect, StageModel
 
+READY = False  # set when the search is bounded and tested on every effect (issue 6); nanocal bench checks it
 TRAIN_FRACTION = 0.7
 # a candidate must lower the held-out residual sum of squares by this fraction to be accepted
 MIN_VALIDATION_GAIN = 0.02

@@ -1,0 +1,126 @@
+"""nanocal bench: each case's nanocal side and peer give the same answer (small sizes), and the
+JSON has the CONTRACT's keys. Timings are measured, never asserted."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from nanocal import bench
+from nanocal.runs import to_jsonable
+
+CASE_KEYS = {"name", "nanocal_s", "peer", "peer_s", "ratio", "max_abs_difference"}
+
+
+def _positive(x):
+    return isinstance(x, float) and math.isfinite(x) and x > 0
+
+
+def test_linear_case_agrees_with_forced_response():
+    c = bench.linear_case(3000, repeats=1)
+    assert CASE_KEYS <= set(c) and "linear" in c["name"]
+    assert c["samples"] == 3000
+    assert c["max_abs_difference"] <= 1e-9 * c["peak_response_m"]
+    assert _positive(c["nanocal_s"]) and _positive(c["peer_s"])
+    assert c["ratio"] == pytest.approx(c["peer_s"] / c["nanocal_s"])
+
+
+def test_closed_loop_case_agrees_with_the_python_control_peer():
+    c = bench.closed_loop_case(0.3, repeats=2, peer_repeats=1)
+    assert CASE_KEYS <= set(c) and "closed_loop" in c["name"]
+    assert c["max_abs_difference"] <= bench.CLOSED_LOOP_TOL_M
+    assert c["max_abs_voltage_difference_V"] <= 1e-6
+    assert c["peer_scaled"] is False and c["peer_simulated_s"] == 0.3
+    assert c["real_time_factor"] == pytest.approx(0.3 / c["nanocal_s"])
+
+
+def test_closed_loop_case_scales_a_slow_peer_and_says_so():
+    c = bench.closed_loop_case(2.0, peer_max_s=0.0, repeats=1, peer_repeats=1)
+    assert c["peer_scaled"] is True and c["peer_simulated_s"] == 1.0
+    assert "scaled" in c["note"]
+    assert c["max_abs_difference"] <= bench.CLOSED_LOOP_TOL_M
+
+
+def test_identify_case_peer_reaches_the_same_fit():
+    c = bench.identify_case(8000, repeats=1, peer_repeats=1)
+    assert CASE_KEYS <= set(c) and "identify" in c["name"]
+    fp = c["fit_percent"]
+    assert fp["nanocal"] >= fp["peer"] - 1e-6
+    assert fp["nanocal"] == pytest.approx(fp["peer"], abs=1e-3)
+    assert c["max_relative_parameter_difference"] <= 1e-4
+    truth = np.array(c["parameters"]["truth"])
+    np.testing.assert_allclose(c["parameters"]["nanocal"], truth, rtol=0.02)
+
+
+def test_lsim_peer_recovers_a_noise_free_system():
+    u, _, truth = bench._identify_data(4000)
+    from scipy import signal
+
+    t = np.arange(u.size) / bench.FS_HZ
+    y = signal.lsim((truth[0], [1.0, truth[1], truth[2]]), u, t, interp=False)[1]
+    x, yhat, sol = bench.lsim_output_error_fit(u, y, bench.FS_HZ, truth * np.array(bench.IDENTIFY_PEER_START))
+    np.testing.assert_allclose(x, truth, rtol=1e-6)
+
+
+def test_diagnose_case_without_the_module_is_skipped(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "nanocal.diagnose", None)  # importing it raises ImportError
+    c = bench.diagnose_case(1000, (500, 2000))
+    assert c["skipped"] == "diagnose not available"
+    assert CASE_KEYS <= set(c) and "diagnose" in c["name"]
+
+
+def test_startup_case_runs_both_commands():
+    c = bench.startup_case(runs=1)
+    assert CASE_KEYS <= set(c) and "startup" in c["name"]
+    assert _positive(c["nanocal_s"]) and _positive(c["peer_s"])
+    assert c["overhead_s"] == pytest.approx(c["nanocal_s"] - c["peer_s"])
+
+
+@pytest.fixture
+def tiny(monkeypatch):
+    sizes = {
+        "linear_samples": 2000, "closed_loop_s": 0.2, "closed_loop_peer_max_s": 60.0,
+        "identify_samples": 5000, "diagnose_samples": 1000, "diagnose_growth": (500, 2000), "startup_runs": 1,
+    }
+    monkeypatch.setattr(bench, "QUICK", sizes)
+    monkeypatch.setattr(bench, "REPEATS", 1)
+    # the diagnosis is timed only; here a stand-in keeps the test fast and independent of it
+    monkeypatch.setattr(bench, "diagnose_case", lambda n, growth, repeats=3: {
+        "name": "diagnose", "nanocal_s": None, "peer": "none", "peer_s": None, "ratio": None,
+        "max_abs_difference": None, "skipped": "diagnose not available", "met": None})
+    return sizes
+
+
+def test_bench_command_json_and_report(tmp_path, tiny):
+    r = bench.bench_command(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench", "--quick"])
+    text = json.dumps(to_jsonable(r), allow_nan=False)
+    back = json.loads(text)
+    names = [c["name"] for c in back["cases"]]
+    for word in ("linear", "closed_loop", "identify", "diagnose", "startup"):
+        assert sum(word in n for n in names) == 1, (word, names)
+    for c in back["cases"]:
+        assert CASE_KEYS <= set(c), c
+        if c["nanocal_s"] is not None and c["peer_s"] is not None:
+            assert c["ratio"] == pytest.approx(c["peer_s"] / c["nanocal_s"])
+    rep = tmp_path / "rep"
+    assert back["report"] == str(rep)
+    assert (rep / "run.json").is_file() and (rep / "report.html").is_file() and (rep / "bench_ratios.png").is_file()
+    run = json.loads((rep / "run.json").read_text())
+    assert run["command"] == "bench" and run["results"]["cases"] == back["cases"]
+
+
+def test_render_bench_prints_every_case(tiny, tmp_path):
+    from rich.console import Console
+
+    r = bench.bench_command(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench"])
+    console = Console(record=True, width=200)
+    bench.render_bench(console, r)
+    out = console.export_text()
+    for c in r["cases"]:
+        assert c["name"] in out
+    assert "report:" in out
