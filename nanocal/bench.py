@@ -346,10 +346,15 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 3) -> 
     }
     # nanocal.diagnose is work in progress (issue 6): its search does not yet finish in bounded time
     # on law-spring models, so the case is reported as skipped rather than run
-    if not getattr(__import__("nanocal.diagnose", fromlist=["READY"]), "READY", False):
+    try:
+        from nanocal import diagnose
+    except ImportError:
+        out["skipped"] = "diagnose not available"
+        return out
+    if not getattr(diagnose, "READY", False):
         out["skipped"] = "diagnose is not finished yet (issue 6): not measured"
         return out
-    from nanocal.diagnose import run_diagnosis
+    run_diagnosis = diagnose.run_diagnosis
 
     def once(n):
         rec, model = _diagnose_record(n)

@@ -74,6 +74,14 @@ def test_diagnose_case_without_the_module_is_skipped(monkeypatch):
     assert CASE_KEYS <= set(c) and "diagnose" in c["name"]
 
 
+def test_diagnose_case_is_skipped_while_diagnose_is_unfinished():
+    from nanocal import diagnose
+
+    assert diagnose.READY is False  # flip this test when issue 6 lands
+    c = bench.diagnose_case(1000, (500, 2000))
+    assert c["skipped"].startswith("diagnose is not finished") and c["nanocal_s"] is None
+
+
 def test_startup_case_runs_both_commands():
     c = bench.startup_case(runs=1)
     assert CASE_KEYS <= set(c) and "startup" in c["name"]
