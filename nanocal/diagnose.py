@@ -111,8 +111,18 @@ def _plant_stiffness(base: StageModel) -> float:
     return base.law_small_signal_stiffness() if base.spring == "law" else base.linear.stiffness_N_per_m
 
 
+# internal log-parameters are kept within +-Z_MAX (a factor of e^3 = 20 either way): beyond that a
+# candidate is not a correction of the model any more, and the RK4 substeps would explode
+Z_MAX = 3.0
+
+
+def _clamp(z: float) -> float:
+    return max(-Z_MAX, min(Z_MAX, float(z)))
+
+
 def _lin_build(base: StageModel, z: np.ndarray) -> StageModel:
     """z = 0 is the base model itself; z scales m, c and the plant's stiffness by exp(z)."""
+    z = [_clamp(v) for v in z[:3]]
     lin = base.linear
     m = base.with_linear(mass_kg=lin.mass_kg * math.exp(z[0]), damping_Ns_per_m=max(lin.damping_Ns_per_m, 1e-9) * math.exp(z[1]))
     if z[2] == 0.0:
