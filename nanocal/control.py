@@ -39,9 +39,9 @@ from nanocal.model import Controller, StageModel
 from nanocal.kernels import (
     C_DACSTEP, C_DELAY, C_EI, C_ELN, C_ELP, C_ENC, C_ENN, C_ENP, C_FFMODE, C_GAIN, C_K, C_K0, C_KD, C_KI, C_KP,
     C_L1, C_L2, C_LDEN, C_LOOKAHEAD, C_LX2, C_M, C_C, C_NEWTON, C_NSTIFF, C_VEL, C_VMAX, N_C,
-    P_ILIM, P_KD, _closed_loop_kernel, _observe,
+    _closed_loop_kernel, _observe,
 )
-from nanocal.simulate import Plant, _part_matrices, _substeps, amplifier_noise, compile_plant, linear_state_space
+from nanocal.simulate import Plant, amplifier_noise, compile_plant, integration_setup, split_delay
 
 # Table 4.3 (L1, L2)
 OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}
@@ -209,20 +209,11 @@ def simulate_closed_loop(
     plant: Plant = compile_plant(plant_model, cross_coupling=cross_coupling)
     N = refs.position_m.size
     noise = np.zeros(N) if ideal else amplifier_noise(N, plant_model, seed)
-    nd = int(math.floor(plant.delay_s / Ts + 1e-12))
-    frac = plant.delay_s / Ts - nd
-    frac = 0.0 if frac < 1e-12 else frac
-    # the exact path has no current limit: use it only when the DAC cannot drive the amplifier
-    # into its limit (with noise margin)
+    nd, frac = split_delay(plant, Ts)
+    # the DAC's range bounds the command (noise margin added): the exact path only where the
+    # amplifier's current limit cannot be reached
     u_max = plant_model.rig.dac_range_V + 6 * plant_model.rig.amplifier_noise_V_rms
-    exact = plant.linear and u_max * plant.p[P_KD] <= plant.p[P_ILIM]
-    if exact:
-        Aa, Bb = linear_state_space(plant)
-        mats = np.stack([_part_matrices(Aa, Bb, frac * Ts), _part_matrices(Aa, Bb, (1 - frac) * Ts)])
-        nsub = 1
-    else:
-        mats = np.zeros((2, plant.n_state, plant.n_state + 2))
-        nsub = _substeps(plant, Ts)
+    exact, mats, nsub = integration_setup(plant, Ts, frac, u_max)
     y, xt, vt, vh, u, f, unstable = _closed_loop_kernel(
         np.ascontiguousarray(refs.position_m), np.ascontiguousarray(refs.velocity_mps),
         np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, plant.modes, exact, mats, nsub, nd, frac,

@@ -31,7 +31,6 @@ existing file unless asked.
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import re
 import warnings
@@ -858,13 +857,11 @@ def write_record(path: str | Path, record_or_frame: Any, *, overwrite: bool = Fa
 
 def sha256_file(path: str | Path) -> str:
     """Hex SHA-256 of a file's bytes (InputError naming the file if it cannot be read)."""
-    h = hashlib.sha256()
+    from nanocal.runs import sha256_file as _sha256
+
     try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        return _sha256(path)
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
-    return h.hexdigest()

@@ -694,8 +694,6 @@ def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Pat
             # after: predicted by simulating the same steps with the tuned law as truth and in the controller
             tl = [float(r.reference_m[-1]) for r in records]
             for rec, t in zip(records, tl):
-                from nanocal.control import simulate_closed_loop  # noqa: F401
-
                 e = rec.reference_m - rec.position_m
                 i = int(np.argmax(np.abs(e)))
                 before[_target_key(t)] = float(100 * e[i] / abs(t))

@@ -210,6 +210,27 @@ def amplifier_noise(n: int, model: StageModel, seed: int | None) -> np.ndarray:
     return np.random.default_rng(seed).normal(0.0, sigma, n)
 
 
+def split_delay(plant: Plant, Ts: float) -> tuple[int, float]:
+    """The plant's delay as (whole samples, fraction of a sample)."""
+    nd = int(math.floor(plant.delay_s / Ts + 1e-12))
+    frac = plant.delay_s / Ts - nd
+    return nd, (0.0 if frac < 1e-12 else frac)
+
+
+def integration_setup(plant: Plant, Ts: float, frac: float, max_abs_input_V: float,
+                      substeps: int | None = None) -> tuple[bool, np.ndarray, int]:
+    """(exact, part matrices, RK4 substeps) for a plant driven with inputs up to max_abs_input_V.
+
+    The exact path (matrix exponential) serves linear plants whose current limit the input cannot
+    reach; everything else is integrated by RK4.
+    """
+    exact = plant.linear and max_abs_input_V * plant.p[P_KD] <= plant.p[P_ILIM]
+    if exact:
+        A, B = linear_state_space(plant)
+        return True, np.stack([_part_matrices(A, B, frac * Ts), _part_matrices(A, B, (1 - frac) * Ts)]), 1
+    return False, np.zeros((2, plant.n_state, plant.n_state + 2)), substeps or _substeps(plant, Ts)
+
+
 def propagate(
     plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -218,24 +239,12 @@ def propagate(
     Returns (states at the sample times, shape (N, n_state); force at each sample [N]).
     """
     u = np.ascontiguousarray(u_V, dtype=float)
-    nd = int(math.floor(plant.delay_s / Ts + 1e-12))
-    frac = plant.delay_s / Ts - nd
-    if frac < 1e-12:
-        frac = 0.0
+    nd, frac = split_delay(plant, Ts)
     if nd:
         u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
     foh = intersample == "foh"
-    kd = plant.p[P_KD]
-    lim_active = np.max(np.abs(u)) * kd > plant.p[P_ILIM] if u.size else False
-    exact = plant.linear and not lim_active
     s0 = np.zeros(plant.n_state)
-    if exact:
-        A, B = linear_state_space(plant)
-        mats = np.stack([_part_matrices(A, B, frac * Ts), _part_matrices(A, B, (1 - frac) * Ts)])
-        nsub = 1
-    else:
-        mats = np.zeros((2, plant.n_state, plant.n_state + 2))
-        nsub = substeps or _substeps(plant, Ts)
+    exact, mats, nsub = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps)
     return _open_loop_kernel(u, s0, Ts, frac, foh, nsub, plant.p, plant.modes, exact, mats)
 
 

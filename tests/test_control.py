@@ -11,7 +11,6 @@ import pytest
 from nanocal.control import (
     OBSERVER_GAINS,
     observe,
-    references_from_position,
     simulate_closed_loop,
     step_references,
     ultimate_by_margin,
