@@ -330,7 +330,11 @@ def _diagnose_record(n_samples: int, seed: int = 3):
     return rec, default_model().replace(spring="linear")
 
 
-def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 3) -> dict:
+GOAL_DIAGNOSE_EXPONENT = 1.1
+GOAL_DIAGNOSE_S = 30.0  # an absolute time: the one goal issue 6 states as such (reported, never asserted)
+
+
+def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> dict:
     out: dict[str, Any] = {
         "name": "diagnose",
         "description": f"diagnose with the full catalogue, {n_samples} samples; growth {growth[0]} -> {growth[1]} samples",
@@ -341,11 +345,9 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 3) -> 
         "ratio": None,
         "max_abs_difference": None,
         "samples": int(n_samples),
-        "goal": "time and growth exponent (reported)",
+        "goal": f"growth exponent <= {GOAL_DIAGNOSE_EXPONENT} (and 60 000 samples in under {GOAL_DIAGNOSE_S:g} s, issue 6)",
         "met": None,
     }
-    # nanocal.diagnose is work in progress (issue 6): its search does not yet finish in bounded time
-    # on law-spring models, so the case is reported as skipped rather than run
     try:
         from nanocal import diagnose
     except ImportError:
@@ -373,6 +375,7 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 3) -> 
     out["repeats"] = {"nanocal": r_main}
     out["growth_times_s"] = {str(growth[0]): t_a, str(growth[1]): t_b}
     out["growth_exponent"] = math.log(t_b / t_a) / math.log(growth[1] / growth[0])
+    out["met"] = bool(out["growth_exponent"] <= GOAL_DIAGNOSE_EXPONENT and (n_samples != 60_000 or t_main < GOAL_DIAGNOSE_S))
     out["effects_found"] = [e.get("effect") for e in getattr(diag, "effects", [])]
     return out
 

@@ -414,6 +414,30 @@ def identify_cmd(
     _emit(results, as_json, identify.render_identify)
 
 
+# ---- diagnose ------------------------------------------------------------------------------
+@app.command("diagnose")
+def diagnose_cmd(
+    measured: list[Path] = typer.Argument(..., help="Measured records (time_s [s], voltage_V [V], position_m [m]; open or closed loop): the model is driven with their voltage_V.", dir_okay=False),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the diagnosed model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
+    max_effects: int = typer.Option(4, "--max-effects", help="Stop after adding this many effects (1 to 8)."),
+    intersample: Intersample = IntersampleOpt,
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    model: Optional[Path] = ModelOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Where do model and measurement disagree, which effect is missing (CONTRACT vocabulary), and how much does adding it close the gap (fit %)."""
+    _finite(locals())
+    from nanocal import diagnose
+
+    results = diagnose.diagnose_command(
+        files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
+        model_file=model, max_effects=max_effects, report_dir=report_dir, argv=_argv(),
+    )
+    _emit(results, as_json, diagnose.render_diagnose)
+
+
 # ---- bench ---------------------------------------------------------------------------------
 @app.command("bench")
 def bench_cmd(

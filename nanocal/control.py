@@ -213,10 +213,11 @@ def simulate_closed_loop(
     # the DAC's range bounds the command (noise margin added): the exact path only where the
     # amplifier's current limit cannot be reached
     u_max = plant_model.rig.dac_range_V + 6 * plant_model.rig.amplifier_noise_V_rms
-    exact, mats, nsub = integration_setup(plant, Ts, frac, u_max)
+    ig = integration_setup(plant, Ts, frac, u_max)
     y, xt, vt, vh, u, f, unstable = _closed_loop_kernel(
         np.ascontiguousarray(refs.position_m), np.ascontiguousarray(refs.velocity_mps),
-        np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, plant.modes, exact, mats, nsub, nd, frac,
+        np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, ig.stage_modes, ig.exact, ig.mats,
+        ig.substeps, nd, frac, ig.mode_mats,
     )
     d = ctrl.computation_delay_samples
     at_amp = np.concatenate([np.zeros(d), u[: u.size - d]]) if d else u.copy()

@@ -1,8 +1,4 @@
-"""WORK IN PROGRESS (issue 6, not yet wired into the CLI): the search below works but is too slow on
-law-spring models (the RK4 path; the actuator_lag candidate forces many substeps) and is not yet
-tested on every effect of the vocabulary.
-
-Diagnosis: where do the model and the measurements disagree, which effect is missing, and how
+"""Diagnosis: where do the model and the measurements disagree, which effect is missing, and how
 much does adding it close the gap (the workflow the thesis did by hand in chapters 5 and 6).
 
 1. The model is simulated with each record's measured input (ideal instruments: the record already
@@ -11,10 +7,14 @@ much does adding it close the gap (the workflow the thesis did by hand in chapte
    force against x), by velocity sign and by time. These figures are the evidence in the report
    and give each candidate its starting values.
 3. Every effect of the vocabulary is fitted together with the linear parameters (m, c, k) by
-   simulation error on the first 70 % of each record (the training part). The candidate with the
-   lowest BIC = N ln(RSS/N) + p ln N wins if it also improves the held-out last 30 % enough.
-   It is added and the loop repeats until no candidate helps: then `[]` means the remaining
-   residual is what the data cannot tell from noise.
+   simulation error on the first 70 % of each record (the training part): screened on its first
+   samples, the best refitted on the whole training part. The candidate with the lowest
+   BIC = N ln(RSS/N) + p ln N wins if it also lowers the held-out last 30 %'s error enough. RSS is
+   that of the innovations of an AR noise model fitted to the residual (the rig's noise enters at
+   the input and is coloured by the stage; BIC on raw output errors would count fitted noise as
+   evidence). The winner is added, every added effect and m, c, k are refitted together, and the
+   loop repeats until no candidate helps: then `[]` means the remaining residual is what the data
+   cannot tell from noise.
 `linear_mismatch` is the answer when re-fitting m, c and k alone closes the gap; it updates the
 model's linear part (it is not stored as an effect, since the model then is right).
 """
@@ -30,7 +30,7 @@ import numpy as np
 from nanocal.errors import InputError
 from nanocal.model import Effect, StageModel
 
-READY = False  # set when the search is bounded and tested on every effect (issue 6); nanocal bench checks it
+READY = True  # nanocal bench measures the diagnosis when it is ready
 TRAIN_FRACTION = 0.7
 # a candidate must lower the held-out residual sum of squares by this fraction to be accepted
 MIN_VALIDATION_GAIN = 0.02
@@ -104,6 +104,7 @@ class Candidate:
     # None when the data can decide, else the statement why not
     precondition: Callable[["Evidence", StageModel], str | None]
     refit_linear: bool = True  # m, c, k are fitted with it
+    own_from: int = 3  # z[own_from:] are the effect's own parameters (z[:3] scale m, c, k)
 
 
 def _plant_stiffness(base: StageModel) -> float:
@@ -141,8 +142,9 @@ def _with_effect(model: StageModel, effect: Effect) -> StageModel:
     return model.with_effects(keep + [effect])
 
 
-def _make_candidates(generic: bool) -> list[Candidate]:
+def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candidate]:
     cands: list[Candidate] = []
+    peaks = list(ev.residual_peaks_Hz) if ev is not None else []
 
     def lin_only(base, z):
         return _lin_build(base, z[:3])
@@ -155,6 +157,9 @@ def _make_candidates(generic: bool) -> list[Candidate]:
         m = _lin_build(base, z[:3])
         fs_nyq = base.rig.sample_rate_Hz / 2
         f = min(math.exp(z[3]), 0.9 * fs_nyq)
+        if peaks:  # the mode stays by the residual peak that pointed to it (within a factor 1.4)
+            near = min(peaks, key=lambda pk: abs(math.log(f / pk)))
+            f = min(max(f, near / 1.4), near * 1.4)
         return _with_effect(m, Effect("resonance", {"frequency_hz": f, "damping_ratio": min(math.exp(z[4]), 5.0),
                                                    "weight": min(math.exp(z[5]), 100.0)}))
 
@@ -187,14 +192,18 @@ def _make_candidates(generic: bool) -> list[Candidate]:
                            lambda b, z: {"delay_s": float(z[3]) ** 2}, lambda ev, m: None))
 
     # actuator lag [s] (log)
-    tau_min = 0.2e-3  # a lag much shorter than the sample time is invisible at the sample rate
+    # a lag shorter than a fifth of the sample time looks, at the sample rate, like a pure delay of
+    # the same length (which time_delay covers, fractions of a sample included); the bound also
+    # keeps the RK4 substeps of a stiff current equation few
+    def lag_tau(base, z):
+        return 0.2 / base.rig.sample_rate_Hz + float(z[3]) ** 2
 
     def lag_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("actuator_lag", {"time_constant_s": tau_min + math.exp(z[3])}))
+        return _with_effect(_lin_build(base, z[:3]), Effect("actuator_lag", {"time_constant_s": lag_tau(base, z)}))
 
     cands.append(Candidate("actuator_lag", 4, lag_build,
-                           lambda ev, m: [np.array([0, 0, 0, math.log(t)]) for t in (3e-4, 1.5e-3, 5e-3)],
-                           lambda b, z: {"time_constant_s": tau_min + math.exp(z[3])}, lambda ev, m: None))
+                           lambda ev, m: [np.array([0, 0, 0, math.sqrt(q / m.rig.sample_rate_Hz)]) for q in (0.5, 3.0)],
+                           lambda b, z: {"time_constant_s": lag_tau(b, z)}, lambda ev, m: None))
 
     # Coulomb friction [N], by the square root
     def fric_build(base, z):
@@ -251,7 +260,7 @@ def _make_candidates(generic: bool) -> list[Candidate]:
         return None
 
     cands.append(Candidate("asymmetric_stiffness", 4, asym_build, asym_starts,
-                           lambda b, z: dict(asym_build(b, z).effects[-1].params), asym_pre))
+                           lambda b, z: dict(asym_build(b, z).effects[-1].params), asym_pre, own_from=2))
     return cands
 
 
@@ -295,7 +304,10 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     nper = int(min(max(256, e_all.size // 16), 8192))
     f, pe = signal.welch(e_all, fs, nperseg=min(nper, e_all.size))
     _, pu = signal.welch(u_all, fs, nperseg=min(nper, u_all.size))
-    band = pu > 1e-3 * np.max(pu)
+    # excited band: where the input's spectrum is within 30 dB of its typical level (a strong slow
+    # sine must not hide the broadband part)
+    ref = np.quantile(pu[f > 1.0], 0.75) if (f > 1.0).any() else np.max(pu)
+    band = pu > 1e-3 * ref
     f_lo = float(f[band][0]) if band.any() else 0.0
     f_hi = float(f[band][-1]) if band.any() else fs / 2
     sel = band & (f > 1.0)
@@ -377,6 +389,35 @@ class CandidateFit:
     statement: str | None = None
 
 
+AR_ORDER = 24  # the noise model: residuals are whitened by an AR fit of this order before the BIC
+
+
+def whitened_rss(e: np.ndarray, order: int = AR_ORDER) -> tuple[float, int]:
+    """Sum of squares of the one-step prediction errors of an AR(order) fit to the residual e.
+
+    The rig's noise enters at the amplifier input, so the output-error residual of a right model is
+    coloured (shaped by the plant's resonance). BIC on the raw residual then mistakes fitted noise
+    for evidence; on the innovations of an AR noise model (a prediction-error criterion) it does not.
+    Returns (innovation sum of squares, number of innovations).
+    """
+    e = np.asarray(e, dtype=float)
+    n = e.size
+    if n <= 4 * order:
+        return float(e @ e), n
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    lags = sliding_window_view(e[:-1], order)[:, ::-1]  # row t: e[t+order-1], ..., e[t]
+    target = e[order:]
+    coef, *_ = np.linalg.lstsq(lags, target, rcond=None)
+    w = target - lags @ coef
+    return float(w @ w), int(target.size)
+
+
+def _bic(e: np.ndarray, p: int) -> float:
+    rss, n = whitened_rss(e)
+    return n * math.log(max(rss, 1e-300) / n) + p * math.log(n)
+
+
 def _residuals(model: StageModel, segs: list[Segment], n_use: list[int], intersample: str) -> np.ndarray:
     """Training residuals over the first n_use samples of each segment."""
     return np.concatenate([s.y[:n] - simulate(model, s, n, intersample) for s, n in zip(segs, n_use)])
@@ -390,7 +431,7 @@ def _scores(model, segs, intersample):
     yv = np.concatenate([s.y_val for s in segs])
     ft = np.concatenate([f[: s.n_train] for s, f in zip(segs, full)])
     fv = np.concatenate([f[s.n_train:] for s, f in zip(segs, full)])
-    return float(rt @ rt), float(rv @ rv), fit_percent(yt, ft), fit_percent(yv, fv), full
+    return float(rt @ rt), float(rv @ rv), fit_percent(yt, ft), fit_percent(yv, fv), full, rt
 
 
 def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Segment], intersample: str, *,
@@ -417,6 +458,7 @@ def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Se
         return np.where(np.isfinite(r), r, 1e3)
 
     best = None
+    best_r = None
     for z0 in ([z_start] if z_start is not None else cand.starts(ev, base)):
         try:
             sol = least_squares(resid, z0, method="trf", diff_step=1e-4, max_nfev=max_nfev, ftol=1e-7, xtol=1e-7)
@@ -424,6 +466,7 @@ def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Se
             continue
         if best is None or sol.cost < best.cost:
             best = sol
+            best_r = sol.fun * scale
     if best is None:
         return None
     z = best.x
@@ -431,11 +474,11 @@ def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Se
     p = cand.n_params
     if screen_samples is not None:
         rss = 2 * best.cost * scale**2
-        bic = n_total * math.log(max(rss, 1e-300) / n_total) + p * math.log(n_total)
+        bic = _bic(best_r, p)
         return CandidateFit(cand.name, cand.report(base, z), {}, rss, float("nan"), n_total, p, bic,
                             float("nan"), float("nan"), model), z
-    rss_t, rss_v, ft, fv, _ = _scores(model, segs, intersample)
-    bic = n_total * math.log(max(rss_t, 1e-300) / n_total) + p * math.log(n_total)
+    rss_t, rss_v, ft, fv, _, rt = _scores(model, segs, intersample)
+    bic = _bic(rt, p)
     # one standard deviation of each reported parameter from the Jacobian at the optimum
     unc = {}
     try:
@@ -457,6 +500,9 @@ def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Se
 
 SCREEN_SAMPLES = 8000  # per record, for ranking the candidates
 N_REFINE = 2  # the best candidates refitted on the whole training part
+CLEAR_SCREEN_MARGIN = 200.0  # screening BIC lead beyond which the runner-up is not refitted
+MIN_SAMPLES = 2000
+SCREEN_NFEV = 20  # function evaluations per starting point when screening (a ranking, not the answer)
 
 
 # ---- the loop ----------------------------------------------------------------------------------
@@ -478,9 +524,135 @@ class Diagnosis:
     yhat_after: list[np.ndarray]
 
 
+@dataclass
+class _Accepted:
+    cand: Candidate
+    z_own: np.ndarray  # the effect's own internal parameters
+    signature: str
+    fit_before: float
+    fit_after: float
+
+
+def _linear_log_ratio(orig: StageModel, cur: StageModel) -> np.ndarray:
+    """z of _lin_build that takes orig's linear part to cur's."""
+    return np.array([math.log(cur.linear.mass_kg / orig.linear.mass_kg),
+                     math.log(max(cur.linear.damping_Ns_per_m, 1e-9) / max(orig.linear.damping_Ns_per_m, 1e-9)),
+                     math.log(_plant_stiffness(cur) / _plant_stiffness(orig))])
+
+
+class _Composite:
+    """The model with every accepted effect, as one function of one parameter vector
+    w = [free linear log-scales] + [each effect's own parameters], for the joint refit."""
+
+    def __init__(self, orig: StageModel, accepted: list[_Accepted]):
+        self.orig = orig
+        self.accepted = accepted
+        # an effect that sets the stiffness itself (asymmetric) leaves the common k-scale free of meaning
+        self.lin_free = [0, 1] if any(a.cand.own_from < 3 for a in accepted) else [0, 1, 2]
+        self.sizes = [a.cand.n_params - a.cand.own_from for a in accepted]
+
+    def build(self, w: np.ndarray) -> StageModel:
+        zl = np.zeros(3)
+        zl[self.lin_free] = w[: len(self.lin_free)]
+        m = _lin_build(self.orig, zl)
+        i = len(self.lin_free)
+        for a, k in zip(self.accepted, self.sizes):
+            zz = np.zeros(a.cand.n_params)
+            zz[a.cand.own_from:] = w[i: i + k]
+            i += k
+            m = a.cand.build(m, zz)
+        return m
+
+    def start(self, current: StageModel) -> np.ndarray:
+        zl = _linear_log_ratio(self.orig, current)[self.lin_free]
+        own = []
+        for a in self.accepted:
+            z = np.array(a.z_own, dtype=float)
+            if a.cand.own_from < 3:  # asymmetric: relative to the model's k, now the original one
+                k0 = self.orig.linear.stiffness_N_per_m
+                e = current.effect("asymmetric_stiffness")
+                z = np.array([math.log(e.params["stiffness_positive_N_per_m"] / k0),
+                              math.log(e.params["stiffness_negative_N_per_m"] / k0)])
+            own.append(z)
+        return np.concatenate([zl] + own)
+
+    def reported(self, model: StageModel) -> list[dict]:
+        """Each accepted effect's parameters as the model holds them (in acceptance order)."""
+        out, seen = [], {}
+        for a in self.accepted:
+            if a.cand.name == "linear_mismatch":
+                out.append({"mass_kg": model.linear.mass_kg, "damping_Ns_per_m": model.linear.damping_Ns_per_m,
+                            "stiffness_N_per_m": _plant_stiffness(model)})
+                continue
+            same = [e for e in model.effects if e.name == a.cand.name]
+            j = seen.get(a.cand.name, 0)
+            seen[a.cand.name] = j + 1
+            # resonances were appended in order after the ones the model had before the diagnosis
+            n_before = sum(1 for e in self.orig.effects if e.name == a.cand.name)
+            out.append(dict(same[n_before + j].params if a.cand.name == "resonance" else same[-1].params))
+        return out
+
+
+def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageModel, segs: list[Segment],
+                 intersample: str, max_nfev: int = 60):
+    """Refit the linear part and every accepted effect together (an effect fitted before the next one
+    was found has absorbed part of it). Returns (model, params per effect, uncertainty per effect)."""
+    from scipy.optimize import least_squares
+
+    comp = _Composite(orig, accepted)
+    n_use = [s.n_train for s in segs]
+    scale = float(np.std(np.concatenate([s.y_train for s in segs]))) or 1.0
+    n_total = sum(n_use)
+
+    def resid(w):
+        try:
+            m = comp.build(w)
+        except (ValueError, InputError):
+            return np.full(n_total, 1e3)
+        r = _residuals(m, segs, n_use, intersample) / scale
+        return np.where(np.isfinite(r), r, 1e3)
+
+    w0 = comp.start(current)
+    sol = least_squares(resid, w0, method="trf", diff_step=1e-4, max_nfev=max_nfev, ftol=1e-8, xtol=1e-8)
+    w = sol.x if sol.cost <= 0.5 * float(resid(w0) @ resid(w0)) else w0
+    model = comp.build(w)
+    params = comp.reported(model)
+    unc = _uncertainty(sol.jac, sol.cost * scale**2 / scale**2, n_total,
+                       lambda ww: comp.reported(comp.build(ww)), w)
+    return model, params, unc
+
+
+def _uncertainty(J: np.ndarray, cost: float, n: int, report, w: np.ndarray) -> list[dict]:
+    """One standard deviation of every reported parameter, from the Jacobian at the optimum
+    (white-residual formula; the residual here is the scaled one the fit used)."""
+    p = w.size
+    try:
+        s2 = 2 * cost / max(n - p, 1)
+        cov = np.linalg.pinv(J.T @ J) * s2
+        base = report(w)
+        grads = []
+        for i in range(p):
+            dw = np.zeros(p)
+            dw[i] = 1e-6
+            grads.append(report(w + dw))
+        out = []
+        for k, eff in enumerate(base):
+            d = {}
+            for key, val in eff.items():
+                g = np.array([(grads[i][k][key] - val) / 1e-6 for i in range(p)])
+                d[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
+            out.append(d)
+        return out
+    except (np.linalg.LinAlgError, ValueError, KeyError, IndexError):
+        return [{} for _ in report(w)]
+
+
 def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersample: str = "zoh",
                   max_effects: int = 4, progress=None) -> Diagnosis:
-    """Find the effects the model misses in the records (see the module docstring)."""
+    """Find the effects the model misses in the records (see the module docstring).
+
+    progress: called with a short text after each candidate fit (for a progress bar).
+    """
     segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
     fs = segs[0].fs
     if any(abs(s.fs - fs) > 1e-9 * fs for s in segs):
@@ -489,28 +661,28 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
         model = model.with_rig(sample_rate_Hz=fs)
     undecidable: list[str] = []
     for s in segs:
-        if np.ptp(s.u) == 0:
-            raise InputError(f"{s.name}: the input is constant; nothing can be decided from a record that does not excite the stage")
-        f_n = model.linear.natural_frequency_rad_s / (2 * math.pi)
-        if s.u.size / fs < 5 / f_n:
-            raise InputError(f"{s.name}: {s.u.size / fs:.3g} s is shorter than five periods of the {f_n:.3g} Hz mode; too short to diagnose")
-    _, _, _, _, yhat0 = _scores(model, segs, intersample)
+        check_record(s, model, generic)
+    if generic:
+        undecidable.append("cubic_stiffness is the CBPM flexure's term of eq. 5.3; it is not tested on a --generic record")
+    _, _, _, _, yhat0, _ = _scores(model, segs, intersample)
     y_all = np.concatenate([s.y for s in segs])
     fit0 = fit_percent(y_all, np.concatenate(yhat0))
     ev0 = gather_evidence(model, segs, yhat0)
-    cands = _make_candidates(generic)
     current = model
-    rss_t, rss_v, _, _, yhat = _scores(current, segs, intersample)
-    n_train = sum(s.n_train for s in segs)
-    bic_cur = n_train * math.log(max(rss_t, 1e-300) / n_train)
-    effects: list[dict] = []
+    rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
+    bic_cur = _bic(rt, 0)
+    p_cur = 0
+    accepted: list[_Accepted] = []
+    params: list[dict] = []
+    unc: list[dict] = []
     iterations: list[dict] = []
     ev = ev0
     tried_statements = set()
     for it in range(max_effects):
+        cands = _make_candidates(generic, ev)
         screened = []
         for cand in cands:
-            if any(e["effect"] == cand.name for e in effects) and cand.name != "resonance":
+            if any(a.cand.name == cand.name for a in accepted) and cand.name != "resonance":
                 continue
             why = cand.precondition(ev, current)
             if why is not None:
@@ -518,53 +690,90 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
                     undecidable.append(why)
                     tried_statements.add(why)
                 continue
-            got = fit_candidate(cand, current, ev, segs, intersample, screen_samples=SCREEN_SAMPLES)
+            got = fit_candidate(cand, current, ev, segs, intersample, screen_samples=SCREEN_SAMPLES,
+                                max_nfev=SCREEN_NFEV)
             if progress is not None:
-                progress()
+                progress(f"screened {cand.name}")
             if got is not None:
                 screened.append((got[0].bic, cand, got[1]))
         screened.sort(key=lambda t: t[0])
         fits = []
-        for _, cand, z in screened[:N_REFINE]:
+        # refit the best on the whole training part; the runner-up too unless screening left no doubt
+        n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
+        refit = screened[:n_ref]
+        # re-fitting m, c, k alone is the simplest explanation: always a contender (every other
+        # candidate nests it, so it decides when an effect's own parameters add nothing)
+        refit += [t for t in screened[n_ref:] if t[1].name == "linear_mismatch"]
+        for _, cand, z in refit:
             got = fit_candidate(cand, current, ev, segs, intersample, z_start=z)
+            if progress is not None:
+                progress(f"refitted {cand.name}")
             if got is not None:
-                fits.append(got[0])
+                fits.append((got[0], cand, got[1]))
         if not fits:
             iterations.append({"iteration": it + 1, "candidates": [], "chosen": None})
             break
-        fits.sort(key=lambda c: c.bic)
-        best = fits[0]
+        fits.sort(key=lambda t: t[0].bic)
+        best, best_cand, best_z = fits[0]
+        simplest = [t for t in fits if t[1].name == "linear_mismatch"]
+        if simplest and best_cand.name != "linear_mismatch" and simplest[0][0].bic - best.bic < MIN_BIC_GAIN:
+            best, best_cand, best_z = simplest[0]  # not significantly worse, and fewer parameters
+        # the BIC of the current model carries its own parameters: compare like with like
+        delta_bic = best.bic + p_cur * math.log(best.n_train) - bic_cur
         val_gain = 1.0 - best.rss_val / rss_v if rss_v > 0 else 0.0
-        accepted = (bic_cur - best.bic) > MIN_BIC_GAIN and val_gain > MIN_VALIDATION_GAIN
+        accepted_now = -delta_bic > MIN_BIC_GAIN and val_gain > MIN_VALIDATION_GAIN
         iterations.append({
             "iteration": it + 1,
-            "screened": [{"effect": c.name, "bic_screen": b, "params": c2} for b, c, c2 in
-                         [(b, cd, cd.report(current, z)) for b, cd, z in screened]],
-            "candidates": [{"effect": c.name, "bic": c.bic, "delta_bic": c.bic - bic_cur, "fit_train_percent": c.fit_train,
-                            "fit_validation_percent": c.fit_val,
-                            "validation_gain": 1.0 - c.rss_val / rss_v if rss_v > 0 else 0.0, "params": c.params,
-                            "uncertainty": c.uncertainty}
-                           for c in fits],
-            "chosen": best.name if accepted else None,
+            "screened": [{"effect": cd.name, "bic_screen": b, "params": cd.report(current, z)} for b, cd, z in screened],
+            "candidates": [{"effect": c.name, "delta_bic": c.bic + p_cur * math.log(c.n_train) - bic_cur,
+                            "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
+                            "validation_gain": 1.0 - c.rss_val / rss_v if rss_v > 0 else 0.0, "params": c.params}
+                           for c, _, _ in fits],
+            "chosen": best.name if accepted_now else None,
         })
-        if not accepted:
+        if not accepted_now:
             break
         before_fit = fit_percent(y_all, np.concatenate(yhat))
-        current = best.model
-        rss_t, rss_v, _, _, yhat = _scores(current, segs, intersample)
-        bic_cur = best.bic
-        after_fit = fit_percent(y_all, np.concatenate(yhat))
-        effects.append({"effect": best.name, "params": best.params, "uncertainty": best.uncertainty,
-                        "fit_percent": {"before": before_fit, "after": after_fit},
-                        "signature": _signature(best.name, ev)})
+        accepted.append(_Accepted(best_cand, np.asarray(best_z[best_cand.own_from:], dtype=float),
+                                  _signature(best.name, ev, best.params), before_fit, float("nan")))
+        current, params, unc = _joint_refit(model, accepted, best.model, segs, intersample)
+        if progress is not None:
+            progress("joint refit")
+        rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
+        p_cur = len(_Composite(model, accepted).lin_free) + sum(_Composite(model, accepted).sizes)
+        bic_cur = _bic(rt, p_cur)
+        accepted[-1].fit_after = fit_percent(y_all, np.concatenate(yhat))
+        iterations[-1]["after_joint_refit"] = {"fit_percent": accepted[-1].fit_after, "params": params}
         ev = gather_evidence(current, segs, yhat)
+    effects = [{"effect": a.cand.name, "params": pr, "uncertainty": un,
+                "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature}
+               for a, pr, un in zip(accepted, params, unc)]
     fit1 = fit_percent(y_all, np.concatenate(yhat))
     return Diagnosis(model, current, effects, fit0, fit1, iterations, ev0, ev, undecidable, segs, yhat0, yhat)
 
 
-def _signature(name: str, ev: Evidence) -> str:
+WEAK_COUNTS = 20  # a record whose position moves less than this many encoder counts rms is too weak
+
+
+def check_record(s: Segment, model: StageModel, generic: bool = False) -> None:
+    """Refuse records from which nothing can be decided."""
+    fs = s.fs
+    if np.ptp(s.u) == 0:
+        raise InputError(f"{s.name}: the input is constant; nothing can be decided from a record that does not excite the stage")
+    if not generic and np.std(s.y) < WEAK_COUNTS * model.rig.encoder_resolution_m:
+        raise InputError(f"{s.name}: too weakly excited to diagnose: position_m moves {np.std(s.y) * 1e9:.3g} nm rms, under "
+                         f"{WEAK_COUNTS} encoder counts; nothing can be told from quantisation noise (drive it harder)")
+    f_n = model.linear.natural_frequency_rad_s / (2 * math.pi)
+    if s.u.size / fs < 5 / f_n or s.u.size < MIN_SAMPLES:
+        raise InputError(f"{s.name}: {s.u.size} samples ({s.u.size / fs:.3g} s) is too short to diagnose: at least "
+                         f"{MIN_SAMPLES} samples and five periods of the {f_n:.3g} Hz mode are needed")
+
+
+def _signature(name: str, ev: Evidence, params: dict) -> str:
     if name == "resonance":
-        return f"a peak in the residual spectrum near {', '.join(f'{f:.4g} Hz' for f in ev.residual_peaks_Hz[:2])}"
+        f = params["frequency_hz"]
+        near = min(ev.residual_peaks_Hz, key=lambda pk: abs(pk - f)) if ev.residual_peaks_Hz else f
+        return f"a peak in the residual spectrum near {near:.4g} Hz (the mode was fitted at {f:.4g} Hz)"
     if name == "coulomb_friction":
         return (f"the residual force follows the velocity's sign (mean {ev.by_velocity['mean_residual_force_positive_v_N']:+.3g} N "
                 f"for v > 0, {ev.by_velocity['mean_residual_force_negative_v_N']:+.3g} N for v < 0)")
@@ -577,3 +786,194 @@ def _signature(name: str, ev: Evidence) -> str:
     if name in ("time_delay", "actuator_lag"):
         return "a phase lag growing with frequency in the residual (the model leads the measurement)"
     return "a broadband residual that re-fitting m, c and k removes"
+
+
+# ---- the command -------------------------------------------------------------------------------
+
+
+def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_columns: str | None,
+                     model_file, max_effects: int, report_dir, argv: list[str], records=None,
+                     model: StageModel | None = None, show_progress: bool = True) -> dict:
+    """`nanocal diagnose`: read the records, run the diagnosis, write the model file and the report.
+
+    records/model: given directly by `nanocal calibrate` (in memory, from its virtual rig).
+    """
+    from pathlib import Path
+
+    from nanocal.pipeline import _model_input, _progress_console, read_records
+    from nanocal.runs import Run
+
+    intersample = str(getattr(intersample, "value", intersample))
+    if intersample not in ("zoh", "foh"):
+        raise InputError(f"--intersample must be zoh or foh, got {intersample!r}")
+    if not isinstance(max_effects, int) or max_effects < 1 or max_effects > 8:
+        raise InputError(f"--max-effects must be a whole number from 1 to 8, got {max_effects!r}")
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    inputs = []
+    if model is None:
+        model, inputs = _model_input(model_file)
+    if records is None:
+        if not files:
+            raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
+        records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
+    run = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
+              inputs=[Path(f) for f in files] + inputs,
+              options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
+                           max_effects=max_effects, out=None if out is None else str(out)),
+              outputs=[("--out", out)])
+    with run:
+        if show_progress:
+            from rich.progress import Progress
+
+            with Progress(transient=True, console=_progress_console()) as prog:
+                task = prog.add_task("diagnose", total=None)
+                d = run_diagnosis(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
+                                  progress=lambda text: prog.update(task, description=f"diagnose: {text}", advance=1))
+        else:
+            d = run_diagnosis(records, model, generic=generic, intersample=intersample, max_effects=max_effects)
+        if out is not None:
+            d.model_after.save(out)
+            run.add_output(out, "diagnosed stage model")
+            model_path = Path(out)
+        else:
+            d.model_after.save(run.path_for("diagnosed_model.toml"))
+            run.add_output(run.path_for("diagnosed_model.toml"), "diagnosed stage model")
+            model_path = run.final_path_for("diagnosed_model.toml")
+        results = diagnosis_results(d)
+        results["model_file"] = str(model_path)
+        _tables(run, d, results)
+        diagnosis_figures(run, d, generic)
+        run.results = results
+        folder = run.finish()
+    return dict(results, report=str(folder), warnings=list(run.warnings))
+
+
+def diagnosis_results(d: Diagnosis) -> dict:
+    def clean(it):
+        return {k: v for k, v in it.items()}
+
+    return {
+        "effects": [{"effect": e["effect"], "params": e["params"], "uncertainty": e["uncertainty"],
+                     "fit_percent": e["fit_percent"], "signature": e["signature"]} for e in d.effects],
+        "fit_percent": {"before": d.fit_before, "after": d.fit_after},
+        "iterations": [clean(it) for it in d.iterations],
+        "undecidable": list(d.undecidable),
+        "evidence": {
+            "residual_peaks_Hz": d.evidence_before.residual_peaks_Hz,
+            "excited_band_Hz": list(d.evidence_before.excited_band_Hz),
+            "max_abs_position_m": d.evidence_before.max_abs_x,
+            "residual_force_by_velocity_sign_N": d.evidence_before.by_velocity,
+            "residual_rms_by_time_m": d.evidence_before.by_time["segment_rms_m"],
+        },
+        "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train} for s in d.segments],
+        "criterion": {"bic": "N ln(innovation RSS / N) + p ln N, residuals whitened by an AR(%d) noise model" % AR_ORDER,
+                      "min_bic_gain": MIN_BIC_GAIN, "min_validation_gain": MIN_VALIDATION_GAIN,
+                      "train_fraction": TRAIN_FRACTION},
+    }
+
+
+def _tables(run, d: Diagnosis, r: dict) -> None:
+    rows = []
+    for e in d.effects:
+        for k, v in e["params"].items():
+            rows.append([e["effect"], k, v, e["uncertainty"].get(k, float("nan")), e["fit_percent"]["before"],
+                         e["fit_percent"]["after"]])
+    if rows:
+        run.add_table("Effects added (in the order found)", ["effect", "parameter [SI]", "estimate", "standard deviation",
+                                                             "fit before [%]", "fit after [%]"], rows,
+                      note="all parameters refitted together with m, c, k after each addition; standard deviations "
+                           "from the Jacobian with white residuals (a lower bound when the noise is coloured)")
+    else:
+        run.add_text("Effects added", "none: no candidate explains the gap better than noise (by BIC on whitened "
+                                      "residuals, confirmed on the held-out part) — the model explains the data.")
+    for e in d.effects:
+        run.add_text(f"Why {e['effect']}", e["signature"])
+    run.add_table("Fit (MATLAB compare, all records)", ["", "fit [%]"],
+                  [["model as given", d.fit_before], ["diagnosed model", d.fit_after]])
+    for it in d.iterations:
+        cand_rows = [[c["effect"], c["delta_bic"], c["fit_train_percent"], c["fit_validation_percent"],
+                      c["validation_gain"]] for c in it.get("candidates", [])]
+        scr = ", ".join(f"{s['effect']} ({s['bic_screen']:.0f})" for s in it.get("screened", []))
+        run.add_table(f"Iteration {it['iteration']}: chosen {it['chosen'] or 'none'}",
+                      ["candidate (refitted)", "ΔBIC", "fit training [%]", "fit validation [%]", "validation gain"],
+                      cand_rows, note=f"screening BIC on the first {SCREEN_SAMPLES} samples: {scr}")
+    if d.undecidable:
+        run.add_text("What these records cannot decide", " ".join(f"- {u}" for u in d.undecidable))
+
+
+def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
+    from scipy import signal
+
+    from nanocal.runs import new_figure
+
+    ys, yunit = (1.0, "record units") if generic else (1e6, "µm")
+    s0 = d.segments[0]
+    t = np.arange(s0.y.size) / s0.fs
+    yb, ya = d.yhat_before[0], d.yhat_after[0]
+    fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(t, s0.y * ys, "b-", lw=0.6, label="measured")
+    axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
+    axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model")
+    axes[0].set_ylabel(f"position_m [{yunit}]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(t, (s0.y - yb) * ys, "r-", lw=0.5)
+    axes[1].set_ylabel(f"residual before [{yunit}]")
+    axes[2].plot(t, (s0.y - ya) * ys, "g-", lw=0.5)
+    axes[2].set_ylabel(f"residual after [{yunit}]")
+    axes[2].set_xlabel("time_s [s]")
+    for ax in axes:
+        ax.axvline(s0.n_train / s0.fs, color="k", lw=0.5, ls=":")
+    run.add_figure(fig, "measured_vs_simulated", "Measured and simulated, before and after",
+                   f"{s0.name}: the dotted line separates the training part (first {TRAIN_FRACTION:.0%}) from the "
+                   f"held-out part. Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
+    fig, ax = new_figure(1, 1, figsize=(8, 4))
+    eb = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_before)])
+    ea = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_after)])
+    nper = int(min(max(256, eb.size // 16), 8192))
+    f, pb = signal.welch(eb * ys, s0.fs, nperseg=min(nper, eb.size))
+    _, pa = signal.welch(ea * ys, s0.fs, nperseg=min(nper, ea.size))
+    ax.semilogy(f, pb, "r-", lw=0.7, label="before")
+    ax.semilogy(f, pa, "g-", lw=0.7, label="after")
+    for pk in d.evidence_before.residual_peaks_Hz:
+        ax.axvline(pk, color="r", lw=0.4, ls=":")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"residual PSD [{yunit}²/Hz]")
+    ax.legend(fontsize=8)
+    run.add_figure(fig, "residual_spectrum", "Residual spectrum before and after",
+                   "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.")
+    fig, axes = new_figure(1, 2, figsize=(9, 4))
+    for ev, colour, label in ((d.evidence_before, "r", "before"), (d.evidence_after, "g", "after")):
+        bp = ev.by_position
+        axes[0].plot(np.array(bp["x_centres_m"]) * (1.0 if generic else 1e3), bp["mean_residual_force_N"], colour + "o-",
+                     ms=3, lw=0.8, label=label)
+        bv = ev.by_velocity
+        axes[1].bar([0 if label == "before" else 0.35, 1 if label == "before" else 1.35],
+                    [bv["mean_residual_force_negative_v_N"], bv["mean_residual_force_positive_v_N"]], width=0.3,
+                    color=colour, label=label)
+    axes[0].set_xlabel("position [record units]" if generic else "position [mm]")
+    axes[0].set_ylabel("mean residual force [N]")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xticks([0.17, 1.17], ["v < 0", "v > 0"])
+    axes[1].set_ylabel("mean residual force [N]")
+    axes[1].legend(fontsize=8)
+    run.add_figure(fig, "residual_vs_position_velocity", "Residual force against position and velocity sign",
+                   "Residual force = kf kd u − m a − c v − F_spring(x) of the model, from the measured motion "
+                   "(numerical derivatives), in ten position bins and by the velocity's sign: a slope means a "
+                   "stiffness error, a cubic shape hardening, a step at v = 0 friction.")
+
+
+def render_diagnose(console, r: dict) -> None:
+    if not r["effects"]:
+        console.print("effects: [] (no candidate explains the gap better than noise)")
+    for e in r["effects"]:
+        ps = ", ".join(f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}" for k, v in e["params"].items())
+        console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
+    fp = r["fit_percent"]
+    console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %")
+    for u in r.get("undecidable", []):
+        console.print(f"cannot decide: {u}")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"model file: {r['model_file']}")
+    console.print(f"report: {r['report']}")

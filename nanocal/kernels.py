@@ -343,8 +343,33 @@ def _advance_exact(s, u, k, frac, foh, mats, work):
             s[i] = work[0, i]
 
 
+@njit(cache=True, inline="always")
+def _advance_modes(s, wa1, wb1, wa2, wb2, frac, mm):
+    """Exact update of the extra modes over one interval.
+
+    The modes of the modal sum are linear and driven only by the actuator force, not by the
+    stage's state. Without a lag that force is algebraic in the input and w is the force [N];
+    with a lag (and a current limit out of reach) the force is kf*i with i linear in the input,
+    w is the input [V] and the current i enters too. mm[part, mode] holds the rows
+    [Phi_qq, Phi_qq', Phi_qi, G1, G2] of q and q' and (row 2) of i, for w ramping over the part.
+    Call it before the stage is advanced: it starts from the current s[2] at the interval's start.
+    """
+    start = 0 if frac > 0.0 else 1
+    i0 = s[2]
+    for part in range(start, 2):
+        wa = wa1 if part == 0 else wa2
+        dw = (wb1 if part == 0 else wb2) - wa
+        for j in range(mm.shape[1]):
+            q = s[3 + 2 * j]
+            qd = s[4 + 2 * j]
+            r = mm[part, j]
+            s[3 + 2 * j] = r[0, 0] * q + r[0, 1] * qd + r[0, 2] * i0 + r[0, 3] * wa + r[0, 4] * dw
+            s[4 + 2 * j] = r[1, 0] * q + r[1, 1] * qd + r[1, 2] * i0 + r[1, 3] * wa + r[1, 4] * dw
+        i0 = mm[part, 0, 2, 2] * i0 + mm[part, 0, 2, 3] * wa + mm[part, 0, 2, 4] * dw
+
+
 @njit(cache=True)
-def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats):
+def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats, mm):
     N = u.shape[0]
     n = s0.shape[0]
     out = np.empty((N, n))
@@ -359,6 +384,11 @@ def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats):
         if exact:
             _advance_exact(s, u, k, frac, foh, mats, work)
         else:
+            if mm.shape[1] > 0:  # before the stage (reads the current at the interval's start)
+                if p[P_TAU] > 0.0:
+                    _advance_modes(s, ua1, ub1, ua2, ub2, frac, mm)
+                else:
+                    _advance_modes(s, _force(s, ua1, p), _force(s, ub1, p), _force(s, ua2, p), _force(s, ub2, p), frac, mm)
             _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work)
     return out, force
 
@@ -417,9 +447,10 @@ def _observe(y, a, L1, L2, Ts):
 
 
 @njit(cache=True)
-def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac):
+def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac, mm):
     N = X.shape[0]
-    n = 3 + 2 * modes.shape[0]
+    nm = max(modes.shape[0], mm.shape[1])  # mm: modes advanced apart from the stage
+    n = 3 + 2 * nm
     s = np.zeros(n)
     work = np.empty((5, n))
     d = int(c[C_DELAY])
@@ -445,7 +476,7 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
         # measured point and encoder
         ym = s[0]
         vm = s[1]
-        for j in range(modes.shape[0]):
+        for j in range(nm):
             ym += s[3 + 2 * j]
             vm += s[4 + 2 * j]
         xtrue[k] = ym
@@ -514,6 +545,14 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
         elif jj >= 0:
             ua = u_amp[jj]
         force[k] = _force(s, ua, p)
+        if not exact and mm.shape[1] > 0:
+            ub = ua
+            if frac > 0.0:
+                ub = u_amp[jj] if jj >= 0 else 0.0
+            if p[P_TAU] > 0.0:
+                _advance_modes(s, ua, ua, ub, ub, frac, mm)
+            else:
+                _advance_modes(s, force[k], force[k], _force(s, ub, p), _force(s, ub, p), frac, mm)
         if exact:
             _advance_exact(s, u_amp, jj, frac, False, mats, work)
         elif fast:  # = _advance_rk4 for an undelayed common plant, without its dispatch

@@ -152,12 +152,14 @@ def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 ACCURACY_OMEGA_H = 0.1
 
 
-def _substeps(plant: Plant, Ts: float) -> int:
+def _substeps(plant: Plant, Ts: float, with_modes: bool = True) -> int:
     p = plant.p
     rates = [math.sqrt(max(p[P_KPOS], p[P_KNEG], 1e-30) / p[P_M]), p[P_C] / p[P_M]]
-    rates += [w for w in plant.modes[:, 0]]
+    if with_modes:
+        rates += [w for w in plant.modes[:, 0]]
     if p[P_TAU] > 0:
-        rates.append(1.0 / p[P_TAU])
+        # a first-order decay needs only h <= 0.3 tau for 2e-5 relative error a step
+        rates.append(ACCURACY_OMEGA_H / (0.3 * p[P_TAU]))
     # hardening spring: stiffness at ~2 mm is at most ~4x the linear one for the thesis law
     if p[P_NPOS] or p[P_NNEG]:
         x = 2e-3
@@ -217,18 +219,68 @@ def split_delay(plant: Plant, Ts: float) -> tuple[int, float]:
     return nd, (0.0 if frac < 1e-12 else frac)
 
 
+_NO_MODES = np.zeros((0, 3))
+
+
+@dataclass(frozen=True)
+class Integration:
+    """How the kernels integrate a plant: exactly, or by RK4 with the extra modes apart."""
+
+    exact: bool
+    mats: np.ndarray  # exact path: [Phi | G1 | G2] per part
+    substeps: int  # RK4 substeps per sample
+    stage_modes: np.ndarray  # the modes RK4 integrates with the stage (none when split off)
+    mode_mats: np.ndarray  # (2, n_modes, 3, 5): modes advanced exactly, apart from the stage
+
+    def kernel_args(self) -> tuple:
+        return self.exact, self.mats, self.substeps, self.stage_modes, self.mode_mats
+
+
+def _mode_matrices(plant: Plant, Ts: float, frac: float) -> np.ndarray:
+    """Per part and mode: the exact update of (q, q') and of the current i (see _advance_modes)."""
+    p = plant.p
+    tau = p[P_TAU]
+    out = np.zeros((2, plant.modes.shape[0], 3, 5))
+    for j, (w, z, wt) in enumerate(plant.modes):
+        if tau > 0:  # state (q, q', i), input u [V]: q'' = weight kf i / m - ..., i' = (kd u - i) / tau
+            A = np.array([[0.0, 1.0, 0.0], [-w * w, -2.0 * z * w, wt * p[P_KF] / p[P_M]], [0.0, 0.0, -1.0 / tau]])
+            B = np.array([0.0, 0.0, p[P_KD] / tau])
+        else:  # state (q, q'), input F [N]
+            A = np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]])
+            B = np.array([0.0, wt / p[P_M]])
+        n = A.shape[0]
+        for part, T in enumerate((frac * Ts, (1.0 - frac) * Ts)):
+            M = _part_matrices(A, B, T)  # [Phi | G1 | G2]
+            for row in range(n):
+                out[part, j, row, :2] = M[row, :2]
+                if n == 3:
+                    out[part, j, row, 2] = M[row, 2]
+                out[part, j, row, 3:] = M[row, n:]
+    return out
+
+
 def integration_setup(plant: Plant, Ts: float, frac: float, max_abs_input_V: float,
-                      substeps: int | None = None) -> tuple[bool, np.ndarray, int]:
-    """(exact, part matrices, RK4 substeps) for a plant driven with inputs up to max_abs_input_V.
+                      substeps: int | None = None, foh: bool = False) -> Integration:
+    """How to integrate a plant driven with inputs up to max_abs_input_V.
 
     The exact path (matrix exponential) serves linear plants whose current limit the input cannot
-    reach; everything else is integrated by RK4.
+    reach; everything else is integrated by RK4. The extra modes are driven by the actuator force
+    alone; when that force is algebraic in the input (no actuator lag; with FOH also no clipping
+    within a sample) they are advanced exactly and the RK4 substeps follow the stage alone.
     """
-    exact = plant.linear and max_abs_input_V * plant.p[P_KD] <= plant.p[P_ILIM]
-    if exact:
+    reach_limit = max_abs_input_V * plant.p[P_KD] > plant.p[P_ILIM]
+    n = plant.n_state
+    if plant.linear and not reach_limit:
         A, B = linear_state_space(plant)
-        return True, np.stack([_part_matrices(A, B, frac * Ts), _part_matrices(A, B, (1 - frac) * Ts)]), 1
-    return False, np.zeros((2, plant.n_state, plant.n_state + 2)), substeps or _substeps(plant, Ts)
+        mats = np.stack([_part_matrices(A, B, frac * Ts), _part_matrices(A, B, (1 - frac) * Ts)])
+        return Integration(True, mats, 1, plant.modes, np.zeros((2, 0, 3, 5)))
+    no_mats = np.zeros((2, n, n + 2))
+    # the modes are linear in the input when the force is (no clipping) or is algebraic in it (no lag, ZOH)
+    split = plant.modes.shape[0] > 0 and (not reach_limit or (plant.p[P_TAU] == 0.0 and not foh))
+    if split:
+        return Integration(False, no_mats, substeps or _substeps(plant, Ts, with_modes=False), _NO_MODES,
+                           _mode_matrices(plant, Ts, frac))
+    return Integration(False, no_mats, substeps or _substeps(plant, Ts), plant.modes, np.zeros((2, 0, 3, 5)))
 
 
 def propagate(
@@ -244,8 +296,8 @@ def propagate(
         u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
     foh = intersample == "foh"
     s0 = np.zeros(plant.n_state)
-    exact, mats, nsub = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps)
-    return _open_loop_kernel(u, s0, Ts, frac, foh, nsub, plant.p, plant.modes, exact, mats)
+    ig = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps, foh)
+    return _open_loop_kernel(u, s0, Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
 
 
 def measured_point(plant: Plant, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -324,3 +324,70 @@ def test_sine_sweeps_jump_at_the_harmonic_balance_fold_points():
     assert w_down == pytest.approx(w_low, rel=0.03)  # down-sweep jumps up at the lower fold
     # and a drive with a single branch gives no jump: up and down sweeps peak at the same place
     assert len(flexure.duffing_fold_points(m.linear.gain_N_per_V * 0.05, *coeffs)) == 0
+
+
+# --- the extra modes advanced apart from a nonlinear stage -----------------------------------
+
+def _general_path(model, u, intersample="zoh", substeps=None):
+    """The same simulation with every mode integrated by RK4 together with the stage."""
+    from nanocal.kernels import _open_loop_kernel
+    from nanocal.simulate import _substeps, compile_plant, measured_point, split_delay
+
+    plant = compile_plant(model)
+    Ts = model.rig.sample_time_s
+    nd, frac = split_delay(plant, Ts)
+    uu = np.concatenate([np.zeros(nd), u[:-nd]]) if nd else np.ascontiguousarray(u, float)
+    n = plant.n_state
+    nsub = substeps or 4 * _substeps(plant, Ts)
+    states, _ = _open_loop_kernel(uu, np.zeros(n), Ts, frac, intersample == "foh", nsub, plant.p, plant.modes,
+                                  False, np.zeros((2, n, n + 2)), np.zeros((2, 0, 3, 5)))
+    return measured_point(plant, states)[0]
+
+
+@pytest.mark.parametrize("extra, intersample", [
+    ([Effect("cubic_stiffness", {"errorN": 3.1})], "zoh"),
+    ([Effect("cubic_stiffness", {"errorN": 3.1})], "foh"),
+    ([Effect("coulomb_friction", {"force_N": 0.4})], "zoh"),
+    ([Effect("cubic_stiffness", {"errorN": 3.1}), Effect("actuator_lag", {"time_constant_s": 0.9e-3})], "zoh"),
+    ([Effect("cubic_stiffness", {"errorN": 3.1}), Effect("actuator_lag", {"time_constant_s": 0.9e-3}),
+      Effect("time_delay", {"delay_s": 1.37e-3})], "foh"),
+    ([Effect("saturation", {"limit_A": 1.1}), Effect("time_delay", {"delay_s": 0.6e-3})], "zoh"),
+])
+def test_modes_advanced_apart_from_a_nonlinear_stage_match_joint_rk4(extra, intersample):
+    """The split (exact modes, RK4 stage) agrees with integrating everything by RK4 on a fine grid."""
+    from nanocal.simulate import compile_plant, integration_setup
+
+    model = default_model().with_effects([Effect("resonance", {"frequency_hz": 151.0, "damping_ratio": 0.02, "weight": 0.05}),
+                                          Effect("resonance", {"frequency_hz": 88.0, "damping_ratio": 0.03, "weight": 0.02})] + extra)
+    rng = np.random.default_rng(4)
+    u = ss.lfilter(*ss.butter(2, 0.3), rng.normal(0, 2.0, 4000)) + 1.5 * np.sin(2 * np.pi * 3 * np.arange(4000) * 1e-3)
+    ig = integration_setup(compile_plant(model), 1e-3, 0.37, float(np.max(np.abs(u))), foh=intersample == "foh")
+    assert ig.mode_mats.shape[1] == 2 and ig.stage_modes.shape[0] == 0  # the split is taken
+    # both converged (the law's kink at x = 0 makes RK4 converge slowly, whichever the path)
+    split = simulate_open_loop(model, u, ideal=True, intersample=intersample, substeps=160).position_m
+    ref = _general_path(model, u, intersample, substeps=160)
+    assert np.max(np.abs(split - ref)) < 1e-5 * np.max(np.abs(ref))
+
+
+def test_closed_loop_with_a_mode_split_matches_joint_rk4(monkeypatch):
+    import nanocal.control as ctl
+    from nanocal.simulate import Integration
+
+    model = default_model().with_effects([Effect("resonance", {"frequency_hz": 171.0, "damping_ratio": 0.02, "weight": 0.03})])
+    refs = ctl.step_references(0.5e-3, rise_s=0.1, duration_s=0.5, fs_Hz=1000.0)
+    real = ctl.integration_setup
+    monkeypatch.setattr(ctl, "integration_setup", lambda plant, Ts, frac, umax, substeps=None, foh=False:
+                        real(plant, Ts, frac, umax, 160, foh))
+    a = ctl.simulate_closed_loop(model, refs, seed=3)
+
+    def joint(plant, Ts, frac, umax, substeps=None, foh=False):
+        ig = real(plant, Ts, frac, umax, 160, foh)
+        assert ig.mode_mats.shape[1] == 1  # the split was taken in the first run
+        from nanocal.simulate import _substeps
+        n = plant.n_state
+        return Integration(False, np.zeros((2, n, n + 2)), ig.substeps, plant.modes, np.zeros((2, 0, 3, 5))) \
+            if not ig.exact else ig
+
+    monkeypatch.setattr(ctl, "integration_setup", joint)
+    b = ctl.simulate_closed_loop(model, refs, seed=3)
+    assert np.max(np.abs(a.true_position_m - b.true_position_m)) < 1e-5 * 0.5e-3
