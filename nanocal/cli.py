@@ -438,6 +438,29 @@ def diagnose_cmd(
     _emit(results, as_json, diagnose.render_diagnose)
 
 
+# ---- calibrate -----------------------------------------------------------------------------
+@app.command("calibrate")
+def calibrate_cmd(
+    data: Optional[Path] = typer.Option(None, "--data", help="Folder of measured records: prbs*.csv (open loop, working), chirp*.csv (open loop, validation), steps/*.csv (closed-loop steps), optional wide*.csv (open loop, wide range) and closed_chirp*.csv. Default: the built-in virtual rig.", file_okay=False),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="Virtual rig's truth (model TOML). Default: nanocal/resources/virtual_rig.toml.", dir_okay=False),
+    rig_mass: Optional[float] = typer.Option(None, "--rig-mass", help="Virtual rig's true mass [kg] (overrides the rig file)."),
+    rig_damping: Optional[float] = typer.Option(None, "--rig-damping", help="Virtual rig's true damping [N s/m]."),
+    rig_resonance: Optional[float] = typer.Option(None, "--rig-resonance", help="Virtual rig's base-frame mode frequency [Hz]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write the calibrated model here (TOML; never overwritten).", dir_okay=False),
+    seed: int = SeedOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """The whole calibration: PRBS + chirp -> identify -> tune-pid -> steps -> tune-feedforward -> closed-loop chirp -> diagnose -> final model."""
+    _finite(locals())
+    from nanocal import calibrate
+
+    results = calibrate.calibrate_command(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
+                                          rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir,
+                                          argv=_argv())
+    _emit(results, as_json, calibrate.render_calibrate)
+
+
 # ---- bench ---------------------------------------------------------------------------------
 @app.command("bench")
 def bench_cmd(

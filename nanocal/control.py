@@ -312,8 +312,8 @@ def _oscillation(model: StageModel, K: float, seconds: float = 3.0):
 
 def _growth(model: StageModel, K: float) -> float:
     t, dev = _oscillation(model, K)
-    if not np.all(np.isfinite(dev)):
-        return 1.0
+    if not np.all(np.isfinite(dev)) or np.max(np.abs(dev)) > 1e-4:
+        return 1.0  # diverged (or grew until the DAC's range clipped it: 100 times the 1 um step)
     n = t.size
     a = np.max(np.abs(dev[n // 3: 2 * n // 3]))
     b = np.max(np.abs(dev[2 * n // 3:]))

@@ -121,6 +121,11 @@ def _clamp(z: float) -> float:
     return max(-Z_MAX, min(Z_MAX, float(z)))
 
 
+def _clamp_exp(z: float) -> float:
+    """An absolute log-parameter kept where exp() stays finite."""
+    return max(-60.0, min(60.0, float(z)))
+
+
 def _lin_build(base: StageModel, z: np.ndarray) -> StageModel:
     """z = 0 is the base model itself; z scales m, c and the plant's stiffness by exp(z)."""
     z = [_clamp(v) for v in z[:3]]
@@ -156,12 +161,12 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
     def res_build(base, z):
         m = _lin_build(base, z[:3])
         fs_nyq = base.rig.sample_rate_Hz / 2
-        f = min(math.exp(z[3]), 0.9 * fs_nyq)
+        f = min(math.exp(min(z[3], 30.0)), 0.9 * fs_nyq)
         if peaks:  # the mode stays by the residual peak that pointed to it (within a factor 1.4)
             near = min(peaks, key=lambda pk: abs(math.log(f / pk)))
             f = min(max(f, near / 1.4), near * 1.4)
-        return _with_effect(m, Effect("resonance", {"frequency_hz": f, "damping_ratio": min(math.exp(z[4]), 5.0),
-                                                   "weight": min(math.exp(z[5]), 100.0)}))
+        return _with_effect(m, Effect("resonance", {"frequency_hz": f, "damping_ratio": min(math.exp(min(z[4], 30.0)), 5.0),
+                                                   "weight": min(math.exp(min(z[5], 30.0)), 100.0)}))
 
     def res_starts(ev, m):
         out = []
@@ -215,7 +220,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
 
     # saturation [A] (log)
     def sat_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("saturation", {"limit_A": math.exp(z[3])}))
+        return _with_effect(_lin_build(base, z[:3]), Effect("saturation", {"limit_A": math.exp(_clamp_exp(z[3]))}))
 
     def sat_starts(ev, m):
         return [np.array([0, 0, 0, math.log(q * ev.max_current_A)]) for q in (0.5, 0.8)]
@@ -225,7 +230,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
             return "the input never drives any current"
         return None
 
-    cands.append(Candidate("saturation", 4, sat_build, sat_starts, lambda b, z: {"limit_A": math.exp(z[3])}, sat_pre))
+    cands.append(Candidate("saturation", 4, sat_build, sat_starts, lambda b, z: {"limit_A": math.exp(_clamp_exp(z[3]))}, sat_pre))
 
     if not generic:
         # cubic stiffness: errorN of eq. 5.3 added to both directions, by the square root
@@ -246,8 +251,8 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
     def asym_build(base, z):
         k = base.linear.stiffness_N_per_m
         m = _lin_build(base, np.array([z[0], z[1], 0.0]))
-        return _with_effect(m, Effect("asymmetric_stiffness", {"stiffness_positive_N_per_m": k * math.exp(z[2]),
-                                                               "stiffness_negative_N_per_m": k * math.exp(z[3])}))
+        return _with_effect(m, Effect("asymmetric_stiffness", {"stiffness_positive_N_per_m": k * math.exp(_clamp(z[2])),
+                                                               "stiffness_negative_N_per_m": k * math.exp(_clamp(z[3]))}))
 
     def asym_starts(ev, m):
         k = m.linear.stiffness_N_per_m
@@ -293,11 +298,8 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     """Where the residual lies, and starting values for the candidates."""
     from scipy import signal
 
-    from nanocal.flexure import elastic_force
-
     fs = segs[0].fs
     lin = model.linear
-    gain = lin.gain_N_per_V
     # frequency: residual spectrum against the output spectrum (Welch), excited band of the input
     e_all = np.concatenate([s.y - yh for s, yh in zip(segs, yhat)])
     u_all = np.concatenate([s.u for s in segs])
@@ -320,19 +322,21 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
         peaks = [float(f[idx[i]]) for i in order[:5]]
     # delay: a grid of whole samples plus the half, refined by the fit
     delays = [0.5 / fs, 1.5 / fs, 3.0 / fs]
-    # position / velocity: the residual force F - m a - c v - F_s(x) of the model from the data
+    # position / velocity: the force the residual stands for, -(m e'' + c e' + k e) with e = y - yhat
+    # (the model's own dynamics applied to the output error: the force missing from the model,
+    # to first order), binned by the measured position and the velocity's sign
+    k_small = _plant_stiffness(model)
     xs, vs, res_f = [], [], []
-    for s in segs:
+    for s, yh in zip(segs, yhat):
         T = 1.0 / s.fs
-        v = np.gradient(s.y, T)
-        a = np.gradient(v, T)
-        if model.spring == "law":
-            fsp = elastic_force(s.y, model.flexure, model.force_law)
-        else:
-            fsp = lin.stiffness_N_per_m * s.y
-        r = gain * s.u - lin.mass_kg * a - lin.damping_Ns_per_m * v - fsp
+        e = s.y - yh
+        ve = np.gradient(e, T)
+        ae = np.gradient(ve, T)
+        # m y'' + c y' + F_s(y) + F_extra = F for the truth, the same without F_extra for the model:
+        # m e'' + c e' + k e = -F_extra to first order; r is F_extra (spring excess, friction, ...)
+        r = -(lin.mass_kg * ae + lin.damping_Ns_per_m * ve + k_small * e)
         xs.append(s.y)
-        vs.append(v)
+        vs.append(np.gradient(s.y, T))
         res_f.append(r)
     x = np.concatenate(xs)
     v = np.concatenate(vs)
@@ -343,7 +347,7 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)
     cub = float(np.dot(rf, g) / np.dot(g, g)) if np.dot(g, g) > 0 else 0.0
     pos, neg = x > 0, x < 0
-    k = lin.stiffness_N_per_m
+    k = k_small
     kp = k + float(np.dot(rf[pos], x[pos]) / np.dot(x[pos], x[pos])) if pos.sum() > 10 else None
     kn = k + float(np.dot(rf[neg], x[neg]) / np.dot(x[neg], x[neg])) if neg.sum() > 10 else None
     # binned figures for the report
@@ -452,7 +456,7 @@ def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Se
     def resid(z):
         try:
             m = cand.build(base, z)
-        except (ValueError, InputError):
+        except (ValueError, InputError, OverflowError):
             return np.full(n_total, 1e3)
         r = _residuals(m, segs, n_use, intersample) / scale
         return np.where(np.isfinite(r), r, 1e3)
@@ -607,7 +611,7 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
     def resid(w):
         try:
             m = comp.build(w)
-        except (ValueError, InputError):
+        except (ValueError, InputError, OverflowError):
             return np.full(n_total, 1e3)
         r = _residuals(m, segs, n_use, intersample) / scale
         return np.where(np.isfinite(r), r, 1e3)
@@ -958,9 +962,11 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
     axes[1].set_ylabel("mean residual force [N]")
     axes[1].legend(fontsize=8)
     run.add_figure(fig, "residual_vs_position_velocity", "Residual force against position and velocity sign",
-                   "Residual force = kf kd u − m a − c v − F_spring(x) of the model, from the measured motion "
-                   "(numerical derivatives), in ten position bins and by the velocity's sign: a slope means a "
-                   "stiffness error, a cubic shape hardening, a step at v = 0 friction.")
+                   "The force the residual stands for, −(m e'' + c e' + k e) with e = measured − simulated and the "
+                   "model's m, c and small-signal k (numerical derivatives): the force the model misses, to first "
+                   "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
+                   "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
+                   "v > 0 friction; flat and zero when the model explains the data.")
 
 
 def render_diagnose(console, r: dict) -> None:

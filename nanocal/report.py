@@ -11,7 +11,8 @@ with no server and can be mailed or archived as it is.
   of ``"png"``; ``"file"`` is the PNG's name in the report folder, shown under the figure);
 - ``{"kind": "table", "title", "columns": [...], "rows": [[...], ...], "note"}``;
 - ``{"kind": "text", "title", "text"}``;
-- ``{"kind": "warning", "message"}``.
+- ``{"kind": "warning", "message"}``;
+- ``{"kind": "links", "title", "links": [[label, relative path], ...]}`` (to files beside the report).
 
 Only the standard library is used.
 """
@@ -201,6 +202,9 @@ def _render_item(item: dict, counters: dict[str, int]) -> str:
         return f"<h3>{_e(item.get('title'))}</h3>\n<pre>{_e(item.get('text'))}</pre>"
     if kind == "warning":
         return f"<div class=\"warning\"><strong>Warning:</strong> {_e(item.get('message'))}</div>"
+    if kind == "links":
+        lis = "".join(f"<li><a href=\"{_e(href)}\">{_e(label)}</a></li>" for label, href in item.get("links") or [])
+        return f"<h3>{_e(item.get('title'))}</h3>\n<ul>{lis}</ul>"
     raise ValueError(f"unknown report item kind {kind!r}")
 
 

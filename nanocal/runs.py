@@ -557,6 +557,16 @@ class Run:
         self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
         return path
 
+    def add_png(self, png: bytes, name: str, title: str, caption: str = "") -> Path:
+        """A figure that is already a PNG (e.g. from a stage's report) shown in this report."""
+        filename = name if name.lower().endswith(".png") else f"{name}.png"
+        if any(it.get("file") == filename for it in self.items):
+            raise ValueError(f"{filename}: a figure with this name was already added")
+        path = self.path_for(filename)
+        atomic_write_bytes(path, bytes(png))
+        self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
+        return path
+
     def add_table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = "") -> None:
         """A table for the report (floats are shown with 6 significant digits)."""
         columns = [str(c) for c in columns]
@@ -569,6 +579,12 @@ class Run:
     def add_text(self, title: str, text: str) -> None:
         """A block of preformatted text for the report."""
         self.items.append({"kind": "text", "title": title, "text": str(text)})
+
+    def add_links(self, title: str, links: list[tuple[str, str]]) -> None:
+        """Links to files inside the report folder (relative paths, e.g. a stage's report.html)."""
+        for _, href in links:
+            self._relative(href)  # plain relative names only
+        self.items.append({"kind": "links", "title": title, "links": [[str(a), str(b)] for a, b in links]})
 
     def add_warning(self, message: str) -> None:
         """A warning: listed in run.json and highlighted in the report."""

@@ -68,18 +68,28 @@ def test_lsim_peer_recovers_a_noise_free_system():
 def test_diagnose_case_without_the_module_is_skipped(monkeypatch):
     import sys
 
+    import nanocal
+
     monkeypatch.setitem(sys.modules, "nanocal.diagnose", None)  # importing it raises ImportError
+    monkeypatch.delattr(nanocal, "diagnose", raising=False)
     c = bench.diagnose_case(1000, (500, 2000))
     assert c["skipped"] == "diagnose not available"
     assert CASE_KEYS <= set(c) and "diagnose" in c["name"]
 
 
-def test_diagnose_case_is_skipped_while_diagnose_is_unfinished():
+def test_diagnose_case_is_skipped_while_diagnose_is_unfinished(monkeypatch):
     from nanocal import diagnose
 
-    assert diagnose.READY is False  # flip this test when issue 6 lands
+    monkeypatch.setattr(diagnose, "READY", False)
     c = bench.diagnose_case(1000, (500, 2000))
     assert c["skipped"].startswith("diagnose is not finished") and c["nanocal_s"] is None
+
+
+def test_diagnose_case_measures_time_and_growth():
+    c = bench.diagnose_case(3000, (2500, 5000), repeats=1)
+    assert "skipped" not in c
+    assert _positive(c["nanocal_s"]) and set(c["growth_times_s"]) == {"2500", "5000"}
+    assert math.isfinite(c["growth_exponent"]) and isinstance(c["met"], bool)
 
 
 def test_startup_case_runs_both_commands():

@@ -802,8 +802,9 @@ def test_install_signal_handlers_is_idempotent_and_respects_existing_handlers():
         signal.signal(signal.SIGHUP, old_hup)
 
 
-def test_two_runs_started_together_both_finish_with_their_own_reports(tmp_path):
-    procs = [_start(tmp_path, LONG_COMMAND + ["--json"], handlers=False) for _ in range(2)]
+def test_two_calibrate_runs_started_together_both_finish_with_their_own_reports(tmp_path):
+    """Two `nanocal calibrate` runs (the main job, with nested stage reports) started at the same moment."""
+    procs = [_start(tmp_path, ["calibrate", "--json"], handlers=False) for _ in range(2)]
     outs = [p.communicate(timeout=TIMEOUT) for p in procs]
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err
@@ -812,13 +813,16 @@ def test_two_runs_started_together_both_finish_with_their_own_reports(tmp_path):
     folders = _reports(tmp_path)
     assert sorted(folders) == sorted(reports)  # nothing else: no partial folder, no temporary file
     for f in folders:
-        assert _is_complete(f) and (f / "report.html").is_file() and (f / "tuned_model.toml").is_file()
-        assert not list(f.rglob("*.tmp"))
-    # same command, same seed: the same numbers (and the same tuned model, byte for byte)
+        assert _is_complete(f) and (f / "report.html").is_file() and (f / "calibrated_model.toml").is_file()
+        for stage in ("1-identify", "2-tune-pid", "3-tune-feedforward", "4-chirp-test", "5-diagnose"):
+            assert _is_complete(f / "stages" / stage), stage
+        assert not list(f.rglob("*.tmp")) and not list(f.rglob("*.partial"))
+    # same command, same seed: the same numbers (and the same calibrated model, byte for byte)
     a, b = (json.loads((f / "run.json").read_text())["results"] for f in folders)
     assert a.pop("model_file") != b.pop("model_file")  # each in its own report folder
+    a.pop("duration_s"), b.pop("duration_s")
     assert a == b
-    assert len({(f / "tuned_model.toml").read_bytes() for f in folders}) == 1
+    assert len({(f / "calibrated_model.toml").read_bytes() for f in folders}) == 1
 
 
 def test_every_write_goes_through_the_atomic_writer():
