@@ -576,8 +576,9 @@ def _calibrate_report(run, r: dict, models: dict, truth, prbs, chirp, diag_files
     if chirp_res is not None:
         for png in sorted(run.path_for("stages/4-chirp-test").glob("*.png")):
             if "frf" in png.name or "bode" in png.name:
-                run.add_png(png.read_bytes(), f"4-chirp-test_{png.name}", "Closed-loop chirp: FRF",
-                            "from stages/4-chirp-test/report.html")
+                title = ("Closed-loop chirp: the plant's FRF, position / voltage (indirect)" if "plant" in png.name
+                         else "Closed-loop chirp: FRF, position / reference")
+                run.add_png(png.read_bytes(), f"4-chirp-test_{png.name}", title, "from stages/4-chirp-test/report.html")
 
 
 def render_calibrate(console, r: dict) -> None:

@@ -383,7 +383,6 @@ def test_closed_loop_with_a_mode_split_matches_joint_rk4(monkeypatch):
     def joint(plant, Ts, frac, umax, substeps=None, foh=False):
         ig = real(plant, Ts, frac, umax, 160, foh)
         assert ig.mode_mats.shape[1] == 1  # the split was taken in the first run
-        from nanocal.simulate import _substeps
         n = plant.n_state
         return Integration(False, np.zeros((2, n, n + 2)), ig.substeps, plant.modes, np.zeros((2, 0, 3, 5))) \
             if not ig.exact else ig
