@@ -931,6 +931,26 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
     run.add_figure(fig, "measured_vs_simulated", "Measured and simulated, before and after",
                    f"{s0.name}: the dotted line separates the training part (first {TRAIN_FRACTION:.0%}) from the "
                    f"held-out part. Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
+    # by frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)
+    from nanocal.frequency import h1_estimate
+
+    meas = h1_estimate(s0.u, s0.y, s0.fs)
+    band = (meas.frequency_Hz > 1.0) & (meas.coherence > 0.8)
+    if band.sum() > 3:
+        fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+        f = meas.frequency_Hz[band]
+        for resp, style, label in ((meas.response, "k-", "measured"),
+                                   (h1_estimate(s0.u, yb, s0.fs).response, "r--", "model as given"),
+                                   (h1_estimate(s0.u, ya, s0.fs).response, "g:", "diagnosed model")):
+            axes[0].loglog(f, np.abs(resp[band]), style, lw=0.9, label=label)
+            axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
+        axes[0].set_ylabel("|Y/U| [record units]" if generic else "|X/V| [m/V]")
+        axes[1].set_ylabel("phase [deg]")
+        axes[1].set_xlabel("frequency [Hz]")
+        axes[0].legend(fontsize=8)
+        run.add_figure(fig, "frf", "Measured FRF against the model's, before and after",
+                       f"{s0.name}: H1 estimates of voltage_V -> position_m, measured and simulated with the same input "
+                       "(coherence above 0.8 shown).")
     fig, ax = new_figure(1, 1, figsize=(8, 4))
     eb = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_before)])
     ea = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_after)])

@@ -207,7 +207,7 @@ def test_cli_json_report_and_model_file(tmp_path):
     assert set(out) >= {"effects", "fit_percent", "iterations", "model_file"}
     assert out["fit_percent"]["after"] > out["fit_percent"]["before"]
     rep = tmp_path / "rep"
-    for f in ("report.html", "run.json", "diagnosed_model.toml", "measured_vs_simulated.png", "residual_spectrum.png",
+    for f in ("report.html", "run.json", "diagnosed_model.toml", "measured_vs_simulated.png", "residual_spectrum.png", "frf.png",
               "residual_vs_position_velocity.png"):
         assert (rep / f).is_file(), f
     from nanocal.model import load
