@@ -256,7 +256,15 @@ def calibrate_command(*, data_dir: Path | None, rig_file: Path | None, rig_mass:
 
         # every record checked before any work: a malformed one is named now
         read_records([folder.prbs, folder.chirp, *folder.wide], "open", generic=False, mat_columns=None)
-        read_records(folder.steps, "closed", generic=False, mat_columns=None)
+        seen = {}
+        for rec in read_records(folder.steps, "closed", generic=False, mat_columns=None):
+            t = float(rec.reference_m[-1])
+            if t == 0.0:
+                raise InputError(f"{rec.path}: the reference ends at 0 m; a step record must end at its target")
+            if round(t, 12) in seen:
+                raise InputError(f"{rec.path}: a second step record to {t * 1e3:g} mm (also {seen[round(t, 12)]}); "
+                                 "give one record per target")
+            seen[round(t, 12)] = rec.path
         if folder.closed_chirp is not None:
             read_records([folder.closed_chirp], "closed", generic=False, mat_columns=None)
         inputs += [folder.prbs, folder.chirp, *folder.steps, *folder.wide] + ([folder.closed_chirp] if folder.closed_chirp else [])
@@ -281,15 +289,36 @@ def calibrate_command(*, data_dir: Path | None, rig_file: Path | None, rig_mass:
             final_model = results.pop("_final_model")
             final_model.save(final_path)
             run.add_output(final_path, "calibrated stage model")
-            if out is not None:
+            wrote_out = False
+            if out is not None and not Path(out).exists():
                 final_model.save(out)
                 run.add_output(out, "calibrated stage model (copy)")
-            results["model_file"] = str(out) if out is not None else str(run.final_path_for("calibrated_model.toml"))
-            results["duration_s"] = time.perf_counter() - t_start
+                wrote_out = True
+            elif out is not None:  # it appeared during the run: keep the work, say where the model is
+                run.add_warning(f"--out {out}: appeared during the run and was not overwritten; the calibrated "
+                                "model is calibrated_model.toml in the report folder")
+            results["model_file"] = str(out) if wrote_out else str(run.final_path_for("calibrated_model.toml"))
+            _publish_stage_paths(run)
+            results["wall_time_s"] = time.perf_counter() - t_start  # not compared by nanocal rerun
             run.results = results
             report_folder = run.finish()
             next_stage(len(stage_names))
     return dict(results, report=str(report_folder), warnings=list(run.warnings))
+
+
+def _publish_stage_paths(run) -> None:
+    """The stage reports were written inside this run's work folder; their run.json and report.html
+    name it. Before this run is published, point those paths to where the stages will be."""
+    from nanocal.runs import atomic_write_text
+
+    work, final = str(run.work_dir), str(run.final_dir)
+    for stage in sorted(run.path_for("stages").iterdir()):
+        for name in ("run.json", "report.html"):
+            p = stage / name
+            if p.is_file():
+                text = p.read_text("utf-8")
+                if work in text:
+                    atomic_write_text(p, text.replace(work, final), overwrite=True)
 
 
 def _stage_run(run, name: str) -> Path:
@@ -354,6 +383,10 @@ def _calibrate(run, start: StageModel, truth: StageModel | None, folder: DataFol
         before = {}
         for rec in read_records(step_paths, "closed", generic=False, mat_columns=None):
             t = float(rec.reference_m[-1])
+            if t == 0.0:
+                raise InputError(f"{rec.path}: the reference ends at 0 m; a step record must end at its target")
+            if _target_key(t) in before:
+                raise InputError(f"{rec.path}: a second step record to {t * 1e3:g} mm; give one record per target")
             e = rec.reference_m - rec.position_m
             i = int(np.argmax(np.abs(e)))
             before[_target_key(t)] = float(100 * e[i] / abs(t))
@@ -583,7 +616,7 @@ def _calibrate_report(run, r: dict, models: dict, truth, prbs, chirp, diag_files
 
 def render_calibrate(console, r: dict) -> None:
     t, rec = r.get("truth"), r["recovered"]
-    console.print(f"calibrated in {r['duration_s']:.1f} s ({'virtual rig' if r['virtual_rig'] else 'measured records'})")
+    console.print(f"calibrated in {r['wall_time_s']:.1f} s ({'virtual rig' if r['virtual_rig'] else 'measured records'})")
     for key, label in PARAM_ROWS:
         line = f"  {label}: {_fmt_param(key, rec[key]) if key == 'resonance_frequencies_hz' else f'{rec[key]:.6g}'}"
         if t is not None:

@@ -618,11 +618,21 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
 
     w0 = comp.start(current)
     sol = least_squares(resid, w0, method="trf", diff_step=1e-4, max_nfev=max_nfev, ftol=1e-8, xtol=1e-8)
-    w = sol.x if sol.cost <= 0.5 * float(resid(w0) @ resid(w0)) else w0
-    model = comp.build(w)
+    r_cur = _residuals(current, segs, n_use, intersample) / scale
+    if not np.all(np.isfinite(r_cur)) or sol.cost <= 0.5 * float(r_cur @ r_cur):
+        w = sol.x
+        model = comp.build(w)
+    else:  # the joint refit did not improve on the accepted candidate's fit: keep that
+        w = w0
+        model = current
+    # the effects' own parameters now stand at the refit values (the next refit starts there)
+    i = len(comp.lin_free)
+    for a, k in zip(accepted, comp.sizes):
+        if a.cand.own_from >= 3:
+            a.z_own = np.array(w[i: i + k], dtype=float)
+        i += k
     params = comp.reported(model)
-    unc = _uncertainty(sol.jac, sol.cost * scale**2 / scale**2, n_total,
-                       lambda ww: comp.reported(comp.build(ww)), w)
+    unc = _uncertainty(sol.jac, sol.cost, n_total, lambda ww: comp.reported(comp.build(ww)), sol.x)
     return model, params, unc
 
 
@@ -660,9 +670,14 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
     segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
     fs = segs[0].fs
     if any(abs(s.fs - fs) > 1e-9 * fs for s in segs):
-        raise InputError("all records of one diagnosis must have the same sample rate")
+        rates = ", ".join(f"{s.name}: {s.fs:.6g} Hz" for s in segs)
+        raise InputError(f"all records of one diagnosis must have the same sample rate ({rates})")
     if abs(model.rig.sample_rate_Hz - fs) > 1e-9 * fs:
-        model = model.with_rig(sample_rate_Hz=fs)
+        try:
+            model = model.with_rig(sample_rate_Hz=fs)
+        except ValueError as exc:
+            raise InputError(f"--model (sampled at {model.rig.sample_rate_Hz:.6g} Hz) does not fit {segs[0].name} at "
+                             f"{fs:.6g} Hz: {exc}") from None
     undecidable: list[str] = []
     for s in segs:
         check_record(s, model, generic)
@@ -675,7 +690,8 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
     current = model
     rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
     bic_cur = _bic(rt, 0)
-    p_cur = 0
+    p_cur = 0  # parameters of the current model (m, c, k and the added effects' own), for its BIC
+    p_prev = 0  # the added effects' own parameters: a candidate's BIC counts m, c, k and its own already
     accepted: list[_Accepted] = []
     params: list[dict] = []
     unc: list[dict] = []
@@ -723,13 +739,13 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
         if simplest and best_cand.name != "linear_mismatch" and simplest[0][0].bic - best.bic < MIN_BIC_GAIN:
             best, best_cand, best_z = simplest[0]  # not significantly worse, and fewer parameters
         # the BIC of the current model carries its own parameters: compare like with like
-        delta_bic = best.bic + p_cur * math.log(best.n_train) - bic_cur
+        delta_bic = best.bic + p_prev * math.log(best.n_train) - bic_cur
         val_gain = 1.0 - best.rss_val / rss_v if rss_v > 0 else 0.0
         accepted_now = -delta_bic > MIN_BIC_GAIN and val_gain > MIN_VALIDATION_GAIN
         iterations.append({
             "iteration": it + 1,
             "screened": [{"effect": cd.name, "bic_screen": b, "params": cd.report(current, z)} for b, cd, z in screened],
-            "candidates": [{"effect": c.name, "delta_bic": c.bic + p_cur * math.log(c.n_train) - bic_cur,
+            "candidates": [{"effect": c.name, "delta_bic": c.bic + p_prev * math.log(c.n_train) - bic_cur,
                             "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
                             "validation_gain": 1.0 - c.rss_val / rss_v if rss_v > 0 else 0.0, "params": c.params}
                            for c, _, _ in fits],
@@ -744,7 +760,9 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
         if progress is not None:
             progress("joint refit")
         rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
-        p_cur = len(_Composite(model, accepted).lin_free) + sum(_Composite(model, accepted).sizes)
+        comp = _Composite(model, accepted)
+        p_prev = sum(comp.sizes)
+        p_cur = len(comp.lin_free) + p_prev
         bic_cur = _bic(rt, p_cur)
         accepted[-1].fit_after = fit_percent(y_all, np.concatenate(yhat))
         iterations[-1]["after_joint_refit"] = {"fit_percent": accepted[-1].fit_after, "params": params}
@@ -836,11 +854,14 @@ def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_c
                                   progress=lambda text: prog.update(task, description=f"diagnose: {text}", advance=1))
         else:
             d = run_diagnosis(records, model, generic=generic, intersample=intersample, max_effects=max_effects)
-        if out is not None:
+        if out is not None and not Path(out).exists():
             d.model_after.save(out)
             run.add_output(out, "diagnosed stage model")
             model_path = Path(out)
         else:
+            if out is not None:  # it appeared during the run: keep the work, say where the model is
+                run.add_warning(f"--out {out}: appeared during the run and was not overwritten; the diagnosed model "
+                                "is diagnosed_model.toml in the report folder")
             d.model_after.save(run.path_for("diagnosed_model.toml"))
             run.add_output(run.path_for("diagnosed_model.toml"), "diagnosed stage model")
             model_path = run.final_path_for("diagnosed_model.toml")

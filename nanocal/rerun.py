@@ -38,6 +38,8 @@ __all__ = ["rerun_command", "compare_results", "REL_TOL"]
 
 #: numbers agree when |a - b| <= REL_TOL * max(|a|, |b|)
 REL_TOL = 1e-12
+#: result keys that are measurements of the machine, not results (wall-clock time): not compared
+UNCOMPARED_KEYS = frozenset({"wall_time_s"})
 
 # Options whose value is a file or folder the command writes (replaced by fresh names) ...
 _OUTPUT_OPTIONS = ("--out", "--export-only")
@@ -232,12 +234,14 @@ def compare_results(recorded: Any, new: Any, *, mapping: dict[str, str] | None =
                 out.append({"where": path, "recorded": a, "new": b})
         elif isinstance(a, dict) and isinstance(b, dict):
             for k in a:
+                if k in UNCOMPARED_KEYS:
+                    continue
                 if k not in b:
                     out.append({"where": f"{path}.{k}", "recorded": a[k], "new": "<missing>"})
                 else:
                     walk(a[k], b[k], f"{path}.{k}")
             for k in b:
-                if k not in a:
+                if k not in a and k not in UNCOMPARED_KEYS:
                     out.append({"where": f"{path}.{k}", "recorded": "<missing>", "new": b[k]})
         elif isinstance(a, list) and isinstance(b, list):
             if len(a) != len(b):

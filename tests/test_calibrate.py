@@ -82,6 +82,9 @@ def test_virtual_rig_calibration_recovers_the_truth(default_run):
         assert (report / s["report"]).is_file() and f'href="{s["report"]}"' in html
     assert load(out["model_file"]).effect("resonance") is not None
     assert Path(out["model_file"]).parent == report
+    # the stage reports name their published place, not the work folder they were written in
+    for f in list(report.glob("stages/*/run.json")) + list(report.glob("stages/*/report.html")):
+        assert ".partial" not in f.read_text("utf-8"), f
 
 
 def test_calibrate_from_the_data_folder(default_run, tmp_path):
@@ -123,6 +126,8 @@ def test_another_truth_from_a_rig_file_and_the_command_line(tmp_path):
     ("bad_chirp", "chirp.csv"),
     ("bad_step", "step_1.csv"),
     ("not_a_folder", "is a file"),
+    ("step_to_zero", "ends at 0 m"),
+    ("two_steps_same_target", "a second step record"),
 ])
 def test_data_folder_problems_are_named(tmp_path, layout, culprit):
     good = "time_s,voltage_V,position_m\n" + "".join(f"{i * 0.001:.3f},{0.01 * (i % 7)},{1e-7 * (i % 5)}\n" for i in range(3000))
@@ -138,6 +143,10 @@ def test_data_folder_problems_are_named(tmp_path, layout, culprit):
         (d / "chirp.csv").unlink()
     if layout == "no_steps":
         shutil.rmtree(d / "steps")
+    if layout == "step_to_zero":
+        (d / "steps" / "step_1.csv").write_text(step.replace(",1e-4,1e-4,", ",0,0,"))
+    if layout == "two_steps_same_target":
+        (d / "steps" / "step_2.csv").write_text(step)
     if layout == "two_prbs":
         (d / "prbs_2.csv").write_text(good)
     target = d if layout != "not_a_folder" else d / "prbs.csv"
@@ -157,3 +166,12 @@ def test_rig_options_are_checked(tmp_path):
                           (["--data", str(tmp_path), "--rig-mass", "2"], "--rig")):
         p = run(["calibrate", *args], tmp_path)
         assert p.returncode == 2 and re.match(r"error: .*" + re.escape(culprit), p.stderr.strip()), p.stderr
+
+
+def test_a_calibrate_report_can_be_rerun(default_run, tmp_path):
+    """run.json of calibrate holds everything to repeat it: the same numbers (wall time aside)."""
+    cwd, out = default_run
+    p = run(["rerun", str(Path(out["report"]) / "run.json"), "--report-dir", str(tmp_path / "rr"), "--json"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["identical"] is True and r["differences"] == []

@@ -214,3 +214,29 @@ def test_cli_json_report_and_model_file(tmp_path):
 
     assert load(out["model_file"]).effect("time_delay").params["delay_s"] == pytest.approx(
         out["effects"][0]["params"]["delay_s"])
+
+
+def test_model_and_record_that_do_not_fit_are_refused_by_name():
+    base = stage()
+    fast = base.with_rig(sample_rate_Hz=2000.0).with_effects(
+        [Effect("resonance", {"frequency_hz": 600.0, "damping_ratio": 0.02, "weight": 0.01})])
+    with pytest.raises(InputError, match="--model .* does not fit"):
+        D.run_diagnosis([measured(base, n=6000)], fast)
+    r = simulate_open_loop(base.with_rig(sample_rate_Hz=500.0), excitation(6000, 1), seed=1)
+    other = record_from_arrays({"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m},
+                               kind="open", source="slow.csv")
+    with pytest.raises(InputError, match="slow.csv: 500 Hz"):
+        D.run_diagnosis([measured(base, n=6000), other], base)
+
+
+def test_three_hidden_effects_with_the_joint_refit():
+    """Resonance, cubic stiffness and a delay at once: each found, the earlier ones refitted."""
+    base = stage()
+    truth = base.with_effects([Effect("resonance", {"frequency_hz": 137.0, "damping_ratio": 0.025, "weight": 0.035}),
+                               Effect("cubic_stiffness", {"errorN": 1.9}), Effect("time_delay", {"delay_s": 1.3e-3})])
+    d = D.run_diagnosis([measured(truth, seed=13)], base)
+    found = {e["effect"]: e["params"] for e in d.effects}
+    assert set(found) == {"resonance", "cubic_stiffness", "time_delay"}
+    assert found["resonance"]["frequency_hz"] == pytest.approx(137.0, rel=0.02)
+    assert found["cubic_stiffness"]["errorN"] == pytest.approx(1.9, rel=0.1)
+    assert abs(found["time_delay"]["delay_s"] - 1.3e-3) <= 1e-3

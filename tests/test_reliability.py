@@ -820,7 +820,7 @@ def test_two_calibrate_runs_started_together_both_finish_with_their_own_reports(
     # same command, same seed: the same numbers (and the same calibrated model, byte for byte)
     a, b = (json.loads((f / "run.json").read_text())["results"] for f in folders)
     assert a.pop("model_file") != b.pop("model_file")  # each in its own report folder
-    a.pop("duration_s"), b.pop("duration_s")
+    a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b
     assert len({(f / "calibrated_model.toml").read_bytes() for f in folders}) == 1
 
