@@ -232,9 +232,6 @@ class Integration:
     stage_modes: np.ndarray  # the modes RK4 integrates with the stage (none when split off)
     mode_mats: np.ndarray  # (2, n_modes, 3, 5): modes advanced exactly, apart from the stage
 
-    def kernel_args(self) -> tuple:
-        return self.exact, self.mats, self.substeps, self.stage_modes, self.mode_mats
-
 
 def _mode_matrices(plant: Plant, Ts: float, frac: float) -> np.ndarray:
     """Per part and mode: the exact update of (q, q') and of the current i (see _advance_modes)."""
