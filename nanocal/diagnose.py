@@ -103,7 +103,6 @@ class Candidate:
     report: Callable[[StageModel, np.ndarray], dict]
     # None when the data can decide, else the statement why not
     precondition: Callable[["Evidence", StageModel], str | None]
-    refit_linear: bool = True  # m, c, k are fitted with it
     own_from: int = 3  # z[own_from:] are the effect's own parameters (z[:3] scale m, c, k)
 
 
@@ -155,7 +154,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
         return _lin_build(base, z[:3])
 
     cands.append(Candidate("linear_mismatch", 3, lin_only, lambda ev, m: [np.zeros(3)], _lin_report,
-                           lambda ev, m: None, refit_linear=False))
+                           lambda ev, m: None))
 
     # resonance: frequency, damping ratio, weight (log)
     def res_build(base, z):
@@ -390,7 +389,6 @@ class CandidateFit:
     fit_train: float
     fit_val: float
     model: StageModel
-    statement: str | None = None
 
 
 AR_ORDER = 24  # the noise model: residuals are whitened by an AR fit of this order before the BIC
@@ -814,11 +812,10 @@ def _signature(name: str, ev: Evidence, params: dict) -> str:
 
 
 def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_columns: str | None,
-                     model_file, max_effects: int, report_dir, argv: list[str], records=None,
-                     model: StageModel | None = None, show_progress: bool = True) -> dict:
+                     model_file, max_effects: int, report_dir, argv: list[str], show_progress: bool = True) -> dict:
     """`nanocal diagnose`: read the records, run the diagnosis, write the model file and the report.
 
-    records/model: given directly by `nanocal calibrate` (in memory, from its virtual rig).
+    show_progress: a progress bar on stderr (off inside `nanocal calibrate`, which has its own).
     """
     from pathlib import Path
 
@@ -832,13 +829,10 @@ def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_c
         raise InputError(f"--max-effects must be a whole number from 1 to 8, got {max_effects!r}")
     if out is not None and Path(out).exists():
         raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
-    inputs = []
-    if model is None:
-        model, inputs = _model_input(model_file)
-    if records is None:
-        if not files:
-            raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
-        records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
+    model, inputs = _model_input(model_file)
+    if not files:
+        raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
+    records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
     run = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
               inputs=[Path(f) for f in files] + inputs,
               options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
@@ -875,14 +869,11 @@ def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_c
 
 
 def diagnosis_results(d: Diagnosis) -> dict:
-    def clean(it):
-        return {k: v for k, v in it.items()}
-
     return {
         "effects": [{"effect": e["effect"], "params": e["params"], "uncertainty": e["uncertainty"],
                      "fit_percent": e["fit_percent"], "signature": e["signature"]} for e in d.effects],
         "fit_percent": {"before": d.fit_before, "after": d.fit_after},
-        "iterations": [clean(it) for it in d.iterations],
+        "iterations": [dict(it) for it in d.iterations],
         "undecidable": list(d.undecidable),
         "evidence": {
             "residual_peaks_Hz": d.evidence_before.residual_peaks_Hz,
