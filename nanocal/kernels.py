@@ -41,6 +41,12 @@ N_C = 26
 
 
 @njit(cache=True, inline="always")
+def _cubic(x, coeff, lden, lx2):
+    """The cubic term of eq. 5.3, coeff x^3 / (L^5/d + L^3 x^2 / 700), coeff = errorN E I (or scaled)."""
+    return coeff * x * x * x / (lden + lx2 * x * x)
+
+
+@njit(cache=True, inline="always")
 def _spring(x, p):
     if x >= 0.0:
         k, n = p[P_KPOS], p[P_NPOS]
@@ -48,7 +54,7 @@ def _spring(x, p):
         k, n = p[P_KNEG], p[P_NNEG]
     f = k * x
     if n != 0.0:
-        f += n * p[P_EI] * x * x * x / (p[P_LDEN] + p[P_LX2] * x * x)  # eq. 5.3
+        f += _cubic(x, n * p[P_EI], p[P_LDEN], p[P_LX2])  # eq. 5.3
     if p[P_XCS] != 0.0:
         y2, t2 = p[P_XCY] * p[P_XCY], p[P_XCT2]
         # eq. 7.5: the x-force a fixed y displacement adds
@@ -218,7 +224,7 @@ def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2):
         k, ne = kn, nn
     a = g - k * x
     if ne != 0.0:
-        a -= ne * x * x * x / (lden + lx2 * x * x)
+        a -= _cubic(x, ne, lden, lx2)
     return a - cm * v
 
 
@@ -399,7 +405,7 @@ def _law_force(x, c):
         el, en = c[C_ELP], c[C_ENP]
     else:
         el, en = c[C_ELN], c[C_ENN]
-    return (c[C_K0] + el) * x + en * c[C_EI] * x * x * x / (c[C_LDEN] + c[C_LX2] * x * x)  # eq. 5.3
+    return (c[C_K0] + el) * x + _cubic(x, en * c[C_EI], c[C_LDEN], c[C_LX2])  # eq. 5.3
 
 
 @njit(cache=True, inline="always")
