@@ -317,13 +317,15 @@ def identify_case(n_samples: int, repeats: int = 3, peer_repeats: int = 3) -> di
 
 
 def _diagnose_record(n_samples: int, seed: int = 3):
-    """A simulated rig record (the thesis law, instruments on) for a linear model to diagnose."""
+    """A simulated rig record (instruments on) of a stage with two effects its linear model lacks: the
+    flexure's hardening (errorN 2) and a 1.2 ms delay."""
     from nanocal import data
-    from nanocal.model import default_model
+    from nanocal.model import Effect, default_model
     from nanocal.simulate import simulate_open_loop
 
-    truth = default_model()
-    u = _prbs_input(n_samples, 0.5, seed=seed, bit_period_s=0.005)
+    truth = default_model().replace(spring="linear").with_effects(
+        [Effect("cubic_stiffness", {"errorN": 2.0}), Effect("time_delay", {"delay_s": 1.2e-3})])
+    u = _prbs_input(n_samples, 2.0, seed=seed, bit_period_s=0.005)
     sim = simulate_open_loop(truth, u, seed=seed)
     rec = data.record_from_arrays({"time_s": sim.time_s, "voltage_V": sim.voltage_V, "position_m": sim.position_m},
                                   kind="open", source=f"bench record ({n_samples} samples)")
@@ -337,7 +339,8 @@ GOAL_DIAGNOSE_S = 30.0  # an absolute time: the one goal issue 6 states as such 
 def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> dict:
     out: dict[str, Any] = {
         "name": "diagnose",
-        "description": f"diagnose with the full catalogue, {n_samples} samples; growth {growth[0]} -> {growth[1]} samples",
+        "description": f"diagnose with the full catalogue, {n_samples} samples, two effects hidden (cubic stiffness, "
+                       f"delay); growth {growth[0]} -> {growth[1]} samples",
         "nanocal": "nanocal.diagnose.run_diagnosis",
         "nanocal_s": None,
         "peer": "none (time and growth only)",

@@ -394,6 +394,7 @@ def identify_cmd(
     validation: Optional[Path] = typer.Option(None, "--validation", help="Open-loop validation record (fit % only).", dir_okay=False),
     keep_stiffness: bool = typer.Option(False, "--keep-stiffness", help="Keep the model's stiffness k [N/m]; estimate mass [kg] and damping [N s/m] only (Fig. 6.13)."),
     offset: bool = typer.Option(False, "--offset", help="Also estimate a constant output offset [m]."),
+    keep_law: bool = typer.Option(False, "--keep-law", help="Keep the model's force law (eq. 5.3, errorL [N/m], errorN) as the identified plant's spring, for a model whose law was tuned. Default: the identified plant's spring is linear, k x [N/m]."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the updated model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
@@ -409,7 +410,7 @@ def identify_cmd(
     results = identify.identify_command(
         working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
         intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
-        report_dir=report_dir, argv=_argv(), offset=offset,
+        report_dir=report_dir, argv=_argv(), offset=offset, keep_law=keep_law,
     )
     _emit(results, as_json, identify.render_identify)
 

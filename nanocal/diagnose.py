@@ -6,15 +6,23 @@ much does adding it close the gap (the workflow the thesis did by hand in chapte
 2. The gap is located: by frequency (residual spectrum), by position and direction (residual
    force against x), by velocity sign and by time. These figures are the evidence in the report
    and give each candidate its starting values.
-3. Every effect of the vocabulary is fitted together with the linear parameters (m, c, k) by
-   simulation error on the first 70 % of each record (the training part): screened on its first
-   samples, the best refitted on the whole training part. The candidate with the lowest
-   BIC = N ln(RSS/N) + p ln N wins if it also lowers the held-out last 30 %'s error enough. RSS is
-   that of the innovations of an AR noise model fitted to the residual (the rig's noise enters at
-   the input and is coloured by the stage; BIC on raw output errors would count fitted noise as
-   evidence). The winner is added, every added effect and m, c, k are refitted together, and the
-   loop repeats until no candidate helps: then `[]` means the remaining residual is what the data
-   cannot tell from noise.
+3. Each record is cut into ten blocks; blocks 3, 6 and 9 are held out (30 %, spread over the
+   record, so that the held-out part sees the small and the large motion alike). Every effect of
+   the vocabulary is fitted together with the linear parameters (m, c, k) by simulation error on the
+   training blocks: first screened on short windows spread over the whole training part (each
+   simulated from a state estimated from the data), then the best refitted on all the training
+   samples, each record simulated from rest over its whole length.
+4. One noise model for all candidates of an iteration: an AR model of the residual of the best
+   refitted candidate. Every candidate and the current model are judged with that same filter
+   (prediction-error criterion): BIC = N ln(innovation RSS / N) + p ln N on the training blocks and
+   the log-likelihood gain on the held-out blocks. An effect is accepted when it lowers the BIC by
+   more than MIN_BIC_GAIN, raises the held-out log-likelihood by more than MIN_HELD_OUT_GAIN,
+   explains at least MIN_VALIDATION_GAIN of the held-out residual's energy, and its own parameter
+   lies beyond SIGNIFICANCE standard deviations of zero (the sandwich covariance of the
+   output-error estimate under that noise model; e.g. k+ - k- for asymmetry, a mode's weight).
+5. The winner is added, every added effect and m, c, k are refitted together, and the loop repeats
+   until no candidate passes: then `[]` means the remaining residual is what the data cannot tell
+   from noise.
 `linear_mismatch` is the answer when re-fitting m, c and k alone closes the gap; it updates the
 model's linear part (it is not stored as an effect, since the model then is right).
 """
@@ -31,47 +39,63 @@ from nanocal.errors import InputError
 from nanocal.model import Effect, StageModel
 
 READY = True  # nanocal bench measures the diagnosis when it is ready
-TRAIN_FRACTION = 0.7
-# a candidate must lower the held-out residual sum of squares by this fraction to be accepted
-MIN_VALIDATION_GAIN = 0.02
-# and lower the BIC by at least this much (strong evidence on the BIC scale)
-MIN_BIC_GAIN = 10.0
+N_BLOCKS = 10
+HELD_OUT_BLOCKS = (2, 5, 8)  # 0-based: the 3rd, 6th and 9th tenth of each record
+TRAIN_FRACTION = 1.0 - len(HELD_OUT_BLOCKS) / N_BLOCKS
+MIN_BIC_GAIN = 10.0  # strong evidence on the BIC scale (training blocks)
+MIN_HELD_OUT_GAIN = 10.0  # log-likelihood gain on the held-out blocks (nothing there was fitted)
+MIN_FIT_GAIN = 0.05  # points of held-out fit % an effect must add (its size: 1/2000 of the output's variation)
+LINEAR_TOLERANCE = 0.01  # linear_mismatch: m, c or k must move by more than this fraction
+SIGNIFICANCE = 3.0  # an effect's own parameter must lie this many standard deviations from zero
+AR_ORDER = 24  # the noise model's order
 LINEAR_RANGE_M = 0.2e-3  # section 3.1
+MAIN_MODE_BAND = math.log(1.2)  # residual peaks within a factor 1.2 of the main mode seed no resonance
 
 
 # ---- data --------------------------------------------------------------------------------------
 
 
+def held_out_mask(n: int) -> np.ndarray:
+    """True on the held-out blocks of a record of n samples."""
+    edges = np.linspace(0, n, N_BLOCKS + 1).astype(int)
+    mask = np.zeros(n, dtype=bool)
+    for b in HELD_OUT_BLOCKS:
+        mask[edges[b]: edges[b + 1]] = True
+    return mask
+
+
+def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The contiguous runs [start, stop) where mask is True."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+
+
 @dataclass
 class Segment:
-    """One record: measured input and output, and the split between training and validation."""
+    """One record: measured input and output, and which samples are held out."""
 
     name: str
     u: np.ndarray  # V at the amplifier input
     y: np.ndarray  # m (or the record's unit with --generic)
     fs: float
-    n_train: int
+    held_out: np.ndarray  # bool per sample
 
     @property
-    def y_train(self) -> np.ndarray:
-        return self.y[: self.n_train]
+    def train(self) -> np.ndarray:
+        return ~self.held_out
 
     @property
-    def y_val(self) -> np.ndarray:
-        return self.y[self.n_train:]
+    def n_train(self) -> int:
+        return int(np.count_nonzero(self.train))
 
 
 def segments_from_records(records) -> list[Segment]:
-    out = []
-    for r in records:
-        n = r.n_samples
-        out.append(Segment(str(r.path or r.source), r.voltage_V, r.position_m, r.sample_rate_Hz,
-                           int(TRAIN_FRACTION * n)))
-    return out
+    return [Segment(str(r.path or r.source), r.voltage_V, r.position_m, r.sample_rate_Hz, held_out_mask(r.n_samples))
+            for r in records]
 
 
 def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample: str = "zoh") -> np.ndarray:
-    """The model's encoder-point position for the segment's input (ideal instruments)."""
+    """The model's encoder-point position for the segment's input, from rest (ideal instruments)."""
     from nanocal.simulate import compile_plant, measured_point, propagate
 
     plant = compile_plant(model)
@@ -84,6 +108,84 @@ def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample:
 def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
     den = float(np.linalg.norm(y - np.mean(y)))
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den)) if den > 0 else float("nan")
+
+
+class _Parts:
+    """Which samples of each record a residual vector holds (the training or the held-out blocks),
+    and where each contiguous run sits in the concatenated vector (the noise model filters runs)."""
+
+    def __init__(self, segs: list[Segment], held_out: bool):
+        self.masks = [s.held_out if held_out else s.train for s in segs]
+        self.slices: list[slice] = []
+        pos = 0
+        for m in self.masks:
+            for a, b in runs_of(m):
+                self.slices.append(slice(pos, pos + b - a))
+                pos += b - a
+        self.n = pos
+
+    def take(self, full: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([f[m] for f, m in zip(full, self.masks)])
+
+
+# ---- the noise model ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """e = w / A(q): an AR model of the residual, w white. The rig's noise enters at the amplifier and
+    is coloured by the stage, so a right model's output error is not white; one such model, held
+    fixed, puts every candidate of an iteration on one footing (a prediction-error criterion)."""
+
+    a: np.ndarray  # [1, a1, ..., ap]
+
+    @classmethod
+    def fit(cls, e: np.ndarray, slices: list[slice], order: int = AR_ORDER) -> "NoiseModel":
+        """Yule-Walker over the runs (a stable A(q) by construction)."""
+        from scipy.linalg import solve_toeplitz
+
+        runs = [e[s] for s in slices if s.stop - s.start > 4 * order]
+        n = sum(r.size for r in runs)
+        if n == 0:
+            return cls(np.ones(1))
+        r = np.array([sum(float(x[: x.size - k] @ x[k:]) for x in runs) for k in range(order + 1)]) / n
+        if r[0] <= 0:
+            return cls(np.ones(1))
+        phi = solve_toeplitz(r[:order], r[1: order + 1])
+        return cls(np.concatenate([[1.0], -phi]))
+
+    @property
+    def order(self) -> int:
+        return self.a.size - 1
+
+    def innovations(self, e: np.ndarray, slices: list[slice]) -> np.ndarray:
+        from scipy.signal import lfilter
+
+        p = self.order
+        return np.concatenate([lfilter(self.a, [1.0], e[s])[p:] for s in slices if s.stop - s.start > p] or [np.zeros(0)])
+
+    def colour_transpose(self, J: np.ndarray, slices: list[slice]) -> np.ndarray:
+        """H^T J with H = 1/A(q) (the noise's colouring, as a matrix; per run, anti-causal)."""
+        from scipy.signal import lfilter
+
+        out = np.empty_like(J)
+        for s in slices:
+            out[s] = lfilter([1.0], self.a, J[s][::-1], axis=0)[::-1]
+        return out
+
+    def log_rss(self, e: np.ndarray, slices: list[slice]) -> tuple[float, int]:
+        w = self.innovations(e, slices)
+        return math.log(max(float(w @ w), 1e-300) / max(w.size, 1)), int(w.size)
+
+
+def sandwich_covariance(J: np.ndarray, e: np.ndarray, noise: NoiseModel, slices: list[slice]) -> np.ndarray:
+    """Covariance of an output-error (unweighted least-squares) estimate when the residual is the
+    noise model's coloured noise: (J^T J)^-1 J^T Sigma J (J^T J)^-1, Sigma = sigma_w^2 H H^T."""
+    w = noise.innovations(e, slices)
+    s2 = float(w @ w) / max(w.size - J.shape[1], 1)
+    inv = np.linalg.pinv(J.T @ J)
+    HJ = noise.colour_transpose(J, slices)
+    return inv @ (s2 * (HJ.T @ HJ)) @ inv
 
 
 # ---- candidate catalogue -----------------------------------------------------------------------
@@ -104,6 +206,10 @@ class Candidate:
     # None when the data can decide, else the statement why not
     precondition: Callable[["Evidence", StageModel], str | None]
     own_from: int = 3  # z[own_from:] are the effect's own parameters (z[:3] scale m, c, k)
+    # the effect's size that must lie beyond SIGNIFICANCE standard deviations of zero (None: linear_mismatch)
+    contrast: Callable[[dict, "Evidence"], float] | None = None
+    contrast_text: str = ""
+    diff_step: float = 1e-6  # relative step of the finite-difference Jacobian
 
 
 def _plant_stiffness(base: StageModel) -> float:
@@ -146,6 +252,19 @@ def _with_effect(model: StageModel, effect: Effect) -> StageModel:
     return model.with_effects(keep + [effect])
 
 
+def _simple(name: str, key: str, to_value: Callable[[StageModel, float], float],
+            starts: Callable[["Evidence", StageModel], list[float]], contrast, contrast_text: str,
+            precondition=None, diff_step: float = 1e-6) -> Candidate:
+    """A candidate with one own parameter `key` = to_value(base, z[3])."""
+
+    def build(base, z):
+        return _with_effect(_lin_build(base, z[:3]), Effect(name, {key: to_value(base, float(z[3]))}))
+
+    return Candidate(name, 4, build, lambda ev, m: [np.array([0.0, 0.0, 0.0, z]) for z in starts(ev, m)],
+                     lambda b, z: {key: to_value(b, float(z[3]))}, precondition or (lambda ev, m: None), 3,
+                     contrast, contrast_text, diff_step)
+
+
 def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candidate]:
     cands: list[Candidate] = []
     peaks = list(ev.residual_peaks_Hz) if ev is not None else []
@@ -183,78 +302,76 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
             return "no peak stands out in the residual spectrum within the excited band"
         return None
 
-    cands.append(Candidate("resonance", 6, res_build, res_starts, res_report, res_pre))
+    cands.append(Candidate("resonance", 6, res_build, res_starts, res_report, res_pre, 3,
+                           lambda p, ev: p["weight"], "the mode's weight"))
 
     # time delay [s], by the square root so that 0 is reachable smoothly
-    def delay_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("time_delay", {"delay_s": float(z[3]) ** 2}))
+    cands.append(_simple("time_delay", "delay_s", lambda b, z: z * z,
+                         lambda ev, m: [math.sqrt(max(d, 0.0)) for d in ev.delay_guesses_s],
+                         lambda p, ev: p["delay_s"], "the delay"))
 
-    def delay_starts(ev, m):
-        return [np.array([0, 0, 0, math.sqrt(max(d, 0.0))]) for d in ev.delay_guesses_s]
+    # actuator lag [s]: a lag shorter than a fifth of the sample time looks, at the sample rate, like a
+    # pure delay of the same length (which time_delay covers, fractions of a sample included); the
+    # bound also keeps the RK4 substeps of a stiff current equation few
+    def lag_floor(base):
+        return 0.2 / base.rig.sample_rate_Hz
 
-    cands.append(Candidate("time_delay", 4, delay_build, delay_starts,
-                           lambda b, z: {"delay_s": float(z[3]) ** 2}, lambda ev, m: None))
-
-    # actuator lag [s] (log)
-    # a lag shorter than a fifth of the sample time looks, at the sample rate, like a pure delay of
-    # the same length (which time_delay covers, fractions of a sample included); the bound also
-    # keeps the RK4 substeps of a stiff current equation few
-    def lag_tau(base, z):
-        return 0.2 / base.rig.sample_rate_Hz + float(z[3]) ** 2
-
-    def lag_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("actuator_lag", {"time_constant_s": lag_tau(base, z)}))
-
-    cands.append(Candidate("actuator_lag", 4, lag_build,
-                           lambda ev, m: [np.array([0, 0, 0, math.sqrt(q / m.rig.sample_rate_Hz)]) for q in (0.5, 3.0)],
-                           lambda b, z: {"time_constant_s": lag_tau(b, z)}, lambda ev, m: None))
+    cands.append(_simple("actuator_lag", "time_constant_s", lambda b, z: lag_floor(b) + z * z,
+                         lambda ev, m: [math.sqrt(q / m.rig.sample_rate_Hz) for q in (0.5, 3.0)],
+                         lambda p, ev: p["time_constant_s"] - 0.2 / ev.sample_rate_Hz,
+                         "the time constant beyond a fifth of a sample"))
 
     # Coulomb friction [N], by the square root
-    def fric_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("coulomb_friction", {"force_N": float(z[3]) ** 2}))
+    cands.append(_simple("coulomb_friction", "force_N", lambda b, z: z * z,
+                         lambda ev, m: [math.sqrt(max(ev.friction_guess_N, 1e-6))],
+                         lambda p, ev: p["force_N"], "the friction force", diff_step=1e-4))
 
-    cands.append(Candidate("coulomb_friction", 4, fric_build,
-                           lambda ev, m: [np.array([0, 0, 0, math.sqrt(max(ev.friction_guess_N, 1e-6))])],
-                           lambda b, z: {"force_N": float(z[3]) ** 2}, lambda ev, m: None))
-
-    # saturation [A] (log)
-    def sat_build(base, z):
-        return _with_effect(_lin_build(base, z[:3]), Effect("saturation", {"limit_A": math.exp(_clamp_exp(z[3]))}))
-
-    def sat_starts(ev, m):
-        return [np.array([0, 0, 0, math.log(q * ev.max_current_A)]) for q in (0.5, 0.8)]
-
+    # saturation [A] (log): it must clip the record, i.e. lie below the largest current it asks for
     def sat_pre(ev, m):
         if ev.max_current_A <= 0:
             return "the input never drives any current"
         return None
 
-    cands.append(Candidate("saturation", 4, sat_build, sat_starts, lambda b, z: {"limit_A": math.exp(_clamp_exp(z[3]))}, sat_pre))
+    cands.append(_simple("saturation", "limit_A", lambda b, z: math.exp(_clamp_exp(z)),
+                         lambda ev, m: [math.log(q * ev.max_current_A) for q in (0.5, 0.8)],
+                         lambda p, ev: ev.max_current_A - p["limit_A"],
+                         "the largest current the record asks for minus the limit", sat_pre))
 
     if not generic:
-        # cubic stiffness: errorN of eq. 5.3 added to both directions, by the square root
-        def cub_build(base, z):
-            return _with_effect(_lin_build(base, z[:3]), Effect("cubic_stiffness", {"errorN": float(z[3]) ** 2}))
-
+        # cubic stiffness on the rig's models: errorN of eq. 5.3 added to both directions, by the square root
         def cub_pre(ev, m):
             if ev.max_abs_x < LINEAR_RANGE_M:
                 return (f"cannot decide on cubic stiffness: the record stays within {ev.max_abs_x * 1e3:.3g} mm, inside the "
                         f"{LINEAR_RANGE_M * 1e3:g} mm where the cubic term of eq. 5.3 is negligible")
             return None
 
-        cands.append(Candidate("cubic_stiffness", 4, cub_build,
-                               lambda ev, m: [np.array([0, 0, 0, math.sqrt(max(ev.cubic_guess, 1e-3))])],
-                               lambda b, z: {"errorN": float(z[3]) ** 2}, cub_pre))
+        cands.append(_simple("cubic_stiffness", "errorN", lambda b, z: z * z,
+                             lambda ev, m: [math.sqrt(max(ev.cubic_guess, 1e-3))],
+                             lambda p, ev: p["errorN"], "errorN", cub_pre))
+    else:
+        # any other system: the Duffing term k3 x^3, signed (hardening or softening), in units of the
+        # coefficient that doubles the stiffness at the record's rms amplitude
+        unit = ev.k_small / max(ev.rms_x, 1e-300) ** 2 if ev is not None else 1.0
+
+        def duff_value(base, z):
+            return z * unit
+
+        def duff_starts(ev, m):
+            g = ev.duffing_guess / unit
+            return [g, 0.1] if abs(g) > 1e-6 else [0.1, -0.1]
+
+        cands.append(_simple("cubic_stiffness", "cubic_coefficient", duff_value, duff_starts,
+                             lambda p, ev: abs(p["cubic_coefficient"]), "the cubic coefficient"))
 
     # asymmetric stiffness: k+ and k- (log, relative to the model's k); m and c refit, k replaced
     def asym_build(base, z):
-        k = base.linear.stiffness_N_per_m
+        k = _plant_stiffness(base)
         m = _lin_build(base, np.array([z[0], z[1], 0.0]))
         return _with_effect(m, Effect("asymmetric_stiffness", {"stiffness_positive_N_per_m": k * math.exp(_clamp(z[2])),
                                                                "stiffness_negative_N_per_m": k * math.exp(_clamp(z[3]))}))
 
     def asym_starts(ev, m):
-        k = m.linear.stiffness_N_per_m
+        k = _plant_stiffness(m)
         kp, kn = ev.k_positive_guess or k, ev.k_negative_guess or k
         return [np.array([0, 0, math.log(max(kp, 1e-9) / k), math.log(max(kn, 1e-9) / k)]), np.zeros(4)]
 
@@ -264,7 +381,9 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
         return None
 
     cands.append(Candidate("asymmetric_stiffness", 4, asym_build, asym_starts,
-                           lambda b, z: dict(asym_build(b, z).effects[-1].params), asym_pre, own_from=2))
+                           lambda b, z: dict(asym_build(b, z).effects[-1].params), asym_pre, 2,
+                           lambda p, ev: abs(p["stiffness_positive_N_per_m"] - p["stiffness_negative_N_per_m"]),
+                           "k+ - k-"))
     return cands
 
 
@@ -281,12 +400,16 @@ class Evidence:
     delay_guesses_s: list[float]
     friction_guess_N: float
     cubic_guess: float
+    duffing_guess: float
     k_positive_guess: float | None
     k_negative_guess: float | None
     max_current_A: float
     max_abs_x: float
+    rms_x: float
+    k_small: float  # the model's small-signal stiffness the evidence was computed with
     frac_positive: float
     excited_band_Hz: tuple[float, float]
+    sample_rate_Hz: float
     by_frequency: dict = field(default_factory=dict)
     by_position: dict = field(default_factory=dict)
     by_velocity: dict = field(default_factory=dict)
@@ -318,7 +441,9 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
         db_s = np.where(sel, db, np.nanmin(db[sel]))
         idx, prop = signal.find_peaks(db_s, prominence=6.0)
         order = np.argsort(-prop["prominences"])
-        peaks = [float(f[idx[i]]) for i in order[:5]]
+        # a peak at the main mode is that mode's own mismatch (m, c, k), not a second mode
+        f_main = lin.natural_frequency_rad_s / (2 * math.pi)
+        peaks = [float(f[idx[i]]) for i in order if abs(math.log(f[idx[i]] / f_main)) > MAIN_MODE_BAND][:5]
     # delay: a grid of whole samples plus the half, refined by the fit
     delays = [0.5 / fs, 1.5 / fs, 3.0 / fs]
     # position / velocity: the force the residual stands for, -(m e'' + c e' + k e) with e = y - yhat
@@ -345,6 +470,8 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     fx = model.flexure
     g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)
     cub = float(np.dot(rf, g) / np.dot(g, g)) if np.dot(g, g) > 0 else 0.0
+    x3 = x**3
+    duff = float(np.dot(rf, x3) / np.dot(x3, x3)) if np.dot(x3, x3) > 0 else 0.0
     pos, neg = x > 0, x < 0
     k = k_small
     kp = k + float(np.dot(rf[pos], x[pos]) / np.dot(x[pos], x[pos])) if pos.sum() > 10 else None
@@ -361,10 +488,10 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     e_rms_t = [float(np.sqrt(np.mean(c**2))) for c in np.array_split(e_all, n_t)]
     return Evidence(
         residual_peaks_Hz=peaks, delay_guesses_s=delays, friction_guess_N=max(fric, 0.0), cubic_guess=max(cub, 0.0),
-        k_positive_guess=kp, k_negative_guess=kn,
+        duffing_guess=duff, k_positive_guess=kp, k_negative_guess=kn,
         max_current_A=float(np.max(np.abs(u_all)) * lin.amplifier_gain_A_per_V),
-        max_abs_x=float(np.max(np.abs(x))), frac_positive=float(np.mean(x > 0)),
-        excited_band_Hz=(f_lo, f_hi),
+        max_abs_x=float(np.max(np.abs(x))), rms_x=float(np.sqrt(np.mean(x**2))), k_small=k_small, frac_positive=float(np.mean(x > 0)),
+        excited_band_Hz=(f_lo, f_hi), sample_rate_Hz=fs,
         by_frequency={"frequency_Hz": f, "residual_psd": pe, "peaks_Hz": peaks},
         by_position={"x_centres_m": centres, "mean_residual_force_N": rms},
         by_velocity={"mean_residual_force_positive_v_N": float(np.mean(rf[v > 0])) if (v > 0).any() else 0.0,
@@ -373,138 +500,338 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
     )
 
 
+# ---- what a fit is judged on ---------------------------------------------------------------------
+
+
+class _FullData:
+    """The training blocks of every record, each record simulated from rest over its whole length."""
+
+    def __init__(self, segs: list[Segment], intersample: str):
+        self.segs = segs
+        self.intersample = intersample
+        self.train = _Parts(segs, held_out=False)
+        self.held = _Parts(segs, held_out=True)
+        self.y_train = self.train.take([s.y for s in segs])
+        self.y_held = self.held.take([s.y for s in segs])
+        self.target = self.y_train
+        self.n = self.train.n
+
+    def simulate(self, model: StageModel) -> list[np.ndarray]:
+        return [simulate(model, s, None, self.intersample) for s in self.segs]
+
+    def residual(self, model: StageModel) -> np.ndarray:
+        return self.y_train - self.train.take(self.simulate(model))
+
+
+SCREEN_SAMPLES = 8000  # samples of all records together that screening ranks the candidates on
+N_WINDOWS = 8  # ... in this many windows spread over the training blocks
+WINDOW_PRE = 20  # samples simulated before each window's first counted one (delays, the input's history)
+
+
+class _WindowData:
+    """Short windows spread over the training blocks of every record. Each window is simulated from a
+    state taken from the data (position and velocity by a local fit, the modes at rest) a few samples
+    before it. What that state gets wrong shows in the window as the model's response to an initial
+    state error, which is projected out: the initial state is estimated by least squares, as MATLAB's
+    compare does. That response is linearised along the window's own trajectory (the stage's by
+    simulating perturbed starts, a nonlinear spring included; the extra modes' exactly, since they are
+    linear and the stage does not feed back into them)."""
+
+    def __init__(self, segs: list[Segment], intersample: str, windows: list[tuple[int, int, int]]):
+        self.segs = segs
+        self.intersample = intersample
+        self.windows = windows  # (segment, first counted sample, length)
+        self.target = np.concatenate([segs[i].y[a: a + w] for i, a, w in windows])
+        self.n = self.target.size
+        self.x0 = []
+        for i, a, _ in windows:
+            s = segs[i]
+            b = a - WINDOW_PRE
+            lo, hi = max(b - 5, 0), min(b + 6, s.y.size)
+            t = (np.arange(lo, hi) - b) / s.fs
+            c = np.polyfit(t, s.y[lo:hi], 2)
+            self.x0.append((float(c[2]), float(c[1]), float(s.u[b - 1]) if b > 0 else 0.0))
+        scale = float(np.std(self.target)) or 1.0
+        self.dx = 1e-4 * scale  # perturbations of the start for the stage's linearised response
+
+    @classmethod
+    def spread(cls, segs: list[Segment], intersample: str) -> "_WindowData | None":
+        """N_WINDOWS windows at evenly spaced places of the training blocks; None when the training part
+        is so short that screening on all of it costs little more."""
+        n_train = sum(s.n_train for s in segs)
+        if n_train <= 2 * SCREEN_SAMPLES:
+            return None
+        w = SCREEN_SAMPLES // N_WINDOWS
+        runs = [(i, a, b) for i, s in enumerate(segs) for a, b in runs_of(s.train) if b - a >= w + WINDOW_PRE + 6]
+        if not runs:
+            return None
+        total = sum(b - a for _, a, b in runs)
+        windows = []
+        for j in range(N_WINDOWS):
+            target = (j + 0.5) / N_WINDOWS * total
+            for i, a, b in runs:
+                if target < b - a:
+                    start = int(min(max(a + target - w / 2, a + WINDOW_PRE + 6), b - w))
+                    windows.append((i, start, w))
+                    break
+                target -= b - a
+        return cls(segs, intersample, windows)
+
+    def _mode_responses(self, plant, w: int) -> np.ndarray:
+        """(w, 2 n_modes): each mode's displacement after a unit q or q' at the window's start."""
+        from scipy.linalg import expm
+
+        Ts = 1.0 / self.segs[0].fs
+        cols = []
+        for om, z, _ in plant.modes:
+            F = expm(np.array([[0.0, 1.0], [-om * om, -2.0 * z * om]]) * Ts)
+            out = np.empty((w, 2))
+            row = np.array([1.0, 0.0])
+            for k in range(w):
+                out[k] = row
+                row = row @ F
+            cols.append(out)
+        return np.hstack(cols) if cols else np.zeros((w, 0))
+
+    def residual(self, model: StageModel) -> np.ndarray:
+        from nanocal.simulate import P_KD, P_TAU, compile_plant, measurement_row, propagate_many
+
+        plant = compile_plant(model)
+        n = plant.n_state
+        dv = self.dx * model.linear.natural_frequency_rad_s
+        # x, v and (with a lag, when it is a state) the current i
+        perturb = [(0, self.dx), (1, dv)] + ([(2, 1e-4 * max(abs(plant.p[P_KD]), 1e-12))] if plant.p[P_TAU] > 0 else [])
+        pieces = []
+        for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
+            s0 = np.zeros(n)
+            s0[0], s0[1], s0[2] = x0, v0, plant.p[P_KD] * u0  # (x, v, i); modes at rest
+            u = self.segs[i].u[a - WINDOW_PRE: a + w]
+            pieces.append((u, s0))
+            for j, d in perturb:
+                sp = s0.copy()
+                sp[j] += d
+                pieces.append((u, sp))
+        Ts = 1.0 / self.segs[0].fs
+        states = propagate_many(plant, pieces, Ts, intersample=self.intersample)
+        C = measurement_row(plant)
+        w_max = max(w for _, _, w in self.windows)
+        modes = self._mode_responses(plant, w_max)
+        out = []
+        k = 1 + len(perturb)
+        for j, (i, a, w) in enumerate(self.windows):
+            ys = [st[WINDOW_PRE:] @ C for st in states[k * j: k * (j + 1)]]
+            r = self.segs[i].y[a: a + w] - ys[0]
+            cols = [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
+            Phi = np.column_stack(cols + [modes[:w]]) if modes.shape[1] else np.column_stack(cols)
+            if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(r))):  # a candidate that diverged
+                out.append(np.full(w, np.nan))
+                continue
+            coef, *_ = np.linalg.lstsq(Phi, r, rcond=None)
+            out.append(r - Phi @ coef)
+        return np.concatenate(out)
+
+
 # ---- fitting one candidate -----------------------------------------------------------------------
 
 
 @dataclass
-class CandidateFit:
-    name: str
-    params: dict
-    uncertainty: dict
-    rss_train: float
-    rss_val: float
-    n_train: int
-    n_params: int
-    bic: float
-    fit_train: float
-    fit_val: float
-    model: StageModel
+class _Solution:
+    z: np.ndarray
+    cost: float  # 0.5 * sum of the scaled residual's squares
+    jac: np.ndarray  # of the scaled residual
+    scale: float
+    n_fev: int
 
 
-AR_ORDER = 24  # the noise model: residuals are whitened by an AR fit of this order before the BIC
+_POOL = None
 
 
-def whitened_rss(e: np.ndarray, order: int = AR_ORDER) -> tuple[float, int]:
-    """Sum of squares of the one-step prediction errors of an AR(order) fit to the residual e.
+def _pool():
+    """Threads for the Jacobian's columns (the simulation kernels release the GIL)."""
+    global _POOL
+    if _POOL is None:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
 
-    The rig's noise enters at the amplifier input, so the output-error residual of a right model is
-    coloured (shaped by the plant's resonance). BIC on the raw residual then mistakes fitted noise
-    for evidence; on the innovations of an AR noise model (a prediction-error criterion) it does not.
-    Returns (innovation sum of squares, number of innovations).
-    """
-    e = np.asarray(e, dtype=float)
-    n = e.size
-    if n <= 4 * order:
-        return float(e @ e), n
-    from numpy.lib.stride_tricks import sliding_window_view
-
-    lags = sliding_window_view(e[:-1], order)[:, ::-1]  # row t: e[t+order-1], ..., e[t]
-    target = e[order:]
-    coef, *_ = np.linalg.lstsq(lags, target, rcond=None)
-    w = target - lags @ coef
-    return float(w @ w), int(target.size)
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(n, 8)), thread_name_prefix="nanocal-jac")
+    return _POOL
 
 
-def _bic(e: np.ndarray, p: int) -> float:
-    rss, n = whitened_rss(e)
-    return n * math.log(max(rss, 1e-300) / n) + p * math.log(n)
+class _Problem:
+    """The residual and its forward-difference Jacobian (scipy's '2-point' steps), the Jacobian's columns
+    simulated in parallel; the residual at the point is the one least_squares evaluated just before."""
+
+    def __init__(self, resid, diff_step: float):
+        self.resid = resid
+        self.diff_step = diff_step
+        self._last = (None, None)
+
+    def fun(self, z):
+        r = self.resid(z)
+        self._last = (np.array(z, dtype=float), r)
+        return r
+
+    def jac(self, z):
+        z = np.asarray(z, dtype=float)
+        zl, f0 = self._last
+        if zl is None or not np.array_equal(zl, z):
+            f0 = self.resid(z)
+        steps = self.diff_step * np.where(z >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(z))
+
+        def column(i):
+            zi = z.copy()
+            zi[i] += steps[i]
+            return (self.resid(zi) - f0) / (zi[i] - z[i])
+
+        return np.column_stack(list(_pool().map(column, range(z.size))))
 
 
-def _residuals(model: StageModel, segs: list[Segment], n_use: list[int], intersample: str) -> np.ndarray:
-    """Training residuals over the first n_use samples of each segment."""
-    return np.concatenate([s.y[:n] - simulate(model, s, n, intersample) for s, n in zip(segs, n_use)])
-
-
-def _scores(model, segs, intersample):
-    full = [simulate(model, s, None, intersample) for s in segs]
-    rt = np.concatenate([s.y_train - f[: s.n_train] for s, f in zip(segs, full)])
-    rv = np.concatenate([s.y_val - f[s.n_train:] for s, f in zip(segs, full)])
-    yt = np.concatenate([s.y_train for s in segs])
-    yv = np.concatenate([s.y_val for s in segs])
-    ft = np.concatenate([f[: s.n_train] for s, f in zip(segs, full)])
-    fv = np.concatenate([f[s.n_train:] for s, f in zip(segs, full)])
-    return float(rt @ rt), float(rv @ rv), fit_percent(yt, ft), fit_percent(yv, fv), full, rt
-
-
-def fit_candidate(cand: Candidate, base: StageModel, ev: Evidence, segs: list[Segment], intersample: str, *,
-                  screen_samples: int | None = None, z_start: np.ndarray | None = None,
-                  max_nfev: int = 40) -> tuple[CandidateFit, np.ndarray] | None:
-    """Fit the candidate with m, c, k by simulation error on the training part.
-
-    screen_samples: use only the first samples of each segment's training part (screening);
-    z_start: start there instead of the candidate's own starting points (refinement).
-    Returns the fit and its internal parameters.
-    """
+def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int, diff_step: float,
+                   tol: float) -> _Solution | None:
     from scipy.optimize import least_squares
 
-    n_use = [s.n_train if screen_samples is None else min(s.n_train, screen_samples) for s in segs]
-    scale = float(np.std(np.concatenate([s.y[:n] for s, n in zip(segs, n_use)]))) or 1.0
-    n_total = sum(n_use)
-
-    def resid(z):
-        try:
-            m = cand.build(base, z)
-        except (ValueError, InputError, OverflowError):
-            return np.full(n_total, 1e3)
-        r = _residuals(m, segs, n_use, intersample) / scale
-        return np.where(np.isfinite(r), r, 1e3)
-
     best = None
-    best_r = None
-    for z0 in ([z_start] if z_start is not None else cand.starts(ev, base)):
+    for z0 in starts:
+        prob = _Problem(resid, diff_step)
         try:
-            sol = least_squares(resid, z0, method="trf", diff_step=1e-4, max_nfev=max_nfev, ftol=1e-7, xtol=1e-7)
-        except (ValueError, FloatingPointError):
+            sol = least_squares(prob.fun, z0, jac=prob.jac, method="trf", x_scale="jac", max_nfev=max_nfev,
+                                ftol=tol, xtol=tol, gtol=tol)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             continue
         if best is None or sol.cost < best.cost:
             best = sol
-            best_r = sol.fun * scale
     if best is None:
         return None
-    z = best.x
-    model = cand.build(base, z)
-    p = cand.n_params
-    if screen_samples is not None:
-        rss = 2 * best.cost * scale**2
-        bic = _bic(best_r, p)
-        return CandidateFit(cand.name, cand.report(base, z), {}, rss, float("nan"), n_total, p, bic,
-                            float("nan"), float("nan"), model), z
-    rss_t, rss_v, ft, fv, _, rt = _scores(model, segs, intersample)
-    bic = _bic(rt, p)
-    # one standard deviation of each reported parameter from the Jacobian at the optimum
-    unc = {}
+    return _Solution(best.x, float(best.cost), best.jac, scale, int(best.nfev))
+
+
+def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
+    def resid(z):
+        try:
+            m = build(z)
+        except (ValueError, InputError, OverflowError):
+            return np.full(data.n, 1e3)
+        r = data.residual(m) / scale
+        return np.where(np.isfinite(r), r, 1e3)
+
+    return resid
+
+
+def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_nfev: int,
+         tol: float) -> _Solution | None:
+    scale = float(np.std(data.target)) or 1.0
+    return _least_squares(_objective(lambda z: cand.build(base, z), data, scale), starts, scale, max_nfev,
+                          cand.diff_step, tol)
+
+
+@dataclass
+class CandidateFit:
+    """A candidate refitted on all the training samples, then judged with the iteration's noise model."""
+
+    name: str
+    cand: Candidate
+    z: np.ndarray
+    params: dict
+    model: StageModel
+    n_params: int  # parameters fitted on these records in all (m, c, k, earlier effects', its own)
+    e_train: np.ndarray  # raw residuals
+    e_held: np.ndarray
+    fit_train: float
+    fit_val: float
+    sol: _Solution
+    uncertainty: dict = field(default_factory=dict)
+    delta_bic: float = float("nan")
+    held_out_gain: float = float("nan")
+    fit_gain: float = float("nan")  # held-out fit % over the current model's [points]
+    significance: float | None = None  # contrast / its standard deviation
+    linear_change: float = 0.0  # largest relative change of m, c, k against the current model
+
+    @property
+    def rss_val(self) -> float:
+        return float(self.e_held @ self.e_held)
+
+
+def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(training residual, held-out residual, simulated outputs) of a model."""
+    sims = full.simulate(model)
+    ys = [s.y for s in full.segs]
+    e = [y - yh for y, yh in zip(ys, sims)]
+    return full.train.take(e), full.held.take(e), sims
+
+
+def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n_params: int,
+           max_nfev: int = 50) -> CandidateFit | None:
+    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10)
+    if sol is None:
+        return None
+    model = cand.build(base, sol.z)
+    e_t, e_h, _ = _evaluate(model, full)
+    lin0, lin1 = base.linear, model.linear
+    change = max(abs(lin1.mass_kg / lin0.mass_kg - 1), abs(lin1.damping_Ns_per_m / max(lin0.damping_Ns_per_m, 1e-300) - 1),
+                 abs(_plant_stiffness(model) / _plant_stiffness(base) - 1))
+    return CandidateFit(cand.name, cand, sol.z, cand.report(base, sol.z), model, n_params, e_t, e_h,
+                        fit_percent(full.y_train, full.y_train - e_t), fit_percent(full.y_held, full.y_held - e_h), sol,
+                        linear_change=float(change))
+
+
+def _param_std(report: Callable[[np.ndarray], dict], z: np.ndarray, cov: np.ndarray,
+               extra: Callable[[dict], float] | None = None) -> tuple[dict, float | None]:
+    """One standard deviation of each reported parameter (and of `extra` of them), by the delta method."""
+    base = report(z)
+    p = z.size
+    grads = []
+    for i in range(p):
+        h = 1e-6 * max(1.0, abs(z[i]))
+        dz = np.zeros(p)
+        dz[i] = h
+        grads.append((report(z + dz), h))
+    std = {}
+    for key, val in base.items():
+        g = np.array([(r[key] - val) / h for r, h in grads])
+        std[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
+    extra_std = None
+    if extra is not None:
+        e0 = extra(base)
+        g = np.array([(extra(r) - e0) / h for r, h in grads])
+        extra_std = float(math.sqrt(max(g @ cov @ g, 0.0)))
+    return std, extra_std
+
+
+def _judge(fit: CandidateFit, base: StageModel, cur_train: np.ndarray, cur_held: np.ndarray, p_cur: int,
+           noise: NoiseModel, full: _FullData, ev: Evidence) -> None:
+    """Fill in the candidate's criterion values against the current model, with the fixed noise model."""
+    lr_c, n_w = noise.log_rss(fit.e_train, full.train.slices)
+    lr_0, _ = noise.log_rss(cur_train, full.train.slices)
+    fit.delta_bic = n_w * (lr_c - lr_0) + (fit.n_params - p_cur) * math.log(max(n_w, 2))
+    lh_c, n_h = noise.log_rss(fit.e_held, full.held.slices)
+    lh_0, _ = noise.log_rss(cur_held, full.held.slices)
+    fit.held_out_gain = 0.5 * n_h * (lh_0 - lh_c)  # log-likelihood gain on the held-out blocks
+    fit.fit_gain = fit.fit_val - fit_percent(full.y_held, full.y_held - cur_held)
     try:
-        J = best.jac
-        s2 = 2 * best.cost / max(n_total - p, 1)
-        cov = np.linalg.pinv(J.T @ J) * s2
-        rep0 = cand.report(base, z)
-        for key in rep0:
-            grad = np.zeros(p)
-            for i in range(p):
-                dz = np.zeros(p)
-                dz[i] = 1e-6
-                grad[i] = (cand.report(base, z + dz)[key] - rep0[key]) / 1e-6
-            unc[key] = float(math.sqrt(max(grad @ cov @ grad, 0.0)))
+        cov_s = sandwich_covariance(fit.sol.jac, fit.e_train / fit.sol.scale, noise, full.train.slices)
+        contrast = None if fit.cand.contrast is None else (lambda p: fit.cand.contrast(p, ev))
+        fit.uncertainty, c_std = _param_std(lambda zz: fit.cand.report(base, zz), fit.sol.z, cov_s, contrast)
+        if contrast is not None:
+            c = contrast(fit.params)
+            fit.significance = float(c / c_std) if c_std and c_std > 0 else 0.0  # no spread: nothing shown
     except (np.linalg.LinAlgError, ValueError):
-        unc = {}
-    return CandidateFit(cand.name, cand.report(base, z), unc, rss_t, rss_v, n_total, p, bic, ft, fv, model), z
+        fit.uncertainty = {}
+        fit.significance = 0.0 if fit.cand.contrast is not None else None
 
 
-SCREEN_SAMPLES = 8000  # per record, for ranking the candidates
-N_REFINE = 2  # the best candidates refitted on the whole training part
+def _passes(fit: CandidateFit) -> bool:
+    """The criterion (module docstring): evidence on the training blocks and on the held-out ones, an
+    own parameter beyond noise, and a size that matters."""
+    own = fit.linear_change > LINEAR_TOLERANCE if fit.cand.contrast is None else fit.significance > SIGNIFICANCE
+    return (fit.delta_bic < -MIN_BIC_GAIN and fit.held_out_gain > MIN_HELD_OUT_GAIN and fit.fit_gain > MIN_FIT_GAIN
+            and own)
+
+
+N_REFINE = 2  # the best screened candidates refitted on all the training samples
 CLEAR_SCREEN_MARGIN = 200.0  # screening BIC lead beyond which the runner-up is not refitted
 MIN_SAMPLES = 2000
-SCREEN_NFEV = 20  # function evaluations per starting point when screening (a ranking, not the answer)
+SCREEN_NFEV = 15  # function evaluations per starting point when screening (a ranking, not the answer)
 
 
 # ---- the loop ----------------------------------------------------------------------------------
@@ -553,6 +880,10 @@ class _Composite:
         self.lin_free = [0, 1] if any(a.cand.own_from < 3 for a in accepted) else [0, 1, 2]
         self.sizes = [a.cand.n_params - a.cand.own_from for a in accepted]
 
+    @property
+    def n_params(self) -> int:
+        return len(self.lin_free) + sum(self.sizes)
+
     def build(self, w: np.ndarray) -> StageModel:
         zl = np.zeros(3)
         zl[self.lin_free] = w[: len(self.lin_free)]
@@ -571,7 +902,7 @@ class _Composite:
         for a in self.accepted:
             z = np.array(a.z_own, dtype=float)
             if a.cand.own_from < 3:  # asymmetric: relative to the model's k, now the original one
-                k0 = self.orig.linear.stiffness_N_per_m
+                k0 = _plant_stiffness(self.orig)
                 e = current.effect("asymmetric_stiffness")
                 z = np.array([math.log(e.params["stiffness_positive_N_per_m"] / k0),
                               math.log(e.params["stiffness_negative_N_per_m"] / k0)])
@@ -595,30 +926,19 @@ class _Composite:
         return out
 
 
-def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageModel, segs: list[Segment],
-                 intersample: str, max_nfev: int = 60):
+def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageModel, full: _FullData,
+                 noise: NoiseModel, max_nfev: int = 100):
     """Refit the linear part and every accepted effect together (an effect fitted before the next one
     was found has absorbed part of it). Returns (model, params per effect, uncertainty per effect)."""
-    from scipy.optimize import least_squares
-
     comp = _Composite(orig, accepted)
-    n_use = [s.n_train for s in segs]
-    scale = float(np.std(np.concatenate([s.y_train for s in segs]))) or 1.0
-    n_total = sum(n_use)
-
-    def resid(w):
-        try:
-            m = comp.build(w)
-        except (ValueError, InputError, OverflowError):
-            return np.full(n_total, 1e3)
-        r = _residuals(m, segs, n_use, intersample) / scale
-        return np.where(np.isfinite(r), r, 1e3)
-
+    scale = float(np.std(full.y_train)) or 1.0
+    resid = _objective(comp.build, full, scale)
     w0 = comp.start(current)
-    sol = least_squares(resid, w0, method="trf", diff_step=1e-4, max_nfev=max_nfev, ftol=1e-8, xtol=1e-8)
-    r_cur = _residuals(current, segs, n_use, intersample) / scale
-    if not np.all(np.isfinite(r_cur)) or sol.cost <= 0.5 * float(r_cur @ r_cur):
-        w = sol.x
+    sol = _least_squares(resid, [w0], scale, max_nfev, min(a.cand.diff_step for a in accepted) if accepted else 1e-6,
+                         1e-10)
+    r_cur = resid(w0)
+    if sol is not None and sol.cost <= 0.5 * float(r_cur @ r_cur):
+        w = sol.z
         model = comp.build(w)
     else:  # the joint refit did not improve on the accepted candidate's fit: keep that
         w = w0
@@ -630,33 +950,80 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
             a.z_own = np.array(w[i: i + k], dtype=float)
         i += k
     params = comp.reported(model)
-    unc = _uncertainty(sol.jac, sol.cost, n_total, lambda ww: comp.reported(comp.build(ww)), sol.x)
-    return model, params, unc
+    unc = [{} for _ in params]
+    if sol is not None:
+        e_t = full.residual(model) / scale
+        try:
+            cov = sandwich_covariance(sol.jac, e_t, noise, full.train.slices)
+            unc = _uncertainty(cov, lambda ww: comp.reported(comp.build(ww)), w)
+        except (np.linalg.LinAlgError, ValueError):
+            pass
+    return model, params, unc, comp.n_params
 
 
-def _uncertainty(J: np.ndarray, cost: float, n: int, report, w: np.ndarray) -> list[dict]:
-    """One standard deviation of every reported parameter, from the Jacobian at the optimum
-    (white-residual formula; the residual here is the scaled one the fit used)."""
+def _uncertainty(cov: np.ndarray, report, w: np.ndarray) -> list[dict]:
+    """One standard deviation of every reported parameter of every effect, by the delta method."""
     p = w.size
     try:
-        s2 = 2 * cost / max(n - p, 1)
-        cov = np.linalg.pinv(J.T @ J) * s2
         base = report(w)
         grads = []
         for i in range(p):
+            h = 1e-6 * max(1.0, abs(w[i]))
             dw = np.zeros(p)
-            dw[i] = 1e-6
-            grads.append(report(w + dw))
+            dw[i] = h
+            grads.append((report(w + dw), h))
         out = []
         for k, eff in enumerate(base):
             d = {}
             for key, val in eff.items():
-                g = np.array([(grads[i][k][key] - val) / 1e-6 for i in range(p)])
+                g = np.array([(grads[i][0][k][key] - val) / grads[i][1] for i in range(p)])
                 d[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
             out.append(d)
         return out
     except (np.linalg.LinAlgError, ValueError, KeyError, IndexError):
         return [{} for _ in report(w)]
+
+
+def _extra_params(cand: Candidate, p_cur: int) -> int:
+    """Parameters a candidate fits beyond the current model's (m, c, k the first time; asymmetry
+    replaces the one stiffness by two)."""
+    own = cand.n_params - cand.own_from - (1 if cand.own_from < 3 else 0)
+    return own + (0 if p_cur else 3)
+
+
+def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence, screen_data,
+            undecidable: list[str], p_cur: int, progress) -> list[tuple[float, Candidate, np.ndarray]]:
+    """Fit every admissible candidate on the screening data. Returns (score, candidate, z), best first,
+    of those whose score (N ln(RSS/N) + p ln N of the extra parameters) beats the current model's by
+    more than MIN_BIC_GAIN: the others cannot pass the criterion on all the data either."""
+    r0 = screen_data.residual(current)
+    n = screen_data.n
+    score0 = n * math.log(max(float(r0 @ r0), 1e-300) / n)
+    screened = []
+    for cand in cands:
+        if any(a.cand.name == cand.name for a in accepted) and cand.name != "resonance":
+            continue
+        if cand.name == "linear_mismatch" and accepted:
+            continue  # the joint refit has re-fitted m, c and k already
+        why = cand.precondition(ev, current)
+        if why is not None:
+            if why not in undecidable:
+                undecidable.append(why)
+            continue
+        starts = cand.starts(ev, current)
+        if len(starts) > 2:  # many starting points: keep the two that already fit best
+            obj = _objective(lambda z: cand.build(current, z), screen_data, 1.0)
+            starts = sorted(starts, key=lambda z: float(np.sum(obj(z) ** 2)))[:2]
+        sol = _fit(cand, current, screen_data, starts, SCREEN_NFEV, 1e-8)
+        if progress is not None:
+            progress(f"screened {cand.name}")
+        if sol is not None:
+            rss = 2 * sol.cost * sol.scale**2
+            score = n * math.log(max(rss, 1e-300) / n) + _extra_params(cand, p_cur) * math.log(n)
+            if score < score0 - MIN_BIC_GAIN:
+                screened.append((score - score0, cand, sol.z))
+    screened.sort(key=lambda t: t[0])
+    return screened
 
 
 def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersample: str = "zoh",
@@ -679,89 +1046,75 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
     undecidable: list[str] = []
     for s in segs:
         check_record(s, model, generic)
-    if generic:
-        undecidable.append("cubic_stiffness is the CBPM flexure's term of eq. 5.3; it is not tested on a --generic record")
-    _, _, _, _, yhat0, _ = _scores(model, segs, intersample)
+    full = _FullData(segs, intersample)
+    screen_data = _WindowData.spread(segs, intersample) or full
     y_all = np.concatenate([s.y for s in segs])
+    cur_train, cur_held, yhat0 = _evaluate(model, full)
     fit0 = fit_percent(y_all, np.concatenate(yhat0))
     ev0 = gather_evidence(model, segs, yhat0)
-    current = model
-    rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
-    bic_cur = _bic(rt, 0)
-    p_cur = 0  # parameters of the current model (m, c, k and the added effects' own), for its BIC
-    p_prev = 0  # the added effects' own parameters: a candidate's BIC counts m, c, k and its own already
+    current, yhat, ev = model, yhat0, ev0
+    silent = [s.name for s in segs if not responds(s)]
+    if silent:
+        undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence stays below "
+                           f"{MIN_COHERENCE:g} at every frequency): the record holds noise, nothing to diagnose")
+        max_effects = 0
+    p_cur = 0  # parameters fitted on these records so far
     accepted: list[_Accepted] = []
     params: list[dict] = []
     unc: list[dict] = []
     iterations: list[dict] = []
-    ev = ev0
-    tried_statements = set()
+    noise = NoiseModel.fit(cur_train, full.train.slices)
     for it in range(max_effects):
         cands = _make_candidates(generic, ev)
-        screened = []
-        for cand in cands:
-            if any(a.cand.name == cand.name for a in accepted) and cand.name != "resonance":
-                continue
-            why = cand.precondition(ev, current)
-            if why is not None:
-                if why not in tried_statements:
-                    undecidable.append(why)
-                    tried_statements.add(why)
-                continue
-            got = fit_candidate(cand, current, ev, segs, intersample, screen_samples=SCREEN_SAMPLES,
-                                max_nfev=SCREEN_NFEV)
-            if progress is not None:
-                progress(f"screened {cand.name}")
-            if got is not None:
-                screened.append((got[0].bic, cand, got[1]))
-        screened.sort(key=lambda t: t[0])
-        fits = []
-        # refit the best on the whole training part; the runner-up too unless screening left no doubt
+        screened = _screen(cands, accepted, current, ev, screen_data, undecidable, p_cur, progress)
+        # refit the best on all the training samples; the runner-up too unless screening left no doubt;
+        # re-fitting m, c, k alone is the simplest explanation: always a contender while it is one
         n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
-        refit = screened[:n_ref]
-        # re-fitting m, c, k alone is the simplest explanation: always a contender (every other
-        # candidate nests it, so it decides when an effect's own parameters add nothing)
-        refit += [t for t in screened[n_ref:] if t[1].name == "linear_mismatch"]
+        refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == "linear_mismatch"]
+        fits: list[CandidateFit] = []
         for _, cand, z in refit:
-            got = fit_candidate(cand, current, ev, segs, intersample, z_start=z)
+            got = _refit(cand, current, full, z, p_cur + _extra_params(cand, p_cur))
             if progress is not None:
                 progress(f"refitted {cand.name}")
             if got is not None:
-                fits.append((got[0], cand, got[1]))
+                fits.append(got)
         if not fits:
-            iterations.append({"iteration": it + 1, "candidates": [], "chosen": None})
+            iterations.append({"iteration": it + 1, "screened": [], "candidates": [], "chosen": None})
             break
-        fits.sort(key=lambda t: t[0].bic)
-        best, best_cand, best_z = fits[0]
-        simplest = [t for t in fits if t[1].name == "linear_mismatch"]
-        if simplest and best_cand.name != "linear_mismatch" and simplest[0][0].bic - best.bic < MIN_BIC_GAIN:
-            best, best_cand, best_z = simplest[0]  # not significantly worse, and fewer parameters
-        # the BIC of the current model carries its own parameters: compare like with like
-        delta_bic = best.bic + p_prev * math.log(best.n_train) - bic_cur
-        val_gain = 1.0 - best.rss_val / rss_v if rss_v > 0 else 0.0
-        accepted_now = -delta_bic > MIN_BIC_GAIN and val_gain > MIN_VALIDATION_GAIN
+        # the noise model of this iteration: from the best refitted candidate's residual, then held fixed
+        best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
+        noise = NoiseModel.fit(best_raw.e_train, full.train.slices)
+        for f in fits:
+            _judge(f, current, cur_train, cur_held, p_cur, noise, full, ev)
+        fits.sort(key=lambda f: f.delta_bic)
+        passing = [f for f in fits if _passes(f)]
+        best = passing[0] if passing else None
+        simplest = [f for f in fits if f.name == "linear_mismatch"]
+        if best is not None and simplest and best.name != "linear_mismatch" and \
+                simplest[0].delta_bic - best.delta_bic < MIN_BIC_GAIN:
+            best = simplest[0] if _passes(simplest[0]) else None  # not significantly better than m, c, k alone
         iterations.append({
             "iteration": it + 1,
-            "screened": [{"effect": cd.name, "bic_screen": b, "params": cd.report(current, z)} for b, cd, z in screened],
-            "candidates": [{"effect": c.name, "delta_bic": c.bic + p_prev * math.log(c.n_train) - bic_cur,
+            "screened": [{"effect": cd.name, "delta_score_screen": b, "params": cd.report(current, z)}
+                         for b, cd, z in screened],
+            "candidates": [{"effect": c.name, "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
                             "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
-                            "validation_gain": 1.0 - c.rss_val / rss_v if rss_v > 0 else 0.0, "params": c.params}
-                           for c, _, _ in fits],
-            "chosen": best.name if accepted_now else None,
+                            "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
+                            "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
+                            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty}
+                           for c in fits],
+            "noise_model_order": noise.order,
+            "chosen": best.name if best is not None else None,
         })
-        if not accepted_now:
+        if best is None:
             break
         before_fit = fit_percent(y_all, np.concatenate(yhat))
-        accepted.append(_Accepted(best_cand, np.asarray(best_z[best_cand.own_from:], dtype=float),
+        accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
                                   _signature(best.name, ev, best.params), before_fit, float("nan")))
-        current, params, unc = _joint_refit(model, accepted, best.model, segs, intersample)
+        current, params, unc, p_cur = _joint_refit(model, accepted, best.model, full, noise)
         if progress is not None:
             progress("joint refit")
-        rss_t, rss_v, _, _, yhat, rt = _scores(current, segs, intersample)
-        comp = _Composite(model, accepted)
-        p_prev = sum(comp.sizes)
-        p_cur = len(comp.lin_free) + p_prev
-        bic_cur = _bic(rt, p_cur)
+        cur_train, cur_held, yhat = _evaluate(current, full)
         accepted[-1].fit_after = fit_percent(y_all, np.concatenate(yhat))
         iterations[-1]["after_joint_refit"] = {"fit_percent": accepted[-1].fit_after, "params": params}
         ev = gather_evidence(current, segs, yhat)
@@ -770,6 +1123,18 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
                for a, pr, un in zip(accepted, params, unc)]
     fit1 = fit_percent(y_all, np.concatenate(yhat))
     return Diagnosis(model, current, effects, fit0, fit1, iterations, ev0, ev, undecidable, segs, yhat0, yhat)
+
+
+MIN_COHERENCE = 0.5  # a record whose input-output coherence stays below this everywhere holds noise only
+N_COHERENCE_SEGMENTS = 32  # Welch segments of the coherence test (noise alone reaches 0.5 with odds 0.5^31)
+
+
+def responds(s: Segment) -> bool:
+    """Does the record's output respond to its input at all (coherence above MIN_COHERENCE somewhere)?"""
+    from nanocal.frequency import h1_estimate
+
+    frf = h1_estimate(s.u, s.y, s.fs, segment_s=s.u.size / N_COHERENCE_SEGMENTS / s.fs)
+    return bool(np.any(frf.coherence > MIN_COHERENCE))
 
 
 WEAK_COUNTS = 20  # a record whose position moves less than this many encoder counts rms is too weak
@@ -868,11 +1233,44 @@ def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_c
     return dict(results, report=str(folder), warnings=list(run.warnings))
 
 
+def _reported_params(e: dict, model: StageModel) -> tuple[dict, dict]:
+    """An effect's parameters and standard deviations as reported: eq. 5.3's errorN also as the Duffing
+    coefficient it equals at small x (errorN E I d / L^5), so that both forms of the vocabulary are there."""
+    params, unc = dict(e["params"]), dict(e["uncertainty"])
+    if e["effect"] == "cubic_stiffness" and "errorN" in params:
+        per_errorN = model.flexure.EI_Nm2 / model.flexure.cubic_denominator_m5
+        params["cubic_coefficient"] = params["errorN"] * per_errorN
+        if "errorN" in unc:
+            unc["cubic_coefficient"] = unc["errorN"] * per_errorN
+    return params, unc
+
+
+def held_out_summary(d: Diagnosis) -> dict:
+    """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
+    y = np.concatenate([s.y[s.held_out] for s in d.segments])
+
+    def rms(yh):
+        e = y - np.concatenate([h[s.held_out] for s, h in zip(d.segments, yh)])
+        return float(np.sqrt(np.mean(e**2)))
+
+    yb = np.concatenate([h[s.held_out] for s, h in zip(d.segments, d.yhat_before)])
+    ya = np.concatenate([h[s.held_out] for s, h in zip(d.segments, d.yhat_after)])
+    return {"blocks": f"the tenths {', '.join(str(b + 1) for b in HELD_OUT_BLOCKS)} of each record",
+            "records": [{"name": s.name, "samples": [list(r) for r in runs_of(s.held_out)]} for s in d.segments],
+            "rms_error_before": rms(d.yhat_before), "rms_error_after": rms(d.yhat_after),
+            "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
+
+
 def diagnosis_results(d: Diagnosis) -> dict:
+    effects = []
+    for e in d.effects:
+        params, unc = _reported_params(e, d.model_after)
+        effects.append({"effect": e["effect"], "params": params, "uncertainty": unc, "fit_percent": e["fit_percent"],
+                        "signature": e["signature"]})
     return {
-        "effects": [{"effect": e["effect"], "params": e["params"], "uncertainty": e["uncertainty"],
-                     "fit_percent": e["fit_percent"], "signature": e["signature"]} for e in d.effects],
+        "effects": effects,
         "fit_percent": {"before": d.fit_before, "after": d.fit_after},
+        "held_out": held_out_summary(d),
         "iterations": [dict(it) for it in d.iterations],
         "undecidable": list(d.undecidable),
         "evidence": {
@@ -883,37 +1281,53 @@ def diagnosis_results(d: Diagnosis) -> dict:
             "residual_rms_by_time_m": d.evidence_before.by_time["segment_rms_m"],
         },
         "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train} for s in d.segments],
-        "criterion": {"bic": "N ln(innovation RSS / N) + p ln N, residuals whitened by an AR(%d) noise model" % AR_ORDER,
-                      "min_bic_gain": MIN_BIC_GAIN, "min_validation_gain": MIN_VALIDATION_GAIN,
-                      "train_fraction": TRAIN_FRACTION},
+        "criterion": {
+            "noise_model": f"AR({AR_ORDER}) of the best refitted candidate's residual, fixed for every candidate of an "
+                           "iteration",
+            "bic": "N ln(innovation RSS / N) + p ln N on the training blocks",
+            "min_bic_gain": MIN_BIC_GAIN, "min_held_out_log_likelihood_gain": MIN_HELD_OUT_GAIN,
+            "min_fit_gain_points": MIN_FIT_GAIN, "significance_sigma": SIGNIFICANCE,
+            "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
+        },
     }
 
 
 def _tables(run, d: Diagnosis, r: dict) -> None:
     rows = []
-    for e in d.effects:
+    for e in r["effects"]:
         for k, v in e["params"].items():
             rows.append([e["effect"], k, v, e["uncertainty"].get(k, float("nan")), e["fit_percent"]["before"],
                          e["fit_percent"]["after"]])
     if rows:
         run.add_table("Effects added (in the order found)", ["effect", "parameter [SI]", "estimate", "standard deviation",
                                                              "fit before [%]", "fit after [%]"], rows,
-                      note="all parameters refitted together with m, c, k after each addition; standard deviations "
-                           "from the Jacobian with white residuals (a lower bound when the noise is coloured)")
+                      note="all parameters refitted together with m, c, k after each addition; standard deviations of "
+                           "the output-error estimate under the AR noise model of the residual (sandwich covariance)")
     else:
-        run.add_text("Effects added", "none: no candidate explains the gap better than noise (by BIC on whitened "
-                                      "residuals, confirmed on the held-out part) — the model explains the data.")
+        run.add_text("Effects added", "none: no candidate passes the criterion (evidence on the training and on the "
+                                      "held-out blocks against one noise model, an own parameter beyond "
+                                      f"{SIGNIFICANCE:g} standard deviations, a fit gain of at least {MIN_FIT_GAIN:g} "
+                                      "points) — the model explains the data as far as they can tell.")
     for e in d.effects:
         run.add_text(f"Why {e['effect']}", e["signature"])
-    run.add_table("Fit (MATLAB compare, all records)", ["", "fit [%]"],
-                  [["model as given", d.fit_before], ["diagnosed model", d.fit_after]])
+    h = r["held_out"]
+    run.add_table("Fit (MATLAB compare)", ["", "all samples: fit [%]", "held-out blocks: fit [%]",
+                                           "held-out blocks: RMS error [position_m's unit]"],
+                  [["model as given", d.fit_before, h["fit_percent_before"], h["rms_error_before"]],
+                   ["diagnosed model", d.fit_after, h["fit_percent_after"], h["rms_error_after"]]],
+                  note=f"held out (never fitted): {h['blocks']}")
     for it in d.iterations:
-        cand_rows = [[c["effect"], c["delta_bic"], c["fit_train_percent"], c["fit_validation_percent"],
-                      c["validation_gain"]] for c in it.get("candidates", [])]
-        scr = ", ".join(f"{s['effect']} ({s['bic_screen']:.0f})" for s in it.get("screened", []))
+        cand_rows = [[c["effect"], c["delta_bic"], c["held_out_log_likelihood_gain"], c["fit_gain_points"],
+                      "-" if c["significance_sigma"] is None else c["significance_sigma"],
+                      "yes" if c["passes"] else "no"] for c in it.get("candidates", [])]
+        scr = ", ".join(f"{s['effect']} ({s['delta_score_screen']:.0f})" for s in it.get("screened", [])) or "none beat the model"
         run.add_table(f"Iteration {it['iteration']}: chosen {it['chosen'] or 'none'}",
-                      ["candidate (refitted)", "ΔBIC", "fit training [%]", "fit validation [%]", "validation gain"],
-                      cand_rows, note=f"screening BIC on the first {SCREEN_SAMPLES} samples: {scr}")
+                      ["candidate (refitted)", "ΔBIC (training)", "log-likelihood gain (held out)",
+                       "held-out fit gain [points]", "own parameter [σ]", "passes"],
+                      cand_rows, note=f"screening score on {N_WINDOWS} windows spread over the training blocks: {scr}. "
+                                      f"Pass: ΔBIC < -{MIN_BIC_GAIN:g}, held-out gain > {MIN_HELD_OUT_GAIN:g}, fit gain > "
+                                      f"{MIN_FIT_GAIN:g}, own parameter > {SIGNIFICANCE:g} σ (linear_mismatch: m, c or "
+                                      f"k moved by more than {LINEAR_TOLERANCE:.0%}).")
     if d.undecidable:
         run.add_text("What these records cannot decide", " ".join(f"- {u}" for u in d.undecidable))
 
@@ -932,17 +1346,18 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
     axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
     axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model")
     axes[0].set_ylabel(f"position_m [{yunit}]")
-    axes[0].legend(fontsize=8)
     axes[1].plot(t, (s0.y - yb) * ys, "r-", lw=0.5)
     axes[1].set_ylabel(f"residual before [{yunit}]")
     axes[2].plot(t, (s0.y - ya) * ys, "g-", lw=0.5)
     axes[2].set_ylabel(f"residual after [{yunit}]")
     axes[2].set_xlabel("time_s [s]")
     for ax in axes:
-        ax.axvline(s0.n_train / s0.fs, color="k", lw=0.5, ls=":")
+        for j, (a, b) in enumerate(runs_of(s0.held_out)):
+            ax.axvspan(a / s0.fs, b / s0.fs, color="0.85", lw=0, label="held out" if ax is axes[0] and j == 0 else None)
+    axes[0].legend(fontsize=8)
     run.add_figure(fig, "measured_vs_simulated", "Measured and simulated, before and after",
-                   f"{s0.name}: the dotted line separates the training part (first {TRAIN_FRACTION:.0%}) from the "
-                   f"held-out part. Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
+                   f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
+                   f"training). Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
     # by frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)
     from nanocal.frequency import h1_estimate
 
@@ -1007,8 +1422,9 @@ def render_diagnose(console, r: dict) -> None:
     for e in r["effects"]:
         ps = ", ".join(f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}" for k, v in e["params"].items())
         console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
-    fp = r["fit_percent"]
-    console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %")
+    fp, h = r["fit_percent"], r["held_out"]
+    console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
+                  f"-> {h['fit_percent_after']:.3f} % (RMS error {h['rms_error_before']:.4g} -> {h['rms_error_after']:.4g})")
     for u in r.get("undecidable", []):
         console.print(f"cannot decide: {u}")
     for w in r.get("warnings", []):

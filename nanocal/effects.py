@@ -26,9 +26,15 @@ class EffectSpec:
     name: str
     description: str
     params: tuple[ParamSpec, ...]
+    # another set of parameters the effect may be given instead (cubic stiffness: eq. 5.3's errorN on
+    # the rig's models, a Duffing coefficient on any other system)
+    alternative: tuple[ParamSpec, ...] = ()
 
     def param_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.params)
+
+    def forms(self) -> tuple[tuple[ParamSpec, ...], ...]:
+        return (self.params, self.alternative) if self.alternative else (self.params,)
 
 
 CATALOGUE: dict[str, EffectSpec] = {
@@ -37,8 +43,11 @@ CATALOGUE: dict[str, EffectSpec] = {
         EffectSpec(
             "cubic_stiffness",
             "flexure hardening: the CBPM law's cubic term errorN*E*I*x^3/(L^5/d + L^3 x^2/700) "
-            "(eq. 5.3) added to the spring force in both directions",
+            "(eq. 5.3) added to the spring force in both directions; on any other system the Duffing "
+            "term cubic_coefficient*x^3",
             (ParamSpec("errorN", "cubic-term factor of eq. 5.3 (dimensionless; theory 2.88)", 0.0, 1e3),),
+            (ParamSpec("cubic_coefficient", "Duffing coefficient k3 of the spring force k3*x^3 [N/m^3; N per "
+                       "(record unit)^3 on a --generic record]; negative for a softening spring", -1e30, 1e30),),
         ),
         EffectSpec(
             "asymmetric_stiffness",
@@ -105,14 +114,21 @@ def validate_effect(name: object, params: object, where: str) -> dict[str, float
     spec = CATALOGUE[name]
     if not isinstance(params, dict):
         raise ValueError(f"{where}: 'params' of effect {name!r} must be a table")
-    unknown = set(params) - set(spec.param_names())
+    form = spec.params
+    for f in spec.forms():
+        if set(params) & {p.name for p in f}:
+            form = f
+            break
+    names = tuple(p.name for p in form)
+    unknown = set(params) - set(names)
     if unknown:
+        expected = " or ".join(", ".join(p.name for p in f) for f in spec.forms())
         raise ValueError(
             f"{where}: effect {name!r} has unknown parameter(s) {', '.join(sorted(unknown))}; "
-            f"expected {', '.join(spec.param_names())}"
+            f"expected {expected}"
         )
     out: dict[str, float] = {}
-    for p in spec.params:
+    for p in form:
         if p.name not in params:
             raise ValueError(f"{where}: effect {name!r} is missing parameter {p.name!r} ({p.description})")
         value = params[p.name]

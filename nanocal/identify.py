@@ -1053,9 +1053,14 @@ def identify_command(
     report_dir: Path | None,
     argv: list[str],
     offset: bool = False,
+    keep_law: bool = False,
 ) -> dict:
     """Identify the linear model from an open-loop working record (and check it on a validation
-    record); write the model file (the input model with its linear part replaced) and the report."""
+    record); write the model file (the input model with its linear part replaced) and the report.
+
+    The identified model's plant spring is linear (k x): a second-order fit says nothing of the flexure
+    law's errorL/errorN, which the model keeps for the controller's feedforward. keep_law keeps the
+    input model's law as the plant's spring (a model whose law was tuned)."""
     from nanocal.pipeline import _model_input, read_records
     from nanocal.runs import Run
 
@@ -1070,7 +1075,7 @@ def identify_command(
     gain = model.linear.gain_N_per_V
     options = dict(working=str(working), validation=None if validation is None else str(validation),
                    keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
-                   out=None if out is None else str(out))
+                   keep_law=keep_law, out=None if out is None else str(out))
     run = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
               inputs=files + model_inputs, options=options, outputs=[("--out", out)])
     with run:
@@ -1094,14 +1099,17 @@ def identify_command(
 
         # the model file: the input model with the identified linear part
         new_model = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m)
-        if generic and new_model.spring == "law":
-            # not the rig: the CBPM force law says nothing about this system; its spring is k x
+        if new_model.spring == "law" and (generic or not keep_law):
+            # a second-order fit is linear: the law's errorL/errorN were not estimated from this record
             new_model = new_model.replace(spring="linear")
             run.add_text("Spring", "--generic: the identified model's plant spring is linear (k x); the rig's "
-                                   "flexure law does not apply to another system.")
+                                   "flexure law does not apply to another system." if generic else
+                         "The identified model's plant spring is linear (k x): a second-order fit does not estimate "
+                         "the force law's errorL/errorN, which the model keeps for the feedforward only (tune them "
+                         "with nanocal tune-feedforward, or keep the input model's law as the spring with --keep-law).")
         if not keep_stiffness:
             new_model = new_model.with_stiffness(phys.stiffness_N_per_m)
-            if model.spring == "law":
+            if new_model.spring == "law":
                 run.add_text(
                     "Stiffness and the force law",
                     "The model's plant spring is the force law (eq. 5.3): errorL of both directions was moved by "
@@ -1150,6 +1158,7 @@ def identify_command(
             "intersample": intersample,
             "sample_rate_Hz": fs,
             "keep_stiffness": keep_stiffness,
+            "spring": new_model.spring,
             "gain_N_per_V": gain,
             "offset": {"value": fit.offset, "std": fit.offset_std} if offset else None,
             "residual_std": fit.sigma,

@@ -17,7 +17,7 @@ from numba import njit
 P_M, P_C, P_KD, P_KF = 0, 1, 2, 3
 P_KPOS, P_KNEG, P_NPOS, P_NNEG = 4, 5, 6, 7
 P_EI, P_LDEN, P_LX2 = 8, 9, 10
-P_FRIC, P_TAU, P_ILIM = 11, 13, 14  # 12 unused
+P_FRIC, P_K3, P_TAU, P_ILIM = 11, 12, 13, 14  # P_K3: Duffing coefficient [N/m^3] (k3 x^3)
 P_XCS, P_XCY, P_XCK, P_XCT2 = 15, 16, 17, 18  # cross-coupling (eq. 7.5): scale, y [m], E I_xyz / l^3, T_xyz^2
 N_P = 19
 
@@ -55,6 +55,8 @@ def _spring(x, p):
     f = k * x
     if n != 0.0:
         f += _cubic(x, n * p[P_EI], p[P_LDEN], p[P_LX2])  # eq. 5.3
+    if p[P_K3] != 0.0:
+        f += p[P_K3] * x * x * x  # a Duffing spring (systems other than the CBPM flexure)
     if p[P_XCS] != 0.0:
         y2, t2 = p[P_XCY] * p[P_XCY], p[P_XCT2]
         # eq. 7.5: the x-force a fixed y displacement adds
@@ -100,6 +102,16 @@ def _deriv(s, u, p, modes, out, fric, stuck):
 
 
 @njit(cache=True, inline="always")
+def _friction_at_rest(s, u, p):
+    """Friction for a stage whose velocity has just passed through zero (Karnopp): stuck while the other
+    forces stay within F_c, else F_c opposing their resultant."""
+    net = _force(s, u, p) - _spring(s[0], p)
+    if abs(net) <= p[P_FRIC]:
+        return net, True
+    return (p[P_FRIC] if net > 0.0 else -p[P_FRIC]), False
+
+
+@njit(cache=True, inline="always")
 def _friction_state(s, u, p):
     """Coulomb friction over the next substep (Karnopp): (force [N], stuck).
 
@@ -112,64 +124,190 @@ def _friction_state(s, u, p):
     v = s[1]
     if v != 0.0:
         return (fc if v > 0.0 else -fc), False
-    net = _force(s, u, p) - _spring(s[0], p)
-    if abs(net) <= fc:
-        return net, True
-    return (fc if net > 0.0 else -fc), False
+    return _friction_at_rest(s, u, p)
+
+
+@njit(cache=True, inline="always")
+def _lag_current(i0, u0, u1, h, t, p):
+    """The coil current at time t of a step of length h over which the input ramps from u0 to u1,
+    exactly: tau i' + i = kd u(t) gives i(t) = kd (u(t) - beta tau) + (i0 - kd (u0 - beta tau)) e^(-t/tau),
+    beta = (u1 - u0) / h (the lag is linear, so the stage's RK4 needs no substeps for its time constant)."""
+    tau = p[P_TAU]
+    if tau <= 0.0:
+        return 0.0
+    beta = (u1 - u0) / h
+    kd = p[P_KD]
+    return kd * (u0 + beta * (t - tau)) + (i0 - kd * (u0 - beta * tau)) * math.exp(-t / tau)
+
+
+_CROSSING_ITERATIONS = 4  # RK4 steps that locate a zero of the velocity within a substep
+
+
+@njit(cache=True, inline="always")
+def _rk4_step(s, u0, um, u1, h, p, modes, work, fr, stuck):
+    """One classic RK4 step of length h in place, friction `fr` held, inputs u0, um, u1 at its start,
+    middle and end. work: (6, n) scratch rows k1, k2, k3, k4, tmp (row 5 is the caller's)."""
+    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
+    n = s.shape[0]
+    # the coil current (state 2) exactly, as in _rk4_step_scalar
+    c_mid, c_end = _lag_current(s[2], u0, u1, h, 0.5 * h, p), _lag_current(s[2], u0, u1, h, h, p)
+    _deriv(s, u0, p, modes, k1, fr, stuck)
+    for i in range(n):
+        tmp[i] = s[i] + 0.5 * h * k1[i]
+    tmp[2] = c_mid
+    _deriv(tmp, um, p, modes, k2, fr, stuck)
+    for i in range(n):
+        tmp[i] = s[i] + 0.5 * h * k2[i]
+    tmp[2] = c_mid
+    _deriv(tmp, um, p, modes, k3, fr, stuck)
+    for i in range(n):
+        tmp[i] = s[i] + h * k3[i]
+    tmp[2] = c_end
+    _deriv(tmp, u1, p, modes, k4, fr, stuck)
+    for i in range(n):
+        s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    s[2] = c_end
+
+
+@njit(cache=True, inline="always")
+def _ramp(ua, ub, T, t):
+    return ua + (ub - ua) * (t / T)
+
+
+@njit(cache=True, inline="always")
+def _held_net_force(x, i0, u0, u1, h, t, p):
+    """The force other than friction on a stage held at x, at time t of a step of length h whose input
+    ramps from u0 to u1 (the coil current from i0, exactly)."""
+    cur = _lag_current(i0, u0, u1, h, t, p) if p[P_TAU] > 0.0 else p[P_KD] * (u0 + (u1 - u0) * (t / h))
+    lim = p[P_ILIM]
+    if cur > lim:
+        cur = lim
+    elif cur < -lim:
+        cur = -lim
+    return p[P_KF] * cur - _spring(x, p)
+
+
+@njit(cache=True, inline="always")
+def _breakaway(x, i0, u0, u1, h, p):
+    """When a stage held by static friction breaks away within a step of length h: (t, the other forces
+    at t), t = h when it stays held. Located by regula falsi on |force| - F_c (the current is exact)."""
+    fc = p[P_FRIC]
+    g_hi = abs(_held_net_force(x, i0, u0, u1, h, h, p)) - fc
+    if g_hi <= 0.0:
+        return h, 0.0
+    lo, g_lo, hi = 0.0, abs(_held_net_force(x, i0, u0, u1, h, 0.0, p)) - fc, h
+    for _ in range(_CROSSING_ITERATIONS):
+        t = lo + (hi - lo) * (-g_lo) / (g_hi - g_lo)
+        g = abs(_held_net_force(x, i0, u0, u1, h, t, p)) - fc
+        if g > 0.0:
+            hi, g_hi = t, g
+        else:
+            lo, g_lo = t, g
+    return hi, _held_net_force(x, i0, u0, u1, h, hi, p)
+
+
+@njit(cache=True, inline="always")
+def _held_step(s, u0, u1, h, p, modes, work):
+    """A step of length h (input ramping u0 -> u1) that starts with the stage held by static friction:
+    held until the other forces exceed F_c, then sliding against them for the rest of the step."""
+    tb, net = _breakaway(s[0], s[2], u0, u1, h, p)
+    s[1] = 0.0
+    ub = u0 + (u1 - u0) * (tb / h)
+    _rk4_step(s, u0, 0.5 * (u0 + ub), ub, tb, p, modes, work, 0.0, True)
+    if tb < h:
+        _rk4_step(s, ub, 0.5 * (ub + u1), u1, h - tb, p, modes, work, p[P_FRIC] if net > 0.0 else -p[P_FRIC], False)
 
 
 @njit(cache=True)
 def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
     """Integrate s over a part of duration T whose input ramps linearly from ua to ub.
 
-    work: (5, n) scratch rows k1, k2, k3, k4, tmp.
+    work: (6, n) scratch rows. Coulomb friction switches where the velocity crosses zero: a substep
+    in which it changes sign is redone up to the crossing (regula falsi), and the rest of it is
+    integrated with the friction of the new direction, or held (Karnopp); a held stage breaks away
+    where the other forces exceed the friction, located within the substep too.
     """
-    k1, k2, k3, k4, tmp = work[0], work[1], work[2], work[3], work[4]
+    save = work[5]
     n = s.shape[0]
     h = T / nsub
     for j in range(nsub):
         t0 = j * h
-        u0 = ua + (ub - ua) * (t0 / T)
-        um = ua + (ub - ua) * ((t0 + 0.5 * h) / T)
-        u1 = ua + (ub - ua) * ((t0 + h) / T)
+        u0, u1 = _ramp(ua, ub, T, t0), _ramp(ua, ub, T, t0 + h)
         fr, stuck = _friction_state(s, u0, p)
+        if stuck:
+            _held_step(s, u0, u1, h, p, modes, work)
+            continue
         v_before = s[1]
-        _deriv(s, u0, p, modes, k1, fr, stuck)
         for i in range(n):
-            tmp[i] = s[i] + 0.5 * h * k1[i]
-        _deriv(tmp, um, p, modes, k2, fr, stuck)
-        for i in range(n):
-            tmp[i] = s[i] + 0.5 * h * k2[i]
-        _deriv(tmp, um, p, modes, k3, fr, stuck)
-        for i in range(n):
-            tmp[i] = s[i] + h * k3[i]
-        _deriv(tmp, u1, p, modes, k4, fr, stuck)
-        for i in range(n):
-            s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        # the velocity changed sign within the substep: the stage passed through rest; it stays
-        # there (static friction) when the other forces cannot overcome the friction
-        if p[P_FRIC] != 0.0 and not stuck and v_before * s[1] < 0.0:
-            if abs(_force(s, u1, p) - _spring(s[0], p)) <= p[P_FRIC]:
-                s[1] = 0.0
+            save[i] = s[i]
+        _rk4_step(s, u0, _ramp(ua, ub, T, t0 + 0.5 * h), u1, h, p, modes, work, fr, False)
+        if p[P_FRIC] != 0.0 and v_before * s[1] < 0.0:
+            lo, vlo, hi, vhi = 0.0, v_before, h, s[1]
+            h1 = h * v_before / (v_before - s[1])
+            for it in range(_CROSSING_ITERATIONS):
+                for i in range(n):
+                    s[i] = save[i]
+                _rk4_step(s, u0, _ramp(ua, ub, T, t0 + 0.5 * h1), _ramp(ua, ub, T, t0 + h1), h1, p, modes, work, fr,
+                          False)
+                if it == _CROSSING_ITERATIONS - 1 or abs(s[1]) <= 1e-12 * abs(v_before):
+                    break
+                if s[1] * vlo > 0.0:
+                    lo, vlo = h1, s[1]
+                else:
+                    hi, vhi = h1, s[1]
+                h1 = lo + (hi - lo) * vlo / (vlo - vhi)
+            ta = t0 + h1
+            h2 = h - h1
+            fr2, stuck2 = _friction_at_rest(s, _ramp(ua, ub, T, ta), p)
+            if stuck2:
+                _held_step(s, _ramp(ua, ub, T, ta), u1, h2, p, modes, work)
+            else:
+                _rk4_step(s, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2), u1, h2, p, modes, work, fr2, False)
 
 
 @njit(cache=True, inline="always")
 def _acc_lag(x, v, i, u, p, fric, stuck):
-    """(dv/dt, di/dt) of the stage without extra modes (scalars, for the fast path)."""
-    if p[P_TAU] > 0.0:
-        cur = i
-        di = (p[P_KD] * u - i) / p[P_TAU]
-    else:
-        cur = p[P_KD] * u
-        di = 0.0
+    """dv/dt of the stage without extra modes (scalars, for the fast path); i is the coil current
+    (used when there is a lag)."""
+    cur = i if p[P_TAU] > 0.0 else p[P_KD] * u
     lim = p[P_ILIM]
     if cur > lim:
         cur = lim
     elif cur < -lim:
         cur = -lim
     if stuck:
-        return 0.0, di
-    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - fric) / p[P_M], di
+        return 0.0
+    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - fric) / p[P_M]
+
+
+@njit(cache=True, inline="always")
+def _rk4_step_scalar(x, v, i, u0, um, u1, h, p, fr, stuck):
+    """_rk4_step for the state (x, v, i) without modes, with local scalars; the current exactly."""
+    im, i1 = _lag_current(i, u0, u1, h, 0.5 * h, p), _lag_current(i, u0, u1, h, h, p)
+    vx1 = 0.0 if stuck else v
+    a1 = _acc_lag(x, v, i, u0, p, fr, stuck)
+    x2, v2 = x + 0.5 * h * vx1, v + 0.5 * h * a1
+    vx2 = 0.0 if stuck else v2
+    a2 = _acc_lag(x2, v2, im, um, p, fr, stuck)
+    x3, v3 = x + 0.5 * h * vx2, v + 0.5 * h * a2
+    vx3 = 0.0 if stuck else v3
+    a3 = _acc_lag(x3, v3, im, um, p, fr, stuck)
+    x4, v4 = x + h * vx3, v + h * a3
+    vx4 = 0.0 if stuck else v4
+    a4 = _acc_lag(x4, v4, i1, u1, p, fr, stuck)
+    return (x + h / 6.0 * (vx1 + 2.0 * vx2 + 2.0 * vx3 + vx4), v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4), i1)
+
+
+@njit(cache=True, inline="always")
+def _held_step_scalar(x, i, u0, u1, h, p):
+    """_held_step for the state (x, v, i) without modes: (x, v, i) after the step."""
+    tb, net = _breakaway(x, i, u0, u1, h, p)
+    ib = _lag_current(i, u0, u1, h, tb, p)
+    if tb >= h:
+        return x, 0.0, ib
+    ub = u0 + (u1 - u0) * (tb / h)
+    return _rk4_step_scalar(x, 0.0, ib, ub, 0.5 * (ub + u1), u1, h - tb, p, p[P_FRIC] if net > 0.0 else -p[P_FRIC],
+                            False)
 
 
 @njit(cache=True)
@@ -179,30 +317,37 @@ def _rk4_part_scalar(s, ua, ub, T, nsub, p):
     h = T / nsub
     for j in range(nsub):
         t0 = j * h
-        u0 = ua + (ub - ua) * (t0 / T)
-        um = ua + (ub - ua) * ((t0 + 0.5 * h) / T)
-        u1 = ua + (ub - ua) * ((t0 + h) / T)
+        u0, u1 = _ramp(ua, ub, T, t0), _ramp(ua, ub, T, t0 + h)
         s[0], s[1], s[2] = x, v, i
         fr, stuck = _friction_state(s, u0, p)
-        vx1 = 0.0 if stuck else v
-        a1, d1 = _acc_lag(x, v, i, u0, p, fr, stuck)
-        x2, v2, i2 = x + 0.5 * h * vx1, v + 0.5 * h * a1, i + 0.5 * h * d1
-        vx2 = 0.0 if stuck else v2
-        a2, d2 = _acc_lag(x2, v2, i2, um, p, fr, stuck)
-        x3, v3, i3 = x + 0.5 * h * vx2, v + 0.5 * h * a2, i + 0.5 * h * d2
-        vx3 = 0.0 if stuck else v3
-        a3, d3 = _acc_lag(x3, v3, i3, um, p, fr, stuck)
-        x4, v4, i4 = x + h * vx3, v + h * a3, i + h * d3
-        vx4 = 0.0 if stuck else v4
-        a4, d4 = _acc_lag(x4, v4, i4, u1, p, fr, stuck)
-        v_before = v
-        x += h / 6.0 * (vx1 + 2.0 * vx2 + 2.0 * vx3 + vx4)
-        v += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        i += h / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
-        if p[P_FRIC] != 0.0 and not stuck and v_before * v < 0.0:
-            s[0], s[1], s[2] = x, v, i
-            if abs(_force(s, u1, p) - _spring(x, p)) <= p[P_FRIC]:
-                v = 0.0
+        if stuck:
+            x, v, i = _held_step_scalar(x, i, u0, u1, h, p)
+            continue
+        xn, vn, i_n = _rk4_step_scalar(x, v, i, u0, _ramp(ua, ub, T, t0 + 0.5 * h), u1, h, p, fr, False)
+        if p[P_FRIC] != 0.0 and v * vn < 0.0:
+            # the velocity crosses zero within the substep: up to the crossing (regula falsi) with this
+            # friction, then from rest: held, or sliding the other way
+            lo, vlo, hi, vhi = 0.0, v, h, vn
+            h1 = h * v / (v - vn)
+            for it in range(_CROSSING_ITERATIONS):
+                xn, vn, i_n = _rk4_step_scalar(x, v, i, u0, _ramp(ua, ub, T, t0 + 0.5 * h1), _ramp(ua, ub, T, t0 + h1),
+                                               h1, p, fr, False)
+                if it == _CROSSING_ITERATIONS - 1 or abs(vn) <= 1e-12 * abs(v):
+                    break
+                if vn * vlo > 0.0:
+                    lo, vlo = h1, vn
+                else:
+                    hi, vhi = h1, vn
+                h1 = lo + (hi - lo) * vlo / (vlo - vhi)
+            ta, h2 = t0 + h1, h - h1
+            s[0], s[1], s[2] = xn, vn, i_n
+            fr2, stuck2 = _friction_at_rest(s, _ramp(ua, ub, T, ta), p)
+            if stuck2:
+                xn, vn, i_n = _held_step_scalar(xn, i_n, _ramp(ua, ub, T, ta), u1, h2, p)
+            else:
+                xn, vn, i_n = _rk4_step_scalar(xn, vn, i_n, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2), u1,
+                                               h2, p, fr2, False)
+        x, v, i = xn, vn, i_n
     s[0], s[1], s[2] = x, v, i
 
 
@@ -213,10 +358,10 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 
 @njit(cache=True, inline="always")
-def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2):
+def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2, k3):
     """dv/dt of the bare stage for a constant force: everything pre-divided by the mass.
 
-    g = F/m, cm = c/m, kp/kn = k/m by side, np_/nn = errorN EI/m by side (eq. 5.3).
+    g = F/m, cm = c/m, kp/kn = k/m by side, np_/nn = errorN EI/m by side (eq. 5.3), k3 = Duffing k3/m.
     """
     if x >= 0.0:
         k, ne = kp, np_
@@ -225,55 +370,72 @@ def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2):
     a = g - k * x
     if ne != 0.0:
         a -= _cubic(x, ne, lden, lx2)
+    if k3 != 0.0:
+        a -= k3 * x * x * x
     return a - cm * v
 
 
-@njit(cache=True, fastmath=_FAST)
-def _rk4_hold_fast(s, u, T, nsub, p):
-    """_rk4_part_scalar for the common plant: no modes, no friction, no lag, no cross-coupling,
-    input held constant over the part. Same RK4 (same substeps), with the stages rewritten to
-    shorten the dependency chain: x3 = x2 + h^2/4 a1, x4 = x + h v + h^2/2 a2,
-    x' = x + h v + h^2/6 (a1 + a2 + a3), which is the classic RK4 update for x' = v.
-    """
+@njit(cache=True, inline="always", fastmath=_FAST)
+def _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3):
+    """One RK4 substep of the bare stage, force/m g0, gm, g1 at its start, middle and end. The stages
+    are rewritten to shorten the dependency chain: x3 = x2 + h^2/4 a1, x4 = x + h v + h^2/2 a2,
+    x' = x + h v + h^2/6 (a1 + a2 + a3), which is the classic RK4 update for x' = v."""
+    hh = 0.5 * h
+    a1 = _acc_fast(x, v, g0, cm, kp, kn, np_, nn, lden, lx2, k3)
+    x2 = x + hh * v
+    v2 = v + hh * a1
+    a2 = _acc_fast(x2, v2, gm, cm, kp, kn, np_, nn, lden, lx2, k3)
+    x3 = x2 + hh * hh * a1
+    v3 = v + hh * a2
+    a3 = _acc_fast(x3, v3, gm, cm, kp, kn, np_, nn, lden, lx2, k3)
+    xh = x + h * v
+    x4 = xh + h * hh * a2
+    v4 = v + h * a3
+    a4 = _acc_fast(x4, v4, g1, cm, kp, kn, np_, nn, lden, lx2, k3)
+    return xh + h * h / 6.0 * (a1 + a2 + a3), v + h / 6.0 * (a1 + 2.0 * (a2 + a3) + a4)
+
+
+@njit(cache=True, inline="always")
+def _force_per_mass(u, p):
     lim = p[P_ILIM]
     cur = p[P_KD] * u
     if cur > lim:
         cur = lim
     elif cur < -lim:
         cur = -lim
+    return p[P_KF] * cur / p[P_M]
+
+
+@njit(cache=True, fastmath=_FAST)
+def _rk4_fast(s, ua, ub, T, nsub, p):
+    """_rk4_part_scalar for the common plant: no modes, no friction, no lag, no cross-coupling. Same
+    RK4 (same substeps) on local scalars, everything pre-divided by the mass; a held input (ua == ub)
+    evaluates the force once."""
     im = 1.0 / p[P_M]
-    g = p[P_KF] * cur * im
     cm = p[P_C] * im
     kp, kn = p[P_KPOS] * im, p[P_KNEG] * im
     np_, nn = p[P_NPOS] * p[P_EI] * im, p[P_NNEG] * p[P_EI] * im
     lden, lx2 = p[P_LDEN], p[P_LX2]
+    k3 = p[P_K3] * im
     x, v = s[0], s[1]
     h = T / nsub
-    hh = 0.5 * h
-    h6 = h / 6.0
-    hh2 = hh * hh
-    hhh = h * hh
-    hsq6 = h * h / 6.0
-    for _ in range(nsub):
-        a1 = _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2)
-        x2 = x + hh * v
-        v2 = v + hh * a1
-        a2 = _acc_fast(x2, v2, g, cm, kp, kn, np_, nn, lden, lx2)
-        x3 = x2 + hh2 * a1
-        v3 = v + hh * a2
-        a3 = _acc_fast(x3, v3, g, cm, kp, kn, np_, nn, lden, lx2)
-        xh = x + h * v
-        x4 = xh + hhh * a2
-        v4 = v + h * a3
-        a4 = _acc_fast(x4, v4, g, cm, kp, kn, np_, nn, lden, lx2)
-        x = xh + hsq6 * (a1 + a2 + a3)
-        v += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+    if ua == ub:
+        g = _force_per_mass(ua, p)
+        for _ in range(nsub):
+            x, v = _fast_substep(x, v, g, g, g, h, cm, kp, kn, np_, nn, lden, lx2, k3)
+    else:
+        g1 = _force_per_mass(ua, p)
+        for j in range(nsub):
+            g0 = g1
+            gm = _force_per_mass(_ramp(ua, ub, T, (j + 0.5) * h), p)
+            g1 = _force_per_mass(_ramp(ua, ub, T, (j + 1.0) * h), p)
+            x, v = _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3)
     s[0], s[1] = x, v
 
 
 @njit(cache=True, inline="always")
 def _fast_plant(p, modes):
-    """True when _rk4_hold_fast applies to this plant (for held inputs)."""
+    """True when _rk4_fast applies to this plant."""
     return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0
 
 
@@ -312,15 +474,15 @@ def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     fast = _fast_plant(p, modes)
     if frac > 0.0:
         n1 = max(1, int(math.ceil(nsub * frac)))
-        if fast and ua1 == ub1:
-            _rk4_hold_fast(s, ua1, frac * Ts, n1, p)
+        if fast:
+            _rk4_fast(s, ua1, ub1, frac * Ts, n1, p)
         elif scalar:
             _rk4_part_scalar(s, ua1, ub1, frac * Ts, n1, p)
         else:
             _rk4_part(s, ua1, ub1, frac * Ts, n1, p, modes, work)
     n2 = max(1, int(math.ceil(nsub * (1.0 - frac))))
-    if fast and ua2 == ub2:
-        _rk4_hold_fast(s, ua2, (1.0 - frac) * Ts, n2, p)
+    if fast:
+        _rk4_fast(s, ua2, ub2, (1.0 - frac) * Ts, n2, p)
     elif scalar:
         _rk4_part_scalar(s, ua2, ub2, (1.0 - frac) * Ts, n2, p)
     else:
@@ -374,14 +536,14 @@ def _advance_modes(s, wa1, wb1, wa2, wb2, frac, mm):
         i0 = mm[part, 0, 2, 2] * i0 + mm[part, 0, 2, 3] * wa + mm[part, 0, 2, 4] * dw
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: the diagnosis evaluates Jacobian columns in threads
 def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats, mm):
     N = u.shape[0]
     n = s0.shape[0]
     out = np.empty((N, n))
     force = np.empty(N)
     s = s0.copy()
-    work = np.empty((5, n))
+    work = np.empty((6, n))
     for k in range(N):
         for i in range(n):
             out[k, i] = s[i]
@@ -458,7 +620,7 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
     nm = max(modes.shape[0], mm.shape[1])  # mm: modes advanced apart from the stage
     n = 3 + 2 * nm
     s = np.zeros(n)
-    work = np.empty((5, n))
+    work = np.empty((6, n))
     d = int(c[C_DELAY])
     look = int(c[C_LOOKAHEAD])
     y_out = np.empty(N)
@@ -562,7 +724,7 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
         if exact:
             _advance_exact(s, u_amp, jj, frac, False, mats, work)
         elif fast:  # = _advance_rk4 for an undelayed common plant, without its dispatch
-            _rk4_hold_fast(s, ua, Ts, nsub, p)
+            _rk4_fast(s, ua, ua, Ts, nsub, p)
         else:
             _advance_rk4(s, u_amp, jj, frac, False, Ts, nsub, p, modes, work)
     return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable

@@ -679,7 +679,7 @@ def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Pat
                     records.append(rec)
                     before[_target_key(t)] = _max_error_percent(r, t)
                 fit = fit_feedforward(records, start)
-                tuned = start.replace(force_law=fit.law(start.force_law))
+                tuned = start.replace(force_law=fit.law(start.force_law), spring="law")  # the tuned law is the plant's spring
                 res_after = _simulate_steps(truth, tuned, tlist, rise=rise, duration=duration, seed=seed + 1000,
                                             progress=lambda: prog.advance(task))
             for t, r in zip(tlist, res_after):
@@ -690,7 +690,7 @@ def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Pat
                 if not rec.has_column("reference_m"):
                     raise InputError(f"{rec.path}: column 'reference_m' is missing; tune-feedforward needs closed-loop step records")
             fit = fit_feedforward(records, start)
-            tuned = start.replace(force_law=fit.law(start.force_law))
+            tuned = start.replace(force_law=fit.law(start.force_law), spring="law")  # the tuned law is the plant's spring
             # after: predicted by simulating the same steps with the tuned law as truth and in the controller
             tl = [float(r.reference_m[-1]) for r in records]
             for rec, t in zip(records, tl):

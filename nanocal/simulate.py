@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nanocal.kernels import (  # noqa: F401  (re-exported for tests and tools)
-    N_P, P_C, P_EI, P_FRIC, P_ILIM, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
+    N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
     P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
 )
 from nanocal.model import StageModel
@@ -64,9 +64,12 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
         kpos = asym.params["stiffness_positive_N_per_m"]
         kneg = asym.params["stiffness_negative_N_per_m"]
     cubic = model.effect("cubic_stiffness")
-    if cubic is not None:
+    k3 = 0.0
+    if cubic is not None and "errorN" in cubic.params:  # eq. 5.3's cubic term
         npos += cubic.params["errorN"]
         nneg += cubic.params["errorN"]
+    elif cubic is not None:  # a Duffing term k3 x^3
+        k3 = cubic.params["cubic_coefficient"]
     fric = model.effect("coulomb_friction")
     lag = model.effect("actuator_lag")
     sat = model.effect("saturation")
@@ -78,6 +81,7 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
     p[P_M], p[P_C], p[P_KD], p[P_KF] = m, c, lin.amplifier_gain_A_per_V, lin.force_constant_N_per_A
     p[P_KPOS], p[P_KNEG], p[P_NPOS], p[P_NNEG] = kpos, kneg, npos, nneg
     p[P_EI], p[P_LDEN], p[P_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
+    p[P_K3] = k3
     p[P_FRIC] = fric.params["force_N"] if fric is not None else 0.0
     p[P_TAU] = lag.params["time_constant_s"] if lag is not None else 0.0
     p[P_ILIM] = ilim
@@ -93,7 +97,7 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
         ],
         dtype=float,
     ).reshape(-1, 3)
-    linear = npos == 0 and nneg == 0 and kpos == kneg and p[P_FRIC] == 0 and p[P_XCS] == 0
+    linear = npos == 0 and nneg == 0 and k3 == 0 and kpos == kneg and p[P_FRIC] == 0 and p[P_XCS] == 0
     return Plant(p, modes, delay.params["delay_s"] if delay is not None else 0.0, bool(linear))
 
 
@@ -152,19 +156,22 @@ def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 ACCURACY_OMEGA_H = 0.1
 
 
-def _substeps(plant: Plant, Ts: float, with_modes: bool = True) -> int:
+def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V: float = 0.0) -> int:
     p = plant.p
     rates = [math.sqrt(max(p[P_KPOS], p[P_KNEG], 1e-30) / p[P_M]), p[P_C] / p[P_M]]
     if with_modes:
         rates += [w for w in plant.modes[:, 0]]
-    if p[P_TAU] > 0:
-        # a first-order decay needs only h <= 0.3 tau for 2e-5 relative error a step
-        rates.append(ACCURACY_OMEGA_H / (0.3 * p[P_TAU]))
+    # (an actuator lag sets no rate: the kernels advance the coil current exactly)
     # hardening spring: stiffness at ~2 mm is at most ~4x the linear one for the thesis law
     if p[P_NPOS] or p[P_NNEG]:
         x = 2e-3
         kn = max(p[P_NPOS], p[P_NNEG]) * p[P_EI] * 3 * x * x / p[P_LDEN]
         rates.append(math.sqrt((max(p[P_KPOS], p[P_KNEG]) + kn) / p[P_M]))
+    if p[P_K3]:
+        # Duffing spring: its stiffness k + 3 k3 x^2 at three times the static deflection of the largest input
+        k = max(min(p[P_KPOS], p[P_KNEG]), 1e-30)
+        x = 3.0 * p[P_KF] * min(p[P_KD] * max_abs_input_V, p[P_ILIM]) / k
+        rates.append(math.sqrt(max(k + 3.0 * abs(p[P_K3]) * x * x, 0.0) / p[P_M]))
     return max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))
 
 
@@ -275,15 +282,17 @@ def integration_setup(plant: Plant, Ts: float, frac: float, max_abs_input_V: flo
     # the modes are linear in the input when the force is (no clipping) or is algebraic in it (no lag, ZOH)
     split = plant.modes.shape[0] > 0 and (not reach_limit or (plant.p[P_TAU] == 0.0 and not foh))
     if split:
-        return Integration(False, no_mats, substeps or _substeps(plant, Ts, with_modes=False), _NO_MODES,
+        return Integration(False, no_mats, substeps or _substeps(plant, Ts, False, max_abs_input_V), _NO_MODES,
                            _mode_matrices(plant, Ts, frac))
-    return Integration(False, no_mats, substeps or _substeps(plant, Ts), plant.modes, np.zeros((2, 0, 3, 5)))
+    return Integration(False, no_mats, substeps or _substeps(plant, Ts, True, max_abs_input_V), plant.modes,
+                       np.zeros((2, 0, 3, 5)))
 
 
 def propagate(
-    plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None
+    plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None,
+    s0: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Integrate the plant from rest with amplifier input u (V at the samples).
+    """Integrate the plant from rest (or from the state s0) with amplifier input u (V at the samples).
 
     Returns (states at the sample times, shape (N, n_state); force at each sample [N]).
     """
@@ -292,9 +301,39 @@ def propagate(
     if nd:
         u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
     foh = intersample == "foh"
-    s0 = np.zeros(plant.n_state)
+    s0 = np.zeros(plant.n_state) if s0 is None else np.array(s0, dtype=float)
     ig = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps, foh)
     return _open_loop_kernel(u, s0, Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
+
+
+def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts: float, *,
+                   intersample: str = "zoh") -> list[np.ndarray]:
+    """Several pieces of input, each from its own initial state: [(u [V], s0), ...] -> the states of each.
+
+    One integration setup serves all pieces (the diagnosis simulates windows of a record this way).
+    The plant's delay shifts each piece's own input (rest before the piece's start).
+    """
+    nd, frac = split_delay(plant, Ts)
+    foh = intersample == "foh"
+    umax = max((float(np.max(np.abs(u))) for u, _ in pieces if u.size), default=0.0)
+    ig = integration_setup(plant, Ts, frac, umax, None, foh)
+    out = []
+    for u, s0 in pieces:
+        u = np.ascontiguousarray(u, dtype=float)
+        if nd:
+            u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
+        states, _ = _open_loop_kernel(u, np.array(s0, dtype=float), Ts, frac, foh, ig.substeps, plant.p,
+                                      ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
+        out.append(states)
+    return out
+
+
+def measurement_row(plant: Plant) -> np.ndarray:
+    """C of the encoder's point: x + the modal displacements, over the state [x, v, i, q1, q1', ...]."""
+    c = np.zeros(plant.n_state)
+    c[0] = 1.0
+    c[3::2] = 1.0
+    return c
 
 
 def measured_point(plant: Plant, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
