@@ -16,10 +16,10 @@ much does adding it close the gap (the workflow the thesis did by hand in chapte
    refitted candidate. Every candidate and the current model are judged with that same filter
    (prediction-error criterion): BIC = N ln(innovation RSS / N) + p ln N on the training blocks and
    the log-likelihood gain on the held-out blocks. An effect is accepted when it lowers the BIC by
-   more than MIN_BIC_GAIN, raises the held-out log-likelihood by more than MIN_HELD_OUT_GAIN,
-   explains at least MIN_VALIDATION_GAIN of the held-out residual's energy, and its own parameter
-   lies beyond SIGNIFICANCE standard deviations of zero (the sandwich covariance of the
-   output-error estimate under that noise model; e.g. k+ - k- for asymmetry, a mode's weight).
+   more than MIN_BIC_GAIN, raises the held-out log-likelihood by more than MIN_HELD_OUT_GAIN, its
+   own parameter lies beyond SIGNIFICANCE standard deviations of zero (the sandwich covariance of
+   the output-error estimate under that noise model; e.g. k+ - k- for asymmetry, a mode's weight),
+   and it raises the held-out fit by at least MIN_FIT_GAIN points (a size that matters).
 5. The winner is added, every added effect and m, c, k are refitted together, and the loop repeats
    until no candidate passes: then `[]` means the remaining residual is what the data cannot tell
    from noise.
@@ -387,8 +387,6 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
     return cands
 
 
-CANDIDATE_NAMES = ("linear_mismatch", "resonance", "time_delay", "actuator_lag", "coulomb_friction", "saturation",
-                   "cubic_stiffness", "asymmetric_stiffness")
 
 
 # ---- evidence: where the gap lies ----------------------------------------------------------------
@@ -640,7 +638,6 @@ class _Solution:
     cost: float  # 0.5 * sum of the scaled residual's squares
     jac: np.ndarray  # of the scaled residual
     scale: float
-    n_fev: int
 
 
 _POOL = None
@@ -703,7 +700,7 @@ def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int,
             best = sol
     if best is None:
         return None
-    return _Solution(best.x, float(best.cost), best.jac, scale, int(best.nfev))
+    return _Solution(best.x, float(best.cost), best.jac, scale)
 
 
 def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
@@ -746,10 +743,6 @@ class CandidateFit:
     fit_gain: float = float("nan")  # held-out fit % over the current model's [points]
     significance: float | None = None  # contrast / its standard deviation
     linear_change: float = 0.0  # largest relative change of m, c, k against the current model
-
-    @property
-    def rss_val(self) -> float:
-        return float(self.e_held @ self.e_held)
 
 
 def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
