@@ -325,7 +325,7 @@ def _diagnose_record(n_samples: int, seed: int = 3):
 
     truth = default_model().replace(spring="linear").with_effects(
         [Effect("cubic_stiffness", {"errorN": 2.0}), Effect("time_delay", {"delay_s": 1.2e-3})])
-    u = _prbs_input(n_samples, 2.0, seed=seed, bit_period_s=0.005)
+    u = _prbs_input(n_samples, 0.4, seed=seed, bit_period_s=0.005)
     sim = simulate_open_loop(truth, u, seed=seed)
     rec = data.record_from_arrays({"time_s": sim.time_s, "voltage_V": sim.voltage_V, "position_m": sim.position_m},
                                   kind="open", source=f"bench record ({n_samples} samples)")

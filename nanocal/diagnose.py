@@ -94,13 +94,14 @@ def segments_from_records(records) -> list[Segment]:
             for r in records]
 
 
-def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample: str = "zoh") -> np.ndarray:
+def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample: str = "zoh",
+             substeps: int | None = None) -> np.ndarray:
     """The model's encoder-point position for the segment's input, from rest (ideal instruments)."""
     from nanocal.simulate import compile_plant, measured_point, propagate
 
     plant = compile_plant(model)
     u = seg.u if n is None else seg.u[:n]
-    states, _ = propagate(plant, u, 1.0 / seg.fs, intersample=intersample)
+    states, _ = propagate(plant, u, 1.0 / seg.fs, intersample=intersample, substeps=substeps)
     y, _ = measured_point(plant, states)
     return y
 
@@ -317,7 +318,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
         return 0.2 / base.rig.sample_rate_Hz
 
     cands.append(_simple("actuator_lag", "time_constant_s", lambda b, z: lag_floor(b) + z * z,
-                         lambda ev, m: [math.sqrt(q / m.rig.sample_rate_Hz) for q in (0.5, 3.0)],
+                         lambda ev, m: [math.sqrt(q / m.rig.sample_rate_Hz) for q in (0.5, 1.5, 3.0)],
                          lambda p, ev: p["time_constant_s"] - 0.2 / ev.sample_rate_Hz,
                          "the time constant beyond a fifth of a sample"))
 
@@ -514,11 +515,11 @@ class _FullData:
         self.target = self.y_train
         self.n = self.train.n
 
-    def simulate(self, model: StageModel) -> list[np.ndarray]:
-        return [simulate(model, s, None, self.intersample) for s in self.segs]
+    def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
+        return [simulate(model, s, None, self.intersample, substeps) for s in self.segs]
 
-    def residual(self, model: StageModel) -> np.ndarray:
-        return self.y_train - self.train.take(self.simulate(model))
+    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
+        return self.y_train - self.train.take(self.simulate(model, substeps))
 
 
 SCREEN_SAMPLES = 8000  # samples of all records together that screening ranks the candidates on
@@ -591,14 +592,14 @@ class _WindowData:
             cols.append(out)
         return np.hstack(cols) if cols else np.zeros((w, 0))
 
-    def residual(self, model: StageModel) -> np.ndarray:
-        from nanocal.simulate import P_KD, P_TAU, compile_plant, measurement_row, propagate_many
+    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
+        from nanocal.simulate import P_KD, compile_plant, measurement_row, propagate_many
 
         plant = compile_plant(model)
         n = plant.n_state
         dv = self.dx * model.linear.natural_frequency_rad_s
-        # x, v and (with a lag, when it is a state) the current i
-        perturb = [(0, self.dx), (1, dv)] + ([(2, 1e-4 * max(abs(plant.p[P_KD]), 1e-12))] if plant.p[P_TAU] > 0 else [])
+        # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it)
+        perturb = [(0, self.dx), (1, dv)]
         pieces = []
         for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
             s0 = np.zeros(n)
@@ -610,7 +611,7 @@ class _WindowData:
                 sp[j] += d
                 pieces.append((u, sp))
         Ts = 1.0 / self.segs[0].fs
-        states = propagate_many(plant, pieces, Ts, intersample=self.intersample)
+        states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps)
         C = measurement_row(plant)
         w_max = max(w for _, _, w in self.windows)
         modes = self._mode_responses(plant, w_max)
@@ -624,9 +625,24 @@ class _WindowData:
             if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(r))):  # a candidate that diverged
                 out.append(np.full(w, np.nan))
                 continue
-            coef, *_ = np.linalg.lstsq(Phi, r, rcond=None)
-            out.append(r - Phi @ coef)
+            out.append(r - _projection(Phi, r))
         return np.concatenate(out)
+
+
+PROJECTION_RCOND = 1e-3  # directions of the initial-state response weaker than this (relative) are not fitted
+
+
+def _projection(Phi: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The part of r in the span of Phi's columns, over the well-determined directions only: columns of
+    nearly the same shape (a mode near the main one) would make the projection, and so the residual,
+    jump with tiny changes of the parameters."""
+    norms = np.linalg.norm(Phi, axis=0)
+    keep = norms > 0
+    if not keep.any():
+        return np.zeros_like(r)
+    U, sv, _ = np.linalg.svd(Phi[:, keep] / norms[keep], full_matrices=False)
+    U = U[:, sv > PROJECTION_RCOND * sv[0]]
+    return U @ (U.T @ r)
 
 
 # ---- fitting one candidate -----------------------------------------------------------------------
@@ -704,12 +720,25 @@ def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int,
 
 
 def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
+    """The scaled residual as a function of a candidate's internal parameters. The RK4 substeps are held
+    at what the first model evaluated needs (more only when a model needs more than twice that): a count
+    that followed every parameter would make the residual jump where it changes, and a finite-difference
+    Jacobian across such a jump is wrong (the fit then stalls short of its optimum)."""
+    from nanocal.simulate import compile_plant, required_substeps
+
+    held: dict[str, int] = {}
+    Ts = 1.0 / data.segs[0].fs
+    u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
+
     def resid(z):
         try:
             m = build(z)
+            need = required_substeps(compile_plant(m), Ts, u_max, data.intersample)
         except (ValueError, InputError, OverflowError):
             return np.full(data.n, 1e3)
-        r = data.residual(m) / scale
+        if "n" not in held or need > 2 * held["n"]:
+            held["n"] = need
+        r = data.residual(m, max(need, held["n"])) / scale
         return np.where(np.isfinite(r), r, 1e3)
 
     return resid
@@ -1004,9 +1033,9 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
                 undecidable.append(why)
             continue
         starts = cand.starts(ev, current)
-        if len(starts) > 2:  # many starting points: keep the two that already fit best
+        if len(starts) > 1:  # several starting points: screening goes on from the one that already fits best
             obj = _objective(lambda z: cand.build(current, z), screen_data, 1.0)
-            starts = sorted(starts, key=lambda z: float(np.sum(obj(z) ** 2)))[:2]
+            starts = [min(starts, key=lambda z: float(np.sum(obj(z) ** 2)))]
         sol = _fit(cand, current, screen_data, starts, SCREEN_NFEV, 1e-8)
         if progress is not None:
             progress(f"screened {cand.name}")

@@ -306,8 +306,14 @@ def propagate(
     return _open_loop_kernel(u, s0, Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
 
 
+def required_substeps(plant: Plant, Ts: float, max_abs_input_V: float, intersample: str = "zoh") -> int:
+    """The RK4 substeps per sample the plant needs for inputs up to max_abs_input_V (1 on the exact path)."""
+    nd, frac = split_delay(plant, Ts)
+    return integration_setup(plant, Ts, frac, max_abs_input_V, None, intersample == "foh").substeps
+
+
 def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts: float, *,
-                   intersample: str = "zoh") -> list[np.ndarray]:
+                   intersample: str = "zoh", substeps: int | None = None) -> list[np.ndarray]:
     """Several pieces of input, each from its own initial state: [(u [V], s0), ...] -> the states of each.
 
     One integration setup serves all pieces (the diagnosis simulates windows of a record this way).
@@ -316,7 +322,7 @@ def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts
     nd, frac = split_delay(plant, Ts)
     foh = intersample == "foh"
     umax = max((float(np.max(np.abs(u))) for u, _ in pieces if u.size), default=0.0)
-    ig = integration_setup(plant, Ts, frac, umax, None, foh)
+    ig = integration_setup(plant, Ts, frac, umax, substeps, foh)
     out = []
     for u, s0 in pieces:
         u = np.ascontiguousarray(u, dtype=float)
