@@ -50,6 +50,9 @@ SIGNIFICANCE = 3.0  # an effect's own parameter must lie this many standard devi
 AR_ORDER = 24  # the noise model's order
 LINEAR_RANGE_M = 0.2e-3  # section 3.1
 MAIN_MODE_BAND = math.log(1.2)  # residual peaks within a factor 1.2 of the main mode seed no resonance
+MAX_ERROR_N = 100.0  # the cubic candidate's range: 35 times the theory's 2.88
+MAX_DUFFING = 100.0  # ... on other systems: k3 up to 100 times what doubles the stiffness at the rms position
+MAX_SUBSTEP_GROWTH = 16  # a candidate needing this many times the substeps of a fit's start is not simulated
 
 
 # ---- data --------------------------------------------------------------------------------------
@@ -346,7 +349,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
                         f"{LINEAR_RANGE_M * 1e3:g} mm where the cubic term of eq. 5.3 is negligible")
             return None
 
-        cands.append(_simple("cubic_stiffness", "errorN", lambda b, z: z * z,
+        cands.append(_simple("cubic_stiffness", "errorN", lambda b, z: min(z * z, MAX_ERROR_N),
                              lambda ev, m: [math.sqrt(max(ev.cubic_guess, 1e-3))],
                              lambda p, ev: p["errorN"], "errorN", cub_pre))
     else:
@@ -355,7 +358,7 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
         unit = ev.k_small / max(ev.rms_x, 1e-300) ** 2 if ev is not None else 1.0
 
         def duff_value(base, z):
-            return z * unit
+            return max(-MAX_DUFFING, min(MAX_DUFFING, z)) * unit
 
         def duff_starts(ev, m):
             g = ev.duffing_guess / unit
@@ -723,7 +726,8 @@ def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
     """The scaled residual as a function of a candidate's internal parameters. The RK4 substeps are held
     at what the first model evaluated needs (more only when a model needs more than twice that): a count
     that followed every parameter would make the residual jump where it changes, and a finite-difference
-    Jacobian across such a jump is wrong (the fit then stalls short of its optimum)."""
+    Jacobian across such a jump is wrong (the fit then stalls short of its optimum). A model that needs
+    MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation."""
     from nanocal.simulate import compile_plant, required_substeps
 
     held: dict[str, int] = {}
@@ -736,7 +740,11 @@ def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
             need = required_substeps(compile_plant(m), Ts, u_max, data.intersample)
         except (ValueError, InputError, OverflowError):
             return np.full(data.n, 1e3)
-        if "n" not in held or need > 2 * held["n"]:
+        if "n" not in held:
+            held["n"] = held["start"] = need
+        if need > MAX_SUBSTEP_GROWTH * held["start"]:  # far from any plausible correction, and slow to simulate
+            return np.full(data.n, 1e3)
+        if need > 2 * held["n"]:
             held["n"] = need
         r = data.residual(m, max(need, held["n"])) / scale
         return np.where(np.isfinite(r), r, 1e3)
