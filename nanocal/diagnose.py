@@ -805,27 +805,29 @@ def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n
                         linear_change=float(change))
 
 
-def _param_std(report: Callable[[np.ndarray], dict], z: np.ndarray, cov: np.ndarray,
-               extra: Callable[[dict], float] | None = None) -> tuple[dict, float | None]:
-    """One standard deviation of each reported parameter (and of `extra` of them), by the delta method."""
-    base = report(z)
-    p = z.size
+def _delta_std(values: Callable[[np.ndarray], dict], z: np.ndarray, cov: np.ndarray) -> dict:
+    """One standard deviation of each of the named quantities values(z), by the delta method."""
+    base = values(z)
     grads = []
-    for i in range(p):
+    for i in range(z.size):
         h = 1e-6 * max(1.0, abs(z[i]))
-        dz = np.zeros(p)
+        dz = np.zeros(z.size)
         dz[i] = h
-        grads.append((report(z + dz), h))
-    std = {}
+        grads.append((values(z + dz), h))
+    out = {}
     for key, val in base.items():
         g = np.array([(r[key] - val) / h for r, h in grads])
-        std[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
-    extra_std = None
-    if extra is not None:
-        e0 = extra(base)
-        g = np.array([(extra(r) - e0) / h for r, h in grads])
-        extra_std = float(math.sqrt(max(g @ cov @ g, 0.0)))
-    return std, extra_std
+        out[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
+    return out
+
+
+def _param_std(report: Callable[[np.ndarray], dict], z: np.ndarray, cov: np.ndarray,
+               extra: Callable[[dict], float] | None = None) -> tuple[dict, float | None]:
+    """One standard deviation of each reported parameter (and of `extra` of them)."""
+    if extra is None:
+        return _delta_std(report, z, cov), None
+    std = _delta_std(lambda zz: {**report(zz), None: extra(report(zz))}, z, cov)
+    return {k: v for k, v in std.items() if k is not None}, std[None]
 
 
 def _judge(fit: CandidateFit, base: StageModel, cur_train: np.ndarray, cur_held: np.ndarray, p_cur: int,
@@ -993,25 +995,14 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
 
 def _uncertainty(cov: np.ndarray, report, w: np.ndarray) -> list[dict]:
     """One standard deviation of every reported parameter of every effect, by the delta method."""
-    p = w.size
     try:
-        base = report(w)
-        grads = []
-        for i in range(p):
-            h = 1e-6 * max(1.0, abs(w[i]))
-            dw = np.zeros(p)
-            dw[i] = h
-            grads.append((report(w + dw), h))
-        out = []
-        for k, eff in enumerate(base):
-            d = {}
-            for key, val in eff.items():
-                g = np.array([(grads[i][0][k][key] - val) / grads[i][1] for i in range(p)])
-                d[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
-            out.append(d)
-        return out
+        std = _delta_std(lambda ww: {(k, key): v for k, eff in enumerate(report(ww)) for key, v in eff.items()}, w, cov)
     except (np.linalg.LinAlgError, ValueError, KeyError, IndexError):
         return [{} for _ in report(w)]
+    out = [{} for _ in report(w)]
+    for (k, key), v in std.items():
+        out[k][key] = v
+    return out
 
 
 def _extra_params(cand: Candidate, p_cur: int) -> int:

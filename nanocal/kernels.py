@@ -65,15 +65,20 @@ def _spring(x, p):
 
 
 @njit(cache=True, inline="always")
-def _force(s, u, p):
-    """Actuator force [N] for state s and amplifier input u [V] (eq. 2.2, with lag and limit)."""
-    i = s[2] if p[P_TAU] > 0.0 else p[P_KD] * u
+def _clip_current(i, p):
+    """The coil current within the amplifier's limit [A]."""
     lim = p[P_ILIM]
     if i > lim:
-        i = lim
-    elif i < -lim:
-        i = -lim
-    return p[P_KF] * i
+        return lim
+    if i < -lim:
+        return -lim
+    return i
+
+
+@njit(cache=True, inline="always")
+def _force(s, u, p):
+    """Actuator force [N] for state s and amplifier input u [V] (eq. 2.2, with lag and limit)."""
+    return p[P_KF] * _clip_current(s[2] if p[P_TAU] > 0.0 else p[P_KD] * u, p)
 
 
 @njit(cache=True, inline="always")
@@ -179,12 +184,7 @@ def _held_net_force(x, i0, u0, u1, h, t, p):
     """The force other than friction on a stage held at x, at time t of a step of length h whose input
     ramps from u0 to u1 (the coil current from i0, exactly)."""
     cur = _lag_current(i0, u0, u1, h, t, p) if p[P_TAU] > 0.0 else p[P_KD] * (u0 + (u1 - u0) * (t / h))
-    lim = p[P_ILIM]
-    if cur > lim:
-        cur = lim
-    elif cur < -lim:
-        cur = -lim
-    return p[P_KF] * cur - _spring(x, p)
+    return p[P_KF] * _clip_current(cur, p) - _spring(x, p)
 
 
 @njit(cache=True, inline="always")
@@ -269,12 +269,7 @@ def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
 def _acc_lag(x, v, i, u, p, fric, stuck):
     """dv/dt of the stage without extra modes (scalars, for the fast path); i is the coil current
     (used when there is a lag)."""
-    cur = i if p[P_TAU] > 0.0 else p[P_KD] * u
-    lim = p[P_ILIM]
-    if cur > lim:
-        cur = lim
-    elif cur < -lim:
-        cur = -lim
+    cur = _clip_current(i if p[P_TAU] > 0.0 else p[P_KD] * u, p)
     if stuck:
         return 0.0
     return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - fric) / p[P_M]
@@ -397,13 +392,7 @@ def _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3):
 
 @njit(cache=True, inline="always")
 def _force_per_mass(u, p):
-    lim = p[P_ILIM]
-    cur = p[P_KD] * u
-    if cur > lim:
-        cur = lim
-    elif cur < -lim:
-        cur = -lim
-    return p[P_KF] * cur / p[P_M]
+    return p[P_KF] * _clip_current(p[P_KD] * u, p) / p[P_M]
 
 
 @njit(cache=True, fastmath=_FAST)

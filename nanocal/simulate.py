@@ -289,10 +289,9 @@ def integration_setup(plant: Plant, Ts: float, frac: float, max_abs_input_V: flo
 
 
 def propagate(
-    plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None,
-    s0: np.ndarray | None = None,
+    plant: Plant, u_V: np.ndarray, Ts: float, *, intersample: str = "zoh", substeps: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Integrate the plant from rest (or from the state s0) with amplifier input u (V at the samples).
+    """Integrate the plant from rest with amplifier input u (V at the samples).
 
     Returns (states at the sample times, shape (N, n_state); force at each sample [N]).
     """
@@ -301,14 +300,14 @@ def propagate(
     if nd:
         u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
     foh = intersample == "foh"
-    s0 = np.zeros(plant.n_state) if s0 is None else np.array(s0, dtype=float)
+    s0 = np.zeros(plant.n_state)
     ig = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps, foh)
     return _open_loop_kernel(u, s0, Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
 
 
 def required_substeps(plant: Plant, Ts: float, max_abs_input_V: float, intersample: str = "zoh") -> int:
     """The RK4 substeps per sample the plant needs for inputs up to max_abs_input_V (1 on the exact path)."""
-    nd, frac = split_delay(plant, Ts)
+    _, frac = split_delay(plant, Ts)
     return integration_setup(plant, Ts, frac, max_abs_input_V, None, intersample == "foh").substeps
 
 
