@@ -1084,7 +1084,6 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
     params: list[dict] = []
     unc: list[dict] = []
     iterations: list[dict] = []
-    noise = NoiseModel.fit(cur_train, full.train.slices)
     for it in range(max_effects):
         cands = _make_candidates(generic, ev)
         screened = _screen(cands, accepted, current, ev, screen_data, undecidable, p_cur, progress)

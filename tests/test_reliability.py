@@ -678,7 +678,10 @@ def test_property_generators_accept_or_refuse_with_input_error(which, a, b, c, d
 # No data lost: interrupted runs, concurrent runs, never overwriting
 # ============================================================================================
 
-LONG_COMMAND = ["tune-feedforward", "--simulate", "--duration", "3"]  # seconds: 16 closed-loop step simulations
+# seconds: 16 closed-loop step simulations of 60 s each and their records (about a million rows): several
+# seconds of work after the work folder appears, so that the signal (sent 0.3 s after it) never meets a
+# finished run (at 3 s a run under load once finished first)
+LONG_COMMAND = ["tune-feedforward", "--simulate", "--duration", "60"]
 
 # What cli.main is asked to call first (the lead wires it); the same call made by hand below.
 WITH_HANDLERS = ("import sys; from nanocal.runs import install_signal_handlers; install_signal_handlers(); "
