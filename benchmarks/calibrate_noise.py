@@ -10,7 +10,7 @@ import sys
 import numpy as np
 from scipy.optimize import brentq
 
-from nanocal.control import simulate_closed_loop, step_references
+from nanocal.sim.controller import simulate_closed_loop, step_references
 from nanocal.model import default_model
 
 SEEDS = range(8)

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nanocal import data
-from nanocal import identify as idf
+from nanocal import records as data
+from nanocal.analysis import identify as idf
 from nanocal.model import default_model
 from nanocal.signals import prbs
-from nanocal.simulate import simulate_open_loop
+from nanocal.sim.plant import simulate_open_loop
 
 FS = 1000.0
 SIGMA = 10e-9  # white output noise [m]

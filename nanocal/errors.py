@@ -1,7 +1,12 @@
 """Exceptions that map to the exit codes of the contract.
 
-InputError  -> exit 2: bad input or usage; the message names the file or option.
+InputError  -> exit 2: bad input or usage; the message names the culprit (file, column or
+               parameter) in the library's own terms.
 Failure     -> exit 1: the computation failed (no convergence, unstable loop, ...).
+
+An InputError about one argument of a library function carries its name in ``parameter`` (e.g.
+``amplitude_V``) and the message uses that name; the command layer rewords it with the CLI's
+option name, so a notebook reads "amplitude_V must be > 0 V" and a shell "--amplitude must be > 0 V".
 """
 
 
@@ -10,9 +15,13 @@ class NanocalError(Exception):
 
 
 class InputError(NanocalError):
-    """Bad input or usage. The message must name the culprit (file, column or option)."""
+    """Bad input or usage. The message must name the culprit (file, column or parameter)."""
 
     exit_code = 2
+
+    def __init__(self, message: str, *, parameter: str | None = None) -> None:
+        super().__init__(message)
+        self.parameter = parameter
 
 
 class Failure(NanocalError):

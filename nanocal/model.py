@@ -148,7 +148,7 @@ class Rig:
 
 @dataclass(frozen=True)
 class Controller:
-    """The controller of Fig. 4.5 (see nanocal.control for the readings of the thesis)."""
+    """The controller of Fig. 4.5 (see nanocal.sim.controller for the readings of the thesis)."""
 
     kp: float  # Table 4.2 units (1 unit = pid_unit_V_per_m)
     ki: float  # per second
@@ -272,7 +272,7 @@ class StageModel:
         return header + tomli_w.dumps(self.to_dict())
 
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
-        from nanocal.runs import atomic_write_text
+        from nanocal.fileio import atomic_write_text
 
         return atomic_write_text(Path(path), self.to_toml(), overwrite=overwrite)
 

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from nanocal import bench
-from nanocal.runs import to_jsonable
+from nanocal.commands import bench
+from nanocal.fileio import to_jsonable
 
 CASE_KEYS = {"name", "nanocal_s", "peer", "peer_s", "ratio", "max_abs_difference"}
 
@@ -68,17 +68,17 @@ def test_lsim_peer_recovers_a_noise_free_system():
 def test_diagnose_case_without_the_module_is_skipped(monkeypatch):
     import sys
 
-    import nanocal
+    import nanocal.analysis
 
-    monkeypatch.setitem(sys.modules, "nanocal.diagnose", None)  # importing it raises ImportError
-    monkeypatch.delattr(nanocal, "diagnose", raising=False)
+    monkeypatch.setitem(sys.modules, "nanocal.analysis.diagnose", None)  # importing it raises ImportError
+    monkeypatch.delattr(nanocal.analysis, "diagnose", raising=False)
     c = bench.diagnose_case(1000, (500, 2000))
     assert c["skipped"] == "diagnose not available"
     assert CASE_KEYS <= set(c) and "diagnose" in c["name"]
 
 
 def test_diagnose_case_is_skipped_while_diagnose_is_unfinished(monkeypatch):
-    from nanocal import diagnose
+    from nanocal.analysis import diagnose
 
     monkeypatch.setattr(diagnose, "READY", False)
     c = bench.diagnose_case(1000, (500, 2000))

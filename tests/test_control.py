@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from nanocal.control import (
+from nanocal.sim.controller import (
     OBSERVER_GAINS,
     observe,
     simulate_closed_loop,
@@ -221,7 +221,7 @@ def test_step_cli_json_and_report(tmp_path):
 def test_closed_loop_record_voltage_is_what_drives_the_plant():
     # CONTRACT: voltage_V is the command at the amplifier input. Replaying it open loop on the
     # same plant must give the same positions (ideal instruments, so nothing is random).
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     m = default_model()
     res = simulate_closed_loop(m, step_references(6e-4, 0.1, 0.8, FS), ideal=True)

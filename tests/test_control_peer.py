@@ -10,9 +10,9 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from nanocal.control import simulate_closed_loop, step_references
+from nanocal.sim.controller import simulate_closed_loop, step_references
 from nanocal.model import THEORETICAL_LAW, default_model
-from nanocal.peers import python_control_closed_loop
+from nanocal.analysis.peers import python_control_closed_loop
 
 FS = 1000.0
 POSITION_TOL_M = 1e-9

@@ -1,4 +1,4 @@
-"""Tests for nanocal.data: reading, validating and writing records."""
+"""Tests for nanocal.records: reading, validating and writing records."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import scipy.io as sio
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nanocal import data
-from nanocal.data import (
+from nanocal import records as data
+from nanocal.records import (
     CLOSED_COLUMNS,
     OPEN_COLUMNS,
     Record,
@@ -27,7 +27,7 @@ from nanocal.errors import InputError
 
 def _has_atomic_write() -> bool:
     try:
-        from nanocal.runs import atomic_write_bytes  # noqa: F401
+        from nanocal.fileio import atomic_write_bytes  # noqa: F401
     except Exception:
         return False
     return True

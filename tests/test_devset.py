@@ -89,7 +89,7 @@ def two_mass_response(truth: dict, u: np.ndarray, fs: float) -> np.ndarray:
 
 
 def floor(case: str, measured: Path) -> float:
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     truth = json.loads((DEVSET / case / "truth.json").read_text())
     rec = pd.read_csv(measured)
@@ -159,7 +159,7 @@ def test_silverbox_names_the_cubic_stiffness_and_predicts_held_out_data(tmp_path
     assert held["rms_error_before"] > 5 * held["rms_error_after"]
     # the same number from the model file, simulated on the held-out samples the JSON names
     from nanocal.model import load
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     model = load(tmp_path / "d.toml")
     df = pd.read_csv(rec)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import scipy.signal as ss
 
-from nanocal import diagnose as D
-from nanocal.data import record_from_arrays, write_record
+from nanocal.analysis import diagnose as D
+from nanocal.records import record_from_arrays, write_record
 from nanocal.errors import InputError
 from nanocal.model import Effect, default_model
-from nanocal.simulate import simulate_open_loop
+from nanocal.sim.plant import simulate_open_loop
 
 FS = 1000.0
 
@@ -153,7 +153,7 @@ def test_too_short_and_too_weak_records_are_refused():
 def test_generic_other_system_identified_then_diagnosed(tmp_path):
     """Another system (volts out, 610 Hz, a hidden 95 Hz mode): identify --generic on one record,
     diagnose --generic on a second; it names the mode."""
-    from nanocal.identify import identify_command
+    from nanocal.analysis.identify import identify_command
 
     fs = 610.0
     other = (default_model().replace(spring="linear").with_rig(sample_rate_Hz=fs)

@@ -13,10 +13,10 @@ from scipy.integrate import solve_ivp
 from scipy.signal import lfilter
 
 from conftest import run_cli
-from nanocal import diagnose as D
-from nanocal.data import record_from_arrays, write_record
+from nanocal.analysis import diagnose as D
+from nanocal.records import record_from_arrays, write_record
 from nanocal.model import Effect, default_model
-from nanocal.simulate import simulate_open_loop
+from nanocal.sim.plant import simulate_open_loop
 
 
 def test_sandwich_covariance_matches_the_spread_of_estimates_under_coloured_noise():
@@ -112,7 +112,7 @@ def test_actuator_lag_on_the_rk4_path_matches_the_exact_linear_path():
     """The coil current is advanced exactly inside RK4, so its time constant sets no substeps: with a
     negligible friction forcing the RK4 path, a lag of a tenth of a sample converges to the exact
     linear path at RK4's fourth order in the stage's substeps alone."""
-    from nanocal.simulate import _substeps, compile_plant
+    from nanocal.sim.plant import _substeps, compile_plant
 
     base = _generic_stage().with_effects([Effect("actuator_lag", {"time_constant_s": 1e-4})])
     assert _substeps(compile_plant(base), 1e-3) == _substeps(compile_plant(_generic_stage()), 1e-3)

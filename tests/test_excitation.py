@@ -13,11 +13,11 @@ import pandas as pd
 import pytest
 import scipy.io
 
-from nanocal import excitation as ex
+from nanocal.commands import excitation as ex
 from nanocal import signals
 from nanocal.errors import InputError
 from nanocal.model import Effect, default_model
-from nanocal.runs import to_jsonable
+from nanocal.fileio import to_jsonable
 
 RES107 = Effect("resonance", {"frequency_hz": 107.0, "damping_ratio": 0.02, "weight": 0.05})
 FAST = dict(f0=1.0, f1=200.0, rate=10.0, direction="up")  # a 20 s sweep
@@ -225,7 +225,7 @@ def test_prbs_export_only(here):
 
 
 def simulate_record(here, model107, out, **kw):
-    from nanocal.pipeline import simulate_command
+    from nanocal.commands.pipeline import simulate_command
 
     args = dict(out=out, signal="chirp", duration=10.0, amplitude=0.05, f0=1.0, f1=200.0, rate=10.0,
                 direction="up", frequency=10.0, order=10, bit_period=0.002, periods=None, levels="0",

@@ -8,10 +8,10 @@ import sys
 import numpy as np
 import pytest
 
-from nanocal import data
-from nanocal.control import simulate_closed_loop, step_references
+from nanocal import records as data
+from nanocal.sim.controller import simulate_closed_loop, step_references
 from nanocal.errors import InputError
-from nanocal.feedforward import STANDARD_TARGETS_M, fit_feedforward
+from nanocal.analysis.feedforward import STANDARD_TARGETS_M, fit_feedforward
 from nanocal.model import THEORETICAL_LAW, ForceLaw, LawSide, default_model
 
 
@@ -141,7 +141,7 @@ def test_cross_coupling_needs_position_y(tmp_path):
 
 
 def test_settled_point_refuses_open_loop_record():
-    from nanocal.feedforward import settled_point
+    from nanocal.analysis.feedforward import settled_point
 
     rec = data.record_from_arrays({"time_s": np.arange(100) / 1000.0, "voltage_V": np.zeros(100),
                                    "position_m": np.zeros(100)}, kind="open", source="ol.csv")

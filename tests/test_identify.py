@@ -11,13 +11,13 @@ import math
 import numpy as np
 import pytest
 
-from nanocal import data
-from nanocal import identify as idf
+from nanocal import records as data
+from nanocal.analysis import identify as idf
 from nanocal.errors import Failure, InputError
 from nanocal.model import default_model, load
-from nanocal.runs import to_jsonable
+from nanocal.fileio import to_jsonable
 from nanocal.signals import chirp, multisine, prbs
-from nanocal.simulate import simulate_open_loop
+from nanocal.sim.plant import simulate_open_loop
 
 FS = 1000.0
 GAIN = 35.14  # kf kd of the thesis rig [N/V]

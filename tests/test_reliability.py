@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from nanocal import data
+from nanocal import records as data
 from nanocal.model import Effect, default_model
 
 TIMEOUT = 600
@@ -684,7 +684,7 @@ def test_property_generators_accept_or_refuse_with_input_error(which, a, b, c, d
 LONG_COMMAND = ["tune-feedforward", "--simulate", "--duration", "60"]
 
 # What cli.main is asked to call first (the lead wires it); the same call made by hand below.
-WITH_HANDLERS = ("import sys; from nanocal.runs import install_signal_handlers; install_signal_handlers(); "
+WITH_HANDLERS = ("import sys; from nanocal.report.run import install_signal_handlers; install_signal_handlers(); "
                  "from nanocal.cli import main; sys.argv[0] = 'nanocal'; main()")
 
 
@@ -770,7 +770,7 @@ def test_sigterm_without_handlers_still_never_leaves_a_complete_looking_report(t
 
 
 def test_terminated_is_a_keyboard_interrupt_that_run_records():
-    from nanocal.runs import Terminated
+    from nanocal.report.run import Terminated
 
     exc = Terminated(signal.SIGTERM)
     assert isinstance(exc, KeyboardInterrupt) and exc.exit_code == 128 + signal.SIGTERM
@@ -778,7 +778,7 @@ def test_terminated_is_a_keyboard_interrupt_that_run_records():
 
 
 def test_terminated_marks_the_run_incomplete(tmp_path, monkeypatch):
-    from nanocal.runs import Run, Terminated
+    from nanocal.report.run import Run, Terminated
 
     monkeypatch.chdir(tmp_path)
     with pytest.raises(Terminated):
@@ -790,7 +790,7 @@ def test_terminated_marks_the_run_incomplete(tmp_path, monkeypatch):
 
 
 def test_install_signal_handlers_is_idempotent_and_respects_existing_handlers():
-    from nanocal import runs
+    from nanocal.report import run as runs
 
     old_term, old_hup = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGHUP)
     try:
@@ -922,7 +922,7 @@ def test_run_json_records_what_a_re_run_needs(tmp_path):
 # Re-running a report from its run.json (nanocal.rerun)
 # ============================================================================================
 
-from nanocal.rerun import compare_results, rerun_command  # noqa: E402
+from nanocal.commands.rerun import compare_results, rerun_command  # noqa: E402
 
 
 def _made(tmp_path, args):
@@ -1066,7 +1066,7 @@ def test_compare_results_tolerance_and_structure():
 
 def test_report_folder_appearing_at_finish_keeps_the_results(tmp_path, monkeypatch):
     """If the final folder appears while the run works, the finished work stays in .partial."""
-    from nanocal.runs import Run
+    from nanocal.report.run import Run
 
     monkeypatch.chdir(tmp_path)
     with pytest.raises(InputError, match="appeared while the run was working"):

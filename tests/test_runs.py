@@ -17,10 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nanocal import runs
+from nanocal.report import run as runs
 from nanocal.errors import InputError
-from nanocal.report import format_cell, render_html
-from nanocal.runs import Run, atomic_write_bytes, atomic_write_text, new_figure, sha256_file, to_jsonable
+from nanocal.report.html import format_cell, render_html
+from nanocal.report.run import Run
+from nanocal.fileio import atomic_write_bytes, atomic_write_text, sha256_file, to_jsonable
+from nanocal.plotting import new_figure
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 DATA_URI = re.compile(r"data:image/png;base64,([A-Za-z0-9+/=]+)")
@@ -421,6 +423,6 @@ def test_render_html_minimal_meta():
 
 
 def test_importing_runs_does_not_import_matplotlib_or_numpy():
-    code = "import sys, nanocal.runs, nanocal.report; print('matplotlib' in sys.modules, 'numpy' in sys.modules)"
+    code = "import sys, nanocal.report.run, nanocal.report.html; print('matplotlib' in sys.modules, 'numpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import scipy.signal as ss
 
-from nanocal.frequency import find_resonances, h1_estimate
+from nanocal.analysis.frequency import find_resonances, h1_estimate
 from nanocal.model import Effect, default_model
-from nanocal.simulate import simulate_open_loop
+from nanocal.sim.plant import simulate_open_loop
 
 FS = 1000.0
 TS = 1.0 / FS
@@ -330,8 +330,8 @@ def test_sine_sweeps_jump_at_the_harmonic_balance_fold_points():
 
 def _general_path(model, u, intersample="zoh", substeps=None):
     """The same simulation with every mode integrated by RK4 together with the stage."""
-    from nanocal.kernels import _open_loop_kernel
-    from nanocal.simulate import _substeps, compile_plant, measured_point, split_delay
+    from nanocal.sim.kernels import _open_loop_kernel
+    from nanocal.sim.plant import _substeps, compile_plant, measured_point, split_delay
 
     plant = compile_plant(model)
     Ts = model.rig.sample_time_s
@@ -355,7 +355,7 @@ def _general_path(model, u, intersample="zoh", substeps=None):
 ])
 def test_modes_advanced_apart_from_a_nonlinear_stage_match_joint_rk4(extra, intersample):
     """The split (exact modes, RK4 stage) agrees with integrating everything by RK4 on a fine grid."""
-    from nanocal.simulate import compile_plant, integration_setup
+    from nanocal.sim.plant import compile_plant, integration_setup
 
     model = default_model().with_effects([Effect("resonance", {"frequency_hz": 151.0, "damping_ratio": 0.02, "weight": 0.05}),
                                           Effect("resonance", {"frequency_hz": 88.0, "damping_ratio": 0.03, "weight": 0.02})] + extra)
@@ -370,8 +370,8 @@ def test_modes_advanced_apart_from_a_nonlinear_stage_match_joint_rk4(extra, inte
 
 
 def test_closed_loop_with_a_mode_split_matches_joint_rk4(monkeypatch):
-    import nanocal.control as ctl
-    from nanocal.simulate import Integration
+    import nanocal.sim.controller as ctl
+    from nanocal.sim.plant import Integration
 
     model = default_model().with_effects([Effect("resonance", {"frequency_hz": 171.0, "damping_ratio": 0.02, "weight": 0.03})])
     refs = ctl.step_references(0.5e-3, rise_s=0.1, duration_s=0.5, fs_Hz=1000.0)

@@ -5,10 +5,10 @@ Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose,
 - linear_open_loop: the simulator on the linear model (exact ZOH propagation) against
   python-control's `forced_response` of the same ZOH-discretised system (`control.c2d`).
 - closed_loop: the controller of Fig. 4.5 (nonlinear feedforward, observer) with the default
-  model, 10 s at 1 kHz, against the python-control peer `nanocal.peers.python_control_closed_loop`.
+  model, 10 s at 1 kHz, against the python-control peer `nanocal.analysis.peers.python_control_closed_loop`.
 - identify: `fit_second_order` against a plain output-error fit, `scipy.signal.lsim` inside
   `scipy.optimize.least_squares`, started near the truth.
-- diagnose: `nanocal.diagnose.run_diagnosis` on one record (time only) and the growth of its time
+- diagnose: `nanocal.analysis.diagnose.run_diagnosis` on one record (time only) and the growth of its time
   with the record length as an exponent (log time ratio / log length ratio).
 - startup: `nanocal --help` against `python -c pass` (subprocesses, best of a few).
 
@@ -112,7 +112,7 @@ def linear_case(n_samples: int, repeats: int = REPEATS) -> dict:
     import numpy as np
 
     from nanocal.model import default_model
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     model = default_model().replace(spring="linear")
     Ts = model.rig.sample_time_s
@@ -138,7 +138,7 @@ def linear_case(n_samples: int, repeats: int = REPEATS) -> dict:
     return {
         "name": "linear_open_loop",
         "description": f"linear open-loop response, {u.size} samples of a ±1 V PRBS (ZOH)",
-        "nanocal": "nanocal.simulate.simulate_open_loop(ideal=True), exact ZOH propagation",
+        "nanocal": "nanocal.sim.plant.simulate_open_loop(ideal=True), exact ZOH propagation",
         "nanocal_s": t_n,
         "peer": "control.forced_response",
         "peer_detail": "control.forced_response(control.c2d(model.to_tf(), Ts, 'zoh'), T, u)",
@@ -162,9 +162,9 @@ def closed_loop_case(duration_s: float, peer_max_s: float = 60.0, repeats: int =
     `peer_max_s`, else 1 s of it, timed and scaled linearly to the full duration."""
     import numpy as np
 
-    from nanocal.control import simulate_closed_loop, step_references
+    from nanocal.sim.controller import simulate_closed_loop, step_references
     from nanocal.model import default_model
-    from nanocal.peers import python_control_closed_loop
+    from nanocal.analysis.peers import python_control_closed_loop
 
     model = default_model()
     refs = step_references(1e-4, 0.1, duration_s, FS_HZ)
@@ -198,10 +198,10 @@ def closed_loop_case(duration_s: float, peer_max_s: float = 60.0, repeats: int =
         "name": "closed_loop",
         "description": (f"closed loop of Fig. 4.5 (nonlinear feedforward, observer), default model, "
                         f"0.1 mm step, {duration_s:g} s at {FS_HZ:g} Hz"),
-        "nanocal": "nanocal.control.simulate_closed_loop(ideal=True)",
+        "nanocal": "nanocal.sim.controller.simulate_closed_loop(ideal=True)",
         "nanocal_s": t_n,
         "peer": "python-control nlsys",
-        "peer_detail": "nanocal.peers.python_control_closed_loop (control.nlsys, plant by solve_ivp DOP853)",
+        "peer_detail": "nanocal.analysis.peers.python_control_closed_loop (control.nlsys, plant by solve_ivp DOP853)",
         "peer_s": t_p,
         "ratio": ratio,
         "max_abs_difference": dx,
@@ -263,7 +263,7 @@ def _identify_data(n_samples: int):
     import numpy as np
 
     from nanocal.model import default_model
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     model = default_model().replace(spring="linear")
     u = _prbs_input(n_samples, 0.1, seed=1)
@@ -280,7 +280,7 @@ def _identify_data(n_samples: int):
 def identify_case(n_samples: int, repeats: int = 3, peer_repeats: int = 3) -> dict:
     import numpy as np
 
-    from nanocal import identify as idf
+    from nanocal.analysis import identify as idf
 
     u, y, truth = _identify_data(n_samples)
     x0 = truth * np.array(IDENTIFY_PEER_START)
@@ -295,7 +295,7 @@ def identify_case(n_samples: int, repeats: int = 3, peer_repeats: int = 3) -> di
     return {
         "name": "identify_second_order",
         "description": f"output-error fit of b0/(s^2 + a1 s + a0), {u.size} samples (PRBS, 10 nm noise, 5 nm encoder)",
-        "nanocal": "nanocal.identify.fit_second_order (its own start from the data)",
+        "nanocal": "nanocal.analysis.identify.fit_second_order (its own start from the data)",
         "nanocal_s": t_n,
         "peer": "lsim in least_squares",
         "peer_detail": "scipy.optimize.least_squares (defaults) over scipy.signal.lsim (ZOH), started near the truth",
@@ -319,9 +319,9 @@ def identify_case(n_samples: int, repeats: int = 3, peer_repeats: int = 3) -> di
 def _diagnose_record(n_samples: int, seed: int = 3):
     """A simulated rig record (instruments on) of a stage with two effects its linear model lacks: the
     flexure's hardening (errorN 2) and a 1.2 ms delay."""
-    from nanocal import data
+    from nanocal import records as data
     from nanocal.model import Effect, default_model
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     truth = default_model().replace(spring="linear").with_effects(
         [Effect("cubic_stiffness", {"errorN": 2.0}), Effect("time_delay", {"delay_s": 1.2e-3})])
@@ -341,7 +341,7 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
         "name": "diagnose",
         "description": f"diagnose with the full catalogue, {n_samples} samples, two effects hidden (cubic stiffness, "
                        f"delay); growth {growth[0]} -> {growth[1]} samples",
-        "nanocal": "nanocal.diagnose.run_diagnosis",
+        "nanocal": "nanocal.analysis.diagnose.run_diagnosis",
         "nanocal_s": None,
         "peer": "none (time and growth only)",
         "peer_s": None,
@@ -352,7 +352,7 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
         "met": None,
     }
     try:
-        from nanocal import diagnose
+        from nanocal.analysis import diagnose
     except ImportError:
         out["skipped"] = "diagnose not available"
         return out
@@ -489,7 +489,7 @@ def _notes(cases: list[dict]) -> list[str]:
 
 
 def _ratio_figure(run, cases: list[dict]) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     shown = [c for c in cases if c.get("ratio")]
     fig, ax = new_figure(figsize=(7, 3.6))
@@ -516,7 +516,7 @@ def _ratio_figure(run, cases: list[dict]) -> None:
 def bench_command(*, quick: bool, report_dir: Path | None, argv: list[str]) -> dict:
     import platform
 
-    from nanocal.runs import Run
+    from nanocal.report.run import Run
 
     run = Run("bench", argv, report_dir=report_dir, options={"quick": quick})
     with run:
@@ -542,27 +542,3 @@ def bench_command(*, quick: bool, report_dir: Path | None, argv: list[str]) -> d
         run.results = results
         folder = run.finish()
     return dict(results, report=str(folder))
-
-
-def render_bench(console, results: dict) -> None:
-    from rich.table import Table
-
-    from rich.markup import escape
-
-    table = Table(title="nanocal bench" + (" (quick)" if results.get("quick") else ""))
-    for col, justify in [("case", "left"), ("nanocal [s]", "right"), ("peer", "left"), ("peer [s]", "right"),
-                         ("ratio", "right"), ("max |difference|", "right"), ("goal", "left"), ("met?", "center")]:
-        table.add_column(escape(col), justify=justify, overflow="fold")
-    for c in results["cases"]:
-        met = c.get("met")
-        table.add_row(
-            escape(c["name"]), _fmt_s(c.get("nanocal_s")), escape(c["peer"]), _fmt_s(c.get("peer_s")),
-            "—" if c.get("ratio") is None else f"{c['ratio']:.3g}x",
-            _fmt(c.get("max_abs_difference"), ".2e"), escape(c.get("goal", "")),
-            "—" if met is None else ("[green]yes[/green]" if met else "[red]NO[/red]"),
-        )
-    console.print(table)
-    for n in _notes(results["cases"]):
-        console.print(f"note: {escape(n)}")
-    if "report" in results:
-        console.print(f"report: {escape(str(results['report']))}")

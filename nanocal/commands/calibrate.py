@@ -40,7 +40,7 @@ MAX_STEP_ERROR_PERCENT = 2.0  # the acceptance figure for the steps after calibr
 
 
 def virtual_rig_path() -> Path:
-    return Path(__file__).with_name("resources") / "virtual_rig.toml"
+    return Path(__file__).resolve().parents[1] / "resources" / "virtual_rig.toml"
 
 
 def theory_model() -> StageModel:
@@ -79,8 +79,8 @@ def load_truth(rig_file: Path | None, mass: float | None, damping: float | None,
 def effective_parameters(model: StageModel) -> dict:
     """What the model's plant really is (as the simulator compiles it): m, c, small-signal k,
     errorL/errorN per direction (k0 of eq. 5.3 taken off) and the extra modes' frequencies."""
-    from nanocal.kernels import P_C, P_KNEG, P_KPOS, P_M, P_NNEG, P_NPOS
-    from nanocal.simulate import compile_plant
+    from nanocal.sim.kernels import P_C, P_KNEG, P_KPOS, P_M, P_NNEG, P_NPOS
+    from nanocal.sim.plant import compile_plant
 
     p = compile_plant(model)
     k0 = model.flexure.k_cbpm_N_per_m + model.flexure.k_xyz_N_per_m
@@ -170,7 +170,7 @@ def scan_data_folder(folder: Path) -> DataFolder:
 
 
 def _write(run, name: str, columns: dict, kind: str) -> Path:
-    from nanocal import data
+    from nanocal import records as data
 
     rec = data.record_from_arrays(columns, kind=kind, source=name)
     path = run.path_for(name)
@@ -192,7 +192,7 @@ def _wide_input(fs: float, seed: int) -> np.ndarray:
 def simulate_open_records(run, truth: StageModel, seed: int) -> dict[str, Path]:
     """The virtual rig's open-loop experiments, written to data/."""
     from nanocal import signals
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.sim.plant import simulate_open_loop
 
     fs = truth.rig.sample_rate_Hz
     out = {}
@@ -208,7 +208,7 @@ def simulate_open_records(run, truth: StageModel, seed: int) -> dict[str, Path]:
 def simulate_steps(run, truth: StageModel, controller: StageModel, targets, seed: int, folder: str | None):
     """The step tests on `truth` with `controller`; their records written to `folder` (if given).
     Returns (closed-loop results, paths)."""
-    from nanocal.pipeline import _simulate_steps, _target_key
+    from nanocal.commands.pipeline import _simulate_steps, _target_key
 
     res = _simulate_steps(truth, controller, targets, rise=STEP["rise_s"], duration=STEP["duration_s"], seed=seed)
     paths = []
@@ -220,7 +220,7 @@ def simulate_steps(run, truth: StageModel, controller: StageModel, targets, seed
 
 def simulate_closed_chirp(run, truth: StageModel, controller: StageModel, seed: int) -> Path:
     from nanocal import signals
-    from nanocal.control import references_from_position, require_stable, simulate_closed_loop
+    from nanocal.sim.controller import references_from_position, require_stable, simulate_closed_loop
 
     fs = truth.rig.sample_rate_Hz
     ch = signals.chirp(CLOSED_CHIRP["f0_Hz"], CLOSED_CHIRP["f1_Hz"], CLOSED_CHIRP["rate_Hz_per_s"],
@@ -238,8 +238,8 @@ def calibrate_command(*, data_dir: Path | None, rig_file: Path | None, rig_mass:
                       report_dir: Path | None, argv: list[str]) -> dict:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from nanocal.pipeline import _progress_console
-    from nanocal.runs import Run
+    from nanocal.commands.pipeline import _progress_console
+    from nanocal.report.run import Run
 
     t_start = time.perf_counter()
     if out is not None and Path(out).exists():
@@ -252,7 +252,7 @@ def calibrate_command(*, data_dir: Path | None, rig_file: Path | None, rig_mass:
     start = theory_model()
     inputs = [Path(rig_file)] if rig_file is not None else []
     if folder is not None:
-        from nanocal.pipeline import read_records
+        from nanocal.commands.pipeline import read_records
 
         # every record checked before any work: a malformed one is named now
         read_records([folder.prbs, folder.chirp, *folder.wide], "open", generic=False, mat_columns=None)
@@ -309,7 +309,7 @@ def calibrate_command(*, data_dir: Path | None, rig_file: Path | None, rig_mass:
 def _publish_stage_paths(run) -> None:
     """The stage reports were written inside this run's work folder; their run.json and report.html
     name it. Before this run is published, point those paths to where the stages will be."""
-    from nanocal.runs import atomic_write_text
+    from nanocal.fileio import atomic_write_text
 
     work, final = str(run.work_dir), str(run.final_dir)
     for stage in sorted(run.path_for("stages").iterdir()):
@@ -326,12 +326,12 @@ def _stage_run(run, name: str) -> Path:
 
 
 def _calibrate(run, start: StageModel, truth: StageModel | None, folder: DataFolder | None, seed: int, next_stage) -> dict:
-    from nanocal import diagnose as dg
-    from nanocal.excitation import chirp_test_command
-    from nanocal.feedforward import STANDARD_TARGETS_M
-    from nanocal.identify import identify_command
+    from nanocal.analysis import diagnose as dg
+    from nanocal.commands.excitation import chirp_test_command
+    from nanocal.analysis.feedforward import STANDARD_TARGETS_M
+    from nanocal.analysis.identify import identify_command
     from nanocal.model import load
-    from nanocal.pipeline import _max_error_percent, _target_key, tune_feedforward_command, tune_pid_command
+    from nanocal.commands.pipeline import _max_error_percent, _target_key, tune_feedforward_command, tune_pid_command
 
     virtual = truth is not None
     models: dict[str, StageModel] = {"theory": start}
@@ -377,7 +377,7 @@ def _calibrate(run, start: StageModel, truth: StageModel | None, folder: DataFol
         res_before, step_paths = simulate_steps(run, truth, pid_model, targets, seed + 10, "data/steps")
         before = {_target_key(t): _max_error_percent(r, t) for t, r in zip(targets, res_before)}
     else:
-        from nanocal.pipeline import read_records
+        from nanocal.commands.pipeline import read_records
 
         step_paths = list(folder.steps)
         before = {}
@@ -501,8 +501,8 @@ def fold_into_law(model: StageModel) -> StageModel:
 
 
 def _fits_on(models: dict, files) -> dict:
-    from nanocal import diagnose as dg
-    from nanocal.pipeline import read_records
+    from nanocal.analysis import diagnose as dg
+    from nanocal.commands.pipeline import read_records
 
     recs = read_records(list(files), "open", generic=False, mat_columns=None)
     segs = dg.segments_from_records(recs)
@@ -523,10 +523,10 @@ def _fmt_param(key, v):
 
 
 def _calibrate_report(run, r: dict, models: dict, truth, prbs, chirp, diag_files, chirp_res) -> None:
-    from nanocal.frequency import h1_estimate
-    from nanocal.pipeline import read_records
-    from nanocal.runs import new_figure
-    from nanocal.simulate import simulate_open_loop
+    from nanocal.analysis.frequency import h1_estimate
+    from nanocal.commands.pipeline import read_records
+    from nanocal.plotting import new_figure
+    from nanocal.sim.plant import simulate_open_loop
 
     names = list(r["evolution"])
     cols = ["parameter"] + names + (["truth (virtual rig)", "error of the final model"] if truth is not None else [])
@@ -612,24 +612,3 @@ def _calibrate_report(run, r: dict, models: dict, truth, prbs, chirp, diag_files
                 title = ("Closed-loop chirp: the plant's FRF, position / voltage (indirect)" if "plant" in png.name
                          else "Closed-loop chirp: FRF, position / reference")
                 run.add_png(png.read_bytes(), f"4-chirp-test_{png.name}", title, "from stages/4-chirp-test/report.html")
-
-
-def render_calibrate(console, r: dict) -> None:
-    t, rec = r.get("truth"), r["recovered"]
-    console.print(f"calibrated in {r['wall_time_s']:.1f} s ({'virtual rig' if r['virtual_rig'] else 'measured records'})")
-    for key, label in PARAM_ROWS:
-        line = f"  {label}: {_fmt_param(key, rec[key]) if key == 'resonance_frequencies_hz' else f'{rec[key]:.6g}'}"
-        if t is not None:
-            tv = t[key]
-            line += f"   (truth {_fmt_param(key, tv) if key == 'resonance_frequencies_hz' else f'{tv:.6g}'})"
-        console.print(line, markup=False)
-    mt = r["max_transient_error_percent"]
-    console.print("max transient error [%]: " + ", ".join(f"{k} mm: {mt['before'][k]:+.2f} -> {mt['after'].get(k, float('nan')):+.2f}"
-                                                         for k in mt["before"]))
-    for s in r["stages"]:
-        fp = "-" if s["fit_percent"] is None else f"{s['fit_percent']:.3f} %"
-        console.print(f"  stage {s['name']}: fit {fp}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")

@@ -4,8 +4,8 @@ numba's on-disk cache is invalidated only when the file of a cached function cha
 that inline helpers from another file would run stale code after that file changed. Keeping every
 kernel here makes any edit recompile all of them.
 
-Layout of the parameter vectors: `p` (the plant, built by nanocal.simulate.compile_plant) and `c`
-(the controller, built by nanocal.control.controller_vector).
+Layout of the parameter vectors: `p` (the plant, built by nanocal.sim.plant.compile_plant) and `c`
+(the controller, built by nanocal.sim.controller.controller_vector).
 """
 
 import math

@@ -90,7 +90,7 @@ def _recorded_cwd(meta: dict[str, Any], run_json: Path) -> Path:
 
 def _check_inputs(meta: dict[str, Any], run_json: Path) -> dict[str, Path]:
     """{recorded path: absolute path} of every input, each checked against its SHA-256."""
-    from nanocal.runs import sha256_file
+    from nanocal.fileio import sha256_file
 
     cwd = _recorded_cwd(meta, run_json)
     out: dict[str, Path] = {}
@@ -288,7 +288,7 @@ def _environment_changes(recorded: dict[str, Any], new: dict[str, Any]) -> dict[
 
 def _new_folder(report_dir: Path | None) -> Path:
     """Create the re-run's folder (never an existing one) and return its absolute path."""
-    from nanocal import runs
+    from nanocal.report import run as runs
 
     if report_dir is not None:
         folder = Path(report_dir).absolute()
@@ -350,7 +350,7 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
     InputError (exit 2) for a bad run.json or changed inputs; Failure (exit 1) if the recorded
     command fails now.
     """
-    from nanocal.runs import atomic_write_text, to_jsonable
+    from nanocal.fileio import atomic_write_text, to_jsonable
 
     run_json = Path(run_json)
     meta = _load_run_json(run_json)
@@ -392,16 +392,3 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
     record = dict(result, rerun_argv=[str(a) for a in argv])
     atomic_write_text(folder / "rerun.json", json.dumps(to_jsonable(record), indent=2, allow_nan=False) + "\n")
     return result
-
-
-def render_rerun(console, r: dict) -> None:
-    if r["identical"]:
-        console.print(f"re-run of {r['rerun_of']}: identical results (numbers within {r['relative_tolerance']:g} relative, "
-                      "output files byte for byte)")
-    else:
-        console.print(f"[red]re-run of {r['rerun_of']}: {len(r['differences'])} difference(s)[/red]")
-        for d in r["differences"][:20]:
-            console.print(f"  {d['where']}: recorded {d['recorded']!r}, now {d['new']!r}")
-    for name, change in r["environment_changes"].items():
-        console.print(f"  environment: {name} {change['recorded']} -> {change['new']}")
-    console.print(f"report: {r['report']}")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nanocal.kernels import (  # noqa: F401  (re-exported for tests and tools)
+from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
     P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
 )
@@ -137,19 +137,10 @@ def linear_state_space(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
 
 def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
     """[Phi | G1 | G2] for a part of duration T with a linearly ramping input (ZOH: G2 unused)."""
-    from scipy.linalg import expm
+    from nanocal.sim.discretise import hold_ramp
 
-    n = A.shape[0]
-    if T <= 0:
-        out = np.zeros((n, n + 2))
-        out[:, :n] = np.eye(n)
-        return out
-    M = np.zeros((n + 2, n + 2))
-    M[:n, :n] = A * T
-    M[:n, n] = B * T
-    M[n, n + 1] = 1.0  # the ramp (ub - ua) * t/T, scaled by T already
-    E = expm(M)
-    return E[:n, :]
+    Phi, g1, g2 = hold_ramp(A, B, T)
+    return np.column_stack([Phi, g1, g2])
 
 
 # RK4 substep: omega*h at most this for the fastest time scale (phase error ~ (omega h)^5/120 a step)

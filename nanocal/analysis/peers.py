@@ -2,7 +2,7 @@
 
 `python_control_closed_loop` is the closed loop of Fig. 4.5 (controller) with the stage
 (plant) as a discrete-time python-control `nlsys`. It shares no code with
-`nanocal.control._closed_loop_kernel`: the controller equations are written out here and the
+`nanocal.sim.controller._closed_loop_kernel`: the controller equations are written out here and the
 plant is integrated per sample with scipy's adaptive DOP853 instead of nanocal's fixed-step RK4.
 It serves as a correctness check of that kernel (tests/test_control_peer.py) and as the peer of
 a performance benchmark. It is slow (one `solve_ivp` per sample): keep records short.
@@ -49,7 +49,7 @@ def python_control_closed_loop(model, refs, *, law=None) -> dict:
     model: a nanocal StageModel without effects; it is both the plant (its own physics,
     model.spring "law" or "linear", the true law is always model.force_law) and what the
     controller believes (m, c, k, kf kd, law, model.controller's gains and modes).
-    refs: nanocal.control.References (position, velocity, acceleration per sample).
+    refs: nanocal.sim.controller.References (position, velocity, acceleration per sample).
     law: override of the force law the controller's feedforward and Newton block use.
 
     Returns {"time_s", "position_m" (y_k = x(t_k)), "voltage_V" (command u_k)}.

@@ -36,12 +36,12 @@ import numpy as np
 
 from nanocal.errors import Failure, InputError
 from nanocal.model import Controller, StageModel
-from nanocal.kernels import (
+from nanocal.sim.kernels import (
     C_DACSTEP, C_DELAY, C_EI, C_ELN, C_ELP, C_ENC, C_ENN, C_ENP, C_FFMODE, C_GAIN, C_K, C_K0, C_KD, C_KI, C_KP,
     C_L1, C_L2, C_LDEN, C_LOOKAHEAD, C_LX2, C_M, C_C, C_NEWTON, C_NSTIFF, C_VEL, C_VMAX, N_C,
     _closed_loop_kernel, _observe,
 )
-from nanocal.simulate import Plant, amplifier_noise, compile_plant, integration_setup, split_delay
+from nanocal.sim.plant import Plant, amplifier_noise, compile_plant, integration_setup, split_delay
 
 # Table 4.3 (L1, L2)
 OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}

@@ -64,7 +64,7 @@ __all__ = [
     "fit_physical",
     "fit_second_order",
     "identify_command",
-    "render_identify",
+
     "residual_analysis",
     "simulate_tf",
 ]
@@ -473,7 +473,7 @@ def _arx_start(u: np.ndarray, y: np.ndarray, fs_Hz: float, intersample: str) -> 
 
 def _frf_starts(u: np.ndarray, y: np.ndarray, fs_Hz: float) -> list[tuple[float, float]]:
     """(omega_n, zeta) candidates from the peak of the empirical FRF (H1, Welch)."""
-    from nanocal.frequency import h1_estimate
+    from nanocal.analysis.frequency import h1_estimate
 
     try:
         frf = h1_estimate(u, y, fs_Hz, segment_s=max(256, y.size // 8) / fs_Hz)
@@ -1061,8 +1061,8 @@ def identify_command(
     The identified model's plant spring is linear (k x): a second-order fit says nothing of the flexure
     law's errorL/errorN, which the model keeps for the controller's feedforward. keep_law keeps the
     input model's law as the plant's spring (a model whose law was tuned)."""
-    from nanocal.pipeline import _model_input, read_records
-    from nanocal.runs import Run
+    from nanocal.commands.pipeline import _model_input, read_records
+    from nanocal.report.run import Run
 
     intersample = _check_intersample(str(getattr(intersample, "value", intersample)))
     if out is not None and Path(out).exists():
@@ -1230,8 +1230,8 @@ def _envelope(t: np.ndarray, y: np.ndarray, buckets: int = 3000) -> tuple[np.nda
 
 
 def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_stiffness, generic=False) -> None:
-    from nanocal.frequency import h1_estimate
-    from nanocal.runs import new_figure
+    from nanocal.analysis.frequency import h1_estimate
+    from nanocal.plotting import new_figure
 
     # the rig's records are in m and V; a generic record keeps its own units
     ys, yunit, es, eunit = (1.0, "record units", 1.0, "record units") if generic else (1e6, "µm", 1e9, "nm")
@@ -1314,29 +1314,3 @@ def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_s
                    "Magnitude (dB of m/V) and phase of the old model (eq. 6.2 form, the input model) and the "
                    "identified one, with the measured frequency response (H1 estimate; phase where coherence > 0.5). "
                    "The dotted line is the identified model as seen through the sampling (hold and sampling delay).")
-
-
-def render_identify(console, r: dict) -> None:
-    tf = r["transfer_function"]
-    ph = r["physical"]
-    u = r["uncertainty"]
-    fp = r["fit_percent"]
-    b0, (_, a1, a0) = tf["num"][0], tf["den"]
-    console.print(f"X(s)/V(s) = {b0:.5g} / (s^2 + {a1:.5g} s + {a0:.6g})"
-                  f"   [± {u['b0']:.2g}, ± {u['a1']:.2g}, ± {u['a0']:.2g}]")
-    console.print(
-        f"m = {ph['mass_kg']:.5g} ± {u['mass_kg']:.2g} kg, c = {ph['damping_Ns_per_m']:.5g} ± "
-        f"{u['damping_Ns_per_m']:.2g} N s/m, k = {ph['stiffness_N_per_m']:.6g} ± {u['stiffness_N_per_m']:.2g} N/m"
-        + (" (kept)" if r.get("keep_stiffness") else "")
-    )
-    console.print(f"natural frequency {r['natural_frequency_Hz']:.4g} Hz, damping ratio {r['damping_ratio']:.4g}")
-    val = "-" if fp["validation"] is None else f"{fp['validation']:.2f} %"
-    console.print(f"fit: working {fp['working']:.2f} %, validation {val}")
-    rt = r["residual_test"]
-    console.print(f"residual test (99 %): {'passed' if rt['passed'] else 'failed'}")
-    if r.get("generic"):
-        console.print(f"note: physical values use the model's kf kd = {r['gain_N_per_V']:g} N/V")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")

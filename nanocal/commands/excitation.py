@@ -128,8 +128,9 @@ def write_excitation(mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarra
     """The excitation as Appendix B's ``X`` (``X.time``, ``X.signals.values``) and as a CSV."""
     import scipy.io
 
-    from nanocal import data, signals
-    from nanocal.runs import atomic_write_bytes
+    from nanocal import signals
+    from nanocal import records as data
+    from nanocal.fileio import atomic_write_bytes
 
     _check_export(mat, csv)
     for p in (mat, csv):
@@ -149,7 +150,7 @@ def _outputs(out: Path | None, export_only: Path | None) -> list[tuple[str, Path
 
 
 def _write_sim_record(out: Path, rec) -> None:
-    from nanocal import data
+    from nanocal import records as data
 
     out.parent.mkdir(parents=True, exist_ok=True)
     data.write_record(out, rec)
@@ -162,7 +163,7 @@ def _write_sim_record(out: Path, rec) -> None:
 class Estimate:
     """An FRF with the mask of bins where resonances may be searched."""
 
-    frf: Any  # nanocal.frequency.FRF
+    frf: Any  # nanocal.analysis.frequency.FRF
     usable: np.ndarray  # bool, per bin: inside the band, input energy present
     estimator: str
     resolution_Hz: float
@@ -195,7 +196,7 @@ def _energy_mask(psd: np.ndarray) -> np.ndarray:
 
 def chirp_estimate(u, y, fs, *, f_lo, f_hi, segment_s) -> Estimate:
     """H1 (Welch) of u -> y for a chirp swept over [f_lo, f_hi]."""
-    from nanocal.frequency import h1_estimate
+    from nanocal.analysis.frequency import h1_estimate
 
     frf = h1_estimate(u, y, fs, segment_s=segment_s)
     margin = 1.0 / segment_s
@@ -207,7 +208,7 @@ def chirp_estimate(u, y, fs, *, f_lo, f_hi, segment_s) -> Estimate:
 
 def indirect_estimate(r, y, u, fs, *, f_lo, f_hi, segment_s) -> tuple[Estimate, Estimate]:
     """Closed loop: (T = y/r, G = (y/r)/(u/r)), both Welch H1 with reference r as the input."""
-    from nanocal.frequency import FRF
+    from nanocal.analysis.frequency import FRF
 
     t = chirp_estimate(r, y, fs, f_lo=f_lo, f_hi=f_hi, segment_s=segment_s)
     s = chirp_estimate(r, u, fs, f_lo=f_lo, f_hi=f_hi, segment_s=segment_s)
@@ -229,7 +230,7 @@ def periodic_estimate(u, y, fs, n_period: int, resolution_m: float | None = None
     coherence cannot reveal it (it gave a false 'mode' near Nyquist at 0.05 V).
     None when the record holds fewer than two whole periods.
     """
-    from nanocal.frequency import FRF
+    from nanocal.analysis.frequency import FRF
 
     u = np.asarray(u, float)
     y = np.asarray(y, float)
@@ -261,7 +262,7 @@ def periodic_estimate(u, y, fs, n_period: int, resolution_m: float | None = None
 def detect_resonances(est: Estimate, *, min_prominence_db: float = MIN_PROMINENCE_DB,
                       min_coherence: float = MIN_COHERENCE) -> list:
     """Resonances of est.frf inside est.usable, with the checks of the module docstring."""
-    from nanocal.frequency import FRF, find_resonances
+    from nanocal.analysis.frequency import FRF, find_resonances
 
     frf = est.frf
     f = frf.frequency_Hz
@@ -375,7 +376,7 @@ def model_linear_response(model, f_Hz: np.ndarray, fs: float) -> np.ndarray:
 
 def model_effects_response(model, f_Hz: np.ndarray, fs: float) -> np.ndarray | None:
     """The model's small-signal plant with its linear effects (modes, lag, delay), or None without them."""
-    from nanocal.simulate import compile_plant, linear_state_space
+    from nanocal.sim.plant import compile_plant, linear_state_space
 
     if not any(e.name in ("resonance", "time_delay", "actuator_lag") for e in model.effects):
         return None
@@ -437,7 +438,7 @@ def _check_nyquist(fs: float, freqs: dict[str, float], warnings: list[str]) -> N
 
 
 def _read_measured(measured: Path, generic: bool, mat_columns: str | None):
-    from nanocal.pipeline import read_records
+    from nanocal.commands.pipeline import read_records
 
     (rec,) = read_records([measured], "auto", generic=generic, mat_columns=mat_columns)
     return rec
@@ -482,7 +483,7 @@ def _freq_axis(ax, fa: float, k: float) -> None:
 
 
 def _time_figure_chirp(run, t, rows, fa: float, k: float, title: str) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     fig, axes = new_figure(len(rows), 1, figsize=(9, 2.6 * len(rows) + 0.8), sharex=True)
     axes = np.atleast_1d(axes)
@@ -510,7 +511,7 @@ def _unwrapped_deg(h: np.ndarray) -> np.ndarray:
 
 def _frf_figure(run, name: str, title: str, est: Estimate, unit: str, resonances: list,
                 overlays: list[tuple[np.ndarray, str, str]]) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     frf = est.frf
     f = frf.frequency_Hz
@@ -578,7 +579,7 @@ def _resonance_table(run, title: str, resonances: list, unit: str) -> None:
 
 
 def _write_frf(run, name: str, est: Estimate, unit_col: str) -> Path:
-    from nanocal import data
+    from nanocal import records as data
 
     frf = est.frf
     data.write_record(run.path_for(name), {
@@ -616,9 +617,10 @@ def chirp_test_command(
     amplifier input open loop (default 0.02 V); None takes the default. With `measured` the
     record's columns decide the loop and the amplitude is read from the record.
     """
-    from nanocal import data, signals
-    from nanocal.pipeline import _check_out_path, _model_input
-    from nanocal.runs import Run
+    from nanocal import signals
+    from nanocal import records as data
+    from nanocal.commands.pipeline import _check_out_path, _model_input
+    from nanocal.report.run import Run
 
     if measured is not None and export_only is not None:
         raise InputError("--measured and --export-only exclude each other (analyse a record or write an excitation)")
@@ -693,7 +695,7 @@ def chirp_test_command(
         if rec is None:
             ch = signals.chirp(f0, f1, rate, amp, fs, direction=direction)
             if loop == "closed":
-                from nanocal.control import (
+                from nanocal.sim.controller import (
                     references_from_position,
                     simulate_closed_loop,
                 )
@@ -707,7 +709,7 @@ def chirp_test_command(
                     run.add_warning(f"the controller's command reached the DAC's ±{model.rig.dac_range_V:g} V: the loop "
                                     "saturated and the response is not linear there; lower --amplitude")
             else:
-                from nanocal.simulate import simulate_open_loop
+                from nanocal.sim.plant import simulate_open_loop
 
                 sim = simulate_open_loop(model, ch.signal, seed=seed)
                 rec = data.record_from_arrays(sim.to_columns(), kind="open", source=str(out))
@@ -858,7 +860,7 @@ def _analyse_chirp(run, rec, model, *, loop, fa, k, rate, f_lo, f_hi, amp, vmax,
 
 def _model_closed_loop(model, reference_m: np.ndarray, fs: float):
     """The model's own loop on the same reference, ideal instruments; None if the rates differ."""
-    from nanocal.control import references_from_position, simulate_closed_loop
+    from nanocal.sim.controller import references_from_position, simulate_closed_loop
 
     if abs(fs - model.rig.sample_rate_Hz) > 1e-6 * fs:
         return None
@@ -886,9 +888,10 @@ def prbs_test_command(
 
     Defaults for the CLI: order 10, bit period 0.002 s, amplitude 0.1 V, 4 periods.
     """
-    from nanocal import data, signals
-    from nanocal.pipeline import _check_out_path, _model_input
-    from nanocal.runs import Run
+    from nanocal import signals
+    from nanocal import records as data
+    from nanocal.commands.pipeline import _check_out_path, _model_input
+    from nanocal.report.run import Run
 
     if measured is not None and export_only is not None:
         raise InputError("--measured and --export-only exclude each other (analyse a record or write an excitation)")
@@ -946,7 +949,7 @@ def prbs_test_command(
                 run.results = results
                 folder = run.finish()
                 return dict(results, report=str(folder), warnings=list(run.warnings))
-            from nanocal.simulate import simulate_open_loop
+            from nanocal.sim.plant import simulate_open_loop
 
             sim = simulate_open_loop(model, p.signal, seed=seed)
             rec = data.record_from_arrays(sim.to_columns(), kind="open", source=str(out))
@@ -978,7 +981,7 @@ def _prbs_band_note(run, bit_period: float, fs: float) -> None:
 
 
 def _prbs_time_figure(run, t, u, x, n_period: int, fs: float) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     rows = 2 if x is not None else 1
     fig, axes = new_figure(rows, 2, figsize=(11, 2.8 * rows + 0.6), squeeze=False,
@@ -1006,7 +1009,7 @@ def _analyse_prbs(run, rec, model, *, order: int, n_period: int, amp: float, vma
     n_whole = u.size // n_period if n_period else 0
     if est is None:
         seg = (n_period / fs) if n_period and n_period <= u.size else max(u.size / fs / 4, 256 / fs)
-        from nanocal.frequency import h1_estimate
+        from nanocal.analysis.frequency import h1_estimate
 
         frf = h1_estimate(u, x, fs, segment_s=seg)
         nper = min(round(seg * fs), u.size)
@@ -1058,40 +1061,3 @@ def _analyse_prbs(run, rec, model, *, order: int, n_period: int, amp: float, vma
 
 
 # ---- rendering ---------------------------------------------------------------------------------------
-
-
-def _render(console, r: dict, title: str) -> None:
-    from rich.table import Table
-
-    if r.get("export_only"):
-        console.print(f"wrote {r['mat_file']} (Simulink structure with time X) and {r['data_file']}: "
-                      f"{r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz ({r['duration_s']:g} s)")
-    else:
-        what = "simulated" if r.get("simulated") else "analysed"
-        console.print(f"{title}, {r['loop']} loop: {what} {r['data_file']} ({r['n_samples']} samples, "
-                      f"{r['duration_s']:g} s); {r.get('estimator', '')}")
-        t = Table(title=f"resonances (plant, {r.get('frf_unit', 'm/V') if r['loop'] == 'open' else 'm/V'})")
-        t.add_column("frequency [Hz]", justify="right")
-        t.add_column("peak gain", justify="right")
-        t.add_column("damping ratio", justify="right")
-        for q in r["resonances"]:
-            t.add_row(f"{q['frequency_Hz']:.2f}", f"{q['peak_gain']:.4g}", f"{q['damping_ratio']:.4f}")
-        console.print(t)
-        if r.get("closed_loop_resonances"):
-            peaks = ", ".join(f"{q['frequency_Hz']:.2f} Hz ({20 * math.log10(q['peak_gain']):+.1f} dB)"
-                              for q in r["closed_loop_resonances"])
-            console.print(f"closed-loop peaks (position / reference): {peaks}")
-        console.print(f"frequency response: {r['frf_file']}")
-        if r.get("plant_frf_file"):
-            console.print(f"plant frequency response: {r['plant_frf_file']}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
-
-
-def render_chirp_test(console, r: dict) -> None:
-    _render(console, r, "chirp-test")
-
-
-def render_prbs_test(console, r: dict) -> None:
-    _render(console, r, "prbs-test")

@@ -27,7 +27,7 @@ def _model_input(model_file: Path | None) -> tuple[StageModel, list[Path]]:
 def range_command(*, law: str, model_file: Path | None, report_dir: Path | None, argv: list[str]) -> dict:
     from nanocal import flexure
     from nanocal.model import THEORETICAL_LAW
-    from nanocal.runs import Run
+    from nanocal.report.run import Run
 
     model, inputs = _model_input(model_file)
     run = Run("range", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
@@ -68,7 +68,7 @@ def range_command(*, law: str, model_file: Path | None, report_dir: Path | None,
 def _range_figures(run, model: StageModel, law, results: dict) -> None:
     from nanocal import flexure
     from nanocal.model import THEORETICAL_LAW
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     fx = model.flexure
     x = np.linspace(-2.2e-3, 2.2e-3, 801)
@@ -144,20 +144,6 @@ def _range_figures(run, model: StageModel, law, results: dict) -> None:
                    "At 5.7 V the amplitudes reach several mm, where the neglected L^3 x^2/700 term matters.")
 
 
-def render_range(console, r: dict) -> None:
-    from rich.table import Table
-
-    t = Table(title="nanocal range")
-    t.add_column("quantity")
-    t.add_column("positive [mm]", justify="right")
-    t.add_column("negative [mm]", justify="right")
-    t.add_row("stress limit (eq. 3.14)", f"{r['mechanical_range_m'] * 1e3:.4f}", f"{-r['mechanical_range_m'] * 1e3:.4f}")
-    t.add_row("safe range (30 %)", f"{r['safe_range_m'] * 1e3:.4f}", f"{-r['safe_range_m'] * 1e3:.4f}")
-    for k, label in (("continuous", "continuous force 133.8 N"), ("peak", "peak force 445 N")):
-        a = r["actuator_range_m"][k]
-        t.add_row(label, f"{a['positive'] * 1e3:.4f}", f"{a['negative'] * 1e3:.4f}")
-    console.print(t)
-    console.print(f"report: {r['report']}")
 
 
 # ---- simulate ----------------------------------------------------------------------------------
@@ -216,9 +202,9 @@ def simulate_command(
     dwell: float, ideal: bool, intersample: str, model_file: Path | None, seed: int,
     report_dir: Path | None, argv: list[str],
 ) -> dict:
-    from nanocal import data
-    from nanocal.runs import Run
-    from nanocal.simulate import simulate_open_loop
+    from nanocal import records as data
+    from nanocal.report.run import Run
+    from nanocal.sim.plant import simulate_open_loop
 
     out = Path(out)
     _check_out_path(out)
@@ -287,7 +273,7 @@ def _check_motion(run, model: StageModel, x: np.ndarray) -> None:
 
 
 def _simulate_figures(run, sim) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     fig, (a1, a2) = new_figure(2, 1, figsize=(8, 5.5), sharex=True)
     a1.plot(sim.time_s, sim.voltage_V, lw=0.6)
@@ -301,14 +287,6 @@ def _simulate_figures(run, sim) -> None:
     run.add_figure(fig, "record", "Record", "Command at the amplifier input and encoder position.")
 
 
-def render_simulate(console, r: dict) -> None:
-    console.print(
-        f"wrote {r['data_file']}: {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
-        f"({r['duration_s']:g} s), max |position| {r['max_abs_position_m'] * 1e6:.4g} µm"
-    )
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
 
 
 # ---- check -------------------------------------------------------------------------------------
@@ -328,7 +306,7 @@ def parse_mat_columns(text: str | None) -> dict[str, str] | None:
 
 
 def read_records(files, kind: str, *, generic: bool, mat_columns: str | None):
-    from nanocal import data
+    from nanocal import records as data
 
     mapping = parse_mat_columns(mat_columns)
     if mapping and not any(Path(f).suffix.lower() == ".mat" for f in files):
@@ -354,11 +332,6 @@ def check_command(*, file: Path, kind: str, generic: bool, mat_columns: str | No
     }
 
 
-def render_check(console, r: dict) -> None:
-    console.print(
-        f"{r['file']}: valid {r['kind']}-loop record, {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
-        f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}"
-    )
 
 
 # ---- step --------------------------------------------------------------------------------------
@@ -388,7 +361,7 @@ def run_step(model: StageModel, *, target: float, rise: float, duration: float, 
              seed: int, ideal: bool, rate_limit: float | None):
     """One closed-loop step on the simulated rig; returns (result, metrics, warnings)."""
     from nanocal import signals
-    from nanocal.control import require_stable, simulate_closed_loop, step_metrics, step_references
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_metrics, step_references
     from nanocal.model import THEORETICAL_LAW
 
     _check_duration(duration, model.rig.sample_rate_Hz)
@@ -433,8 +406,8 @@ def step_command(*, target: float, rise: float, duration: float, start: float, l
                  velocity: str | None, newton_gain: float | None, newton_stiffness: str | None, kp: float | None,
                  ki: float | None, kd: float | None, rate_limit: float | None, ideal: bool, out: Path | None,
                  model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str]) -> dict:
-    from nanocal import data
-    from nanocal.runs import Run
+    from nanocal import records as data
+    from nanocal.report.run import Run
 
     if out is not None:
         _check_out_path(Path(out))
@@ -471,7 +444,7 @@ def step_command(*, target: float, rise: float, duration: float, start: float, l
 
 
 def _step_figures(run, res, metrics) -> None:
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     t = res.time_s
     fig, axes = new_figure(4, 1, figsize=(8, 9), sharex=True)
@@ -496,16 +469,6 @@ def _step_figures(run, res, metrics) -> None:
     run.add_figure(fig, "step", "Step response", "Reference and position, error, command voltage, and velocity (true and estimated).")
 
 
-def render_step(console, r: dict) -> None:
-    console.print(
-        f"step to {r['target_m'] * 1e3:g} mm: max transient error {r['max_transient_error_m'] * 1e6:+.3f} µm "
-        f"({r['max_transient_error_percent']:+.2f} %), steady-state error {r['steady_state_error_m'] * 1e9:+.2f} nm, "
-        f"noise {r['noise_std_m'] * 1e9:.2f} nm rms, overshoot {r['overshoot_percent']:.2f} %, "
-        f"settling {r['settling_time_s']:.3f} s"
-    )
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
 
 
 # ---- tune-pid ----------------------------------------------------------------------------------
@@ -513,8 +476,8 @@ def render_step(console, r: dict) -> None:
 
 def tune_pid_command(*, rule: str, ultimate_gain: float | None, ultimate_period: float | None, out: Path | None,
                      model_file: Path | None, report_dir: Path | None, argv: list[str]) -> dict:
-    from nanocal import control
-    from nanocal.runs import Run
+    from nanocal.sim import controller as control
+    from nanocal.report.run import Run
 
     if rule not in control.ZN_RULES:
         raise InputError(f"--rule must be one of {', '.join(control.ZN_RULES)}, got {rule!r}")
@@ -567,8 +530,8 @@ def tune_pid_command(*, rule: str, ultimate_gain: float | None, ultimate_period:
 
 
 def _zn_figure(run, model, ku_v: float) -> None:
-    from nanocal.control import _oscillation
-    from nanocal.runs import new_figure
+    from nanocal.sim.controller import _oscillation
+    from nanocal.plotting import new_figure
 
     fig, ax = new_figure(figsize=(8, 4))
     for f, style in ((0.9, "-"), (1.0, "-"), (1.1, "-")):
@@ -583,12 +546,6 @@ def _zn_figure(run, model, ku_v: float) -> None:
     run.add_figure(fig, "ultimate_gain", "Ultimate gain", "The Ziegler-Nichols experiment on the simulated loop.")
 
 
-def render_tune_pid(console, r: dict) -> None:
-    console.print(
-        f"Ku = {r['ultimate_gain']:.5g} (table units; {r['ultimate_gain_V_per_m']:.5g} V/m), Tu = {r['ultimate_period_s'] * 1e3:.4g} ms; "
-        f"rule {r['rule']}: kp = {r['kp']:.5g}, ki = {r['ki']:.5g}, kd = {r['kd']:.5g}"
-    )
-    console.print(f"report: {r['report']}")
 
 
 # ---- tune-feedforward --------------------------------------------------------------------------
@@ -599,7 +556,7 @@ def _target_key(t: float) -> str:
 
 
 def _parse_targets(text: str | None) -> tuple[float, ...]:
-    from nanocal.feedforward import STANDARD_TARGETS_M
+    from nanocal.analysis.feedforward import STANDARD_TARGETS_M
 
     if text is None:
         return STANDARD_TARGETS_M
@@ -620,7 +577,7 @@ def _max_error_percent(res, target: float) -> float:
 
 def _simulate_steps(truth: StageModel, controller_model: StageModel, targets, *, rise: float, duration: float,
                     seed: int, progress=None):
-    from nanocal.control import require_stable, simulate_closed_loop, step_references
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
 
     out = []
     for i, t in enumerate(targets):
@@ -637,10 +594,11 @@ def tune_feedforward_command(*, files: list[Path], simulate: bool, rig_file: Pat
                              targets: str | None, rise: float, duration: float, out: Path | None, generic: bool,
                              mat_columns: str | None, model_file: Path | None, seed: int, report_dir: Path | None,
                              argv: list[str]) -> dict:
-    from nanocal import data, flexure
-    from nanocal.feedforward import fit_feedforward
+    from nanocal import flexure
+    from nanocal import records as data
+    from nanocal.analysis.feedforward import fit_feedforward
     from nanocal.model import THEORETICAL_LAW, load
-    from nanocal.runs import Run
+    from nanocal.report.run import Run
 
     if simulate == bool(files):
         raise InputError("give step-test record FILES or --simulate (not both, not neither)")
@@ -750,7 +708,7 @@ def _feedforward_results(fit, tuned, before, after, simulate, truth) -> dict:
 
 def _feedforward_report(run, fit, start, tuned, before, after, results) -> None:
     from nanocal import flexure
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     rows = []
     mags = sorted({abs(float(k)) for k in before})
@@ -799,28 +757,6 @@ def _feedforward_report(run, fit, start, tuned, before, after, results) -> None:
                    ["peak 445 N", rng["peak"]["positive"] * 1e3, rng["peak"]["negative"] * 1e3]])
 
 
-def render_tune_feedforward(console, r: dict) -> None:
-    from rich.table import Table
-
-    for side in ("positive", "negative"):
-        d = r[side]
-        if d is None:
-            console.print(f"{side}: no records")
-            continue
-        en = f"{d['errorN']:.5g} ± {d['uncertainty']['errorN']:.2g}" if d["errorN"] is not None else "not identifiable"
-        console.print(f"{side}: errorL = {d['errorL']:.6g} ± {d['uncertainty']['errorL']:.2g} N/m, errorN = {en}")
-        if d.get("statement"):
-            console.print(f"[yellow]{d['statement']}[/yellow]")
-    t = Table(title="max transient error [% of target]")
-    t.add_column("target [mm]")
-    t.add_column("before", justify="right")
-    t.add_column("after", justify="right")
-    for k, v in r["max_transient_error_percent"]["before"].items():
-        a = r["max_transient_error_percent"]["after"].get(k)
-        t.add_row(k, f"{v:+.2f}", "" if a is None else f"{a:+.2f}")
-    console.print(t)
-    console.print(f"model: {r['model_file']}")
-    console.print(f"report: {r['report']}")
 
 
 # ---- cross-coupling ----------------------------------------------------------------------------
@@ -829,10 +765,11 @@ def render_tune_feedforward(console, r: dict) -> None:
 def cross_coupling_command(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_targets: str | None,
                            y_values: str | None, duration: float, generic: bool, mat_columns: str | None,
                            model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str]) -> dict:
-    from nanocal import coupling, data
-    from nanocal.control import require_stable, simulate_closed_loop, step_references
-    from nanocal.feedforward import settled_point
-    from nanocal.runs import Run
+    from nanocal.analysis import coupling
+    from nanocal import records as data
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
+    from nanocal.analysis.feedforward import settled_point
+    from nanocal.report.run import Run
 
     modes = sum([bool(files), simulate, table_7_1])
     if modes != 1:
@@ -898,7 +835,7 @@ def cross_coupling_command(*, files: list[Path], simulate: bool, table_7_1: bool
 
 def _coupling_figure(run, model, lines) -> None:
     from nanocal import flexure
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     fig, ax = new_figure(figsize=(8, 4.5))
     x = np.array([ln.x_m for ln in lines])
@@ -913,18 +850,3 @@ def _coupling_figure(run, model, lines) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend()
     run.add_figure(fig, "cross_coupling", "Cross-coupling", "Force increase caused by the y displacement, measured and eq. 7.5.")
-
-
-def render_cross_coupling(console, r: dict) -> None:
-    from rich.table import Table
-
-    t = Table(title=f"cross-coupling ({r['mode']})")
-    for c in ("X [mm]", "slope [N/mm]", "R", "ΔF at y_max [N]", "eq. 7.5 [N]"):
-        t.add_column(c, justify="right")
-    for ln in r["lines"]:
-        t.add_row(f"{ln['x_m'] * 1e3:g}", f"{ln['slope_N_per_m'] * 1e-3:.3g}", f"{ln['r']:.3f}",
-                  f"{ln['delta_F_at_ymax_N']:.3g}", f"{ln['theory_delta_F_N']:.3g}")
-    console.print(t)
-    if r["coupling_scale"]:
-        console.print(f"coupling scale against eq. 7.5: {r['coupling_scale']['scale']:.4g} ± {r['coupling_scale']['scale_sd']:.2g}")
-    console.print(f"report: {r['report']}")

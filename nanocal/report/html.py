@@ -4,7 +4,7 @@
 data, the style sheet is inline, there are no scripts and no links: the file opens from disk
 with no server and can be mailed or archived as it is.
 
-``run_meta`` is the content of run.json (see nanocal.runs.Run.metadata), optionally with
+``run_meta`` is the content of run.json (see nanocal.report.run.Run.metadata), optionally with
 ``report_dir``. ``items`` are shown in order; each is a dict with a ``kind``:
 
 - ``{"kind": "figure", "title", "caption", "png": bytes}`` (or ``"path"`` to a PNG file instead

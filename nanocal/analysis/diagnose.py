@@ -100,7 +100,7 @@ def segments_from_records(records) -> list[Segment]:
 def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample: str = "zoh",
              substeps: int | None = None) -> np.ndarray:
     """The model's encoder-point position for the segment's input, from rest (ideal instruments)."""
-    from nanocal.simulate import compile_plant, measured_point, propagate
+    from nanocal.sim.plant import compile_plant, measured_point, propagate
 
     plant = compile_plant(model)
     u = seg.u if n is None else seg.u[:n]
@@ -596,7 +596,7 @@ class _WindowData:
         return np.hstack(cols) if cols else np.zeros((w, 0))
 
     def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
-        from nanocal.simulate import P_KD, compile_plant, measurement_row, propagate_many
+        from nanocal.sim.plant import P_KD, compile_plant, measurement_row, propagate_many
 
         plant = compile_plant(model)
         n = plant.n_state
@@ -728,7 +728,7 @@ def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
     that followed every parameter would make the residual jump where it changes, and a finite-difference
     Jacobian across such a jump is wrong (the fit then stalls short of its optimum). A model that needs
     MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation."""
-    from nanocal.simulate import compile_plant, required_substeps
+    from nanocal.sim.plant import compile_plant, required_substeps
 
     held: dict[str, int] = {}
     Ts = 1.0 / data.segs[0].fs
@@ -1151,7 +1151,7 @@ N_COHERENCE_SEGMENTS = 32  # Welch segments of the coherence test (noise alone r
 
 def responds(s: Segment) -> bool:
     """Does the record's output respond to its input at all (coherence above MIN_COHERENCE somewhere)?"""
-    from nanocal.frequency import h1_estimate
+    from nanocal.analysis.frequency import h1_estimate
 
     frf = h1_estimate(s.u, s.y, s.fs, segment_s=s.u.size / N_COHERENCE_SEGMENTS / s.fs)
     return bool(np.any(frf.coherence > MIN_COHERENCE))
@@ -1204,8 +1204,8 @@ def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_c
     """
     from pathlib import Path
 
-    from nanocal.pipeline import _model_input, _progress_console, read_records
-    from nanocal.runs import Run
+    from nanocal.commands.pipeline import _model_input, _progress_console, read_records
+    from nanocal.report.run import Run
 
     intersample = str(getattr(intersample, "value", intersample))
     if intersample not in ("zoh", "foh"):
@@ -1355,7 +1355,7 @@ def _tables(run, d: Diagnosis, r: dict) -> None:
 def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
     from scipy import signal
 
-    from nanocal.runs import new_figure
+    from nanocal.plotting import new_figure
 
     ys, yunit = (1.0, "record units") if generic else (1e6, "µm")
     s0 = d.segments[0]
@@ -1379,7 +1379,7 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
                    f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
                    f"training). Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
     # by frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)
-    from nanocal.frequency import h1_estimate
+    from nanocal.analysis.frequency import h1_estimate
 
     meas = h1_estimate(s0.u, s0.y, s0.fs)
     band = (meas.frequency_Hz > 1.0) & (meas.coherence > 0.8)
@@ -1434,20 +1434,3 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
                    "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
                    "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
                    "v > 0 friction; flat and zero when the model explains the data.")
-
-
-def render_diagnose(console, r: dict) -> None:
-    if not r["effects"]:
-        console.print("effects: [] (no candidate explains the gap better than noise)")
-    for e in r["effects"]:
-        ps = ", ".join(f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}" for k, v in e["params"].items())
-        console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
-    fp, h = r["fit_percent"], r["held_out"]
-    console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
-                  f"-> {h['fit_percent_after']:.3f} % (RMS error {h['rms_error_before']:.4g} -> {h['rms_error_after']:.4g})")
-    for u in r.get("undecidable", []):
-        console.print(f"cannot decide: {u}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")

@@ -843,7 +843,7 @@ def write_record(path: str | Path, record_or_frame: Any, *, overwrite: bool = Fa
     give byte-identical files) and read back exactly. The file is written atomically; an existing
     file is refused with InputError unless ``overwrite``. Returns the path.
     """
-    from nanocal.runs import atomic_write_bytes
+    from nanocal.fileio import atomic_write_bytes
 
     source = str(path)
     path = Path(path)
@@ -857,7 +857,7 @@ def write_record(path: str | Path, record_or_frame: Any, *, overwrite: bool = Fa
 
 def sha256_file(path: str | Path) -> str:
     """Hex SHA-256 of a file's bytes (InputError naming the file if it cannot be read)."""
-    from nanocal.runs import sha256_file as _sha256
+    from nanocal.fileio import sha256_file as _sha256
 
     try:
         return _sha256(path)

@@ -1,4 +1,4 @@
-"""The nanocal command line: parse options, call one pipeline function, render the result.
+"""The nanocal command line: parse options, call one command, render the result.
 
 Heavy modules (numpy, scipy, numba, matplotlib, control) are imported inside the commands so
 that `nanocal --help` starts fast.
@@ -74,14 +74,16 @@ def _console():
     return Console(stderr=True)
 
 
-def _emit(results: dict, as_json: bool, render) -> None:
+def _emit(results: dict, as_json: bool, name: str) -> None:
     """Print results: JSON on stdout, or a human rendering on stderr."""
     if as_json:
-        from nanocal.runs import to_jsonable
+        from nanocal.fileio import to_jsonable
 
         sys.stdout.write(json.dumps(to_jsonable(results), allow_nan=False) + "\n")
     else:
-        render(_console(), results)
+        from nanocal.cli import render
+
+        getattr(render, f"render_{name}")(_console(), results)
 
 
 def _argv() -> list[str]:
@@ -106,10 +108,10 @@ def range_cmd(
 ) -> None:
     """Motion range [m]: stress-limited (eq. 3.14, 30 % safety) and actuator-limited (133.8 N continuous, 445 N peak)."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.range_command(law=law.value, model_file=model, report_dir=report_dir, argv=_argv())
-    _emit(results, as_json, pipeline.render_range)
+    _emit(results, as_json, "range")
 
 
 # ---- simulate ------------------------------------------------------------------------------
@@ -146,7 +148,7 @@ def simulate_cmd(
 ) -> None:
     """Write an open-loop record (time_s, voltage_V, position_m) of the model on the simulated rig."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.simulate_command(
         out=out, signal=signal.value, duration=duration, amplitude=amplitude, f0=f0, f1=f1, rate=rate,
@@ -154,7 +156,7 @@ def simulate_cmd(
         levels=levels, dwell=dwell, ideal=ideal, intersample=intersample.value, model_file=model,
         seed=seed, report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, pipeline.render_simulate)
+    _emit(results, as_json, "simulate")
 
 
 # ---- check ---------------------------------------------------------------------------------
@@ -174,10 +176,10 @@ def check_cmd(
 ) -> None:
     """Validate a data record against the file rules and summarise it (rate [Hz], duration [s], ranges)."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.check_command(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
-    _emit(results, as_json, pipeline.render_check)
+    _emit(results, as_json, "check")
 
 
 # ---- step ----------------------------------------------------------------------------------
@@ -227,7 +229,7 @@ def step_cmd(
 ) -> None:
     """A closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5 (errors in m and % of target)."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.step_command(
         target=target, rise=rise, duration=duration, start=start, law=law.value, feedforward=_val(feedforward),
@@ -235,7 +237,7 @@ def step_cmd(
         kd=kd, rate_limit=rate_limit, ideal=ideal, out=out, model_file=model, seed=seed, report_dir=report_dir,
         argv=_argv(),
     )
-    _emit(results, as_json, pipeline.render_step)
+    _emit(results, as_json, "step")
 
 
 # ---- tune-pid ------------------------------------------------------------------------------
@@ -258,11 +260,11 @@ def tune_pid_cmd(
 ) -> None:
     """Ziegler-Nichols PID tuning: find Ku [Table 4.2 units] and Tu [s] of the P-only loop, then apply a rule."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.tune_pid_command(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
                                         out=out, model_file=model, report_dir=report_dir, argv=_argv())
-    _emit(results, as_json, pipeline.render_tune_pid)
+    _emit(results, as_json, "tune_pid")
 
 
 # ---- tune-feedforward ----------------------------------------------------------------------
@@ -285,14 +287,14 @@ def tune_feedforward_cmd(
 ) -> None:
     """Estimate errorL [N/m] and errorN of eq. 5.3 for each direction from settled step tests."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.tune_feedforward_command(
         files=list(files or []), simulate=simulate, rig_file=rig, law=law.value, targets=targets, rise=rise,
         duration=duration, out=out, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, pipeline.render_tune_feedforward)
+    _emit(results, as_json, "tune_feedforward")
 
 
 # ---- cross-coupling ------------------------------------------------------------------------
@@ -314,14 +316,14 @@ def cross_coupling_cmd(
 ) -> None:
     """Cross-axis coupling (chapter 7): x force [N] against the y displacement [m], beside eq. 7.5."""
     _finite(locals())
-    from nanocal import pipeline
+    from nanocal.commands import pipeline
 
     results = pipeline.cross_coupling_command(
         files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=x_targets,
         y_values=y_values, duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, pipeline.render_cross_coupling)
+    _emit(results, as_json, "cross_coupling")
 
 
 # ---- chirp-test / prbs-test -----------------------------------------------------------------
@@ -349,14 +351,14 @@ def chirp_test_cmd(
 ) -> None:
     """Variable-frequency sine test (chapter 6): record, FRF [m/V or m/m] with coherence, resonances [Hz]."""
     _finite(locals())
-    from nanocal import excitation
+    from nanocal.commands import excitation
 
     results = excitation.chirp_test_command(
         measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
         out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, excitation.render_chirp_test)
+    _emit(results, as_json, "chirp_test")
 
 
 @app.command("prbs-test")
@@ -377,14 +379,14 @@ def prbs_test_cmd(
 ) -> None:
     """Open-loop maximum-length PRBS test: record, FRF [m/V] with coherence, resonances [Hz]."""
     _finite(locals())
-    from nanocal import excitation
+    from nanocal.commands import excitation
 
     results = excitation.prbs_test_command(
         measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
         export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, excitation.render_prbs_test)
+    _emit(results, as_json, "prbs_test")
 
 
 # ---- identify ------------------------------------------------------------------------------
@@ -405,14 +407,14 @@ def identify_cmd(
 ) -> None:
     """Identify b0/(s^2 + a1 s + a0) [m/V] by output error; physical m [kg], c [N s/m], k [N/m] through kf kd."""
     _finite(locals())
-    from nanocal import identify
+    from nanocal.analysis import identify
 
     results = identify.identify_command(
         working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
         intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
         report_dir=report_dir, argv=_argv(), offset=offset, keep_law=keep_law,
     )
-    _emit(results, as_json, identify.render_identify)
+    _emit(results, as_json, "identify")
 
 
 # ---- diagnose ------------------------------------------------------------------------------
@@ -430,13 +432,13 @@ def diagnose_cmd(
 ) -> None:
     """Where do model and measurement disagree, which effect is missing (CONTRACT vocabulary), and how much does adding it close the gap (fit %)."""
     _finite(locals())
-    from nanocal import diagnose
+    from nanocal.analysis import diagnose
 
     results = diagnose.diagnose_command(
         files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
         model_file=model, max_effects=max_effects, report_dir=report_dir, argv=_argv(),
     )
-    _emit(results, as_json, diagnose.render_diagnose)
+    _emit(results, as_json, "diagnose")
 
 
 # ---- calibrate -----------------------------------------------------------------------------
@@ -454,12 +456,12 @@ def calibrate_cmd(
 ) -> None:
     """The whole calibration: PRBS + chirp -> identify -> tune-pid -> steps -> tune-feedforward -> closed-loop chirp -> diagnose -> final model."""
     _finite(locals())
-    from nanocal import calibrate
+    from nanocal.commands import calibrate
 
     results = calibrate.calibrate_command(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
                                           rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir,
                                           argv=_argv())
-    _emit(results, as_json, calibrate.render_calibrate)
+    _emit(results, as_json, "calibrate")
 
 
 # ---- bench ---------------------------------------------------------------------------------
@@ -470,10 +472,10 @@ def bench_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Speed against the peers in one run: times [s], ratio = peer / nanocal (> 1: nanocal faster), agreement."""
-    from nanocal import bench
+    from nanocal.commands import bench
 
     results = bench.bench_command(quick=quick, report_dir=report_dir, argv=_argv())
-    _emit(results, as_json, bench.render_bench)
+    _emit(results, as_json, "bench")
 
 
 # ---- rerun ---------------------------------------------------------------------------------
@@ -484,10 +486,10 @@ def rerun_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Re-run a report from its run.json in a new folder and compare (numbers within 1e-12 relative, files byte for byte)."""
-    from nanocal import rerun
+    from nanocal.commands import rerun
 
     results = rerun.rerun_command(run_json=run_json, report_dir=report_dir, argv=_argv())
-    _emit(results, as_json, rerun.render_rerun)
+    _emit(results, as_json, "rerun")
     if not results["identical"]:
         raise NanocalError(f"{run_json}: the re-run differs from the recorded run in {len(results['differences'])} "
                            f"place(s); see {results['report']}")
@@ -510,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     import os
 
-    from nanocal.runs import install_signal_handlers, received_signal
+    from nanocal.report.run import install_signal_handlers, received_signal
 
     install_signal_handlers()  # SIGTERM/SIGHUP unwind like Ctrl-C: partial reports get INCOMPLETE
     args = sys.argv[1:] if argv is None else argv

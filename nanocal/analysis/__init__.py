@@ -1,0 +1,1 @@
+"""Analysis layer: identification, diagnosis, tuning, frequency estimators, metrics."""

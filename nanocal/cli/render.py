@@ -1,0 +1,241 @@
+"""Human renderings of the commands' results (rich), on the console the CLI gives them.
+
+Each ``render_<command>(console, results)`` prints what a user reads at the end of a run; the
+results dict is the same as ``--json`` prints.
+"""
+
+from __future__ import annotations
+
+import math
+
+from nanocal.commands.bench import _fmt, _fmt_s, _notes
+from nanocal.commands.calibrate import PARAM_ROWS, _fmt_param
+
+def render_calibrate(console, r: dict) -> None:
+    t, rec = r.get("truth"), r["recovered"]
+    console.print(f"calibrated in {r['wall_time_s']:.1f} s ({'virtual rig' if r['virtual_rig'] else 'measured records'})")
+    for key, label in PARAM_ROWS:
+        line = f"  {label}: {_fmt_param(key, rec[key]) if key == 'resonance_frequencies_hz' else f'{rec[key]:.6g}'}"
+        if t is not None:
+            tv = t[key]
+            line += f"   (truth {_fmt_param(key, tv) if key == 'resonance_frequencies_hz' else f'{tv:.6g}'})"
+        console.print(line, markup=False)
+    mt = r["max_transient_error_percent"]
+    console.print("max transient error [%]: " + ", ".join(f"{k} mm: {mt['before'][k]:+.2f} -> {mt['after'].get(k, float('nan')):+.2f}"
+                                                         for k in mt["before"]))
+    for s in r["stages"]:
+        fp = "-" if s["fit_percent"] is None else f"{s['fit_percent']:.3f} %"
+        console.print(f"  stage {s['name']}: fit {fp}")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"model file: {r['model_file']}")
+    console.print(f"report: {r['report']}")
+
+
+def render_bench(console, results: dict) -> None:
+    from rich.table import Table
+
+    from rich.markup import escape
+
+    table = Table(title="nanocal bench" + (" (quick)" if results.get("quick") else ""))
+    for col, justify in [("case", "left"), ("nanocal [s]", "right"), ("peer", "left"), ("peer [s]", "right"),
+                         ("ratio", "right"), ("max |difference|", "right"), ("goal", "left"), ("met?", "center")]:
+        table.add_column(escape(col), justify=justify, overflow="fold")
+    for c in results["cases"]:
+        met = c.get("met")
+        table.add_row(
+            escape(c["name"]), _fmt_s(c.get("nanocal_s")), escape(c["peer"]), _fmt_s(c.get("peer_s")),
+            "—" if c.get("ratio") is None else f"{c['ratio']:.3g}x",
+            _fmt(c.get("max_abs_difference"), ".2e"), escape(c.get("goal", "")),
+            "—" if met is None else ("[green]yes[/green]" if met else "[red]NO[/red]"),
+        )
+    console.print(table)
+    for n in _notes(results["cases"]):
+        console.print(f"note: {escape(n)}")
+    if "report" in results:
+        console.print(f"report: {escape(str(results['report']))}")
+
+
+def render_identify(console, r: dict) -> None:
+    tf = r["transfer_function"]
+    ph = r["physical"]
+    u = r["uncertainty"]
+    fp = r["fit_percent"]
+    b0, (_, a1, a0) = tf["num"][0], tf["den"]
+    console.print(f"X(s)/V(s) = {b0:.5g} / (s^2 + {a1:.5g} s + {a0:.6g})"
+                  f"   [± {u['b0']:.2g}, ± {u['a1']:.2g}, ± {u['a0']:.2g}]")
+    console.print(
+        f"m = {ph['mass_kg']:.5g} ± {u['mass_kg']:.2g} kg, c = {ph['damping_Ns_per_m']:.5g} ± "
+        f"{u['damping_Ns_per_m']:.2g} N s/m, k = {ph['stiffness_N_per_m']:.6g} ± {u['stiffness_N_per_m']:.2g} N/m"
+        + (" (kept)" if r.get("keep_stiffness") else "")
+    )
+    console.print(f"natural frequency {r['natural_frequency_Hz']:.4g} Hz, damping ratio {r['damping_ratio']:.4g}")
+    val = "-" if fp["validation"] is None else f"{fp['validation']:.2f} %"
+    console.print(f"fit: working {fp['working']:.2f} %, validation {val}")
+    rt = r["residual_test"]
+    console.print(f"residual test (99 %): {'passed' if rt['passed'] else 'failed'}")
+    if r.get("generic"):
+        console.print(f"note: physical values use the model's kf kd = {r['gain_N_per_V']:g} N/V")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"model file: {r['model_file']}")
+    console.print(f"report: {r['report']}")
+
+
+def render_diagnose(console, r: dict) -> None:
+    if not r["effects"]:
+        console.print("effects: [] (no candidate explains the gap better than noise)")
+    for e in r["effects"]:
+        ps = ", ".join(f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}" for k, v in e["params"].items())
+        console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
+    fp, h = r["fit_percent"], r["held_out"]
+    console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
+                  f"-> {h['fit_percent_after']:.3f} % (RMS error {h['rms_error_before']:.4g} -> {h['rms_error_after']:.4g})")
+    for u in r.get("undecidable", []):
+        console.print(f"cannot decide: {u}")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"model file: {r['model_file']}")
+    console.print(f"report: {r['report']}")
+
+
+def render_rerun(console, r: dict) -> None:
+    if r["identical"]:
+        console.print(f"re-run of {r['rerun_of']}: identical results (numbers within {r['relative_tolerance']:g} relative, "
+                      "output files byte for byte)")
+    else:
+        console.print(f"[red]re-run of {r['rerun_of']}: {len(r['differences'])} difference(s)[/red]")
+        for d in r["differences"][:20]:
+            console.print(f"  {d['where']}: recorded {d['recorded']!r}, now {d['new']!r}")
+    for name, change in r["environment_changes"].items():
+        console.print(f"  environment: {name} {change['recorded']} -> {change['new']}")
+    console.print(f"report: {r['report']}")
+
+
+def _render(console, r: dict, title: str) -> None:
+    from rich.table import Table
+
+    if r.get("export_only"):
+        console.print(f"wrote {r['mat_file']} (Simulink structure with time X) and {r['data_file']}: "
+                      f"{r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz ({r['duration_s']:g} s)")
+    else:
+        what = "simulated" if r.get("simulated") else "analysed"
+        console.print(f"{title}, {r['loop']} loop: {what} {r['data_file']} ({r['n_samples']} samples, "
+                      f"{r['duration_s']:g} s); {r.get('estimator', '')}")
+        t = Table(title=f"resonances (plant, {r.get('frf_unit', 'm/V') if r['loop'] == 'open' else 'm/V'})")
+        t.add_column("frequency [Hz]", justify="right")
+        t.add_column("peak gain", justify="right")
+        t.add_column("damping ratio", justify="right")
+        for q in r["resonances"]:
+            t.add_row(f"{q['frequency_Hz']:.2f}", f"{q['peak_gain']:.4g}", f"{q['damping_ratio']:.4f}")
+        console.print(t)
+        if r.get("closed_loop_resonances"):
+            peaks = ", ".join(f"{q['frequency_Hz']:.2f} Hz ({20 * math.log10(q['peak_gain']):+.1f} dB)"
+                              for q in r["closed_loop_resonances"])
+            console.print(f"closed-loop peaks (position / reference): {peaks}")
+        console.print(f"frequency response: {r['frf_file']}")
+        if r.get("plant_frf_file"):
+            console.print(f"plant frequency response: {r['plant_frf_file']}")
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"report: {r['report']}")
+
+
+def render_chirp_test(console, r: dict) -> None:
+    _render(console, r, "chirp-test")
+
+
+def render_prbs_test(console, r: dict) -> None:
+    _render(console, r, "prbs-test")
+
+
+def render_range(console, r: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title="nanocal range")
+    t.add_column("quantity")
+    t.add_column("positive [mm]", justify="right")
+    t.add_column("negative [mm]", justify="right")
+    t.add_row("stress limit (eq. 3.14)", f"{r['mechanical_range_m'] * 1e3:.4f}", f"{-r['mechanical_range_m'] * 1e3:.4f}")
+    t.add_row("safe range (30 %)", f"{r['safe_range_m'] * 1e3:.4f}", f"{-r['safe_range_m'] * 1e3:.4f}")
+    for k, label in (("continuous", "continuous force 133.8 N"), ("peak", "peak force 445 N")):
+        a = r["actuator_range_m"][k]
+        t.add_row(label, f"{a['positive'] * 1e3:.4f}", f"{a['negative'] * 1e3:.4f}")
+    console.print(t)
+    console.print(f"report: {r['report']}")
+
+
+def render_simulate(console, r: dict) -> None:
+    console.print(
+        f"wrote {r['data_file']}: {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
+        f"({r['duration_s']:g} s), max |position| {r['max_abs_position_m'] * 1e6:.4g} µm"
+    )
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"report: {r['report']}")
+
+
+def render_check(console, r: dict) -> None:
+    console.print(
+        f"{r['file']}: valid {r['kind']}-loop record, {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
+        f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}"
+    )
+
+
+def render_step(console, r: dict) -> None:
+    console.print(
+        f"step to {r['target_m'] * 1e3:g} mm: max transient error {r['max_transient_error_m'] * 1e6:+.3f} µm "
+        f"({r['max_transient_error_percent']:+.2f} %), steady-state error {r['steady_state_error_m'] * 1e9:+.2f} nm, "
+        f"noise {r['noise_std_m'] * 1e9:.2f} nm rms, overshoot {r['overshoot_percent']:.2f} %, "
+        f"settling {r['settling_time_s']:.3f} s"
+    )
+    for w in r.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    console.print(f"report: {r['report']}")
+
+
+def render_tune_pid(console, r: dict) -> None:
+    console.print(
+        f"Ku = {r['ultimate_gain']:.5g} (table units; {r['ultimate_gain_V_per_m']:.5g} V/m), Tu = {r['ultimate_period_s'] * 1e3:.4g} ms; "
+        f"rule {r['rule']}: kp = {r['kp']:.5g}, ki = {r['ki']:.5g}, kd = {r['kd']:.5g}"
+    )
+    console.print(f"report: {r['report']}")
+
+
+def render_tune_feedforward(console, r: dict) -> None:
+    from rich.table import Table
+
+    for side in ("positive", "negative"):
+        d = r[side]
+        if d is None:
+            console.print(f"{side}: no records")
+            continue
+        en = f"{d['errorN']:.5g} ± {d['uncertainty']['errorN']:.2g}" if d["errorN"] is not None else "not identifiable"
+        console.print(f"{side}: errorL = {d['errorL']:.6g} ± {d['uncertainty']['errorL']:.2g} N/m, errorN = {en}")
+        if d.get("statement"):
+            console.print(f"[yellow]{d['statement']}[/yellow]")
+    t = Table(title="max transient error [% of target]")
+    t.add_column("target [mm]")
+    t.add_column("before", justify="right")
+    t.add_column("after", justify="right")
+    for k, v in r["max_transient_error_percent"]["before"].items():
+        a = r["max_transient_error_percent"]["after"].get(k)
+        t.add_row(k, f"{v:+.2f}", "" if a is None else f"{a:+.2f}")
+    console.print(t)
+    console.print(f"model: {r['model_file']}")
+    console.print(f"report: {r['report']}")
+
+
+def render_cross_coupling(console, r: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"cross-coupling ({r['mode']})")
+    for c in ("X [mm]", "slope [N/mm]", "R", "ΔF at y_max [N]", "eq. 7.5 [N]"):
+        t.add_column(c, justify="right")
+    for ln in r["lines"]:
+        t.add_row(f"{ln['x_m'] * 1e3:g}", f"{ln['slope_N_per_m'] * 1e-3:.3g}", f"{ln['r']:.3f}",
+                  f"{ln['delta_F_at_ymax_N']:.3g}", f"{ln['theory_delta_F_N']:.3g}")
+    console.print(t)
+    if r["coupling_scale"]:
+        console.print(f"coupling scale against eq. 7.5: {r['coupling_scale']['scale']:.4g} ± {r['coupling_scale']['scale_sd']:.2g}")
+    console.print(f"report: {r['report']}")

@@ -1,0 +1,1 @@
+"""Command layer: one module per command; options in, report folder out."""

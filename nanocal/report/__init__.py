@@ -1,0 +1,1 @@
+"""Report folders (run.json, report.html, figures) written by the command layer."""

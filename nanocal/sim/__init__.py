@@ -1,0 +1,1 @@
+"""Simulation layer: compiled kernels, discretisation, the plant and the controller."""

@@ -1,0 +1,1 @@
+"""Workflows: calibration and the virtual rig, built from analysis calls in memory."""
