@@ -5,9 +5,20 @@ A notebook shows such a figure by evaluating it; ``fig.savefig`` writes it on an
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 FIGURE_DPI = 110
+
+
+@dataclass(frozen=True)
+class FigureItem:
+    """One figure of a result: a file name stem, a title and caption for reports, the Figure."""
+
+    name: str
+    title: str
+    caption: str
+    figure: Any  # matplotlib.figure.Figure
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, **kw: Any):
