@@ -188,7 +188,7 @@ def range_report(model: StageModel, law_name: str = "model") -> dict:
     in both directions (eq. 3.18).
     """
     if law_name not in LAW_NAMES:
-        raise InputError(f"--law must be one of {', '.join(LAW_NAMES)}, got {law_name!r}")
+        raise InputError(f"law_name must be one of {', '.join(LAW_NAMES)}, got {law_name!r}", parameter="law_name")
     law = model.force_law if law_name == "model" else THEORETICAL_LAW
     mech = mechanical_range(model.flexure)
     act = {}

@@ -23,6 +23,12 @@ what is wrong and, where it helps, what to do:
 * unit slips (unless ``generic``): ``|position_m|`` or ``|reference_m|`` above
   :data:`POSITION_LIMIT_M` and ``|voltage_V|`` above :data:`VOLTAGE_LIMIT_V`.
 
+Where a message's hint names an option of :func:`read_record` (``generic``, ``mat_columns``,
+``columns``, ``window``), the InputError carries it in ``parameter`` so that the command layer can
+reword it with the CLI's option. :func:`read_record`'s reading options (``columns``,
+``time_unit``, ``window``, ``detrend``) are applied around these checks as its docstring says, and
+listed in ``Record.processing``.
+
 Writing (:func:`write_record`) is deterministic: the same data give byte-identical CSV (shortest
 round-trip float text, ``\\n`` line endings) or Parquet files, written atomically and never over an
 existing file unless asked.
@@ -32,6 +38,8 @@ from __future__ import annotations
 
 import csv
 import io
+import math
+import numbers
 import re
 import warnings
 from collections.abc import Mapping
@@ -71,7 +79,7 @@ MIN_ROWS = 10
 POSITION_LIMIT_M = 0.01
 #: |voltage| above this is refused: the rig's DAC spans -10 V .. +10 V
 VOLTAGE_LIMIT_V = 10.5
-#: |value| above this is refused in every column, even with --generic (squares would overflow)
+#: |value| above this is refused in every column, even with the `generic` option (squares would overflow)
 MAX_ABS_VALUE = 1e100
 #: uniform-sampling tolerance on each time step: TIME_RTOL * period + TIME_ATOL (+ rounding)
 TIME_RTOL = 1e-6
@@ -81,6 +89,10 @@ TIME_ATOL = 1e-9
 TIME_ROUNDING_CAP = 0.01
 
 READ_EXTENSIONS = (".csv", ".parquet", ".mat")
+#: the ``time_unit`` a record's time column may be in, and the divisor that makes it seconds
+TIME_UNITS = {"s": 1.0, "ms": 1e3, "us": 1e6}
+#: the ``detrend`` modes: nothing, the mean, or a least-squares straight line against time
+DETRENDS = ("none", "offset", "linear")
 WRITE_EXTENSIONS = (".csv", ".parquet")
 
 _NAN_TEXT = {"nan", "+nan", "-nan"}
@@ -107,8 +119,9 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def _fail(source: str, message: str) -> InputError:
-    return InputError(f"{source}: {_one_line(message)}")
+def _fail(source: str, message: str, parameter: str | None = None) -> InputError:
+    """An error about ``source`` (the file); ``parameter`` names the option its hint mentions."""
+    return InputError(f"{source}: {_one_line(message)}", parameter=parameter)
 
 
 def _where(index: int, line_offset: int | None) -> str:
@@ -136,6 +149,8 @@ class Record:
     The signal properties return fresh (writable) float64 copies.
     ``sample_rate_Hz`` is (n - 1) / (t[-1] - t[0]): the mean rate, which equals 1 / median step
     for exact time stamps and is more accurate when the time column was rounded on writing.
+    ``processing`` says, one line each, what the reading options did to the file's data (column
+    mapping, time unit, window, detrend), in the order done; empty when the data are as stored.
     """
 
     path: Path | None
@@ -144,6 +159,7 @@ class Record:
     sample_rate_Hz: float
     generic: bool = False
     source: str = "<memory>"
+    processing: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.source == "<memory>" and self.path is not None:
@@ -205,7 +221,8 @@ class Record:
         return (
             f"Record(source={self.source!r}, kind={self.kind!r}, n_samples={self.n_samples}, "
             f"sample_rate_Hz={self.sample_rate_Hz!r}, generic={self.generic}, "
-            f"columns={list(self.columns)})"
+            f"columns={list(self.columns)}"
+            + (f", processing={self.processing!r})" if self.processing else ")")
         )
 
 
@@ -264,7 +281,7 @@ def _check_finite(source: str, name: str, a: np.ndarray, line_offset: int | None
 
 
 def _check_magnitude(source: str, name: str, a: np.ndarray, line_offset: int | None) -> None:
-    """Refuse values beyond MAX_ABS_VALUE, also with --generic: no unit makes them meaningful and
+    """Refuse values beyond MAX_ABS_VALUE, also with the `generic` option: no unit makes them meaningful and
     the sums of their squares (fits, norms, spectra) overflow double precision."""
     over = np.abs(a) > MAX_ABS_VALUE
     if not over.any():
@@ -358,7 +375,8 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                     source,
                     f"column 'voltage_V' reaches {_fmt(a[i])} V at {_where(i, line_offset)}; the rig's "
                     f"DAC spans -10 V to +10 V (limit {VOLTAGE_LIMIT_V} V): check the column's units, "
-                    "or pass --generic for a non-rig record",
+                    "or pass generic for a non-rig record",
+                    parameter="generic",
                 )
         elif _POSITION_NAME.match(name):
             over = np.abs(a) > POSITION_LIMIT_M
@@ -368,7 +386,8 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                     source,
                     f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)} (limit "
                     f"{POSITION_LIMIT_M} m); positions must be in metres; this looks like micrometres "
-                    "or millimetres; convert, or pass --generic for a non-rig record",
+                    "or millimetres; convert, or pass generic for a non-rig record",
+                    parameter="generic",
                 )
 
 
@@ -441,7 +460,8 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
+def _csv_text(path: Path, source: str) -> str:
+    """The file as text: UTF-8 (a BOM is dropped), LF or CRLF line endings; else refused."""
     data = _read_bytes(path, source)
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
@@ -469,7 +489,11 @@ def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
             f"line {line} holds a lone CR (an old Mac line ending) while other lines end with LF; "
             "save it with LF or CRLF line endings",
         )
+    return text
 
+
+def _csv_header(text: str, source: str) -> tuple[list[str], str]:
+    """(the column names of line 1, the text after it); refused unless a valid header row."""
     nl = text.find("\n")
     header = (text if nl < 0 else text[:nl]).rstrip("\r")
     if not header.strip():
@@ -497,7 +521,11 @@ def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
     body = "" if nl < 0 else text[nl + 1 :]
     if not body.strip():
         raise _fail(source, "has a header but no data rows")
+    return names, body
 
+
+def _check_first_row(body: str, names: list[str], source: str) -> None:
+    """Refuse a first data row with more fields than the header (pandas would misread it)."""
     # pandas takes a first data row with more fields than the header for an implicit index (or,
     # with index_col=False, drops the extra fields), so that row is checked here; later rows with
     # too many fields raise a ParserError below.
@@ -511,6 +539,9 @@ def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
         hint = "; columns must be separated by commas; this line uses ';'" if ";" in first else ""
         raise _fail(source, f"line 2 has {len(first_fields)} fields but the header has {len(names)} columns{hint}")
 
+
+def _parse_csv(text: str, names: list[str], source: str) -> pd.DataFrame:
+    """The parsed table (cells as pandas reads them); a ragged or unparsable file is refused."""
     text = text.rstrip() + "\n"  # trailing blank lines are not rows
     try:
         with warnings.catch_warnings():
@@ -544,7 +575,14 @@ def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
         raise _fail(source, f"cannot be parsed as CSV ({exc})") from None
     if frame.shape[1] != len(names):
         raise _fail(source, f"the header has {len(names)} columns but the rows have {frame.shape[1]}")
+    return frame
 
+
+def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
+    text = _csv_text(path, source)
+    names, body = _csv_header(text, source)
+    _check_first_row(body, names, source)
+    frame = _parse_csv(text, names, source)
     arrays = []
     for j, name in enumerate(names):
         arrays.append(_csv_column(source, name, frame.iloc[:, j]))
@@ -624,15 +662,10 @@ def _mat_vector(source: str, var: str, value: Any, column: str) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
-def _read_mat(
-    path: Path, source: str, kind: str, mat_columns: Mapping[str, str] | None
-) -> tuple[list[str], list[np.ndarray]]:
+def _load_mat(path: Path, source: str) -> tuple[dict[str, Any], list[str]]:
+    """(the .mat file's content, its variable names in file order); cells, structs etc. refused."""
     import scipy.io as sio
 
-    mapping = dict(mat_columns or {})
-    for col, var in mapping.items():
-        if not isinstance(col, str) or not isinstance(var, str) or not col or not var:
-            raise InputError(f"{source}: the .mat column mapping must map column names to variable names, got {col!r}: {var!r}")
     try:
         info = sio.whosmat(str(path), appendmat=False)
     except NotImplementedError:
@@ -672,6 +705,20 @@ def _read_mat(
                 f"variable '{var}' is an object array (MATLAB {classes.get(var, 'cell/struct')}); "
                 ".mat records must hold plain numeric vectors only",
             )
+    return content, variables
+
+
+def _read_mat(
+    path: Path, source: str, kind: str, mat_columns: Mapping[str, str] | None, option: str = "mat_columns"
+) -> tuple[list[str], list[np.ndarray]]:
+    """The record's columns from a .mat file; ``mat_columns`` ({column: variable}) is the mapping
+    the caller passed as ``option`` (the name its errors give)."""
+    mapping = dict(mat_columns or {})
+    for col, var in mapping.items():
+        if not isinstance(col, str) or not isinstance(var, str) or not col or not var:
+            raise _fail(source, f"{option} must map column names to variable names, got {col!r}: {var!r}",
+                        parameter=option)
+    content, variables = _load_mat(path, source)
 
     def source_of(column: str) -> str:
         return mapping.get(column, column)
@@ -690,7 +737,8 @@ def _read_mat(
         raise _fail(
             source,
             f"{what} ({_kind_label(kind)} records need {', '.join(need)}; "
-            f"the file has {have}; map other names with --mat-columns column=variable)",
+            f"the file has {have}; map other names with {option} (column -> variable))",
+            parameter=option,
         )
 
     used = {source_of(c): c for c in wanted}
@@ -720,22 +768,186 @@ def _read_mat(
     return names, arrays
 
 
+# --------------------------------------------------------------------------------------------
+# Reading options (columns, time_unit, window, detrend)
+# --------------------------------------------------------------------------------------------
+
+
+def _column_mapping(columns: Any) -> dict[str, str] | None:
+    """``columns`` checked: None, or {record column: file column or .mat variable}, one-to-one."""
+    if columns is None:
+        return None
+    if not isinstance(columns, Mapping):
+        raise InputError(
+            f"columns must map record columns to file columns, e.g. {{'time_s': 't'}}, got {columns!r}",
+            parameter="columns",
+        )
+    mapping: dict[str, str] = {}
+    for col, name in columns.items():
+        if not isinstance(col, str) or not isinstance(name, str) or not col.strip() or not name.strip():
+            raise InputError(
+                f"columns must map column names to column (or .mat variable) names, got {col!r}: {name!r}",
+                parameter="columns",
+            )
+        mapping[col.strip()] = name.strip()
+    seen: dict[str, str] = {}
+    for col, name in mapping.items():
+        if name in seen:
+            raise InputError(f"columns maps both '{seen[name]}' and '{col}' to '{name}'", parameter="columns")
+        seen[name] = col
+    return mapping
+
+
+def _time_divisor(time_unit: Any) -> float:
+    if not isinstance(time_unit, str) or time_unit not in TIME_UNITS:
+        raise InputError(f"time_unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}",
+                         parameter="time_unit")
+    return TIME_UNITS[time_unit]
+
+
+def _window_bounds(window: Any) -> tuple[float | None, float | None] | None:
+    """``window`` checked: None, or (start_s, stop_s) with either None, start < stop."""
+    if window is None:
+        return None
+    shape = "window must be (start_s, stop_s) in seconds of the record's time, either may be None"
+    if isinstance(window, (str, bytes)) or not hasattr(window, "__len__") or len(window) != 2:
+        raise InputError(f"{shape}; got {window!r}", parameter="window")
+    bounds = []
+    for v in window:
+        if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v)):
+            raise InputError(f"{shape}; got {window!r}", parameter="window")
+        bounds.append(None if v is None else float(v))
+    start, stop = bounds
+    if start is not None and stop is not None and not start < stop:
+        raise InputError(f"window must start before it stops, got ({start:g}, {stop:g}) s", parameter="window")
+    return start, stop
+
+
+def _check_detrend(detrend: Any) -> str:
+    if not isinstance(detrend, str) or detrend not in DETRENDS:
+        raise InputError(f"detrend must be one of {', '.join(DETRENDS)}, got {detrend!r}", parameter="detrend")
+    return detrend
+
+
+def _map_columns(
+    source: str, names: list[str], arrays: list[np.ndarray], mapping: Mapping[str, str]
+) -> tuple[list[str], list[np.ndarray]]:
+    """Rename file columns to record columns ({record column: file column}); a file column that
+    has a mapped record column's name but is not itself mapped is dropped (the mapping wins)."""
+    missing = [(col, name) for col, name in mapping.items() if name not in names]
+    if missing:
+        parts = ", ".join(f"'{name}' (for '{col}')" for col, name in missing)
+        verb = "is" if len(missing) == 1 else "are"
+        raise _fail(source, f"{parts} named in columns {verb} not in the file (it has {', '.join(names)})",
+                    parameter="columns")
+    record_name = {name: col for col, name in mapping.items()}
+    out_names: list[str] = []
+    out_arrays: list[np.ndarray] = []
+    for name, a in zip(names, arrays):
+        if name in record_name:
+            out_names.append(record_name[name])
+        elif name in mapping:
+            continue  # shadowed by a mapped column of the same name
+        else:
+            out_names.append(name)
+        out_arrays.append(a)
+    return out_names, out_arrays
+
+
+def _mapping_note(mapping: Mapping[str, str]) -> str | None:
+    moved = [f"{col} from '{name}'" for col, name in mapping.items() if col != name]
+    return "columns: " + ", ".join(moved) if moved else None
+
+
+def _apply_window(rec: Record, start: float | None, stop: float | None) -> Record:
+    """The samples with start <= t <= stop (the record's own time, s), as a new Record."""
+    t = rec.frame["time_s"].to_numpy()
+    keep = np.ones(t.size, dtype=bool)
+    if start is not None:
+        keep &= t >= start
+    if stop is not None:
+        keep &= t <= stop
+    idx = np.flatnonzero(keep)
+    shown = f"[{'' if start is None else f'{start:g}'}, {'' if stop is None else f'{stop:g}'}] s"
+    if idx.size < MIN_ROWS:
+        raise _fail(
+            rec.source,
+            f"the window {shown} keeps {idx.size} of the record's {t.size} samples "
+            f"({_fmt(t[0])} s to {_fmt(t[-1])} s); a record needs at least {MIN_ROWS}",
+            parameter="window",
+        )
+    i0, i1 = int(idx[0]), int(idx[-1]) + 1  # t increases: the kept samples are contiguous
+    frame = rec.frame.iloc[i0:i1].reset_index(drop=True).copy()
+    tw = frame["time_s"].to_numpy()
+    rate = float((len(tw) - 1) / (tw[-1] - tw[0]))
+    note = f"window {shown}: samples {i0 + 1} to {i1} of {t.size} kept ({_fmt(tw[0])} s to {_fmt(tw[-1])} s)"
+    return Record(path=rec.path, frame=frame, kind=rec.kind, sample_rate_Hz=rate, generic=rec.generic,
+                  source=rec.source, processing=[*rec.processing, note])
+
+
+def _apply_detrend(rec: Record, mode: str) -> None:
+    """Remove the mean ("offset") or the least-squares line in time ("linear") from position_m
+    and voltage_V, in place, and say so in ``rec.processing``."""
+    t = rec.frame["time_s"].to_numpy(dtype=np.float64)
+    tc = t - t.mean()
+    parts = []
+    for name, unit in (("position_m", "m"), ("voltage_V", "V")):
+        x = rec.frame[name].to_numpy(dtype=np.float64)
+        mean = float(x.mean())
+        y = x - mean
+        if mode == "linear":
+            slope = float(tc @ y / (tc @ tc))
+            y = y - slope * tc
+            parts.append(f"{name} (mean {_fmt(mean)} {unit}, slope {_fmt(slope)} {unit}/s)")
+        else:
+            parts.append(f"{name} (mean {_fmt(mean)} {unit})")
+        rec.frame[name] = y
+    what = "the mean" if mode == "offset" else "a straight line (least squares against time_s)"
+    rec.processing.append(f"detrend {mode}: removed {what} from " + " and ".join(parts))
+
+
 def read_record(
     path: str | Path,
     kind: str = "open",
     *,
     generic: bool = False,
     mat_columns: Mapping[str, str] | None = None,
+    columns: Mapping[str, str] | None = None,
+    time_unit: str = "s",
+    window: tuple[float | None, float | None] | None = None,
+    detrend: str = "none",
 ) -> Record:
     """Read and validate a record from ``.csv``, ``.parquet`` or ``.mat``.
 
     ``kind`` is "open", "closed" or "auto" (closed when a ``reference_m`` column is present).
-    ``generic`` accepts any scale (no unit-slip checks). ``mat_columns`` maps column names to
-    ``.mat`` variable names ({column_name: variable_name}); unmapped columns use their own name.
-    Raises InputError (one line, starting with the path) for anything that breaks the rules.
+    ``generic`` accepts any scale (no unit-slip checks).
+
+    Reading options (CONTRACT.md, "Reading options"):
+
+    - ``columns``: {record column: name in the file}, e.g. ``{"time_s": "t", "voltage_V": "u",
+      "position_m": "y"}``: which CSV or Parquet column, or which ``.mat`` variable, holds each
+      signal; unmapped columns use their own name. ``mat_columns`` is the older spelling, for
+      ``.mat`` files only; give one or the other.
+    - ``time_unit``: "s" (default), "ms" or "us": the unit of the file's time column; it is
+      converted to seconds before the checks (``time_s`` of the record is always in s).
+    - ``window``: (start_s, stop_s): keep the samples with start_s <= t <= stop_s, in seconds of
+      the record's own time; either may be None (no bound). The whole file is checked first.
+    - ``detrend``: "none" (default), "offset" (remove the mean) or "linear" (remove the
+      least-squares straight line in time) from ``position_m`` and ``voltage_V``, over the window.
+
+    What the options did is listed in ``Record.processing``. Raises InputError (one line,
+    starting with the path) for a file that breaks the rules; a bad option value raises
+    InputError naming the parameter (``InputError.parameter``).
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+    mapping = _column_mapping(columns)
+    if mapping is not None and mat_columns:
+        raise InputError("columns and mat_columns both given; mat_columns is the older name of columns, "
+                         "give one of them", parameter="columns")
+    divisor = _time_divisor(time_unit)
+    bounds = _window_bounds(window)
+    detrend = _check_detrend(detrend)
     source = str(path)
     path = Path(path)
     ext = path.suffix.lower()
@@ -743,7 +955,7 @@ def read_record(
         shown = ext or "(none)"
         raise _fail(source, f"unknown extension '{shown}'; use .csv, .parquet or .mat")
     if mat_columns and ext != ".mat":
-        raise _fail(source, "a .mat column mapping (mat_columns) applies to .mat files only")
+        raise _fail(source, "a .mat column mapping (mat_columns) applies to .mat files only", parameter="mat_columns")
     _stat_file(path, source)
     line_offset: int | None = None
     if ext == ".csv":
@@ -751,11 +963,29 @@ def read_record(
         line_offset = 1
     elif ext == ".parquet":
         names, arrays = _read_parquet(path, source)
+    elif mapping is not None:
+        names, arrays = _read_mat(path, source, kind, mapping, "columns")
     else:
         names, arrays = _read_mat(path, source, kind, mat_columns)
     if not names:
         raise _fail(source, "has no columns")
-    return _build(source, path, names, arrays, kind, generic, line_offset)
+    if mapping is not None and ext != ".mat":
+        names, arrays = _map_columns(source, names, arrays, mapping)
+    processing = []
+    note = _mapping_note(mapping if mapping is not None else (mat_columns or {}))
+    if note:
+        processing.append(note)
+    if divisor != 1.0 and "time_s" in names:
+        i = names.index("time_s")
+        arrays[i] = arrays[i] / divisor
+        processing.append(f"time_unit {time_unit}: the time column was in {time_unit}, divided by {divisor:g} to s")
+    rec = _build(source, path, names, arrays, kind, generic, line_offset)
+    rec.processing.extend(processing)
+    if bounds is not None:
+        rec = _apply_window(rec, *bounds)
+    if detrend != "none":
+        _apply_detrend(rec, detrend)
+    return rec
 
 
 def record_from_arrays(

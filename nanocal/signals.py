@@ -8,7 +8,8 @@ Durations (rise, start, hold, dwell, bit period, multisine period, sine duration
 number of samples (to 1e-9 of a sample): nothing is rounded silently.
 
 Bad arguments raise :class:`nanocal.errors.InputError` with a one-line message that names the
-option in its CLI form (``--rise``, ``--f1``, ``--order``, ...).
+parameter as this module spells it (``rise_s``, ``f1_Hz``, ``order``, ...) and carries that name
+in ``InputError.parameter``; the command layer rewords it with the CLI's option.
 
 Thesis references: s-curve eq. 4.1 and Appendix B; velocity/acceleration references Fig. 4.4;
 chirp 0 -> 300 Hz at 1 Hz/s (chapter 6, Fig. 6.1/6.2); rate limiter section 6.1; PRBS section 6.3.
@@ -109,63 +110,78 @@ class Multisine(Signal):
 
 
 # --------------------------------------------------------------------------------------------
-# argument checks (each message names the option in CLI form)
+# argument checks (each message names the parameter; InputError.parameter carries it)
 
 
-def _num(value: Any, option: str) -> float:
+def _num(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InputError(f"{option} must be a number, got {value!r}")
+        raise InputError(f"{name} must be a number, got {value!r}", parameter=name)
     v = float(value)
     if not math.isfinite(v):
-        raise InputError(f"{option} must be a finite number, got {v:g}")
+        raise InputError(f"{name} must be a finite number, got {v:g}", parameter=name)
     return v
 
 
-def _positive(value: Any, option: str, unit: str) -> float:
-    v = _num(value, option)
+def _positive(value: Any, name: str, unit: str) -> float:
+    v = _num(value, name)
     if v <= 0.0:
-        raise InputError(f"{option} must be > 0 {unit}, got {v:g}".replace(" ,", ","))
+        raise InputError(f"{name} must be > 0 {unit}, got {v:g}".replace(" ,", ","), parameter=name)
     return v
 
 
-def _non_negative(value: Any, option: str, unit: str) -> float:
-    v = _num(value, option)
+def _non_negative(value: Any, name: str, unit: str) -> float:
+    v = _num(value, name)
     if v < 0.0:
-        raise InputError(f"{option} must be >= 0 {unit}, got {v:g}".replace(" ,", ","))
+        raise InputError(f"{name} must be >= 0 {unit}, got {v:g}".replace(" ,", ","), parameter=name)
     return v
 
 
-def _integer(value: Any, option: str) -> int:
+def _integer(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InputError(f"{option} must be an integer, got {value!r}")
+        raise InputError(f"{name} must be an integer, got {value!r}", parameter=name)
     return int(value)
 
 
 def _seed(seed: Any) -> int:
-    s = _integer(seed, "--seed")
+    s = _integer(seed, "seed")
     if s < 0:
-        raise InputError(f"--seed must be a non-negative integer, got {s}")
+        raise InputError(f"seed must be a non-negative integer, got {s}", parameter="seed")
     return s
 
 
+def _periods(periods: Any) -> int:
+    p = _integer(periods, "periods")
+    if p < 1:
+        raise InputError(f"periods must be >= 1, got {p}", parameter="periods")
+    return p
+
+
 def _fs(fs_Hz: Any) -> float:
-    return _positive(fs_Hz, "--fs", "Hz")
+    return _positive(fs_Hz, "fs_Hz", "Hz")
 
 
-def _samples(duration_s: float, fs_Hz: float, option: str) -> int:
+def _samples(duration_s: float, fs_Hz: float, name: str) -> int:
     """Number of samples in ``duration_s`` (already validated >= 0); refuse a fraction."""
     n = duration_s * fs_Hz
     if not math.isfinite(n) or n > MAX_SAMPLES:
         raise InputError(
-            f"{option} = {duration_s:g} s at {fs_Hz:g} Hz is more than the limit of {MAX_SAMPLES} samples"
+            f"{name} = {duration_s:g} s at {fs_Hz:g} Hz is more than the limit of {MAX_SAMPLES} samples",
+            parameter=name,
         )
     r = round(n)
     if abs(n - r) > _WHOLE_TOL * max(1.0, abs(n)):
         raise InputError(
-            f"{option} = {duration_s:g} s is not a whole number of samples at {fs_Hz:g} Hz "
-            f"({n:.6g} samples)"
+            f"{name} = {duration_s:g} s is not a whole number of samples at {fs_Hz:g} Hz "
+            f"({n:.6g} samples)",
+            parameter=name,
         )
     return int(r)
+
+
+def _shorter_than_a_sample(name: str, value_s: float, fs_Hz: float) -> InputError:
+    return InputError(
+        f"{name} = {value_s:g} s is shorter than one sample (1/fs = {1 / fs_Hz:g} s)", parameter=name
+    )
 
 
 def _count(n: int) -> str:
@@ -174,19 +190,21 @@ def _count(n: int) -> str:
     return digits if len(digits) <= 15 else f"{digits[0]}.{digits[1:3]}e+{len(digits) - 1}"
 
 
-def _check_size(n: int, hint: str) -> None:
+def _check_size(n: int, hint: str, parameter: tuple[str, ...]) -> None:
+    """Refuse more than MAX_SAMPLES; ``hint`` names the parameters to change (``parameter``)."""
     if n > MAX_SAMPLES:
         raise InputError(
-            f"the signal would have {_count(n)} samples, more than the limit {MAX_SAMPLES}; {hint}"
+            f"the signal would have {_count(n)} samples, more than the limit {MAX_SAMPLES}; {hint}",
+            parameter=parameter,
         )
 
 
-def _below_nyquist(f_Hz: float, fs_Hz: float, option: str, strict: bool = False) -> None:
+def _below_nyquist(f_Hz: float, fs_Hz: float, name: str, strict: bool = False) -> None:
     nyq = fs_Hz / 2.0
     if f_Hz > nyq:
-        raise InputError(f"{option} = {f_Hz:g} Hz is above the Nyquist frequency {nyq:g} Hz")
+        raise InputError(f"{name} = {f_Hz:g} Hz is above the Nyquist frequency {nyq:g} Hz", parameter=name)
     if strict and f_Hz == nyq:
-        raise InputError(f"{option} = {f_Hz:g} Hz must be below the Nyquist frequency {nyq:g} Hz")
+        raise InputError(f"{name} = {f_Hz:g} Hz must be below the Nyquist frequency {nyq:g} Hz", parameter=name)
 
 
 def _time(n: int, fs_Hz: float) -> np.ndarray:
@@ -213,18 +231,18 @@ def _harmonic_rise(s_des: float, n_rise: int, fs_Hz: float) -> np.ndarray:
 
 
 def _s_curve_grid(target_m, rise_s, fs_Hz, start_s, hold_s):
-    target = _num(target_m, "--target")
+    target = _num(target_m, "target_m")
     fs = _fs(fs_Hz)
-    rise = _positive(rise_s, "--rise", "s")
-    start = _non_negative(start_s, "--start", "s")
-    hold = _non_negative(hold_s, "--hold", "s")
-    n_rise = _samples(rise, fs, "--rise")
+    rise = _positive(rise_s, "rise_s", "s")
+    start = _non_negative(start_s, "start_s", "s")
+    hold = _non_negative(hold_s, "hold_s", "s")
+    n_rise = _samples(rise, fs, "rise_s")
     if n_rise < 1:
-        raise InputError(f"--rise = {rise:g} s is shorter than one sample (1/fs = {1 / fs:g} s)")
-    n_start = _samples(start, fs, "--start")
-    n_hold = _samples(hold, fs, "--hold")
+        raise _shorter_than_a_sample("rise_s", rise, fs)
+    n_start = _samples(start, fs, "start_s")
+    n_hold = _samples(hold, fs, "hold_s")
     n = n_start + n_rise + n_hold + 1  # the sample at start+rise is included, as in Listing B.1
-    _check_size(n, "shorten --start/--hold or lower --fs")
+    _check_size(n, "shorten start_s/hold_s or lower fs_Hz", ("start_s", "hold_s", "fs_Hz"))
     return target, fs, n_start, n_rise, n
 
 
@@ -316,12 +334,12 @@ def s_curve_analytic(
 # rate limiter (section 6.1)
 
 
-def _signal_1d(signal: Any, option: str = "signal") -> np.ndarray:
+def _signal_1d(signal: Any, name: str = "signal") -> np.ndarray:
     x = np.asarray(signal, dtype=np.float64)
     if x.ndim != 1:
-        raise InputError(f"{option} must be a 1-D array, got shape {x.shape}")
+        raise InputError(f"{name} must be a 1-D array, got shape {x.shape}", parameter=name)
     if not np.all(np.isfinite(x)):
-        raise InputError(f"{option} holds non-finite values (NaN or inf)")
+        raise InputError(f"{name} holds non-finite values (NaN or inf)", parameter=name)
     return x
 
 
@@ -346,7 +364,7 @@ def rate_limit(signal: Any, max_rate: float, fs_Hz: float) -> np.ndarray:
         The limited signal y (float64).
     """
     u = _signal_1d(signal)
-    rate = _positive(max_rate, "--rate-limit", "per s")
+    rate = _positive(max_rate, "max_rate", "per s")
     fs = _fs(fs_Hz)
     if u.size == 0:
         return u.copy()
@@ -375,7 +393,7 @@ def exceeds_rate(signal: Any, max_rate: float, fs_Hz: float) -> bool:
     same ``max_rate`` never exceeds it.
     """
     x = _signal_1d(signal)
-    rate = _positive(max_rate, "--rate-limit", "per s")
+    rate = _positive(max_rate, "max_rate", "per s")
     fs = _fs(fs_Hz)
     if x.size < 2:
         return False
@@ -423,26 +441,28 @@ def chirp(
         ``time_s``, ``signal``, ``frequency_Hz``: arrays of shape (N,), N = floor(T fs) + 1.
     """
     fs = _fs(fs_Hz)
-    f0 = _non_negative(f0_Hz, "--f0", "Hz")
-    f1 = _non_negative(f1_Hz, "--f1", "Hz")
-    _below_nyquist(f0, fs, "--f0")
-    _below_nyquist(f1, fs, "--f1")
+    f0 = _non_negative(f0_Hz, "f0_Hz", "Hz")
+    f1 = _non_negative(f1_Hz, "f1_Hz", "Hz")
+    _below_nyquist(f0, fs, "f0_Hz")
+    _below_nyquist(f1, fs, "f1_Hz")
     if f1 == f0:
-        raise InputError(f"--f1 must differ from --f0, both are {f0:g} Hz")
-    rate = _positive(rate_Hz_per_s, "--rate", "Hz/s")
-    amp = _positive(amplitude, "--amplitude", "")
+        raise InputError(f"f1_Hz must differ from f0_Hz, both are {f0:g} Hz", parameter=("f1_Hz", "f0_Hz"))
+    rate = _positive(rate_Hz_per_s, "rate_Hz_per_s", "Hz/s")
+    amp = _positive(amplitude, "amplitude", "")
     if direction not in ("up", "down"):
-        raise InputError(f"--direction must be 'up' or 'down', got {direction!r}")
+        raise InputError(f"direction must be 'up' or 'down', got {direction!r}", parameter="direction")
 
     fa, fb = (f0, f1) if direction == "up" else (f1, f0)
     k = math.copysign(rate, fb - fa)
     duration = abs(f1 - f0) / rate
     n_float = duration * fs
-    _check_size(int(min(n_float, 2.0 * MAX_SAMPLES)) + 1, "raise --rate or lower --fs")
+    _check_size(int(min(n_float, 2.0 * MAX_SAMPLES)) + 1, "raise rate_Hz_per_s or lower fs_Hz",
+                ("rate_Hz_per_s", "fs_Hz"))
     n = int(math.floor(n_float + _WHOLE_TOL * max(1.0, n_float))) + 1
     if n < 2:
         raise InputError(
-            f"--rate = {rate:g} Hz/s sweeps {f0:g} -> {f1:g} Hz in less than one sample"
+            f"rate_Hz_per_s = {rate:g} Hz/s sweeps {f0:g} -> {f1:g} Hz in less than one sample",
+            parameter="rate_Hz_per_s",
         )
     t = _time(n, fs)
     freq = fa + k * t
@@ -491,24 +511,20 @@ def prbs(
         ``time_s``, ``signal``: shape (N,), N = periods * (2**order - 1) * samples_per_bit;
         ``bits_per_period`` and ``samples_per_bit`` (int).
     """
-    o = _integer(order, "--order")
+    o = _integer(order, "order")
     if not 2 <= o <= 31:
-        raise InputError(f"--order must be between 2 and 31, got {o}")
+        raise InputError(f"order must be between 2 and 31, got {o}", parameter="order")
     fs = _fs(fs_Hz)
-    bit = _positive(bit_period_s, "--bit-period", "s")
-    amp = _positive(amplitude, "--amplitude", "")
-    p = _integer(periods, "--periods")
-    if p < 1:
-        raise InputError(f"--periods must be >= 1, got {p}")
+    bit = _positive(bit_period_s, "bit_period_s", "s")
+    amp = _positive(amplitude, "amplitude", "")
+    p = _periods(periods)
     s = _seed(seed)
     n_bit_float = bit * fs
     if round(n_bit_float) < 1:
-        raise InputError(
-            f"--bit-period = {bit:g} s is shorter than one sample (1/fs = {1 / fs:g} s)"
-        )
-    n_bit = _samples(bit, fs, "--bit-period")
+        raise _shorter_than_a_sample("bit_period_s", bit, fs)
+    n_bit = _samples(bit, fs, "bit_period_s")
     bits = 2**o - 1
-    _check_size(p * bits * n_bit, "lower --order, --periods or --bit-period")
+    _check_size(p * bits * n_bit, "lower order, periods or bit_period_s", ("order", "periods", "bit_period_s"))
 
     rng = np.random.default_rng(s)
     state_int = int(rng.integers(1, 2**o))  # never the all-zero state
@@ -567,21 +583,20 @@ def multisine(
         ``excited_frequencies_Hz`` of shape (K,).
     """
     fs = _fs(fs_Hz)
-    f_min = _non_negative(f_min_Hz, "--f0", "Hz")
-    f_max = _positive(f_max_Hz, "--f1", "Hz")
+    f_min = _non_negative(f_min_Hz, "f_min_Hz", "Hz")
+    f_max = _positive(f_max_Hz, "f_max_Hz", "Hz")
     if f_min > f_max:
-        raise InputError(f"--f0 = {f_min:g} Hz is above --f1 = {f_max:g} Hz")
-    _below_nyquist(f_max, fs, "--f1", strict=True)
-    duration = _positive(duration_s, "--duration", "s")
-    amp = _positive(amplitude, "--amplitude", "")
+        raise InputError(f"f_min_Hz = {f_min:g} Hz is above f_max_Hz = {f_max:g} Hz",
+                         parameter=("f_min_Hz", "f_max_Hz"))
+    _below_nyquist(f_max, fs, "f_max_Hz", strict=True)
+    duration = _positive(duration_s, "duration_s", "s")
+    amp = _positive(amplitude, "amplitude", "")
     s = _seed(seed)
     if not isinstance(odd_only, (bool, np.bool_)):
-        raise InputError(f"--odd-only must be true or false, got {odd_only!r}")
-    p = _integer(periods, "--periods")
-    if p < 1:
-        raise InputError(f"--periods must be >= 1, got {p}")
-    n = _samples(duration, fs, "--duration")
-    _check_size(n * p, "shorten --duration, lower --periods or --fs")
+        raise InputError(f"odd_only must be True or False, got {odd_only!r}", parameter="odd_only")
+    p = _periods(periods)
+    n = _samples(duration, fs, "duration_s")
+    _check_size(n * p, "shorten duration_s, lower periods or fs_Hz", ("duration_s", "periods", "fs_Hz"))
     df = fs / n  # = 1/duration, exact on the sample grid
 
     k_lo = max(1, math.ceil(f_min / df - _WHOLE_TOL))
@@ -593,8 +608,9 @@ def multisine(
     if k.size == 0:
         kind = "odd harmonic" if odd_only else "harmonic"
         raise InputError(
-            f"no {kind} of 1/--duration = {df:g} Hz lies in [--f0, --f1] = "
-            f"[{f_min:g}, {f_max:g}] Hz; lengthen --duration or widen the band"
+            f"no {kind} of 1/duration_s = {df:g} Hz lies in [f_min_Hz, f_max_Hz] = "
+            f"[{f_min:g}, {f_max:g}] Hz; lengthen the period or widen the band",
+            parameter=("duration_s", "f_min_Hz", "f_max_Hz"),
         )
 
     rng = np.random.default_rng(s)
@@ -645,28 +661,27 @@ def step_sequence(
     """
     fs = _fs(fs_Hz)
     if isinstance(levels, (str, bytes)):
-        raise InputError(f"--levels must be a list of numbers, got {levels!r}")
+        raise InputError(f"levels must be a list of numbers, got {levels!r}", parameter="levels")
     try:
-        lv = [_num(v, "--levels") for v in levels]
+        lv = [_num(v, "levels") for v in levels]
     except TypeError:
-        raise InputError(f"--levels must be a list of numbers, got {levels!r}") from None
+        raise InputError(f"levels must be a list of numbers, got {levels!r}", parameter="levels") from None
     if not lv:
-        raise InputError("--levels must hold at least one level")
-    dwell = _positive(dwell_s, "--dwell", "s")
-    n_dwell = _samples(dwell, fs, "--dwell")
+        raise InputError("levels must hold at least one level", parameter="levels")
+    dwell = _positive(dwell_s, "dwell_s", "s")
+    n_dwell = _samples(dwell, fs, "dwell_s")
     if n_dwell < 1:
-        raise InputError(f"--dwell = {dwell:g} s is shorter than one sample (1/fs = {1 / fs:g} s)")
-    _check_size(n_dwell * len(lv), "fewer --levels, shorter --dwell or lower --fs")
+        raise _shorter_than_a_sample("dwell_s", dwell, fs)
+    _check_size(n_dwell * len(lv), "fewer levels, shorter dwell_s or lower fs_Hz", ("levels", "dwell_s", "fs_Hz"))
     x = np.repeat(np.asarray(lv, dtype=np.float64), n_dwell)
     if rise_s is not None:
-        rise = _positive(rise_s, "--rise", "s")
-        n_rise = _samples(rise, fs, "--rise")
+        rise = _positive(rise_s, "rise_s", "s")
+        n_rise = _samples(rise, fs, "rise_s")
         if n_rise < 1:
-            raise InputError(
-                f"--rise = {rise:g} s is shorter than one sample (1/fs = {1 / fs:g} s)"
-            )
+            raise _shorter_than_a_sample("rise_s", rise, fs)
         if n_rise >= n_dwell:
-            raise InputError(f"--rise = {rise:g} s must be shorter than --dwell = {dwell:g} s")
+            raise InputError(f"rise_s = {rise:g} s must be shorter than dwell_s = {dwell:g} s",
+                             parameter=("rise_s", "dwell_s"))
         shape = _harmonic_rise(1.0, n_rise, fs)  # eq. 4.1 normalised to a unit step
         for i in range(1, len(lv)):
             i0 = i * n_dwell  # the rise ends at i0 + n_rise, inside segment i
@@ -703,17 +718,15 @@ def sine(
         ``time_s``, ``signal`` of shape (N,).
     """
     fs = _fs(fs_Hz)
-    f = _non_negative(frequency_Hz, "--frequency", "Hz")
-    _below_nyquist(f, fs, "--frequency", strict=True)  # a sine at Nyquist samples as zeros
-    amp = _positive(amplitude, "--amplitude", "")
-    duration = _positive(duration_s, "--duration", "s")
-    phase = _num(phase_rad, "--phase")
-    n = _samples(duration, fs, "--duration")
+    f = _non_negative(frequency_Hz, "frequency_Hz", "Hz")
+    _below_nyquist(f, fs, "frequency_Hz", strict=True)  # a sine at Nyquist samples as zeros
+    amp = _positive(amplitude, "amplitude", "")
+    duration = _positive(duration_s, "duration_s", "s")
+    phase = _num(phase_rad, "phase_rad")
+    n = _samples(duration, fs, "duration_s")
     if n < 1:
-        raise InputError(
-            f"--duration = {duration:g} s is shorter than one sample (1/fs = {1 / fs:g} s)"
-        )
-    _check_size(n, "shorten --duration or lower --fs")
+        raise _shorter_than_a_sample("duration_s", duration, fs)
+    _check_size(n, "shorten duration_s or lower fs_Hz", ("duration_s", "fs_Hz"))
     t = _time(n, fs)
     return Signal(t, amp * np.sin(2.0 * np.pi * f * t + phase))
 
@@ -734,13 +747,13 @@ def export_matlab_struct(time_s: Any, values: Any) -> dict:
     if t.ndim == 2 and t.shape[1] == 1:
         t = t[:, 0]
     if t.ndim != 1:
-        raise InputError(f"time_s must be a 1-D array, got shape {t.shape}")
+        raise InputError(f"time_s must be a 1-D array, got shape {t.shape}", parameter="time_s")
     if v.ndim == 1:
         v = v[:, None]
     if v.ndim != 2:
-        raise InputError(f"values must be a 1-D or (N, m) array, got shape {v.shape}")
+        raise InputError(f"values must be a 1-D or (N, m) array, got shape {v.shape}", parameter="values")
     if v.shape[0] != t.size:
-        raise InputError(f"time_s has {t.size} samples but values has {v.shape[0]}")
+        raise InputError(f"time_s has {t.size} samples but values has {v.shape[0]}", parameter=("time_s", "values"))
     return {
         "time": t.reshape(-1, 1).copy(),
         "signals": {"values": v.copy(), "dimensions": int(v.shape[1])},

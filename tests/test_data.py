@@ -225,7 +225,7 @@ def test_generic_record_in_volts_at_610_hz(tmp_path):
     assert rec.generic
     assert rec.sample_rate_Hz == pytest.approx(610.0, rel=1e-12)
     np.testing.assert_array_equal(rec.position_m, f.position_m.to_numpy())
-    refused(p, "metres")  # the same file without --generic is a unit slip
+    refused(p, "metres")  # the same file without generic=True is a unit slip
 
 
 def test_six_decimals_accepted_and_jitter_refused(tmp_path):
@@ -304,7 +304,7 @@ MALFORMED = [
     ("header_only.csv", "time_s,voltage_V,position_m\n", "has a header but no data rows"),
     ("text.csv", _replace_cell(GOOD, 9, 1, "1.2V"), "column 'voltage_V' has text '1.2V' at row 9 (line 10), not a number"),
     ("micrometres.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},1.0,{25.0 + i}\n" for i in range(20)),
-     "positions must be in metres; this looks like micrometres or millimetres; convert, or pass --generic"),
+     "positions must be in metres; this looks like micrometres or millimetres; convert, or pass generic"),
     ("fifty_volts.csv", _replace_cell(GOOD, 4, 1, "50"), "column 'voltage_V' reaches 50 V at row 4"),
     ("garbage.csv", bytes(np.random.default_rng(7).integers(0, 256, 3000, dtype=np.uint8)), "binary data"),
     ("data.xyz", GOOD, "unknown extension '.xyz'; use .csv, .parquet or .mat"),
@@ -417,6 +417,222 @@ def test_mat_columns_only_for_mat(tmp_path):
 def test_bad_kind():
     with pytest.raises(ValueError):
         read_record("x.csv", kind="sideways")
+
+
+# --------------------------------------------------------------------------------------------
+# errors name the library's parameters; the command layer rewords them with the CLI's options
+# --------------------------------------------------------------------------------------------
+
+
+def _cli(exc: InputError) -> str:
+    from nanocal.commands._common import PARAMETER_FLAGS, reword
+
+    return str(reword(exc, PARAMETER_FLAGS))
+
+
+def test_unit_slip_hint_names_generic(tmp_path):
+    p = put(tmp_path, "um.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},1.0,{25.0 + i}\n" for i in range(20)))
+    with pytest.raises(InputError) as exc:
+        read_record(p)
+    assert exc.value.parameter == "generic" and "--" not in str(exc.value)
+    assert str(exc.value).endswith("convert, or pass generic for a non-rig record")
+    assert _cli(exc.value) == str(exc.value).replace("pass generic", "pass --generic")
+    v = put(tmp_path, "v.csv", _replace_cell(GOOD, 4, 1, "50"))
+    with pytest.raises(InputError) as exc:
+        read_record(v)
+    assert exc.value.parameter == "generic"
+    assert _cli(exc.value).endswith("check the column's units, or pass --generic for a non-rig record")
+
+
+def test_mat_missing_variables_hint_names_the_mapping(tmp_path):
+    p = tmp_path / "r.mat"
+    sio.savemat(p, {"t": np.arange(20) / 1e3, "u": np.ones(20), "y": np.zeros(20)})
+    msg = refused(p, "map other names with mat_columns (column -> variable)")
+    assert "--" not in msg
+    with pytest.raises(InputError) as exc:
+        read_record(p)
+    assert exc.value.parameter == "mat_columns"
+    assert "map other names with --mat-columns (column -> variable)" in _cli(exc.value)
+    with pytest.raises(InputError) as exc:  # the same file through `columns`, one mapping short
+        read_record(p, columns={"time_s": "t", "voltage_V": "u"})
+    assert exc.value.parameter == "columns"
+    assert "variable 'position_m' is missing" in str(exc.value)
+    assert "map other names with --columns (column -> variable)" in _cli(exc.value)
+
+
+def test_mat_columns_on_csv_names_the_option(tmp_path):
+    with pytest.raises(InputError) as exc:
+        read_record(put(tmp_path, "a.csv", GOOD), mat_columns={"time_s": "t"})
+    assert exc.value.parameter == "mat_columns"
+    assert "(--mat-columns) applies to .mat files only" in _cli(exc.value)
+
+
+# --------------------------------------------------------------------------------------------
+# reading options: columns, time_unit, window, detrend
+# --------------------------------------------------------------------------------------------
+
+
+def test_default_options_change_nothing(tmp_path):
+    f = closed_frame(200)
+    p = put(tmp_path, "c.csv", csv_text(f))
+    plain = read_record(p, kind="auto")
+    explicit = read_record(p, kind="auto", columns=None, time_unit="s", window=None, detrend="none")
+    for rec in (plain, explicit):
+        assert rec.processing == []
+        assert rec.columns == tuple(f.columns)
+        for c in f.columns:
+            np.testing.assert_array_equal(rec.column(c), f[c].to_numpy())
+    assert plain.sample_rate_Hz == explicit.sample_rate_Hz
+    assert repr(plain) == repr(explicit) and "processing" not in repr(plain)
+
+
+@pytest.mark.parametrize("ext", [".csv", ".parquet", ".mat"])
+def test_columns_maps_names_in_every_format(tmp_path, ext):
+    f = open_frame(60)
+    cols = {"t": f.time_s.to_numpy(), "u": f.voltage_V.to_numpy(), "y": f.position_m.to_numpy(),
+            "force_N": np.linspace(-1.0, 1.0, 60)}
+    p = tmp_path / f"r{ext}"
+    if ext == ".mat":
+        sio.savemat(p, cols)
+    else:
+        write_record(p, cols)
+    mapping = {"time_s": "t", "voltage_V": "u", "position_m": "y"}
+    rec = read_record(p, columns=mapping)
+    assert rec.kind == "open"
+    assert rec.columns == ("time_s", "voltage_V", "position_m", "force_N")
+    np.testing.assert_array_equal(rec.time_s, cols["t"])
+    np.testing.assert_array_equal(rec.voltage_V, cols["u"])
+    np.testing.assert_array_equal(rec.position_m, cols["y"])
+    np.testing.assert_array_equal(rec.column("force_N"), cols["force_N"])
+    assert rec.sample_rate_Hz == pytest.approx(1000.0, rel=1e-12)
+    assert rec.processing == ["columns: time_s from 't', voltage_V from 'u', position_m from 'y'"]
+    if ext == ".mat":  # the older name reads the same
+        old = read_record(p, mat_columns=mapping)
+        np.testing.assert_array_equal(old.position_m, rec.position_m)
+
+
+def test_columns_mapping_wins_over_a_column_of_the_same_name(tmp_path):
+    f = open_frame(30)
+    g = f.assign(y=f.position_m.to_numpy() * 0.5)
+    rec = read_record(put(tmp_path, "s.csv", csv_text(g)), columns={"position_m": "y"})
+    assert rec.columns == ("time_s", "voltage_V", "position_m")
+    np.testing.assert_array_equal(rec.position_m, f.position_m.to_numpy() * 0.5)
+
+
+def test_columns_errors_name_the_parameter(tmp_path):
+    p = put(tmp_path, "a.csv", csv_text(open_frame(30)))
+    msg = refused(p, "'pos' (for 'position_m') named in columns is not in the file (it has time_s, voltage_V, position_m)",
+                  columns={"position_m": "pos"})
+    with pytest.raises(InputError) as exc:
+        read_record(p, columns={"position_m": "pos", "voltage_V": "volts"})
+    assert exc.value.parameter == "columns"
+    assert "'pos' (for 'position_m'), 'volts' (for 'voltage_V') named in --columns are not in the file" in _cli(exc.value)
+    assert msg.startswith(p)
+    for bad, phrase in (({"position_m": "y", "reference_m": "y"}, "columns maps both 'position_m' and 'reference_m' to 'y'"),
+                        ({"position_m": ""}, "columns must map column names"),
+                        ("time_s=t", "columns must map record columns to file columns")):
+        with pytest.raises(InputError) as exc:
+            read_record(p, columns=bad)
+        assert str(exc.value).startswith(phrase) and exc.value.parameter == "columns"
+        assert _cli(exc.value).startswith("--columns")
+    with pytest.raises(InputError, match="columns and mat_columns both given") as exc:
+        read_record(p, columns={"time_s": "t"}, mat_columns={"time_s": "t"})
+    assert exc.value.parameter == "columns"
+
+
+@pytest.mark.parametrize("unit,scale", [("ms", 1000), ("us", 1000000)])
+def test_time_unit_gives_the_record_in_seconds(tmp_path, unit, scale):
+    n = 300
+    k = np.arange(n)
+    f = open_frame(n)
+    in_s = put(tmp_path, "s.csv", csv_text(f.assign(time_s=k / 1000)))
+    in_unit = put(tmp_path, f"{unit}.csv", csv_text(f.assign(time_s=(k * (scale // 1000)).astype(float))))
+    a = read_record(in_s)
+    b = read_record(in_unit, time_unit=unit)
+    for c in OPEN_COLUMNS:
+        np.testing.assert_array_equal(b.column(c), a.column(c))
+    assert b.sample_rate_Hz == a.sample_rate_Hz == pytest.approx(1000.0, rel=1e-12)
+    assert b.duration_s == pytest.approx(0.299, rel=1e-12)
+    assert b.processing and b.processing[0].startswith(f"time_unit {unit}")
+    # the checks run on seconds: a jitter of 2 % of the period is refused in any unit
+    t = (k * (scale // 1000)).astype(float)
+    t[100] += 0.02 * scale / 1000
+    msg = refused(put(tmp_path, "j.csv", csv_text(f.assign(time_s=t))), "not uniformly sampled", time_unit=unit)
+    assert "median step is 0.001 s" in msg
+
+
+def test_time_unit_errors(tmp_path):
+    p = put(tmp_path, "a.csv", GOOD)
+    for bad in ("h", "S", None, 1000):
+        with pytest.raises(InputError) as exc:
+            read_record(p, time_unit=bad)
+        assert str(exc.value).startswith("time_unit must be one of s, ms, us, got ")
+        assert exc.value.parameter == "time_unit"
+        assert _cli(exc.value).startswith("--time-unit must be one of s, ms, us")
+
+
+def test_window_keeps_exactly_the_samples_in_it(tmp_path):
+    n = 1000
+    f = closed_frame(n)
+    p = put(tmp_path, "w.csv", csv_text(f))
+    t = [i / 1000 for i in range(n)]
+    for start, stop in ((0.1, 0.2), (0.1005, 0.2), (None, 0.05), (0.95, None), (-5.0, 99.0), (0.3, 0.3095)):
+        inside = [i for i, ti in enumerate(t) if (start is None or ti >= start) and (stop is None or ti <= stop)]
+        rec = read_record(p, kind="closed", window=(start, stop))
+        assert rec.n_samples == len(inside)
+        for c in f.columns:
+            np.testing.assert_array_equal(rec.column(c), f[c].to_numpy()[inside[0]:inside[-1] + 1])
+        assert rec.sample_rate_Hz == pytest.approx(1000.0, rel=1e-9)
+        assert rec.processing[-1].startswith("window [")
+    assert read_record(p, window=(0.1, 0.2)).n_samples == 101
+    assert read_record(p, window=[None, 0.05]).n_samples == 51
+    assert read_record(p, window=(0.95, None)).n_samples == 50
+
+
+def test_window_errors(tmp_path):
+    p = put(tmp_path, "w.csv", csv_text(open_frame(100)))
+    msg = refused(p, "the window [0.01, 0.015] s keeps 6 of the record's 100 samples", window=(0.01, 0.015))
+    assert "a record needs at least 10" in msg
+    with pytest.raises(InputError) as exc:
+        read_record(p, window=(5.0, 6.0))
+    assert exc.value.parameter == "window" and "the --window [5, 6] s keeps 0 of" in _cli(exc.value)
+    for bad in ((0.2, 0.1), (0.1, 0.1), "0.1:0.2", (0.1,), (0.0, float("nan")), (True, 1.0), 0.5):
+        with pytest.raises(InputError) as exc:
+            read_record(p, window=bad)
+        assert str(exc.value).startswith("window must ") and exc.value.parameter == "window"
+        assert _cli(exc.value).startswith("--window must ")
+
+
+def test_detrend_offset_and_linear(tmp_path):
+    n = 400
+    f = closed_frame(n)
+    t = f.time_s.to_numpy()
+    f["position_m"] = 2e-5 + 3e-4 * t + 1e-6 * np.sin(2 * np.pi * 7 * t) + 1e-6 * t**2
+    f["voltage_V"] = 0.5 - 0.2 * t + 0.1 * np.cos(2 * np.pi * 3 * t)
+    p = put(tmp_path, "d.csv", csv_text(f))
+    off = read_record(p, kind="closed", detrend="offset")
+    assert abs(off.position_m.mean()) < 1e-18 and abs(off.voltage_V.mean()) < 1e-14
+    np.testing.assert_allclose(off.position_m, f.position_m - f.position_m.mean(), rtol=0, atol=1e-19)
+    np.testing.assert_allclose(off.voltage_V, f.voltage_V - f.voltage_V.mean(), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(off.reference_m, f.reference_m.to_numpy())  # only position_m and voltage_V
+    np.testing.assert_array_equal(off.time_s, t)
+    assert off.processing[-1].startswith("detrend offset: removed the mean from position_m")
+    lin = read_record(p, kind="closed", detrend="linear")
+    for c in ("position_m", "voltage_V"):
+        x = f[c].to_numpy()
+        expected = x - np.polyval(np.polyfit(t, x, 1), t)  # an independent least-squares line
+        np.testing.assert_allclose(lin.column(c), expected, rtol=0, atol=1e-12 * np.max(np.abs(x)))
+        assert abs(np.polyfit(t, lin.column(c), 1)[0]) < 1e-9 * np.max(np.abs(x))
+    assert lin.processing[-1].startswith("detrend linear: removed a straight line")
+    # detrend acts on the window only
+    w = read_record(p, kind="closed", window=(0.1, 0.2), detrend="offset")
+    inside = f[(t >= 0.1) & (t <= 0.2)]
+    np.testing.assert_allclose(w.position_m, inside.position_m - inside.position_m.mean(), rtol=0, atol=1e-19)
+    assert [s.split()[0] for s in w.processing] == ["window", "detrend"]
+    with pytest.raises(InputError) as exc:
+        read_record(p, detrend="mean")
+    assert str(exc.value) == "detrend must be one of none, offset, linear, got 'mean'"
+    assert exc.value.parameter == "detrend" and _cli(exc.value).startswith("--detrend must be one of")
 
 
 # --------------------------------------------------------------------------------------------

@@ -156,8 +156,12 @@ def test_range_report_contract():
     theo = fl.range_report(MODEL, "theoretical")
     assert theo["law"]["positive"] == {"errorL": 0.0, "errorN": 2.88}
     assert theo["actuator_range_m"]["continuous"]["negative"] == pytest.approx(-0.8867e-3, rel=1e-3)
-    with pytest.raises(InputError, match="--law"):
+    with pytest.raises(InputError, match="law_name must be one of model, theoretical, got 'tuned'") as exc:
         fl.range_report(MODEL, "tuned")
+    from nanocal.commands._common import PARAMETER_FLAGS, reword
+
+    assert exc.value.parameter == "law_name"
+    assert str(reword(exc.value, PARAMETER_FLAGS)).startswith("--law must be one of")
 
 
 # ---- Duffing -------------------------------------------------------------------------------------

@@ -373,56 +373,92 @@ def test_export_matlab_struct_roundtrip(tmp_path):
 # argument validation
 
 
+# Each case: the call, the parameter it is about, the message's phrase in the library's terms and
+# the same phrase as the command line shows it (commands._common.reword with PARAMETER_FLAGS).
+# hold_s, fs_Hz have no CLI option (step derives the hold, the model file gives the rate).
 @pytest.mark.parametrize(
-    "call,option",
+    "call,parameter,phrase,cli_phrase",
     [
-        (lambda: sg.s_curve(1e-3, 0, FS), "--rise must be > 0 s, got 0"),
-        (lambda: sg.s_curve(1e-3, 0.1005, FS), "--rise"),
-        (lambda: sg.s_curve(1e-3, 0.1, FS, start_s=-1), "--start"),
-        (lambda: sg.s_curve(1e-3, 0.1, FS, hold_s=0.0001), "--hold"),
-        (lambda: sg.s_curve(float("nan"), 0.1, FS), "--target"),
-        (lambda: sg.s_curve(1e-3, 0.1, 0), "--fs must be > 0 Hz, got 0"),
-        (lambda: sg.chirp(0, 600, 1, 1, FS), "--f1 = 600 Hz is above the Nyquist frequency 500 Hz"),
-        (lambda: sg.chirp(501, 100, 1, 1, FS), "--f0 = 501 Hz is above the Nyquist"),
-        (lambda: sg.chirp(10, 10, 1, 1, FS), "--f1"),
-        (lambda: sg.chirp(0, 300, 0, 1, FS), "--rate must be > 0 Hz/s, got 0"),
-        (lambda: sg.chirp(0, 300, -1, 1, FS), "--rate"),
-        (lambda: sg.chirp(0, 300, 1, 1, FS, direction="sideways"), "--direction"),
-        (lambda: sg.chirp(-1, 300, 1, 1, FS), "--f0"),
-        (lambda: sg.prbs(1, 0.001, 1, FS), "--order must be between 2 and 31, got 1"),
-        (lambda: sg.prbs(32, 0.001, 1, FS), "--order must be between 2 and 31, got 32"),
-        (lambda: sg.prbs(2.5, 0.001, 1, FS), "--order"),
-        (lambda: sg.prbs(5, 0.0004, 1, FS), "--bit-period"),
-        (lambda: sg.prbs(5, 0.0015, 1, FS), "--bit-period"),
-        (lambda: sg.prbs(5, 0.001, 0, FS), "--amplitude"),
-        (lambda: sg.prbs(5, 0.001, 1, FS, periods=0), "--periods"),
-        (lambda: sg.prbs(5, 0.001, 1, FS, seed=-3), "--seed"),
-        (lambda: sg.prbs(31, 0.01, 1, FS), "--order"),
-        (lambda: sg.multisine(1, 100, 0, 1, FS), "--duration must be > 0 s"),
-        (lambda: sg.multisine(1, 100, 1.0005, 1, FS), "--duration"),
-        (lambda: sg.multisine(1, 600, 1, 1, FS), "--f1 = 600 Hz is above the Nyquist"),
-        (lambda: sg.multisine(1, 500, 1, 1, FS), "--f1"),
-        (lambda: sg.multisine(100, 10, 1, 1, FS), "--f0"),
-        (lambda: sg.multisine(2.1, 2.9, 1, 1, FS), "--duration"),
-        (lambda: sg.step_sequence([], 0.1, FS), "--levels"),
-        (lambda: sg.step_sequence([0, 1], 0, FS), "--dwell"),
-        (lambda: sg.step_sequence([0, 1], 0.1, FS, rise_s=0.1), "--rise"),
-        (lambda: sg.sine(600, 1, 1, FS), "--frequency"),
-        (lambda: sg.sine(10, 1, 0, FS), "--duration must be > 0 s"),
-        (lambda: sg.rate_limit([0.0, 1.0], 0, FS), "--rate-limit"),
-        (lambda: sg.exceeds_rate([0.0, 1.0], -1, FS), "--rate-limit"),
+        (lambda: sg.s_curve(1e-3, 0, FS), "rise_s", "rise_s must be > 0 s, got 0", "--rise must be > 0 s, got 0"),
+        (lambda: sg.s_curve(1e-3, 0.1005, FS), "rise_s", "rise_s = 0.1005 s is not a whole number of samples",
+         "--rise = 0.1005 s is not a whole number of samples"),
+        (lambda: sg.s_curve(1e-3, 0.1, FS, start_s=-1), "start_s", "start_s must be >= 0 s", "--start must be >= 0 s"),
+        (lambda: sg.s_curve(1e-3, 0.1, FS, hold_s=0.0001), "hold_s", "hold_s = 0.0001 s", "hold_s = 0.0001 s"),
+        (lambda: sg.s_curve(float("nan"), 0.1, FS), "target_m", "target_m must be a finite number",
+         "--target must be a finite number"),
+        (lambda: sg.s_curve(1e-3, 0.1, 0), "fs_Hz", "fs_Hz must be > 0 Hz, got 0", "fs_Hz must be > 0 Hz, got 0"),
+        (lambda: sg.chirp(0, 600, 1, 1, FS), "f1_Hz", "f1_Hz = 600 Hz is above the Nyquist frequency 500 Hz",
+         "--f1 = 600 Hz is above the Nyquist frequency 500 Hz"),
+        (lambda: sg.chirp(501, 100, 1, 1, FS), "f0_Hz", "f0_Hz = 501 Hz is above the Nyquist",
+         "--f0 = 501 Hz is above the Nyquist"),
+        (lambda: sg.chirp(10, 10, 1, 1, FS), "f1_Hz", "f1_Hz must differ from f0_Hz, both are 10 Hz",
+         "--f1 must differ from --f0, both are 10 Hz"),
+        (lambda: sg.chirp(0, 300, 0, 1, FS), "rate_Hz_per_s", "rate_Hz_per_s must be > 0 Hz/s, got 0",
+         "--rate must be > 0 Hz/s, got 0"),
+        (lambda: sg.chirp(0, 300, -1, 1, FS), "rate_Hz_per_s", "rate_Hz_per_s must be > 0 Hz/s, got -1",
+         "--rate must be > 0 Hz/s, got -1"),
+        (lambda: sg.chirp(0, 300, 1, 1, FS, direction="sideways"), "direction", "direction must be 'up' or 'down'",
+         "--direction must be 'up' or 'down'"),
+        (lambda: sg.chirp(-1, 300, 1, 1, FS), "f0_Hz", "f0_Hz must be >= 0 Hz, got -1", "--f0 must be >= 0 Hz, got -1"),
+        (lambda: sg.prbs(1, 0.001, 1, FS), "order", "order must be between 2 and 31, got 1",
+         "--order must be between 2 and 31, got 1"),
+        (lambda: sg.prbs(32, 0.001, 1, FS), "order", "order must be between 2 and 31, got 32",
+         "--order must be between 2 and 31, got 32"),
+        (lambda: sg.prbs(2.5, 0.001, 1, FS), "order", "order must be an integer, got 2.5", "--order must be an integer"),
+        (lambda: sg.prbs(5, 0.0004, 1, FS), "bit_period_s", "bit_period_s = 0.0004 s is shorter than one sample",
+         "--bit-period = 0.0004 s is shorter than one sample"),
+        (lambda: sg.prbs(5, 0.0015, 1, FS), "bit_period_s", "bit_period_s = 0.0015 s is not a whole number of samples",
+         "--bit-period = 0.0015 s is not a whole number of samples"),
+        (lambda: sg.prbs(5, 0.001, 0, FS), "amplitude", "amplitude must be > 0, got 0", "--amplitude must be > 0, got 0"),
+        (lambda: sg.prbs(5, 0.001, 1, FS, periods=0), "periods", "periods must be >= 1, got 0",
+         "--periods must be >= 1, got 0"),
+        (lambda: sg.prbs(5, 0.001, 1, FS, seed=-3), "seed", "seed must be a non-negative integer, got -3",
+         "--seed must be a non-negative integer, got -3"),
+        (lambda: sg.prbs(31, 0.01, 1, FS), "order", "; lower order, periods or bit_period_s",
+         "; lower --order, --periods or --bit-period"),
+        (lambda: sg.multisine(1, 100, 0, 1, FS), "duration_s", "duration_s must be > 0 s", "--duration must be > 0 s"),
+        (lambda: sg.multisine(1, 100, 1.0005, 1, FS), "duration_s", "duration_s = 1.0005 s is not a whole number",
+         "--duration = 1.0005 s is not a whole number"),
+        (lambda: sg.multisine(1, 600, 1, 1, FS), "f_max_Hz", "f_max_Hz = 600 Hz is above the Nyquist",
+         "--f1 = 600 Hz is above the Nyquist"),
+        (lambda: sg.multisine(1, 500, 1, 1, FS), "f_max_Hz", "f_max_Hz = 500 Hz must be below the Nyquist",
+         "--f1 = 500 Hz must be below the Nyquist"),
+        (lambda: sg.multisine(100, 10, 1, 1, FS), "f_min_Hz", "f_min_Hz = 100 Hz is above f_max_Hz = 10 Hz",
+         "--f0 = 100 Hz is above --f1 = 10 Hz"),
+        (lambda: sg.multisine(2.1, 2.9, 1, 1, FS), "duration_s",
+         "of 1/duration_s = 1 Hz lies in [f_min_Hz, f_max_Hz] = [2.1, 2.9] Hz",
+         "of 1/--duration = 1 Hz lies in [--f0, --f1] = [2.1, 2.9] Hz"),
+        (lambda: sg.step_sequence([], 0.1, FS), "levels", "levels must hold at least one level",
+         "--levels must hold at least one level"),
+        (lambda: sg.step_sequence([0, 1], 0, FS), "dwell_s", "dwell_s must be > 0 s, got 0", "--dwell must be > 0 s, got 0"),
+        (lambda: sg.step_sequence([0, 1], 0.1, FS, rise_s=0.1), "rise_s",
+         "rise_s = 0.1 s must be shorter than dwell_s = 0.1 s", "--rise = 0.1 s must be shorter than --dwell = 0.1 s"),
+        (lambda: sg.sine(600, 1, 1, FS), "frequency_Hz", "frequency_Hz = 600 Hz is above the Nyquist",
+         "--frequency = 600 Hz is above the Nyquist"),
+        (lambda: sg.sine(10, 1, 0, FS), "duration_s", "duration_s must be > 0 s", "--duration must be > 0 s"),
+        (lambda: sg.rate_limit([0.0, 1.0], 0, FS), "max_rate", "max_rate must be > 0 per s, got 0",
+         "--rate-limit must be > 0 per s, got 0"),
+        (lambda: sg.exceeds_rate([0.0, 1.0], -1, FS), "max_rate", "max_rate must be > 0 per s, got -1",
+         "--rate-limit must be > 0 per s, got -1"),
     ],
 )
-def test_invalid_arguments_name_the_option(call, option):
+def test_invalid_arguments_name_the_parameter(call, parameter, phrase, cli_phrase):
+    from nanocal.commands._common import PARAMETER_FLAGS, reword
+
     with pytest.raises(InputError) as info:
         call()
     msg = str(info.value)
-    assert option in msg
+    assert phrase in msg, msg
+    assert "--" not in msg, msg  # the library speaks in its own terms, not the CLI's
+    named = info.value.parameter if isinstance(info.value.parameter, tuple) else (info.value.parameter,)
+    assert named[0] == parameter
     assert "\n" not in msg
     assert info.value.exit_code == 2
+    cli = str(reword(info.value, PARAMETER_FLAGS))
+    assert cli_phrase in cli, cli
 
 
 def test_sine_at_nyquist_is_refused():
     # sampled at fs/2 with zero phase, a sine is all zeros: refuse it rather than write nothing
-    with pytest.raises(InputError, match="--frequency"):
+    with pytest.raises(InputError, match="frequency_Hz = 500 Hz must be below the Nyquist"):
         sg.sine(500.0, 1.0, 1.0, FS)

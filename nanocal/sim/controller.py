@@ -61,7 +61,7 @@ ZN_RULES = {
 def zn_gains(ku: float, tu_s: float, rule: str) -> tuple[float, float, float]:
     """(kp, ki, kd) of the parallel PID from Ku and Tu by a rule of Table 4.1 (ki = kp/Ti, kd = kp Td)."""
     if rule not in ZN_RULES:
-        raise InputError(f"--rule must be one of {', '.join(ZN_RULES)}, got {rule!r}")
+        raise InputError(f"rule must be one of {', '.join(ZN_RULES)}, got {rule!r}", parameter="rule")
     a, ti, td = ZN_RULES[rule]
     kp = a * ku
     return kp, kp / (ti * tu_s), kp * td * tu_s
@@ -84,11 +84,12 @@ def step_references(target_m: float, rise_s: float, duration_s: float, fs_Hz: fl
     from nanocal import signals
 
     if not math.isfinite(duration_s) or duration_s <= 0:
-        raise InputError(f"--duration must be > 0 s, got {duration_s:g}")
+        raise InputError(f"duration_s must be > 0 s, got {duration_s:g}", parameter="duration_s")
     if not math.isfinite(target_m) or target_m == 0:
-        raise InputError(f"--target must be a non-zero distance in metres, got {target_m:g}")
+        raise InputError(f"target_m must be a non-zero distance in metres, got {target_m:g}", parameter="target_m")
     if duration_s < start_s + rise_s:
-        raise InputError(f"--duration {duration_s:g} s is shorter than the start delay plus the rise ({start_s + rise_s:g} s)")
+        raise InputError(f"duration_s {duration_s:g} s is shorter than the start delay plus the rise "
+                         f"({start_s + rise_s:g} s)", parameter="duration_s")
     hold = round((duration_s - start_s - rise_s) * fs_Hz) / fs_Hz
     sc = signals.s_curve(target_m, rise_s, fs_Hz, start_s=start_s, hold_s=hold)
     x = sc.position_m
@@ -236,48 +237,6 @@ def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None
     head = res.true_position_m[int(0.6 * n): int(0.8 * n)] - res.reference_m[int(0.6 * n): int(0.8 * n)]
     if tail.size > 20 and np.std(tail) > 2 * np.std(head) + 1e-6:
         raise Failure(f"{what} is unstable: its oscillation grows towards the end of the record")
-
-
-# ---- step-response metrics ----------------------------------------------------------------------
-
-
-def step_metrics(res: ClosedLoopResult, target_m: float, settle_from_s: float) -> dict:
-    """Figures of a closed-loop step (errors are reference - position, signed, in m).
-
-    max transient error: the largest-magnitude error over the record; steady-state error and
-    noise: mean and standard deviation of the error over the last 20 % (the hold); overshoot:
-    how far the position passes the target in the direction of motion; settling time: from
-    `settle_from_s` (end of the rise) until the error stays within max(2 % of target, 3 noise std).
-    """
-    e = res.reference_m - res.position_m
-    n = e.size
-    i = int(np.argmax(np.abs(e)))
-    tail = e[int(0.8 * n):]
-    noise = float(np.std(tail))
-    sgn = 1.0 if target_m > 0 else -1.0
-    over = float(max(0.0, np.max(sgn * (res.position_m - target_m))))
-    band = max(0.02 * abs(target_m), 3 * noise)
-    t = res.time_s
-    after = t >= settle_from_s
-    outside = np.nonzero(after & (np.abs(e) > band))[0]
-    if outside.size == 0:
-        settling = 0.0
-    elif outside[-1] >= n - 1:
-        settling = float("nan")  # never settled within the record
-    else:
-        settling = float(t[outside[-1] + 1] - settle_from_s)
-    return {
-        "target_m": float(target_m),
-        "max_transient_error_m": float(e[i]),
-        "max_transient_error_percent": float(100.0 * e[i] / abs(target_m)),
-        "time_of_max_error_s": float(t[i]),
-        "steady_state_error_m": float(np.mean(tail)),
-        "noise_std_m": noise,
-        "overshoot_m": over,
-        "overshoot_percent": 100.0 * over / abs(target_m),
-        "settling_time_s": settling,
-        "settling_band_m": band,
-    }
 
 
 # ---- Ziegler-Nichols: the ultimate gain and period ----------------------------------------------
