@@ -13,6 +13,7 @@ import pytest
 
 from nanocal import records as data
 from nanocal.analysis import identify as idf
+from nanocal.commands import identify as identify_command
 from nanocal.errors import Failure, InputError
 from nanocal.model import default_model, load
 from nanocal.fileio import to_jsonable
@@ -163,7 +164,7 @@ def test_generic_record_in_volts_at_610_hz(tmp_path):
     truth = np.array([2e4, 40.0, 1.6e5])
     np.testing.assert_allclose(est, truth, rtol=0.01)
     assert np.all(np.abs(est - truth) <= 3 * np.array(list(f.std.values())))
-    r = idf.identify_command(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
+    r = identify_command.run(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
                              generic=True, mat_columns=None, model_file=None, report_dir=tmp_path / "rep",
                              argv=["nanocal", "identify"])
     assert r["transfer_function"]["num"][0] == pytest.approx(2e4, rel=0.01)
@@ -198,7 +199,7 @@ def test_records_that_do_not_excite_are_refused_naming_the_file(tmp_path):
     for i, (name, (uu, yy, what)) in enumerate(cases.items()):
         path = write_open(tmp_path / name, uu, yy)
         with pytest.raises(InputError, match=what) as exc:
-            idf.identify_command(working=path, report_dir=tmp_path / f"rep{i}", **kw)
+            identify_command.run(working=path, report_dir=tmp_path / f"rep{i}", **kw)
         assert str(path) in str(exc.value)
     with pytest.raises(InputError, match="short.csv"):
         idf.fit_second_order(u[:80], y[:80], FS, source="short.csv")
@@ -211,7 +212,7 @@ def test_noise_only_output_is_a_failure(tmp_path):
         idf.fit_second_order(u, y, FS, source="noise.csv")
     path = write_open(tmp_path / "noise.csv", u, y)
     with pytest.raises(Failure, match="noise.csv"):
-        idf.identify_command(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
+        identify_command.run(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
                              generic=False, mat_columns=None, model_file=None, report_dir=tmp_path / "rep",
                              argv=["nanocal", "identify"])
 
@@ -243,7 +244,7 @@ def test_identify_command_contract_keys_and_model_file(tmp_path):
     work = write_open(tmp_path / "work.csv", u, y)
     uv, yv = measured(model, chirp(1, 120, 12, 0.02, FS).signal, seed=17)
     val = write_open(tmp_path / "val.csv", uv, yv)
-    r = idf.identify_command(working=work, validation=val, keep_stiffness=False, out=None, intersample="zoh",
+    r = identify_command.run(working=work, validation=val, keep_stiffness=False, out=None, intersample="zoh",
                              generic=False, mat_columns=None, model_file=model_file, report_dir=tmp_path / "rep",
                              argv=["nanocal", "identify", str(work)])
     json.dumps(to_jsonable(r), allow_nan=False)
@@ -286,7 +287,7 @@ def test_identify_command_keep_stiffness_and_out(tmp_path):
     out = tmp_path / "new.toml"
     kw = dict(working=work, validation=None, keep_stiffness=True, intersample="zoh", generic=False,
               mat_columns=None, model_file=model_file, argv=["nanocal", "identify"])
-    r = idf.identify_command(out=out, report_dir=tmp_path / "rep", **kw)
+    r = identify_command.run(out=out, report_dir=tmp_path / "rep", **kw)
     assert r["model_file"] == str(out) and out.is_file()
     assert r["physical"]["stiffness_N_per_m"] == OTHER["stiffness_N_per_m"]
     assert r["uncertainty"]["stiffness_N_per_m"] == 0.0
@@ -294,4 +295,4 @@ def test_identify_command_keep_stiffness_and_out(tmp_path):
     assert r["fit_percent"]["validation"] is None
     assert load(out).linear.stiffness_N_per_m == OTHER["stiffness_N_per_m"]
     with pytest.raises(InputError, match="already exists"):
-        idf.identify_command(out=out, report_dir=tmp_path / "rep2", **kw)
+        identify_command.run(out=out, report_dir=tmp_path / "rep2", **kw)

@@ -9,7 +9,8 @@ fitted by the output-error criterion (the simulation error, as MATLAB's tfest wi
 recorded input from rest. "Exact" means for the input's intersample behaviour: the continuous
 state space (A, B) is discretised with the matrix exponential for a held input (ZOH, the rig's
 DAC) or for an input that ramps linearly between samples (FOH, a triangle hold: smooth generator
-signals), and the recursion is run sample by sample (a small numba loop).
+signals), with nanocal.sim.discretise, and the recursion is run sample by sample (a compiled loop
+of nanocal.sim.kernels).
 
 The output is linear in b0, so b0 (and an optional constant output offset) is solved by linear
 least squares for every (a1, a0) (variable projection, with the exact Golub-Pereyra Jacobian).
@@ -38,38 +39,41 @@ times larger.
 with the stiffness kept (the thesis's "new model with original stiffness", section 6.3), m and c
 estimated with k fixed.
 
-``identify_command`` is the pipeline of ``nanocal identify``.
+``identify(record, model, validation)`` is the whole identification of a record: the fit, the
+residual test, the check on a validation record and the model with the identified linear part,
+as an :class:`IdentifyResult` (its ``to_dict()`` and ``figures()`` are what ``nanocal identify``
+reports).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 
+from nanocal.analysis.metrics import fit_percent
 from nanocal.errors import Failure, InputError
+from nanocal.sim.discretise import INTERSAMPLE, input_generator, sample_matrices, split_exponential
+from nanocal.sim.kernels import _gram_kernel, _residual_kernel, _simulate_kernel
 
 __all__ = [
     "INTERSAMPLE",
     "Fit",
+    "IdentifyResult",
     "PhysicalFit",
     "check_excitation",
+    "check_intersample",
     "discrete_frequency_response",
     "discretise",
     "fit_percent",
     "fit_physical",
     "fit_second_order",
-    "identify_command",
-
+    "identify",
     "residual_analysis",
     "simulate_tf",
 ]
-
-INTERSAMPLE = ("zoh", "foh")
 
 #: a record must last at least this many periods of the identified natural frequency
 MIN_PERIODS = 5.0
@@ -87,100 +91,44 @@ _TF_NAMES = ("b0", "a1", "a0")
 # ============================================================================================
 
 
-def _check_intersample(intersample: str) -> str:
+def check_intersample(intersample: str) -> str:
+    """``intersample`` if it is one of INTERSAMPLE; InputError (parameter "intersample") if not."""
     if intersample not in INTERSAMPLE:
-        raise InputError(f"--intersample must be zoh or foh, got {intersample!r}")
+        raise InputError(f"intersample must be zoh or foh, got {intersample!r}", parameter="intersample")
     return intersample
 
 
-# ---- small dense algebra in numba ------------------------------------------------------------
-# The per-sample work and the small matrix exponentials run in plain compiled loops rather than
-# through BLAS: on a busy machine a multithreaded BLAS call on a long vector can cost
-# milliseconds, which would dominate a fit that needs only a few passes over the data.
-
-
-@njit(cache=True)
-def _matmul(A, B):
-    n, m = A.shape
-    p = B.shape[1]
-    C = np.zeros((n, p))
-    for i in range(n):
-        for k in range(m):
-            a = A[i, k]
-            if a != 0.0:
-                for j in range(p):
-                    C[i, j] += a * B[k, j]
-    return C
-
-
-@njit(cache=True)
-def _expm_small(A):
-    """exp(A) of a small matrix: scaling and squaring of the Taylor series (||A/2^s||_1 <= 1)."""
-    n = A.shape[0]
-    norm = 0.0
-    for j in range(n):
-        col = 0.0
-        for i in range(n):
-            col += abs(A[i, j])
-        norm = max(norm, col)
-    sq = 0
-    while norm > 1.0 and sq < 1000:
-        norm *= 0.5
-        sq += 1
-    As = A * (0.5**sq)
-    E = np.eye(n)
-    term = np.eye(n)
-    for k in range(1, 40):
-        term = _matmul(term, As) / k
-        E += term
-        if np.max(np.abs(term)) <= 1e-18 * np.max(np.abs(E)):
-            break
-    for _ in range(sq):
-        E = _matmul(E, E)
-    return E
-
-
-def _augmented(a1: float, a0: float, T: float) -> np.ndarray:
-    """The 4x4 generator of x' = A x + B w1, w1' = w2, w2' = 0 over one sample (time scaled by T).
-
-    A = [[0, 1], [-a0, -a1]], B = [0, 1] (b0 = 1). exp of it holds Phi, G1 (held part) and G2
-    (ramp part): x[k+1] = Phi x[k] + G1 u[k] + G2 (u[k+1] - u[k]).
-    """
-    M = np.zeros((4, 4))
-    M[0, 1] = T
-    M[1, 0] = -a0 * T
-    M[1, 1] = -a1 * T
-    M[1, 2] = T
-    M[2, 3] = 1.0
-    return M
+def _state_space(a1: float, a0: float) -> tuple[np.ndarray, np.ndarray]:
+    """A = [[0, 1], [-a0, -a1]], B = [0, 1]: the states of 1/(s^2 + a1 s + a0) (b0 = 1)."""
+    return np.array([[0.0, 1.0], [-a0, -a1]]), np.array([0.0, 1.0])
 
 
 def discretise(a1: float, a0: float, fs_Hz: float, intersample: str = "zoh", *, derivatives: bool = False):
     """Exact discrete matrices of 1/(s^2 + a1 s + a0) for the given intersample behaviour.
 
     Returns (Phi, H0, H1) with x[k+1] = Phi x[k] + H0 u[k] + H1 u[k+1], y[k] = x[k][0]
-    (ZOH: H1 = 0). With ``derivatives=True`` also (dPhi, dH0, dH1), each stacked over (a1, a0):
-    the Frechet derivatives of the matrix exponential, from the exponential of the block matrix
-    [[M, dM/da1, dM/da0], [0, M, 0], [0, 0, M]].
+    (ZOH: H1 = 0), from the exponential of nanocal.sim.discretise's input generator M. With
+    ``derivatives=True`` also (dPhi, dH0, dH1), each stacked over (a1, a0): the Frechet
+    derivatives of the matrix exponential, from the exponential of the block matrix
+    [[M, dM/da1, dM/da0], [0, M, 0], [0, 0, M]] (its first block row is [exp M, d/da1, d/da0]).
     """
+    from nanocal.sim.discretise import expm
+
     T = 1.0 / fs_Hz
-    foh = _check_intersample(intersample) == "foh"
-    M = _augmented(a1, a0, T)
+    intersample = check_intersample(intersample)
+    M = input_generator(*_state_space(a1, a0), T)
 
     def split(E):
-        Phi, G1, G2 = E[:2, :2].copy(), E[:2, 2].copy(), E[:2, 3].copy()
-        if foh:
-            return Phi, G1 - G2, G2
-        return Phi, G1, np.zeros(2)
+        return sample_matrices(*split_exponential(E, 2), intersample)
 
     if not derivatives:
-        return split(_expm_small(M))
+        return split(expm(M))
     big = np.zeros((12, 12))
     for i in range(3):
         big[4 * i:4 * i + 4, 4 * i:4 * i + 4] = M
     big[1, 5] = -T  # d(M[1, 1])/d a1
     big[1, 8] = -T  # d(M[1, 0])/d a0
-    E = _expm_small(big)
+    E = expm(big)
     Phi, H0, H1 = split(E[:4, :4])
     parts = [split(E[:4, 4:8]), split(E[:4, 8:12])]
     dPhi = np.stack([p[0] for p in parts])
@@ -189,83 +137,7 @@ def discretise(a1: float, a0: float, fs_Hz: float, intersample: str = "zoh", *, 
     return (Phi, H0, H1), (dPhi, dH0, dH1)
 
 
-@njit(cache=True)
-def _simulate_kernel(u, Phi, H0, H1, dPhi, dH0, dH1):
-    """X[:, 0] = response from rest; X[:, 1 + j] = its derivative w.r.t. parameter j of dPhi."""
-    n = u.shape[0]
-    p = dPhi.shape[0]
-    X = np.empty((n, 1 + p))
-    x0 = 0.0
-    x1 = 0.0
-    s = np.zeros((p, 2))
-    for k in range(n):
-        X[k, 0] = x0
-        for j in range(p):
-            X[k, 1 + j] = s[j, 0]
-        uk = u[k]
-        un = u[k + 1] if k + 1 < n else u[n - 1]
-        for j in range(p):
-            s0 = (Phi[0, 0] * s[j, 0] + Phi[0, 1] * s[j, 1] + dPhi[j, 0, 0] * x0 + dPhi[j, 0, 1] * x1
-                  + dH0[j, 0] * uk + dH1[j, 0] * un)
-            s1 = (Phi[1, 0] * s[j, 0] + Phi[1, 1] * s[j, 1] + dPhi[j, 1, 0] * x0 + dPhi[j, 1, 1] * x1
-                  + dH0[j, 1] * uk + dH1[j, 1] * un)
-            s[j, 0] = s0
-            s[j, 1] = s1
-        n0 = Phi[0, 0] * x0 + Phi[0, 1] * x1 + H0[0] * uk + H1[0] * un
-        n1 = Phi[1, 0] * x0 + Phi[1, 1] * x1 + H0[1] * uk + H1[1] * un
-        x0 = n0
-        x1 = n1
-    return X
-
-
-@njit(cache=True)
-def _gram_kernel(X, y):
-    """X^T X, X^T y, column sums of X, sum of y."""
-    n, q = X.shape
-    XtX = np.zeros((q, q))
-    Xty = np.zeros(q)
-    sx = np.zeros(q)
-    sy = 0.0
-    for t in range(n):
-        yt = y[t]
-        sy += yt
-        for i in range(q):
-            xi = X[t, i]
-            sx[i] += xi
-            Xty[i] += xi * yt
-            for j in range(i, q):
-                XtX[i, j] += xi * X[t, j]
-    for i in range(q):
-        for j in range(i):
-            XtX[i, j] = XtX[j, i]
-    return XtX, Xty, sx, sy
-
-
-@njit(cache=True)
-def _residual_kernel(X, y, w0, c):
-    """r = y - w0 X[:, 0] - c, with r^T r, X^T r and the sum of r."""
-    n, q = X.shape
-    r = np.empty(n)
-    Xtr = np.zeros(q)
-    rr = 0.0
-    sr = 0.0
-    for t in range(n):
-        rt = y[t] - w0 * X[t, 0] - c
-        r[t] = rt
-        rr += rt * rt
-        sr += rt
-        for i in range(q):
-            Xtr[i] += X[t, i] * rt
-    return r, rr, Xtr, sr
-
-
 _NO_D = (np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
-
-
-def _unit_response(u: np.ndarray, a1: float, a0: float, fs_Hz: float, intersample: str, sens: bool):
-    """g = response of 1/(s^2 + a1 s + a0) to u from rest; with sens also dg/d(a1, a0) (N x 2)."""
-    X = _unit_columns(np.ascontiguousarray(u, dtype=float), a1, a0, fs_Hz, intersample, sens)
-    return X[:, 0], (X[:, 1:] if sens else None)
 
 
 def _unit_columns(u: np.ndarray, a1: float, a0: float, fs_Hz: float, intersample: str, sens: bool) -> np.ndarray:
@@ -295,16 +167,6 @@ def discrete_frequency_response(b0: float, a1: float, a0: float, fs_Hz: float, f
     v0 = H0[0] + H1[0] * z
     v1 = H0[1] + H1[1] * z
     return b0 * ((z - Phi[1, 1]) * v0 + Phi[0, 1] * v1) / det
-
-
-def fit_percent(y, yhat) -> float:
-    """MATLAB compare's fit: 100 (1 - ||y - yhat|| / ||y - mean(y)||) [%]."""
-    y = np.asarray(y, dtype=float)
-    yhat = np.asarray(yhat, dtype=float)
-    den = np.linalg.norm(y - y.mean())
-    if den == 0:
-        return float("nan")
-    return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den))
 
 
 # ============================================================================================
@@ -800,13 +662,13 @@ def fit_second_order(
     input or output, fewer than MIN_PERIODS periods of the mode) and Failure for a fit that does
     not converge or gives a non-physical or undetermined model.
     """
-    intersample = _check_intersample(intersample)
+    intersample = check_intersample(intersample)
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     fs_Hz = float(fs_Hz)
     check_excitation(u, y, fs_Hz, source)
     if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 > 0):
-        raise InputError(f"keep_stiffness_a0 must be > 0, got {keep_stiffness_a0!r}")
+        raise InputError(f"keep_stiffness_a0 must be > 0, got {keep_stiffness_a0!r}", parameter="keep_stiffness_a0")
     prob = _Problem(u, y, fs_Hz, intersample, offset)
     theta, sol, vp, _ = _optimise_free(prob, source, keep_stiffness_a0)
     e = vp._eval(theta)
@@ -883,7 +745,8 @@ def fit_physical(
     thesis's new model with the original stiffness), covariance from the Jacobian in (m, c).
     """
     if not (math.isfinite(gain_N_per_V) and gain_N_per_V > 0):
-        raise InputError(f"the force constant kf*kd must be > 0 N/V, got {gain_N_per_V!r}")
+        raise InputError(f"gain_N_per_V, the force constant kf*kd, must be > 0 N/V, got {gain_N_per_V!r}",
+                         parameter="gain_N_per_V")
     if stiffness_N_per_m is not None:
         return _fit_keep_stiffness(u, y, fs_Hz, gain_N_per_V, float(stiffness_N_per_m), intersample, offset, source)
     free = fit_second_order(u, y, fs_Hz, intersample=intersample, offset=offset, source=source)
@@ -894,8 +757,9 @@ def fit_physical(
 
 def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source) -> PhysicalFit:
     if not (math.isfinite(k) and k > 0):
-        raise InputError(f"the kept stiffness must be > 0 N/m, got {k!r}")
-    intersample = _check_intersample(intersample)
+        raise InputError(f"stiffness_N_per_m, the kept stiffness, must be > 0 N/m, got {k!r}",
+                         parameter="stiffness_N_per_m")
+    intersample = check_intersample(intersample)
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     fs_Hz = float(fs_Hz)
@@ -1036,183 +900,206 @@ def residual_analysis(u, e, max_lag: int = 25) -> dict[str, Any]:
 
 
 # ============================================================================================
-# The pipeline of `nanocal identify`
+# The identification of a record: identify() and its result
 # ============================================================================================
 
 
-def identify_command(
-    *,
-    working: Path,
-    validation: Path | None,
-    keep_stiffness: bool,
-    out: Path | None,
-    intersample: str,
-    generic: bool,
-    mat_columns: str | None,
-    model_file: Path | None,
-    report_dir: Path | None,
-    argv: list[str],
-    offset: bool = False,
-    keep_law: bool = False,
-) -> dict:
-    """Identify the linear model from an open-loop working record (and check it on a validation
-    record); write the model file (the input model with its linear part replaced) and the report.
+@dataclass
+class IdentifyResult:
+    """What ``identify`` found: the fit, the updated model, the residual test and the validation.
 
-    The identified model's plant spring is linear (k x): a second-order fit says nothing of the flexure
-    law's errorL/errorN, which the model keeps for the controller's feedforward. keep_law keeps the
-    input model's law as the plant's spring (a model whose law was tuned)."""
-    from nanocal.commands.pipeline import _model_input, read_records
-    from nanocal.report.run import Run
+    ``model`` is the input model with the identified linear part (see ``identify``);
+    ``input_model`` the model it started from. ``to_dict()`` holds the keys of the JSON output of
+    ``nanocal identify`` (``model_file`` and ``report`` None: the command fills them in);
+    ``figures()`` the report's figures.
+    """
 
-    intersample = _check_intersample(str(getattr(intersample, "value", intersample)))
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
-    files = [Path(working)] + ([Path(validation)] if validation is not None else [])
-    recs = read_records(files, "open", generic=generic, mat_columns=mat_columns)
-    work_rec = recs[0]
-    val_rec = recs[1] if validation is not None else None
-    model, model_inputs = _model_input(model_file)
-    gain = model.linear.gain_N_per_V
-    options = dict(working=str(working), validation=None if validation is None else str(validation),
-                   keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
-                   keep_law=keep_law, out=None if out is None else str(out))
-    run = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
-              inputs=files + model_inputs, options=options, outputs=[("--out", out)])
-    with run:
-        u, y, fs = work_rec.voltage_V, work_rec.position_m, work_rec.sample_rate_Hz
-        if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):
-            run.add_warning(
-                f"{working}: position_m starts at {y[0]:.4g}, not at rest at 0; the model starts from rest, "
-                "so a constant offset of the encoder biases the fit (estimate an offset)"
-            )
-        phys = fit_physical(u, y, fs, gain, stiffness_N_per_m=model.linear.stiffness_N_per_m if keep_stiffness else None,
-                            intersample=intersample, offset=offset, source=str(working))
-        fit = phys.tf
-        resid = residual_analysis(u, fit.residuals)
-        val = None
-        if val_rec is not None:
-            uv, yv = val_rec.voltage_V, val_rec.position_m
-            check_excitation(uv, yv, val_rec.sample_rate_Hz, str(validation))
-            yv_hat = simulate_tf(fit.b0, fit.a1, fit.a0, uv, val_rec.sample_rate_Hz, intersample) + fit.offset
-            val = {"u": uv, "y": yv, "yhat": yv_hat, "fs": val_rec.sample_rate_Hz,
-                   "fit": fit_percent(yv, yv_hat)}
+    model: Any  # nanocal.model.StageModel
+    input_model: Any
+    physical: PhysicalFit
+    residual_test: dict[str, Any] = field(repr=False)
+    record: Any = field(repr=False)  # the working nanocal.records.Record
+    validation_record: Any = field(default=None, repr=False)
+    validation_yhat: np.ndarray | None = field(default=None, repr=False)
+    validation_fit_percent: float | None = None
+    intersample: str = "zoh"
+    generic: bool = False
+    keep_stiffness: bool = False
+    offset: bool = False
+    keep_law: bool = False
+    #: the plant spring was the input model's force law and is now linear (k x)
+    spring_linearised: bool = False
+    #: how far errorL of both directions moved for the law's small-signal stiffness to be k [N/m]
+    #: (None unless the identified model's plant spring is the force law and k was identified)
+    law_errorL_shift_N_per_m: float | None = None
+    #: the warnings by topic ("start", "model", "residuals"), in the order they arose
+    warnings_by_topic: dict[str, str] = field(default_factory=dict)
 
-        # the model file: the input model with the identified linear part
-        new_model = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m)
-        if new_model.spring == "law" and (generic or not keep_law):
-            # a second-order fit is linear: the law's errorL/errorN were not estimated from this record
-            new_model = new_model.replace(spring="linear")
-            run.add_text("Spring", "--generic: the identified model's plant spring is linear (k x); the rig's "
-                                   "flexure law does not apply to another system." if generic else
-                         "The identified model's plant spring is linear (k x): a second-order fit does not estimate "
-                         "the force law's errorL/errorN, which the model keeps for the feedforward only (tune them "
-                         "with nanocal tune-feedforward, or keep the input model's law as the spring with --keep-law).")
-        if not keep_stiffness:
-            new_model = new_model.with_stiffness(phys.stiffness_N_per_m)
-            if new_model.spring == "law":
-                run.add_text(
-                    "Stiffness and the force law",
-                    "The model's plant spring is the force law (eq. 5.3): errorL of both directions was moved by "
-                    f"{new_model.force_law.positive.errorL_N_per_m - model.force_law.positive.errorL_N_per_m:+.6g} N/m "
-                    "so that the law's small-signal stiffness equals the identified k (the asymmetry and errorN are "
-                    "kept; tune them with nanocal tune-feedforward).",
-                )
-        if new_model.effect("linear_mismatch") is not None:
-            new_model = new_model.with_effects([e for e in new_model.effects if e.name != "linear_mismatch"])
-            run.add_warning("the input model's linear_mismatch effect was removed: the identified linear part "
-                            "replaces it")
-        if out is not None:
-            new_model.save(out)
-            run.add_output(out, "identified stage model")
-            model_path = Path(out)
-        else:
-            new_model.save(run.path_for("identified_model.toml"))
-            run.add_output(run.path_for("identified_model.toml"), "identified stage model")
-            model_path = run.final_path_for("identified_model.toml")
+    @property
+    def fit(self) -> Fit:
+        """The fit as b0, a1, a0 (the physical fit's transfer function)."""
+        return self.physical.tf
 
-        std_tf = fit.std
-        std_ph = phys.std
-        results = {
+    @property
+    def fit_percent(self) -> dict[str, float | None]:
+        """MATLAB compare's fit [%] on the working record and on the validation record (None without)."""
+        return {"working": self.fit.fit_percent, "validation": self.validation_fit_percent}
+
+    @property
+    def uncertainty(self) -> dict[str, float]:
+        """One standard deviation of b0, a1, a0, m, c, k allowing for coloured residuals.
+
+        The rig's amplifier noise is input-side, so the output error is coloured by the resonance;
+        this equals the white-noise formula sigma^2 (J^T J)^-1 when the residuals are white.
+        """
+        return {**self.fit.std_coloured, **self.physical.std_coloured}
+
+    @property
+    def uncertainty_white_noise(self) -> dict[str, float]:
+        """One standard deviation from sigma^2 (J^T J)^-1 (white residuals assumed)."""
+        std_tf = self.fit.std
+        return {"b0": std_tf["b0"], "a1": std_tf["a1"], "a0": std_tf["a0"], **self.physical.std}
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.warnings_by_topic.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        """The keys of ``nanocal identify``'s JSON output, in its order; ``model_file`` and ``report`` None."""
+        fit, phys, resid = self.fit, self.physical, self.residual_test
+        return {
             "transfer_function": {"num": [fit.b0], "den": [1.0, fit.a1, fit.a0]},
             "physical": {"mass_kg": phys.mass_kg, "damping_Ns_per_m": phys.damping_Ns_per_m,
                          "stiffness_N_per_m": phys.stiffness_N_per_m},
-            "fit_percent": {"working": fit.fit_percent, "validation": None if val is None else val["fit"]},
-            # one standard deviation allowing for coloured residuals (the rig's amplifier noise is
-            # input-side, so the output error is coloured by the resonance); equals the white-noise
-            # formula sigma^2 (J^T J)^-1 when the residuals are white
-            "uncertainty": {**fit.std_coloured, **phys.std_coloured},
-            "uncertainty_white_noise": {"b0": std_tf["b0"], "a1": std_tf["a1"], "a0": std_tf["a0"], **std_ph},
-            "model_file": str(model_path),
+            "fit_percent": self.fit_percent,
+            "uncertainty": self.uncertainty,
+            "uncertainty_white_noise": self.uncertainty_white_noise,
+            "model_file": None,
             "natural_frequency_Hz": fit.natural_frequency_Hz,
             "damping_ratio": fit.damping_ratio,
-            "residual_test": {
-                "passed": resid["passed"],
-                "all_lags_within_bounds": resid["all_lags_within_bounds"],
-                "max_lag": resid["max_lag"],
-                "bound": resid["bound"],
-                "failed_autocorrelation_lags": resid["failed_autocorrelation_lags"],
-                "failed_cross_correlation_lags": resid["failed_cross_correlation_lags"],
-                "ljung_box_p": resid["ljung_box_p"],
-                "cross_p": resid["cross_p"],
-            },
-            "intersample": intersample,
-            "sample_rate_Hz": fs,
-            "keep_stiffness": keep_stiffness,
-            "spring": new_model.spring,
-            "gain_N_per_V": gain,
-            "offset": {"value": fit.offset, "std": fit.offset_std} if offset else None,
+            "residual_test": {key: resid[key] for key in (
+                "passed", "all_lags_within_bounds", "max_lag", "bound", "failed_autocorrelation_lags",
+                "failed_cross_correlation_lags", "ljung_box_p", "cross_p")},
+            "intersample": self.intersample,
+            "sample_rate_Hz": self.record.sample_rate_Hz,
+            "keep_stiffness": self.keep_stiffness,
+            "spring": self.model.spring,
+            "gain_N_per_V": phys.gain_N_per_V,
+            "offset": {"value": fit.offset, "std": fit.offset_std} if self.offset else None,
             "residual_std": fit.sigma,
-            "n_samples": int(y.size),
+            "n_samples": int(fit.yhat.size),
             "iterations": fit.n_iterations,
-            "generic": generic,
+            "generic": self.generic,
+            "report": None,
+            "warnings": self.warnings,
         }
-        if generic:
-            run.add_text(
-                "Note on the physical values",
-                f"--generic: the record is not from the rig, but the physical values m = kf kd / b0, c = a1 m, "
-                f"k = a0 m use the model's kf kd = {gain:.6g} N/V; they mean a stage only if that force constant "
-                "applies.",
-            )
-        if keep_stiffness:
-            run.add_text("Kept stiffness", f"k = {phys.stiffness_N_per_m:.6g} N/m is the input model's; m and c were "
-                                           "estimated with k fixed (section 6.3, Fig. 6.13).")
-        if not resid["passed"]:
-            run.add_warning(
-                "the residual test failed (Ljung-Box p = "
-                f"{resid['ljung_box_p']:.3g}, input cross-correlation p = {resid['cross_p']:.3g}; lags outside the "
-                f"99 % bounds: {resid['failed_autocorrelation_lags']} and {resid['failed_cross_correlation_lags']}): "
-                "the residuals are not white. Either the model misses dynamics (nanocal diagnose tests which), or "
-                "the noise itself is coloured: the rig's amplifier noise enters at the input and the stage filters "
-                "it, which colours the output error of even a perfect model (the uncertainties allow for that)"
-            )
-        _identify_tables(run, fit, phys, results)
-        _identify_figures(run, model, fit, work_rec, val, resid, intersample, keep_stiffness, generic)
-        run.results = results
-        folder = run.finish()
-    return dict(results, report=str(folder), warnings=list(run.warnings))
+
+    def figures(self) -> list:
+        """The fits on the working (and validation) record, the residual test and the Bode plot,
+        as nanocal.plotting.FigureItem."""
+        return _figures(self)
 
 
-def _identify_tables(run, fit: Fit, phys: PhysicalFit, r: dict) -> None:
-    u = r["uncertainty"]
-    rows = [
-        ["b0 [m/(V s^2) or output/(input s^2)]", fit.b0, u["b0"]],
-        ["a1 [1/s]", fit.a1, u["a1"]],
-        ["a0 [1/s^2]", fit.a0, u["a0"]],
-        ["mass m [kg]", phys.mass_kg, u["mass_kg"]],
-        ["damping c [N s/m]", phys.damping_Ns_per_m, u["damping_Ns_per_m"]],
-        ["stiffness k [N/m]" + (" (kept)" if phys.stiffness_fixed else ""), phys.stiffness_N_per_m,
-         u["stiffness_N_per_m"]],
-        ["natural frequency [Hz]", fit.natural_frequency_Hz, float("nan")],
-        ["damping ratio", fit.damping_ratio, float("nan")],
-    ]
-    run.add_table(
-        "Identified model X(s)/V(s) = b0 / (s^2 + a1 s + a0) = kf kd / (m s^2 + c s + k)",
-        ["parameter", "estimate", "standard deviation"], rows,
-        note=f"output-error fit, intersample {fit.intersample}, kf kd = {phys.gain_N_per_V:.6g} N/V",
+_MISMATCH_WARNING = ("the input model's linear_mismatch effect was removed: the identified linear part "
+                     "replaces it")
+
+
+def _residual_warning(resid: dict) -> str:
+    return (
+        "the residual test failed (Ljung-Box p = "
+        f"{resid['ljung_box_p']:.3g}, input cross-correlation p = {resid['cross_p']:.3g}; lags outside the "
+        f"99 % bounds: {resid['failed_autocorrelation_lags']} and {resid['failed_cross_correlation_lags']}): "
+        "the residuals are not white. Either the model misses dynamics (nanocal diagnose tests which), or "
+        "the noise itself is coloured: the rig's amplifier noise enters at the input and the stage filters "
+        "it, which colours the output error of even a perfect model (the uncertainties allow for that)"
     )
-    fp = r["fit_percent"]
-    run.add_table("Fit (MATLAB compare)", ["record", "fit [%]"],
-                  [["working", fp["working"]], ["validation", fp["validation"] if fp["validation"] is not None else "-"]])
+
+
+def _updated_model(model, phys: PhysicalFit, *, generic: bool, keep_stiffness: bool, keep_law: bool):
+    """(the input model with the identified linear part, spring linearised?, errorL shift, mismatch removed?).
+
+    A second-order fit is linear: the force law's errorL/errorN were not estimated from the record,
+    so the plant spring becomes linear (k x) unless ``keep_law`` (never for a generic record). With
+    k identified and the law kept, errorL of both directions moves so that the law's small-signal
+    stiffness is k. A linear_mismatch effect is dropped: the identified linear part replaces it.
+    """
+    new = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m)
+    linearised = new.spring == "law" and (generic or not keep_law)
+    if linearised:
+        new = new.replace(spring="linear")
+    shift = None
+    if not keep_stiffness:
+        new = new.with_stiffness(phys.stiffness_N_per_m)
+        if new.spring == "law":
+            shift = new.force_law.positive.errorL_N_per_m - model.force_law.positive.errorL_N_per_m
+    mismatch = new.effect("linear_mismatch") is not None
+    if mismatch:
+        new = new.with_effects([e for e in new.effects if e.name != "linear_mismatch"])
+    return new, linearised, shift, mismatch
+
+
+def identify(
+    record,
+    model=None,
+    validation=None,
+    *,
+    intersample: str = "zoh",
+    generic: bool = False,
+    keep_stiffness: bool = False,
+    offset: bool = False,
+    keep_law: bool = False,
+) -> IdentifyResult:
+    """Identify the linear model from an open-loop working record (a nanocal.records.Record) and
+    check it on a ``validation`` record (fit % only).
+
+    ``model`` (default: nanocal.model.default_model()) gives kf kd for the physical values and,
+    with ``keep_stiffness``, the stiffness k that is kept (m and c estimated, section 6.3).
+    ``offset`` also estimates a constant output offset. The result's ``model`` is the input model
+    with the identified m, c (and k): its plant spring is linear (k x), since a second-order fit
+    says nothing of the flexure law's errorL/errorN, which the model keeps for the controller's
+    feedforward; ``keep_law`` keeps the input model's law as the plant's spring (a model whose law
+    was tuned), except for a ``generic`` record (not from the rig).
+
+    Raises InputError (naming the record) for a record that cannot identify the model and
+    Failure for a fit that does not converge or gives no physical model.
+    """
+    from nanocal.model import default_model
+
+    intersample = check_intersample(str(getattr(intersample, "value", intersample)))
+    model = default_model() if model is None else model
+    warnings: dict[str, str] = {}
+    u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
+    if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):
+        warnings["start"] = (
+            f"{record.source}: position_m starts at {y[0]:.4g}, not at rest at 0; the model starts from rest, "
+            "so a constant offset of the encoder biases the fit (estimate an offset)"
+        )
+    kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
+    phys = fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
+                        offset=offset, source=record.source)
+    fit = phys.tf
+    resid = residual_analysis(u, fit.residuals)
+    yv_hat = fit_v = None
+    if validation is not None:
+        uv, yv, fsv = validation.voltage_V, validation.position_m, validation.sample_rate_Hz
+        check_excitation(uv, yv, fsv, validation.source)
+        yv_hat = simulate_tf(fit.b0, fit.a1, fit.a0, uv, fsv, intersample) + fit.offset
+        fit_v = fit_percent(yv, yv_hat)
+    new, linearised, shift, mismatch = _updated_model(model, phys, generic=generic, keep_stiffness=keep_stiffness,
+                                                      keep_law=keep_law)
+    if mismatch:
+        warnings["model"] = _MISMATCH_WARNING
+    if not resid["passed"]:
+        warnings["residuals"] = _residual_warning(resid)
+    return IdentifyResult(
+        model=new, input_model=model, physical=phys, residual_test=resid, record=record,
+        validation_record=validation, validation_yhat=yv_hat, validation_fit_percent=fit_v,
+        intersample=intersample, generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law,
+        spring_linearised=linearised, law_errorL_shift_N_per_m=shift, warnings_by_topic=warnings,
+    )
+
+
+# ---- figures ---------------------------------------------------------------------------------
 
 
 def _envelope(t: np.ndarray, y: np.ndarray, buckets: int = 3000) -> tuple[np.ndarray, np.ndarray]:
@@ -1229,36 +1116,32 @@ def _envelope(t: np.ndarray, y: np.ndarray, buckets: int = 3000) -> tuple[np.nda
     return tt, yy
 
 
-def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_stiffness, generic=False) -> None:
-    from nanocal.analysis.frequency import h1_estimate
-    from nanocal.plotting import new_figure
+def _record_figure(name, title, t, u, y, yhat, fp, generic):
+    """Input, measured and simulated output and the simulation error of one record."""
+    from nanocal.plotting import FigureItem, new_figure
 
     # the rig's records are in m and V; a generic record keeps its own units
     ys, yunit, es, eunit = (1.0, "record units", 1.0, "record units") if generic else (1e6, "µm", 1e9, "nm")
-    mag_unit = "output unit / input unit" if generic else "m/V"
+    fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(*_envelope(t, u), lw=0.6)
+    axes[0].set_ylabel("voltage_V [V]")
+    axes[1].plot(*_envelope(t, y * ys), "b-", lw=0.7, label="measured")
+    axes[1].plot(*_envelope(t, yhat * ys), "r--", lw=0.7, label="simulated (identified model)")
+    axes[1].set_ylabel(f"position_m [{yunit}]")
+    axes[1].legend(fontsize=8)
+    axes[2].plot(*_envelope(t, (y - yhat) * es), "k-", lw=0.5)
+    axes[2].set_ylabel(f"residual [{eunit}]")
+    axes[2].set_xlabel("time [s]")
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    axes[0].set_title(f"{title}: fit {fp:.2f} %")
+    return FigureItem(name, title, "Input, measured and simulated output (from rest, the model's own "
+                                   "simulation) and the simulation error.", fig)
 
-    def record_figure(name, title, t, u, y, yhat, fp):
-        fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
-        axes[0].plot(*_envelope(t, u), lw=0.6)
-        axes[0].set_ylabel("voltage_V [V]")
-        axes[1].plot(*_envelope(t, y * ys), "b-", lw=0.7, label="measured")
-        axes[1].plot(*_envelope(t, yhat * ys), "r--", lw=0.7, label="simulated (identified model)")
-        axes[1].set_ylabel(f"position_m [{yunit}]")
-        axes[1].legend(fontsize=8)
-        axes[2].plot(*_envelope(t, (y - yhat) * es), "k-", lw=0.5)
-        axes[2].set_ylabel(f"residual [{eunit}]")
-        axes[2].set_xlabel("time [s]")
-        for a in axes:
-            a.grid(True, alpha=0.3)
-        axes[0].set_title(f"{title}: fit {fp:.2f} %")
-        run.add_figure(fig, name, title, "Input, measured and simulated output (from rest, the model's own "
-                                         "simulation) and the simulation error.")
 
-    t = rec.time_s - rec.time_s[0]
-    record_figure("working_fit", "Working data", t, rec.voltage_V, rec.position_m, fit.yhat, fit.fit_percent)
-    if val is not None:
-        tv = np.arange(val["y"].size) / val["fs"]
-        record_figure("validation_fit", "Validation data", tv, val["u"], val["y"], val["yhat"], val["fit"])
+def _residual_figure(resid: dict):
+    """Autocorrelation of the residuals and their cross-correlation with the input, 99 % bounds."""
+    from nanocal.plotting import FigureItem, new_figure
 
     fig, (a1, a2) = new_figure(2, 1, figsize=(8, 6))
     b = resid["bound"]
@@ -1275,15 +1158,22 @@ def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_s
     a2.set_title("Cross-correlation of the residuals with the input")
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
-    run.add_figure(fig, "residuals", "Residual analysis",
-                   "As MATLAB's resid: residuals white and independent of the input when inside the bounds "
-                   f"({'passed' if resid['passed'] else 'failed'}).")
+    return FigureItem("residuals", "Residual analysis",
+                      "As MATLAB's resid: residuals white and independent of the input when inside the bounds "
+                      f"({'passed' if resid['passed'] else 'failed'}).", fig)
 
-    # Bode: old model vs new (Fig. 6.14), empirical FRF overlaid
+
+def _bode_figure(result: IdentifyResult):
+    """Bode plot: old model vs new (Fig. 6.14), the empirical FRF overlaid."""
+    from nanocal.analysis.frequency import h1_estimate
+    from nanocal.plotting import FigureItem, new_figure
+
+    rec, fit, intersample = result.record, result.fit, result.intersample
+    mag_unit = "output unit / input unit" if result.generic else "m/V"
     fs = rec.sample_rate_Hz
     f = np.geomspace(max(fs / rec.n_samples, 0.1), fs / 2, 800)
     s = 2j * np.pi * f
-    lin = model.linear
+    lin = result.input_model.linear
     h_old = lin.gain_N_per_V / (lin.mass_kg * s**2 + lin.damping_Ns_per_m * s + lin.stiffness_N_per_m)
     h_new = fit.b0 / (s**2 + fit.a1 * s + fit.a0)
     h_dis = discrete_frequency_response(fit.b0, fit.a1, fit.a0, fs, f, intersample)
@@ -1297,7 +1187,7 @@ def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_s
     ef, eh = frf.frequency_Hz, frf.response
     am.semilogx(ef, db(eh), ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
     am.semilogx(f, db(h_old), "b-", lw=1.2, label="old model (input model file)")
-    am.semilogx(f, db(h_new), "r-", lw=1.2, label="new model" + (" (kept stiffness)" if keep_stiffness else ""))
+    am.semilogx(f, db(h_new), "r-", lw=1.2, label="new model" + (" (kept stiffness)" if result.keep_stiffness else ""))
     am.semilogx(f, db(h_dis), "r:", lw=1.0, label=f"new model as sampled ({intersample})")
     am.set_ylabel(f"magnitude [dB re 1 {mag_unit}]")
     am.legend(fontsize=8)
@@ -1310,7 +1200,24 @@ def _identify_figures(run, model, fit: Fit, rec, val, resid, intersample, keep_s
     for a in (am, ap):
         a.grid(True, which="both", alpha=0.3)
     am.set_title("Bode plot: old vs new model (Fig. 6.14)")
-    run.add_figure(fig, "bode", "Bode plot",
-                   "Magnitude (dB of m/V) and phase of the old model (eq. 6.2 form, the input model) and the "
-                   "identified one, with the measured frequency response (H1 estimate; phase where coherence > 0.5). "
-                   "The dotted line is the identified model as seen through the sampling (hold and sampling delay).")
+    return FigureItem("bode", "Bode plot",
+                      "Magnitude (dB of m/V) and phase of the old model (eq. 6.2 form, the input model) and the "
+                      "identified one, with the measured frequency response (H1 estimate; phase where coherence "
+                      "> 0.5). The dotted line is the identified model as seen through the sampling (hold and "
+                      "sampling delay).", fig)
+
+
+def _figures(result: IdentifyResult) -> list:
+    rec, fit = result.record, result.fit
+    t = rec.time_s - rec.time_s[0]
+    items = [_record_figure("working_fit", "Working data", t, rec.voltage_V, rec.position_m, fit.yhat,
+                            fit.fit_percent, result.generic)]
+    val = result.validation_record
+    if val is not None:
+        yv = val.position_m
+        tv = np.arange(yv.size) / val.sample_rate_Hz
+        items.append(_record_figure("validation_fit", "Validation data", tv, val.voltage_V, yv,
+                                    result.validation_yhat, result.validation_fit_percent, result.generic))
+    items.append(_residual_figure(result.residual_test))
+    items.append(_bode_figure(result))
+    return items

@@ -719,3 +719,132 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
     return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable
 
 
+
+
+# ============================================================================================
+# Identification (nanocal.analysis.identify): the output-error fit's passes over the data
+# ============================================================================================
+# The model is 1/(s^2 + a1 s + a0) sampled as x[k+1] = Phi x[k] + H0 u[k] + H1 u[k+1],
+# y[k] = x[k][0] (nanocal.sim.discretise), with the sensitivities to its parameters propagated
+# alongside. Plain loops rather than BLAS: on a busy machine a multithreaded BLAS call on a long
+# vector can cost milliseconds, which would dominate a fit that needs only a few passes.
+
+
+@njit(cache=True)
+def _simulate_kernel(u, Phi, H0, H1, dPhi, dH0, dH1):
+    """X[:, 0] = response from rest; X[:, 1 + j] = its derivative w.r.t. parameter j of dPhi."""
+    n = u.shape[0]
+    p = dPhi.shape[0]
+    X = np.empty((n, 1 + p))
+    x0 = 0.0
+    x1 = 0.0
+    s = np.zeros((p, 2))
+    for k in range(n):
+        X[k, 0] = x0
+        for j in range(p):
+            X[k, 1 + j] = s[j, 0]
+        uk = u[k]
+        un = u[k + 1] if k + 1 < n else u[n - 1]
+        for j in range(p):
+            s0 = (Phi[0, 0] * s[j, 0] + Phi[0, 1] * s[j, 1] + dPhi[j, 0, 0] * x0 + dPhi[j, 0, 1] * x1
+                  + dH0[j, 0] * uk + dH1[j, 0] * un)
+            s1 = (Phi[1, 0] * s[j, 0] + Phi[1, 1] * s[j, 1] + dPhi[j, 1, 0] * x0 + dPhi[j, 1, 1] * x1
+                  + dH0[j, 1] * uk + dH1[j, 1] * un)
+            s[j, 0] = s0
+            s[j, 1] = s1
+        n0 = Phi[0, 0] * x0 + Phi[0, 1] * x1 + H0[0] * uk + H1[0] * un
+        n1 = Phi[1, 0] * x0 + Phi[1, 1] * x1 + H0[1] * uk + H1[1] * un
+        x0 = n0
+        x1 = n1
+    return X
+
+
+@njit(cache=True)
+def _gram_kernel(X, y):
+    """X^T X, X^T y, column sums of X, sum of y."""
+    n, q = X.shape
+    XtX = np.zeros((q, q))
+    Xty = np.zeros(q)
+    sx = np.zeros(q)
+    sy = 0.0
+    for t in range(n):
+        yt = y[t]
+        sy += yt
+        for i in range(q):
+            xi = X[t, i]
+            sx[i] += xi
+            Xty[i] += xi * yt
+            for j in range(i, q):
+                XtX[i, j] += xi * X[t, j]
+    for i in range(q):
+        for j in range(i):
+            XtX[i, j] = XtX[j, i]
+    return XtX, Xty, sx, sy
+
+
+@njit(cache=True)
+def _residual_kernel(X, y, w0, c):
+    """r = y - w0 X[:, 0] - c, with r^T r, X^T r and the sum of r."""
+    n, q = X.shape
+    r = np.empty(n)
+    Xtr = np.zeros(q)
+    rr = 0.0
+    sr = 0.0
+    for t in range(n):
+        rt = y[t] - w0 * X[t, 0] - c
+        r[t] = rt
+        rr += rt * rt
+        sr += rt
+        for i in range(q):
+            Xtr[i] += X[t, i] * rt
+    return r, rr, Xtr, sr
+
+
+# ============================================================================================
+# Matrix exponential of small matrices (every discretisation: nanocal.sim.discretise.expm)
+# ============================================================================================
+
+
+@njit(cache=True)
+def _matmul_small(A, B):
+    n, m = A.shape
+    p = B.shape[1]
+    C = np.zeros((n, p))
+    for i in range(n):
+        for k in range(m):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(p):
+                    C[i, j] += a * B[k, j]
+    return C
+
+
+@njit(cache=True)
+def expm_small(A):
+    """exp(A) of a small dense matrix: scaling and squaring of the Taylor series (||A/2^s||_1 <= 1).
+
+    Compiled, with no BLAS call: a 12x12 block costs ~0.1 ms where a threaded BLAS behind
+    scipy.linalg.expm can cost ~10 ms on a loaded machine (identification calls it per iteration).
+    """
+    n = A.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(A[i, j])
+        norm = max(norm, col)
+    sq = 0
+    while norm > 1.0 and sq < 1000:
+        norm *= 0.5
+        sq += 1
+    As = A * (0.5**sq)
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 40):
+        term = _matmul_small(term, As) / k
+        E += term
+        if np.max(np.abs(term)) <= 1e-18 * np.max(np.abs(E)):
+            break
+    for _ in range(sq):
+        E = _matmul_small(E, E)
+    return E

@@ -1,0 +1,147 @@
+"""`nanocal identify`: the linear model from an open-loop working record (section 6.3).
+
+``run`` reads the working (and validation) record, calls nanocal.analysis.identify.identify,
+writes the identified model file and the report folder, and returns the ``--json`` dict.
+``report_sections`` puts an identification's texts, warnings, tables and figures into a report;
+``calibrate`` reuses it for its identification stage.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from nanocal.commands._common import command, model_input, read_records
+from nanocal.errors import InputError
+from nanocal.progress import Progress, notify
+
+__all__ = ["report_sections", "run"]
+
+
+@command()
+def run(
+    *,
+    working: Path,
+    validation: Path | None,
+    keep_stiffness: bool,
+    out: Path | None,
+    intersample: str,
+    generic: bool,
+    mat_columns: str | None,
+    model_file: Path | None,
+    report_dir: Path | None,
+    argv: list[str],
+    offset: bool = False,
+    keep_law: bool = False,
+    progress: Progress | None = None,
+) -> dict:
+    """Identify the linear model from ``working`` (checked on ``validation``); write the model file
+    (the input model with its linear part replaced; ``out`` or the report folder) and the report.
+
+    The identified model's plant spring is linear (k x) unless ``keep_law`` (see
+    nanocal.analysis.identify.identify)."""
+    from nanocal.analysis.identify import check_intersample, identify
+    from nanocal.report.run import Run
+
+    intersample = check_intersample(str(getattr(intersample, "value", intersample)))
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    notify(progress, "identify: reading the records", 0.0)
+    files = [Path(working)] + ([Path(validation)] if validation is not None else [])
+    recs = read_records(files, "open", generic=generic, mat_columns=mat_columns)
+    model, model_inputs = model_input(model_file)
+    options = dict(working=str(working), validation=None if validation is None else str(validation),
+                   keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
+                   keep_law=keep_law, out=None if out is None else str(out))
+    report = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
+                 inputs=files + model_inputs, options=options, outputs=[("--out", out)])
+    with report:
+        notify(progress, "identify: fitting the model", 0.1)
+        result = identify(recs[0], model, recs[1] if validation is not None else None, intersample=intersample,
+                          generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law)
+        notify(progress, "identify: writing the report", 0.7)
+        results = result.to_dict()
+        results["model_file"] = str(_save_model(report, result.model, out))
+        report_sections(report, result)
+        report.results = {k: v for k, v in results.items() if k not in ("report", "warnings")}
+        folder = report.finish()
+    notify(progress, "identify: done", 1.0)
+    return dict(results, report=str(folder), warnings=list(report.warnings))
+
+
+def _save_model(run, model, out: Path | None) -> Path:
+    """Write the identified model to ``out`` or into the report; the path it will have."""
+    if out is not None:
+        model.save(out)
+        run.add_output(out, "identified stage model")
+        return Path(out)
+    model.save(run.path_for("identified_model.toml"))
+    run.add_output(run.path_for("identified_model.toml"), "identified stage model")
+    return run.final_path_for("identified_model.toml")
+
+
+def report_sections(run, result) -> None:
+    """An identification (nanocal.analysis.identify.IdentifyResult) in a report: notes on the
+    model update and the physical values, the warnings, the tables and the figures."""
+    warnings = result.warnings_by_topic
+    if "start" in warnings:
+        run.add_warning(warnings["start"])
+    _model_notes(run, result)
+    if "model" in warnings:
+        run.add_warning(warnings["model"])
+    phys = result.physical
+    if result.generic:
+        run.add_text(
+            "Note on the physical values",
+            f"--generic: the record is not from the rig, but the physical values m = kf kd / b0, c = a1 m, "
+            f"k = a0 m use the model's kf kd = {phys.gain_N_per_V:.6g} N/V; they mean a stage only if that "
+            "force constant applies.",
+        )
+    if result.keep_stiffness:
+        run.add_text("Kept stiffness", f"k = {phys.stiffness_N_per_m:.6g} N/m is the input model's; m and c were "
+                                       "estimated with k fixed (section 6.3, Fig. 6.13).")
+    if "residuals" in warnings:
+        run.add_warning(warnings["residuals"])
+    _tables(run, result)
+    for item in result.figures():
+        run.add_figure(item.figure, item.name, item.title, item.caption)
+
+
+def _model_notes(run, result) -> None:
+    """How the identified model's plant spring came about."""
+    if result.spring_linearised:
+        run.add_text("Spring", "--generic: the identified model's plant spring is linear (k x); the rig's "
+                               "flexure law does not apply to another system." if result.generic else
+                     "The identified model's plant spring is linear (k x): a second-order fit does not estimate "
+                     "the force law's errorL/errorN, which the model keeps for the feedforward only (tune them "
+                     "with nanocal tune-feedforward, or keep the input model's law as the spring with --keep-law).")
+    if result.law_errorL_shift_N_per_m is not None:
+        run.add_text(
+            "Stiffness and the force law",
+            "The model's plant spring is the force law (eq. 5.3): errorL of both directions was moved by "
+            f"{result.law_errorL_shift_N_per_m:+.6g} N/m "
+            "so that the law's small-signal stiffness equals the identified k (the asymmetry and errorN are "
+            "kept; tune them with nanocal tune-feedforward).",
+        )
+
+
+def _tables(run, result) -> None:
+    fit, phys, u = result.fit, result.physical, result.uncertainty
+    rows = [
+        ["b0 [m/(V s^2) or output/(input s^2)]", fit.b0, u["b0"]],
+        ["a1 [1/s]", fit.a1, u["a1"]],
+        ["a0 [1/s^2]", fit.a0, u["a0"]],
+        ["mass m [kg]", phys.mass_kg, u["mass_kg"]],
+        ["damping c [N s/m]", phys.damping_Ns_per_m, u["damping_Ns_per_m"]],
+        ["stiffness k [N/m]" + (" (kept)" if phys.stiffness_fixed else ""), phys.stiffness_N_per_m,
+         u["stiffness_N_per_m"]],
+        ["natural frequency [Hz]", fit.natural_frequency_Hz, float("nan")],
+        ["damping ratio", fit.damping_ratio, float("nan")],
+    ]
+    run.add_table(
+        "Identified model X(s)/V(s) = b0 / (s^2 + a1 s + a0) = kf kd / (m s^2 + c s + k)",
+        ["parameter", "estimate", "standard deviation"], rows,
+        note=f"output-error fit, intersample {fit.intersample}, kf kd = {phys.gain_N_per_V:.6g} N/V",
+    )
+    fp = result.fit_percent
+    run.add_table("Fit (MATLAB compare)", ["record", "fit [%]"],
+                  [["working", fp["working"]], ["validation", fp["validation"] if fp["validation"] is not None else "-"]])
