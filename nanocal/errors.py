@@ -19,9 +19,9 @@ class InputError(NanocalError):
 
     exit_code = 2
 
-    def __init__(self, message: str, *, parameter: str | None = None) -> None:
+    def __init__(self, message: str, *, parameter: str | tuple[str, ...] | None = None) -> None:
         super().__init__(message)
-        self.parameter = parameter
+        self.parameter = parameter  # the parameter (or parameters) the message names
 
 
 class Failure(NanocalError):

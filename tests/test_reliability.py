@@ -1032,7 +1032,9 @@ def test_rerun_of_an_untrusted_record_writes_nowhere_else(tmp_path, monkeypatch)
     meta = {"argv": ["nanocal", "simulate", "--duration", "1", "--out", str(victim / "precious.csv"),
                      f"--report-dir={victim / 'rep'}", "--json"],
             "command": "simulate", "cwd": str(victim), "inputs": [], "results": {"data_file": "x"},
-            "complete": True, "report_dir": str(victim / "rep")}
+            "complete": True, "report_dir": str(victim / "rep"),
+            "call": {"command": "simulate", "arguments": {"duration": 1.0, "out": str(victim / "precious.csv"),
+                                                          "report_dir": str(victim / "rep")}}}
     (tmp_path / "evil.json").write_text(json.dumps(meta))
     monkeypatch.chdir(tmp_path)
     out = rerun_command(run_json=tmp_path / "evil.json", report_dir=Path("safe"), argv=[])
@@ -1044,7 +1046,8 @@ def test_rerun_of_an_untrusted_record_writes_nowhere_else(tmp_path, monkeypatch)
 
 def test_rerun_failure_of_the_recorded_command_is_an_input_error(tmp_path, monkeypatch):
     meta = {"argv": ["nanocal", "simulate", "--duration", "-1", "--out", "x.csv"], "command": "simulate",
-            "cwd": str(tmp_path), "inputs": [], "results": {}, "complete": True}
+            "cwd": str(tmp_path), "inputs": [], "results": {}, "complete": True,
+            "call": {"command": "simulate", "arguments": {"duration": -1.0, "out": "x.csv"}}}
     (tmp_path / "r.json").write_text(json.dumps(meta))
     monkeypatch.chdir(tmp_path)
     with pytest.raises(InputError, match="refused now: --duration must be > 0 s"):

@@ -181,3 +181,151 @@ def fit_feedforward(records, model: StageModel, start_law: ForceLaw | None = Non
 
 
 STANDARD_TARGETS_M = (1e-4, -1e-4, 5e-4, -5e-4, 8e-4, -8e-4, 1e-3, -1e-3)
+
+
+# ---- tuning: the model update and the step errors before and after ------------------------------
+
+
+def tuned_model(start: StageModel, fit: FeedforwardFit) -> StageModel:
+    """The start model with the tuned law (eq. 5.3 per direction), which is also the plant's spring."""
+    return start.replace(force_law=fit.law(start.force_law), spring="law")
+
+
+def simulate_steps(truth: StageModel, controller_model: StageModel, targets_m, *, rise_s: float, duration_s: float,
+                   seed: int, progress=None) -> list:
+    """Closed-loop s-curve steps to each target: the plant ``truth``, the controller of ``controller_model``.
+
+    Returns the ClosedLoopResults; an unstable loop is a Failure naming the step.
+    """
+    from nanocal.progress import notify
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
+
+    out = []
+    for i, t in enumerate(targets_m):
+        notify(progress, f"step to {t * 1e3:+g} mm", i / max(len(targets_m), 1))
+        res = simulate_closed_loop(truth, step_references(t, rise_s, duration_s, truth.rig.sample_rate_Hz),
+                                   controller_model=controller_model, seed=seed + i)
+        require_stable(res, f"the step to {t * 1e3:g} mm")
+        out.append(res)
+    notify(progress, "steps done", 1.0)
+    return out
+
+
+def step_errors(results, targets_m) -> dict[str, float]:
+    """{target key: max transient error [% of target]} of simulated steps (Table 5.1's figure)."""
+    from nanocal.analysis.metrics import max_transient_error_percent, target_key
+
+    return {target_key(t): max_transient_error_percent(r.reference_m, r.position_m, t) for t, r in zip(targets_m, results)}
+
+
+def record_step_errors(records) -> dict[str, float]:
+    """The same figure of measured step records, each record's target being its final reference."""
+    from nanocal.analysis.metrics import max_transient_error_percent, target_key
+
+    out = {}
+    for rec in records:
+        t = float(rec.reference_m[-1])
+        out[target_key(t)] = max_transient_error_percent(rec.reference_m, rec.position_m, t)
+    return out
+
+
+def _law_dict(law: ForceLaw) -> dict:
+    return {"positive": {"errorL": law.positive.errorL_N_per_m, "errorN": law.positive.errorN},
+            "negative": {"errorL": law.negative.errorL_N_per_m, "errorN": law.negative.errorN}}
+
+
+def _side_dict(est: SideEstimate | None) -> dict | None:
+    if est is None:
+        return None
+    d = {"errorL": est.errorL_N_per_m, "errorN": est.errorN,
+         "uncertainty": {"errorL": est.sd_errorL, "errorN": est.sd_errorN},
+         "records": est.records, "residuals_N": est.residuals_N, "errorN_identifiable": est.errorN_identifiable}
+    if est.statement:
+        d["statement"] = est.statement
+    return d
+
+
+@dataclass(frozen=True)
+class FeedforwardResult:
+    """errorL/errorN per direction; ``model`` is the start model with the tuned law."""
+
+    fit: FeedforwardFit
+    start: StageModel
+    model: StageModel
+    before: dict
+    after: dict
+    after_is: str
+    truth: StageModel | None = None
+
+    def to_dict(self) -> dict:
+        """The keys of `nanocal tune-feedforward --json` (the command fills in model_file and report)."""
+        from nanocal import flexure
+
+        res = {
+            "positive": _side_dict(self.fit.positive),
+            "negative": _side_dict(self.fit.negative),
+            "max_transient_error_percent": {"before": dict(self.before), "after": dict(self.after)},
+            "after_is": self.after_is,
+            "law_used": _law_dict(self.model.force_law),
+            "settled_points": [{"record": p.source, "target_m": p.target_m, "position_m": p.position_m,
+                                "force_N": p.force_N, "force_se_N": p.force_se_N, "hold_s": p.hold_s}
+                               for p in self.fit.points],
+        }
+        if self.truth is not None:
+            res["truth"] = _law_dict(self.truth.force_law)
+        res["model_file"] = None
+        res["actuator_range_m"] = flexure.range_report(self.model, "model")["actuator_range_m"]
+        return res
+
+    def figures(self) -> list:
+        return [force_law_figure(self.fit, self.start, self.model)]
+
+
+def tune_feedforward(step_records, model: StageModel, *, rise_s: float = 0.1, duration_s: float = 1.5,
+                     seed: int = 0) -> FeedforwardResult:
+    """errorL [N/m] and errorN of eq. 5.3 per direction from settled closed-loop step records.
+
+    ``before`` is each record's max transient error; ``after`` is predicted by simulating the same
+    steps with the tuned law as plant and in the controller (there is no rig to re-run them on).
+    """
+    from nanocal.errors import InputError
+
+    records = list(step_records)
+    for rec in records:
+        if not rec.has_column("reference_m"):
+            raise InputError(f"{rec.path or rec.source}: column 'reference_m' is missing; tuning the feedforward "
+                             "needs closed-loop step records")
+    fit = fit_feedforward(records, model)
+    if fit.positive is None and fit.negative is None:
+        raise InputError("no settled step in either direction")
+    tuned = tuned_model(model, fit)
+    targets = [float(r.reference_m[-1]) for r in records]
+    after = step_errors(simulate_steps(tuned, tuned, targets, rise_s=rise_s, duration_s=duration_s, seed=seed), targets)
+    return FeedforwardResult(fit, model, tuned, record_step_errors(records), after,
+                             "predicted by simulating the tuned model")
+
+
+def force_law_figure(fit: FeedforwardFit, start: StageModel, tuned: StageModel):
+    """The law before and after tuning with each record's settled force (Fig. 5.16)."""
+    from nanocal import flexure
+    from nanocal.plotting import FigureItem, new_figure
+
+    x = np.linspace(-1.1e-3, 1.1e-3, 441)
+    fig, (a1, a2) = new_figure(2, 1, figsize=(8, 7), sharex=True)
+    a1.plot(x * 1e3, np.abs(flexure.elastic_force(x, start.flexure, start.force_law)), "--", label="before")
+    a1.plot(x * 1e3, np.abs(flexure.elastic_force(x, tuned.flexure, tuned.force_law)), "-", label="after (tuned)")
+    px = np.array([p.position_m for p in fit.points])
+    pf = np.array([p.force_N for p in fit.points])
+    a1.plot(px * 1e3, np.abs(pf), "ko", label="settled records")
+    a1.set_ylabel("|force| [N]")
+    a1.set_title("Force law before and after tuning (Fig. 5.16)")
+    a1.legend()
+    a1.grid(True, alpha=0.3)
+    a2.plot(px * 1e3, pf - flexure.elastic_force(px, start.flexure, start.force_law), "s", label="before")
+    a2.plot(px * 1e3, pf - flexure.elastic_force(px, tuned.flexure, tuned.force_law), "o", label="after")
+    a2.axhline(0, color="k", lw=0.6)
+    a2.set_xlabel("settled position [mm]")
+    a2.set_ylabel("measured - law [N]")
+    a2.legend()
+    a2.grid(True, alpha=0.3)
+    return FigureItem("force_law", "Force law", "The law before and after tuning with the settled force of each record.", fig)

@@ -90,6 +90,23 @@ def _argv() -> list[str]:
     return ["nanocal", *sys.argv[1:]]
 
 
+def _floats(text: str | None, option: str, what: str = "numbers") -> list[float] | None:
+    """A comma-separated option ("0.5,-0.5") as floats; the error names the option."""
+    import math
+
+    from nanocal.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        values = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise InputError(f"{option} must be {what} separated by commas, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise InputError(f"{option} must be finite {what} separated by commas, got {text!r}")
+    return values
+
+
 # ---- range ---------------------------------------------------------------------------------
 class LawChoice(str, Enum):
     model = "model"
@@ -108,9 +125,9 @@ def range_cmd(
 ) -> None:
     """Motion range [m]: stress-limited (eq. 3.14, 30 % safety) and actuator-limited (133.8 N continuous, 445 N peak)."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import range as cmd
 
-    results = pipeline.range_command(law=law.value, model_file=model, report_dir=report_dir, argv=_argv())
+    results = cmd.run(law=law.value, model_file=model, report_dir=report_dir, argv=_argv())
     _emit(results, as_json, "range")
 
 
@@ -148,12 +165,12 @@ def simulate_cmd(
 ) -> None:
     """Write an open-loop record (time_s, voltage_V, position_m) of the model on the simulated rig."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import simulate as cmd
 
-    results = pipeline.simulate_command(
+    results = cmd.run(
         out=out, signal=signal.value, duration=duration, amplitude=amplitude, f0=f0, f1=f1, rate=rate,
         direction=direction, frequency=frequency, order=order, bit_period=bit_period, periods=periods,
-        levels=levels, dwell=dwell, ideal=ideal, intersample=intersample.value, model_file=model,
+        levels=_floats(levels, "--levels"), dwell=dwell, ideal=ideal, intersample=intersample.value, model_file=model,
         seed=seed, report_dir=report_dir, argv=_argv(),
     )
     _emit(results, as_json, "simulate")
@@ -176,9 +193,9 @@ def check_cmd(
 ) -> None:
     """Validate a data record against the file rules and summarise it (rate [Hz], duration [s], ranges)."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import check as cmd
 
-    results = pipeline.check_command(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
+    results = cmd.run(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
     _emit(results, as_json, "check")
 
 
@@ -229,9 +246,9 @@ def step_cmd(
 ) -> None:
     """A closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5 (errors in m and % of target)."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import step as cmd
 
-    results = pipeline.step_command(
+    results = cmd.run(
         target=target, rise=rise, duration=duration, start=start, law=law.value, feedforward=_val(feedforward),
         velocity=_val(velocity), newton_gain=newton_gain, newton_stiffness=_val(newton_stiffness), kp=kp, ki=ki,
         kd=kd, rate_limit=rate_limit, ideal=ideal, out=out, model_file=model, seed=seed, report_dir=report_dir,
@@ -260,10 +277,10 @@ def tune_pid_cmd(
 ) -> None:
     """Ziegler-Nichols PID tuning: find Ku [Table 4.2 units] and Tu [s] of the P-only loop, then apply a rule."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import tune_pid as cmd
 
-    results = pipeline.tune_pid_command(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
-                                        out=out, model_file=model, report_dir=report_dir, argv=_argv())
+    results = cmd.run(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
+                     out=out, model_file=model, report_dir=report_dir, argv=_argv())
     _emit(results, as_json, "tune_pid")
 
 
@@ -287,13 +304,16 @@ def tune_feedforward_cmd(
 ) -> None:
     """Estimate errorL [N/m] and errorN of eq. 5.3 for each direction from settled step tests."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import tune_feedforward as cmd
 
-    results = pipeline.tune_feedforward_command(
-        files=list(files or []), simulate=simulate, rig_file=rig, law=law.value, targets=targets, rise=rise,
-        duration=duration, out=out, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-        report_dir=report_dir, argv=_argv(),
-    )
+    with progress_bar("step tests") as progress:
+        results = cmd.run(
+            files=list(files or []), simulate=simulate, rig_file=rig, law=law.value,
+            targets=_floats(targets, "--targets", "distances in metres"), rise=rise, duration=duration, out=out,
+            generic=generic, mat_columns=mat_columns, model_file=model, seed=seed, report_dir=report_dir,
+            argv=_argv(), progress=progress,
+        )
     _emit(results, as_json, "tune_feedforward")
 
 
@@ -316,11 +336,11 @@ def cross_coupling_cmd(
 ) -> None:
     """Cross-axis coupling (chapter 7): x force [N] against the y displacement [m], beside eq. 7.5."""
     _finite(locals())
-    from nanocal.commands import pipeline
+    from nanocal.commands import cross_coupling as cmd
 
-    results = pipeline.cross_coupling_command(
-        files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=x_targets,
-        y_values=y_values, duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+    results = cmd.run(
+        files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=_floats(x_targets, "--x-targets", "distances in metres"),
+        y_values=_floats(y_values, "--y-values", "displacements in metres"), duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
     )
     _emit(results, as_json, "cross_coupling")
@@ -351,9 +371,9 @@ def chirp_test_cmd(
 ) -> None:
     """Variable-frequency sine test (chapter 6): record, FRF [m/V or m/m] with coherence, resonances [Hz]."""
     _finite(locals())
-    from nanocal.commands import excitation
+    from nanocal.commands import chirp_test as cmd
 
-    results = excitation.chirp_test_command(
+    results = cmd.run(
         measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
         out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
@@ -379,9 +399,9 @@ def prbs_test_cmd(
 ) -> None:
     """Open-loop maximum-length PRBS test: record, FRF [m/V] with coherence, resonances [Hz]."""
     _finite(locals())
-    from nanocal.commands import excitation
+    from nanocal.commands import prbs_test as cmd
 
-    results = excitation.prbs_test_command(
+    results = cmd.run(
         measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
         export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
         report_dir=report_dir, argv=_argv(),
@@ -407,13 +427,15 @@ def identify_cmd(
 ) -> None:
     """Identify b0/(s^2 + a1 s + a0) [m/V] by output error; physical m [kg], c [N s/m], k [N/m] through kf kd."""
     _finite(locals())
-    from nanocal.analysis import identify
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import identify as cmd
 
-    results = identify.identify_command(
-        working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
-        intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
-        report_dir=report_dir, argv=_argv(), offset=offset, keep_law=keep_law,
-    )
+    with progress_bar("identify") as progress:
+        results = cmd.run(
+            working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
+            intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
+            report_dir=report_dir, argv=_argv(), offset=offset, keep_law=keep_law, progress=progress,
+        )
     _emit(results, as_json, "identify")
 
 
@@ -432,12 +454,14 @@ def diagnose_cmd(
 ) -> None:
     """Where do model and measurement disagree, which effect is missing (CONTRACT vocabulary), and how much does adding it close the gap (fit %)."""
     _finite(locals())
-    from nanocal.analysis import diagnose
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import diagnose as cmd
 
-    results = diagnose.diagnose_command(
-        files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
-        model_file=model, max_effects=max_effects, report_dir=report_dir, argv=_argv(),
-    )
+    with progress_bar("diagnose") as progress:
+        results = cmd.run(
+            files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
+            model_file=model, max_effects=max_effects, report_dir=report_dir, argv=_argv(), progress=progress,
+        )
     _emit(results, as_json, "diagnose")
 
 
@@ -456,11 +480,13 @@ def calibrate_cmd(
 ) -> None:
     """The whole calibration: PRBS + chirp -> identify -> tune-pid -> steps -> tune-feedforward -> closed-loop chirp -> diagnose -> final model."""
     _finite(locals())
-    from nanocal.commands import calibrate
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import calibrate as cmd
 
-    results = calibrate.calibrate_command(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
-                                          rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir,
-                                          argv=_argv())
+    with progress_bar("calibrate") as progress:
+        results = cmd.run(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
+                          rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir, argv=_argv(),
+                          progress=progress)
     _emit(results, as_json, "calibrate")
 
 
@@ -472,9 +498,11 @@ def bench_cmd(
     as_json: bool = JsonOpt,
 ) -> None:
     """Speed against the peers in one run: times [s], ratio = peer / nanocal (> 1: nanocal faster), agreement."""
-    from nanocal.commands import bench
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import bench as cmd
 
-    results = bench.bench_command(quick=quick, report_dir=report_dir, argv=_argv())
+    with progress_bar("bench") as progress:
+        results = cmd.run(quick=quick, report_dir=report_dir, argv=_argv(), progress=progress)
     _emit(results, as_json, "bench")
 
 

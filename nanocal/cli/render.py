@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from nanocal.commands.bench import _fmt, _fmt_s, _notes
-from nanocal.commands.calibrate import PARAM_ROWS, _fmt_param
+from nanocal.commands.calibrate import _fmt_param
+from nanocal.workflows.calibrate import PARAM_ROWS
 
 def render_calibrate(console, r: dict) -> None:
     t, rec = r.get("truth"), r["recovered"]
@@ -32,10 +32,15 @@ def render_calibrate(console, r: dict) -> None:
     console.print(f"report: {r['report']}")
 
 
+def _fmt(v: float | None, spec: str = ".3g") -> str:
+    return "—" if v is None else format(v, spec)
+
+
 def render_bench(console, results: dict) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    from rich.markup import escape
+    from nanocal.workflows.bench import case_notes, format_seconds as _fmt_s
 
     table = Table(title="nanocal bench" + (" (quick)" if results.get("quick") else ""))
     for col, justify in [("case", "left"), ("nanocal [s]", "right"), ("peer", "left"), ("peer [s]", "right"),
@@ -50,7 +55,7 @@ def render_bench(console, results: dict) -> None:
             "—" if met is None else ("[green]yes[/green]" if met else "[red]NO[/red]"),
         )
     console.print(table)
-    for n in _notes(results["cases"]):
+    for n in case_notes(results["cases"]):
         console.print(f"note: {escape(n)}")
     if "report" in results:
         console.print(f"report: {escape(str(results['report']))}")

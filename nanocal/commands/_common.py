@@ -56,35 +56,79 @@ PARAMETER_FLAGS: dict[str, str] = {
     "rig_mass_kg": "--rig-mass",
     "rig_damping_Ns_per_m": "--rig-damping",
     "rig_resonance_Hz": "--rig-resonance",
+    "data": "--data",
+    "rig": "--rig",
+    # base layer (signals, records, flexure)
+    "amplitude": "--amplitude",
+    "f_min_Hz": "--f0",
+    "f_max_Hz": "--f1",
+    "levels": "--levels",
+    "max_rate": "--rate-limit",
+    "law_name": "--law",
+    "generic": "--generic",
+    "mat_columns": "--mat-columns",
+    "columns": "--columns",
+    "time_unit": "--time-unit",
+    "window": "--window",
+    "detrend": "--detrend",
 }
 
 
 def reword(exc: InputError, flags: dict[str, str]) -> InputError:
-    """The same error with its library parameter name replaced by the CLI option (if it has one)."""
-    name = exc.parameter
-    if not name or name not in flags:
+    """The same error with its library parameter names replaced by the CLI options (if they have one)."""
+    import re
+
+    names = exc.parameter if isinstance(exc.parameter, tuple) else (exc.parameter,)
+    names = [n for n in names if n and n in flags]
+    if not names:
         return exc
     text = str(exc)
-    new = InputError(text.replace(name, flags[name], 1) if name in text else f"{flags[name]}: {text}")
+    for name in names:
+        # the name as a word of its own, never inside a path or file name ("generic_dir/generic.csv")
+        pattern = rf"(?<![\w.\\-])(?<![A-Za-z_]/){re.escape(name)}(?!\w|\.\w|/)"
+        if re.search(pattern, text):
+            text = re.sub(pattern, flags[name], text, count=1)
+        else:
+            text = f"{flags[name]}: {text}"
+    new = InputError(text)
     new.__cause__ = exc.__cause__
     return new
 
 
+#: arguments of a command's run that are not part of what it computes (not recorded for a re-run)
+UNRECORDED_ARGUMENTS = ("argv", "progress")
+
+
 def command(extra_flags: dict[str, str] | None = None) -> Callable:
-    """Decorator of a command's ``run``: library InputErrors leave it worded for the CLI."""
+    """Decorator of a command's ``run`` (keyword arguments only).
+
+    Library InputErrors leave it worded for the CLI, and the call (the command's name and its
+    arguments) is recorded in the run.json of the report it writes, so that ``nanocal rerun``
+    replays it through this layer.
+    """
     flags = {**PARAMETER_FLAGS, **(extra_flags or {})}
 
     def wrap(fn: Callable) -> Callable:
+        name = fn.__module__.rpartition(".")[2].replace("_", "-")
+
         @functools.wraps(fn)
-        def run(*args, **kwargs):
+        def run(**kwargs):
+            from nanocal.fileio import to_jsonable
+            from nanocal.report.run import CALL
+
+            args = {k: v for k, v in kwargs.items() if k not in UNRECORDED_ARGUMENTS}
+            token = CALL.set({"command": name, "arguments": to_jsonable(args)})
             try:
-                return fn(*args, **kwargs)
+                return fn(**kwargs)
             except InputError as exc:
                 new = reword(exc, flags)
                 if new is exc:
                     raise
                 raise new from None
+            finally:
+                CALL.reset(token)
 
+        run.command_name = name
         return run
 
     return wrap

@@ -6,12 +6,13 @@
    the results) and refuses it (InputError, exit 2) if it is not a complete nanocal run record;
 2. checks that every recorded input still exists with the recorded SHA-256 (InputError naming the
    file that is missing or has changed);
-3. re-executes the recorded command line in-process through ``nanocal.cli.main`` inside a new
-   folder (``--report-dir`` or ``reports/<UTC time>-rerun-<id>/``): the re-run's report is its
-   ``report/`` sub-folder and every output the command line names (``--out``, ``--export-only``)
-   gets the same file name inside the new folder, so nothing is overwritten and nothing is written
-   outside it (the command runs with the new folder as its working directory; the inputs are
-   passed by absolute path);
+3. replays the recorded call (``call`` in run.json: the command and its arguments, as the command
+   layer received them) in-process through that command's ``run`` inside a new folder
+   (``--report-dir`` or ``reports/<UTC time>-rerun-<id>/``): the re-run's report is its
+   ``report/`` sub-folder and every output the call names (``out``, ``export_only``) gets the same
+   file name inside the new folder, so nothing is overwritten and nothing is written outside it
+   (the inputs are passed by absolute path; the working directory is not changed). A refusal of the
+   replayed command (InputError) is a refusal of the re-run; any other failure is a Failure;
 4. compares the new results and output files with the recorded ones: numbers equal within 1e-12
    relative, everything else equal, output files byte-identical (SHA-256), after mapping the old
    output paths onto the new ones. The comparison is written to ``rerun.json`` in the new folder
@@ -24,11 +25,9 @@ never where anything is written.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import math
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -325,21 +324,69 @@ def _remove_if_empty(folder: Path) -> None:
             folder.parent.rmdir()  # only if this run created it and left it empty
 
 
-def _execute(args: list[str], folder: Path) -> tuple[int, str]:
-    """cli.main(args) with the folder as working directory; (exit code, what it wrote to stderr)."""
-    from nanocal import cli
+#: arguments of a call that name files the command writes (replaced by fresh names in the new folder)
+_OUTPUT_ARGUMENTS = ("out", "export_only")
 
-    old_cwd, old_argv = os.getcwd(), sys.argv
-    err = io.StringIO()
+
+def _absolute(value: Any, inputs: dict[str, Path], cwd: Path) -> Any:
+    """An argument with every recorded input path made absolute (relative paths: from the recorded cwd)."""
+    if isinstance(value, list):
+        return [_absolute(v, inputs, cwd) for v in value]
+    if isinstance(value, str) and value:
+        if value in inputs:
+            return str(inputs[value])
+        p = Path(value)
+        if not p.is_absolute() and (cwd / p).exists():
+            return str((cwd / p).absolute())
+    return value
+
+
+def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[str, Path], mapping: dict[str, str],
+              argv: list[str]) -> tuple[Any, dict[str, Any]]:
+    """(the command's run, its keyword arguments) for the re-run inside ``folder``."""
+    import inspect
+
+    from nanocal.commands import COMMANDS, command_module
+
+    call = meta.get("call")
+    if not isinstance(call, dict) or not isinstance(call.get("arguments"), dict):
+        raise InputError(f"{run_json}: no 'call' (the command's arguments) in the run record; it was not written by "
+                         "this nanocal and cannot be re-run")
+    if call.get("command") != meta["command"] or call["command"] not in COMMANDS or call["command"] == "rerun":
+        raise InputError(f"{run_json}: 'call' does not run the recorded command {meta['command']!r}")
+    cwd = _recorded_cwd(meta, run_json)
+    kwargs = {}
+    for key, value in call["arguments"].items():
+        if key in _OUTPUT_ARGUMENTS and isinstance(value, str):
+            kwargs[key] = mapping.get(value, str(folder / _safe_name(value, "output")))
+        else:
+            kwargs[key] = _absolute(value, inputs, cwd)
+    if "out" in kwargs and kwargs["out"] is None and meta["command"] in _DEFAULT_RECORD_COMMANDS \
+            and not kwargs.get("export_only") and not kwargs.get("measured"):
+        recorded = meta["results"].get("data_file")
+        kwargs["out"] = mapping.get(recorded if isinstance(recorded, str) else "", str(folder / "record.csv"))
+    if "report_dir" in kwargs or meta["command"] != "check":
+        kwargs["report_dir"] = str(folder / "report")
+    kwargs["argv"] = ["nanocal", *argv]
+    run = command_module(call["command"]).run
     try:
-        os.chdir(folder)
-        sys.argv = ["nanocal", *args]  # the re-run's run.json records its own command line
-        with contextlib.redirect_stderr(err):
-            code = cli.main(args)
-    finally:
-        sys.argv = old_argv
-        os.chdir(old_cwd)
-    return code, err.getvalue()
+        inspect.signature(run.__wrapped__).bind(**kwargs)
+    except TypeError as exc:
+        raise InputError(f"{run_json}: the recorded call does not fit the command {meta['command']!r} ({exc})") from None
+    return run, kwargs
+
+
+def _execute(run, kwargs: dict[str, Any], run_json: Path, meta: dict[str, Any], folder: Path) -> None:
+    """The replay; a refusal is the re-run's refusal (nothing left behind), a failure a Failure."""
+    from nanocal.errors import NanocalError
+
+    try:
+        run(**kwargs)
+    except InputError as exc:
+        _remove_if_empty(folder)
+        raise InputError(f"{run_json}: the recorded command is refused now: {exc}") from None
+    except NanocalError as exc:
+        raise Failure(f"{run_json}: the re-run of '{meta['command']}' failed: {exc} (see {folder})") from None
 
 
 def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -> dict:
@@ -356,19 +403,14 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
     meta = _load_run_json(run_json)
     inputs = _check_inputs(meta, run_json)
     folder = _new_folder(report_dir)
-    args, mapping = _new_argv(meta, folder, inputs)
+    try:
+        args, mapping = _new_argv(meta, folder, inputs)
+        run, kwargs = _new_call(meta, run_json, folder, inputs, mapping, args)
+    except InputError:
+        _remove_if_empty(folder)
+        raise
     report = folder / "report"
-    code, err = _execute(args, folder)
-    if code != 0:
-        lines = [ln for ln in err.strip().splitlines() if ln.startswith("error:")]
-        reason = lines[-1][len("error:"):].strip() if lines else f"exit code {code}"
-        if code == 130:
-            raise KeyboardInterrupt
-        if code == 2:
-            _remove_if_empty(folder)
-            raise InputError(f"{run_json}: the recorded command is refused now: {reason}")
-        raise Failure(f"{run_json}: the re-run of '{meta['command']}' failed: {reason} (see {folder})")
-    sys.stderr.write(err)  # the re-run's own human output
+    _execute(run, kwargs, run_json, meta, folder)
 
     new_meta = json.loads((report / "run.json").read_text(encoding="utf-8"))
     old_report = meta.get("report_dir")

@@ -26,7 +26,13 @@ from nanocal.errors import InputError
 from nanocal.fileio import _fsync_dir, atomic_write_bytes, atomic_write_text, package_versions, sha256_file, to_jsonable
 from nanocal.plotting import FIGURE_DPI, close_figure
 
-__all__ = ["Run", "Terminated", "install_signal_handlers", "received_signal"]
+__all__ = ["Run", "Terminated", "install_signal_handlers", "received_signal", "CALL"]
+
+import contextvars
+
+#: the command-layer call being run ({"command": name, "arguments": {...}}): recorded in run.json so
+#: that ``nanocal rerun`` can replay it through the command layer (set by commands._common.command)
+CALL: contextvars.ContextVar[dict | None] = contextvars.ContextVar("nanocal_call", default=None)
 
 # Files that Run itself writes into a report folder; callers may not use these names.
 RESERVED_NAMES = ("run.json", "report.html", "INCOMPLETE")
@@ -169,6 +175,7 @@ class Run:
         self.items: list[dict[str, Any]] = []
         self.outputs: list[dict[str, Any]] = []
         self.cwd = Path.cwd()
+        self.call = CALL.get()
         self.finished = False
         self._keep = False  # set when finish() is refused after the work: the partial folder stays
         self._started = _utc_now()
@@ -257,6 +264,23 @@ class Run:
         except OSError as exc:
             raise InputError(f"{what}: cannot create the folder {folder} ({exc.strerror or exc})") from None
 
+    @property
+    def recorded_dir(self) -> Path:
+        """The folder's name in run.json and report.html: its final place, or, for a stage of an
+        enclosing run, the place it will have once the enclosing run is published."""
+        return getattr(self, "_recorded_dir", None) or self.final_dir
+
+    def stage(self, name: str, command: str, **kw: Any) -> "Run":
+        """A report of its own inside this one (``stages/<name>/``), e.g. one stage of calibrate.
+
+        It is written and published inside this run's work folder, and names the place it will have
+        when this run is published (so no path in it has to be rewritten later).
+        """
+        child = Run(command, self.argv, report_dir=self.path_for(f"stages/{name}"), **kw)
+        child._recorded_dir = self.final_dir / "stages" / name
+        child.call = None  # a stage is not a command line of its own: it is re-run with its parent
+        return child
+
     # ---- files ----------------------------------------------------------------------------
 
     def _relative(self, filename: str | Path) -> Path:
@@ -271,14 +295,14 @@ class Run:
         """Where to write ``filename`` now (inside the work folder; sub-folders are created)."""
         rel = self._relative(filename)
         if self.finished:
-            return self.final_dir / rel
+            return self.final_dir / rel  # after finish: where the files are now
         path = self.work_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         return path
 
     def final_path_for(self, filename: str | Path) -> Path:
         """Where ``filename`` will be once the run is finished."""
-        return self.final_dir / self._relative(filename)
+        return self.recorded_dir / self._relative(filename)
 
     def add_figure(self, fig: Any, name: str, title: str, caption: str = "") -> Path:
         """Save ``fig`` as ``<name>.png`` (dpi 110), close it, and show it in the report."""
@@ -347,7 +371,7 @@ class Run:
         except ValueError:
             pass
         else:
-            shown = self.final_dir / rel
+            shown = self.recorded_dir / rel
         try:
             digest = sha256_file(path)
         except OSError:
@@ -362,6 +386,7 @@ class Run:
             "nanocal_version": __version__,
             "command": self.command,
             "argv": list(self.argv),
+            "call": self.call,
             "cwd": str(self.cwd),
             "started_utc": self.started_utc,
             "finished_utc": self.finished_utc,
@@ -369,7 +394,7 @@ class Run:
             "inputs": [dict(i) for i in self.inputs],
             "model": None if self.model is None else _model_dict(self.model),
             "model_file": None if self.model_file is None else str(self.model_file),
-            "report_dir": str(self.final_dir),
+            "report_dir": str(self.recorded_dir),
             "options": self.options,
             "python": platform.python_version(),
             "packages": package_versions(),
@@ -395,7 +420,7 @@ class Run:
                 if it["kind"] == "figure":
                     it = dict(it, png=(self.work_dir / it["file"]).read_bytes())
                 items.append(it)
-            page = render_html(dict(meta, report_dir=str(self.final_dir)), items)
+            page = render_html(dict(meta, report_dir=str(self.recorded_dir)), items)
             atomic_write_text(self.work_dir / "report.html", page)
             atomic_write_text(self.work_dir / "run.json", run_json)  # last: its presence means done
             if os.path.lexists(self.final_dir):

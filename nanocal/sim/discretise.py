@@ -17,9 +17,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["INTERSAMPLE", "input_generator", "split_exponential", "hold_ramp", "sample_matrices"]
+__all__ = ["INTERSAMPLE", "expm", "input_generator", "split_exponential", "hold_ramp", "sample_matrices"]
 
 INTERSAMPLE = ("zoh", "foh")
+
+
+def expm(M: np.ndarray) -> np.ndarray:
+    """exp(M) of a small matrix (compiled Taylor series with scaling and squaring, no BLAS)."""
+    from nanocal.sim.kernels import expm_small
+
+    return expm_small(np.ascontiguousarray(M, dtype=float))
 
 
 def input_generator(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
@@ -40,8 +47,6 @@ def split_exponential(E: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np
 
 def hold_ramp(A: np.ndarray, B: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Phi, G_hold, G_ramp) of dx/dt = A x + B u over a time T >= 0 (T = 0 gives (I, 0, 0))."""
-    from scipy.linalg import expm
-
     A = np.atleast_2d(np.asarray(A, dtype=float))
     n = A.shape[0]
     if T <= 0:

@@ -1,0 +1,87 @@
+"""`nanocal step`: a closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nanocal.commands._common import check_out_path, command, model_input
+from nanocal.errors import InputError
+from nanocal.model import StageModel
+
+
+def controller_overrides(model: StageModel, **overrides) -> StageModel:
+    """The model with the controller options the user gave (None = keep the model's)."""
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    for key in ("kp", "ki", "kd", "newton_gain"):
+        if key in changes and (not np.isfinite(changes[key]) or changes[key] < 0):
+            raise InputError(f"--{key.replace('_', '-')} must be a finite number >= 0, got {changes[key]:g}")
+    return model.with_controller(**changes) if changes else model
+
+
+def step_figure(res, metrics):
+    from nanocal.plotting import FigureItem, new_figure
+
+    t = res.time_s
+    fig, axes = new_figure(4, 1, figsize=(8, 9), sharex=True)
+    axes[0].plot(t, res.reference_m * 1e3, "r-", lw=1, label="reference")
+    axes[0].plot(t, res.position_m * 1e3, "b-", lw=0.8, label="position (encoder)")
+    axes[0].set_ylabel("position [mm]")
+    axes[0].legend()
+    axes[1].plot(t, (res.reference_m - res.position_m) * 1e6, lw=0.8)
+    axes[1].axhline(metrics["max_transient_error_m"] * 1e6, color="k", ls=":", lw=0.8)
+    axes[1].set_ylabel("error [µm]")
+    axes[2].plot(t, res.voltage_V, lw=0.8)
+    axes[2].set_ylabel("voltage_V [V]")
+    axes[3].plot(t, res.velocity_mps * 1e3, "k-", lw=1.0, label="true")
+    axes[3].plot(t, res.velocity_estimate_mps * 1e3, "g-", lw=0.7, label="estimate")
+    axes[3].set_ylabel("velocity [mm/s]")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend()
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    axes[0].set_title(f"Closed-loop step to {metrics['target_m'] * 1e3:g} mm: max transient error "
+                      f"{metrics['max_transient_error_percent']:+.2f} %")
+    return FigureItem("step", "Step response",
+                      "Reference and position, error, command voltage, and velocity (true and estimated).", fig)
+
+
+@command()
+def run(*, target: float, rise: float, duration: float, start: float, law: str, feedforward: str | None,
+        velocity: str | None, newton_gain: float | None, newton_stiffness: str | None, kp: float | None,
+        ki: float | None, kd: float | None, rate_limit: float | None, ideal: bool, out: Path | None,
+        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+    from nanocal import records
+    from nanocal.report.run import Run
+    from nanocal.workflows.rig import step_test
+
+    if out is not None:
+        check_out_path(Path(out))
+    model, inputs = model_input(model_file)
+    model = controller_overrides(model, feedforward=feedforward, velocity=velocity, newton_gain=newton_gain,
+                                 newton_stiffness=newton_stiffness, kp=kp, ki=ki, kd=kd)
+    options = dict(target_m=target, rise_s=rise, duration_s=duration, start_s=start, law=law,
+                   rate_limit_mps=rate_limit, ideal=ideal, controller=model.to_dict()["controller"])
+    r = Run("step", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file, inputs=inputs,
+            options=options, outputs=[("--out", out)])
+    with r:
+        st = step_test(model, target, rise_s=rise, duration_s=duration, start_s=start, law=law, seed=seed,
+                       ideal=ideal, rate_limit_mps=rate_limit)
+        for w in st.warnings:
+            r.add_warning(w)
+        rec = records.record_from_arrays(st.result.to_columns(), kind="closed", source="step record")
+        records.write_record(r.path_for("step.csv"), rec)
+        data_file = r.final_path_for("step.csv")
+        if out is not None:
+            records.write_record(out, rec)
+            r.add_output(out, "closed-loop step record")
+        item = step_figure(st.result, st.metrics)
+        r.add_figure(item.figure, item.name, item.title, item.caption)
+        r.add_table("Step response", ["quantity", "value"], [[k, v] for k, v in st.metrics.items()],
+                    note="errors are reference - position; percentages of |target|")
+        results = dict(st.metrics, law=law, controller=model.to_dict()["controller"],
+                       data_file=str(out if out is not None else data_file))
+        r.results = results
+        folder = r.finish()
+    return dict(results, report=str(folder), warnings=list(r.warnings))

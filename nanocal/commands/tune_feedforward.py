@@ -1,0 +1,101 @@
+"""`nanocal tune-feedforward`: errorL [N/m] and errorN of eq. 5.3 per direction from settled steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nanocal.commands._common import command, model_input, read_records
+from nanocal.errors import InputError
+
+
+def report_sections(run, result) -> None:
+    """The tune-feedforward report: Table 5.1's layout, the estimates, the force law, the range."""
+    d = result.to_dict()
+    before, after = result.before, result.after
+    rows = []
+    for mag in sorted({abs(float(k)) for k in before}):
+        kp, kn = f"{mag:+g}", f"{-mag:+g}"
+        rows.append([mag, before.get(kp), after.get(kp), before.get(kn), after.get(kn)])
+    run.add_table("Max transient error [% of target] (layout of Table 5.1)",
+                  ["|target| [mm]", "before, positive", "after, positive", "before, negative", "after, negative"], rows,
+                  note=f"after: {d['after_is']}; error = reference - position")
+    srows = []
+    for side in ("positive", "negative"):
+        s = d[side]
+        if s is None:
+            srows.append([side, "no records", "", "", ""])
+            continue
+        srows.append([side, s["errorL"], s["uncertainty"]["errorL"],
+                      s["errorN"] if s["errorN"] is not None else "not identifiable",
+                      s["uncertainty"]["errorN"] if s["uncertainty"]["errorN"] is not None else ""])
+    run.add_table("Estimated correction factors (eq. 5.3)", ["direction", "errorL [N/m]", "sd", "errorN", "sd"], srows)
+    for side in ("positive", "negative"):
+        s = d[side]
+        if s is not None and s.get("statement"):
+            run.add_warning(f"{side}: {s['statement']}")
+    for item in result.figures():
+        run.add_figure(item.figure, item.name, item.title, item.caption)
+    rng = d["actuator_range_m"]
+    run.add_table("Actuator-limited range with the tuned law", ["force", "positive [mm]", "negative [mm]"],
+                  [["continuous 133.8 N", rng["continuous"]["positive"] * 1e3, rng["continuous"]["negative"] * 1e3],
+                   ["peak 445 N", rng["peak"]["positive"] * 1e3, rng["peak"]["negative"] * 1e3]])
+
+
+def _check(files, simulate: bool, out: Path | None, rise: float, targets) -> None:
+    if simulate == bool(files):
+        raise InputError("give step-test record FILES or --simulate (not both, not neither)")
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    if not np.isfinite(rise) or rise <= 0:
+        raise InputError(f"--rise must be > 0 s, got {rise:g}")
+    if targets is not None and (not targets or any(not np.isfinite(v) or v == 0 or abs(v) > 0.01 for v in targets)):
+        raise InputError(f"--targets must be non-zero distances within ±0.01 m, got {','.join(map(str, targets))}")
+
+
+@command()
+def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, targets: list[float] | None,
+        rise: float, duration: float, out: Path | None, generic: bool, mat_columns: str | None,
+        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+    from nanocal import records
+    from nanocal.analysis.feedforward import STANDARD_TARGETS_M, tune_feedforward
+    from nanocal.analysis.metrics import target_key
+    from nanocal.model import THEORETICAL_LAW, load, load_or_default
+    from nanocal.report.run import Run
+    from nanocal.workflows.rig import VirtualRig, check_duration
+
+    files = list(files or [])
+    _check(files, simulate, out, rise, targets)
+    model, inputs = model_input(model_file)
+    start = model.replace(force_law=THEORETICAL_LAW) if law == "theoretical" else model
+    truth = None
+    if simulate:
+        truth = load(rig_file) if rig_file is not None else load_or_default(None)
+        if rig_file is not None:
+            inputs.append(Path(rig_file))
+    check_duration(duration, (truth or model).rig.sample_rate_Hz)
+    tlist = (tuple(targets) if targets is not None else STANDARD_TARGETS_M) if simulate else ()
+    r = Run("tune-feedforward", argv, report_dir=report_dir, seed=seed, model=start, model_file=model_file,
+            inputs=inputs + [Path(f) for f in files],
+            options=dict(simulate=simulate, law=law, targets_m=list(tlist), rise_s=rise, duration_s=duration),
+            outputs=[("--out", out)])
+    with r:
+        if simulate:
+            result, recs = VirtualRig(truth, seed).tune_feedforward(start, tlist, rise_s=rise, duration_s=duration,
+                                                                     seed=seed, progress=progress)
+            for t, rec in zip(tlist, recs):
+                records.write_record(r.path_for(f"steps/step_{target_key(t)}mm.csv"), rec)
+        else:
+            recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns)
+            result = tune_feedforward(recs, start, rise_s=rise, duration_s=duration, seed=seed)
+        results = result.to_dict()
+        report_sections(r, result)
+        model_path = Path(out) if out is not None else r.path_for("tuned_model.toml")
+        result.model.save(model_path)
+        results["model_file"] = str(out if out is not None else r.final_path_for("tuned_model.toml"))
+        if out is not None:
+            r.add_output(out, "model with the tuned force law")
+        r.results = results
+        folder = r.finish()
+    return dict(results, report=str(folder))

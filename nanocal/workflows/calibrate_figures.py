@@ -1,0 +1,61 @@
+"""The calibration's own figures: the Bode plot of every stage's model against the measured FRF,
+and the step errors before and after (Table 5.1's analogue). Plain matplotlib Figures."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nanocal.plotting import FigureItem, new_figure
+
+
+def bode_figure(cal) -> FigureItem:
+    """The validation chirp's H1 estimate and the same estimate of each model's simulated response."""
+    from nanocal.analysis.frequency import h1_estimate
+    from nanocal.sim.plant import simulate_open_loop
+
+    rec = cal.records["chirp"]
+    fs = rec.sample_rate_Hz
+    frf = h1_estimate(rec.voltage_V, rec.position_m, fs)
+    f, H = frf.frequency_Hz, frf.response
+    band = (f >= 2.0) & (frf.coherence > 0.9)  # where the chirp excited the stage
+    fig, axes = new_figure(2, 1, figsize=(8, 6.5), sharex=True)
+    axes[0].loglog(f[band], np.abs(H[band]), "k-", lw=1.2, label="measured (H1, validation chirp)")
+    axes[1].semilogx(f[band], np.degrees(np.unwrap(np.angle(H[band]))), "k-", lw=1.2)
+    for (name, m), style in zip(cal.models.items(), ["c:", "b--", "m-.", "y--", "r-"]):
+        if name == "PID tuned":
+            continue
+        ysim = simulate_open_loop(m.with_rig(sample_rate_Hz=fs), rec.voltage_V, ideal=True).position_m
+        Hm = h1_estimate(rec.voltage_V, ysim, fs).response
+        axes[0].loglog(f[band], np.abs(Hm[band]), style, lw=0.9, label=name)
+        axes[1].semilogx(f[band], np.degrees(np.unwrap(np.angle(Hm[band]))), style, lw=0.9)
+    axes[0].set_ylabel("|X/V| [m/V]")
+    axes[1].set_ylabel("phase [deg]")
+    axes[1].set_xlabel("frequency [Hz]")
+    axes[0].legend(fontsize=8)
+    return FigureItem("bode", "Bode: measured FRF and each stage's model",
+                      "The validation chirp's H1 estimate and the same estimate of each model's simulated response to "
+                      "the same input: the theory is off in mass and damping; the diagnosed model has the base-frame "
+                      "mode.", fig)
+
+
+def step_error_figure(cal) -> FigureItem:
+    from nanocal.workflows.calibrate import MAX_STEP_ERROR_PERCENT
+
+    before, after = cal.before, cal.after
+    after_is = "measured on the virtual rig" if cal.virtual else "predicted by the calibrated model (no rig to run them on)"
+    keys = list(before)
+    fig, ax = new_figure(1, 1, figsize=(8, 4))
+    x = np.arange(len(keys))
+    ax.bar(x - 0.2, [before[k] for k in keys], 0.4, label="before (theoretical law)", color="tab:red")
+    ax.bar(x + 0.2, [after.get(k, np.nan) for k in keys], 0.4, label="after (calibrated)", color="tab:green")
+    ax.axhline(MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":")
+    ax.axhline(-MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":")
+    ax.set_xticks(x, [f"{k} mm" for k in keys])
+    ax.set_ylabel("max transient error [% of target]")
+    ax.legend(fontsize=8)
+    return FigureItem("step_errors", "Step tests before and after calibration (Table 5.1 analogue)",
+                      f"Dotted: ±{MAX_STEP_ERROR_PERCENT:g} %. {after_is}.", fig)
+
+
+def figures(cal) -> list[FigureItem]:
+    return [bode_figure(cal), step_error_figure(cal)]

@@ -1,0 +1,383 @@
+"""The rig a calibration talks to: the virtual rig (a truth model on the simulator) or a folder of
+measured records, behind one interface.
+
+``VirtualRig`` runs experiments on the simulator: open-loop records, closed-loop step tests with a
+given controller, a closed-loop chirp. ``RecordFolder`` holds the same experiments as measured
+files (``prbs*``, ``chirp*``, ``steps/*``, optional ``wide*`` and ``closed_chirp*``) and cannot run
+new ones: asked for step tests with a new controller, it predicts them with the model it is given.
+
+Also here: the single experiments the commands run on the simulated rig (``simulate``,
+``step_test``) and the open-loop records of the calibration (PRBS, chirp, wide range).
+Everything returns in-memory Records; nothing is written.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nanocal.errors import Failure, InputError
+from nanocal.model import StageModel
+
+__all__ = ["OpenLoopRun", "simulate", "open_loop", "StepTest", "step_test", "VirtualRig", "RecordFolder",
+           "scan_record_folder", "RECORD_EXTENSIONS", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
+
+RECORD_EXTENSIONS = (".csv", ".parquet", ".mat")
+
+# the calibration's experiments (chosen for the thesis rig; all in SI units)
+PRBS = dict(order=10, bit_period_s=0.002, amplitude_V=0.1, periods=4)  # section 6.3, linear range
+OPEN_CHIRP = dict(f0_Hz=1.0, f1_Hz=250.0, rate_Hz_per_s=10.0, amplitude_V=0.05)
+CLOSED_CHIRP = dict(f0_Hz=1.0, f1_Hz=250.0, rate_Hz_per_s=5.0, amplitude_m=3e-6)  # Fig. 6.3's amplitude
+STEP = dict(rise_s=0.1, duration_s=1.5)
+WIDE = dict(duration_s=40.0, slow_V=3.2, slow_Hz=1.1, broadband_V=0.4, band_Hz=220.0)  # about +-0.9 mm
+
+#: a simulated motion beyond this is a failure: the drive is far outside any rig's range
+MAX_MOTION_M = 0.01
+
+
+# ---- one open-loop record ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OpenLoopRun:
+    """An open-loop record of the simulated rig with what the simulator saw beside it."""
+
+    record: object  # nanocal.records.Record (time_s, voltage_V, position_m, extra columns)
+    sim: object  # nanocal.sim.plant.SimResult
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def overspeed_samples(self) -> int:
+        return int(np.count_nonzero(self.sim.overspeed))
+
+
+def _motion_warnings(model: StageModel, x: np.ndarray) -> list[str]:
+    """A motion beyond ±10 mm is a Failure; beyond the flexure's stress limit (eq. 3.14), a warning."""
+    from nanocal import flexure
+
+    peak = float(np.max(np.abs(x)))
+    if peak > MAX_MOTION_M:
+        raise Failure(
+            f"the simulated stage moved {peak * 1e3:.3g} mm, beyond ±10 mm: the drive is far outside the rig's range "
+            "(lower the amplitude, or move away from the resonance)"
+        )
+    limit = flexure.mechanical_range(model.flexure).stress_limit_m
+    if peak > limit:
+        return [f"the simulated stage moved {peak * 1e3:.3g} mm, beyond the flexure's stress limit of "
+                f"{limit * 1e3:.3g} mm (eq. 3.14): the real stage would yield"]
+    return []
+
+
+def open_loop(model: StageModel, voltage_V, *, seed: int = 0, ideal: bool = False, intersample: str = "zoh",
+              source: str = "virtual rig") -> OpenLoopRun:
+    """Drive the simulated rig with ``voltage_V`` [V] at the model's sample rate."""
+    from nanocal import records
+    from nanocal.sim.plant import simulate_open_loop
+
+    u = np.asarray(voltage_V, dtype=float)
+    if u.size and np.max(np.abs(u)) > model.rig.dac_range_V:
+        raise InputError(f"voltage_V reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V",
+                         parameter="voltage_V")
+    sim = simulate_open_loop(model, u, seed=seed, ideal=ideal, intersample=intersample)
+    warnings = _motion_warnings(model, sim.true_position_m)
+    rec = records.record_from_arrays(sim.to_columns(), kind="open", generic=False, source=source)
+    n_over = int(np.count_nonzero(sim.overspeed))
+    if n_over:
+        warnings.append(
+            f"the stage moved faster than the encoder's {model.rig.encoder_max_speed_m_per_s:g} m/s at {n_over} "
+            "samples (column encoder_overspeed): a real encoder would lose counts there (eq. 6.1)"
+        )
+    return OpenLoopRun(rec, sim, warnings)
+
+
+def simulate(model: StageModel, voltage_V, sample_rate_Hz: float | None = None, seed: int = 0, *,
+             ideal: bool = False, intersample: str = "zoh"):
+    """The public API's simulator: the open-loop Record of ``model`` driven with ``voltage_V`` [V].
+
+    ``sample_rate_Hz`` defaults to the model's (1 kHz on the thesis rig); another rate simulates
+    the same stage on a rig sampled at that rate.
+    """
+    if sample_rate_Hz is not None and sample_rate_Hz != model.rig.sample_rate_Hz:
+        if not math.isfinite(sample_rate_Hz) or sample_rate_Hz <= 0:
+            raise InputError(f"sample_rate_Hz must be > 0 Hz, got {sample_rate_Hz:g}", parameter="sample_rate_Hz")
+        import dataclasses
+
+        model = model.replace(rig=dataclasses.replace(model.rig, sample_rate_Hz=float(sample_rate_Hz)))
+    return open_loop(model, voltage_V, seed=seed, ideal=ideal, intersample=intersample).record
+
+
+# ---- one closed-loop step ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepTest:
+    """A closed-loop step on the simulated rig: the loop's record, its figures, the warnings."""
+
+    result: object  # nanocal.sim.controller.ClosedLoopResult
+    metrics: dict
+    warnings: list[str]
+
+
+def check_duration(duration_s: float, fs: float, parameter: str = "duration_s") -> None:
+    """A record length that is > 0 s and within the signal generators' sample limit."""
+    from nanocal.signals import MAX_SAMPLES
+
+    if not np.isfinite(duration_s) or duration_s <= 0:
+        raise InputError(f"{parameter} must be > 0 s, got {duration_s:g}", parameter=parameter)
+    if duration_s * fs > MAX_SAMPLES:
+        raise InputError(f"{parameter} {duration_s:g} s is {duration_s * fs:.3g} samples at {fs:g} Hz, more than "
+                         f"the limit of {MAX_SAMPLES} samples", parameter=parameter)
+
+
+def _check_step(model: StageModel, target_m: float, rise_s: float, duration_s: float, start_s: float) -> list[str]:
+    from nanocal import flexure
+
+    check_duration(duration_s, model.rig.sample_rate_Hz)
+    if not np.isfinite(rise_s) or rise_s <= 0:
+        raise InputError(f"rise_s must be > 0 s, got {rise_s:g}", parameter="rise_s")
+    if abs(target_m) > 0.01:
+        raise InputError(f"target_m {target_m:g} m is beyond 10 mm; targets are in metres (1 mm = 0.001)",
+                         parameter="target_m")
+    if not np.isfinite(start_s) or start_s < 0:
+        raise InputError(f"start_s must be >= 0 s, got {start_s:g}", parameter="start_s")
+    f_needed = abs(float(flexure.elastic_force(target_m, model.flexure, model.force_law)))
+    lin, rig = model.linear, model.rig
+    f_max = lin.force_constant_N_per_A * min(rig.dac_range_V * lin.amplifier_gain_A_per_V, rig.amplifier_current_limit_A)
+    if f_needed > f_max:
+        raise InputError(
+            f"target_m {target_m:g} m needs {f_needed:.4g} N to hold (eq. 5.3), more than the DAC and amplifier can "
+            f"give ({f_max:.4g} N)", parameter="target_m")
+    safe = flexure.mechanical_range(model.flexure).safe_range_m
+    if abs(target_m) > safe:
+        return [f"the target is beyond the safe range of ±{safe * 1e3:.4g} mm (eq. 3.14 with the safety factor)"]
+    return []
+
+
+def step_test(model: StageModel, target_m: float, *, rise_s: float = 0.1, duration_s: float = 1.0,
+              start_s: float = 0.05, law: str = "model", seed: int = 0, ideal: bool = False,
+              rate_limit_mps: float | None = None) -> StepTest:
+    """One closed-loop s-curve step (eq. 4.1) with the controller of Fig. 4.5 on the simulated rig."""
+    from nanocal import signals
+    from nanocal.analysis.metrics import step_metrics
+    from nanocal.model import THEORETICAL_LAW
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
+
+    warnings = _check_step(model, target_m, rise_s, duration_s, start_s)
+    fs = model.rig.sample_rate_Hz
+    refs = step_references(target_m, rise_s, duration_s, fs, start_s=start_s, rate_limit_mps=rate_limit_mps)
+    vmax = model.rig.encoder_max_speed_m_per_s
+    if rate_limit_mps is None and signals.exceeds_rate(refs.position_m, vmax, fs):
+        warnings.append(
+            f"the reference moves faster than the encoder's {vmax:g} m/s (peak {np.max(np.abs(refs.velocity_mps)):.3g} "
+            "m/s); use a longer rise time or a rate limit"
+        )
+    res = simulate_closed_loop(model, refs, law=THEORETICAL_LAW if law == "theoretical" else None,
+                               seed=seed, ideal=ideal)
+    require_stable(res)
+    metrics = step_metrics(res.time_s, res.reference_m, res.position_m, target_m, start_s + rise_s)
+    if np.isnan(metrics["settling_time_s"]):
+        warnings.append("the position did not settle within the record; try a longer duration")
+    return StepTest(res, metrics, warnings)
+
+
+# ---- the virtual rig ----------------------------------------------------------------------------
+
+
+def _closed_record(res, source: str):
+    from nanocal import records
+
+    return records.record_from_arrays(res.to_columns(), kind="closed", source=source)
+
+
+def wide_range_input(fs: float, seed: int) -> np.ndarray:
+    """The wide-range open-loop command: a slow 1.1 Hz sine of 3.2 V (about ±0.9 mm) plus band-limited noise."""
+    from scipy import signal
+
+    n = int(WIDE["duration_s"] * fs)
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fs
+    w = signal.lfilter(*signal.butter(4, WIDE["band_Hz"] / (fs / 2)), rng.normal(0.0, 1.0, n))
+    taper = np.clip(t / 0.5, 0.0, 1.0)  # start from rest
+    return taper * (WIDE["slow_V"] * np.sin(2 * np.pi * WIDE["slow_Hz"] * t) + WIDE["broadband_V"] * w / np.std(w))
+
+
+@dataclass
+class VirtualRig:
+    """A truth model on the simulator; every experiment is simulated on it (and only that)."""
+
+    truth: StageModel
+    seed: int = 0
+    virtual: bool = field(default=True, init=False)
+
+    def open_records(self) -> dict:
+        """{"prbs", "chirp", "wide": [..]}: the open-loop experiments (section 6.3), as Records."""
+        from nanocal import records, signals
+        from nanocal.sim.plant import simulate_open_loop
+
+        fs, seed = self.truth.rig.sample_rate_Hz, self.seed
+        pr = signals.prbs(PRBS["order"], PRBS["bit_period_s"], PRBS["amplitude_V"], fs, periods=PRBS["periods"], seed=seed)
+        ch = signals.chirp(OPEN_CHIRP["f0_Hz"], OPEN_CHIRP["f1_Hz"], OPEN_CHIRP["rate_Hz_per_s"],
+                           OPEN_CHIRP["amplitude_V"], fs)
+        out = {}
+        for name, u, s in (("prbs", pr.signal, seed + 1), ("chirp", ch.signal, seed + 2),
+                           ("wide", wide_range_input(fs, seed + 3), seed + 4)):
+            r = simulate_open_loop(self.truth, u, seed=s)
+            cols = {"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m}
+            out[name] = records.record_from_arrays(cols, kind="open", source=f"data/{name}.csv")
+        out["wide"] = [out["wide"]]
+        return out
+
+    def step_records(self, controller_model: StageModel, targets_m, seed: int, progress=None, *,
+                     rise_s: float = STEP["rise_s"], duration_s: float = STEP["duration_s"]) -> list:
+        """The step tests with ``controller_model``'s controller, as Records (named "step_<target>mm.csv")."""
+        from nanocal.analysis.feedforward import simulate_steps
+        from nanocal.analysis.metrics import target_key
+
+        res = simulate_steps(self.truth, controller_model, targets_m, rise_s=rise_s, duration_s=duration_s,
+                             seed=seed, progress=progress)
+        return [_closed_record(r, f"step_{target_key(t)}mm.csv") for t, r in zip(targets_m, res)]
+
+    def tune_feedforward(self, start: StageModel, targets_m, *, rise_s: float, duration_s: float, seed: int,
+                         progress=None):
+        """Step tests with ``start``'s law, the tuning, and the same steps again with the tuned law.
+
+        Returns (FeedforwardResult with before/after measured on this rig, the "before" Records).
+        """
+        from nanocal.analysis.feedforward import (FeedforwardResult, fit_feedforward, simulate_steps, step_errors,
+                                                  tuned_model)
+        from nanocal.progress import part
+
+        res_before = simulate_steps(self.truth, start, targets_m, rise_s=rise_s, duration_s=duration_s, seed=seed,
+                                    progress=part(progress, 0.0, 0.5, "before: "))
+        recs = [_closed_record(r, f"step {t * 1e3:+g} mm") for t, r in zip(targets_m, res_before)]
+        fit = fit_feedforward(recs, start)
+        if fit.positive is None and fit.negative is None:
+            raise InputError("no settled step in either direction")
+        tuned = tuned_model(start, fit)
+        res_after = simulate_steps(self.truth, tuned, targets_m, rise_s=rise_s, duration_s=duration_s,
+                                   seed=seed + 1000, progress=part(progress, 0.5, 1.0, "after: "))
+        result = FeedforwardResult(fit, start, tuned, step_errors(res_before, targets_m),
+                                   step_errors(res_after, targets_m), "re-run on the simulator", truth=self.truth)
+        return result, recs
+
+    def closed_chirp(self, controller_model: StageModel, seed: int):
+        """The closed-loop chirp of the reference (Fig. 6.3's amplitude), as a Record."""
+        from nanocal import signals
+        from nanocal.sim.controller import references_from_position, require_stable, simulate_closed_loop
+
+        fs = self.truth.rig.sample_rate_Hz
+        ch = signals.chirp(CLOSED_CHIRP["f0_Hz"], CLOSED_CHIRP["f1_Hz"], CLOSED_CHIRP["rate_Hz_per_s"],
+                           CLOSED_CHIRP["amplitude_m"], fs)
+        r = simulate_closed_loop(self.truth, references_from_position(ch.signal, fs), controller_model=controller_model,
+                                 seed=seed)
+        require_stable(r, "the closed-loop chirp")
+        return _closed_record(r, "data/closed_chirp.csv")
+
+
+# ---- a folder of measured records -----------------------------------------------------------------
+
+
+@dataclass
+class RecordFolder:
+    """The calibration's experiments as measured files (the naming convention of the README)."""
+
+    folder: Path
+    prbs: Path
+    chirp: Path
+    steps: list[Path]
+    wide: list[Path]
+    closed_chirp: Path | None
+    virtual: bool = field(default=False, init=False)
+
+    @property
+    def paths(self) -> list[Path]:
+        return [self.prbs, self.chirp, *self.steps, *self.wide] + ([self.closed_chirp] if self.closed_chirp else [])
+
+    def read(self) -> dict:
+        """Every record read and checked (a refusal names the file): {"prbs", "chirp", "wide", "steps", "closed_chirp"}."""
+        from nanocal.analysis.metrics import target_key
+        from nanocal.records import read_record
+
+        out = {"prbs": read_record(self.prbs, "open"), "chirp": read_record(self.chirp, "open"),
+               "wide": [read_record(p, "open") for p in self.wide]}
+        seen: dict[str, Path] = {}
+        steps = []
+        for p in self.steps:
+            rec = read_record(p, "closed")
+            t = float(rec.reference_m[-1])
+            if t == 0.0:
+                raise InputError(f"{rec.path}: the reference ends at 0 m; a step record must end at its target")
+            if target_key(t) in seen:
+                raise InputError(f"{rec.path}: a second step record to {t * 1e3:g} mm (also {seen[target_key(t)]}); "
+                                 "give one record per target")
+            seen[target_key(t)] = rec.path
+            steps.append(rec)
+        out["steps"] = steps
+        out["closed_chirp"] = read_record(self.closed_chirp, "closed") if self.closed_chirp is not None else None
+        return out
+
+
+def _matches(folder: Path, prefix: str) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.name.lower().startswith(prefix)
+                  and p.suffix.lower() in RECORD_EXTENSIONS)
+
+
+def _one(folder: Path, prefix: str, what: str) -> Path:
+    found = _matches(folder, prefix)
+    if not found:
+        raise InputError(f"data {folder}: no {prefix}*.csv ({what}) found", parameter="data")
+    if len(found) > 1:
+        raise InputError(f"data {folder}: {len(found)} {prefix}* records ({', '.join(p.name for p in found)}); give one",
+                         parameter="data")
+    return found[0]
+
+
+def scan_record_folder(folder) -> RecordFolder:
+    """The naming convention of a calibration's folder of records: prbs*, chirp*, steps/*, wide*
+    (optional), closed_chirp* (optional); .csv, .parquet or .mat."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"data {folder}: folder not found", parameter="data")
+    if not folder.is_dir():
+        raise InputError(f"data {folder}: not a folder (give the folder that holds prbs*.csv, chirp*.csv, steps/)",
+                         parameter="data")
+    prbs = _one(folder, "prbs", "the open-loop working record for identify")
+    chirp = _one(folder, "chirp", "the open-loop validation record for identify")
+    steps_dir = folder / "steps"
+    if not steps_dir.is_dir():
+        raise InputError(f"data {folder}: no steps/ folder (closed-loop step records for tune-feedforward) found",
+                         parameter="data")
+    steps = sorted(p for p in steps_dir.iterdir() if p.is_file() and p.suffix.lower() in RECORD_EXTENSIONS)
+    if not steps:
+        raise InputError(f"data {steps_dir}: no step records (.csv, .parquet or .mat) in it", parameter="data")
+    closed = _matches(folder, "closed_chirp")
+    if len(closed) > 1:
+        raise InputError(f"data {folder}: {len(closed)} closed_chirp* records; give at most one", parameter="data")
+    return RecordFolder(folder, prbs, chirp, steps, _matches(folder, "wide"), closed[0] if closed else None)
+
+
+# ---- cross-axis coupling (chapter 7) ------------------------------------------------------------
+
+
+def cross_coupling_records(model: StageModel, x_targets_m, y_values_m, *, coupling_scale: float, duration_s: float,
+                           seed: int) -> list:
+    """Settled steps to each x target with the second axis held at each y displacement, the coupling
+    force being ``coupling_scale`` times eq. 7.5; Records with a ``position_y_m`` column."""
+    from nanocal import records
+    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
+
+    if any(abs(y) > 0.01 for y in y_values_m):
+        raise InputError("y_values_m are displacements in metres within ±0.01 m", parameter="y_values_m")
+    out = []
+    for i, x in enumerate(x_targets_m):
+        for j, y in enumerate(y_values_m):
+            res = simulate_closed_loop(model, step_references(x, 0.1, duration_s, model.rig.sample_rate_Hz),
+                                       seed=seed + 100 * i + j, cross_coupling=(y, coupling_scale))
+            require_stable(res, f"the step to {x * 1e3:g} mm at y = {y * 1e3:g} mm")
+            cols = res.to_columns()
+            cols["position_y_m"] = np.full(res.time_s.size, y)
+            out.append(records.record_from_arrays(cols, kind="closed", source=f"x {x * 1e3:+g} mm, y {y * 1e3:g} mm"))
+    return out
