@@ -5,8 +5,9 @@ InputError  -> exit 2: bad input or usage; the message names the culprit (file, 
 Failure     -> exit 1: the computation failed (no convergence, unstable loop, ...).
 
 An InputError about one argument of a library function carries its name in ``parameter`` (e.g.
-``amplitude_V``) and the message uses that name; the command layer rewords it with the CLI's
-option name, so a notebook reads "amplitude_V must be > 0 V" and a shell "--amplitude must be > 0 V".
+``amplitude_V``) and the message uses that name; the command layer rewords it with the option's
+name on the command line, so a notebook reads "amplitude_V must be > 0 V" and a shell user the
+option they typed.
 """
 
 

@@ -1095,3 +1095,12 @@ def sha256_file(path: str | Path) -> str:
         raise InputError(f"{path}: file not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+
+
+def read(path: str | Path, columns: Mapping[str, str] | None = None, time_unit: str = "s",
+         window: tuple[float | None, float | None] | None = None, detrend: str = "none", *, kind: str = "auto",
+         generic: bool = False) -> Record:
+    """The public API's reader (``nanocal.read_record``): :func:`read_record` with the contract's
+    argument order and ``kind="auto"`` (a ``reference_m`` column makes it a closed-loop record)."""
+    return read_record(path, kind, generic=generic, columns=columns, time_unit=time_unit, window=window,
+                       detrend=detrend)

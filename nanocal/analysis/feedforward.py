@@ -258,7 +258,7 @@ class FeedforwardResult:
     truth: StageModel | None = None
 
     def to_dict(self) -> dict:
-        """The keys of `nanocal tune-feedforward --json` (the command fills in model_file and report)."""
+        """The keys of the tune-feedforward command's JSON output (the command fills in model_file and report)."""
         from nanocal import flexure
 
         res = {

@@ -37,7 +37,7 @@ class PidResult:
     _searched_model: StageModel | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
-        """The keys of `nanocal tune-pid --json` (the command adds model_file and report)."""
+        """The keys of the tune-pid command's JSON output (the command adds model_file and report)."""
         u = self.gain_unit_V_per_m
         return {
             "ultimate_gain": self.ultimate_gain, "ultimate_period_s": self.ultimate_period_s, "rule": self.rule,

@@ -234,25 +234,27 @@ class Run:
             except OSError as exc:
                 raise InputError(f"--report-dir {given}: cannot create {self.work_dir} ({exc.strerror or exc})") from None
         else:
-            root = self.cwd / "reports"
-            self._mkdir_parent(root, "reports folder", self._created)
-            stamp = self._started.strftime("%Y%m%dT%H%M%SZ")
-            for _ in range(1000):
-                name = f"{stamp}-{_safe_component(command)}-{_short_id()}"
-                final = root / name
-                work = root / f".{name}.partial"
-                if os.path.lexists(final):
-                    continue
-                try:
-                    work.mkdir()
-                except FileExistsError:
-                    continue
-                except OSError as exc:
-                    raise InputError(f"{root}: cannot create a report folder ({exc.strerror or exc})") from None
-                self.final_dir, self.work_dir = final, work
-                break
-            else:  # pragma: no cover - 16 million ids per second
-                raise RuntimeError(f"{root}: could not find a free report folder name")
+            self.final_dir, self.work_dir = self._default_folder(command)
+
+    def _default_folder(self, command: str) -> tuple[Path, Path]:
+        """(final, work) of a new folder reports/<UTC time>-<command>-<id>/ (the work folder made)."""
+        root = self.cwd / "reports"
+        self._mkdir_parent(root, "reports folder", self._created)
+        stamp = self._started.strftime("%Y%m%dT%H%M%SZ")
+        for _ in range(1000):
+            name = f"{stamp}-{_safe_component(command)}-{_short_id()}"
+            final = root / name
+            work = root / f".{name}.partial"
+            if os.path.lexists(final):
+                continue
+            try:
+                work.mkdir()
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise InputError(f"{root}: cannot create a report folder ({exc.strerror or exc})") from None
+            return final, work
+        raise RuntimeError(f"{root}: could not find a free report folder name")  # pragma: no cover - 16 M ids/s
 
     @staticmethod
     def _mkdir_parent(folder: Path, what: str, created: list[Path] | None = None) -> None:

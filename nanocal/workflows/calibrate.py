@@ -32,7 +32,7 @@ from nanocal.progress import notify, part
 __all__ = ["Calibration", "calibrate", "theory_model", "virtual_rig_path", "load_truth", "effective_parameters",
            "errors_against_truth", "fold_into_law", "PARAM_ROWS", "STAGE_NAMES", "MAX_STEP_ERROR_PERCENT"]
 
-MAX_STEP_ERROR_PERCENT = 2.0  # the acceptance figure for the steps after calibration
+from nanocal.workflows.rig import MAX_STEP_ERROR_PERCENT  # noqa: E402,F401  (part of this module's API)
 
 #: the stages as the progress callback names them
 STAGE_NAMES = ("records", "identify", "tune-pid", "step tests", "tune-feedforward", "closed-loop chirp",
@@ -181,7 +181,7 @@ class Calibration:
         return self.models["diagnosed"]
 
     def stages(self) -> list[dict]:
-        """The stage entries of `nanocal calibrate --json` (each with its report's place)."""
+        """The stage entries of the calibrate command's JSON output (each with its report's place)."""
         idr, pr, ffr, dg = self.identify.to_dict(), self.pid.to_dict(), self.feedforward.to_dict(), self.diagnosis.to_dict()
 
         def side(d):
@@ -204,7 +204,7 @@ class Calibration:
         return out
 
     def to_dict(self) -> dict:
-        """The keys of `nanocal calibrate --json` (the command adds model_file, report, wall time)."""
+        """The keys of the calibrate command's JSON output (the command adds model_file, report, wall time)."""
         truth_p = effective_parameters(self.truth) if self.truth is not None else None
         recovered = effective_parameters(self.model)
         return {

@@ -39,7 +39,7 @@ def bode_figure(cal) -> FigureItem:
 
 
 def step_error_figure(cal) -> FigureItem:
-    from nanocal.workflows.calibrate import MAX_STEP_ERROR_PERCENT
+    from nanocal.workflows.rig import MAX_STEP_ERROR_PERCENT
 
     before, after = cal.before, cal.after
     after_is = "measured on the virtual rig" if cal.virtual else "predicted by the calibrated model (no rig to run them on)"

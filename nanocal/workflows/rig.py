@@ -33,6 +33,7 @@ OPEN_CHIRP = dict(f0_Hz=1.0, f1_Hz=250.0, rate_Hz_per_s=10.0, amplitude_V=0.05)
 CLOSED_CHIRP = dict(f0_Hz=1.0, f1_Hz=250.0, rate_Hz_per_s=5.0, amplitude_m=3e-6)  # Fig. 6.3's amplitude
 STEP = dict(rise_s=0.1, duration_s=1.5)
 WIDE = dict(duration_s=40.0, slow_V=3.2, slow_Hz=1.1, broadband_V=0.4, band_Hz=220.0)  # about +-0.9 mm
+MAX_STEP_ERROR_PERCENT = 2.0  # the acceptance figure for the steps after calibration
 
 #: a simulated motion beyond this is a failure: the drive is far outside any rig's range
 MAX_MOTION_M = 0.01
