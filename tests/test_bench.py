@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from nanocal.commands import bench
+from nanocal.commands import bench as bench_command
+from nanocal.workflows import bench
 from nanocal.fileio import to_jsonable
 
 CASE_KEYS = {"name", "nanocal_s", "peer", "peer_s", "ratio", "max_abs_difference"}
@@ -93,7 +94,7 @@ def test_diagnose_case_measures_time_and_growth():
 
 
 def test_startup_case_runs_both_commands():
-    c = bench.startup_case(runs=1)
+    c = bench.startup_case(bench_command.startup_command(), runs=1)
     assert CASE_KEYS <= set(c) and "startup" in c["name"]
     assert _positive(c["nanocal_s"]) and _positive(c["peer_s"])
     assert c["overhead_s"] == pytest.approx(c["nanocal_s"] - c["peer_s"])
@@ -115,7 +116,7 @@ def tiny(monkeypatch):
 
 
 def test_bench_command_json_and_report(tmp_path, tiny):
-    r = bench.bench_command(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench", "--quick"])
+    r = bench_command.run(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench", "--quick"])
     text = json.dumps(to_jsonable(r), allow_nan=False)
     back = json.loads(text)
     names = [c["name"] for c in back["cases"]]
@@ -135,9 +136,11 @@ def test_bench_command_json_and_report(tmp_path, tiny):
 def test_render_bench_prints_every_case(tiny, tmp_path):
     from rich.console import Console
 
-    r = bench.bench_command(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench"])
+    from nanocal.cli.render import render_bench
+
+    r = bench_command.run(quick=True, report_dir=tmp_path / "rep", argv=["nanocal", "bench"])
     console = Console(record=True, width=200)
-    bench.render_bench(console, r)
+    render_bench(console, r)
     out = console.export_text()
     for c in r["cases"]:
         assert c["name"] in out

@@ -1,5 +1,5 @@
-"""chirp-test and prbs-test (nanocal.excitation): resonances on the simulated rig, warnings,
-export for Simulink (Appendix B), analysis of measured records, the JSON of the CONTRACT.
+"""chirp-test and prbs-test (nanocal.commands.chirp_test and prbs_test): resonances on the simulated
+rig, warnings, export for Simulink (Appendix B), analysis of measured records, the JSON of the CONTRACT.
 
 Every test runs in its own tmp folder (monkeypatch.chdir), so data/ and reports land there.
 """
@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 import scipy.io
 
-from nanocal.commands import excitation as ex
+from nanocal.cli import render
+from nanocal.commands import chirp_test, prbs_test
 from nanocal import signals
 from nanocal.errors import InputError
 from nanocal.model import Effect, default_model
@@ -42,7 +43,7 @@ def chirp(tmp, name, **kw):
                 mat_columns=None, model_file=None, seed=0, report_dir=tmp / name, argv=["nanocal", "chirp-test"])
     args.update(FAST)
     args.update(kw)
-    return ex.chirp_test_command(**args)
+    return chirp_test.run(**args)
 
 
 def prbs(tmp, name, **kw):
@@ -50,7 +51,7 @@ def prbs(tmp, name, **kw):
                 generic=False, mat_columns=None, model_file=None, seed=0, report_dir=tmp / name,
                 argv=["nanocal", "prbs-test"])
     args.update(kw)
-    return ex.prbs_test_command(**args)
+    return prbs_test.run(**args)
 
 
 def near(values, target, tol):
@@ -225,10 +226,10 @@ def test_prbs_export_only(here):
 
 
 def simulate_record(here, model107, out, **kw):
-    from nanocal.commands.pipeline import simulate_command
+    from nanocal.commands.simulate import run as simulate_command
 
     args = dict(out=out, signal="chirp", duration=10.0, amplitude=0.05, f0=1.0, f1=200.0, rate=10.0,
-                direction="up", frequency=10.0, order=10, bit_period=0.002, periods=None, levels="0",
+                direction="up", frequency=10.0, order=10, bit_period=0.002, periods=None, levels=[0.0],
                 dwell=1.0, ideal=False, intersample="zoh", model_file=model107, seed=3,
                 report_dir=here / f"sim-{out.stem}", argv=["nanocal", "simulate"])
     args.update(kw)
@@ -272,11 +273,11 @@ def test_renderers_print_the_resonances(here, model107):
 
     r = chirp(here, "rep", closed_loop=True, model_file=model107)
     console = Console(record=True, width=200)
-    ex.render_chirp_test(console, r)
+    render.render_chirp_test(console, r)
     text = console.export_text()
     assert "106." in text or "107." in text
     assert r["report"] in text
     e = prbs(here, "rep2", export_only=here / "e.mat")
     console = Console(record=True, width=200)
-    ex.render_prbs_test(console, e)
+    render.render_prbs_test(console, e)
     assert "e.mat" in console.export_text()

@@ -43,6 +43,119 @@ def _law_stiffness(x, numbers, side_of):
     return k0 + eL + EI * (3.0 * eN * x * x / D - 2.0 * eN * x2 * x**4 / (D * D))
 
 
+# indices of the peer's state (see python_control_closed_loop)
+IX, IV, IXH, IS, IEP, IINT, IYP, ISTART = range(8)
+IREF = 8  # 3 d references: (X, V, A) of samples k .. k+d-1
+
+
+class _Loop:
+    """The closed loop of Fig. 4.5 written out for one model: its constants, the controller's
+    step, the plant's step and the discrete-time update and output of the `nlsys`."""
+
+    def __init__(self, model, law) -> None:
+        ctrl = model.controller
+        lin = model.linear
+        self.T = 1.0 / model.rig.sample_rate_Hz
+        self.m, self.c, self.k_lin = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m
+        self.gain = lin.force_constant_N_per_A * lin.amplifier_gain_A_per_V  # kf * kd
+        self.d = int(ctrl.computation_delay_samples)
+        self.true_law = _law_numbers(model, model.force_law)
+        self.ctrl_law = _law_numbers(model, model.force_law if law is None else law)
+        self.spring_is_law = model.spring == "law"
+        U = ctrl.pid_unit_V_per_m
+        self.KP, self.KI, self.KD = ctrl.kp * U, ctrl.ki * U, ctrl.kd * U
+        self.g_newton = ctrl.newton_gain
+        self.ff_mode = ctrl.feedforward
+        self.stiff_mode = ctrl.newton_stiffness
+        self.use_observer = ctrl.velocity.startswith("observer")
+        self.L1, self.L2 = _OBSERVER_GAINS[ctrl.velocity.split("-", 1)[1]] if self.use_observer else (0.0, 0.0)
+        self.IBUF = IREF + 3 * self.d  # d commands: u_{k-d} .. u_{k-1}
+        self.nstates = self.IBUF + self.d
+
+    def spring(self, x):
+        if self.spring_is_law:
+            return _law_force(x, self.true_law, x)
+        return self.k_lin * x
+
+    def _velocity(self, s, y, Ak):
+        """(velocity estimate, observer state (xh, S, e_prev)) at sample k."""
+        T = self.T
+        xh, S, e_prev = s[IXH], s[IS], s[IEP]
+        if self.use_observer:
+            e = y - xh
+            w = S + self.L2 * e_prev
+            S_next = S + self.L1 * e_prev + 0.5 * T * T * Ak
+            w_next = S_next + self.L2 * e
+            xh, S, e_prev = xh + w_next + w, S_next, e
+            vh = 2.0 * w_next / T
+        else:
+            vh = (y - s[IYP]) / T if s[ISTART] else 0.0
+        return vh, (xh, S, e_prev)
+
+    def controller(self, s, r):
+        """Command u_k and the controller's next state from the state s and the input r."""
+        m, c, k_lin, T = self.m, self.c, self.k_lin, self.T
+        y = s[IX]  # ideal encoder: y_k = x(t_k)
+        Xr, Vr, Ar = r[0], r[1], r[2]  # look-ahead references (sample k + d)
+        if self.d > 0:
+            Xk, Vk, Ak = s[IREF], s[IREF + 1], s[IREF + 2]
+        else:
+            Xk, Vk, Ak = Xr, Vr, Ar
+        vh, (xh, S, e_prev) = self._velocity(s, y, Ak)
+        ex = Xk - y
+        ev = Vk - vh
+        # feedforward force
+        if self.ff_mode == "none":
+            ff = 0.0
+        elif self.ff_mode == "linear":
+            ff = m * Ar + c * Vr + k_lin * Xr
+        else:
+            ff = m * Ar + c * Vr + _law_force(Xr, self.ctrl_law, Xr)
+        # Newton block
+        kn = k_lin if self.stiff_mode == "constant" else _law_stiffness(y, self.ctrl_law, Xk)
+        newton = self.g_newton * (kn * ex + c * ev)
+        # PID with conditional integration
+        u_lin = (ff + newton) / self.gain + self.KP * ex + self.KD * ev
+        integ = s[IINT]
+        integ_try = integ + ex * T
+        u_try = u_lin + self.KI * integ_try
+        if abs(u_try) < _U_MAX_V or np.sign(u_try) != np.sign(ex):
+            integ = integ_try
+        u = min(max(u_lin + self.KI * integ, -_U_MAX_V), _U_MAX_V)
+        return u, (xh, S, e_prev, integ, y)
+
+    def plant_step(self, x, v, u_applied):
+        from scipy.integrate import solve_ivp
+
+        force = self.gain * u_applied
+        m, c = self.m, self.c
+
+        def rhs(_t, z):
+            return (z[1], (force - c * z[1] - self.spring(z[0])) / m)
+
+        sol = solve_ivp(rhs, (0.0, self.T), (x, v), method="DOP853", rtol=1e-11, atol=1e-16)
+        if not sol.success:
+            raise RuntimeError(f"solve_ivp failed: {sol.message}")
+        return sol.y[0, -1], sol.y[1, -1]
+
+    def update(self, t, s, r, params):
+        d, IBUF, nstates = self.d, self.IBUF, self.nstates
+        u, (xh, S, e_prev, integ, y) = self.controller(s, r)
+        u_applied = s[IBUF] if d > 0 else u  # command of sample k - d (0 before t_d)
+        nxt = np.empty(nstates)
+        nxt[IX], nxt[IV] = self.plant_step(s[IX], s[IV], u_applied)
+        nxt[IXH], nxt[IS], nxt[IEP], nxt[IINT], nxt[IYP], nxt[ISTART] = xh, S, e_prev, integ, y, 1.0
+        if d > 0:
+            nxt[IREF:IBUF - 3] = s[IREF + 3:IBUF]
+            nxt[IBUF - 3:IBUF] = r
+            nxt[IBUF:nstates - 1] = s[IBUF + 1:]
+            nxt[nstates - 1] = u
+        return nxt
+
+    def output(self, t, s, r, params):
+        return np.array([s[IX], self.controller(s, r)[0]])
+
+
 def python_control_closed_loop(model, refs, *, law=None) -> dict:
     """Simulate the closed loop of Fig. 4.5 with python-control; ideal instruments.
 
@@ -63,111 +176,14 @@ def python_control_closed_loop(model, refs, *, law=None) -> dict:
     Outputs: [y_k, u_k].
     """
     import control
-    from scipy.integrate import solve_ivp
 
     if model.effects:
         raise ValueError("python_control_closed_loop models the effect-free plant only")
-    ctrl = model.controller
-    lin = model.linear
-    T = 1.0 / model.rig.sample_rate_Hz
-    m, c, k_lin = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m
-    gain = lin.force_constant_N_per_A * lin.amplifier_gain_A_per_V  # kf * kd
-    d = int(ctrl.computation_delay_samples)
-
-    true_law = _law_numbers(model, model.force_law)
-    ctrl_law = _law_numbers(model, model.force_law if law is None else law)
-    spring_is_law = model.spring == "law"
-
-    U = ctrl.pid_unit_V_per_m
-    KP, KI, KD = ctrl.kp * U, ctrl.ki * U, ctrl.kd * U
-    g_newton = ctrl.newton_gain
-    ff_mode = ctrl.feedforward
-    stiff_mode = ctrl.newton_stiffness
-    use_observer = ctrl.velocity.startswith("observer")
-    L1, L2 = _OBSERVER_GAINS[ctrl.velocity.split("-", 1)[1]] if use_observer else (0.0, 0.0)
-
-    # state indices
-    IX, IV, IXH, IS, IEP, IINT, IYP, ISTART = range(8)
-    IREF = 8  # 3 d references: (X, V, A) of samples k .. k+d-1
-    IBUF = IREF + 3 * d  # d commands: u_{k-d} .. u_{k-1}
-    nstates = IBUF + d
-
-    def spring(x):
-        if spring_is_law:
-            return _law_force(x, true_law, x)
-        return k_lin * x
-
-    def controller(s, r):
-        """Command u_k and the controller's next state from the state s and the input r."""
-        y = s[IX]  # ideal encoder: y_k = x(t_k)
-        Xr, Vr, Ar = r[0], r[1], r[2]  # look-ahead references (sample k + d)
-        if d > 0:
-            Xk, Vk, Ak = s[IREF], s[IREF + 1], s[IREF + 2]
-        else:
-            Xk, Vk, Ak = Xr, Vr, Ar
-        # velocity estimate
-        xh, S, e_prev = s[IXH], s[IS], s[IEP]
-        if use_observer:
-            e = y - xh
-            w = S + L2 * e_prev
-            S_next = S + L1 * e_prev + 0.5 * T * T * Ak
-            w_next = S_next + L2 * e
-            xh, S, e_prev = xh + w_next + w, S_next, e
-            vh = 2.0 * w_next / T
-        else:
-            vh = (y - s[IYP]) / T if s[ISTART] else 0.0
-        ex = Xk - y
-        ev = Vk - vh
-        # feedforward force
-        if ff_mode == "none":
-            ff = 0.0
-        elif ff_mode == "linear":
-            ff = m * Ar + c * Vr + k_lin * Xr
-        else:
-            ff = m * Ar + c * Vr + _law_force(Xr, ctrl_law, Xr)
-        # Newton block
-        kn = k_lin if stiff_mode == "constant" else _law_stiffness(y, ctrl_law, Xk)
-        newton = g_newton * (kn * ex + c * ev)
-        # PID with conditional integration
-        u_lin = (ff + newton) / gain + KP * ex + KD * ev
-        integ = s[IINT]
-        integ_try = integ + ex * T
-        u_try = u_lin + KI * integ_try
-        if abs(u_try) < _U_MAX_V or np.sign(u_try) != np.sign(ex):
-            integ = integ_try
-        u = min(max(u_lin + KI * integ, -_U_MAX_V), _U_MAX_V)
-        return u, (xh, S, e_prev, integ, y)
-
-    def plant_step(x, v, u_applied):
-        force = gain * u_applied
-
-        def rhs(_t, z):
-            return (z[1], (force - c * z[1] - spring(z[0])) / m)
-
-        sol = solve_ivp(rhs, (0.0, T), (x, v), method="DOP853", rtol=1e-11, atol=1e-16)
-        if not sol.success:
-            raise RuntimeError(f"solve_ivp failed: {sol.message}")
-        return sol.y[0, -1], sol.y[1, -1]
-
-    def update(t, s, r, params):
-        u, (xh, S, e_prev, integ, y) = controller(s, r)
-        u_applied = s[IBUF] if d > 0 else u  # command of sample k - d (0 before t_d)
-        nxt = np.empty(nstates)
-        nxt[IX], nxt[IV] = plant_step(s[IX], s[IV], u_applied)
-        nxt[IXH], nxt[IS], nxt[IEP], nxt[IINT], nxt[IYP], nxt[ISTART] = xh, S, e_prev, integ, y, 1.0
-        if d > 0:
-            nxt[IREF:IBUF - 3] = s[IREF + 3:IBUF]
-            nxt[IBUF - 3:IBUF] = r
-            nxt[IBUF:nstates - 1] = s[IBUF + 1:]
-            nxt[nstates - 1] = u
-        return nxt
-
-    def output(t, s, r, params):
-        return np.array([s[IX], controller(s, r)[0]])
-
+    loop = _Loop(model, law)
+    d, T = loop.d, loop.T
     sys = control.nlsys(
-        update, output, dt=T, name="nanocal_closed_loop",
-        inputs=["X", "V", "A"], outputs=["y", "u"], states=nstates,
+        loop.update, loop.output, dt=T, name="nanocal_closed_loop",
+        inputs=["X", "V", "A"], outputs=["y", "u"], states=loop.nstates,
     )
 
     X = np.asarray(refs.position_m, dtype=float)
@@ -176,7 +192,7 @@ def python_control_closed_loop(model, refs, *, law=None) -> dict:
     N = X.size
     R = np.vstack([X, Vref, Aref])
     lead = np.minimum(np.arange(N) + d, N - 1)
-    x0 = np.zeros(nstates)
+    x0 = np.zeros(loop.nstates)
     for j in range(d):
         x0[IREF + 3 * j:IREF + 3 * j + 3] = R[:, min(j, N - 1)]
     timepts = np.arange(N) * T

@@ -1,458 +1,41 @@
 """`nanocal bench`: nanocal's compiled paths against their peers, timed in the same process run.
 
-Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose, startup):
-
-- linear_open_loop: the simulator on the linear model (exact ZOH propagation) against
-  python-control's `forced_response` of the same ZOH-discretised system (`control.c2d`).
-- closed_loop: the controller of Fig. 4.5 (nonlinear feedforward, observer) with the default
-  model, 10 s at 1 kHz, against the python-control peer `nanocal.analysis.peers.python_control_closed_loop`.
-- identify: `fit_second_order` against a plain output-error fit, `scipy.signal.lsim` inside
-  `scipy.optimize.least_squares`, started near the truth.
-- diagnose: `nanocal.analysis.diagnose.run_diagnosis` on one record (time only) and the growth of its time
-  with the record length as an exponent (log time ratio / log length ratio).
-- startup: `nanocal --help` against `python -c pass` (subprocesses, best of a few).
-
-Every time is the median of a few repeats (fewer when a run is long; the count is in the results)
-after one untimed warm-up of each side (numba's cache load, python-control's import), so a ratio
-compares steady-state speed measured in the same run. Goals are reported, never asserted.
-
-Heavy modules are imported inside the functions: importing this module costs the CLI nothing.
+``run`` runs the cases of nanocal.workflows.bench (the start-up case times ``nanocal --help``)
+and writes the report: the table of times, ratios and goals, the notes and the speed-up figure.
 """
 
 from __future__ import annotations
 
-import math
-import statistics
-import sys
-import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-# sizes of the full run and of --quick (about a tenth)
-FULL = {
-    "linear_samples": 300_000,
-    "closed_loop_s": 10.0,
-    "closed_loop_peer_max_s": 60.0,  # the peer runs the full record if it is estimated to take less
-    "identify_samples": 300_000,
-    "diagnose_samples": 60_000,
-    "diagnose_growth": (30_000, 120_000),
-    "startup_runs": 5,
-}
-QUICK = {
-    "linear_samples": 30_000,
-    "closed_loop_s": 1.0,
-    "closed_loop_peer_max_s": 60.0,
-    "identify_samples": 30_000,
-    "diagnose_samples": 6_000,
-    "diagnose_growth": (3_000, 12_000),
-    "startup_runs": 3,
-}
+from nanocal.commands._common import command
+from nanocal.progress import Progress
 
-FS_HZ = 1000.0
-# a timed side is repeated up to this many times, but not beyond this total
-REPEATS = 5
-REPEAT_BUDGET_S = 30.0
+__all__ = ["report_sections", "run", "startup_command"]
 
-GOAL_LINEAR_RATIO = 1.0
-GOAL_CLOSED_LOOP_RATIO = 100.0
-GOAL_REAL_TIME_FACTOR = 5000.0
-GOAL_IDENTIFY_RATIO = 10.0
-GOAL_STARTUP_OVERHEAD_S = 0.5
-CLOSED_LOOP_TOL_M = 1e-9
 
+def startup_command() -> list[str]:
+    """The command line whose start-up the bench times: the CLI's help."""
+    from nanocal.workflows.bench import nanocal_executable
 
-# ---- timing ------------------------------------------------------------------------------------
+    return [*nanocal_executable(), "--help"]
 
 
-def timed(fn: Callable[[], Any], repeats: int = REPEATS, budget_s: float = REPEAT_BUDGET_S) -> tuple[float, Any, int]:
-    """(median wall time [s], result of the last call, number of timed calls).
+@command()
+def run(*, quick: bool, report_dir: Path | None, argv: list[str], progress: Progress | None = None) -> dict:
+    """Every case (about a tenth of the sizes with ``quick``); the --json dict with the report folder."""
+    from nanocal.report.run import Run
+    from nanocal.workflows.bench import run_bench
 
-    Calls `fn` up to `repeats` times, stopping early once the calls so far took `budget_s`.
-    """
-    times: list[float] = []
-    result = None
-    while len(times) < repeats:
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-        if sum(times) >= budget_s:
-            break
-    return statistics.median(times), result, len(times)
-
-
-def _ratio(peer_s: float | None, nanocal_s: float | None) -> float | None:
-    if peer_s is None or nanocal_s is None or not nanocal_s > 0:
-        return None
-    return peer_s / nanocal_s
-
-
-# ---- inputs ------------------------------------------------------------------------------------
-
-
-def _prbs_input(n: int, amplitude_V: float, seed: int, bit_period_s: float = 0.002) -> "np.ndarray":
-    import numpy as np
-
-    from nanocal.signals import prbs
-
-    order = 12
-    bits = round(bit_period_s * FS_HZ)
-    period = (2**order - 1) * bits
-    u = prbs(order, bit_period_s, amplitude_V, FS_HZ, periods=max(1, math.ceil(n / period)), seed=seed).signal
-    return np.ascontiguousarray(u[:n], dtype=float)
-
-
-# ---- the cases ---------------------------------------------------------------------------------
-
-
-def linear_case(n_samples: int, repeats: int = REPEATS) -> dict:
-    """nanocal's exact linear simulation against control.forced_response of the c2d(zoh) system."""
-    import warnings
-
-    import control
-    import numpy as np
-
-    from nanocal.model import default_model
-    from nanocal.sim.plant import simulate_open_loop
-
-    model = default_model().replace(spring="linear")
-    Ts = model.rig.sample_time_s
-    u = _prbs_input(n_samples, 1.0, seed=1)
-    T = np.arange(u.size) * Ts
-
-    def ours():
-        return simulate_open_loop(model, u, ideal=True).position_m
-
-    def peer():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            sysd = control.c2d(model.to_tf(), Ts, "zoh")
-            return np.asarray(control.forced_response(sysd, T, u).outputs, dtype=float).ravel()
-
-    simulate_open_loop(model, u[:100], ideal=True)  # warm-up (numba cache)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        control.forced_response(control.c2d(model.to_tf(), Ts, "zoh"), T[:100], u[:100])
-    t_n, y_n, r_n = timed(ours, repeats)
-    t_p, y_p, r_p = timed(peer, repeats)
-    ratio = _ratio(t_p, t_n)
-    return {
-        "name": "linear_open_loop",
-        "description": f"linear open-loop response, {u.size} samples of a ±1 V PRBS (ZOH)",
-        "nanocal": "nanocal.sim.plant.simulate_open_loop(ideal=True), exact ZOH propagation",
-        "nanocal_s": t_n,
-        "peer": "control.forced_response",
-        "peer_detail": "control.forced_response(control.c2d(model.to_tf(), Ts, 'zoh'), T, u)",
-        "peer_s": t_p,
-        "ratio": ratio,
-        "max_abs_difference": float(np.max(np.abs(y_n - y_p))),
-        "difference_unit": "m",
-        "peak_response_m": float(np.max(np.abs(y_n))),
-        "samples": int(u.size),
-        "repeats": {"nanocal": r_n, "peer": r_p},
-        "goal": "nanocal no slower (ratio >= 1)",
-        "goal_ratio": GOAL_LINEAR_RATIO,
-        "met": bool(ratio is not None and ratio >= GOAL_LINEAR_RATIO),
-    }
-
-
-def closed_loop_case(duration_s: float, peer_max_s: float = 60.0, repeats: int = 21,
-                     peer_repeats: int = 3) -> dict:
-    """simulate_closed_loop (default model and controller, ideal instruments) against the
-    python-control peer; the peer runs the full record when it is estimated to take less than
-    `peer_max_s`, else 1 s of it, timed and scaled linearly to the full duration."""
-    import numpy as np
-
-    from nanocal.sim.controller import simulate_closed_loop, step_references
-    from nanocal.model import default_model
-    from nanocal.analysis.peers import python_control_closed_loop
-
-    model = default_model()
-    refs = step_references(1e-4, 0.1, duration_s, FS_HZ)
-    short_s = min(1.0, duration_s)
-    short = step_references(1e-4, 0.1, short_s, FS_HZ)
-
-    # warm-up of both sides; the peer's short run also estimates its full time
-    simulate_closed_loop(model, short, ideal=True)
-    python_control_closed_loop(model, short)
-    t0 = time.perf_counter()
-    python_control_closed_loop(model, short)
-    estimate = (time.perf_counter() - t0) * duration_s / short_s
-    full_peer = estimate < peer_max_s
-
-    t_n, res, r_n = timed(lambda: simulate_closed_loop(model, refs, ideal=True), repeats)
-    if full_peer:
-        t_p, peer, r_p = timed(lambda: python_control_closed_loop(model, refs), peer_repeats)
-        compared = res
-        note = None
-    else:
-        t_short, peer, r_p = timed(lambda: python_control_closed_loop(model, short), peer_repeats)
-        t_p = t_short * duration_s / short_s
-        compared = simulate_closed_loop(model, short, ideal=True)
-        note = (f"peer timed on {short_s:g} s of the record and scaled linearly to {duration_s:g} s "
-                f"(estimated {estimate:.0f} s for the full record)")
-    dx = float(np.max(np.abs(peer["position_m"] - compared.position_m)))
-    du = float(np.max(np.abs(peer["voltage_V"] - compared.command_V)))
-    ratio = _ratio(t_p, t_n)
-    rt = duration_s / t_n
-    out = {
-        "name": "closed_loop",
-        "description": (f"closed loop of Fig. 4.5 (nonlinear feedforward, observer), default model, "
-                        f"0.1 mm step, {duration_s:g} s at {FS_HZ:g} Hz"),
-        "nanocal": "nanocal.sim.controller.simulate_closed_loop(ideal=True)",
-        "nanocal_s": t_n,
-        "peer": "python-control nlsys",
-        "peer_detail": "nanocal.analysis.peers.python_control_closed_loop (control.nlsys, plant by solve_ivp DOP853)",
-        "peer_s": t_p,
-        "ratio": ratio,
-        "max_abs_difference": dx,
-        "difference_unit": "m",
-        "max_abs_voltage_difference_V": du,
-        "simulated_s": float(duration_s),
-        "real_time_factor": rt,
-        "peer_simulated_s": float(duration_s if full_peer else short_s),
-        "peer_scaled": not full_peer,
-        "repeats": {"nanocal": r_n, "peer": r_p},
-        "goal_ratio": GOAL_CLOSED_LOOP_RATIO,
-        "goal": f"ratio >= {GOAL_CLOSED_LOOP_RATIO:g} and >= {GOAL_REAL_TIME_FACTOR:g}x real time, "
-                f"same positions to {CLOSED_LOOP_TOL_M:g} m",
-        "met": bool(ratio is not None and ratio >= GOAL_CLOSED_LOOP_RATIO and rt >= GOAL_REAL_TIME_FACTOR
-                    and dx <= CLOSED_LOOP_TOL_M),
-    }
-    if note:
-        out["note"] = note
-    return out
-
-
-# start of the plain peer fit relative to the truth (b0, a1, a0): b0 +20 %, a1 -20 %, a0 +5 %
-# (natural frequency +2.5 %, damping ratio -22 %)
-IDENTIFY_PEER_START = (1.2, 0.8, 1.05)
-
-
-def lsim_output_error_fit(u, y, fs_Hz: float, x0) -> tuple["np.ndarray", "np.ndarray", Any]:
-    """The plain output-error fit a user writes first: lsim (ZOH) inside least_squares.
-
-    Parameters (b0, a1, a0) of b0 / (s^2 + a1 s + a0), default least_squares settings; the
-    residual is divided by the output's RMS (in metres the default tolerances stop it early).
-    Returns (parameters, yhat, the OptimizeResult).
-    """
-    import warnings
-
-    import numpy as np
-    from scipy import signal
-    from scipy.optimize import least_squares
-
-    u = np.asarray(u, dtype=float)
-    y = np.asarray(y, dtype=float)
-    t = np.arange(u.size) / fs_Hz
-    sy = float(np.sqrt(np.mean(y * y))) or 1.0
-
-    def simulate(th):
-        return signal.lsim((th[0], [1.0, th[1], th[2]]), u, t, interp=False)[1]
-
-    def residual(th):
-        return (simulate(th) - y) / sy
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # overflow of trial models far from the data
-        sol = least_squares(residual, np.asarray(x0, dtype=float))
-        yhat = simulate(sol.x)
-    return sol.x, yhat, sol
-
-
-def _identify_data(n_samples: int):
-    import numpy as np
-
-    from nanocal.model import default_model
-    from nanocal.sim.plant import simulate_open_loop
-
-    model = default_model().replace(spring="linear")
-    u = _prbs_input(n_samples, 0.1, seed=1)
-    sim = simulate_open_loop(model, u, ideal=True)
-    rng = np.random.default_rng(2)
-    res = model.rig.encoder_resolution_m
-    y = np.round((sim.position_m + 10e-9 * rng.standard_normal(u.size)) / res) * res  # 10 nm noise, encoder
-    lin = model.linear
-    truth = np.array([lin.gain_N_per_V / lin.mass_kg, lin.damping_Ns_per_m / lin.mass_kg,
-                      lin.stiffness_N_per_m / lin.mass_kg])
-    return u, y, truth
-
-
-def identify_case(n_samples: int, repeats: int = 3, peer_repeats: int = 3) -> dict:
-    import numpy as np
-
-    from nanocal.analysis import identify as idf
-
-    u, y, truth = _identify_data(n_samples)
-    x0 = truth * np.array(IDENTIFY_PEER_START)
-    idf.fit_second_order(u[:5000], y[:5000], FS_HZ)  # warm-up (numba cache)
-    lsim_output_error_fit(u[:2000], y[:2000], FS_HZ, x0)
-    t_n, fit, r_n = timed(lambda: idf.fit_second_order(u, y, FS_HZ), repeats)
-    t_p, (x_p, yhat_p, sol), r_p = timed(lambda: lsim_output_error_fit(u, y, FS_HZ, x0), peer_repeats)
-    fit_n = float(fit.fit_percent)
-    fit_p = idf.fit_percent(y, yhat_p)
-    x_n = np.array([fit.b0, fit.a1, fit.a0])
-    ratio = _ratio(t_p, t_n)
-    return {
-        "name": "identify_second_order",
-        "description": f"output-error fit of b0/(s^2 + a1 s + a0), {u.size} samples (PRBS, 10 nm noise, 5 nm encoder)",
-        "nanocal": "nanocal.analysis.identify.fit_second_order (its own start from the data)",
-        "nanocal_s": t_n,
-        "peer": "lsim in least_squares",
-        "peer_detail": "scipy.optimize.least_squares (defaults) over scipy.signal.lsim (ZOH), started near the truth",
-        "peer_s": t_p,
-        "ratio": ratio,
-        "max_abs_difference": float(np.max(np.abs(fit.yhat - yhat_p))),
-        "difference_unit": "m (simulated outputs of the two fits)",
-        "max_relative_parameter_difference": float(np.max(np.abs(x_n - x_p) / np.abs(x_p))),
-        "fit_percent": {"nanocal": fit_n, "peer": fit_p},
-        "parameters": {"truth": truth.tolist(), "nanocal": x_n.tolist(), "peer": [float(v) for v in x_p],
-                       "peer_start": x0.tolist()},
-        "peer_evaluations": int(sol.nfev),
-        "samples": int(u.size),
-        "repeats": {"nanocal": r_n, "peer": r_p},
-        "goal": f"ratio >= {GOAL_IDENTIFY_RATIO:g} with the same or better fit %",
-        "goal_ratio": GOAL_IDENTIFY_RATIO,
-        "met": bool(ratio is not None and ratio >= GOAL_IDENTIFY_RATIO and fit_n >= fit_p - 1e-6),
-    }
-
-
-def _diagnose_record(n_samples: int, seed: int = 3):
-    """A simulated rig record (instruments on) of a stage with two effects its linear model lacks: the
-    flexure's hardening (errorN 2) and a 1.2 ms delay."""
-    from nanocal import records as data
-    from nanocal.model import Effect, default_model
-    from nanocal.sim.plant import simulate_open_loop
-
-    truth = default_model().replace(spring="linear").with_effects(
-        [Effect("cubic_stiffness", {"errorN": 2.0}), Effect("time_delay", {"delay_s": 1.2e-3})])
-    u = _prbs_input(n_samples, 0.4, seed=seed, bit_period_s=0.005)
-    sim = simulate_open_loop(truth, u, seed=seed)
-    rec = data.record_from_arrays({"time_s": sim.time_s, "voltage_V": sim.voltage_V, "position_m": sim.position_m},
-                                  kind="open", source=f"bench record ({n_samples} samples)")
-    return rec, default_model().replace(spring="linear")
-
-
-GOAL_DIAGNOSE_EXPONENT = 1.1
-GOAL_DIAGNOSE_S = 30.0  # an absolute time: the one goal issue 6 states as such (reported, never asserted)
-
-
-def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> dict:
-    out: dict[str, Any] = {
-        "name": "diagnose",
-        "description": f"diagnose with the full catalogue, {n_samples} samples, two effects hidden (cubic stiffness, "
-                       f"delay); growth {growth[0]} -> {growth[1]} samples",
-        "nanocal": "nanocal.analysis.diagnose.run_diagnosis",
-        "nanocal_s": None,
-        "peer": "none (time and growth only)",
-        "peer_s": None,
-        "ratio": None,
-        "max_abs_difference": None,
-        "samples": int(n_samples),
-        "goal": f"growth exponent <= {GOAL_DIAGNOSE_EXPONENT} (and 60 000 samples in under {GOAL_DIAGNOSE_S:g} s, issue 6)",
-        "met": None,
-    }
-    try:
-        from nanocal.analysis import diagnose
-    except ImportError:
-        out["skipped"] = "diagnose not available"
-        return out
-    if not getattr(diagnose, "READY", False):
-        out["skipped"] = "diagnose is not finished yet (issue 6): not measured"
-        return out
-    run_diagnosis = diagnose.run_diagnosis
-
-    def once(n):
-        rec, model = _diagnose_record(n)
-        return timed(lambda: run_diagnosis(rec, model), repeats)
-
-    try:
-        once(min(growth[0], n_samples))  # warm-up
-        t_main, diag, r_main = once(n_samples)
-        t_a, _, _ = once(growth[0])
-        t_b, _, _ = once(growth[1])
-    except Exception as exc:  # the diagnosis is the lead's; a failure is reported, not hidden
-        out["skipped"] = f"diagnose failed: {type(exc).__name__}: {exc}"
-        out["met"] = False
-        return out
-    out["nanocal_s"] = t_main
-    out["repeats"] = {"nanocal": r_main}
-    out["growth_times_s"] = {str(growth[0]): t_a, str(growth[1]): t_b}
-    out["growth_exponent"] = math.log(t_b / t_a) / math.log(growth[1] / growth[0])
-    out["met"] = bool(out["growth_exponent"] <= GOAL_DIAGNOSE_EXPONENT and (n_samples != 60_000 or t_main < GOAL_DIAGNOSE_S))
-    out["effects_found"] = [e.get("effect") for e in getattr(diag, "effects", [])]
-    return out
-
-
-def _nanocal_command() -> list[str]:
-    exe = Path(sys.executable).with_name("nanocal")
-    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "nanocal"]
-
-
-def startup_case(runs: int = 5) -> dict:
-    import subprocess
-
-    def best(cmd):
-        times = []
-        for _ in range(runs):
-            t0 = time.perf_counter()
-            p = subprocess.run(cmd, capture_output=True)
-            times.append(time.perf_counter() - t0)
-            if p.returncode != 0:
-                raise RuntimeError(f"{' '.join(cmd)} exited with {p.returncode}: {p.stderr.decode(errors='replace')[-300:]}")
-        return min(times)
-
-    cmd = [*_nanocal_command(), "--help"]
-    t_n = best(cmd)
-    t_p = best([sys.executable, "-c", "pass"])
-    over = t_n - t_p
-    return {
-        "name": "startup",
-        "description": "CLI start-up: wall time of a subprocess, best of %d" % runs,
-        "nanocal": " ".join(Path(c).name if i == 0 else c for i, c in enumerate(cmd)),
-        "nanocal_s": t_n,
-        "peer": "python -c pass",
-        "peer_s": t_p,
-        "ratio": _ratio(t_p, t_n),
-        "max_abs_difference": None,
-        "overhead_s": over,
-        "repeats": {"nanocal": runs, "peer": runs},
-        "goal": f"nanocal --help within {GOAL_STARTUP_OVERHEAD_S:g} s of python -c pass",
-        "met": bool(over <= GOAL_STARTUP_OVERHEAD_S),
-    }
-
-
-# ---- the command -------------------------------------------------------------------------------
-
-
-def run_cases(quick: bool, progress: Callable[[str], None] | None = None) -> list[dict]:
-    s = QUICK if quick else FULL
-    steps = [
-        ("linear", lambda: linear_case(s["linear_samples"])),
-        ("closed loop", lambda: closed_loop_case(s["closed_loop_s"], s["closed_loop_peer_max_s"])),
-        ("identify", lambda: identify_case(s["identify_samples"])),
-        ("diagnose", lambda: diagnose_case(s["diagnose_samples"], tuple(s["diagnose_growth"]))),
-        ("startup", lambda: startup_case(s["startup_runs"])),
-    ]
-    cases = []
-    for name, fn in steps:
-        if progress is not None:
-            progress(name)
-        cases.append(fn())
-    return cases
-
-
-def _fmt_s(v: float | None) -> str:
-    if v is None:
-        return "—"
-    if v < 1e-3:
-        return f"{v * 1e6:.0f} µs"
-    if v < 1:
-        return f"{v * 1e3:.3g} ms"
-    return f"{v:.3g} s"
-
-
-def _fmt(v: float | None, spec: str = ".3g") -> str:
-    return "—" if v is None else format(v, spec)
+    report = Run("bench", argv, report_dir=report_dir, options={"quick": quick})
+    with report:
+        result = run_bench(quick, startup_command(), progress)
+        report_sections(report, result)
+        results = result.to_dict()
+        report.results = results
+        folder = report.finish()
+    return dict(results, report=str(folder))
 
 
 def _met(v) -> str:
@@ -460,85 +43,20 @@ def _met(v) -> str:
 
 
 def _table_rows(cases: list[dict]) -> list[list[Any]]:
-    rows = []
-    for c in cases:
-        rows.append([c["name"], c.get("nanocal_s"), c["peer"], c.get("peer_s"), c.get("ratio"),
-                     c.get("max_abs_difference"), c.get("goal", ""), _met(c.get("met"))])
-    return rows
+    return [[c["name"], c.get("nanocal_s"), c["peer"], c.get("peer_s"), c.get("ratio"), c.get("max_abs_difference"),
+             c.get("goal", ""), _met(c.get("met"))] for c in cases]
 
 
-def _notes(cases: list[dict]) -> list[str]:
-    notes = []
-    for c in cases:
-        if c.get("note"):
-            notes.append(f"{c['name']}: {c['note']}")
-        if c.get("skipped"):
-            notes.append(f"{c['name']}: skipped: {c['skipped']}")
-        if "real_time_factor" in c:
-            notes.append(f"{c['name']}: {c['simulated_s']:g} s simulated in {_fmt_s(c['nanocal_s'])}, "
-                         f"{c['real_time_factor']:.0f}x real time")
-        if "fit_percent" in c:
-            fp = c["fit_percent"]
-            notes.append(f"{c['name']}: fit {fp['nanocal']:.4f} % (nanocal) vs {fp['peer']:.4f} % (peer), "
-                         f"peer {c['peer_evaluations']} evaluations from {list(IDENTIFY_PEER_START)} x truth")
-        if c.get("growth_exponent") is not None:
-            notes.append(f"{c['name']}: time grows as n^{c['growth_exponent']:.2f}")
-        if "overhead_s" in c:
-            notes.append(f"{c['name']}: start-up overhead {c['overhead_s']:.3f} s over a bare interpreter")
-    return notes
-
-
-def _ratio_figure(run, cases: list[dict]) -> None:
-    from nanocal.plotting import new_figure
-
-    shown = [c for c in cases if c.get("ratio")]
-    fig, ax = new_figure(figsize=(7, 3.6))
-    if shown:
-        names = [c["name"] for c in shown]
-        ratios = [c["ratio"] for c in shown]
-        colors = ["tab:green" if c.get("met") else ("tab:red" if c.get("met") is False else "tab:gray") for c in shown]
-        bars = ax.bar(names, ratios, color=colors)
-        ax.set_yscale("log")
-        ax.axhline(1.0, color="k", lw=0.8)
-        for b, r, c in zip(bars, ratios, shown):
-            ax.annotate(f"{r:.3g}x", (b.get_x() + b.get_width() / 2, r), ha="center", va="bottom", fontsize=8)
-            if c.get("goal_ratio"):
-                ax.hlines(c["goal_ratio"], b.get_x(), b.get_x() + b.get_width(), colors="k", linestyles="--", lw=1.2)
-        ax.tick_params(axis="x", labelsize=8)
-    ax.set_ylabel("peer time / nanocal time")
-    ax.set_title("Speed-up against the peer (dashed: goal; green: met, red: not met)")
-    ax.grid(True, axis="y", alpha=0.3)
-    run.add_figure(fig, "bench_ratios", "Speed-up per case",
-                   "Ratio peer time / nanocal time, measured in the same run (log scale; above 1 nanocal is faster). "
-                   "The start-up case compares `nanocal --help` with a bare interpreter, so its ratio is below 1.")
-
-
-def bench_command(*, quick: bool, report_dir: Path | None, argv: list[str]) -> dict:
-    import platform
-
-    from nanocal.report.run import Run
-
-    run = Run("bench", argv, report_dir=report_dir, options={"quick": quick})
-    with run:
-        cases = run_cases(quick)
-        s = QUICK if quick else FULL
-        run.add_table(
-            "Benchmark",
-            ["case", "nanocal [s]", "peer", "peer [s]", "ratio", "max |difference|", "goal", "met?"],
-            _table_rows(cases),
-            note="Times are medians of repeats after a warm-up (start-up: best of runs); ratio = peer / nanocal.",
-        )
-        notes = _notes(cases)
-        if notes:
-            run.add_text("Notes", "\n".join(notes))
-        _ratio_figure(run, cases)
-        results = {
-            "cases": cases,
-            "quick": bool(quick),
-            "sizes": {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.items()},
-            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-            "goals_met": all(c.get("met") is not False for c in cases),
-        }
-        run.results = results
-        folder = run.finish()
-    return dict(results, report=str(folder))
+def report_sections(report, result) -> None:
+    """A bench run (nanocal.workflows.bench.BenchResult) in a report: the table, the notes, the figure."""
+    report.add_table(
+        "Benchmark",
+        ["case", "nanocal [s]", "peer", "peer [s]", "ratio", "max |difference|", "goal", "met?"],
+        _table_rows(result.cases),
+        note="Times are medians of repeats after a warm-up (start-up: best of runs); ratio = peer / nanocal.",
+    )
+    notes = result.notes()
+    if notes:
+        report.add_text("Notes", "\n".join(notes))
+    for item in result.figures():
+        report.add_figure(item.figure, item.name, item.title, item.caption)

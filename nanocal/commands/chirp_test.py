@@ -1,0 +1,196 @@
+"""`nanocal chirp-test`: the swept-sine test of chapter 6 (sections 6.0-6.2).
+
+``run`` excites the stage (the simulated rig, or a measured record given with ``measured``),
+estimates the frequency response (H1 with coherence, nanocal.analysis.frequency.analyse_chirp)
+and lists the resonances found where the estimate is trustworthy; or, with ``export_only``,
+writes the excitation for the real rig as the Simulink "structure with time" of Appendix B
+(``X.time``, ``X.signals.values``) plus a CSV. Open loop the command voltage is swept [V];
+closed loop (``closed_loop``, as Fig. 6.2) the position reference [m] runs through the
+controller of Fig. 4.5 and the plant is estimated indirectly.
+
+``report_sections`` puts a chirp analysis into a report; ``calibrate`` reuses it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nanocal.analysis import frequency as fq
+from nanocal.commands import _excitation as ex
+from nanocal.commands._common import command, model_input, read_records
+from nanocal.errors import Failure, InputError
+from nanocal.progress import Progress, notify
+
+__all__ = ["report_sections", "run"]
+
+
+@command()
+def run(
+    *, measured: Path | None, closed_loop: bool, f0: float, f1: float, rate: float, direction: str,
+    amplitude: float | None, out: Path | None, export_only: Path | None, generic: bool, mat_columns: str | None,
+    model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress: Progress | None = None,
+) -> dict:
+    """Swept-sine test (chapter 6): simulate, analyse a measured record, or export the excitation.
+
+    amplitude: metres of reference for a closed-loop chirp (default 3e-6 m, Fig. 6.3), volts at the
+    amplifier input open loop (default 0.02 V); None takes the default. With `measured` the
+    record's columns decide the loop and the amplitude is read from the record.
+    """
+    from nanocal.report.run import Run
+
+    ex.check_exclusive(measured, out, export_only)
+    sweep = fq.chirp_sweep(f0, f1, rate, direction)
+    model, inputs = model_input(model_file)
+    rec = None
+    if measured is not None:
+        (rec,) = read_records([Path(measured)], "auto", generic=generic, mat_columns=mat_columns)
+        inputs = [Path(measured), *inputs]
+        loop = rec.kind
+        if closed_loop and loop != "closed":
+            raise InputError(f"{measured}: --closed-loop given but this is an open-loop record (no reference_m column)")
+        fs = rec.sample_rate_Hz
+        amp = fq.half_range(rec.reference_m if loop == "closed" else rec.voltage_V)
+    else:
+        loop = "closed" if closed_loop else "open"
+        fs = model.rig.sample_rate_Hz
+        amp = fq.chirp_amplitude(model, closed_loop, amplitude)
+    band = {"f0_Hz": float(f0), "f1_Hz": float(f1)}
+    fq.check_nyquist(fs, band)
+    alias = ex.alias_warning(fs, fq.alias_risk(fs, band))
+    out, export = ex.check_destination(measured, out, export_only, "chirp", seed)
+
+    amp_unit = "m" if loop == "closed" else "V"
+    options = dict(loop=loop, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=sweep.rate_Hz_per_s, direction=direction,
+                   amplitude=amp, amplitude_unit=amp_unit, measured=None if measured is None else str(measured),
+                   export_only=None if export_only is None else str(export_only), generic=generic)
+    report = Run("chirp-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
+                 inputs=inputs, options=options, outputs=ex.outputs(out, export_only))
+    with report:
+        if alias:
+            report.add_warning(alias)
+        base = {"loop": loop, "f0_Hz": float(f0), "f1_Hz": float(f1), "rate_Hz_per_s": sweep.rate_Hz_per_s,
+                "direction": direction, f"amplitude_{amp_unit}": amp, "seed": seed}
+        if export is not None:
+            return _export(report, model, sweep, loop, amp, fs, base, *export)
+        if rec is None:
+            notify(progress, f"chirp-test: simulating the {loop}-loop chirp", 0.0)
+            rec = _simulate(report, model, sweep, loop, amp, fs, seed, out)
+        notify(progress, "chirp-test: estimating the frequency response", 0.5)
+        result = fq.analyse_chirp(rec, model, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate, direction=direction,
+                                  amplitude=amp, generic=generic)
+        notify(progress, "chirp-test: writing the report", 0.8)
+        results = report_sections(report, result)
+        results.update(seed=seed, data_file=str(out if measured is None else Path(measured)),
+                       simulated=measured is None)
+        results = ex.finish(report, results)
+    notify(progress, "chirp-test: done", 1.0)
+    return results
+
+
+def _simulate(report, model, sweep: fq.Sweep, loop: str, amp: float, fs: float, seed: int, out: Path):
+    """The chirp on the simulated rig (closed loop: as the reference of the model's controller), written to out."""
+    from nanocal import records, signals
+
+    ch = signals.chirp(sweep.f0_Hz, sweep.f1_Hz, sweep.rate_Hz_per_s, amp, fs, direction=sweep.direction)
+    if loop == "closed":
+        from nanocal.sim.controller import references_from_position, simulate_closed_loop
+
+        res = simulate_closed_loop(model, references_from_position(ch.signal, fs), seed=seed)
+        if res.unstable_at >= 0:
+            t = res.time_s[res.unstable_at]
+            raise Failure(f"chirp-test: the closed loop diverged at t = {t:.3f} s "
+                          f"({sweep.start_Hz + sweep.slope_Hz_per_s * t:.4g} Hz); check the controller or lower "
+                          "--amplitude")
+        rec = records.record_from_arrays(res.to_columns(), kind="closed", source=str(out))
+        if np.max(np.abs(res.voltage_V)) >= 0.999 * model.rig.dac_range_V:
+            report.add_warning(f"the controller's command reached the DAC's ±{model.rig.dac_range_V:g} V: the loop "
+                               "saturated and the response is not linear there; lower --amplitude")
+    else:
+        from nanocal.sim.plant import simulate_open_loop
+
+        sim = simulate_open_loop(model, ch.signal, seed=seed)
+        rec = records.record_from_arrays(sim.to_columns(), kind="open", source=str(out))
+    ex.write_sim_record(report, out, rec, f"simulated {loop}-loop chirp record")
+    return rec
+
+
+def _export(report, model, sweep: fq.Sweep, loop: str, amp: float, fs: float, base: dict, mat: Path,
+            csv: Path) -> dict:
+    """--export-only: the excitation for the rig, with the encoder speed the sweep is expected to reach."""
+    from nanocal import signals
+
+    ch = signals.chirp(sweep.f0_Hz, sweep.f1_Hz, sweep.rate_Hz_per_s, amp, fs, direction=sweep.direction)
+    column = "reference_m" if loop == "closed" else "voltage_V"
+    ex.export(report, mat, csv, ch.time_s, ch.signal, column)
+    check = fq.predicted_speed_check(model, loop, amp, fs, sweep.f_lo, sweep.f_hi)
+    warning = ex.encoder_warning(check)
+    if warning:
+        report.add_warning(warning)
+    enc = {"limit_mps": check.limit_mps,
+           ("reference" if loop == "closed" else "position_predicted_by_model"): fq.public_speeds(check.speeds)}
+    fa, k = sweep.start_Hz, sweep.slope_Hz_per_s
+    ex.add_figure(report, fq.chirp_time_figure(
+        ch.time_s, [(f"{column}", [(ch.signal, "r-", column)])], fa, k,
+        f"Exported {loop}-loop chirp {fa:g} -> {fa + k * ch.time_s[-1]:g} Hz at {sweep.rate_Hz_per_s:g} Hz/s"))
+    results = dict(base, data_file=str(csv), mat_file=str(mat), resonances_hz=[], frf_file=None, export_only=True,
+                   resonances=[], n_samples=int(ch.signal.size), sample_rate_Hz=fs, duration_s=float(ch.time_s[-1]),
+                   encoder=enc)
+    return ex.finish(report, results)
+
+
+def report_sections(report, result: fq.ChirpResult) -> dict:
+    """A chirp analysis in a report: its warnings, the time and FRF figures, the resonance tables,
+    the FRF files (frf.csv; closed loop also plant_frf.csv) and the encoder check.
+
+    Returns result.to_dict() with frf_file (and plant_frf_file) filled in; seed, data_file and
+    simulated stay the caller's to fill.
+    """
+    closed = result.loop == "closed"
+    if result.duration_mismatch:
+        s = result.sweep
+        report.add_warning(
+            f"{result.source} lasts {result.duration_s:.4g} s but a {s.f0_Hz:g} -> {s.f1_Hz:g} Hz sweep at "
+            f"{s.rate_Hz_per_s:g} Hz/s lasts {s.duration_s:.4g} s: the equivalent-frequency axis and the analysed "
+            "band assume the sweep starts at t = 0 (give the --f0/--f1/--rate/--direction of the test)"
+        )
+    ex.record_warnings(report, result.checks)
+    figures = {item.name: item for item in result.figures()}
+    ex.add_figure(report, figures["time_response"])
+    if closed:
+        ex.add_figure(report, figures["frf"])
+        frf_file = ex.write_frf(report, "frf.csv", result.estimate, "magnitude_m_per_m")
+        plant_file = ex.write_frf(report, "plant_frf.csv", result.plant, "magnitude_m_per_V")
+        ex.resonance_table(report, "Closed-loop peaks (position / reference)", result.closed_loop_resonances, "m/m")
+        ex.add_figure(report, figures["plant_frf"])
+    else:
+        frf_file = ex.write_frf(report, "frf.csv", result.estimate, "magnitude_m_per_V")
+        ex.add_figure(report, figures["frf"])
+    ex.resonance_table(report, "Resonances of the plant (position / voltage)", result.resonances, "m/V")
+    ex.coherence_warning(report, result.coherence_gap, "estimate",
+                         "a slower --rate (longer record) or a larger --amplitude helps")
+    ex.harmonic_warnings(report, result.harmonics)
+    if not result.generic:
+        _encoder_section(report, result)
+    ex.no_resonance_warning(report, result.resonances)
+    results = result.to_dict()
+    results["frf_file"] = str(frf_file)
+    if closed:
+        results["plant_frf_file"] = str(plant_file)
+    return results
+
+
+def _encoder_section(report, result: fq.ChirpResult) -> None:
+    """The encoder speed (eq. 6.1) along the sweep: the warnings and a note with the numbers."""
+    for check in result.speed_checks:
+        warning = ex.encoder_warning(check)
+        if warning:
+            report.add_warning(warning)
+    report.add_text(
+        "Encoder speed (eq. 6.1)",
+        "A sine of amplitude Δx at f peaks at the speed 2π·f·Δx; eq. 6.1's 4·Δx·f is its mean speed over a "
+        f"quarter period (2/π of the peak). The encoder's limit {result.checks.limit_mps:g} m/s applies to the "
+        "instantaneous speed, so the check uses the peak speed; eq. 6.1's frequency limit 0.135/(4 Δx) is π/2 times "
+        "too optimistic.\n" + "\n".join(f"{key}: {val}" for key, val in result.encoder.items()),
+    )
