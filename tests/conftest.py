@@ -1,16 +1,3 @@
-"""Shared test helpers."""
+"""pytest configuration; the shared helpers are in tests/helpers.py."""
 
-from __future__ import annotations
-
-import os
-import subprocess
-import sys
-
-# a guard against a hung run, far beyond any run's time on the slowest machine we use
-CLI_TIMEOUT_S = 1800
-
-
-def run_cli(*args: str, cwd=None, **kw) -> subprocess.CompletedProcess:
-    """`nanocal ARGS...` as a user runs it (a fresh process), output captured as text."""
-    return subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=CLI_TIMEOUT_S, env=dict(os.environ), **kw)
+from tests.helpers import CLI_TIMEOUT_S, run_cli  # noqa: F401  (kept importable from here)

@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,13 +16,13 @@ from nanocal.sim.controller import (
     zn_gains,
 )
 from nanocal.model import THEORETICAL_LAW, default_model
+from tests.helpers import run_cli
 
 FS = 1000.0
 
 
 def cli(args, cwd):
-    return subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=300, env=dict(os.environ))
+    return run_cli(args, cwd, timeout=300)
 
 
 # ---- Ziegler-Nichols ----------------------------------------------------------------------------

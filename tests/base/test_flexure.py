@@ -10,6 +10,7 @@ from scipy.integrate import solve_ivp
 from nanocal import flexure as fl
 from nanocal.errors import InputError
 from nanocal.model import THEORETICAL_LAW, ForceLaw, LawSide, default_model
+from tests.helpers import REPO
 
 MODEL = default_model()
 FX = MODEL.flexure
@@ -318,9 +319,7 @@ def test_table_7_1():
 
 
 def test_table_7_1_shipped_copy_matches_data_folder():
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
+    root = REPO
     data = root / "data" / "table_7_1.csv"
     if not data.exists():
         pytest.skip("data/ folder not present (installed package)")

@@ -1,24 +1,17 @@
 """The command line as a user runs it: subprocesses, exit codes, JSON, files written or not."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from nanocal.model import default_model
+from tests.helpers import run_cli
 
 
 def run(args, cwd, check_rc=None):
-    env = dict(os.environ)
-    p = subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True, env=env,
-                       timeout=300)
-    if check_rc is not None:
-        assert p.returncode == check_rc, (p.returncode, p.stdout, p.stderr)
-    return p
+    return run_cli(args, cwd, check_rc=check_rc, timeout=300)
 
 
 def snapshot(folder: Path):

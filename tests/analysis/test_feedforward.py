@@ -1,9 +1,6 @@
 """tune-feedforward and cross-coupling (chapters 5 and 7) on data whose truth the tuner did not see."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,11 +10,11 @@ from nanocal.sim.controller import simulate_closed_loop, step_references
 from nanocal.errors import InputError
 from nanocal.analysis.feedforward import STANDARD_TARGETS_M, fit_feedforward
 from nanocal.model import THEORETICAL_LAW, ForceLaw, LawSide, default_model
+from tests.helpers import REPO, run_cli
 
 
 def cli(args, cwd):
-    return subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600, env=dict(os.environ))
+    return run_cli(args, cwd, timeout=600)
 
 
 def step_records(truth, controller_model, targets, seed=20, duration=1.5):
@@ -113,7 +110,7 @@ def test_table_7_1_regression_lines_reproduce_their_delta_F(tmp_path):
     r = json.loads(p.stdout)
     import pandas as pd
 
-    printed = pd.read_csv(os.path.join(os.path.dirname(__file__), "..", "data", "table_7_1.csv"))
+    printed = pd.read_csv(REPO / "data" / "table_7_1.csv")
     assert len(r["lines"]) == len(printed) == 16
     for ln, (_, row) in zip(r["lines"], printed.iterrows()):
         assert ln["x_m"] == pytest.approx(row["x_m"])

@@ -7,16 +7,14 @@ rig file written here) and compared with what the calibration recovered from its
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from nanocal.model import Effect, LawSide, load
+from tests.helpers import RESOURCES, run_cli
 
 TIMEOUT = 600
 TOL = {"mass_kg": 0.03, "damping_Ns_per_m": 0.03, "errorL_positive_N_per_m": 0.05, "errorL_negative_N_per_m": 0.05,
@@ -24,8 +22,7 @@ TOL = {"mass_kg": 0.03, "damping_Ns_per_m": 0.03, "errorL_positive_N_per_m": 0.0
 
 
 def run(args, cwd):
-    return subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=TIMEOUT, env=dict(os.environ))
+    return run_cli(args, cwd, timeout=TIMEOUT)
 
 
 def truth_values(model):
@@ -60,7 +57,7 @@ def default_run(tmp_path_factory):
 
 def test_virtual_rig_calibration_recovers_the_truth(default_run):
     cwd, out = default_run
-    shipped = Path(__file__).resolve().parents[1] / "nanocal" / "resources" / "virtual_rig.toml"
+    shipped = RESOURCES / "virtual_rig.toml"
     truth = truth_values(load(shipped))
     check_accuracy(out, truth)
     # the JSON keys of the contract; truth and recovered comparable key by key
@@ -97,13 +94,13 @@ def test_calibrate_from_the_data_folder(default_run, tmp_path):
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["truth"] is None and out["virtual_rig"] is False
-    truth = truth_values(load(Path(__file__).resolve().parents[1] / "nanocal" / "resources" / "virtual_rig.toml"))
+    truth = truth_values(load(RESOURCES / "virtual_rig.toml"))
     check_accuracy(out, truth)
     assert "predicted" in out["max_transient_error_percent"]["after_is"]
 
 
 def test_another_truth_from_a_rig_file_and_the_command_line(tmp_path):
-    shipped = load(Path(__file__).resolve().parents[1] / "nanocal" / "resources" / "virtual_rig.toml")
+    shipped = load(RESOURCES / "virtual_rig.toml")
     other = shipped.replace(force_law=type(shipped.force_law)(LawSide(31000.0, 2.1), LawSide(17500.0, 0.9)))
     other = other.with_effects([Effect("resonance", {"frequency_hz": 190.0, "damping_ratio": 0.03, "weight": 0.04})])
     other.save(tmp_path / "rig.toml")

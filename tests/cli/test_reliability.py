@@ -25,18 +25,17 @@ import pytest
 
 from nanocal import records as data
 from nanocal.model import Effect, default_model
+from tests import helpers
+from tests.helpers import REPO, run_cli
 
 TIMEOUT = 600
 
 
 def nanocal(args, cwd, **kw):
-    return subprocess.run([sys.executable, "-m", "nanocal", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=TIMEOUT, **kw)
+    return run_cli(args, cwd, timeout=TIMEOUT, **kw)
 
 
-def snapshot(folder: Path):
-    return sorted((str(p.relative_to(folder)), p.is_dir(), p.stat().st_size if p.is_file() else 0)
-                  for p in folder.rglob("*"))
+snapshot = helpers.snapshot
 
 
 def assert_refused(args, cwd: Path, culprit: str):
@@ -833,7 +832,7 @@ def test_every_write_goes_through_the_atomic_writer():
     savemat(path), savefig(path), write_table(path) appear only in nanocal.runs' atomic writer."""
     import re
 
-    root = Path(__file__).resolve().parents[1] / "nanocal"
+    root = REPO / "nanocal"
     pattern = re.compile(r"open\([^)]*['\"][wax]b?\+?['\"]|\.write_text\(|\.write_bytes\(|\.to_csv\((?!index)|"
                          r"\.to_parquet\(|savemat\((?!buf)|savefig\((?!buf)|write_table\((?!table, buf)|np\.save")
     allowed = {("runs.py", 'with os.fdopen(fd, "wb") as f:')}  # the atomic writer's own temporary file
@@ -1090,7 +1089,7 @@ def test_report_folder_appearing_at_finish_keeps_the_results(tmp_path, monkeypat
 def test_no_pickle_no_eval_and_no_object_arrays_from_mat_files():
     import re
 
-    root = Path(__file__).resolve().parents[1] / "nanocal"
+    root = REPO / "nanocal"
     banned = re.compile(r"\bpickle\b|\beval\(|\bexec\(|allow_pickle\s*=\s*True|read_pickle|yaml\.load|marshal\.loads")
     hits = [f"{py.name}:{i}" for py in root.glob("*.py") for i, line in enumerate(py.read_text().splitlines(), 1)
             if banned.search(line)]
