@@ -1,9 +1,14 @@
 """The effect catalogue: the extra physics a stage model can carry.
 
 Each entry names one effect of the CONTRACT vocabulary, its parameters (SI units in the name)
-and their admissible ranges. The simulator (nanocal.simulate) gives every effect its dynamics;
-this module only describes and validates them, so that the model file, the simulator and the
-diagnosis share one definition.
+and their admissible ranges. The simulator gives every effect its dynamics (nanocal.sim.plant's
+compile step, one function per effect); the diagnosis tests each by its candidate
+(nanocal.analysis.diagnose.CANDIDATES); this module only describes and validates them, so that the
+model file, the simulator and the diagnosis share one definition.
+
+A new effect: its EffectSpec here, its compile step in nanocal/sim/plant.py (and, for new dynamics,
+its slot in the kernels), its candidate in nanocal/analysis/diagnose.py. Both registries are keyed
+by these names and checked against CATALOGUE.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ class EffectSpec:
     # another set of parameters the effect may be given instead (cubic stiffness: eq. 5.3's errorN on
     # the rig's models, a Duffing coefficient on any other system)
     alternative: tuple[ParamSpec, ...] = ()
+    # a model may hold it more than once (an extra mode each)
+    repeatable: bool = False
 
     def param_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.params)
@@ -47,7 +54,7 @@ CATALOGUE: dict[str, EffectSpec] = {
             "term cubic_coefficient*x^3",
             (ParamSpec("errorN", "cubic-term factor of eq. 5.3 (dimensionless; theory 2.88)", 0.0, 1e3),),
             (ParamSpec("cubic_coefficient", "Duffing coefficient k3 of the spring force k3*x^3 [N/m^3; N per "
-                       "(record unit)^3 on a --generic record]; negative for a softening spring", -1e30, 1e30),),
+                       "(record unit)^3 on a generic record]; negative for a softening spring", -1e30, 1e30),),
         ),
         EffectSpec(
             "asymmetric_stiffness",
@@ -66,6 +73,7 @@ CATALOGUE: dict[str, EffectSpec] = {
                 ParamSpec("damping_ratio", "modal damping ratio [-]", 0.0, 10.0),
                 ParamSpec("weight", "modal participation relative to the main mass [-]", 0.0, 1e3),
             ),
+            repeatable=True,
         ),
         EffectSpec(
             "time_delay",

@@ -24,9 +24,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import run_cli
+from tests.helpers import TEST_DATA, run_cli
 
-DEVSET = Path(__file__).parent / "data" / "devset"
+DEVSET = TEST_DATA / "devset"
 CASES = ["none", "cubic_stiffness", "asymmetric_stiffness", "resonance", "time_delay", "actuator_lag",
          "coulomb_friction", "saturation", "time_delay+cubic_stiffness"]
 TOL = 0.05  # relative, on every recovered effect parameter
@@ -123,10 +123,10 @@ def expected(case: str) -> dict[str, dict[str, float]]:
 def test_devset_case_named_exactly_at_the_floor(case, tmp_path):
     ident = unpack(f"{case}/identify.csv.gz", tmp_path)
     meas = unpack(f"{case}/measured.csv.gz", tmp_path)
-    r = run_cli("identify", str(ident), "--out", str(tmp_path / "m.toml"), "--report-dir", str(tmp_path / "rid"), "--json")
+    r = run_cli(["identify", ident, "--out", tmp_path / "m.toml", "--report-dir", tmp_path / "rid", "--json"])
     assert r.returncode == 0, r.stderr
-    r = run_cli("diagnose", str(meas), "--model", str(tmp_path / "m.toml"), "--out", str(tmp_path / "d.toml"),
-                "--report-dir", str(tmp_path / "rdg"), "--json")
+    r = run_cli(["diagnose", meas, "--model", tmp_path / "m.toml", "--out", tmp_path / "d.toml",
+                 "--report-dir", tmp_path / "rdg", "--json"])
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     want = expected(case)
@@ -146,10 +146,10 @@ def test_silverbox_names_the_cubic_stiffness_and_predicts_held_out_data(tmp_path
     blocks simulated with an RMS error under 2 mV (linear models reach about 13-14 mV)."""
     rec = unpack("silverbox/schroeder80mV.csv.gz", tmp_path)
     common = ("--generic", "--intersample", "foh", "--json")
-    r = run_cli("identify", str(rec), "--out", str(tmp_path / "m.toml"), "--report-dir", str(tmp_path / "rid"), *common)
+    r = run_cli(["identify", rec, "--out", tmp_path / "m.toml", "--report-dir", tmp_path / "rid", *common])
     assert r.returncode == 0, r.stderr
-    r = run_cli("diagnose", str(rec), "--model", str(tmp_path / "m.toml"), "--out", str(tmp_path / "d.toml"),
-                "--report-dir", str(tmp_path / "rdg"), *common)
+    r = run_cli(["diagnose", rec, "--model", tmp_path / "m.toml", "--out", tmp_path / "d.toml",
+                 "--report-dir", tmp_path / "rdg", *common])
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     names = [e["effect"] for e in out["effects"]]

@@ -2,7 +2,7 @@
 
 Each case simulates a stage with one effect (or two) switched on, with the rig's noise and
 quantisation, and gives the diagnosis the stage's model without it. The generating values and
-the excitation are chosen here and differ from every starting point of nanocal/diagnose.py
+the excitation are chosen here and differ from every starting point of nanocal/analysis/diagnose.py
 (delay 0.5/1.5/3 samples, lag 0.5/3 samples, saturation 0.5/0.8 of the largest current; the
 others start from the data).
 """
@@ -78,23 +78,23 @@ def test_hidden_effect_is_named_first_and_recovered(name):
     else:
         truth = base.with_effects(effects)
         truth_params = effects[0].params
-    d = D.run_diagnosis([measured(truth)], base)
+    d = D.diagnose([measured(truth)], base)
     assert [e["effect"] for e in d.effects] == [name]
     _check_params(d.effects[0]["params"], truth_params, tol)
-    assert d.fit_after > d.fit_before + 0.05
-    assert d.fit_after > 99.9
+    assert d.fit_percent["after"] > d.fit_percent["before"] + 0.05
+    assert d.fit_percent["after"] > 99.9
     # the model file holds it (the linear part, for a mismatch)
     if name == "linear_mismatch":
-        assert d.model_after.linear.mass_kg == pytest.approx(LINEAR_TRUTH["mass_kg"], rel=0.1)
+        assert d.model.linear.mass_kg == pytest.approx(LINEAR_TRUTH["mass_kg"], rel=0.1)
     else:
-        assert d.model_after.effect(name) is not None
+        assert d.model.effect(name) is not None
 
 
 def test_two_hidden_effects_resonance_and_cubic_stiffness():
     base = stage()
     res = {"frequency_hz": 161.0, "damping_ratio": 0.02, "weight": 0.03}
     truth = base.with_effects([Effect("resonance", res), Effect("cubic_stiffness", {"errorN": 2.5})])
-    d = D.run_diagnosis([measured(truth, seed=8)], base)
+    d = D.diagnose([measured(truth, seed=8)], base)
     assert sorted(e["effect"] for e in d.effects) == ["cubic_stiffness", "resonance"]
     found = {e["effect"]: e["params"] for e in d.effects}
     assert found["cubic_stiffness"]["errorN"] == pytest.approx(2.5, rel=0.1)
@@ -108,15 +108,15 @@ def test_two_hidden_effects_resonance_and_cubic_stiffness():
 @pytest.mark.parametrize("seed", [11, 12])
 def test_a_right_model_gets_no_effect(seed):
     base = stage()
-    d = D.run_diagnosis([measured(base, seed=seed)], base)
+    d = D.diagnose([measured(base, seed=seed)], base)
     assert d.effects == []
-    assert d.fit_after == d.fit_before
+    assert d.fit_percent["after"] == d.fit_percent["before"]
 
 
 def test_a_right_law_model_gets_no_effect():
     """The shipped rig (the force law's spring): also nothing to add."""
     model = default_model()
-    d = D.run_diagnosis([measured(model, seed=21, slow_V=2.5)], model)
+    d = D.diagnose([measured(model, seed=21, slow_V=2.5)], model)
     assert d.effects == []
 
 
@@ -126,7 +126,7 @@ def test_small_amplitude_record_cannot_decide_cubic_stiffness():
     truth = base.with_effects([Effect("cubic_stiffness", {"errorN": 2.2})])
     rec = measured(truth, seed=9, slow_V=0.3, noise_V=0.03)
     assert np.max(np.abs(rec.position_m)) < 0.2e-3
-    d = D.run_diagnosis([rec], base)
+    d = D.diagnose([rec], base)
     assert "cubic_stiffness" not in [e["effect"] for e in d.effects]
     assert any("cannot decide on cubic stiffness" in u for u in d.undecidable)
 
@@ -136,7 +136,7 @@ def test_one_sided_record_cannot_decide_asymmetry():
     u = np.abs(excitation(20000, 3, slow_V=3.0, noise_V=0.2)) + 0.5
     r = simulate_open_loop(base, u, seed=4)
     rec = record_from_arrays({"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m}, kind="open")
-    d = D.run_diagnosis([rec], base)
+    d = D.diagnose([rec], base)
     assert any("asymmetric stiffness" in u for u in d.undecidable)
     assert "asymmetric_stiffness" not in [e["effect"] for e in d.effects]
 
@@ -144,16 +144,17 @@ def test_one_sided_record_cannot_decide_asymmetry():
 def test_too_short_and_too_weak_records_are_refused():
     base = stage()
     with pytest.raises(InputError, match="too short"):
-        D.run_diagnosis([measured(base, n=500)], base)
+        D.diagnose([measured(base, n=500)], base)
     weak = measured(base, seed=2, slow_V=0.0, noise_V=1e-4)
     with pytest.raises(InputError, match="too weakly excited"):
-        D.run_diagnosis([weak], base)
+        D.diagnose([weak], base)
 
 
 def test_generic_other_system_identified_then_diagnosed(tmp_path):
     """Another system (volts out, 610 Hz, a hidden 95 Hz mode): identify --generic on one record,
     diagnose --generic on a second; it names the mode."""
-    from nanocal.analysis.identify import identify_command
+    from nanocal.commands.diagnose import run as diagnose_run
+    from nanocal.commands.identify import run as identify_run
 
     fs = 610.0
     other = (default_model().replace(spring="linear").with_rig(sample_rate_Hz=fs)
@@ -172,15 +173,15 @@ def test_generic_other_system_identified_then_diagnosed(tmp_path):
         write_record(p, {"time_s": t, "voltage_V": u, "position_m": y} if False else
                      __import__("pandas").DataFrame({"time_s": t, "voltage_V": u, "position_m": y}))
         paths.append(p)
-    r = identify_command(working=paths[0], validation=None, keep_stiffness=False, out=tmp_path / "lin.toml",
-                         intersample="zoh", generic=True, mat_columns=None, model_file=None,
-                         report_dir=tmp_path / "rep_id", argv=["nanocal", "identify"])
+    r = identify_run(working=paths[0], validation=None, keep_stiffness=False, out=tmp_path / "lin.toml",
+                     intersample="zoh", generic=True, mat_columns=None, model_file=None,
+                     report_dir=tmp_path / "rep_id", argv=["nanocal", "identify"])
     from nanocal.model import load
 
     lin = load(r["model_file"])
-    res = D.diagnose_command(files=[paths[1]], out=tmp_path / "diag.toml", generic=True, intersample="zoh",
-                             mat_columns=None, model_file=tmp_path / "lin.toml", max_effects=3,
-                             report_dir=tmp_path / "rep_dg", argv=["nanocal", "diagnose"], show_progress=False)
+    res = diagnose_run(files=[paths[1]], out=tmp_path / "diag.toml", generic=True, intersample="zoh",
+                       mat_columns=None, model_file=tmp_path / "lin.toml", max_effects=3,
+                       report_dir=tmp_path / "rep_dg", argv=["nanocal", "diagnose"])
     names = [e["effect"] for e in res["effects"]]
     assert names[0] == "resonance"
     assert res["effects"][0]["params"]["frequency_hz"] == pytest.approx(95.0, rel=0.02)
@@ -216,17 +217,27 @@ def test_cli_json_report_and_model_file(tmp_path):
         out["effects"][0]["params"]["delay_s"])
 
 
-def test_model_and_record_that_do_not_fit_are_refused_by_name():
+def test_model_and_record_that_do_not_fit_are_refused_by_name(tmp_path):
+    from nanocal.commands.diagnose import run as diagnose_run
+
     base = stage()
     fast = base.with_rig(sample_rate_Hz=2000.0).with_effects(
         [Effect("resonance", {"frequency_hz": 600.0, "damping_ratio": 0.02, "weight": 0.01})])
+    # the library names its parameter, the command its option
+    with pytest.raises(InputError, match="^model .* does not fit") as exc:
+        D.diagnose([measured(base, n=6000)], fast)
+    assert exc.value.parameter == "model"
+    fast.save(tmp_path / "fast.toml")
+    write_record(tmp_path / "m.csv", measured(base, n=6000))
     with pytest.raises(InputError, match="--model .* does not fit"):
-        D.run_diagnosis([measured(base, n=6000)], fast)
+        diagnose_run(files=[tmp_path / "m.csv"], out=None, generic=False, intersample="zoh", mat_columns=None,
+                     model_file=tmp_path / "fast.toml", max_effects=4, report_dir=tmp_path / "rep",
+                     argv=["nanocal", "diagnose"])
     r = simulate_open_loop(base.with_rig(sample_rate_Hz=500.0), excitation(6000, 1), seed=1)
     other = record_from_arrays({"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m},
                                kind="open", source="slow.csv")
     with pytest.raises(InputError, match="slow.csv: 500 Hz"):
-        D.run_diagnosis([measured(base, n=6000), other], base)
+        D.diagnose([measured(base, n=6000), other], base)
 
 
 def test_three_hidden_effects_with_the_joint_refit():
@@ -234,7 +245,7 @@ def test_three_hidden_effects_with_the_joint_refit():
     base = stage()
     truth = base.with_effects([Effect("resonance", {"frequency_hz": 137.0, "damping_ratio": 0.025, "weight": 0.035}),
                                Effect("cubic_stiffness", {"errorN": 1.9}), Effect("time_delay", {"delay_s": 1.3e-3})])
-    d = D.run_diagnosis([measured(truth, seed=13)], base)
+    d = D.diagnose([measured(truth, seed=13)], base)
     found = {e["effect"]: e["params"] for e in d.effects}
     assert set(found) == {"resonance", "cubic_stiffness", "time_delay"}
     assert found["resonance"]["frequency_hz"] == pytest.approx(137.0, rel=0.02)

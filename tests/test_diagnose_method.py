@@ -12,7 +12,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.signal import lfilter
 
-from conftest import run_cli
+from tests.helpers import run_cli
 from nanocal.analysis import diagnose as D
 from nanocal.records import record_from_arrays, write_record
 from nanocal.model import Effect, default_model
@@ -136,7 +136,7 @@ def test_cubic_effect_takes_either_form_in_the_model_file(tmp_path):
     d = m.to_dict()
     d["effects"][0]["params"]["errorN"] = 2.0  # both forms at once: refused, the key named
     (tmp_path / "b.toml").write_text(tomli_w.dumps(d))
-    r = run_cli("range", "--model", str(tmp_path / "b.toml"), "--json")
+    r = run_cli(["range", "--model", tmp_path / "b.toml", "--json"])
     assert r.returncode == 2 and "cubic_stiffness" in r.stderr and "unknown parameter" in r.stderr, r.stderr
 
 
@@ -150,12 +150,25 @@ def test_pure_noise_gets_no_effect_and_says_why(tmp_path):
     write_record(tmp_path / "noise.csv", record_from_arrays({"time_s": np.arange(n) / 1000.0, "voltage_V": u,
                                                              "position_m": y}, kind="open"))
     model.save(tmp_path / "m.toml")
-    r = run_cli("diagnose", str(tmp_path / "noise.csv"), "--model", str(tmp_path / "m.toml"), "--json",
-                "--report-dir", str(tmp_path / "rep"))
+    r = run_cli(["diagnose", tmp_path / "noise.csv", "--model", tmp_path / "m.toml", "--json",
+                 "--report-dir", tmp_path / "rep"])
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["effects"] == []
     assert any("does not respond" in u for u in out["undecidable"])
+
+
+def test_every_effect_has_its_compile_step_and_its_candidate():
+    """The vocabulary (nanocal.effects) and its two registries agree: a new effect cannot be
+    simulated or diagnosed half-way."""
+    from nanocal.effects import EFFECT_NAMES
+    from nanocal.sim.plant import COMPILE_STEPS
+
+    assert set(COMPILE_STEPS) == set(EFFECT_NAMES)
+    assert D.missing_candidates() == []
+    assert set(D.CANDIDATES) == set(EFFECT_NAMES)
+    for generic in (False, True):
+        assert [c.name for c in D._make_candidates(generic)] == list(D.CANDIDATES)
 
 
 def test_identified_model_has_a_linear_spring_unless_asked(tmp_path):
@@ -166,12 +179,12 @@ def test_identified_model_has_a_linear_spring_unless_asked(tmp_path):
                                                          "position_m": r.position_m}, kind="open"))
     from nanocal.model import load
 
-    a = run_cli("identify", str(tmp_path / "w.csv"), "--out", str(tmp_path / "a.toml"), "--json",
-                "--report-dir", str(tmp_path / "ra"))
+    a = run_cli(["identify", tmp_path / "w.csv", "--out", tmp_path / "a.toml", "--json",
+                 "--report-dir", tmp_path / "ra"])
     assert a.returncode == 0, a.stderr
     assert json.loads(a.stdout)["spring"] == "linear" and load(tmp_path / "a.toml").spring == "linear"
-    b = run_cli("identify", str(tmp_path / "w.csv"), "--keep-law", "--out", str(tmp_path / "b.toml"), "--json",
-                "--report-dir", str(tmp_path / "rb"))
+    b = run_cli(["identify", tmp_path / "w.csv", "--keep-law", "--out", tmp_path / "b.toml", "--json",
+                 "--report-dir", tmp_path / "rb"])
     assert b.returncode == 0, b.stderr
     kept = load(tmp_path / "b.toml")
     assert kept.spring == "law"

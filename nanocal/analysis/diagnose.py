@@ -25,6 +25,11 @@ much does adding it close the gap (the workflow the thesis did by hand in chapte
    from noise.
 `linear_mismatch` is the answer when re-fitting m, c and k alone closes the gap; it updates the
 model's linear part (it is not stored as an effect, since the model then is right).
+
+``diagnose(records, model)`` runs it and returns a :class:`DiagnoseResult` (``.effects``, ``.model``,
+``.fit_percent``, ``.to_dict()``, ``.figures()``). Each effect of the vocabulary is tested by its entry
+in ``CANDIDATES`` (section "candidates"): a new effect goes into ``nanocal.effects.CATALOGUE``, its
+physics into ``nanocal.sim.plant``'s compile step, and its candidate there.
 """
 
 from __future__ import annotations
@@ -35,8 +40,13 @@ from typing import Callable
 
 import numpy as np
 
+from nanocal.analysis.metrics import fit_percent  # noqa: F401  (one fit %, re-exported for the diagnosis's users)
+from nanocal.effects import CATALOGUE, EFFECT_NAMES
 from nanocal.errors import InputError
 from nanocal.model import Effect, StageModel
+from nanocal.plotting import FigureItem, new_figure
+from nanocal.progress import Progress, notify, part
+from nanocal.sim.discretise import INTERSAMPLE
 
 READY = True  # nanocal bench measures the diagnosis when it is ready
 N_BLOCKS = 10
@@ -79,7 +89,7 @@ class Segment:
 
     name: str
     u: np.ndarray  # V at the amplifier input
-    y: np.ndarray  # m (or the record's unit with --generic)
+    y: np.ndarray  # m (or the record's own unit, for a generic record)
     fs: float
     held_out: np.ndarray  # bool per sample
 
@@ -109,9 +119,13 @@ def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample:
     return y
 
 
-def fit_percent(y: np.ndarray, yhat: np.ndarray) -> float:
-    den = float(np.linalg.norm(y - np.mean(y)))
-    return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den)) if den > 0 else float("nan")
+def model_fit_percent(model: StageModel, records, *, intersample: str = "zoh") -> float:
+    """Fit % (MATLAB compare) of the model on the records, all samples together: each record simulated
+    from rest with its measured voltage_V (ideal instruments), the model at the records' sample rate."""
+    segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
+    y = np.concatenate([s.y for s in segs])
+    m = model.with_rig(sample_rate_Hz=segs[0].fs)
+    return fit_percent(y, np.concatenate([simulate(m, s, intersample=intersample) for s in segs]))
 
 
 class _Parts:
@@ -192,7 +206,124 @@ def sandwich_covariance(J: np.ndarray, e: np.ndarray, noise: NoiseModel, slices:
     return inv @ (s2 * (HJ.T @ HJ)) @ inv
 
 
-# ---- candidate catalogue -----------------------------------------------------------------------
+# ---- evidence: where the gap lies ----------------------------------------------------------------
+
+
+@dataclass
+class Evidence:
+    """Where the residual lies: by frequency, by position and velocity, by time. The candidates take
+    their starting values from it (each its own regression on x, v and the residual force)."""
+
+    residual_peaks_Hz: list[float]
+    max_current_A: float
+    max_abs_x: float
+    rms_x: float
+    k_small: float  # the model's small-signal stiffness the evidence was computed with
+    frac_positive: float
+    excited_band_Hz: tuple[float, float]
+    sample_rate_Hz: float
+    x: np.ndarray  # the measured position of every record, concatenated
+    v: np.ndarray  # its numerical derivative
+    residual_force_N: np.ndarray  # -(m e'' + c e' + k e), e = measured - simulated: the force the model misses
+    by_frequency: dict = field(default_factory=dict)
+    by_position: dict = field(default_factory=dict)
+    by_velocity: dict = field(default_factory=dict)
+    by_time: dict = field(default_factory=dict)
+
+
+def _welch_size(n: int) -> int:
+    return int(min(max(256, n // 16), 8192))
+
+
+def _residual_peaks(model: StageModel, f: np.ndarray, pe: np.ndarray, pu: np.ndarray, fs: float):
+    """(the peaks of the residual spectrum within the excited band, strongest first; the band)."""
+    from scipy import signal
+
+    # excited band: where the input's spectrum is within 30 dB of its typical level (a strong slow
+    # sine must not hide the broadband part)
+    ref = np.quantile(pu[f > 1.0], 0.75) if (f > 1.0).any() else np.max(pu)
+    band = pu > 1e-3 * ref
+    f_lo = float(f[band][0]) if band.any() else 0.0
+    f_hi = float(f[band][-1]) if band.any() else fs / 2
+    sel = band & (f > 1.0)
+    peaks = []
+    if sel.sum() > 5:
+        db = 10 * np.log10(np.where(sel, pe, np.nan) + 1e-300)
+        db_s = np.where(sel, db, np.nanmin(db[sel]))
+        idx, prop = signal.find_peaks(db_s, prominence=6.0)
+        order = np.argsort(-prop["prominences"])
+        # a peak at the main mode is that mode's own mismatch (m, c, k), not a second mode
+        f_main = model.linear.natural_frequency_rad_s / (2 * math.pi)
+        peaks = [float(f[idx[i]]) for i in order if abs(math.log(f[idx[i]] / f_main)) > MAIN_MODE_BAND][:5]
+    return peaks, (f_lo, f_hi)
+
+
+def _residual_force(model: StageModel, segs: list[Segment], yhat: list[np.ndarray]):
+    """(x, v, the residual force) over all records: -(m e'' + c e' + k e) with e = y - yhat, the model's
+    own dynamics applied to the output error (the force missing from the model, to first order)."""
+    lin = model.linear
+    k_small = _plant_stiffness(model)
+    xs, vs, res_f = [], [], []
+    for s, yh in zip(segs, yhat):
+        T = 1.0 / s.fs
+        e = s.y - yh
+        ve = np.gradient(e, T)
+        ae = np.gradient(ve, T)
+        # m y'' + c y' + F_s(y) + F_extra = F for the truth, the same without F_extra for the model:
+        # m e'' + c e' + k e = -F_extra to first order; r is F_extra (spring excess, friction, ...)
+        r = -(lin.mass_kg * ae + lin.damping_Ns_per_m * ve + k_small * e)
+        xs.append(s.y)
+        vs.append(np.gradient(s.y, T))
+        res_f.append(r)
+    return np.concatenate(xs), np.concatenate(vs), np.concatenate(res_f)
+
+
+def _by_position(x: np.ndarray, rf: np.ndarray) -> dict:
+    """The mean residual force in ten position bins (equal counts)."""
+    edges = np.quantile(x, np.linspace(0, 1, 11)) if x.size > 20 else np.array([x.min(), x.max()])
+    centres, mean = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel_b = (x >= lo) & (x <= hi)
+        if sel_b.any():
+            centres.append(float(0.5 * (lo + hi)))
+            mean.append(float(np.mean(rf[sel_b])))
+    return {"x_centres_m": centres, "mean_residual_force_N": mean}
+
+
+def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarray]) -> Evidence:
+    """Where the residual lies, and what the candidates start from."""
+    from scipy import signal
+
+    fs = segs[0].fs
+    # frequency: residual spectrum against the output spectrum (Welch), excited band of the input
+    e_all = np.concatenate([s.y - yh for s, yh in zip(segs, yhat)])
+    u_all = np.concatenate([s.u for s in segs])
+    nper = _welch_size(e_all.size)
+    f, pe = signal.welch(e_all, fs, nperseg=min(nper, e_all.size))
+    _, pu = signal.welch(u_all, fs, nperseg=min(nper, u_all.size))
+    peaks, band = _residual_peaks(model, f, pe, pu, fs)
+    # position / velocity: the residual force, binned by the measured position and the velocity's sign
+    x, v, rf = _residual_force(model, segs, yhat)
+    e_rms_t = [float(np.sqrt(np.mean(c**2))) for c in np.array_split(e_all, 10)]
+    return Evidence(
+        residual_peaks_Hz=peaks, max_current_A=float(np.max(np.abs(u_all)) * model.linear.amplifier_gain_A_per_V),
+        max_abs_x=float(np.max(np.abs(x))), rms_x=float(np.sqrt(np.mean(x**2))), k_small=_plant_stiffness(model),
+        frac_positive=float(np.mean(x > 0)), excited_band_Hz=band, sample_rate_Hz=fs, x=x, v=v, residual_force_N=rf,
+        by_frequency={"frequency_Hz": f, "residual_psd": pe, "peaks_Hz": peaks},
+        by_position=_by_position(x, rf),
+        by_velocity={"mean_residual_force_positive_v_N": float(np.mean(rf[v > 0])) if (v > 0).any() else 0.0,
+                     "mean_residual_force_negative_v_N": float(np.mean(rf[v < 0])) if (v < 0).any() else 0.0},
+        by_time={"segment_rms_m": e_rms_t},
+    )
+
+
+def _regression(ev: Evidence, g: np.ndarray, where: np.ndarray | None = None) -> float:
+    """The least-squares factor of the residual force on g (over `where`): the size of a force shaped g."""
+    rf = ev.residual_force_N if where is None else ev.residual_force_N[where]
+    return float(np.dot(rf, g) / np.dot(g, g)) if np.dot(g, g) > 0 else 0.0
+
+
+# ---- candidates ----------------------------------------------------------------------------------
 
 
 @dataclass
@@ -204,16 +335,30 @@ class Candidate:
     # (model, internal params) -> candidate model with the effect (and the linear part)
     build: Callable[[StageModel, np.ndarray], StageModel]
     # starting points (internal) from the data and the current model
-    starts: Callable[["Evidence", StageModel], list[np.ndarray]]
+    starts: Callable[[Evidence, StageModel], list[np.ndarray]]
     # internal -> reported params (SI, the names of the vocabulary)
     report: Callable[[StageModel, np.ndarray], dict]
     # None when the data can decide, else the statement why not
-    precondition: Callable[["Evidence", StageModel], str | None]
+    precondition: Callable[[Evidence, StageModel], str | None]
     own_from: int = 3  # z[own_from:] are the effect's own parameters (z[:3] scale m, c, k)
     # the effect's size that must lie beyond SIGNIFICANCE standard deviations of zero (None: linear_mismatch)
-    contrast: Callable[[dict, "Evidence"], float] | None = None
+    contrast: Callable[[dict, Evidence], float] | None = None
     contrast_text: str = ""
     diff_step: float = 1e-6  # relative step of the finite-difference Jacobian
+    # the evidence that pointed to the effect, in words: (evidence, reported params) -> text
+    signature: Callable[[Evidence, dict], str] = lambda ev, params: ""
+    # own_from < 3 (the effect replaces the stiffness): its own internal parameters as `current` holds
+    # the effect, relative to the model `orig` the joint refit starts from
+    restart: Callable[[StageModel, StageModel], np.ndarray] | None = None
+    # an effect the model holds in its linear part, not as an entry: its parameters as the model holds them
+    read_back: Callable[[StageModel], dict] | None = None
+    # (params, uncertainty, model) -> the same with the other form of the vocabulary added
+    other_form: Callable[[dict, dict, StageModel], tuple[dict, dict]] | None = None
+
+    @property
+    def repeatable(self) -> bool:
+        """May the model hold it more than once (one resonance after the other)?"""
+        return CATALOGUE[self.name].repeatable
 
 
 def _plant_stiffness(base: StageModel) -> float:
@@ -252,35 +397,71 @@ def _lin_report(base: StageModel, z: np.ndarray) -> dict:
 
 
 def _with_effect(model: StageModel, effect: Effect) -> StageModel:
-    keep = [e for e in model.effects if e.name != effect.name or effect.name == "resonance"]
+    """The model with the effect added (replacing an earlier one of the name, unless it is repeatable)."""
+    keep = [e for e in model.effects if e.name != effect.name or CATALOGUE[effect.name].repeatable]
     return model.with_effects(keep + [effect])
 
 
+def _no_precondition(ev: Evidence, model: StageModel) -> str | None:
+    return None
+
+
 def _simple(name: str, key: str, to_value: Callable[[StageModel, float], float],
-            starts: Callable[["Evidence", StageModel], list[float]], contrast, contrast_text: str,
-            precondition=None, diff_step: float = 1e-6) -> Candidate:
+            starts: Callable[[Evidence, StageModel], list[float]], contrast, contrast_text: str,
+            signature: Callable[[Evidence, dict], str], precondition=None, diff_step: float = 1e-6,
+            other_form=None) -> Candidate:
     """A candidate with one own parameter `key` = to_value(base, z[3])."""
 
     def build(base, z):
         return _with_effect(_lin_build(base, z[:3]), Effect(name, {key: to_value(base, float(z[3]))}))
 
     return Candidate(name, 4, build, lambda ev, m: [np.array([0.0, 0.0, 0.0, z]) for z in starts(ev, m)],
-                     lambda b, z: {key: to_value(b, float(z[3]))}, precondition or (lambda ev, m: None), 3,
-                     contrast, contrast_text, diff_step)
+                     lambda b, z: {key: to_value(b, float(z[3]))}, precondition or _no_precondition, 3,
+                     contrast, contrast_text, diff_step, signature, other_form=other_form)
 
 
-def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candidate]:
-    cands: list[Candidate] = []
+#: effect name -> make(generic, evidence): the candidate that tests the effect in one iteration (its
+#: starts and bounds may follow the evidence). Every effect of the vocabulary (nanocal.effects) has one;
+#: the order is the order of screening. A new effect: its entry in effects.CATALOGUE, its physics in
+#: sim/plant.py's compile step (and the kernel's slot), and its candidate here, with the @_candidate
+#: decorator: its internal parameters, starts, what the records must hold to decide on it, the size that
+#: must stand out of noise, and the evidence that points to it.
+CANDIDATES: dict[str, Callable[[bool, "Evidence | None"], Candidate]] = {}
+
+
+def _candidate(name: str):
+    def register(make):
+        if name not in CATALOGUE:
+            raise ValueError(f"{name}: not an effect of the vocabulary (nanocal.effects.CATALOGUE)")
+        CANDIDATES[name] = make
+        return make
+
+    return register
+
+
+def _make_candidates(generic: bool, ev: Evidence | None = None) -> list[Candidate]:
+    return [make(generic, ev) for make in CANDIDATES.values()]
+
+
+LINEAR = "linear_mismatch"  # the simplest explanation: m, c and k re-fitted, nothing added
+
+
+@_candidate(LINEAR)
+def _linear_mismatch(generic: bool, ev: Evidence | None) -> Candidate:
+    return Candidate(LINEAR, 3, lambda base, z: _lin_build(base, z[:3]), lambda ev, m: [np.zeros(3)], _lin_report,
+                     _no_precondition,
+                     signature=lambda ev, params: "a broadband residual that re-fitting m, c and k removes",
+                     read_back=lambda model: {"mass_kg": model.linear.mass_kg,
+                                              "damping_Ns_per_m": model.linear.damping_Ns_per_m,
+                                              "stiffness_N_per_m": _plant_stiffness(model)})
+
+
+@_candidate("resonance")
+def _resonance(generic: bool, ev: Evidence | None) -> Candidate:
+    """Frequency, damping ratio and weight, each by its logarithm; seeded by the residual's peaks."""
     peaks = list(ev.residual_peaks_Hz) if ev is not None else []
 
-    def lin_only(base, z):
-        return _lin_build(base, z[:3])
-
-    cands.append(Candidate("linear_mismatch", 3, lin_only, lambda ev, m: [np.zeros(3)], _lin_report,
-                           lambda ev, m: None))
-
-    # resonance: frequency, damping ratio, weight (log)
-    def res_build(base, z):
+    def build(base, z):
         m = _lin_build(base, z[:3])
         fs_nyq = base.rig.sample_rate_Hz / 2
         f = min(math.exp(min(z[3], 30.0)), 0.9 * fs_nyq)
@@ -290,216 +471,184 @@ def _make_candidates(generic: bool, ev: "Evidence | None" = None) -> list[Candid
         return _with_effect(m, Effect("resonance", {"frequency_hz": f, "damping_ratio": min(math.exp(min(z[4], 30.0)), 5.0),
                                                    "weight": min(math.exp(min(z[5], 30.0)), 100.0)}))
 
-    def res_starts(ev, m):
-        out = []
-        for f in ev.residual_peaks_Hz[:3]:
-            for w in (0.02, 0.2):
-                out.append(np.array([0, 0, 0, math.log(f), math.log(0.03), math.log(w)]))
-        return out
+    def starts(ev, m):
+        return [np.array([0, 0, 0, math.log(f), math.log(0.03), math.log(w)])
+                for f in ev.residual_peaks_Hz[:3] for w in (0.02, 0.2)]
 
-    def res_report(base, z):
-        e = res_build(base, z).effects[-1]
-        return dict(e.params)
-
-    def res_pre(ev, m):
+    def precondition(ev, m):
         if not ev.residual_peaks_Hz:
             return "no peak stands out in the residual spectrum within the excited band"
         return None
 
-    cands.append(Candidate("resonance", 6, res_build, res_starts, res_report, res_pre, 3,
-                           lambda p, ev: p["weight"], "the mode's weight"))
+    def signature(ev, params):
+        f = params["frequency_hz"]
+        near = min(ev.residual_peaks_Hz, key=lambda pk: abs(pk - f)) if ev.residual_peaks_Hz else f
+        return f"a peak in the residual spectrum near {near:.4g} Hz (the mode was fitted at {f:.4g} Hz)"
 
-    # time delay [s], by the square root so that 0 is reachable smoothly
-    cands.append(_simple("time_delay", "delay_s", lambda b, z: z * z,
-                         lambda ev, m: [math.sqrt(max(d, 0.0)) for d in ev.delay_guesses_s],
-                         lambda p, ev: p["delay_s"], "the delay"))
+    return Candidate("resonance", 6, build, starts, lambda base, z: dict(build(base, z).effects[-1].params),
+                     precondition, 3, lambda p, ev: p["weight"], "the mode's weight", signature=signature)
 
-    # actuator lag [s]: a lag shorter than a fifth of the sample time looks, at the sample rate, like a
-    # pure delay of the same length (which time_delay covers, fractions of a sample included); the
-    # bound also keeps the RK4 substeps of a stiff current equation few
-    def lag_floor(base):
+
+def _phase_lag_signature(ev: Evidence, params: dict) -> str:
+    return "a phase lag growing with frequency in the residual (the model leads the measurement)"
+
+
+@_candidate("time_delay")
+def _time_delay(generic: bool, ev: Evidence | None) -> Candidate:
+    """The delay [s] by its square root (0 is reachable smoothly); started at 0.5, 1.5 and 3 samples."""
+    return _simple("time_delay", "delay_s", lambda b, z: z * z,
+                   lambda ev, m: [math.sqrt(max(q / ev.sample_rate_Hz, 0.0)) for q in (0.5, 1.5, 3.0)],
+                   lambda p, ev: p["delay_s"], "the delay", _phase_lag_signature)
+
+
+@_candidate("actuator_lag")
+def _actuator_lag(generic: bool, ev: Evidence | None) -> Candidate:
+    """The time constant [s] beyond a floor, by the square root. A lag shorter than a fifth of the sample
+    time looks, at the sample rate, like a pure delay of the same length (which time_delay covers,
+    fractions of a sample included); the floor also keeps the RK4 substeps of a stiff current equation few."""
+
+    def floor(base):
         return 0.2 / base.rig.sample_rate_Hz
 
-    cands.append(_simple("actuator_lag", "time_constant_s", lambda b, z: lag_floor(b) + z * z,
-                         lambda ev, m: [math.sqrt(q / m.rig.sample_rate_Hz) for q in (0.5, 1.5, 3.0)],
-                         lambda p, ev: p["time_constant_s"] - 0.2 / ev.sample_rate_Hz,
-                         "the time constant beyond a fifth of a sample"))
+    return _simple("actuator_lag", "time_constant_s", lambda b, z: floor(b) + z * z,
+                   lambda ev, m: [math.sqrt(q / m.rig.sample_rate_Hz) for q in (0.5, 1.5, 3.0)],
+                   lambda p, ev: p["time_constant_s"] - 0.2 / ev.sample_rate_Hz,
+                   "the time constant beyond a fifth of a sample", _phase_lag_signature)
 
-    # Coulomb friction [N], by the square root
-    cands.append(_simple("coulomb_friction", "force_N", lambda b, z: z * z,
-                         lambda ev, m: [math.sqrt(max(ev.friction_guess_N, 1e-6))],
-                         lambda p, ev: p["force_N"], "the friction force", diff_step=1e-4))
 
-    # saturation [A] (log): it must clip the record, i.e. lie below the largest current it asks for
-    def sat_pre(ev, m):
+def _friction_guess(ev: Evidence) -> float:
+    """The median residual force along the velocity's sign while the stage moves."""
+    v, rf = ev.v, ev.residual_force_N
+    moving = np.abs(v) > 0.05 * np.max(np.abs(v)) if np.max(np.abs(v)) > 0 else np.zeros_like(v, bool)
+    fric = float(np.median(rf[moving] * np.sign(v[moving]))) if moving.any() else 0.0
+    return max(fric, 0.0)
+
+
+@_candidate("coulomb_friction")
+def _coulomb_friction(generic: bool, ev: Evidence | None) -> Candidate:
+    """The friction force [N] by its square root."""
+
+    def signature(ev, params):
+        return (f"the residual force follows the velocity's sign (mean {ev.by_velocity['mean_residual_force_positive_v_N']:+.3g} N "
+                f"for v > 0, {ev.by_velocity['mean_residual_force_negative_v_N']:+.3g} N for v < 0)")
+
+    return _simple("coulomb_friction", "force_N", lambda b, z: z * z,
+                   lambda ev, m: [math.sqrt(max(_friction_guess(ev), 1e-6))],
+                   lambda p, ev: p["force_N"], "the friction force", signature, diff_step=1e-4)
+
+
+@_candidate("saturation")
+def _saturation(generic: bool, ev: Evidence | None) -> Candidate:
+    """The current limit [A] by its logarithm: it must clip the record, i.e. lie below the largest
+    current the record asks for."""
+
+    def precondition(ev, m):
         if ev.max_current_A <= 0:
             return "the input never drives any current"
         return None
 
-    cands.append(_simple("saturation", "limit_A", lambda b, z: math.exp(_clamp_exp(z)),
-                         lambda ev, m: [math.log(q * ev.max_current_A) for q in (0.5, 0.8)],
-                         lambda p, ev: ev.max_current_A - p["limit_A"],
-                         "the largest current the record asks for minus the limit", sat_pre))
+    return _simple("saturation", "limit_A", lambda b, z: math.exp(_clamp_exp(z)),
+                   lambda ev, m: [math.log(q * ev.max_current_A) for q in (0.5, 0.8)],
+                   lambda p, ev: ev.max_current_A - p["limit_A"],
+                   "the largest current the record asks for minus the limit",
+                   lambda ev, params: "the residual is largest where the command is largest", precondition)
 
-    if not generic:
-        # cubic stiffness on the rig's models: errorN of eq. 5.3 added to both directions, by the square root
-        def cub_pre(ev, m):
-            if ev.max_abs_x < LINEAR_RANGE_M:
-                return (f"cannot decide on cubic stiffness: the record stays within {ev.max_abs_x * 1e3:.3g} mm, inside the "
-                        f"{LINEAR_RANGE_M * 1e3:g} mm where the cubic term of eq. 5.3 is negligible")
-            return None
 
-        cands.append(_simple("cubic_stiffness", "errorN", lambda b, z: min(z * z, MAX_ERROR_N),
-                             lambda ev, m: [math.sqrt(max(ev.cubic_guess, 1e-3))],
-                             lambda p, ev: p["errorN"], "errorN", cub_pre))
-    else:
-        # any other system: the Duffing term k3 x^3, signed (hardening or softening), in units of the
-        # coefficient that doubles the stiffness at the record's rms amplitude
-        unit = ev.k_small / max(ev.rms_x, 1e-300) ** 2 if ev is not None else 1.0
+def _cubic_signature(ev: Evidence, params: dict) -> str:
+    return "the residual force grows with the cube of the position (hardening beyond 0.2 mm)"
 
-        def duff_value(base, z):
-            return max(-MAX_DUFFING, min(MAX_DUFFING, z)) * unit
 
-        def duff_starts(ev, m):
-            g = ev.duffing_guess / unit
-            return [g, 0.1] if abs(g) > 1e-6 else [0.1, -0.1]
+def _with_duffing_form(params: dict, unc: dict, model: StageModel) -> tuple[dict, dict]:
+    """eq. 5.3's errorN also as the Duffing coefficient it equals at small x (errorN E I d / L^5), so that
+    both forms of the vocabulary are there."""
+    params, unc = dict(params), dict(unc)
+    per_errorN = model.flexure.EI_Nm2 / model.flexure.cubic_denominator_m5
+    params["cubic_coefficient"] = params["errorN"] * per_errorN
+    if "errorN" in unc:
+        unc["cubic_coefficient"] = unc["errorN"] * per_errorN
+    return params, unc
 
-        cands.append(_simple("cubic_stiffness", "cubic_coefficient", duff_value, duff_starts,
-                             lambda p, ev: abs(p["cubic_coefficient"]), "the cubic coefficient"))
 
-    # asymmetric stiffness: k+ and k- (log, relative to the model's k); m and c refit, k replaced
-    def asym_build(base, z):
+@_candidate("cubic_stiffness")
+def _cubic_stiffness(generic: bool, ev: Evidence | None) -> Candidate:
+    """On the rig's models errorN of eq. 5.3 added to both directions, by the square root; on any other
+    system (generic) the Duffing term k3 x^3, signed (hardening or softening), in units of the coefficient
+    that doubles the stiffness at the record's rms amplitude."""
+    if generic:
+        return _duffing(ev)
+
+    def precondition(ev, m):
+        if ev.max_abs_x < LINEAR_RANGE_M:
+            return (f"cannot decide on cubic stiffness: the record stays within {ev.max_abs_x * 1e3:.3g} mm, inside the "
+                    f"{LINEAR_RANGE_M * 1e3:g} mm where the cubic term of eq. 5.3 is negligible")
+        return None
+
+    def start(ev, m):
+        fx = m.flexure
+        x = ev.x
+        g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)
+        return [math.sqrt(max(max(_regression(ev, g), 0.0), 1e-3))]
+
+    return _simple("cubic_stiffness", "errorN", lambda b, z: min(z * z, MAX_ERROR_N), start,
+                   lambda p, ev: p["errorN"], "errorN", _cubic_signature, precondition, other_form=_with_duffing_form)
+
+
+def _duffing(ev: Evidence | None) -> Candidate:
+    unit = ev.k_small / max(ev.rms_x, 1e-300) ** 2 if ev is not None else 1.0
+
+    def value(base, z):
+        return max(-MAX_DUFFING, min(MAX_DUFFING, z)) * unit
+
+    def starts(ev, m):
+        g = _regression(ev, ev.x**3) / unit
+        return [g, 0.1] if abs(g) > 1e-6 else [0.1, -0.1]
+
+    return _simple("cubic_stiffness", "cubic_coefficient", value, starts,
+                   lambda p, ev: abs(p["cubic_coefficient"]), "the cubic coefficient", _cubic_signature)
+
+
+@_candidate("asymmetric_stiffness")
+def _asymmetric_stiffness(generic: bool, ev: Evidence | None) -> Candidate:
+    """k+ and k- by their logarithms relative to the model's k; m and c refit, k replaced."""
+
+    def build(base, z):
         k = _plant_stiffness(base)
         m = _lin_build(base, np.array([z[0], z[1], 0.0]))
         return _with_effect(m, Effect("asymmetric_stiffness", {"stiffness_positive_N_per_m": k * math.exp(_clamp(z[2])),
                                                                "stiffness_negative_N_per_m": k * math.exp(_clamp(z[3]))}))
 
-    def asym_starts(ev, m):
+    def starts(ev, m):
         k = _plant_stiffness(m)
-        kp, kn = ev.k_positive_guess or k, ev.k_negative_guess or k
+        x = ev.x
+        pos, neg = x > 0, x < 0
+        # the residual force's slope on either side added to the model's k
+        kp = ev.k_small + _regression(ev, x[pos], pos) if pos.sum() > 10 else None
+        kn = ev.k_small + _regression(ev, x[neg], neg) if neg.sum() > 10 else None
+        kp, kn = kp or k, kn or k
         return [np.array([0, 0, math.log(max(kp, 1e-9) / k), math.log(max(kn, 1e-9) / k)]), np.zeros(4)]
 
-    def asym_pre(ev, m):
+    def precondition(ev, m):
         if ev.frac_positive < 0.1 or ev.frac_positive > 0.9:
             return "cannot decide on asymmetric stiffness: the record hardly moves in one of the directions"
         return None
 
-    cands.append(Candidate("asymmetric_stiffness", 4, asym_build, asym_starts,
-                           lambda b, z: dict(asym_build(b, z).effects[-1].params), asym_pre, 2,
-                           lambda p, ev: abs(p["stiffness_positive_N_per_m"] - p["stiffness_negative_N_per_m"]),
-                           "k+ - k-"))
-    return cands
+    def restart(orig, current):
+        k0 = _plant_stiffness(orig)
+        e = current.effect("asymmetric_stiffness")
+        return np.array([math.log(e.params["stiffness_positive_N_per_m"] / k0),
+                         math.log(e.params["stiffness_negative_N_per_m"] / k0)])
+
+    return Candidate("asymmetric_stiffness", 4, build, starts, lambda b, z: dict(build(b, z).effects[-1].params),
+                     precondition, 2, lambda p, ev: abs(p["stiffness_positive_N_per_m"] - p["stiffness_negative_N_per_m"]),
+                     "k+ - k-",
+                     signature=lambda ev, params: "the residual force against position has different slopes for x > 0 "
+                                                  "and x < 0",
+                     restart=restart)
 
 
-
-
-# ---- evidence: where the gap lies ----------------------------------------------------------------
-
-
-@dataclass
-class Evidence:
-    residual_peaks_Hz: list[float]
-    delay_guesses_s: list[float]
-    friction_guess_N: float
-    cubic_guess: float
-    duffing_guess: float
-    k_positive_guess: float | None
-    k_negative_guess: float | None
-    max_current_A: float
-    max_abs_x: float
-    rms_x: float
-    k_small: float  # the model's small-signal stiffness the evidence was computed with
-    frac_positive: float
-    excited_band_Hz: tuple[float, float]
-    sample_rate_Hz: float
-    by_frequency: dict = field(default_factory=dict)
-    by_position: dict = field(default_factory=dict)
-    by_velocity: dict = field(default_factory=dict)
-    by_time: dict = field(default_factory=dict)
-
-
-def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarray]) -> Evidence:
-    """Where the residual lies, and starting values for the candidates."""
-    from scipy import signal
-
-    fs = segs[0].fs
-    lin = model.linear
-    # frequency: residual spectrum against the output spectrum (Welch), excited band of the input
-    e_all = np.concatenate([s.y - yh for s, yh in zip(segs, yhat)])
-    u_all = np.concatenate([s.u for s in segs])
-    nper = int(min(max(256, e_all.size // 16), 8192))
-    f, pe = signal.welch(e_all, fs, nperseg=min(nper, e_all.size))
-    _, pu = signal.welch(u_all, fs, nperseg=min(nper, u_all.size))
-    # excited band: where the input's spectrum is within 30 dB of its typical level (a strong slow
-    # sine must not hide the broadband part)
-    ref = np.quantile(pu[f > 1.0], 0.75) if (f > 1.0).any() else np.max(pu)
-    band = pu > 1e-3 * ref
-    f_lo = float(f[band][0]) if band.any() else 0.0
-    f_hi = float(f[band][-1]) if band.any() else fs / 2
-    sel = band & (f > 1.0)
-    peaks = []
-    if sel.sum() > 5:
-        db = 10 * np.log10(np.where(sel, pe, np.nan) + 1e-300)
-        db_s = np.where(sel, db, np.nanmin(db[sel]))
-        idx, prop = signal.find_peaks(db_s, prominence=6.0)
-        order = np.argsort(-prop["prominences"])
-        # a peak at the main mode is that mode's own mismatch (m, c, k), not a second mode
-        f_main = lin.natural_frequency_rad_s / (2 * math.pi)
-        peaks = [float(f[idx[i]]) for i in order if abs(math.log(f[idx[i]] / f_main)) > MAIN_MODE_BAND][:5]
-    # delay: a grid of whole samples plus the half, refined by the fit
-    delays = [0.5 / fs, 1.5 / fs, 3.0 / fs]
-    # position / velocity: the force the residual stands for, -(m e'' + c e' + k e) with e = y - yhat
-    # (the model's own dynamics applied to the output error: the force missing from the model,
-    # to first order), binned by the measured position and the velocity's sign
-    k_small = _plant_stiffness(model)
-    xs, vs, res_f = [], [], []
-    for s, yh in zip(segs, yhat):
-        T = 1.0 / s.fs
-        e = s.y - yh
-        ve = np.gradient(e, T)
-        ae = np.gradient(ve, T)
-        # m y'' + c y' + F_s(y) + F_extra = F for the truth, the same without F_extra for the model:
-        # m e'' + c e' + k e = -F_extra to first order; r is F_extra (spring excess, friction, ...)
-        r = -(lin.mass_kg * ae + lin.damping_Ns_per_m * ve + k_small * e)
-        xs.append(s.y)
-        vs.append(np.gradient(s.y, T))
-        res_f.append(r)
-    x = np.concatenate(xs)
-    v = np.concatenate(vs)
-    rf = np.concatenate(res_f)
-    moving = np.abs(v) > 0.05 * np.max(np.abs(v)) if np.max(np.abs(v)) > 0 else np.zeros_like(v, bool)
-    fric = float(np.median(rf[moving] * np.sign(v[moving]))) if moving.any() else 0.0
-    fx = model.flexure
-    g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)
-    cub = float(np.dot(rf, g) / np.dot(g, g)) if np.dot(g, g) > 0 else 0.0
-    x3 = x**3
-    duff = float(np.dot(rf, x3) / np.dot(x3, x3)) if np.dot(x3, x3) > 0 else 0.0
-    pos, neg = x > 0, x < 0
-    k = k_small
-    kp = k + float(np.dot(rf[pos], x[pos]) / np.dot(x[pos], x[pos])) if pos.sum() > 10 else None
-    kn = k + float(np.dot(rf[neg], x[neg]) / np.dot(x[neg], x[neg])) if neg.sum() > 10 else None
-    # binned figures for the report
-    edges = np.quantile(x, np.linspace(0, 1, 11)) if x.size > 20 else np.array([x.min(), x.max()])
-    centres, rms = [], []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        sel_b = (x >= lo) & (x <= hi)
-        if sel_b.any():
-            centres.append(float(0.5 * (lo + hi)))
-            rms.append(float(np.mean(rf[sel_b])))
-    n_t = 10
-    e_rms_t = [float(np.sqrt(np.mean(c**2))) for c in np.array_split(e_all, n_t)]
-    return Evidence(
-        residual_peaks_Hz=peaks, delay_guesses_s=delays, friction_guess_N=max(fric, 0.0), cubic_guess=max(cub, 0.0),
-        duffing_guess=duff, k_positive_guess=kp, k_negative_guess=kn,
-        max_current_A=float(np.max(np.abs(u_all)) * lin.amplifier_gain_A_per_V),
-        max_abs_x=float(np.max(np.abs(x))), rms_x=float(np.sqrt(np.mean(x**2))), k_small=k_small, frac_positive=float(np.mean(x > 0)),
-        excited_band_Hz=(f_lo, f_hi), sample_rate_Hz=fs,
-        by_frequency={"frequency_Hz": f, "residual_psd": pe, "peaks_Hz": peaks},
-        by_position={"x_centres_m": centres, "mean_residual_force_N": rms},
-        by_velocity={"mean_residual_force_positive_v_N": float(np.mean(rf[v > 0])) if (v > 0).any() else 0.0,
-                     "mean_residual_force_negative_v_N": float(np.mean(rf[v < 0])) if (v < 0).any() else 0.0},
-        by_time={"segment_rms_m": e_rms_t},
-    )
+def missing_candidates() -> list[str]:
+    """The effects of the vocabulary the diagnosis has no candidate for (none, when complete)."""
+    return [name for name in EFFECT_NAMES if name not in CANDIDATES]
 
 
 # ---- what a fit is judged on ---------------------------------------------------------------------
@@ -581,12 +730,12 @@ class _WindowData:
 
     def _mode_responses(self, plant, w: int) -> np.ndarray:
         """(w, 2 n_modes): each mode's displacement after a unit q or q' at the window's start."""
-        from scipy.linalg import expm
+        from nanocal.sim.discretise import hold_ramp
 
         Ts = 1.0 / self.segs[0].fs
         cols = []
         for om, z, _ in plant.modes:
-            F = expm(np.array([[0.0, 1.0], [-om * om, -2.0 * z * om]]) * Ts)
+            F, _, _ = hold_ramp(np.array([[0.0, 1.0], [-om * om, -2.0 * z * om]]), np.zeros(2), Ts)  # the free response
             out = np.empty((w, 2))
             row = np.array([1.0, 0.0])
             for k in range(w):
@@ -870,22 +1019,6 @@ SCREEN_NFEV = 15  # function evaluations per starting point when screening (a ra
 
 
 @dataclass
-class Diagnosis:
-    model_before: StageModel
-    model_after: StageModel
-    effects: list[dict]
-    fit_before: float
-    fit_after: float
-    iterations: list[dict]
-    evidence_before: Evidence
-    evidence_after: Evidence
-    undecidable: list[str]
-    segments: list[Segment]
-    yhat_before: list[np.ndarray]
-    yhat_after: list[np.ndarray]
-
-
-@dataclass
 class _Accepted:
     cand: Candidate
     z_own: np.ndarray  # the effect's own internal parameters
@@ -933,11 +1066,8 @@ class _Composite:
         own = []
         for a in self.accepted:
             z = np.array(a.z_own, dtype=float)
-            if a.cand.own_from < 3:  # asymmetric: relative to the model's k, now the original one
-                k0 = _plant_stiffness(self.orig)
-                e = current.effect("asymmetric_stiffness")
-                z = np.array([math.log(e.params["stiffness_positive_N_per_m"] / k0),
-                              math.log(e.params["stiffness_negative_N_per_m"] / k0)])
+            if a.cand.restart is not None:  # relative to the model's k, now the original one
+                z = a.cand.restart(self.orig, current)
             own.append(z)
         return np.concatenate([zl] + own)
 
@@ -945,16 +1075,15 @@ class _Composite:
         """Each accepted effect's parameters as the model holds them (in acceptance order)."""
         out, seen = [], {}
         for a in self.accepted:
-            if a.cand.name == "linear_mismatch":
-                out.append({"mass_kg": model.linear.mass_kg, "damping_Ns_per_m": model.linear.damping_Ns_per_m,
-                            "stiffness_N_per_m": _plant_stiffness(model)})
+            if a.cand.read_back is not None:
+                out.append(a.cand.read_back(model))
                 continue
             same = [e for e in model.effects if e.name == a.cand.name]
             j = seen.get(a.cand.name, 0)
             seen[a.cand.name] = j + 1
-            # resonances were appended in order after the ones the model had before the diagnosis
+            # repeated effects (resonances) were appended in order after the ones the model had before
             n_before = sum(1 for e in self.orig.effects if e.name == a.cand.name)
-            out.append(dict(same[n_before + j].params if a.cand.name == "resonance" else same[-1].params))
+            out.append(dict(same[n_before + j].params if a.cand.repeatable else same[-1].params))
         return out
 
 
@@ -1013,7 +1142,7 @@ def _extra_params(cand: Candidate, p_cur: int) -> int:
 
 
 def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence, screen_data,
-            undecidable: list[str], p_cur: int, progress) -> list[tuple[float, Candidate, np.ndarray]]:
+            undecidable: list[str], p_cur: int, progress: Progress | None) -> list[tuple[float, Candidate, np.ndarray]]:
     """Fit every admissible candidate on the screening data. Returns (score, candidate, z), best first,
     of those whose score (N ln(RSS/N) + p ln N of the extra parameters) beats the current model's by
     more than MIN_BIC_GAIN: the others cannot pass the criterion on all the data either."""
@@ -1021,10 +1150,10 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
     n = screen_data.n
     score0 = n * math.log(max(float(r0 @ r0), 1e-300) / n)
     screened = []
-    for cand in cands:
-        if any(a.cand.name == cand.name for a in accepted) and cand.name != "resonance":
+    for j, cand in enumerate(cands):
+        if any(a.cand.name == cand.name for a in accepted) and not cand.repeatable:
             continue
-        if cand.name == "linear_mismatch" and accepted:
+        if cand.name == LINEAR and accepted:
             continue  # the joint refit has re-fitted m, c and k already
         why = cand.precondition(ev, current)
         if why is not None:
@@ -1036,8 +1165,7 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
             obj = _objective(lambda z: cand.build(current, z), screen_data, 1.0)
             starts = [min(starts, key=lambda z: float(np.sum(obj(z) ** 2)))]
         sol = _fit(cand, current, screen_data, starts, SCREEN_NFEV, 1e-8)
-        if progress is not None:
-            progress(f"screened {cand.name}")
+        notify(progress, f"screened {cand.name}", (j + 1) / len(cands))
         if sol is not None:
             rss = 2 * sol.cost * sol.scale**2
             score = n * math.log(max(rss, 1e-300) / n) + _extra_params(cand, p_cur) * math.log(n)
@@ -1047,13 +1175,124 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
     return screened
 
 
-def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersample: str = "zoh",
-                  max_effects: int = 4, progress=None) -> Diagnosis:
-    """Find the effects the model misses in the records (see the module docstring).
+def _candidate_record(c: CandidateFit) -> dict:
+    return {"effect": c.name, "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
+            "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
+            "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
+            "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
+            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty}
 
-    progress: called with a short text after each candidate fit (for a progress bar).
-    """
+
+def _choose(fits: list[CandidateFit]) -> CandidateFit | None:
+    """The best passing candidate, unless it is not significantly better than m, c, k alone."""
+    passing = [f for f in fits if _passes(f)]
+    best = passing[0] if passing else None
+    simplest = [f for f in fits if f.name == LINEAR]
+    if best is not None and simplest and best.name != LINEAR and simplest[0].delta_bic - best.delta_bic < MIN_BIC_GAIN:
+        best = simplest[0] if _passes(simplest[0]) else None
+    return best
+
+
+class _Search:
+    """The state of the diagnosis between iterations: the model so far, its residuals and evidence."""
+
+    def __init__(self, model: StageModel, segs: list[Segment], generic: bool, intersample: str):
+        self.orig, self.segs, self.generic = model, segs, generic
+        self.full = _FullData(segs, intersample)
+        self.screen_data = _WindowData.spread(segs, intersample) or self.full
+        self.y_all = np.concatenate([s.y for s in segs])
+        self.cur_train, self.cur_held, self.yhat0 = _evaluate(model, self.full)
+        self.ev0 = gather_evidence(model, segs, self.yhat0)
+        self.current, self.yhat, self.ev = model, self.yhat0, self.ev0
+        self.p_cur = 0  # parameters fitted on these records so far
+        self.accepted: list[_Accepted] = []
+        self.params: list[dict] = []
+        self.unc: list[dict] = []
+        self.iterations: list[dict] = []
+        self.undecidable: list[str] = []
+
+    def fit_now(self) -> float:
+        return fit_percent(self.y_all, np.concatenate(self.yhat))
+
+    def _refits(self, screened, progress: Progress | None) -> list[CandidateFit]:
+        """The best screened candidates refitted on all the training samples: the runner-up too unless
+        screening left no doubt; re-fitting m, c, k alone is the simplest explanation: always a contender
+        while it is one."""
+        n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
+        refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
+        fits: list[CandidateFit] = []
+        for j, (_, cand, z) in enumerate(refit):
+            got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur))
+            notify(progress, f"refitted {cand.name}", (j + 1) / len(refit))
+            if got is not None:
+                fits.append(got)
+        return fits
+
+    def iteration(self, it: int, progress: Progress | None) -> bool:
+        """Screen, refit and judge the candidates, add the winner; False when none passes."""
+        screened = _screen(_make_candidates(self.generic, self.ev), self.accepted, self.current, self.ev,
+                           self.screen_data, self.undecidable, self.p_cur, part(progress, 0.0, 0.6))
+        fits = self._refits(screened, part(progress, 0.6, 0.85))
+        if not fits:
+            self.iterations.append({"iteration": it + 1, "screened": [], "candidates": [], "chosen": None})
+            return False
+        # the noise model of this iteration: from the best refitted candidate's residual, then held fixed
+        best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
+        noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
+        for f in fits:
+            _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+        fits.sort(key=lambda f: f.delta_bic)
+        best = _choose(fits)
+        self.iterations.append({
+            "iteration": it + 1,
+            "screened": [{"effect": cd.name, "delta_score_screen": b, "params": cd.report(self.current, z)}
+                         for b, cd, z in screened],
+            "candidates": [_candidate_record(c) for c in fits],
+            "noise_model_order": noise.order,
+            "chosen": best.name if best is not None else None,
+        })
+        if best is None:
+            return False
+        notify(progress, f"joint refit with {best.name}", 0.85)
+        self._accept(best, noise)
+        return True
+
+    def _accept(self, best: CandidateFit, noise: NoiseModel) -> None:
+        """Add the winner, refit everything together, and gather the evidence anew."""
+        self.accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
+                                       best.cand.signature(self.ev, best.params), self.fit_now(), float("nan")))
+        self.current, self.params, self.unc, self.p_cur = _joint_refit(self.orig, self.accepted, best.model, self.full,
+                                                                      noise)
+        self.cur_train, self.cur_held, self.yhat = _evaluate(self.current, self.full)
+        self.accepted[-1].fit_after = self.fit_now()
+        self.iterations[-1]["after_joint_refit"] = {"fit_percent": self.accepted[-1].fit_after, "params": self.params}
+        self.ev = gather_evidence(self.current, self.segs, self.yhat)
+
+    def effects(self) -> list[dict]:
+        """The accepted effects as reported (the other form of the vocabulary added where there is one)."""
+        out = []
+        for a, pr, un in zip(self.accepted, self.params, self.unc):
+            if a.cand.other_form is not None:
+                pr, un = a.cand.other_form(pr, un, self.current)
+            out.append({"effect": a.cand.name, "params": dict(pr), "uncertainty": dict(un),
+                        "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature})
+        return out
+
+
+def check_options(*, intersample: str, max_effects: int) -> None:
+    """Refuse an intersample behaviour other than zoh or foh, and a max_effects outside 1..8."""
+    if intersample not in INTERSAMPLE:
+        raise InputError(f"intersample must be zoh or foh, got {intersample!r}", parameter="intersample")
+    if not isinstance(max_effects, int) or max_effects < 1 or max_effects > 8:
+        raise InputError(f"max_effects must be a whole number from 1 to 8, got {max_effects!r}", parameter="max_effects")
+
+
+def _prepare(records, model: StageModel, generic: bool) -> tuple[list[Segment], StageModel]:
+    """The records as segments, checked, and the model at their sample rate."""
     segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
+    if not segs:
+        raise InputError("records: give at least one measured record (time_s, voltage_V, position_m)",
+                         parameter="records")
     fs = segs[0].fs
     if any(abs(s.fs - fs) > 1e-9 * fs for s in segs):
         rates = ", ".join(f"{s.name}: {s.fs:.6g} Hz" for s in segs)
@@ -1062,87 +1301,45 @@ def run_diagnosis(records, model: StageModel, *, generic: bool = False, intersam
         try:
             model = model.with_rig(sample_rate_Hz=fs)
         except ValueError as exc:
-            raise InputError(f"--model (sampled at {model.rig.sample_rate_Hz:.6g} Hz) does not fit {segs[0].name} at "
-                             f"{fs:.6g} Hz: {exc}") from None
-    undecidable: list[str] = []
+            raise InputError(f"model (sampled at {model.rig.sample_rate_Hz:.6g} Hz) does not fit {segs[0].name} at "
+                             f"{fs:.6g} Hz: {exc}", parameter="model") from None
     for s in segs:
         check_record(s, model, generic)
-    full = _FullData(segs, intersample)
-    screen_data = _WindowData.spread(segs, intersample) or full
-    y_all = np.concatenate([s.y for s in segs])
-    cur_train, cur_held, yhat0 = _evaluate(model, full)
-    fit0 = fit_percent(y_all, np.concatenate(yhat0))
-    ev0 = gather_evidence(model, segs, yhat0)
-    current, yhat, ev = model, yhat0, ev0
+    return segs, model
+
+
+def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: bool = False, max_effects: int = 4,
+             progress: Progress | None = None) -> "DiagnoseResult":
+    """Find the effects the model misses in the records (see the module docstring).
+
+    records: nanocal.records.Record objects (open or closed loop: the model is driven with their
+    voltage_V); generic: the records are not from the rig (any units; the cubic candidate is a
+    Duffing term); progress: ``progress(text, fraction)`` as the work goes on.
+    """
+    check_options(intersample=intersample, max_effects=max_effects)
+    segs, model = _prepare(records, model, generic)
+    notify(progress, "simulating the model as given", 0.0)
+    search = _Search(model, segs, generic, intersample)
     silent = [s.name for s in segs if not responds(s)]
     if silent:
-        undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence stays below "
-                           f"{MIN_COHERENCE:g} at every frequency): the record holds noise, nothing to diagnose")
+        search.undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence "
+                                  f"stays below {MIN_COHERENCE:g} at every frequency): the record holds noise, nothing "
+                                  "to diagnose")
         max_effects = 0
-    p_cur = 0  # parameters fitted on these records so far
-    accepted: list[_Accepted] = []
-    params: list[dict] = []
-    unc: list[dict] = []
-    iterations: list[dict] = []
     for it in range(max_effects):
-        cands = _make_candidates(generic, ev)
-        screened = _screen(cands, accepted, current, ev, screen_data, undecidable, p_cur, progress)
-        # refit the best on all the training samples; the runner-up too unless screening left no doubt;
-        # re-fitting m, c, k alone is the simplest explanation: always a contender while it is one
-        n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
-        refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == "linear_mismatch"]
-        fits: list[CandidateFit] = []
-        for _, cand, z in refit:
-            got = _refit(cand, current, full, z, p_cur + _extra_params(cand, p_cur))
-            if progress is not None:
-                progress(f"refitted {cand.name}")
-            if got is not None:
-                fits.append(got)
-        if not fits:
-            iterations.append({"iteration": it + 1, "screened": [], "candidates": [], "chosen": None})
+        step = part(progress, it / max_effects, (it + 1) / max_effects, f"effect {it + 1}: ")
+        if not search.iteration(it, step):
             break
-        # the noise model of this iteration: from the best refitted candidate's residual, then held fixed
-        best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
-        noise = NoiseModel.fit(best_raw.e_train, full.train.slices)
-        for f in fits:
-            _judge(f, current, cur_train, cur_held, p_cur, noise, full, ev)
-        fits.sort(key=lambda f: f.delta_bic)
-        passing = [f for f in fits if _passes(f)]
-        best = passing[0] if passing else None
-        simplest = [f for f in fits if f.name == "linear_mismatch"]
-        if best is not None and simplest and best.name != "linear_mismatch" and \
-                simplest[0].delta_bic - best.delta_bic < MIN_BIC_GAIN:
-            best = simplest[0] if _passes(simplest[0]) else None  # not significantly better than m, c, k alone
-        iterations.append({
-            "iteration": it + 1,
-            "screened": [{"effect": cd.name, "delta_score_screen": b, "params": cd.report(current, z)}
-                         for b, cd, z in screened],
-            "candidates": [{"effect": c.name, "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
-                            "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
-                            "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
-                            "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
-                            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty}
-                           for c in fits],
-            "noise_model_order": noise.order,
-            "chosen": best.name if best is not None else None,
-        })
-        if best is None:
-            break
-        before_fit = fit_percent(y_all, np.concatenate(yhat))
-        accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
-                                  _signature(best.name, ev, best.params), before_fit, float("nan")))
-        current, params, unc, p_cur = _joint_refit(model, accepted, best.model, full, noise)
-        if progress is not None:
-            progress("joint refit")
-        cur_train, cur_held, yhat = _evaluate(current, full)
-        accepted[-1].fit_after = fit_percent(y_all, np.concatenate(yhat))
-        iterations[-1]["after_joint_refit"] = {"fit_percent": accepted[-1].fit_after, "params": params}
-        ev = gather_evidence(current, segs, yhat)
-    effects = [{"effect": a.cand.name, "params": pr, "uncertainty": un,
-                "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature}
-               for a, pr, un in zip(accepted, params, unc)]
-    fit1 = fit_percent(y_all, np.concatenate(yhat))
-    return Diagnosis(model, current, effects, fit0, fit1, iterations, ev0, ev, undecidable, segs, yhat0, yhat)
+    notify(progress, "done", 1.0)
+    fit0 = fit_percent(search.y_all, np.concatenate(search.yhat0))
+    return DiagnoseResult(effects=search.effects(), model=search.current,
+                          fit_percent={"before": fit0, "after": search.fit_now()}, model_before=model,
+                          iterations=search.iterations, undecidable=search.undecidable,
+                          evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
+                          yhat_before=search.yhat0, yhat_after=search.yhat, generic=generic)
+
+
+run_diagnosis = diagnose  # the name nanocal bench times (and earlier code called)
 
 
 MIN_COHERENCE = 0.5  # a record whose input-output coherence stays below this everywhere holds noise only
@@ -1174,193 +1371,90 @@ def check_record(s: Segment, model: StageModel, generic: bool = False) -> None:
                          f"{MIN_SAMPLES} samples and five periods of the {f_n:.3g} Hz mode are needed")
 
 
-def _signature(name: str, ev: Evidence, params: dict) -> str:
-    if name == "resonance":
-        f = params["frequency_hz"]
-        near = min(ev.residual_peaks_Hz, key=lambda pk: abs(pk - f)) if ev.residual_peaks_Hz else f
-        return f"a peak in the residual spectrum near {near:.4g} Hz (the mode was fitted at {f:.4g} Hz)"
-    if name == "coulomb_friction":
-        return (f"the residual force follows the velocity's sign (mean {ev.by_velocity['mean_residual_force_positive_v_N']:+.3g} N "
-                f"for v > 0, {ev.by_velocity['mean_residual_force_negative_v_N']:+.3g} N for v < 0)")
-    if name == "cubic_stiffness":
-        return "the residual force grows with the cube of the position (hardening beyond 0.2 mm)"
-    if name == "asymmetric_stiffness":
-        return "the residual force against position has different slopes for x > 0 and x < 0"
-    if name == "saturation":
-        return "the residual is largest where the command is largest"
-    if name in ("time_delay", "actuator_lag"):
-        return "a phase lag growing with frequency in the residual (the model leads the measurement)"
-    return "a broadband residual that re-fitting m, c and k removes"
+# ---- the result ----------------------------------------------------------------------------------
 
 
-# ---- the command -------------------------------------------------------------------------------
+@dataclass
+class DiagnoseResult:
+    """What the diagnosis found: ``effects`` (in the order found, as `nanocal diagnose` reports them),
+    ``model`` (the diagnosed StageModel), ``fit_percent`` ({"before", "after"} on all the samples), and
+    what they rest on (the iterations, the evidence, the simulated outputs)."""
+
+    effects: list[dict]  # {"effect", "params", "uncertainty", "fit_percent": {"before", "after"}, "signature"}
+    model: StageModel
+    fit_percent: dict
+    model_before: StageModel
+    iterations: list[dict]
+    undecidable: list[str]
+    evidence_before: Evidence
+    evidence_after: Evidence
+    segments: list[Segment]
+    yhat_before: list[np.ndarray]
+    yhat_after: list[np.ndarray]
+    generic: bool = False
+
+    def held_out(self) -> dict:
+        """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
+        segs = self.segments
+        y = np.concatenate([s.y[s.held_out] for s in segs])
+
+        def rms(yh):
+            e = y - np.concatenate([h[s.held_out] for s, h in zip(segs, yh)])
+            return float(np.sqrt(np.mean(e**2)))
+
+        yb = np.concatenate([h[s.held_out] for s, h in zip(segs, self.yhat_before)])
+        ya = np.concatenate([h[s.held_out] for s, h in zip(segs, self.yhat_after)])
+        return {"blocks": f"the tenths {', '.join(str(b + 1) for b in HELD_OUT_BLOCKS)} of each record",
+                "records": [{"name": s.name, "samples": [list(r) for r in runs_of(s.held_out)]} for s in segs],
+                "rms_error_before": rms(self.yhat_before), "rms_error_after": rms(self.yhat_after),
+                "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
+
+    def to_dict(self) -> dict:
+        """Exactly the keys the diagnose command prints as JSON ("model_file": None until a command saves the model)."""
+        ev = self.evidence_before
+        return {
+            "effects": [dict(e, params=dict(e["params"]), uncertainty=dict(e["uncertainty"]),
+                             fit_percent=dict(e["fit_percent"])) for e in self.effects],
+            "fit_percent": dict(self.fit_percent),
+            "held_out": self.held_out(),
+            "iterations": [dict(it) for it in self.iterations],
+            "undecidable": list(self.undecidable),
+            "evidence": {
+                "residual_peaks_Hz": ev.residual_peaks_Hz,
+                "excited_band_Hz": list(ev.excited_band_Hz),
+                "max_abs_position_m": ev.max_abs_x,
+                "residual_force_by_velocity_sign_N": ev.by_velocity,
+                "residual_rms_by_time_m": ev.by_time["segment_rms_m"],
+            },
+            "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train} for s in self.segments],
+            "criterion": {
+                "noise_model": f"AR({AR_ORDER}) of the best refitted candidate's residual, fixed for every candidate "
+                               "of an iteration",
+                "bic": "N ln(innovation RSS / N) + p ln N on the training blocks",
+                "min_bic_gain": MIN_BIC_GAIN, "min_held_out_log_likelihood_gain": MIN_HELD_OUT_GAIN,
+                "min_fit_gain_points": MIN_FIT_GAIN, "significance_sigma": SIGNIFICANCE,
+                "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
+            },
+            "model_file": None,
+        }
+
+    def figures(self) -> list[FigureItem]:
+        """Measured against simulated, the FRFs (when the record is coherent enough), the residual
+        spectrum, and the residual force against position and velocity, before and after."""
+        items = [_fig_measured_vs_simulated(self), _fig_frf(self), _fig_residual_spectrum(self),
+                 _fig_residual_vs_position_velocity(self)]
+        return [it for it in items if it is not None]
 
 
-def diagnose_command(*, files: list, out, generic: bool, intersample: str, mat_columns: str | None,
-                     model_file, max_effects: int, report_dir, argv: list[str], show_progress: bool = True) -> dict:
-    """`nanocal diagnose`: read the records, run the diagnosis, write the model file and the report.
-
-    show_progress: a progress bar on stderr (off inside `nanocal calibrate`, which has its own).
-    """
-    from pathlib import Path
-
-    from nanocal.commands.pipeline import _model_input, _progress_console, read_records
-    from nanocal.report.run import Run
-
-    intersample = str(getattr(intersample, "value", intersample))
-    if intersample not in ("zoh", "foh"):
-        raise InputError(f"--intersample must be zoh or foh, got {intersample!r}")
-    if not isinstance(max_effects, int) or max_effects < 1 or max_effects > 8:
-        raise InputError(f"--max-effects must be a whole number from 1 to 8, got {max_effects!r}")
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
-    model, inputs = _model_input(model_file)
-    if not files:
-        raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
-    records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
-    run = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
-              inputs=[Path(f) for f in files] + inputs,
-              options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
-                           max_effects=max_effects, out=None if out is None else str(out)),
-              outputs=[("--out", out)])
-    with run:
-        if show_progress:
-            from rich.progress import Progress
-
-            with Progress(transient=True, console=_progress_console()) as prog:
-                task = prog.add_task("diagnose", total=None)
-                d = run_diagnosis(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
-                                  progress=lambda text: prog.update(task, description=f"diagnose: {text}", advance=1))
-        else:
-            d = run_diagnosis(records, model, generic=generic, intersample=intersample, max_effects=max_effects)
-        if out is not None and not Path(out).exists():
-            d.model_after.save(out)
-            run.add_output(out, "diagnosed stage model")
-            model_path = Path(out)
-        else:
-            if out is not None:  # it appeared during the run: keep the work, say where the model is
-                run.add_warning(f"--out {out}: appeared during the run and was not overwritten; the diagnosed model "
-                                "is diagnosed_model.toml in the report folder")
-            d.model_after.save(run.path_for("diagnosed_model.toml"))
-            run.add_output(run.path_for("diagnosed_model.toml"), "diagnosed stage model")
-            model_path = run.final_path_for("diagnosed_model.toml")
-        results = diagnosis_results(d)
-        results["model_file"] = str(model_path)
-        _tables(run, d, results)
-        diagnosis_figures(run, d, generic)
-        run.results = results
-        folder = run.finish()
-    return dict(results, report=str(folder), warnings=list(run.warnings))
+def _units(r: DiagnoseResult) -> tuple[float, str]:
+    return (1.0, "record units") if r.generic else (1e6, "µm")
 
 
-def _reported_params(e: dict, model: StageModel) -> tuple[dict, dict]:
-    """An effect's parameters and standard deviations as reported: eq. 5.3's errorN also as the Duffing
-    coefficient it equals at small x (errorN E I d / L^5), so that both forms of the vocabulary are there."""
-    params, unc = dict(e["params"]), dict(e["uncertainty"])
-    if e["effect"] == "cubic_stiffness" and "errorN" in params:
-        per_errorN = model.flexure.EI_Nm2 / model.flexure.cubic_denominator_m5
-        params["cubic_coefficient"] = params["errorN"] * per_errorN
-        if "errorN" in unc:
-            unc["cubic_coefficient"] = unc["errorN"] * per_errorN
-    return params, unc
-
-
-def held_out_summary(d: Diagnosis) -> dict:
-    """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
-    y = np.concatenate([s.y[s.held_out] for s in d.segments])
-
-    def rms(yh):
-        e = y - np.concatenate([h[s.held_out] for s, h in zip(d.segments, yh)])
-        return float(np.sqrt(np.mean(e**2)))
-
-    yb = np.concatenate([h[s.held_out] for s, h in zip(d.segments, d.yhat_before)])
-    ya = np.concatenate([h[s.held_out] for s, h in zip(d.segments, d.yhat_after)])
-    return {"blocks": f"the tenths {', '.join(str(b + 1) for b in HELD_OUT_BLOCKS)} of each record",
-            "records": [{"name": s.name, "samples": [list(r) for r in runs_of(s.held_out)]} for s in d.segments],
-            "rms_error_before": rms(d.yhat_before), "rms_error_after": rms(d.yhat_after),
-            "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
-
-
-def diagnosis_results(d: Diagnosis) -> dict:
-    effects = []
-    for e in d.effects:
-        params, unc = _reported_params(e, d.model_after)
-        effects.append({"effect": e["effect"], "params": params, "uncertainty": unc, "fit_percent": e["fit_percent"],
-                        "signature": e["signature"]})
-    return {
-        "effects": effects,
-        "fit_percent": {"before": d.fit_before, "after": d.fit_after},
-        "held_out": held_out_summary(d),
-        "iterations": [dict(it) for it in d.iterations],
-        "undecidable": list(d.undecidable),
-        "evidence": {
-            "residual_peaks_Hz": d.evidence_before.residual_peaks_Hz,
-            "excited_band_Hz": list(d.evidence_before.excited_band_Hz),
-            "max_abs_position_m": d.evidence_before.max_abs_x,
-            "residual_force_by_velocity_sign_N": d.evidence_before.by_velocity,
-            "residual_rms_by_time_m": d.evidence_before.by_time["segment_rms_m"],
-        },
-        "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train} for s in d.segments],
-        "criterion": {
-            "noise_model": f"AR({AR_ORDER}) of the best refitted candidate's residual, fixed for every candidate of an "
-                           "iteration",
-            "bic": "N ln(innovation RSS / N) + p ln N on the training blocks",
-            "min_bic_gain": MIN_BIC_GAIN, "min_held_out_log_likelihood_gain": MIN_HELD_OUT_GAIN,
-            "min_fit_gain_points": MIN_FIT_GAIN, "significance_sigma": SIGNIFICANCE,
-            "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
-        },
-    }
-
-
-def _tables(run, d: Diagnosis, r: dict) -> None:
-    rows = []
-    for e in r["effects"]:
-        for k, v in e["params"].items():
-            rows.append([e["effect"], k, v, e["uncertainty"].get(k, float("nan")), e["fit_percent"]["before"],
-                         e["fit_percent"]["after"]])
-    if rows:
-        run.add_table("Effects added (in the order found)", ["effect", "parameter [SI]", "estimate", "standard deviation",
-                                                             "fit before [%]", "fit after [%]"], rows,
-                      note="all parameters refitted together with m, c, k after each addition; standard deviations of "
-                           "the output-error estimate under the AR noise model of the residual (sandwich covariance)")
-    else:
-        run.add_text("Effects added", "none: no candidate passes the criterion (evidence on the training and on the "
-                                      "held-out blocks against one noise model, an own parameter beyond "
-                                      f"{SIGNIFICANCE:g} standard deviations, a fit gain of at least {MIN_FIT_GAIN:g} "
-                                      "points) — the model explains the data as far as they can tell.")
-    for e in d.effects:
-        run.add_text(f"Why {e['effect']}", e["signature"])
-    h = r["held_out"]
-    run.add_table("Fit (MATLAB compare)", ["", "all samples: fit [%]", "held-out blocks: fit [%]",
-                                           "held-out blocks: RMS error [position_m's unit]"],
-                  [["model as given", d.fit_before, h["fit_percent_before"], h["rms_error_before"]],
-                   ["diagnosed model", d.fit_after, h["fit_percent_after"], h["rms_error_after"]]],
-                  note=f"held out (never fitted): {h['blocks']}")
-    for it in d.iterations:
-        cand_rows = [[c["effect"], c["delta_bic"], c["held_out_log_likelihood_gain"], c["fit_gain_points"],
-                      "-" if c["significance_sigma"] is None else c["significance_sigma"],
-                      "yes" if c["passes"] else "no"] for c in it.get("candidates", [])]
-        scr = ", ".join(f"{s['effect']} ({s['delta_score_screen']:.0f})" for s in it.get("screened", [])) or "none beat the model"
-        run.add_table(f"Iteration {it['iteration']}: chosen {it['chosen'] or 'none'}",
-                      ["candidate (refitted)", "ΔBIC (training)", "log-likelihood gain (held out)",
-                       "held-out fit gain [points]", "own parameter [σ]", "passes"],
-                      cand_rows, note=f"screening score on {N_WINDOWS} windows spread over the training blocks: {scr}. "
-                                      f"Pass: ΔBIC < -{MIN_BIC_GAIN:g}, held-out gain > {MIN_HELD_OUT_GAIN:g}, fit gain > "
-                                      f"{MIN_FIT_GAIN:g}, own parameter > {SIGNIFICANCE:g} σ (linear_mismatch: m, c or "
-                                      f"k moved by more than {LINEAR_TOLERANCE:.0%}).")
-    if d.undecidable:
-        run.add_text("What these records cannot decide", " ".join(f"- {u}" for u in d.undecidable))
-
-
-def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
-    from scipy import signal
-
-    from nanocal.plotting import new_figure
-
-    ys, yunit = (1.0, "record units") if generic else (1e6, "µm")
-    s0 = d.segments[0]
+def _fig_measured_vs_simulated(r: DiagnoseResult) -> FigureItem:
+    ys, yunit = _units(r)
+    s0 = r.segments[0]
     t = np.arange(s0.y.size) / s0.fs
-    yb, ya = d.yhat_before[0], d.yhat_after[0]
+    yb, ya = r.yhat_before[0], r.yhat_after[0]
     fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
     axes[0].plot(t, s0.y * ys, "b-", lw=0.6, label="measured")
     axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
@@ -1375,62 +1469,78 @@ def diagnosis_figures(run, d: Diagnosis, generic: bool) -> None:
         for j, (a, b) in enumerate(runs_of(s0.held_out)):
             ax.axvspan(a / s0.fs, b / s0.fs, color="0.85", lw=0, label="held out" if ax is axes[0] and j == 0 else None)
     axes[0].legend(fontsize=8)
-    run.add_figure(fig, "measured_vs_simulated", "Measured and simulated, before and after",
-                   f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
-                   f"training). Fit {d.fit_before:.3f} % before, {d.fit_after:.3f} % after.")
-    # by frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)
+    fp = r.fit_percent
+    return FigureItem("measured_vs_simulated", "Measured and simulated, before and after",
+                      f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
+                      f"training). Fit {fp['before']:.3f} % before, {fp['after']:.3f} % after.", fig)
+
+
+def _fig_frf(r: DiagnoseResult) -> FigureItem | None:
+    """By frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)."""
     from nanocal.analysis.frequency import h1_estimate
 
+    s0 = r.segments[0]
     meas = h1_estimate(s0.u, s0.y, s0.fs)
     band = (meas.frequency_Hz > 1.0) & (meas.coherence > 0.8)
-    if band.sum() > 3:
-        fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
-        f = meas.frequency_Hz[band]
-        for resp, style, label in ((meas.response, "k-", "measured"),
-                                   (h1_estimate(s0.u, yb, s0.fs).response, "r--", "model as given"),
-                                   (h1_estimate(s0.u, ya, s0.fs).response, "g:", "diagnosed model")):
-            axes[0].loglog(f, np.abs(resp[band]), style, lw=0.9, label=label)
-            axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
-        axes[0].set_ylabel("|Y/U| [record units]" if generic else "|X/V| [m/V]")
-        axes[1].set_ylabel("phase [deg]")
-        axes[1].set_xlabel("frequency [Hz]")
-        axes[0].legend(fontsize=8)
-        run.add_figure(fig, "frf", "Measured FRF against the model's, before and after",
-                       f"{s0.name}: H1 estimates of voltage_V -> position_m, measured and simulated with the same input "
-                       "(coherence above 0.8 shown).")
+    if band.sum() <= 3:
+        return None
+    fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+    f = meas.frequency_Hz[band]
+    for resp, style, label in ((meas.response, "k-", "measured"),
+                               (h1_estimate(s0.u, r.yhat_before[0], s0.fs).response, "r--", "model as given"),
+                               (h1_estimate(s0.u, r.yhat_after[0], s0.fs).response, "g:", "diagnosed model")):
+        axes[0].loglog(f, np.abs(resp[band]), style, lw=0.9, label=label)
+        axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
+    axes[0].set_ylabel("|Y/U| [record units]" if r.generic else "|X/V| [m/V]")
+    axes[1].set_ylabel("phase [deg]")
+    axes[1].set_xlabel("frequency [Hz]")
+    axes[0].legend(fontsize=8)
+    return FigureItem("frf", "Measured FRF against the model's, before and after",
+                      f"{s0.name}: H1 estimates of voltage_V -> position_m, measured and simulated with the same input "
+                      "(coherence above 0.8 shown).", fig)
+
+
+def _fig_residual_spectrum(r: DiagnoseResult) -> FigureItem:
+    from scipy import signal
+
+    ys, yunit = _units(r)
+    fs = r.segments[0].fs
     fig, ax = new_figure(1, 1, figsize=(8, 4))
-    eb = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_before)])
-    ea = np.concatenate([s.y - yh for s, yh in zip(d.segments, d.yhat_after)])
-    nper = int(min(max(256, eb.size // 16), 8192))
-    f, pb = signal.welch(eb * ys, s0.fs, nperseg=min(nper, eb.size))
-    _, pa = signal.welch(ea * ys, s0.fs, nperseg=min(nper, ea.size))
+    eb = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_before)])
+    ea = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_after)])
+    nper = _welch_size(eb.size)
+    f, pb = signal.welch(eb * ys, fs, nperseg=min(nper, eb.size))
+    _, pa = signal.welch(ea * ys, fs, nperseg=min(nper, ea.size))
     ax.semilogy(f, pb, "r-", lw=0.7, label="before")
     ax.semilogy(f, pa, "g-", lw=0.7, label="after")
-    for pk in d.evidence_before.residual_peaks_Hz:
+    for pk in r.evidence_before.residual_peaks_Hz:
         ax.axvline(pk, color="r", lw=0.4, ls=":")
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel(f"residual PSD [{yunit}²/Hz]")
     ax.legend(fontsize=8)
-    run.add_figure(fig, "residual_spectrum", "Residual spectrum before and after",
-                   "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.")
+    return FigureItem("residual_spectrum", "Residual spectrum before and after",
+                      "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.", fig)
+
+
+def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:
     fig, axes = new_figure(1, 2, figsize=(9, 4))
-    for ev, colour, label in ((d.evidence_before, "r", "before"), (d.evidence_after, "g", "after")):
+    for ev, colour, label in ((r.evidence_before, "r", "before"), (r.evidence_after, "g", "after")):
         bp = ev.by_position
-        axes[0].plot(np.array(bp["x_centres_m"]) * (1.0 if generic else 1e3), bp["mean_residual_force_N"], colour + "o-",
-                     ms=3, lw=0.8, label=label)
+        axes[0].plot(np.array(bp["x_centres_m"]) * (1.0 if r.generic else 1e3), bp["mean_residual_force_N"],
+                     colour + "o-", ms=3, lw=0.8, label=label)
         bv = ev.by_velocity
         axes[1].bar([0 if label == "before" else 0.35, 1 if label == "before" else 1.35],
                     [bv["mean_residual_force_negative_v_N"], bv["mean_residual_force_positive_v_N"]], width=0.3,
                     color=colour, label=label)
-    axes[0].set_xlabel("position [record units]" if generic else "position [mm]")
+    axes[0].set_xlabel("position [record units]" if r.generic else "position [mm]")
     axes[0].set_ylabel("mean residual force [N]")
     axes[0].legend(fontsize=8)
     axes[1].set_xticks([0.17, 1.17], ["v < 0", "v > 0"])
     axes[1].set_ylabel("mean residual force [N]")
     axes[1].legend(fontsize=8)
-    run.add_figure(fig, "residual_vs_position_velocity", "Residual force against position and velocity sign",
-                   "The force the residual stands for, −(m e'' + c e' + k e) with e = measured − simulated and the "
-                   "model's m, c and small-signal k (numerical derivatives): the force the model misses, to first "
-                   "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
-                   "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
-                   "v > 0 friction; flat and zero when the model explains the data.")
+    return FigureItem("residual_vs_position_velocity", "Residual force against position and velocity sign",
+                      "The force the residual stands for, −(m e'' + c e' + k e) with e = measured − simulated and the "
+                      "model's m, c and small-signal k (numerical derivatives): the force the model misses, to first "
+                      "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
+                      "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
+                      "v > 0 friction; flat and zero when the model explains the data.", fig)

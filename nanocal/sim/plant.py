@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -24,7 +25,8 @@ from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tool
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
     P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
 )
-from nanocal.model import StageModel
+from nanocal.effects import CATALOGUE, EFFECT_NAMES
+from nanocal.model import Effect, StageModel
 
 @dataclass(frozen=True)
 class Plant:
@@ -40,65 +42,107 @@ class Plant:
         return 3 + 2 * self.modes.shape[0]
 
 
+class _Compiling:
+    """A plant being compiled: the kernels' parameter vector, the extra modes, the delay."""
+
+    def __init__(self, model: StageModel):
+        self.model = model
+        self.p = np.zeros(N_P)
+        self.modes: list[list[float]] = []
+        self.delay_s = 0.0
+
+
+def _stage(c: _Compiling) -> None:
+    """The stage without any effect: the linear part, the spring (eq. 5.3's law or k x), the rig's
+    amplifier and current limit, the flexure's constants."""
+    model, p = c.model, c.p
+    lin, fx, law = model.linear, model.flexure, model.force_law
+    p[P_M], p[P_C], p[P_KD], p[P_KF] = lin.mass_kg, lin.damping_Ns_per_m, lin.amplifier_gain_A_per_V, lin.force_constant_N_per_A
+    if model.spring == "law":
+        k0 = fx.k_cbpm_N_per_m + fx.k_xyz_N_per_m  # eq. 5.3, linear term
+        p[P_KPOS], p[P_KNEG] = k0 + law.positive.errorL_N_per_m, k0 + law.negative.errorL_N_per_m
+        p[P_NPOS], p[P_NNEG] = law.positive.errorN, law.negative.errorN
+    else:
+        p[P_KPOS] = p[P_KNEG] = lin.stiffness_N_per_m
+    p[P_EI], p[P_LDEN], p[P_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
+    p[P_ILIM] = model.rig.amplifier_current_limit_A
+
+
+def _linear_mismatch(c: _Compiling, e: Effect) -> None:
+    """The true m, c, k replace the linear part's (the law's errorN stays)."""
+    c.p[P_M], c.p[P_C] = e.params["mass_kg"], e.params["damping_Ns_per_m"]
+    c.p[P_KPOS] = c.p[P_KNEG] = e.params["stiffness_N_per_m"]
+
+
+def _asymmetric_stiffness(c: _Compiling, e: Effect) -> None:
+    c.p[P_KPOS] = e.params["stiffness_positive_N_per_m"]
+    c.p[P_KNEG] = e.params["stiffness_negative_N_per_m"]
+
+
+def _cubic_stiffness(c: _Compiling, e: Effect) -> None:
+    if "errorN" in e.params:  # eq. 5.3's cubic term, in both directions
+        c.p[P_NPOS] += e.params["errorN"]
+        c.p[P_NNEG] += e.params["errorN"]
+    else:  # a Duffing term k3 x^3
+        c.p[P_K3] = e.params["cubic_coefficient"]
+
+
+def _coulomb_friction(c: _Compiling, e: Effect) -> None:
+    c.p[P_FRIC] = e.params["force_N"]
+
+
+def _actuator_lag(c: _Compiling, e: Effect) -> None:
+    c.p[P_TAU] = e.params["time_constant_s"]
+
+
+def _saturation(c: _Compiling, e: Effect) -> None:
+    c.p[P_ILIM] = min(c.p[P_ILIM], e.params["limit_A"])
+
+
+def _time_delay(c: _Compiling, e: Effect) -> None:
+    c.delay_s = e.params["delay_s"]
+
+
+def _resonance(c: _Compiling, e: Effect) -> None:
+    c.modes.append([2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]])
+
+
+#: effect name -> its compile step, applied in this order (an effect that sets the linear part comes
+#: first, one that replaces the stiffness before one that adds to it). Every effect of
+#: nanocal.effects.CATALOGUE has one; a new effect's step goes here (and its slot in the kernels).
+COMPILE_STEPS: dict[str, Callable[[_Compiling, Effect], None]] = {
+    "linear_mismatch": _linear_mismatch,
+    "asymmetric_stiffness": _asymmetric_stiffness,
+    "cubic_stiffness": _cubic_stiffness,
+    "coulomb_friction": _coulomb_friction,
+    "actuator_lag": _actuator_lag,
+    "saturation": _saturation,
+    "time_delay": _time_delay,
+    "resonance": _resonance,
+}
+assert set(COMPILE_STEPS) == set(EFFECT_NAMES), "every effect of the vocabulary needs its compile step"
+
+
 def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | None = None) -> Plant:
     """cross_coupling: (y displacement [m], scale of eq. 7.5) of a second axis held still."""
-    lin, fx, law = model.linear, model.flexure, model.force_law
-    m, c, k = lin.mass_kg, lin.damping_Ns_per_m, lin.stiffness_N_per_m
-    mismatch = model.effect("linear_mismatch")
-    if mismatch is not None:
-        m = mismatch.params["mass_kg"]
-        c = mismatch.params["damping_Ns_per_m"]
-        k = mismatch.params["stiffness_N_per_m"]
-    if model.spring == "law" and mismatch is None:
-        k0 = fx.k_cbpm_N_per_m + fx.k_xyz_N_per_m  # eq. 5.3, linear term
-        kpos, kneg = k0 + law.positive.errorL_N_per_m, k0 + law.negative.errorL_N_per_m
-        npos, nneg = law.positive.errorN, law.negative.errorN
-    elif model.spring == "law":
-        kpos = kneg = k
-        npos, nneg = law.positive.errorN, law.negative.errorN
-    else:
-        kpos = kneg = k
-        npos = nneg = 0.0
-    asym = model.effect("asymmetric_stiffness")
-    if asym is not None:
-        kpos = asym.params["stiffness_positive_N_per_m"]
-        kneg = asym.params["stiffness_negative_N_per_m"]
-    cubic = model.effect("cubic_stiffness")
-    k3 = 0.0
-    if cubic is not None and "errorN" in cubic.params:  # eq. 5.3's cubic term
-        npos += cubic.params["errorN"]
-        nneg += cubic.params["errorN"]
-    elif cubic is not None:  # a Duffing term k3 x^3
-        k3 = cubic.params["cubic_coefficient"]
-    fric = model.effect("coulomb_friction")
-    lag = model.effect("actuator_lag")
-    sat = model.effect("saturation")
-    ilim = model.rig.amplifier_current_limit_A
-    if sat is not None:
-        ilim = min(ilim, sat.params["limit_A"])
-    delay = model.effect("time_delay")
-    p = np.zeros(N_P)
-    p[P_M], p[P_C], p[P_KD], p[P_KF] = m, c, lin.amplifier_gain_A_per_V, lin.force_constant_N_per_A
-    p[P_KPOS], p[P_KNEG], p[P_NPOS], p[P_NNEG] = kpos, kneg, npos, nneg
-    p[P_EI], p[P_LDEN], p[P_LX2] = fx.EI_Nm2, fx.cubic_denominator_m5, fx.cubic_x2_coefficient_m3
-    p[P_K3] = k3
-    p[P_FRIC] = fric.params["force_N"] if fric is not None else 0.0
-    p[P_TAU] = lag.params["time_constant_s"] if lag is not None else 0.0
-    p[P_ILIM] = ilim
+    c = _Compiling(model)
+    _stage(c)
+    for name, step in COMPILE_STEPS.items():
+        for e in model.effects:
+            if e.name == name:
+                step(c, e)
+                if not CATALOGUE[name].repeatable:
+                    break  # (a model holds it once; the first entry counts)
+    p = c.p
     if cross_coupling is not None:
+        fx = model.flexure
         p[P_XCY], p[P_XCS] = cross_coupling
         p[P_XCK] = fx.youngs_modulus_Pa * fx.xyz_second_moment_m4 / fx.xyz_beam_length_m**3
         p[P_XCT2] = fx.xyz_beam_thickness_m**2
-    modes = np.array(
-        [
-            [2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]]
-            for e in model.effects
-            if e.name == "resonance"
-        ],
-        dtype=float,
-    ).reshape(-1, 3)
-    linear = npos == 0 and nneg == 0 and k3 == 0 and kpos == kneg and p[P_FRIC] == 0 and p[P_XCS] == 0
-    return Plant(p, modes, delay.params["delay_s"] if delay is not None else 0.0, bool(linear))
+    modes = np.array(c.modes, dtype=float).reshape(-1, 3)
+    linear = (p[P_NPOS] == 0 and p[P_NNEG] == 0 and p[P_K3] == 0 and p[P_KPOS] == p[P_KNEG] and p[P_FRIC] == 0
+              and p[P_XCS] == 0)
+    return Plant(p, modes, float(c.delay_s), bool(linear))
 
 
 # --- linear state space for the exact path -----------------------------------------------------

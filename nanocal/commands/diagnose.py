@@ -1,0 +1,118 @@
+"""`nanocal diagnose`: read the records, run the diagnosis (nanocal.analysis.diagnose), write the
+diagnosed model and the report folder, return the `--json` dict.
+
+``report_sections(run, result)`` puts a diagnosis into a report (tables, texts, figures);
+`nanocal calibrate` reuses it for its diagnosis stage.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from nanocal.commands._common import command, model_input, read_records
+from nanocal.errors import InputError
+
+
+@command()
+def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_columns: str | None,
+        model_file: Path | None, max_effects: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+    """Diagnose the model of ``model_file`` (default: the thesis rig) on the records ``files``.
+
+    out: where to write the diagnosed model (never overwritten; default: diagnosed_model.toml in the
+    report folder). progress: ``progress(text, fraction)`` while the diagnosis runs.
+    """
+    from nanocal.analysis import diagnose as dg
+    from nanocal.report.run import Run
+
+    intersample = str(getattr(intersample, "value", intersample))
+    dg.check_options(intersample=intersample, max_effects=max_effects)
+    if out is not None and Path(out).exists():
+        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    model, inputs = model_input(model_file)
+    if not files:
+        raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
+    records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
+    run_ = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
+               inputs=[Path(f) for f in files] + inputs,
+               options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
+                            max_effects=max_effects, out=None if out is None else str(out)),
+               outputs=[("--out", out)])
+    with run_:
+        result = dg.diagnose(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
+                             progress=progress)
+        results = result.to_dict()
+        results["model_file"] = str(save_model(run_, result.model, out))
+        report_sections(run_, result)
+        run_.results = results
+        folder = run_.finish()
+    return dict(results, report=str(folder), warnings=list(run_.warnings))
+
+
+def save_model(run, model, out: Path | None) -> Path:
+    """Write the diagnosed model to ``out`` (or into the report folder) and return where it will be."""
+    if out is not None and not Path(out).exists():
+        model.save(out)
+        run.add_output(out, "diagnosed stage model")
+        return Path(out)
+    if out is not None:  # it appeared during the run: keep the work, say where the model is
+        run.add_warning(f"--out {out}: appeared during the run and was not overwritten; the diagnosed model "
+                        "is diagnosed_model.toml in the report folder")
+    model.save(run.path_for("diagnosed_model.toml"))
+    run.add_output(run.path_for("diagnosed_model.toml"), "diagnosed stage model")
+    return run.final_path_for("diagnosed_model.toml")
+
+
+def report_sections(run, result) -> None:
+    """The diagnosis in a report: the effects and why, the fit, each iteration's candidates, what the
+    records cannot decide, and the figures."""
+    _effect_tables(run, result)
+    _iteration_tables(run, result)
+    if result.undecidable:
+        run.add_text("What these records cannot decide", " ".join(f"- {u}" for u in result.undecidable))
+    for item in result.figures():
+        run.add_figure(item.figure, item.name, item.title, item.caption)
+
+
+def _effect_tables(run, result) -> None:
+    from nanocal.analysis import diagnose as dg
+
+    rows = []
+    for e in result.effects:
+        for k, v in e["params"].items():
+            rows.append([e["effect"], k, v, e["uncertainty"].get(k, float("nan")), e["fit_percent"]["before"],
+                         e["fit_percent"]["after"]])
+    if rows:
+        run.add_table("Effects added (in the order found)", ["effect", "parameter [SI]", "estimate", "standard deviation",
+                                                             "fit before [%]", "fit after [%]"], rows,
+                      note="all parameters refitted together with m, c, k after each addition; standard deviations of "
+                           "the output-error estimate under the AR noise model of the residual (sandwich covariance)")
+    else:
+        run.add_text("Effects added", "none: no candidate passes the criterion (evidence on the training and on the "
+                                      "held-out blocks against one noise model, an own parameter beyond "
+                                      f"{dg.SIGNIFICANCE:g} standard deviations, a fit gain of at least "
+                                      f"{dg.MIN_FIT_GAIN:g} points) — the model explains the data as far as they can tell.")
+    for e in result.effects:
+        run.add_text(f"Why {e['effect']}", e["signature"])
+    h, fp = result.held_out(), result.fit_percent
+    run.add_table("Fit (MATLAB compare)", ["", "all samples: fit [%]", "held-out blocks: fit [%]",
+                                           "held-out blocks: RMS error [position_m's unit]"],
+                  [["model as given", fp["before"], h["fit_percent_before"], h["rms_error_before"]],
+                   ["diagnosed model", fp["after"], h["fit_percent_after"], h["rms_error_after"]]],
+                  note=f"held out (never fitted): {h['blocks']}")
+
+
+def _iteration_tables(run, result) -> None:
+    from nanocal.analysis import diagnose as dg
+
+    for it in result.iterations:
+        cand_rows = [[c["effect"], c["delta_bic"], c["held_out_log_likelihood_gain"], c["fit_gain_points"],
+                      "-" if c["significance_sigma"] is None else c["significance_sigma"],
+                      "yes" if c["passes"] else "no"] for c in it.get("candidates", [])]
+        scr = ", ".join(f"{s['effect']} ({s['delta_score_screen']:.0f})" for s in it.get("screened", [])) or "none beat the model"
+        run.add_table(f"Iteration {it['iteration']}: chosen {it['chosen'] or 'none'}",
+                      ["candidate (refitted)", "ΔBIC (training)", "log-likelihood gain (held out)",
+                       "held-out fit gain [points]", "own parameter [σ]", "passes"],
+                      cand_rows, note=f"screening score on {dg.N_WINDOWS} windows spread over the training blocks: {scr}. "
+                                      f"Pass: ΔBIC < -{dg.MIN_BIC_GAIN:g}, held-out gain > {dg.MIN_HELD_OUT_GAIN:g}, fit "
+                                      f"gain > {dg.MIN_FIT_GAIN:g}, own parameter > {dg.SIGNIFICANCE:g} σ "
+                                      f"(linear_mismatch: m, c or k moved by more than {dg.LINEAR_TOLERANCE:.0%}).")
