@@ -412,9 +412,12 @@ def validate(model: StageModel, where: str) -> None:
             )
         if side.errorN < 0:
             raise ValueError(f"{where}: force_law.{name}.errorN must be >= 0 (a hardening flexure), got {side.errorN!r}")
+    from nanocal.effects import CATALOGUE
+
     names = [e.name for e in model.effects]
     for n in set(names):
-        if n != "resonance" and names.count(n) > 1:
+        spec = CATALOGUE.get(n)
+        if (spec is None or not spec.repeatable) and names.count(n) > 1:
             raise ValueError(f"{where}: effect {n!r} is listed more than once")
     for e in model.effects:
         if e.name == "resonance" and e.params["frequency_hz"] >= model.rig.sample_rate_Hz / 2:

@@ -27,8 +27,12 @@ def progress_bar(title: str, *, console=None) -> Iterator[Progress]:
     from rich.progress import BarColumn, TaskProgressColumn, TextColumn, TimeElapsedColumn
     from rich.progress import Progress as RichProgress
 
+    console = console if console is not None else Console(stderr=True)
+    if not console.is_terminal:  # a pipe or a file: no bar (rich would still leave an empty line)
+        yield lambda text, fraction: None
+        return
     bar = RichProgress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn(),
-                       transient=True, console=console if console is not None else Console(stderr=True))
+                       transient=True, console=console)
     with bar:
         task = bar.add_task(title, total=1.0)
 

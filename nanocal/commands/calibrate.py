@@ -56,8 +56,8 @@ def _stage_reports(run, cal) -> None:
             continue
         stage = run.stage(STAGE_FOLDERS[name], name, model=model)
         with stage:
-            module.report_sections(stage, result)
-            stage.results = result.to_dict()
+            written = module.report_sections(stage, result)  # chirp-test's gives its JSON with the FRF files
+            stage.results = written if isinstance(written, dict) else result.to_dict()
             stage.finish()
     for name, model in zip(("0-theory", "1-identified", "2-pid", "3-feedforward", "4-diagnosed"), cal.models.values()):
         model.save(run.path_for(f"models/{name}.toml"))
