@@ -371,13 +371,15 @@ def chirp_test_cmd(
 ) -> None:
     """Variable-frequency sine test (chapter 6): record, FRF [m/V or m/m] with coherence, resonances [Hz]."""
     _finite(locals())
+    from nanocal.cli.progress import progress_bar
     from nanocal.commands import chirp_test as cmd
 
-    results = cmd.run(
-        measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
-        out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-        report_dir=report_dir, argv=_argv(),
-    )
+    with progress_bar("chirp-test") as progress:
+        results = cmd.run(
+            measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
+            out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+            report_dir=report_dir, argv=_argv(), progress=progress,
+        )
     _emit(results, as_json, "chirp_test")
 
 
@@ -399,13 +401,15 @@ def prbs_test_cmd(
 ) -> None:
     """Open-loop maximum-length PRBS test: record, FRF [m/V] with coherence, resonances [Hz]."""
     _finite(locals())
+    from nanocal.cli.progress import progress_bar
     from nanocal.commands import prbs_test as cmd
 
-    results = cmd.run(
-        measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
-        export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-        report_dir=report_dir, argv=_argv(),
-    )
+    with progress_bar("prbs-test") as progress:
+        results = cmd.run(
+            measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
+            export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
+            report_dir=report_dir, argv=_argv(), progress=progress,
+        )
     _emit(results, as_json, "prbs_test")
 
 

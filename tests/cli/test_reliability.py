@@ -664,8 +664,14 @@ def test_property_generators_accept_or_refuse_with_input_error(which, a, b, c, d
     try:
         out = calls[which]()
     except InputError as exc:
+        # in the library's terms it names the parameter; the command layer words it as the option
+        from nanocal.commands._common import PARAMETER_FLAGS, reword
+
         msg = str(exc)
-        assert "\n" not in msg and "--" in msg, msg
+        names = exc.parameter if isinstance(exc.parameter, tuple) else (exc.parameter,)
+        assert "\n" not in msg and any(n and n in msg for n in names), msg
+        # (parameters the CLI has no option for, such as fs_Hz, the model's sample rate, stay as they are)
+        assert "--" in str(reword(exc, PARAMETER_FLAGS)) or not set(names) & set(PARAMETER_FLAGS), (msg, names)
         return
     sig = out if isinstance(out, np.ndarray) else out.signal
     assert sig.dtype == np.float64 and sig.ndim == 1 and np.all(np.isfinite(sig))
@@ -829,15 +835,15 @@ def test_two_calibrate_runs_started_together_both_finish_with_their_own_reports(
 
 def test_every_write_goes_through_the_atomic_writer():
     """No module writes files directly: open(..., 'w'), write_text/write_bytes, to_csv(path),
-    savemat(path), savefig(path), write_table(path) appear only in nanocal.runs' atomic writer."""
+    savemat(path), savefig(path), write_table(path) appear only in nanocal.fileio's atomic writer."""
     import re
 
     root = REPO / "nanocal"
     pattern = re.compile(r"open\([^)]*['\"][wax]b?\+?['\"]|\.write_text\(|\.write_bytes\(|\.to_csv\((?!index)|"
                          r"\.to_parquet\(|savemat\((?!buf)|savefig\((?!buf)|write_table\((?!table, buf)|np\.save")
-    allowed = {("runs.py", 'with os.fdopen(fd, "wb") as f:')}  # the atomic writer's own temporary file
+    allowed = {("fileio.py", 'with os.fdopen(fd, "wb") as f:')}  # the atomic writer's own temporary file
     offenders = []
-    for py in sorted(root.glob("*.py")):
+    for py in sorted(root.rglob("*.py")):
         for i, line in enumerate(py.read_text().splitlines(), 1):
             code = re.sub(r"``.*?``", "", line)  # code quoted in docstrings
             if pattern.search(code) and not line.lstrip().startswith("#") and (py.name, line.strip()) not in allowed:
@@ -1091,10 +1097,10 @@ def test_no_pickle_no_eval_and_no_object_arrays_from_mat_files():
 
     root = REPO / "nanocal"
     banned = re.compile(r"\bpickle\b|\beval\(|\bexec\(|allow_pickle\s*=\s*True|read_pickle|yaml\.load|marshal\.loads")
-    hits = [f"{py.name}:{i}" for py in root.glob("*.py") for i, line in enumerate(py.read_text().splitlines(), 1)
+    hits = [f"{py.name}:{i}" for py in root.rglob("*.py") for i, line in enumerate(py.read_text().splitlines(), 1)
             if banned.search(line)]
     assert hits == []
-    src = (root / "data.py").read_text()
+    src = (root / "records.py").read_text()
     assert "whosmat" in src and '"cell", "struct", "object"' in src  # classes refused before loadmat
 
 
