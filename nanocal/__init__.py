@@ -19,7 +19,7 @@ alone). Nothing here prints or writes a file. The names are imported on first us
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # public name -> (module, attribute)
 _API = {

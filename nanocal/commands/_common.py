@@ -10,6 +10,7 @@ names; a command adds its own where a parameter is spelled differently on its co
 from __future__ import annotations
 
 import functools
+import inspect
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -85,14 +86,15 @@ def reword(exc: InputError, flags: dict[str, str]) -> InputError:
     text = str(exc)
     for name in names:
         # the name as a word of its own, never inside a path or file name ("generic_dir/generic.csv")
-        pattern = rf"(?<![\w.\\-])(?<![A-Za-z_]/){re.escape(name)}(?!\w|\.\w|/)"
+        if f"{name}=True" in text:  # "pass generic=True" -> "pass --generic"
+            text = text.replace(f"{name}=True", flags[name], 1)
+            continue
+        pattern = rf"(?<![\w.\\-])(?<![A-Za-z_]/){re.escape(name)}(?![\w-]|\.\w|/)"
         if re.search(pattern, text):
             text = re.sub(pattern, flags[name], text, count=1)
         else:
             text = f"{flags[name]}: {text}"
-    new = InputError(text)
-    new.__cause__ = exc.__cause__
-    return new
+    return InputError(text)
 
 
 #: arguments of a command's run that are not part of what it computes (not recorded for a re-run)
@@ -116,7 +118,13 @@ def command(extra_flags: dict[str, str] | None = None) -> Callable:
             from nanocal.fileio import to_jsonable
             from nanocal.report.run import CALL
 
-            args = {k: v for k, v in kwargs.items() if k not in UNRECORDED_ARGUMENTS}
+            try:  # the call as it runs: the defaults too, so that a re-run does not depend on them
+                bound = inspect.signature(fn).bind(**kwargs)
+                bound.apply_defaults()
+                called = bound.arguments
+            except TypeError:
+                called = kwargs  # the call itself raises the TypeError below
+            args = {k: v for k, v in called.items() if k not in UNRECORDED_ARGUMENTS}
             token = CALL.set({"command": name, "arguments": to_jsonable(args)})
             try:
                 return fn(**kwargs)

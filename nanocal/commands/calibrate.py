@@ -42,25 +42,52 @@ def _write_records(run, cal) -> None:
         records.write_record(run.path_for("data/closed_chirp.csv"), recs["closed_chirp"])
 
 
-def _stage_reports(run, cal) -> None:
-    """Each stage's report, by the report sections of its own command."""
+#: the model files of the stages (models/): each stage's input model and the models it produced
+MODEL_FILES = {"theory": "models/0-theory.toml", "identified": "models/1-identified.toml",
+               "PID tuned": "models/2-pid.toml", "feedforward tuned": "models/3-feedforward.toml",
+               "diagnosed (before folding)": "models/4-diagnosed.toml"}
+
+
+def _stage_list(cal) -> list[tuple]:
+    """(stage, command module, result, input model, output model) of each stage that ran."""
     from nanocal.commands import chirp_test, diagnose, identify, tune_feedforward, tune_pid
 
-    stages = [("identify", identify, cal.identify, cal.models["theory"]),
-              ("tune-pid", tune_pid, cal.pid, cal.models["identified"]),
-              ("tune-feedforward", tune_feedforward, cal.feedforward, cal.models["PID tuned"]),
-              ("chirp-test", chirp_test, cal.chirp, cal.models["feedforward tuned"]),
-              ("diagnose", diagnose, cal.diagnosis, cal.models["feedforward tuned"])]
-    for name, module, result, model in stages:
+    return [("identify", identify, cal.identify, "theory", "identified"),
+            ("tune-pid", tune_pid, cal.pid, "identified", "PID tuned"),
+            ("tune-feedforward", tune_feedforward, cal.feedforward, "PID tuned", "feedforward tuned"),
+            ("chirp-test", chirp_test, cal.chirp, "feedforward tuned", None),
+            ("diagnose", diagnose, cal.diagnosis, "feedforward tuned", "diagnosed (before folding)")]
+
+
+def _stage_results(run, name: str, written, result, out_model: str | None, seed: int) -> dict:
+    """A stage's results as its command gives them: the model file it wrote, the record it read."""
+    d = dict(written) if isinstance(written, dict) else result.to_dict()
+    d.pop("report", None)  # the stage's report is the folder itself
+    if out_model is not None:
+        d["model_file"] = str(run.final_path_for(MODEL_FILES[out_model]))
+    if name == "chirp-test":
+        source = Path(result.source)
+        d.update(data_file=str(run.final_path_for("data/closed_chirp.csv")) if not source.is_absolute() else str(source),
+                 seed=seed, simulated=False)
+    return d
+
+
+def _stage_reports(run, cal, seed: int) -> None:
+    """Each stage's report, by the report sections of its own command, and the stages' models."""
+    models = dict(cal.models)
+    models["diagnosed (before folding)"] = cal.diagnosis.model
+    for key, path in MODEL_FILES.items():
+        models[key].save(run.path_for(path))
+    for name, module, result, in_model, out_model in _stage_list(cal):
         if result is None:
             continue
-        stage = run.stage(STAGE_FOLDERS[name], name, model=model)
+        stage = run.stage(STAGE_FOLDERS[name], name, model=models[in_model], seed=seed,
+                          model_file=run.final_path_for(MODEL_FILES[in_model]),
+                          options={"stage_of": "calibrate", "stage": name})
         with stage:
             written = module.report_sections(stage, result)  # chirp-test's gives its JSON with the FRF files
-            stage.results = written if isinstance(written, dict) else result.to_dict()
+            stage.results = _stage_results(run, name, written, result, out_model, seed)
             stage.finish()
-    for name, model in zip(("0-theory", "1-identified", "2-pid", "3-feedforward", "4-diagnosed"), cal.models.values()):
-        model.save(run.path_for(f"models/{name}.toml"))
 
 
 def _tables(run, r: dict, cal) -> None:
@@ -117,10 +144,10 @@ def report_sections(run, cal, r: dict) -> None:
     _tables(run, r, cal)
     for item in cal.figures():
         run.add_figure(item.figure, item.name, item.title, item.caption)
-    for item in cal.diagnosis.figures():
-        if item.name in _DIAGNOSIS_FIGURES:
-            run.add_figure(item.figure, f"5-diagnose_{item.name}", _DIAGNOSIS_FIGURES[item.name],
-                           "from stages/5-diagnose/report.html")
+    figures = {item.name: item for item in cal.diagnosis.figures()}
+    for name, title in _DIAGNOSIS_FIGURES.items():
+        if name in figures:
+            run.add_figure(figures[name].figure, f"5-diagnose_{name}", title, "from stages/5-diagnose/report.html")
     if cal.chirp is not None:
         for item in cal.chirp.figures():
             if "frf" in item.name or "bode" in item.name:
@@ -166,7 +193,7 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
         cal = calibrate_on(rig, recs, seed=seed, progress=progress)
         results = cal.to_dict()
         _write_records(r, cal)
-        _stage_reports(r, cal)
+        _stage_reports(r, cal, seed)
         report_sections(r, cal, results)
         final_path = r.path_for("calibrated_model.toml")
         cal.model.save(final_path)

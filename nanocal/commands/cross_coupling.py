@@ -79,6 +79,8 @@ def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_t
         raise InputError("give records FILES with position_y_m, or --simulate, or --table-7-1 (exactly one)")
     if not np.isfinite(scale) or scale < 0:
         raise InputError(f"--coupling-scale must be >= 0, got {scale:g}")
+    if x_targets is not None and any(not np.isfinite(v) or v == 0 or abs(v) > 0.01 for v in x_targets):
+        raise InputError(f"--x-targets must be non-zero distances within ±0.01 m, got {','.join(f'{v:g}' for v in x_targets)}")
     model, inputs = model_input(model_file)
     if simulate:
         check_duration(duration, model.rig.sample_rate_Hz)

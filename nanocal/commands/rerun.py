@@ -72,6 +72,10 @@ def _load_run_json(run_json: Path) -> dict[str, Any]:
             raise InputError(f"{run_json}: not a nanocal run record (no '{key}' {kind.__name__})")
     if meta.get("complete") is not True:
         raise InputError(f"{run_json}: the run did not complete; only complete reports can be re-run")
+    options = meta.get("options")
+    if isinstance(options, dict) and isinstance(options.get("stage_of"), str):
+        raise InputError(f"{run_json}: a stage of a {options['stage_of']} report; re-run that report's run.json "
+                         "(its stages are re-run with it)")
     argv = meta["argv"]
     if not argv or not all(isinstance(a, str) for a in argv):
         raise InputError(f"{run_json}: 'argv' must be the command line as a list of strings")
@@ -350,8 +354,10 @@ def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[s
 
     call = meta.get("call")
     if not isinstance(call, dict) or not isinstance(call.get("arguments"), dict):
-        raise InputError(f"{run_json}: no 'call' (the command's arguments) in the run record; it was not written by "
-                         "this nanocal and cannot be re-run")
+        version = meta.get("nanocal_version")
+        raise InputError(f"{run_json}: no 'call' (the command's arguments) in the run record, which nanocal "
+                         f"{version if isinstance(version, str) else '?'} wrote: nanocal 0.2 re-runs the recorded call "
+                         f"through its command layer; run its command line again instead ({' '.join(meta['argv'])})")
     if call.get("command") != meta["command"] or call["command"] not in COMMANDS or call["command"] == "rerun":
         raise InputError(f"{run_json}: 'call' does not run the recorded command {meta['command']!r}")
     cwd = _recorded_cwd(meta, run_json)
@@ -387,6 +393,11 @@ def _execute(run, kwargs: dict[str, Any], run_json: Path, meta: dict[str, Any], 
         raise InputError(f"{run_json}: the recorded command is refused now: {exc}") from None
     except NanocalError as exc:
         raise Failure(f"{run_json}: the re-run of '{meta['command']}' failed: {exc} (see {folder})") from None
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except Exception as exc:  # a bug in the replayed command: still the re-run's failure, said so
+        raise Failure(f"{run_json}: the re-run of '{meta['command']}' failed with an internal error "
+                      f"({type(exc).__name__}: {exc}) (see {folder})") from exc
 
 
 def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -> dict:

@@ -82,7 +82,7 @@ def run(
         raise InputError(f"{opt}: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V")
     options = dict(signal=signal, duration_s=duration, amplitude_V=amplitude, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate,
                    direction=direction, frequency_Hz=frequency, order=order, bit_period_s=bit_period,
-                   periods=periods, levels_V=",".join(f"{v:g}" for v in levels), dwell_s=dwell, ideal=ideal,
+                   periods=periods, levels_V=[float(v) for v in levels], dwell_s=dwell, ideal=ideal,
                    intersample=intersample)
     r = Run("simulate", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
             inputs=inputs, options=options, outputs=[("--out", out)])

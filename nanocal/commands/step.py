@@ -69,7 +69,8 @@ def run(*, target: float, rise: float, duration: float, start: float, law: str, 
         st = step_test(model, target, rise_s=rise, duration_s=duration, start_s=start, law=law, seed=seed,
                        ideal=ideal, rate_limit_mps=rate_limit)
         for w in st.warnings:
-            r.add_warning(w)
+            r.add_warning(w.replace("a longer rise time or a rate limit", "a longer --rise or --rate-limit")
+                          .replace("try a longer duration", "try a longer --duration"))
         rec = records.record_from_arrays(st.result.to_columns(), kind="closed", source="step record")
         records.write_record(r.path_for("step.csv"), rec)
         data_file = r.final_path_for("step.csv")

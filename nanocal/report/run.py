@@ -324,16 +324,6 @@ class Run:
         self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
         return path
 
-    def add_png(self, png: bytes, name: str, title: str, caption: str = "") -> Path:
-        """A figure that is already a PNG (e.g. from a stage's report) shown in this report."""
-        filename = name if name.lower().endswith(".png") else f"{name}.png"
-        if any(it.get("file") == filename for it in self.items):
-            raise ValueError(f"{filename}: a figure with this name was already added")
-        path = self.path_for(filename)
-        atomic_write_bytes(path, bytes(png))
-        self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
-        return path
-
     def add_table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = "") -> None:
         """A table for the report (floats are shown with 6 significant digits)."""
         columns = [str(c) for c in columns]

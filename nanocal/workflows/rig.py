@@ -79,6 +79,8 @@ def open_loop(model: StageModel, voltage_V, *, seed: int = 0, ideal: bool = Fals
     from nanocal.sim.plant import simulate_open_loop
 
     u = np.asarray(voltage_V, dtype=float)
+    if u.ndim != 1 or not np.all(np.isfinite(u)):
+        raise InputError("voltage_V must be a 1-D array of finite numbers [V]", parameter="voltage_V")
     if u.size and np.max(np.abs(u)) > model.rig.dac_range_V:
         raise InputError(f"voltage_V reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V",
                          parameter="voltage_V")
