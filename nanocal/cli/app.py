@@ -565,11 +565,20 @@ def main(argv: list[str] | None = None) -> int:
         print("error: interrupted", file=sys.stderr)
         code = 130
     except Exception as exc:  # a bug: say so in one line, never a traceback
+        if received_signal() is not None:  # the signal surfaced as another exception
+            print("error: interrupted", file=sys.stderr)
+            return _exit(130, argv)
         if os.environ.get("NANOCAL_DEBUG"):
             raise
         print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with NANOCAL_DEBUG=1 for the traceback"
               .replace("\n", " "), file=sys.stderr)
         code = 1
+    return _exit(code, argv)
+
+
+def _exit(code: int, argv) -> int:
+    from nanocal.report.run import received_signal
+
     if code == 130 and received_signal() is not None:
         code = 128 + received_signal()  # 143 for SIGTERM, as a shell reports it
     if argv is None:

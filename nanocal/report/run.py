@@ -84,8 +84,26 @@ def _raise_terminated(signum: int, frame: Any) -> None:
         signal.signal(signum, signal.SIG_DFL)
         os.kill(os.getpid(), signum)
         return
+    if _inside_numba(frame):
+        # raised inside numba's dispatcher (compiling, or loading a kernel from its cache) the
+        # exception is swallowed or breaks numba's state (seen: exit 0, a segfault): deliver the
+        # signal again in 50 ms, until the kernel runs
+        import threading
+
+        threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+        return
     _RECEIVED = signum
     raise Terminated(signum)
+
+
+def _inside_numba(frame: Any) -> bool:
+    """Whether the interrupted Python code is numba's or llvmlite's (or called from it)."""
+    while frame is not None:
+        name = frame.f_code.co_filename.replace("\\", "/")
+        if "/numba/" in name or "/llvmlite/" in name:
+            return True
+        frame = frame.f_back
+    return False
 
 
 def install_signal_handlers() -> None:
@@ -443,6 +461,8 @@ class Run:
             text = "The run ended without finish(); its results are not complete.\n"
         elif isinstance(exc, Terminated):
             text = f"The run was interrupted ({exc.signal_name}).\n"
+        elif _RECEIVED is not None:  # the signal surfaced as another exception (e.g. from inside a kernel)
+            text = f"The run was interrupted (signal {_RECEIVED}: {type(exc).__name__}).\n"
         elif isinstance(exc, KeyboardInterrupt):
             text = "The run was interrupted (KeyboardInterrupt).\n"
         else:

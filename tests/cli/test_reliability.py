@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -745,6 +746,23 @@ def test_sigint_leaves_only_a_partial_folder_marked_incomplete(tmp_path):
     proc.send_signal(signal.SIGINT)
     _assert_interrupted_cleanly(tmp_path, proc)
     assert proc.returncode == 130
+
+
+@pytest.mark.slow  # a cold numba cache: the run compiles every kernel first (about 1.5 min)
+def test_sigterm_while_numba_compiles_or_loads_is_not_lost(tmp_path):
+    """With an empty numba cache the run compiles its kernels after the work folder appears. A
+    SIGTERM raised inside numba's dispatcher was swallowed there (the run went on to exit 0) or
+    broke numba (a segfault, no INCOMPLETE); it is delivered again once the kernel runs. Whether
+    it lands in the compiler or after, the outcome is the same: 143 and a folder marked INCOMPLETE."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
+    cwd = tmp_path / "run"
+    cwd.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "nanocal", *LONG_COMMAND], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    _wait_for_partial(cwd, proc)
+    proc.send_signal(signal.SIGTERM)
+    _assert_interrupted_cleanly(cwd, proc)
+    assert proc.returncode == 143
 
 
 def test_sigterm_with_the_handlers_leaves_only_a_partial_folder_marked_incomplete(tmp_path):

@@ -172,3 +172,22 @@ def test_a_calibrate_report_can_be_rerun(default_run, tmp_path):
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["identical"] is True and r["differences"] == []
+
+
+def test_the_library_call_gives_the_command_s_numbers(default_run):
+    """nanocal.calibrate() in memory: the same recovered model and step errors as `nanocal calibrate`."""
+    import nanocal
+
+    _cwd, out = default_run
+    cal = nanocal.calibrate(seed=0)
+    d = cal.to_dict()
+    assert set(d) <= set(out) and d["model_file"] is None
+    for name, value in d["fit_percent_by_model"].items():
+        assert value == pytest.approx(out["fit_percent_by_model"][name], rel=1e-12), name
+    for key, value in d["recovered"].items():
+        assert value == pytest.approx(out["recovered"][key], rel=1e-12), key
+    for phase in ("before", "after"):
+        for target, value in d["max_transient_error_percent"][phase].items():
+            assert value == pytest.approx(out["max_transient_error_percent"][phase][target], rel=1e-12)
+    assert [s["name"] for s in d["stages"]] == [s["name"] for s in out["stages"]]
+    assert cal.model.effect("resonance") is not None and [f.name for f in cal.figures()] == ["bode", "step_errors"]
