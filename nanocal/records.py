@@ -233,7 +233,7 @@ class Record:
 
 def _resolve_kind(kind: str, names: list[str]) -> str:
     if kind not in KINDS:
-        raise InputError(f"kind must be one of {KINDS}, not {kind!r}", parameter="kind")
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
     if kind == "auto":
         return "closed" if "reference_m" in names else "open"
     return kind
@@ -375,7 +375,7 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                     source,
                     f"column 'voltage_V' reaches {_fmt(a[i])} V at {_where(i, line_offset)}; the rig's "
                     f"DAC spans -10 V to +10 V (limit {VOLTAGE_LIMIT_V} V): check the column's units, "
-                    "or pass generic=True for a non-rig record",
+                    "or pass generic for a non-rig record",
                     parameter="generic",
                 )
         elif _POSITION_NAME.match(name):
@@ -386,7 +386,7 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                     source,
                     f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)} (limit "
                     f"{POSITION_LIMIT_M} m); positions must be in metres; this looks like micrometres "
-                    "or millimetres; convert, or pass generic=True for a non-rig record",
+                    "or millimetres; convert, or pass generic for a non-rig record",
                     parameter="generic",
                 )
 
@@ -940,7 +940,7 @@ def read_record(
     InputError naming the parameter (``InputError.parameter``).
     """
     if kind not in KINDS:
-        raise InputError(f"kind must be one of {KINDS}, not {kind!r}", parameter="kind")
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
     mapping = _column_mapping(columns)
     if mapping is not None and mat_columns:
         raise InputError("columns and mat_columns both given; mat_columns is the older name of columns, "
@@ -1000,7 +1000,7 @@ def record_from_arrays(
     ``source`` names the data in error messages (e.g. "virtual rig" or an output file name).
     """
     if kind not in KINDS:
-        raise InputError(f"kind must be one of {KINDS}, not {kind!r}", parameter="kind")
+        raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
     names: list[str] = []
     arrays: list[np.ndarray] = []
     for name, value in columns.items():

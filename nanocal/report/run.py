@@ -96,6 +96,17 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated(signum)
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    """Ctrl-C: KeyboardInterrupt as Python's own handler raises it, but never inside numba's
+    dispatcher (see _raise_terminated): there it is delivered again in 50 ms."""
+    if _inside_numba(frame):
+        import threading
+
+        threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+        return
+    raise KeyboardInterrupt
+
+
 def _inside_numba(frame: Any) -> bool:
     """Whether the interrupted Python code is numba's or llvmlite's (or called from it)."""
     while frame is not None:
@@ -120,6 +131,8 @@ def install_signal_handlers() -> None:
 
     if threading.current_thread() is not threading.main_thread():
         return
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _raise_interrupt)
     for name in ("SIGTERM", "SIGHUP"):
         sig = getattr(signal, name, None)
         if sig is None:  # SIGHUP does not exist on Windows
