@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE.parent))  # the repository: the tests package
 
-from test_devset import CASES, expected, floor, unpack  # noqa: E402
+from tests.analysis.test_devset import CASES, expected, floor, unpack  # noqa: E402
 
 
 def cli(*args):

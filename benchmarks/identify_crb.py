@@ -21,6 +21,7 @@ import numpy as np
 
 from nanocal import records as data
 from nanocal.analysis import identify as idf
+from nanocal.commands import identify as identify_command
 from nanocal.model import default_model
 from nanocal.signals import prbs
 from nanocal.sim.plant import simulate_open_loop
@@ -40,7 +41,8 @@ def main() -> int:
     y0 = simulate_open_loop(model, u, ideal=True).position_m
 
     # Fisher information at the truth
-    g, dg = idf._unit_response(u, truth[1], truth[2], FS, "zoh", True)
+    X = idf._unit_columns(np.ascontiguousarray(u, dtype=float), truth[1], truth[2], FS, "zoh", True)
+    g, dg = X[:, 0], X[:, 1:]
     J = np.stack([g, truth[0] * dg[:, 0], truth[0] * dg[:, 1]], axis=1)
     crb = SIGMA**2 * np.linalg.inv(J.T @ J)
     crb_std = np.sqrt(np.diag(crb))
@@ -76,11 +78,11 @@ def main() -> int:
         path = Path(tmp) / "long.csv"
         data.write_record(path, {"time_s": sim.time_s, "voltage_V": sim.voltage_V, "position_m": sim.position_m})
         t0 = time.perf_counter()
-        idf.identify_command(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
+        identify_command.run(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
                              generic=False, mat_columns=None, model_file=None, report_dir=Path(tmp) / "rep",
                              argv=["benchmark"])
         t_cmd = time.perf_counter() - t0
-    print(f"identify_command on {ul.size} samples (read CSV, fit, residual test, figures, report): {t_cmd:.2f} s")
+    print(f"the identify command on {ul.size} samples (read CSV, fit, residual test, figures, report): {t_cmd:.2f} s")
     ok = bool(np.all(emp / crb_std <= 1.2))
     print("goal emp/CRB <= 1.2:", "met" if ok else "NOT met")
     return 0 if ok else 1

@@ -55,10 +55,10 @@ def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, d
     if simulate:
         xs = coupling.DEFAULT_X_TARGETS_M if x_targets is None else tuple(x_targets)
         ys = coupling.DEFAULT_Y_M if y_values is None else tuple(y_values)
-        recs = cross_coupling_records(model, xs, ys, coupling_scale=scale, duration_s=duration, seed=seed)
-        for rec in recs:  # the source is "x +0.5 mm, y 1 mm"
-            x_mm, y_mm = (s.split()[1] for s in rec.source.split(", "))
-            records.write_record(run.path_for(f"records/x{x_mm}mm_y{y_mm}mm.csv"), rec)
+        made = cross_coupling_records(model, xs, ys, coupling_scale=scale, duration_s=duration, seed=seed)
+        for x, y, rec in made:
+            records.write_record(run.path_for(f"records/x{x * 1e3:+g}mm_y{y * 1e3:g}mm.csv"), rec)
+        recs = [rec for _, _, rec in made]
         mode = "simulated"
     else:
         recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns)

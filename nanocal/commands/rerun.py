@@ -371,8 +371,7 @@ def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[s
             and not kwargs.get("export_only") and not kwargs.get("measured"):
         recorded = meta["results"].get("data_file")
         kwargs["out"] = mapping.get(recorded if isinstance(recorded, str) else "", str(folder / "record.csv"))
-    if "report_dir" in kwargs or meta["command"] != "check":
-        kwargs["report_dir"] = str(folder / "report")
+    kwargs["report_dir"] = str(folder / "report")  # every command with a run.json writes a report
     kwargs["argv"] = ["nanocal", *argv]
     run = command_module(call["command"]).run
     try:

@@ -368,7 +368,7 @@ def scan_record_folder(folder) -> RecordFolder:
 def cross_coupling_records(model: StageModel, x_targets_m, y_values_m, *, coupling_scale: float, duration_s: float,
                            seed: int) -> list:
     """Settled steps to each x target with the second axis held at each y displacement, the coupling
-    force being ``coupling_scale`` times eq. 7.5; Records with a ``position_y_m`` column."""
+    force being ``coupling_scale`` times eq. 7.5: [(x [m], y [m], Record with a ``position_y_m`` column)]."""
     from nanocal import records
     from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
 
@@ -382,5 +382,6 @@ def cross_coupling_records(model: StageModel, x_targets_m, y_values_m, *, coupli
             require_stable(res, f"the step to {x * 1e3:g} mm at y = {y * 1e3:g} mm")
             cols = res.to_columns()
             cols["position_y_m"] = np.full(res.time_s.size, y)
-            out.append(records.record_from_arrays(cols, kind="closed", source=f"x {x * 1e3:+g} mm, y {y * 1e3:g} mm"))
+            rec = records.record_from_arrays(cols, kind="closed", source=f"x {x * 1e3:+g} mm, y {y * 1e3:g} mm")
+            out.append((x, y, rec))
     return out
