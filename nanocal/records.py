@@ -24,10 +24,11 @@ what is wrong and, where it helps, what to do:
   :data:`POSITION_LIMIT_M` and ``|voltage_V|`` above :data:`VOLTAGE_LIMIT_V`.
 
 Where a message's hint names an option of :func:`read_record` (``generic``, ``mat_columns``,
-``columns``, ``window``), the InputError carries it in ``parameter`` so that the command layer can
-reword it with the CLI's option. :func:`read_record`'s reading options (``columns``,
-``time_unit``, ``window``, ``detrend``) are applied around these checks as its docstring says, and
-listed in ``Record.processing``.
+``columns``, ``window``, ``resample``, ``time_unit``), the InputError carries it in ``parameter`` so
+that the command layer can reword it with the CLI's option. :func:`read_record`'s reading options
+(``columns``, ``time_unit``, ``resample``, ``window``, ``detrend``) are applied around these checks
+as its docstring says, and listed in ``Record.processing``. :func:`check_sample_rate` refuses a
+rate implausible for the model the record goes with (the caller knows the model).
 
 Writing (:func:`write_record`) is deterministic: the same data give byte-identical CSV (shortest
 round-trip float text, ``\\n`` line endings) or Parquet files, written atomically and never over an
@@ -67,6 +68,8 @@ __all__ = [
     "write_record",
     "sha256_file",
     "required_columns",
+    "check_sample_rate",
+    "lowest_natural_frequency_Hz",
 ]
 
 OPEN_COLUMNS = ("time_s", "voltage_V", "position_m")
@@ -87,6 +90,14 @@ TIME_ATOL = 1e-9
 #: the allowance for time stamps rounded to a decimal resolution is capped at this fraction of
 #: the sampling period (coarser time columns are refused)
 TIME_ROUNDING_CAP = 0.01
+#: float64 representation error allowed on each step, in units in the last place of max |t|: a
+#: step is the difference of two stored time stamps, each within half a unit of the decimal text
+#: (e.g. epoch time stamps near 1.7e9 s are stored to within 1.2e-7 s), and so is the median step
+TIME_REPRESENTATION_ULPS = 4.0
+#: jitter (|step - median step|) up to this fraction of the period can be resampled (``resample``)
+RESAMPLE_MAX_JITTER = 0.10
+#: a record's rate must be at least this multiple of the model's lowest natural frequency
+RATE_FACTOR = 5.0
 
 READ_EXTENSIONS = (".csv", ".parquet", ".mat")
 #: the ``time_unit`` a record's time column may be in, and the divisor that makes it seconds
@@ -150,7 +161,9 @@ class Record:
     ``sample_rate_Hz`` is (n - 1) / (t[-1] - t[0]): the mean rate, which equals 1 / median step
     for exact time stamps and is more accurate when the time column was rounded on writing.
     ``processing`` says, one line each, what the reading options did to the file's data (column
-    mapping, time unit, window, detrend), in the order done; empty when the data are as stored.
+    mapping, time unit, resampling, window, detrend), in the order done; empty when the data are as
+    stored. ``warnings`` holds those of them a user must hear about (the interpolation of
+    ``resample``), for the command to show and put in its report.
     """
 
     path: Path | None
@@ -160,6 +173,7 @@ class Record:
     generic: bool = False
     source: str = "<memory>"
     processing: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.source == "<memory>" and self.path is not None:
@@ -251,7 +265,9 @@ def _check_required(source: str, names: list[str], kind: str) -> None:
     near = [lower[c.lower()] for c in missing if c.lower() in lower]
     if near:
         msg += "; found " + ", ".join(f"'{n}'" for n in near) + " (names are case-sensitive)"
-    raise _fail(source, msg)
+    example = ",".join(f"{c}=NAME" for c in missing)
+    msg += f"; if the file names them otherwise, map them with columns (e.g. {example})"
+    raise _fail(source, msg, parameter="columns")
 
 
 def _check_duplicates(source: str, names: list[str]) -> None:
@@ -315,19 +331,8 @@ def _decimal_quantum(t: np.ndarray) -> float:
     return 0.0
 
 
-def _check_time(source: str, t: np.ndarray, line_offset: int | None) -> float:
-    """Check strict increase and uniform sampling; return the sample rate in Hz.
-
-    Tolerance on each step ``dt_k`` against the median step ``h``::
-
-        |dt_k - h| <= 1e-6 * h + 1e-9 s + min(q, 0.01 * h)
-
-    where ``q`` is the decimal resolution the time column was written with (0 for binary or
-    shortest-repr floats). The first two terms absorb floating-point error of exact time stamps;
-    the third accepts time stamps rounded to ``q`` (e.g. 6 decimals at 610 Hz give steps of
-    0.001639 s and 0.001640 s), as long as that rounding is below 1 % of the period. Real jitter
-    or a dropped or repeated sample exceeds it and is refused.
-    """
+def _time_steps(source: str, t: np.ndarray, line_offset: int | None) -> np.ndarray:
+    """The steps of the time column; refused unless time increases strictly."""
     d = np.diff(t)
     nonpos = d <= 0
     if nonpos.any():
@@ -343,26 +348,88 @@ def _check_time(source: str, t: np.ndarray, line_offset: int | None) -> float:
             f"time decreases at {_where(i, line_offset)}: time_s = {float(t[i])!r} s after {float(t[i - 1])!r} s; "
             "time must increase strictly",
         )
-    h = float(np.median(d))
+    return d
+
+
+def _step_tolerance(t: np.ndarray, h: float) -> tuple[float, float, float]:
+    """(tolerance on |step - h|, the decimal resolution q of the time column, the part of q allowed)."""
     q = _decimal_quantum(t)
     allowance = min(q, TIME_ROUNDING_CAP * h)
-    tol = TIME_RTOL * h + TIME_ATOL + allowance
+    ulp = float(np.spacing(max(abs(float(t[0])), abs(float(t[-1])))))  # t increases: extremes at the ends
+    return TIME_RTOL * h + TIME_ATOL + TIME_REPRESENTATION_ULPS * ulp + allowance, q, allowance
+
+
+def _check_time(source: str, t: np.ndarray, line_offset: int | None) -> float:
+    """Check strict increase and uniform sampling; return the sample rate in Hz.
+
+    Tolerance on each step ``dt_k`` against the median step ``h``::
+
+        |dt_k - h| <= 1e-6 * h + 1e-9 s + 4 ulp(max |t|) + min(q, 0.01 * h)
+
+    where ``q`` is the decimal resolution the time column was written with (0 for binary or
+    shortest-repr floats). The first three terms absorb floating-point error of exact time stamps
+    (the third the float64 representation of large ones: epoch times near 1.7e9 s are stored to
+    within 1.2e-7 s); the last accepts time stamps rounded to ``q`` (e.g. 6 decimals at 610 Hz
+    give steps of 0.001639 s and 0.001640 s), as long as that rounding is below 1 % of the
+    period. Jitter up to 10 % of the period is refused with a hint to ``resample``; a dropped or
+    repeated sample, or larger jitter, is refused.
+    """
+    d = _time_steps(source, t, line_offset)
+    h = float(np.median(d))
+    tol, q, allowance = _step_tolerance(t, h)
     dev = np.abs(d - h)
-    if float(dev.max()) > tol:
+    worst = float(dev.max())
+    if worst > tol:
         i = int(np.argmax(dev > tol)) + 1
         msg = (
             f"time is not uniformly sampled: the step from row {i} to {_where(i, line_offset)} is "
             f"{_fmt(d[i - 1])} s, the median step is {_fmt(h)} s (tolerance {tol:.2g} s)"
         )
-        if q > allowance and float(dev.max()) <= q * (1 + 1e-6) + TIME_RTOL * h + TIME_ATOL:
+        if allowance < q < h * (1 - 1e-6) and worst <= q * (1 + 1e-6) + tol - allowance:  # q >= h: stamps exact
             msg += (
                 f"; the time column is written with only {q:g} s resolution, too coarse for a "
                 f"{_fmt(h)} s sample period: write the times with more digits"
             )
-        else:
-            msg += "; resample the record onto a uniform time grid"
-        raise _fail(source, msg)
+            raise _fail(source, msg)
+        if worst <= RESAMPLE_MAX_JITTER * h:
+            msg += (
+                f"; the time stamps jitter by up to {worst:.3g} s ({100 * worst / h:.3g} % of the period): pass "
+                "resample to interpolate the record onto a uniform time grid"
+            )
+            raise _fail(source, msg, parameter="resample")
+        msg += (
+            f"; a step differs from the median by {100 * worst / h:.3g} % of the period (a gap, a dropped or "
+            f"repeated sample, or jitter beyond the {RESAMPLE_MAX_JITTER:.0%} that resample interpolates): "
+            "cut the record at the gap (window) or fix its time column"
+        )
+        raise _fail(source, msg, parameter=("resample", "window"))
     return float((len(t) - 1) / (t[-1] - t[0]))
+
+
+def _resample(source: str, names: list[str], arrays: list[np.ndarray],
+              line_offset: int | None) -> tuple[list[np.ndarray], str | None]:
+    """Jittered time stamps (up to RESAMPLE_MAX_JITTER of the period) replaced by a uniform grid of
+    the same n samples and span, every other column linearly interpolated onto it: (arrays, what was
+    done or None). Uniform time stamps are kept; larger jitter is left for :func:`_check_time` to refuse."""
+    j = names.index("time_s")
+    t = arrays[j]
+    d = _time_steps(source, t, line_offset)
+    h = float(np.median(d))
+    tol, _q, _allowance = _step_tolerance(t, h)
+    worst = float(np.abs(d - h).max())
+    if worst <= tol:
+        return arrays, "resample: the time stamps are uniform already; nothing interpolated"
+    if worst > RESAMPLE_MAX_JITTER * h:
+        return arrays, None
+    n = t.size
+    grid = t[0] + (t[-1] - t[0]) * (np.arange(n) / (n - 1))
+    grid[-1] = t[-1]
+    off = float(np.sqrt(np.mean((t - grid) ** 2)))
+    out = [grid if k == j else np.interp(grid, t, a) for k, a in enumerate(arrays)]
+    period = (t[-1] - t[0]) / (n - 1)
+    return out, (f"resample: the time stamps jittered (steps up to {worst:.3g} s, {100 * worst / h:.3g} % of the "
+                 f"period, off a uniform grid by {off:.3g} s rms); every column was linearly interpolated onto a "
+                 f"uniform grid of the same {n} samples and span (period {_fmt(period)} s)")
 
 
 def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_offset: int | None) -> None:
@@ -399,8 +466,14 @@ def _build(
     kind: str,
     generic: bool,
     line_offset: int | None,
+    *,
+    resample: bool = False,
+    processing: list[str] | None = None,
 ) -> Record:
-    """Validate float64 columns and build the Record (the checks shared by every format)."""
+    """Validate float64 columns and build the Record (the checks shared by every format).
+
+    ``resample``: interpolate jittered time stamps onto a uniform grid (:func:`_resample`) before
+    the time check; ``processing``: what was done to the data before (the Record's first lines)."""
     _check_duplicates(source, names)
     kind = _resolve_kind(kind, names)
     _check_required(source, names, kind)
@@ -412,11 +485,20 @@ def _build(
     for name, a in zip(names, arrays):
         _check_finite(source, name, a, line_offset)
         _check_magnitude(source, name, a, line_offset)
+    processing = list(processing or [])
+    warned = []
+    if resample:
+        arrays, note = _resample(source, names, arrays, line_offset)
+        if note is not None:
+            processing.append(note)
+            if not note.endswith("nothing interpolated"):
+                warned.append(note)
     rate = _check_time(source, arrays[names.index("time_s")], line_offset)
     if not generic:
         _check_units(source, names, arrays, line_offset)
     frame = pd.DataFrame(dict(zip(names, arrays)), copy=False)
-    return Record(path=path, frame=frame, kind=kind, sample_rate_Hz=rate, generic=bool(generic), source=source)
+    return Record(path=path, frame=frame, kind=kind, sample_rate_Hz=rate, generic=bool(generic), source=source,
+                  processing=processing, warnings=warned)
 
 
 # --------------------------------------------------------------------------------------------
@@ -769,7 +851,7 @@ def _read_mat(
 
 
 # --------------------------------------------------------------------------------------------
-# Reading options (columns, time_unit, window, detrend)
+# Reading options (columns, time_unit, window, detrend; resample is in _build)
 # --------------------------------------------------------------------------------------------
 
 
@@ -882,12 +964,22 @@ def _apply_window(rec: Record, start: float | None, stop: float | None) -> Recor
     rate = float((len(tw) - 1) / (tw[-1] - tw[0]))
     note = f"window {shown}: samples {i0 + 1} to {i1} of {t.size} kept ({_fmt(tw[0])} s to {_fmt(tw[-1])} s)"
     return Record(path=rec.path, frame=frame, kind=rec.kind, sample_rate_Hz=rate, generic=rec.generic,
-                  source=rec.source, processing=[*rec.processing, note])
+                  source=rec.source, processing=[*rec.processing, note], warnings=list(rec.warnings))
 
 
 def _apply_detrend(rec: Record, mode: str) -> None:
     """Remove the mean ("offset") or the least-squares line in time ("linear") from position_m
-    and voltage_V, in place, and say so in ``rec.processing``."""
+    and voltage_V, in place, and say so in ``rec.processing``.
+
+    Closed-loop records are refused: there the reference is in the encoder's frame (an offset of
+    the encoder is the controller's, not the record's) and the voltage holds the stage against
+    the flexure, so neither may be detrended."""
+    if rec.kind == "closed":
+        raise InputError(
+            f"{rec.source}: detrend applies to open-loop records only; in a closed-loop record the reference_m "
+            "is in the encoder's own frame and voltage_V holds the stage against the flexure, so removing a "
+            "mean or a line from them would change the physics (read it with detrend none)",
+            parameter="detrend")
     t = rec.frame["time_s"].to_numpy(dtype=np.float64)
     tc = t - t.mean()
     parts = []
@@ -916,6 +1008,7 @@ def read_record(
     time_unit: str = "s",
     window: tuple[float | None, float | None] | None = None,
     detrend: str = "none",
+    resample: bool = False,
 ) -> Record:
     """Read and validate a record from ``.csv``, ``.parquet`` or ``.mat``.
 
@@ -932,6 +1025,10 @@ def read_record(
       converted to seconds before the checks (``time_s`` of the record is always in s).
     - ``window``: (start_s, stop_s): keep the samples with start_s <= t <= stop_s, in seconds of
       the record's own time; either may be None (no bound). The whole file is checked first.
+    - ``resample``: time stamps that jitter by up to 10 % of the period (:data:`RESAMPLE_MAX_JITTER`)
+      are replaced by a uniform grid of the same number of samples and span, and every other column
+      is linearly interpolated onto it (listed in ``Record.warnings`` too). Without it such a record
+      is refused with a message that names ``resample``; larger jitter is refused either way.
     - ``detrend``: "none" (default), "offset" (remove the mean) or "linear" (remove the
       least-squares straight line in time) from ``position_m`` and ``voltage_V``, over the window.
 
@@ -948,6 +1045,8 @@ def read_record(
     divisor = _time_divisor(time_unit)
     bounds = _window_bounds(window)
     detrend = _check_detrend(detrend)
+    if not isinstance(resample, (bool, np.bool_)):
+        raise InputError(f"resample must be True or False, got {resample!r}", parameter="resample")
     source = str(path)
     path = Path(path)
     ext = path.suffix.lower()
@@ -979,8 +1078,8 @@ def read_record(
         i = names.index("time_s")
         arrays[i] = arrays[i] / divisor
         processing.append(f"time_unit {time_unit}: the time column was in {time_unit}, divided by {divisor:g} to s")
-    rec = _build(source, path, names, arrays, kind, generic, line_offset)
-    rec.processing.extend(processing)
+    rec = _build(source, path, names, arrays, kind, generic, line_offset, resample=bool(resample),
+                 processing=processing)
     if bounds is not None:
         rec = _apply_window(rec, *bounds)
     if detrend != "none":
@@ -1099,8 +1198,50 @@ def sha256_file(path: str | Path) -> str:
 
 def read(path: str | Path, columns: Mapping[str, str] | None = None, time_unit: str = "s",
          window: tuple[float | None, float | None] | None = None, detrend: str = "none", *, kind: str = "auto",
-         generic: bool = False) -> Record:
+         generic: bool = False, resample: bool = False) -> Record:
     """The public API's reader (``nanocal.read_record``): :func:`read_record` with the contract's
     argument order and ``kind="auto"`` (a ``reference_m`` column makes it a closed-loop record)."""
     return read_record(path, kind, generic=generic, columns=columns, time_unit=time_unit, window=window,
-                       detrend=detrend)
+                       detrend=detrend, resample=resample)
+
+
+def lowest_natural_frequency_Hz(model: Any) -> float | None:
+    """The lowest natural frequency of a StageModel [Hz]: its linear part's sqrt(k/m) / 2 pi
+    (eq. 3.4) and every extra ``resonance`` mode's frequency_hz; None when it has neither."""
+    lin = model.linear
+    freqs = []
+    if lin.mass_kg > 0 and lin.stiffness_N_per_m > 0:
+        freqs.append(math.sqrt(lin.stiffness_N_per_m / lin.mass_kg) / (2 * math.pi))
+    for e in model.effects:
+        f = e.params.get("frequency_hz") if e.name == "resonance" else None
+        if f is not None and math.isfinite(f) and f > 0:
+            freqs.append(float(f))
+    return min(freqs) if freqs else None
+
+
+def check_sample_rate(rec: Record, natural_frequency_Hz: float | None, *, time_unit: str = "s",
+                      what: str = "the model") -> None:
+    """Refuse a record whose sample rate is below :data:`RATE_FACTOR` times ``natural_frequency_Hz``
+    (the lowest natural frequency of the model it will be compared with): such a rate is a unit
+    slip of the time column (milliseconds read as seconds make a 1 kHz record "1 Hz") far more
+    often than a real record. ``time_unit`` is the unit the time column was read in (the hint
+    names the unit that would make the rate plausible); ``what`` names the model in the message.
+    Records read with ``generic`` are exempt (any system, any rate); so is a model without a
+    natural frequency (None, 0 or not finite)."""
+    f = natural_frequency_Hz
+    if rec.generic or f is None or not math.isfinite(f) or f <= 0:
+        return
+    rate = rec.sample_rate_Hz
+    if rate >= RATE_FACTOR * f:
+        return
+    base = TIME_UNITS.get(time_unit, 1.0)
+    fits = [u for u, div in TIME_UNITS.items() if div > base and rate * div / base >= RATE_FACTOR * f]
+    hint = (f"if the time column is in {fits[0]}, pass time_unit {fits[0]}" if fits else
+            "check the time column's unit (time_unit)")
+    raise _fail(
+        rec.source,
+        f"the sample rate {rate:.4g} Hz (from time_s read in {time_unit}) is below {RATE_FACTOR:g} times the lowest "
+        f"natural frequency of {what}, {f:.4g} Hz; too slow to identify or compare anything: {hint}; "
+        "or, for a record of another system, pass generic",
+        parameter=("time_unit", "generic"),
+    )

@@ -72,6 +72,7 @@ PARAMETER_FLAGS: dict[str, str] = {
     "time_unit": "--time-unit",
     "window": "--window",
     "detrend": "--detrend",
+    "resample": "--resample",
 }
 
 
@@ -90,7 +91,10 @@ def reword(exc: InputError, flags: dict[str, str]) -> InputError:
             text = text.replace(f"{name}=True", flags[name], 1)
             continue
         pattern = rf"(?<![\w.\\-])(?<![A-Za-z_]/){re.escape(name)}(?![\w-]|\.\w|/)"
-        if re.search(pattern, text):
+        hint = re.search(rf"(?<=\bpass ){pattern}|(?<=\bwith ){pattern}", text)  # "pass generic", "map with columns"
+        if hint:
+            text = text[:hint.start()] + flags[name] + text[hint.end():]
+        elif re.search(pattern, text):
             text = re.sub(pattern, flags[name], text, count=1)
         else:
             text = f"{flags[name]}: {text}"
@@ -150,30 +154,117 @@ def model_input(model_file: Path | None):
     return model, ([Path(model_file)] if model_file is not None else [])
 
 
-def parse_mat_columns(text: str | None) -> dict[str, str] | None:
-    """`--mat-columns time_s=t,voltage_V=u` -> {"time_s": "t", "voltage_V": "u"}."""
+def parse_mat_columns(text: str | None, option: str = "--mat-columns") -> dict[str, str] | None:
+    """`--mat-columns time_s=t,voltage_V=u` -> {"time_s": "t", "voltage_V": "u"} (also `--columns`)."""
     if not text:
         return None
     out = {}
     for item in text.split(","):
         name, sep, var = item.partition("=")
         if not sep or not name.strip() or not var.strip():
-            raise InputError(f"--mat-columns: expected column=variable pairs separated by commas, got {item!r}")
+            what = "variable" if option == "--mat-columns" else "NAME (a file column or .mat variable)"
+            raise InputError(f"{option}: expected column={what} pairs separated by commas, e.g. "
+                             f"time_s=t,voltage_V=u,position_m=y; got {item!r}")
+        if name.strip() in out:
+            raise InputError(f"{option}: column {name.strip()!r} is mapped twice")
         out[name.strip()] = var.strip()
     return out
 
 
-def read_records(files: Iterable, kind: str, *, generic: bool, mat_columns: str | None):
-    """Read and check every record (a refusal names the file); ``--mat-columns`` maps .mat variables."""
+def parse_window(text: str | None) -> tuple[float | None, float | None] | None:
+    """`--window START:STOP` (seconds of the record's own time, either side may be empty) -> (start, stop)."""
+    import math
+
+    if text is None:
+        return None
+    shape = ("--window must be START:STOP in seconds of the record's own time, either side may be empty "
+             f"(e.g. 2:10, :5 or 1.5:); got {text!r}")
+    if not isinstance(text, str) or text.count(":") != 1:
+        raise InputError(shape)
+    bounds = []
+    for side in text.split(":"):
+        side = side.strip()
+        if not side:
+            bounds.append(None)
+            continue
+        try:
+            v = float(side)
+        except ValueError:
+            raise InputError(shape) from None
+        if not math.isfinite(v):
+            raise InputError(shape)
+        bounds.append(v)
+    return bounds[0], bounds[1]
+
+
+#: the reading options of every command that reads records (CONTRACT "Reading options") and their
+#: defaults, as the CLI passes them in one JSON-serialisable bundle (``reading``): the texts of
+#: --columns and --window, the choices of --time-unit and --detrend, the flag --resample
+READING_DEFAULTS: dict = {"columns": None, "time_unit": "s", "window": None, "detrend": "none", "resample": False}
+
+
+def reading_options(reading: dict | None) -> dict:
+    """The ``reading`` bundle checked and parsed into read_record's keyword arguments."""
+    if reading is None:
+        reading = {}
+    if not isinstance(reading, dict) or set(reading) - set(READING_DEFAULTS):
+        extra = sorted(set(reading) - set(READING_DEFAULTS)) if isinstance(reading, dict) else reading
+        raise InputError(f"reading options must be {', '.join(READING_DEFAULTS)}; got {extra!r}")
+    opts = {**READING_DEFAULTS, **reading}
+    for key in ("columns", "window"):
+        if opts[key] is not None and not isinstance(opts[key], str):
+            raise InputError(f"{PARAMETER_FLAGS[key]} must be text, got {opts[key]!r}")
+    if not isinstance(opts["resample"], bool):
+        raise InputError(f"--resample must be true or false, got {opts['resample']!r}")
+    return {"columns": parse_mat_columns(opts["columns"], "--columns"), "time_unit": opts["time_unit"],
+            "window": parse_window(opts["window"]), "detrend": opts["detrend"], "resample": opts["resample"]}
+
+
+def lowest_natural_frequency_Hz(model) -> float | None:
+    """The lowest natural frequency of ``model`` [Hz] (nanocal.records.lowest_natural_frequency_Hz)."""
+    from nanocal.records import lowest_natural_frequency_Hz as lowest
+
+    return lowest(model)
+
+
+def read_records(files: Iterable, kind: str, *, generic: bool, mat_columns: str | None,
+                 reading: dict | None = None, model=None, model_name: str = "the model"):
+    """Read and check every record (a refusal names the file) with the reading options ``reading``
+    (see READING_DEFAULTS); ``--mat-columns`` maps .mat variables (the older name of --columns).
+
+    With ``model``, a record whose sample rate is implausible for it (below 5 times its lowest
+    natural frequency; ``model_name`` names it in the message) is refused, unless ``generic``."""
     from nanocal import records
 
     files = list(files)
+    opts = reading_options(reading)
     mapping = parse_mat_columns(mat_columns)
+    if mapping and opts["columns"]:
+        raise InputError("--columns and --mat-columns both given; --mat-columns is the older name of --columns "
+                         "(for .mat files), give one of them")
     if mapping and not any(Path(f).suffix.lower() == ".mat" for f in files):
         raise InputError("--mat-columns applies to .mat files only; none was given")
-    return [records.read_record(f, kind, generic=generic,
-                                mat_columns=mapping if Path(f).suffix.lower() == ".mat" else None)
-            for f in files]
+    out = [records.read_record(f, kind, generic=generic,
+                               mat_columns=mapping if Path(f).suffix.lower() == ".mat" else None, **opts)
+           for f in files]
+    if model is not None:
+        f0 = records.lowest_natural_frequency_Hz(model)
+        for rec in out:
+            records.check_sample_rate(rec, f0, time_unit=opts["time_unit"], what=model_name)
+    return out
+
+
+def reading_report(run, recs) -> list[dict]:
+    """What reading did to each record, in the report (a text per processed record, a warning for
+    each of the records' warnings), and the same for the results: [{"file", "processing"}]."""
+    out = []
+    for rec in recs:
+        if rec.processing:
+            run.add_text(f"Reading {rec.source}", "\n".join(f"- {line}" for line in rec.processing))
+        for w in rec.warnings:
+            run.add_warning(f"{rec.source}: {w}")
+        out.append({"file": rec.source, "processing": list(rec.processing)})
+    return out
 
 
 def check_out_path(out: Path, option: str = "--out") -> None:

@@ -5,16 +5,26 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from nanocal.commands._common import command, read_records
+from nanocal.commands._common import command, lowest_natural_frequency_Hz, model_input, read_records
 
 
 @command()
-def run(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None, progress=None) -> dict[str, Any]:
-    (rec,) = read_records([file], kind, generic=generic, mat_columns=mat_columns)
+def run(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None, model_file: Path | None = None,
+        reading: dict | None = None, progress=None) -> dict[str, Any]:
+    """Read ``file`` with the reading options ``reading`` and summarise it. Unless ``generic``, its
+    rate is checked against the lowest natural frequency of the model of ``model_file`` (default:
+    the thesis rig; the results say which)."""
+    from nanocal.records import RATE_FACTOR
+
+    model, _ = model_input(model_file)
+    name = "the default model (the thesis rig)" if model_file is None else f"the model {model_file}"
+    (rec,) = read_records([file], kind, generic=generic, mat_columns=mat_columns, reading=reading, model=model,
+                          model_name=name)
     cols = {}
-    for name in rec.frame.columns:
-        v = rec.frame[name].to_numpy()
-        cols[name] = {"min": float(v.min()), "max": float(v.max())}
+    for col in rec.frame.columns:
+        v = rec.frame[col].to_numpy()
+        cols[col] = {"min": float(v.min()), "max": float(v.max())}
+    f0 = lowest_natural_frequency_Hz(model)
     return {
         "file": str(file),
         "kind": rec.kind,
@@ -23,4 +33,10 @@ def run(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None,
         "sample_rate_Hz": rec.sample_rate_Hz,
         "duration_s": rec.duration_s,
         "columns": cols,
+        "rate_check": None if generic else {
+            "model": "default (thesis rig)" if model_file is None else str(model_file),
+            "lowest_natural_frequency_Hz": f0, "minimum_rate_Hz": None if f0 is None else RATE_FACTOR * f0,
+        },
+        "reading": [{"file": rec.source, "processing": list(rec.processing)}],
+        "warnings": [f"{rec.source}: {w}" for w in rec.warnings],
     }

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report
 from nanocal.errors import InputError
 
 
@@ -45,7 +45,9 @@ def _points(recs, model) -> list:
     return points
 
 
-def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, duration, generic, mat_columns, seed):
+def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, duration, generic, mat_columns, seed,
+           reading=None, read=None):
+    """(lines, scale fit, mode); ``read`` (a list) gets what reading did to each record read."""
     from nanocal import records
     from nanocal.analysis import coupling
     from nanocal.workflows.rig import cross_coupling_records
@@ -56,12 +58,14 @@ def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, d
         xs = coupling.DEFAULT_X_TARGETS_M if x_targets is None else tuple(x_targets)
         ys = coupling.DEFAULT_Y_M if y_values is None else tuple(y_values)
         made = cross_coupling_records(model, xs, ys, coupling_scale=scale, duration_s=duration, seed=seed)
-        for x, y, rec in made:
+        for x, y, rec in made if run.writes_report else ():
             records.write_record(run.path_for(f"records/x{x * 1e3:+g}mm_y{y * 1e3:g}mm.csv"), rec)
         recs = [rec for _, _, rec in made]
         mode = "simulated"
     else:
-        recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns)
+        recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns, reading=reading, model=model)
+        if read is not None:
+            read.extend(reading_report(run, recs))
         mode = "records"
     lines, scale_fit = coupling.analyse_points(_points(recs, model), model)
     return lines, scale_fit, mode
@@ -70,7 +74,10 @@ def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, d
 @command({"target_m": "--x-targets"})
 def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_targets: list[float] | None,
         y_values: list[float] | None, duration: float, generic: bool, mat_columns: str | None,
-        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None,
+        no_report: bool = False, reading: dict | None = None) -> dict:
+    """The coupling lines from ``files`` (read with the reading options ``reading``,
+    commands._common.READING_DEFAULTS), the simulator or Table 7.1."""
     from nanocal.report.run import Run
     from nanocal.workflows.rig import check_duration
 
@@ -86,10 +93,11 @@ def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_t
         check_duration(duration, model.rig.sample_rate_Hz)
     r = Run("cross-coupling", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
             inputs=inputs + [Path(f) for f in files],
-            options=dict(simulate=simulate, table_7_1=table_7_1, coupling_scale=scale))
+            options=dict(simulate=simulate, table_7_1=table_7_1, coupling_scale=scale), no_report=no_report)
     with r:
+        read: list[dict] = []
         lines, scale_fit, mode = _lines(r, model, files, simulate, table_7_1, scale, x_targets, y_values, duration,
-                                        generic, mat_columns, seed)
+                                        generic, mat_columns, seed, reading, read)
         rows = [[ln.x_m * 1e3, ln.slope_N_per_m * 1e-3, ln.intercept_N, ln.r, ln.delta_F_at_ymax_N, ln.y_max_m * 1e3,
                  ln.theory_delta_F_N] for ln in lines]
         r.add_table("Cross-axis coupling (Table 7.1 layout)",
@@ -104,7 +112,8 @@ def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_t
                        "theory_delta_F_N": ln.theory_delta_F_N} for ln in lines],
             "coupling_scale": scale_fit,
             "simulated_coupling_scale": scale if simulate else None,
+            "reading": read,
         }
         r.results = results
-        folder = r.finish()
-    return dict(results, report=str(folder))
+        r.finish()
+    return dict(results, report=r.report, warnings=list(r.warnings))

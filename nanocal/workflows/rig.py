@@ -299,10 +299,25 @@ class RecordFolder:
     def paths(self) -> list[Path]:
         return [self.prbs, self.chirp, *self.steps, *self.wide] + ([self.closed_chirp] if self.closed_chirp else [])
 
-    def read(self) -> dict:
-        """Every record read and checked (a refusal names the file): {"prbs", "chirp", "wide", "steps", "closed_chirp"}."""
+    def read(self, model: StageModel | None = None, **options) -> dict:
+        """Every record read and checked (a refusal names the file): {"prbs", "chirp", "wide", "steps", "closed_chirp"}.
+
+        ``options``: read_record's reading options (columns, time_unit, window, detrend, resample),
+        the same for every record (a ``reference_m`` entry of ``columns`` is for the closed-loop ones).
+        With ``model``, a rate below 5 times its lowest natural frequency is refused (a time unit slip)."""
+        from nanocal import records
         from nanocal.analysis.metrics import target_key
-        from nanocal.records import read_record
+
+        f0 = None if model is None else records.lowest_natural_frequency_Hz(model)
+        unit = options.get("time_unit", "s")
+        open_options = dict(options)
+        if options.get("columns"):
+            open_options["columns"] = {k: v for k, v in options["columns"].items() if k != "reference_m"} or None
+
+        def read_record(path, kind):
+            rec = records.read_record(path, kind, **(open_options if kind == "open" else options))
+            records.check_sample_rate(rec, f0, time_unit=unit, what="the theory model the calibration starts from")
+            return rec
 
         out = {"prbs": read_record(self.prbs, "open"), "chirp": read_record(self.chirp, "open"),
                "wide": [read_record(p, "open") for p in self.wide]}
