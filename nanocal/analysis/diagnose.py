@@ -11,7 +11,9 @@ much does adding it close the gap (the workflow the thesis did by hand in chapte
    the vocabulary is fitted together with the linear parameters (m, c, k) by simulation error on the
    training blocks: first screened on short windows spread over the whole training part (each
    simulated from a state estimated from the data), then the best refitted on all the training
-   samples, each record simulated from rest over its whole length.
+   samples, each record simulated from rest over its whole length (a record that does not start at rest,
+   by the test of nanocal.analysis.metrics.rest_test with the model as given, from an initial state
+   estimated for each model, as MATLAB's compare does: fit % before and after, every candidate).
 4. One noise model for all candidates of an iteration: an AR model of the residual of the best
    refitted candidate. Every candidate and the current model are judged with that same filter
    (prediction-error criterion): BIC = N ln(innovation RSS / N) + p ln N on the training blocks and
@@ -119,13 +121,120 @@ def simulate(model: StageModel, seg: Segment, n: int | None = None, intersample:
     return y
 
 
-def model_fit_percent(model: StageModel, records, *, intersample: str = "zoh") -> float:
+def model_fit_percent(model: StageModel, records, *, intersample: str = "zoh",
+                      decided_with: StageModel | None = None) -> float:
     """Fit % (MATLAB compare) of the model on the records, all samples together: each record simulated
-    from rest with its measured voltage_V (ideal instruments), the model at the records' sample rate."""
+    with its measured voltage_V (ideal instruments), the model at the records' sample rate, from rest or,
+    for a record that does not start at rest, from its estimated initial state (``_FullData``).
+
+    ``decided_with``: the model that decides whether each record starts at rest (default ``model``);
+    models compared on the same records pass the same one, so that each record is taken alike."""
     segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
     y = np.concatenate([s.y for s in segs])
     m = model.with_rig(sample_rate_Hz=segs[0].fs)
-    return fit_percent(y, np.concatenate([simulate(m, s, intersample=intersample) for s in segs]))
+    judge = m if decided_with is None else decided_with.with_rig(sample_rate_Hz=segs[0].fs)
+    return fit_percent(y, np.concatenate(_FullData(segs, intersample, judge).simulate(m)))
+
+
+# ---- the initial state of a record that does not start at rest -----------------------------------
+
+STATE_DECAY_TIMES = 20  # the free response of an initial state is followed for this many decay times 2m/c
+
+
+def _state_span(model: StageModel, seg: Segment) -> int:
+    """Samples over which an initial state's response is followed (it has decayed after them)."""
+    lin = model.linear
+    decay_s = 2.0 * lin.mass_kg / max(lin.damping_Ns_per_m, 1e-300)
+    periods_s = 20.0 * 2 * math.pi / lin.natural_frequency_rad_s
+    return int(min(seg.y.size, max(200, math.ceil(max(STATE_DECAY_TIMES * decay_s, periods_s) * seg.fs))))
+
+
+def _state_guess(plant, seg: Segment) -> np.ndarray:
+    """A start for the states the test does not estimate: the coil current at its steady state for the
+    first input (without an actuator lag the kernels take it from the input), the extra modes at rest."""
+    from nanocal.sim.plant import P_KD
+
+    s0 = np.zeros(plant.n_state)
+    s0[2] = plant.p[P_KD] * float(seg.u[0])  # (x, v, i): i as the amplifier drives it
+    return s0
+
+
+def _state_response(model: StageModel, seg: Segment, s0: np.ndarray, intersample: str, substeps: int | None):
+    """(the output from s0 over the whole record, the columns of the linearised response to a change of
+    the initial position, velocity (and coil current, with an actuator lag) over the first samples,
+    the perturbed indices): the stage's response by simulating perturbed starts, so a nonlinear spring
+    is included (one Gauss-Newton step of the initial state, as the screening windows do)."""
+    from nanocal.sim.plant import P_KD, P_TAU, compile_plant, measurement_row, propagate_many
+
+    plant = compile_plant(model)
+    span = _state_span(model, seg)
+    scale = float(np.std(seg.y)) or 1.0
+    dx = 1e-4 * scale
+    perturb = [(0, dx), (1, dx * model.linear.natural_frequency_rad_s)]
+    if plant.p[P_TAU] > 0.0:  # the coil current is a state (actuator_lag)
+        perturb.append((2, 1e-4 * (float(np.max(np.abs(seg.u))) * plant.p[P_KD] or 1.0)))
+    pieces = [(seg.u, s0)]
+    for j, d in perturb:
+        sp = np.array(s0, dtype=float)
+        sp[j] += d
+        pieces.append((seg.u[:span], sp))
+    states = propagate_many(plant, pieces, 1.0 / seg.fs, intersample=intersample, substeps=substeps)
+    C = measurement_row(plant)
+    y0 = states[0] @ C
+    O = np.column_stack([(st @ C - y0[:span]) / d for st, (_, d) in zip(states[1:], perturb)])
+    return y0, O, perturb
+
+
+class _StartState:
+    """How a record is simulated: from rest (``start`` None), or from an initial state estimated for each
+    model: a start from the data refined by least squares on the linearised response (MATLAB compare's
+    estimated initial state). ``test`` decided, with the model as given, whether the record is at rest."""
+
+    def __init__(self, model: StageModel, seg: Segment, intersample: str):
+        from nanocal.analysis.metrics import rest_test
+        from nanocal.sim.plant import compile_plant
+
+        y_rest, O, perturb = _state_response(model, seg, np.zeros(compile_plant(model).n_state), intersample, None)
+        full = np.zeros((seg.y.size, O.shape[1]))
+        full[: O.shape[0]] = O
+        lin = model.linear  # the residual's correlation: 10 decay times 2m/c, 25 samples to a tenth of the record
+        lags = 10 * 2.0 * lin.mass_kg / max(lin.damping_Ns_per_m, 1e-300) * seg.fs
+        self.test = rest_test(seg.y - y_rest, full, max_lag=int(min(max(25, math.ceil(lags)), max(seg.y.size // 10, 1))))
+        self.start = None
+        if self.test.estimated:  # the state the test estimated (the response linearised about rest)
+            self.start = _state_guess(compile_plant(model), seg)
+            for (j, _), c in zip(perturb, self.test.coefficients):
+                self.start[j] = c
+
+    def simulate(self, model: StageModel, seg: Segment, intersample: str, substeps: int | None):
+        """(the simulated output, the initial state it started from: None at rest)."""
+        if self.start is None:
+            return simulate(model, seg, None, intersample, substeps), None
+        from nanocal.sim.plant import compile_plant
+
+        s0 = self.start
+        if s0.size != compile_plant(model).n_state:  # a candidate with more modes: they start at rest
+            s0 = np.concatenate([s0[:3], np.zeros(compile_plant(model).n_state - 3)])
+        y0, O, perturb = _state_response(model, seg, s0, intersample, substeps)
+        r = seg.y[: O.shape[0]] - y0[: O.shape[0]]
+        if not (np.all(np.isfinite(O)) and np.all(np.isfinite(r))):
+            return y0, s0
+        delta, *_ = np.linalg.lstsq(O, r, rcond=None)
+        yhat = y0.copy()
+        yhat[: O.shape[0]] += O @ delta
+        state = np.array(s0, dtype=float)
+        for (j, _), dj in zip(perturb, delta):
+            state[j] += dj
+        return yhat, state
+
+    def entry(self, state, current: bool = False) -> dict:
+        """The JSON of the record's initial state (for the model that gave ``state``; ``current``: the
+        model has an actuator lag, the coil current was estimated too)."""
+        x = (0.0, 0.0) if state is None else (float(state[0]), float(state[1]))
+        out = {"state": "estimated" if self.test.estimated else "rest", "position_m": x[0], "velocity_mps": x[1]}
+        if state is not None and current:
+            out["coil_current_A"] = float(state[2])
+        return {**out, **self.test.summary()}
 
 
 class _Parts:
@@ -655,11 +764,13 @@ def missing_candidates() -> list[str]:
 
 
 class _FullData:
-    """The training blocks of every record, each record simulated from rest over its whole length."""
+    """The training blocks of every record, each record simulated over its whole length: from rest, or
+    (a record that does not start at rest, decided with ``model``) from its estimated initial state."""
 
-    def __init__(self, segs: list[Segment], intersample: str):
+    def __init__(self, segs: list[Segment], intersample: str, model: StageModel):
         self.segs = segs
         self.intersample = intersample
+        self.starts = [_StartState(model, s, intersample) for s in segs]
         self.train = _Parts(segs, held_out=False)
         self.held = _Parts(segs, held_out=True)
         self.y_train = self.train.take([s.y for s in segs])
@@ -668,7 +779,15 @@ class _FullData:
         self.n = self.train.n
 
     def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
-        return [simulate(model, s, None, self.intersample, substeps) for s in self.segs]
+        return [st.simulate(model, s, self.intersample, substeps)[0] for st, s in zip(self.starts, self.segs)]
+
+    def initial_states(self, model: StageModel) -> list[dict]:
+        """Each record's initial state for ``model`` ("rest" or "estimated", position, velocity, the test)."""
+        from nanocal.sim.plant import P_TAU, compile_plant
+
+        lag = bool(compile_plant(model).p[P_TAU] > 0.0)
+        return [st.entry(st.simulate(model, s, self.intersample, None)[1] if st.start is not None else None, lag)
+                for st, s in zip(self.starts, self.segs)]
 
     def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
         return self.y_train - self.train.take(self.simulate(model, substeps))
@@ -1198,7 +1317,7 @@ class _Search:
 
     def __init__(self, model: StageModel, segs: list[Segment], generic: bool, intersample: str):
         self.orig, self.segs, self.generic = model, segs, generic
-        self.full = _FullData(segs, intersample)
+        self.full = _FullData(segs, intersample, model)
         self.screen_data = _WindowData.spread(segs, intersample) or self.full
         self.y_all = np.concatenate([s.y for s in segs])
         self.cur_train, self.cur_held, self.yhat0 = _evaluate(model, self.full)
@@ -1316,8 +1435,13 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     voltage_V); generic: the records are not from the rig (any units; the cubic candidate is a
     Duffing term); progress: ``progress(text, fraction)`` as the work goes on.
     """
+    from nanocal.analysis.response import check_record as check_responds
+
     check_options(intersample=intersample, max_effects=max_effects)
     segs, model = _prepare(records, model, generic)
+    # a position that does not respond to its input holds nothing to diagnose
+    for rec in (records if isinstance(records, (list, tuple)) else [records]):
+        check_responds(rec)
     notify(progress, "simulating the model as given", 0.0)
     search = _Search(model, segs, generic, intersample)
     silent = [s.name for s in segs if not responds(s)]
@@ -1332,11 +1456,21 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
             break
     notify(progress, "done", 1.0)
     fit0 = fit_percent(search.y_all, np.concatenate(search.yhat0))
+    states = search.full.initial_states(search.current)
     return DiagnoseResult(effects=search.effects(), model=search.current,
                           fit_percent={"before": fit0, "after": search.fit_now()}, model_before=model,
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
-                          yhat_before=search.yhat0, yhat_after=search.yhat, generic=generic)
+                          yhat_before=search.yhat0, yhat_after=search.yhat, generic=generic,
+                          initial_states=states, warnings=_state_warnings(segs, states))
+
+
+def _state_warnings(segs: list[Segment], states: list[dict]) -> list[str]:
+    """A warning for each record that does not start at rest (simulated from an estimated state)."""
+    return [f"{s.name}: does not start at rest (Wald test p = {st['p_value']:.3g} < {st['level']:g}); every model is "
+            "simulated on it from an estimated initial state (as MATLAB's compare), for the diagnosed model "
+            f"position {st['position_m']:.4g} m, velocity {st['velocity_mps']:.4g} m/s"
+            for s, st in zip(segs, states) if st["state"] == "estimated"]
 
 
 run_diagnosis = diagnose  # the name nanocal bench times (and earlier code called)
@@ -1392,6 +1526,9 @@ class DiagnoseResult:
     yhat_before: list[np.ndarray]
     yhat_after: list[np.ndarray]
     generic: bool = False
+    #: per record: "rest" or "estimated", the diagnosed model's initial state, the test (see _StartState)
+    initial_states: list[dict] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def held_out(self) -> dict:
         """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
@@ -1426,7 +1563,9 @@ class DiagnoseResult:
                 "residual_force_by_velocity_sign_N": ev.by_velocity,
                 "residual_rms_by_time_m": ev.by_time["segment_rms_m"],
             },
-            "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train} for s in self.segments],
+            "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train,
+                         **({"initial_state": dict(st)} if st is not None else {})}
+                        for s, st in zip(self.segments, self.initial_states or [None] * len(self.segments))],
             "criterion": {
                 "noise_model": f"AR({AR_ORDER}) of the best refitted candidate's residual, fixed for every candidate "
                                "of an iteration",
@@ -1446,24 +1585,30 @@ class DiagnoseResult:
         return [it for it in items if it is not None]
 
 
-def _units(r: DiagnoseResult) -> tuple[float, str]:
-    return (1.0, "record units") if r.generic else (1e6, "µm")
+def _units(r: DiagnoseResult, values_m=None) -> tuple[float, str]:
+    """(factor, unit) of a length axis: nm, µm or mm by the scale of ``values_m``; record units if generic."""
+    from nanocal.plotting import length_unit
+
+    if r.generic:
+        return 1.0, "record units"
+    return length_unit(r.segments[0].y if values_m is None else values_m)
 
 
 def _fig_measured_vs_simulated(r: DiagnoseResult) -> FigureItem:
-    ys, yunit = _units(r)
     s0 = r.segments[0]
     t = np.arange(s0.y.size) / s0.fs
     yb, ya = r.yhat_before[0], r.yhat_after[0]
+    ys, yunit = _units(r, s0.y)
+    (bs, bunit), (as_, aunit) = _units(r, s0.y - yb), _units(r, s0.y - ya)
     fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
     axes[0].plot(t, s0.y * ys, "b-", lw=0.6, label="measured")
     axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
     axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model")
     axes[0].set_ylabel(f"position_m [{yunit}]")
-    axes[1].plot(t, (s0.y - yb) * ys, "r-", lw=0.5)
-    axes[1].set_ylabel(f"residual before [{yunit}]")
-    axes[2].plot(t, (s0.y - ya) * ys, "g-", lw=0.5)
-    axes[2].set_ylabel(f"residual after [{yunit}]")
+    axes[1].plot(t, (s0.y - yb) * bs, "r-", lw=0.5)
+    axes[1].set_ylabel(f"residual before [{bunit}]")
+    axes[2].plot(t, (s0.y - ya) * as_, "g-", lw=0.5)
+    axes[2].set_ylabel(f"residual after [{aunit}]")
     axes[2].set_xlabel("time_s [s]")
     for ax in axes:
         for j, (a, b) in enumerate(runs_of(s0.held_out)):
@@ -1478,6 +1623,7 @@ def _fig_measured_vs_simulated(r: DiagnoseResult) -> FigureItem:
 def _fig_frf(r: DiagnoseResult) -> FigureItem | None:
     """By frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)."""
     from nanocal.analysis.frequency import h1_estimate
+    from nanocal.plotting import bode_axes, magnitude_db
 
     s0 = r.segments[0]
     meas = h1_estimate(s0.u, s0.y, s0.fs)
@@ -1489,11 +1635,9 @@ def _fig_frf(r: DiagnoseResult) -> FigureItem | None:
     for resp, style, label in ((meas.response, "k-", "measured"),
                                (h1_estimate(s0.u, r.yhat_before[0], s0.fs).response, "r--", "model as given"),
                                (h1_estimate(s0.u, r.yhat_after[0], s0.fs).response, "g:", "diagnosed model")):
-        axes[0].loglog(f, np.abs(resp[band]), style, lw=0.9, label=label)
-        axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
-    axes[0].set_ylabel("|Y/U| [record units]" if r.generic else "|X/V| [m/V]")
-    axes[1].set_ylabel("phase [deg]")
-    axes[1].set_xlabel("frequency [Hz]")
+        axes[0].plot(f, magnitude_db(resp[band]), style, lw=0.9, label=label)
+        axes[1].plot(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
+    bode_axes(axes[0], axes[1], "record unit / input unit" if r.generic else "m/V")
     axes[0].legend(fontsize=8)
     return FigureItem("frf", "Measured FRF against the model's, before and after",
                       f"{s0.name}: H1 estimates of voltage_V -> position_m, measured and simulated with the same input "
@@ -1503,21 +1647,25 @@ def _fig_frf(r: DiagnoseResult) -> FigureItem | None:
 def _fig_residual_spectrum(r: DiagnoseResult) -> FigureItem:
     from scipy import signal
 
-    ys, yunit = _units(r)
+    from nanocal.plotting import legend
+
     fs = r.segments[0].fs
     fig, ax = new_figure(1, 1, figsize=(8, 4))
     eb = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_before)])
     ea = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_after)])
+    ys, yunit = _units(r, eb)
     nper = _welch_size(eb.size)
     f, pb = signal.welch(eb * ys, fs, nperseg=min(nper, eb.size))
     _, pa = signal.welch(ea * ys, fs, nperseg=min(nper, ea.size))
-    ax.semilogy(f, pb, "r-", lw=0.7, label="before")
-    ax.semilogy(f, pa, "g-", lw=0.7, label="after")
+    pos = f > 0
+    ax.loglog(f[pos], pb[pos], "r-", lw=0.7, label="before")
+    ax.loglog(f[pos], pa[pos], "g-", lw=0.7, label="after")
     for pk in r.evidence_before.residual_peaks_Hz:
-        ax.axvline(pk, color="r", lw=0.4, ls=":")
+        ax.axvline(pk, color="r", lw=0.4, ls=":", label="residual peak (resonance candidate)")
+    ax.grid(True, which="both", alpha=0.3)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel(f"residual PSD [{yunit}²/Hz]")
-    ax.legend(fontsize=8)
+    legend(ax, fontsize=8)
     return FigureItem("residual_spectrum", "Residual spectrum before and after",
                       "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.", fig)
 

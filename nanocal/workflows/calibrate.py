@@ -148,10 +148,12 @@ def fold_into_law(model: StageModel) -> StageModel:
 
 
 def fits_on(models: dict, records) -> dict:
-    """Fit % (MATLAB compare) of each model on the same open-loop records, simulated with their input."""
+    """Fit % (MATLAB compare) of each model on the same open-loop records, simulated with their input;
+    whether a record starts at rest is decided once, with the first model, so the fits compare alike."""
     from nanocal.analysis.diagnose import model_fit_percent
 
-    return {name: model_fit_percent(m, records) for name, m in models.items()}
+    first = next(iter(models.values()), None)
+    return {name: model_fit_percent(m, records, decided_with=first) for name, m in models.items()}
 
 
 # ---- the calibration ------------------------------------------------------------------------------
@@ -300,13 +302,19 @@ def _final_steps(rig, recs: dict, final: StageModel, before: dict, seed: int, pr
     return step_errors(res, targets)
 
 
-def calibrate(data=None, *, truth: StageModel | None = None, seed: int = 0, progress=None) -> Calibration:
+def calibrate(data=None, *, truth: StageModel | None = None, seed: int = 0, progress=None,
+              reading: dict | None = None) -> Calibration:
     """The whole calibration: on the virtual rig (``truth``, default the shipped virtual rig) or on the
-    folder of measured records ``data`` (prbs*, chirp*, steps/*, optional wide* and closed_chirp*)."""
+    folder of measured records ``data`` (prbs*, chirp*, steps/*, optional wide* and closed_chirp*),
+    each read with ``reading`` (nanocal.records.read_record's columns, time_unit, window, detrend,
+    resample) and refused if its rate is implausible for the theory model."""
     from nanocal.workflows.rig import VirtualRig, scan_record_folder
 
     if data is not None and truth is not None:
         raise InputError("truth describes the virtual rig; it does not go with data", parameter=("truth", "data"))
+    if reading and data is None:
+        raise InputError("reading options apply to the records of data; the virtual rig's are simulated",
+                         parameter=("reading", "data"))
     if data is None:
         truth = truth if truth is not None else load_truth()
         rig = VirtualRig(truth, seed)
@@ -314,7 +322,7 @@ def calibrate(data=None, *, truth: StageModel | None = None, seed: int = 0, prog
         recs = rig.open_records()
     else:
         rig = scan_record_folder(data)
-        recs = rig.read()
+        recs = rig.read(theory_model(), **(reading or {}))
     return calibrate_on(rig, recs, seed=seed, progress=progress)
 
 
