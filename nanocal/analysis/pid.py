@@ -3,7 +3,9 @@
 ``tune_pid(model)`` finds the ultimate gain Ku and period Tu of the P-only loop on the model by
 simulation, checks them against the gain margin of the linear loop (python-control's view of the
 same loop; they must agree within 1 %), applies a rule of Table 4.1 and returns the model with the
-tuned gains. Gains are in Table 4.2 units (1 unit = ``controller.pid_unit_V_per_m`` V/m) and in SI.
+tuned gains. Gains are given in SI (kp_V_per_m [V/m], ki_V_per_m_s [V/(m s)], kd_V_s_per_m [V s/m],
+ultimate_gain_V_per_m) and in the thesis's Table 4.2 units (kp, ki, kd, ultimate_gain; 1 unit =
+``controller.pid_unit_V_per_m`` V/m, the unit the model file stores).
 """
 
 from __future__ import annotations
@@ -54,15 +56,22 @@ class PidResult:
         return [ultimate_gain_figure(self._searched_model, self.ultimate_gain * self.gain_unit_V_per_m)]
 
 
-def check_options(rule: str, ultimate_gain: float | None, ultimate_period_s: float | None) -> None:
+def check_options(rule: str, ultimate_gain: float | None, ultimate_period_s: float | None, *,
+                  ultimate_gain_V_per_m: float | None = None) -> None:
+    """Refuse an unknown rule, Ku without Tu (or the reverse), Ku in both units, and values <= 0."""
     from nanocal.sim.controller import ZN_RULES
 
     if rule not in ZN_RULES:
         raise InputError(f"rule must be one of {', '.join(ZN_RULES)}, got {rule!r}", parameter="rule")
-    if (ultimate_gain is None) != (ultimate_period_s is None):
-        raise InputError("ultimate_gain and ultimate_period_s go together (give both or neither)",
-                         parameter=("ultimate_gain", "ultimate_period_s"))
-    for name, v in (("ultimate_gain", ultimate_gain), ("ultimate_period_s", ultimate_period_s)):
+    if ultimate_gain is not None and ultimate_gain_V_per_m is not None:
+        raise InputError("give ultimate_gain_V_per_m [V/m] or ultimate_gain [Table 4.2 units], not both",
+                         parameter=("ultimate_gain_V_per_m", "ultimate_gain"))
+    gain_name = "ultimate_gain" if ultimate_gain is not None else "ultimate_gain_V_per_m"
+    gain = ultimate_gain if ultimate_gain is not None else ultimate_gain_V_per_m
+    if (gain is None) != (ultimate_period_s is None):
+        raise InputError(f"{gain_name} and ultimate_period_s go together (give both or neither)",
+                         parameter=(gain_name, "ultimate_period_s"))
+    for name, v in ((gain_name, gain), ("ultimate_period_s", ultimate_period_s)):
         if v is not None and (not math.isfinite(v) or v <= 0):
             raise InputError(f"{name} must be > 0, got {v:g}", parameter=name)
 
@@ -84,16 +93,19 @@ def _searched_ultimate(model: StageModel) -> tuple[float, float, dict]:
     return ku_v, tu, check
 
 
-def tune_pid(model: StageModel, rule: str = "no-overshoot", *, ultimate_gain: float | None = None,
-             ultimate_period_s: float | None = None) -> PidResult:
-    """Ziegler-Nichols tuning of the model's PID (Table 4.1's ``rule``); Ku [Table 4.2 units], Tu [s]
-    are searched on the model unless both are given."""
+def tune_pid(model: StageModel, rule: str = "no-overshoot", *, ultimate_gain_V_per_m: float | None = None,
+             ultimate_period_s: float | None = None, ultimate_gain: float | None = None) -> PidResult:
+    """Ziegler-Nichols tuning of the model's PID (Table 4.1's ``rule``): Ku and Tu [s] are searched on
+    the model unless given, Ku in V/m (``ultimate_gain_V_per_m``) or in Table 4.2 units
+    (``ultimate_gain``, 1 unit = controller.pid_unit_V_per_m V/m) together with Tu."""
     from nanocal.sim.controller import zn_gains
 
-    check_options(rule, ultimate_gain, ultimate_period_s)
+    check_options(rule, ultimate_gain, ultimate_period_s, ultimate_gain_V_per_m=ultimate_gain_V_per_m)
     unit = model.controller.pid_unit_V_per_m
     check = None
     searched = None
+    if ultimate_gain_V_per_m is not None:
+        ultimate_gain = float(ultimate_gain_V_per_m) / unit
     if ultimate_gain is None:
         ku_v, tu, check = _searched_ultimate(model)
         ku = ku_v / unit

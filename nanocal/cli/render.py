@@ -1,7 +1,9 @@
 """Human renderings of the commands' results (rich), on the console the CLI gives them.
 
 Each ``render_<command>(console, results)`` prints what a user reads at the end of a run; the
-results dict is the same as ``--json`` prints.
+results dict is the same as ``--json`` prints. The CLI gives them a console on stdout with rich
+markup off (paths and units such as "[mm]" print as they are); the results' warnings are printed
+by ``render_warnings`` on a console on stderr.
 """
 
 from __future__ import annotations
@@ -10,6 +12,22 @@ import math
 
 from nanocal.commands.calibrate import _fmt_param
 from nanocal.workflows.calibrate import PARAM_ROWS
+
+def render_warnings(console, warnings: list) -> None:
+    """Each warning as one line ``warning: ...`` (on stderr in the CLI)."""
+    from rich.text import Text
+
+    for w in warnings:
+        console.print(Text.assemble(("warning:", "yellow"), " ", str(w)))
+
+
+def _paths(console, r: dict) -> None:
+    """The files a run wrote: the model file (if one was written) and the report folder (unless --no-report)."""
+    if r.get("model_file") is not None:
+        console.print(f"model file: {r['model_file']}", markup=False)
+    if r.get("report") is not None:
+        console.print(f"report: {r['report']}", markup=False)
+
 
 def render_calibrate(console, r: dict) -> None:
     t, rec = r.get("truth"), r["recovered"]
@@ -26,10 +44,7 @@ def render_calibrate(console, r: dict) -> None:
     for s in r["stages"]:
         fp = "-" if s["fit_percent"] is None else f"{s['fit_percent']:.3f} %"
         console.print(f"  stage {s['name']}: fit {fp}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def _fmt(v: float | None, spec: str = ".3g") -> str:
@@ -37,28 +52,27 @@ def _fmt(v: float | None, spec: str = ".3g") -> str:
 
 
 def render_bench(console, results: dict) -> None:
-    from rich.markup import escape
     from rich.table import Table
+    from rich.text import Text
 
     from nanocal.workflows.bench import case_notes, format_seconds as _fmt_s
 
     table = Table(title="nanocal bench" + (" (quick)" if results.get("quick") else ""))
     for col, justify in [("case", "left"), ("nanocal [s]", "right"), ("peer", "left"), ("peer [s]", "right"),
                          ("ratio", "right"), ("max |difference|", "right"), ("goal", "left"), ("met?", "center")]:
-        table.add_column(escape(col), justify=justify, overflow="fold")
+        table.add_column(Text(col), justify=justify, overflow="fold")
     for c in results["cases"]:
         met = c.get("met")
         table.add_row(
-            escape(c["name"]), _fmt_s(c.get("nanocal_s")), escape(c["peer"]), _fmt_s(c.get("peer_s")),
+            Text(c["name"]), _fmt_s(c.get("nanocal_s")), Text(c["peer"]), _fmt_s(c.get("peer_s")),
             "—" if c.get("ratio") is None else f"{c['ratio']:.3g}x",
-            _fmt(c.get("max_abs_difference"), ".2e"), escape(c.get("goal", "")),
-            "—" if met is None else ("[green]yes[/green]" if met else "[red]NO[/red]"),
+            _fmt(c.get("max_abs_difference"), ".2e"), Text(c.get("goal", "")),
+            "—" if met is None else (Text("yes", style="green") if met else Text("NO", style="red")),
         )
     console.print(table)
     for n in case_notes(results["cases"]):
-        console.print(f"note: {escape(n)}")
-    if "report" in results:
-        console.print(f"report: {escape(str(results['report']))}")
+        console.print(f"note: {n}", markup=False)
+    _paths(console, results)
 
 
 def render_identify(console, r: dict) -> None:
@@ -77,14 +91,20 @@ def render_identify(console, r: dict) -> None:
     console.print(f"natural frequency {r['natural_frequency_Hz']:.4g} Hz, damping ratio {r['damping_ratio']:.4g}")
     val = "-" if fp["validation"] is None else f"{fp['validation']:.2f} %"
     console.print(f"fit: working {fp['working']:.2f} %, validation {val}")
+    _initial_states(console, r.get("initial_state") or {})
     rt = r["residual_test"]
     console.print(f"residual test (99 %): {'passed' if rt['passed'] else 'failed'}")
     if r.get("generic"):
         console.print(f"note: physical values use the model's kf kd = {r['gain_N_per_V']:g} N/V")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
+
+
+def _initial_states(console, states: dict) -> None:
+    """A line per record simulated from an estimated initial state (not at rest at its start)."""
+    for name, st in states.items():
+        if st is not None and st.get("state") == "estimated":
+            console.print(f"initial state of {name}: estimated (not at rest at its start, p = {st['p_value']:.3g}): "
+                          f"position {st['position_m']:.4g} m, velocity {st['velocity_mps']:.4g} m/s", markup=False)
 
 
 def render_diagnose(console, r: dict) -> None:
@@ -96,25 +116,23 @@ def render_diagnose(console, r: dict) -> None:
     fp, h = r["fit_percent"], r["held_out"]
     console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
                   f"-> {h['fit_percent_after']:.3f} % (RMS error {h['rms_error_before']:.4g} -> {h['rms_error_after']:.4g})")
+    _initial_states(console, {s["name"]: s.get("initial_state") for s in r.get("records", [])})
     for u in r.get("undecidable", []):
         console.print(f"cannot decide: {u}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"model file: {r['model_file']}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def render_rerun(console, r: dict) -> None:
     if r["identical"]:
         console.print(f"re-run of {r['rerun_of']}: identical results (numbers within {r['relative_tolerance']:g} relative, "
-                      "output files byte for byte)")
+                      "output files byte for byte; model files but for the time in their provenance)")
     else:
-        console.print(f"[red]re-run of {r['rerun_of']}: {len(r['differences'])} difference(s)[/red]")
+        console.print(f"re-run of {r['rerun_of']}: {len(r['differences'])} difference(s)", style="red", markup=False)
         for d in r["differences"][:20]:
             console.print(f"  {d['where']}: recorded {d['recorded']!r}, now {d['new']!r}")
     for name, change in r["environment_changes"].items():
         console.print(f"  environment: {name} {change['recorded']} -> {change['new']}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def _render(console, r: dict, title: str) -> None:
@@ -138,12 +156,11 @@ def _render(console, r: dict, title: str) -> None:
             peaks = ", ".join(f"{q['frequency_Hz']:.2f} Hz ({20 * math.log10(q['peak_gain']):+.1f} dB)"
                               for q in r["closed_loop_resonances"])
             console.print(f"closed-loop peaks (position / reference): {peaks}")
-        console.print(f"frequency response: {r['frf_file']}")
+        if r.get("frf_file") is not None:
+            console.print(f"frequency response: {r['frf_file']}", markup=False)
         if r.get("plant_frf_file"):
             console.print(f"plant frequency response: {r['plant_frf_file']}")
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def render_chirp_test(console, r: dict) -> None:
@@ -167,7 +184,7 @@ def render_range(console, r: dict) -> None:
         a = r["actuator_range_m"][k]
         t.add_row(label, f"{a['positive'] * 1e3:.4f}", f"{a['negative'] * 1e3:.4f}")
     console.print(t)
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def render_simulate(console, r: dict) -> None:
@@ -175,9 +192,7 @@ def render_simulate(console, r: dict) -> None:
         f"wrote {r['data_file']}: {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
         f"({r['duration_s']:g} s), max |position| {r['max_abs_position_m'] * 1e6:.4g} µm"
     )
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def render_check(console, r: dict) -> None:
@@ -194,17 +209,31 @@ def render_step(console, r: dict) -> None:
         f"noise {r['noise_std_m'] * 1e9:.2f} nm rms, overshoot {r['overshoot_percent']:.2f} %, "
         f"settling {r['settling_time_s']:.3f} s"
     )
-    for w in r.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"report: {r['report']}")
+    c = r.get("controller") or {}
+    if "kp_V_per_m" in c:
+        console.print(f"PID: kp = {c['kp_V_per_m']:.5g} V/m, ki = {c['ki_V_per_m_s']:.5g} V/(m s), "
+                      f"kd = {c['kd_V_s_per_m']:.5g} V s/m (Table 4.2 units: {c['kp']:.5g}, {c['ki']:.5g}, {c['kd']:.5g})")
+    if r.get("data_file"):
+        console.print(f"record: {r['data_file']}", markup=False)
+    _paths(console, r)
 
 
 def render_tune_pid(console, r: dict) -> None:
-    console.print(
-        f"Ku = {r['ultimate_gain']:.5g} (table units; {r['ultimate_gain_V_per_m']:.5g} V/m), Tu = {r['ultimate_period_s'] * 1e3:.4g} ms; "
-        f"rule {r['rule']}: kp = {r['kp']:.5g}, ki = {r['ki']:.5g}, kd = {r['kd']:.5g}"
-    )
-    console.print(f"report: {r['report']}")
+    """Ku, Tu and the gains: SI first, the thesis's Table 4.2 units beside them."""
+    from rich.table import Table
+
+    unit = r["gain_unit_V_per_m"]
+    t = Table(title=f"Ziegler-Nichols, rule {r['rule']} (Table 4.1)")
+    for col, justify in (("quantity", "left"), ("SI", "right"), ("unit", "left"),
+                         (f"Table 4.2 units (x {unit:g} V/m)", "right")):
+        t.add_column(col, justify=justify)
+    t.add_row("ultimate gain Ku", f"{r['ultimate_gain_V_per_m']:.5g}", "V/m", f"{r['ultimate_gain']:.5g}")
+    t.add_row("ultimate period Tu", f"{r['ultimate_period_s'] * 1e3:.4g}", "ms", f"{r['ultimate_period_s']:.4g} s")
+    t.add_row("proportional kp", f"{r['kp_V_per_m']:.5g}", "V/m", f"{r['kp']:.5g}")
+    t.add_row("integral ki", f"{r['ki_V_per_m_s']:.5g}", "V/(m s)", f"{r['ki']:.5g}")
+    t.add_row("derivative kd", f"{r['kd_V_s_per_m']:.5g}", "V s/m", f"{r['kd']:.5g}")
+    console.print(t)
+    _paths(console, r)
 
 
 def render_tune_feedforward(console, r: dict) -> None:
@@ -218,7 +247,7 @@ def render_tune_feedforward(console, r: dict) -> None:
         en = f"{d['errorN']:.5g} ± {d['uncertainty']['errorN']:.2g}" if d["errorN"] is not None else "not identifiable"
         console.print(f"{side}: errorL = {d['errorL']:.6g} ± {d['uncertainty']['errorL']:.2g} N/m, errorN = {en}")
         if d.get("statement"):
-            console.print(f"[yellow]{d['statement']}[/yellow]")
+            console.print(d["statement"], style="yellow", markup=False)
     t = Table(title="max transient error [% of target]")
     t.add_column("target [mm]")
     t.add_column("before", justify="right")
@@ -227,8 +256,7 @@ def render_tune_feedforward(console, r: dict) -> None:
         a = r["max_transient_error_percent"]["after"].get(k)
         t.add_row(k, f"{v:+.2f}", "" if a is None else f"{a:+.2f}")
     console.print(t)
-    console.print(f"model: {r['model_file']}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)
 
 
 def render_cross_coupling(console, r: dict) -> None:
@@ -243,4 +271,4 @@ def render_cross_coupling(console, r: dict) -> None:
     console.print(t)
     if r["coupling_scale"]:
         console.print(f"coupling scale against eq. 7.5: {r['coupling_scale']['scale']:.4g} ± {r['coupling_scale']['scale_sd']:.2g}")
-    console.print(f"report: {r['report']}")
+    _paths(console, r)

@@ -23,19 +23,20 @@ def startup_command() -> list[str]:
 
 
 @command()
-def run(*, quick: bool, report_dir: Path | None, argv: list[str], progress: Progress | None = None) -> dict:
+def run(*, quick: bool, report_dir: Path | None, argv: list[str], progress: Progress | None = None,
+        no_report: bool = False) -> dict:
     """Every case (about a tenth of the sizes with ``quick``); the --json dict with the report folder."""
     from nanocal.report.run import Run
     from nanocal.workflows.bench import run_bench
 
-    report = Run("bench", argv, report_dir=report_dir, options={"quick": quick})
+    report = Run("bench", argv, report_dir=report_dir, options={"quick": quick}, no_report=no_report)
     with report:
         result = run_bench(quick, startup_command(), progress)
         report_sections(report, result)
         results = result.to_dict()
         report.results = results
-        folder = report.finish()
-    return dict(results, report=str(folder))
+        report.finish()
+    return dict(results, report=report.report)
 
 
 def _met(v) -> str:

@@ -11,14 +11,15 @@ from nanocal.model import StageModel
 
 
 @command()
-def run(*, law: str, model_file: Path | None, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+def run(*, law: str, model_file: Path | None, report_dir: Path | None, argv: list[str], progress=None,
+        no_report: bool = False) -> dict:
     from nanocal import flexure
     from nanocal.model import THEORETICAL_LAW
     from nanocal.report.run import Run
 
     model, inputs = model_input(model_file)
     run = Run("range", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
-              options={"law": law})
+              options={"law": law}, no_report=no_report)
     with run:
         results = flexure.range_report(model, law)
         used = THEORETICAL_LAW if law == "theoretical" else model.force_law
@@ -47,8 +48,8 @@ def run(*, law: str, model_file: Path | None, report_dir: Path | None, argv: lis
             f"{results['cross_coupling_force_N_at_x1mm_y2mm']:.4g} N (Table 7.1 measured 2.74 N).",
         )
         run.results = results
-        folder = run.finish()
-    results = dict(results, report=str(folder))
+        run.finish()
+    results = dict(results, report=run.report)
     return results
 
 

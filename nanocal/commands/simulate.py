@@ -62,7 +62,7 @@ def run(
     f1: float = 300.0, rate: float | None = None, direction: str = "up", frequency: float = 40.0, order: int = 10,
     bit_period: float = 0.002, periods: int | None = None, levels: list[float] = (0.5, -0.5, 1.0, -1.0, 0.0),
     dwell: float = 1.0, ideal: bool = False, intersample: str = "zoh", model_file: Path | None = None, seed: int = 0,
-    report_dir: Path | None = None, argv: list[str] = ("nanocal", "simulate"), progress=None,
+    report_dir: Path | None = None, argv: list[str] = ("nanocal", "simulate"), progress=None, no_report: bool = False,
 ) -> dict:
     from nanocal import records
     from nanocal.report.run import Run
@@ -85,7 +85,7 @@ def run(
                    periods=periods, levels_V=[float(v) for v in levels], dwell_s=dwell, ideal=ideal,
                    intersample=intersample)
     r = Run("simulate", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-            inputs=inputs, options=options, outputs=[("--out", out)])
+            inputs=inputs, options=options, outputs=[("--out", out)], no_report=no_report)
     with r:
         ol = open_loop(model, u, seed=seed, ideal=ideal, intersample=intersample, source=str(out))
         sim = ol.sim
@@ -109,5 +109,5 @@ def run(
         r.results = results
         records.write_record(out, ol.record)
         r.add_output(out, "simulated open-loop record")
-        folder = r.finish()
-    return dict(results, report=str(folder), warnings=list(r.warnings))
+        r.finish()
+    return dict(results, report=r.report, warnings=list(r.warnings))

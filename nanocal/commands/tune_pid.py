@@ -13,32 +13,39 @@ def report_sections(run, result) -> None:
     for item in result.figures():
         run.add_figure(item.figure, item.name, item.title, item.caption)
     d = result.to_dict()
-    run.add_table("Ziegler-Nichols (Table 4.1)", ["quantity", "value"],
-                  [[k, v] for k, v in d.items() if k != "margin_check"],
-                  note=f"gains in Table 4.2 units: 1 unit = {result.gain_unit_V_per_m:g} V/m of position error")
+    run.add_table(f"Ziegler-Nichols (Table 4.1), rule {d['rule']}", ["quantity", "SI", "unit", "Table 4.2 units"],
+                  [["ultimate gain Ku", d["ultimate_gain_V_per_m"], "V/m", d["ultimate_gain"]],
+                   ["ultimate period Tu", d["ultimate_period_s"], "s", d["ultimate_period_s"]],
+                   ["proportional gain kp", d["kp_V_per_m"], "V/m", d["kp"]],
+                   ["integral gain ki", d["ki_V_per_m_s"], "V/(m s)", d["ki"]],
+                   ["derivative gain kd", d["kd_V_s_per_m"], "V s/m", d["kd"]]],
+                  note=f"Table 4.2 units: 1 unit = {result.gain_unit_V_per_m:g} V/m of position error "
+                       "(controller.pid_unit_V_per_m, the unit the model file stores)")
 
 
-@command()
-def run(*, rule: str, ultimate_gain: float | None, ultimate_period: float | None, out: Path | None,
-        model_file: Path | None, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+@command({"ultimate_gain_V_per_m": "--ultimate-gain"})
+def run(*, rule: str, ultimate_gain_V_per_m: float | None, ultimate_period: float | None, out: Path | None,
+        model_file: Path | None, report_dir: Path | None, argv: list[str], progress=None,
+        no_report: bool = False) -> dict:
     from nanocal.analysis.pid import check_options, tune_pid
     from nanocal.report.run import Run
 
     if out is not None and Path(out).exists():
         raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
     model, inputs = model_input(model_file)
-    check_options(rule, ultimate_gain, ultimate_period)  # refused before the report folder exists
+    # refused before the report folder exists
+    check_options(rule, None, ultimate_period, ultimate_gain_V_per_m=ultimate_gain_V_per_m)
     r = Run("tune-pid", argv, report_dir=report_dir, model=model, model_file=model_file, inputs=inputs,
-            options=dict(rule=rule, ultimate_gain=ultimate_gain, ultimate_period_s=ultimate_period),
-            outputs=[("--out", out)])
+            options=dict(rule=rule, ultimate_gain_V_per_m=ultimate_gain_V_per_m, ultimate_period_s=ultimate_period),
+            outputs=[("--out", out)], no_report=no_report)
     with r:
-        result = tune_pid(model, rule, ultimate_gain=ultimate_gain, ultimate_period_s=ultimate_period)
+        result = tune_pid(model, rule, ultimate_gain_V_per_m=ultimate_gain_V_per_m, ultimate_period_s=ultimate_period)
         report_sections(r, result)
         results = result.to_dict()
         if out is not None:
-            result.model.save(out)
+            result.model.with_provenance(**r.provenance()).save(out)
             r.add_output(out, "model with the tuned PID gains")
             results["model_file"] = str(out)
         r.results = results
-        folder = r.finish()
-    return dict(results, report=str(folder))
+        r.finish()
+    return dict(results, report=r.report)

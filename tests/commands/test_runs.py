@@ -310,7 +310,7 @@ def test_finished_run_has_complete_record_and_self_contained_report(in_tmp):
     assert "http" not in rest.lower()
     assert "<script" not in rest.lower() and "<link" not in rest.lower()
     assert "Figure title 0" in rest and "a caption with &lt;b&gt;" in rest
-    assert "0.123457" in rest  # 6 significant digits
+    assert "0.1235" in rest and "0.123457" not in rest  # 4 significant digits in tables (issue 15)
     assert "fit is only 50 %" in rest and 'class="warning"' in rest
     assert "line 1\nline 2" in rest
     assert "test &lt;rig&gt;" in rest
@@ -409,7 +409,7 @@ def test_real_model_is_recorded(in_tmp):
 
 
 def test_format_cell():
-    assert format_cell(3.14159265358979) == ("3.14159", "num")
+    assert format_cell(3.14159265358979) == ("3.142", "num")  # 4 significant digits in tables (issue 15)
     assert format_cell(np.float32(1e-9))[0] == "1e-09"
     assert format_cell(np.int64(12)) == ("12", "num")
     assert format_cell(None)[1] == "none"

@@ -29,14 +29,16 @@ def cli(args, cwd):
 
 
 def test_tune_pid_reproduces_table_4_2(tmp_path):
-    p = cli(["tune-pid", "--ultimate-gain", "1.0639", "--ultimate-period", "0.023", "--rule", "no-overshoot",
+    # --ultimate-gain is in V/m: Table 4.2's Ku = 1.0639 units of pid_unit_V_per_m
+    ku_si = 1.0639 * default_model().controller.pid_unit_V_per_m
+    p = cli(["tune-pid", "--ultimate-gain", repr(ku_si), "--ultimate-period", "0.023", "--rule", "no-overshoot",
              "--json"], tmp_path)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["kp"] == pytest.approx(0.2128, abs=5e-5)
     assert r["ki"] == pytest.approx(18.50, abs=5e-3)
     assert r["kd"] == pytest.approx(0.001631, abs=5e-7)
-    assert r["ultimate_gain"] == 1.0639 and r["ultimate_period_s"] == 0.023
+    assert r["ultimate_gain"] == pytest.approx(1.0639, rel=1e-12) and r["ultimate_period_s"] == 0.023
 
 
 @pytest.mark.parametrize("rule,kp,ti,td", [("pi", 0.45, 1 / 1.2, 0), ("classic", 0.6, 0.5, 0.125),
@@ -192,7 +194,8 @@ def test_medium_observer_beats_the_derivative_as_in_the_thesis():
 
 
 def test_unstable_gains_exit_1(tmp_path):
-    p = cli(["step", "--target", "0.0001", "--kp", "5"], tmp_path)
+    # 5 Table 4.2 units (the model's kp is 0.21) in V/m
+    p = cli(["step", "--target", "0.0001", "--kp", repr(5 * default_model().controller.pid_unit_V_per_m)], tmp_path)
     assert p.returncode == 1, (p.returncode, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "unstable" in lines[0]
