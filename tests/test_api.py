@@ -71,7 +71,16 @@ def test_the_readme_example_runs_and_matches_the_cli(tmp_path):
     # the identified model the API saved is the one the command wrote
     import nanocal
 
-    assert nanocal.load_model(tmp_path / "identified.toml").to_dict() == nanocal.load_model(cli["model_file"]).to_dict()
+    # (apart from where it came from: the command's file names its run, the API's its own model)
+    def physics(path):
+        d = nanocal.load_model(path).to_dict()
+        d["model"] = {k: v for k, v in d["model"].items() if k not in ("name", "provenance")}
+        return d
+
+    written = nanocal.load_model(cli["model_file"])
+    assert physics(tmp_path / "identified.toml") == physics(cli["model_file"])
+    assert written.name.startswith("identified by nanocal identify from working.csv"), written.name
+    assert [s.command for s in written.provenance] == ["identify"]
 
 
 def test_import_nanocal_exports_the_api_lazily():

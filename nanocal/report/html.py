@@ -62,6 +62,8 @@ figcaption .file { color: #8a929c; font-size: .8rem; }
 .summary-warnings { margin: .6rem 0 0; padding-left: 1.2rem; }
 .incomplete { background: #fde8e8; border: 1px solid #e08a8a; border-left: 6px solid #c0392b;
               border-radius: 4px; padding: .55rem .8rem; margin: .8rem 0; }
+details.raw { margin: 2rem 0 0; }
+details.raw summary { cursor: pointer; font-weight: 600; color: #3b4452; }
 footer { margin-top: 2.5rem; color: #8a929c; font-size: .8rem; }
 @media print { main { max-width: none; } figure, table { break-inside: avoid; } }
 """
@@ -71,8 +73,26 @@ def _e(value: Any) -> str:
     return html.escape("" if value is None else str(value), quote=True)
 
 
+#: significant digits of a number in a report table (run.json and the folded raw JSON keep every digit)
+TABLE_DIGITS = 4
+
+
+def _format_real(v: float) -> str:
+    """``v`` to TABLE_DIGITS significant digits: positional between 1e-4 and 1e6 (129460 -> 129500,
+    0.0025152 -> 0.002515), otherwise with an exponent (1e-09, 3.142e+07)."""
+    if v == 0.0:
+        return "0"
+    if 1e-4 <= abs(v) < 1e6:
+        decimals = TABLE_DIGITS - 1 - math.floor(math.log10(abs(v)))
+        r = round(v, decimals)
+        if r != 0.0 and abs(r) >= 10 ** (TABLE_DIGITS - decimals):  # rounding carried into a new digit
+            decimals -= 1
+        return f"{r:.{max(decimals, 0)}f}"
+    return f"{v:.{TABLE_DIGITS}g}"
+
+
 def format_cell(value: Any) -> tuple[str, str]:
-    """(escaped text, css class) of one table cell. Floats get 6 significant digits."""
+    """(escaped text, css class) of one table cell. Floats get TABLE_DIGITS (4) significant digits."""
     if value is None:
         return "—", "none"
     if isinstance(value, bool) or type(value).__name__ == "bool_":
@@ -85,10 +105,10 @@ def format_cell(value: Any) -> tuple[str, str]:
             return "NaN", "num"
         if math.isinf(v):
             return ("∞" if v > 0 else "−∞"), "num"
-        return _e(f"{v:.6g}"), "num"
+        return _e(_format_real(v)), "num"
     if isinstance(value, numbers.Complex):
         c = complex(value)
-        return _e(f"{c.real:.6g}{c.imag:+.6g}j"), "num"
+        return _e(f"{c.real:.{TABLE_DIGITS}g}{c.imag:+.{TABLE_DIGITS}g}j"), "num"
     return _e(value), ""
 
 
@@ -231,12 +251,6 @@ def render_html(run_meta: dict, items: list) -> str:
         out.append("<div class=\"incomplete\"><strong>Incomplete run:</strong> "
                    "these results are not complete.</div>")
 
-    out.append("<h2>Summary</h2>")
-    out.append("<table class=\"meta\"><tbody>")
-    for label, value in _meta_rows(meta):
-        out.append(f"<tr><th>{_e(label)}</th><td>{value}</td></tr>")
-    out.append("</tbody></table>")
-
     warnings = meta.get("warnings") or []
     if warnings:
         n = len(warnings)
@@ -244,31 +258,38 @@ def render_html(run_meta: dict, items: list) -> str:
                    "<ul class=\"summary-warnings\">"
                    + "".join(f"<li>{_e(w)}</li>" for w in warnings) + "</ul></div>")
 
+    # the results first, then what the run was (command, inputs, model, software), the raw JSON folded last
+    if items:
+        out.append("<h2>Results</h2>")
+        counters = {"figure": 0, "table": 0}
+        for item in items:
+            out.append(_render_item(item, counters))
+
+    out.append("<h2>Run</h2>")
+    out.append("<table class=\"meta\"><tbody>")
+    for label, value in _meta_rows(meta):
+        out.append(f"<tr><th>{_e(label)}</th><td>{value}</td></tr>")
+    out.append("</tbody></table>")
+
     options = meta.get("options") or {}
     if options:
         out.append("<h3>Options</h3>")
         out.append(_table(["option", "value"],
                           [[k, v if not isinstance(v, (dict, list)) else json.dumps(v)] for k, v in options.items()]))
 
-    if items:
-        out.append("<h2>Details</h2>")
-        counters = {"figure": 0, "table": 0}
-        for item in items:
-            out.append(_render_item(item, counters))
-
     outputs = meta.get("outputs") or []
     if outputs:
-        out.append("<h2>Files written</h2>")
+        out.append("<h3>Files written</h3>")
         out.append("<table><thead><tr><th>file</th><th>description</th><th>sha256</th></tr></thead><tbody>")
         for o in outputs:
             out.append(f"<tr><td class=\"mono\">{_e(o.get('path'))}</td><td>{_e(o.get('description'))}</td>"
                        f"<td class=\"mono hash\">{_e(o.get('sha256') or '—')}</td></tr>")
         out.append("</tbody></table>")
 
-    out.append("<h2>Results</h2>")
     results = meta.get("results")
     text = json.dumps(results if results is not None else {}, indent=2, ensure_ascii=False, default=str)
-    out.append(f"<pre>{_e(text)}</pre>")
+    out.append("<details class=\"raw\"><summary>Raw results (JSON, every digit; the same as in run.json)</summary>")
+    out.append(f"<pre>{_e(text)}</pre></details>")
     out.append(f"<footer>Written by nanocal {_e(meta.get('nanocal_version'))}. "
                "The same record, machine-readable, is in run.json next to this file.</footer>")
     out.append("</main>")

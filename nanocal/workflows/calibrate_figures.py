@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nanocal.plotting import FigureItem, new_figure
+from nanocal.plotting import FigureItem, bode_axes, magnitude_db, new_figure
 
 
 def bode_figure(cal) -> FigureItem:
@@ -19,18 +19,16 @@ def bode_figure(cal) -> FigureItem:
     f, H = frf.frequency_Hz, frf.response
     band = (f >= 2.0) & (frf.coherence > 0.9)  # where the chirp excited the stage
     fig, axes = new_figure(2, 1, figsize=(8, 6.5), sharex=True)
-    axes[0].loglog(f[band], np.abs(H[band]), "k-", lw=1.2, label="measured (H1, validation chirp)")
-    axes[1].semilogx(f[band], np.degrees(np.unwrap(np.angle(H[band]))), "k-", lw=1.2)
+    axes[0].plot(f[band], magnitude_db(H[band]), "k-", lw=1.2, label="measured (H1, validation chirp)")
+    axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(H[band]))), "k-", lw=1.2)
     for (name, m), style in zip(cal.models.items(), ["c:", "b--", "m-.", "y--", "r-"]):
         if name == "PID tuned":
             continue
         ysim = simulate_open_loop(m.with_rig(sample_rate_Hz=fs), rec.voltage_V, ideal=True).position_m
         Hm = h1_estimate(rec.voltage_V, ysim, fs).response
-        axes[0].loglog(f[band], np.abs(Hm[band]), style, lw=0.9, label=name)
-        axes[1].semilogx(f[band], np.degrees(np.unwrap(np.angle(Hm[band]))), style, lw=0.9)
-    axes[0].set_ylabel("|X/V| [m/V]")
-    axes[1].set_ylabel("phase [deg]")
-    axes[1].set_xlabel("frequency [Hz]")
+        axes[0].plot(f[band], magnitude_db(Hm[band]), style, lw=0.9, label=name)
+        axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(Hm[band]))), style, lw=0.9)
+    bode_axes(axes[0], axes[1], "m/V")
     axes[0].legend(fontsize=8)
     return FigureItem("bode", "Bode: measured FRF and each stage's model",
                       "The validation chirp's H1 estimate and the same estimate of each model's simulated response to "
@@ -48,7 +46,7 @@ def step_error_figure(cal) -> FigureItem:
     x = np.arange(len(keys))
     ax.bar(x - 0.2, [before[k] for k in keys], 0.4, label="before (theoretical law)", color="tab:red")
     ax.bar(x + 0.2, [after.get(k, np.nan) for k in keys], 0.4, label="after (calibrated)", color="tab:green")
-    ax.axhline(MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":")
+    ax.axhline(MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":", label=f"±{MAX_STEP_ERROR_PERCENT:g} % (acceptance)")
     ax.axhline(-MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":")
     ax.set_xticks(x, [f"{k} mm" for k in keys])
     ax.set_ylabel("max transient error [% of target]")
