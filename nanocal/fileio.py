@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import secrets
 import sys
 from pathlib import Path, PurePath
@@ -48,13 +49,102 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+# ---- who owns a temporary file or a work folder ------------------------------------------------
+
+
+def _process_start(pid: int) -> int:
+    """The start time of process ``pid`` in clock ticks since boot (Linux /proc), 0 where unknown.
+
+    With the pid it names one process: a pid is reused only by a process started later."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read().decode("ascii", "replace")
+        return int(stat.rsplit(")", 1)[1].split()[19])  # field 22, after the (command name)
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+_OWNER: str | None = None
+
+
+def owner_tag() -> str:
+    """``p<pid>-<start>``: this process, as temporary names and work folders record their owner."""
+    global _OWNER
+    if _OWNER is None or not _OWNER.startswith(f"p{os.getpid()}-"):  # (a forked child is another owner)
+        _OWNER = f"p{os.getpid()}-{_process_start(os.getpid())}"
+    return _OWNER
+
+
+_TAG = re.compile(r"p(\d+)-(\d+)")
+
+
+def owner_alive(tag: str) -> bool:
+    """Whether the process of an owner tag (``owner_tag()``) still runs; True when it cannot be told
+    (another user's process, an unreadable tag): only a certainly dead owner's files are removed."""
+    m = _TAG.fullmatch(tag.strip())
+    if not m:
+        return True
+    pid, start = int(m.group(1)), int(m.group(2))
+    if pid <= 0:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    now = _process_start(pid)
+    return not (start and now and now != start)  # the pid was reused by a later process: the owner is gone
+
+
+_STALE_TMP = re.compile(r"^\..+\.[0-9a-f]+\.(p\d+-\d+)\.tmp$")
+#: the file inside a work folder (``.<name>.partial``) that names the run's process
+OWNER_FILE = "OWNER"
+
+
+def remove_stale(folder: str | Path) -> list[str]:
+    """Remove, directly in ``folder``, the temporary files (``.<name>.<random>.p<pid>-<start>.tmp``)
+    and the unfinished work folders (``.<name>.partial`` with an OWNER file and no run.json) whose
+    process is dead: what a killed run (SIGKILL, a power cut) leaves. A live run's files, a work folder
+    holding finished results (run.json: its publication was refused) and files of unknown owner stay.
+    Returns the names removed."""
+    import shutil
+
+    folder = Path(folder)
+    removed: list[str] = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for e in entries:
+        name = e.name
+        if not name.startswith("."):
+            continue
+        try:
+            m = _STALE_TMP.match(name)
+            if m and e.is_file(follow_symlinks=False) and not owner_alive(m.group(1)):
+                os.unlink(e.path)
+                removed.append(name)
+            elif name.endswith(".partial") and e.is_dir(follow_symlinks=False):
+                owner = Path(e.path) / OWNER_FILE
+                if (Path(e.path) / "run.json").exists() or not owner.is_file():
+                    continue
+                if not owner_alive(owner.read_text("ascii", "replace")):
+                    shutil.rmtree(e.path)
+                    removed.append(name)
+        except OSError:  # another run removed it first, or it is not ours to remove
+            continue
+    return removed
+
+
 def _open_temp(folder: Path, name: str) -> tuple[int, Path]:
-    """Create a new, empty temporary file ``.<name>.<random>.tmp`` in ``folder``.
+    """Create a new, empty temporary file ``.<name>.<random>.<owner>.tmp`` in ``folder`` (owner:
+    ``owner_tag()``, so that a later run can tell a dead process's leftover from a live run's file).
 
     Opened with mode 0o666 so that the published file gets the usual umask permissions.
     """
     for _ in range(100):
-        tmp = folder / f".{name}.{secrets.token_hex(4)}.tmp"
+        tmp = folder / f".{name}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
         except FileExistsError:
@@ -122,9 +212,21 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False
     return path
 
 
+def displayable(text: str) -> str:
+    """``text`` with the undecodable bytes of file names (lone surrogates from os.fsdecode's
+    surrogateescape, e.g. a name with the byte 0xff) shown as U+FFFD, so that it encodes as UTF-8."""
+    if not any("\ud800" <= ch <= "\udfff" for ch in text):
+        return text
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+    except UnicodeEncodeError:  # a surrogate that no file name gave: shown as "?"
+        return text.encode("utf-8", "replace").decode("utf-8")
+
+
 def atomic_write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
-    """``atomic_write_bytes`` for text, encoded as UTF-8 (newlines are written as given)."""
-    return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+    """``atomic_write_bytes`` for text, encoded as UTF-8 (newlines are written as given); the bytes
+    of a non-UTF-8 file name in the text are written as U+FFFD (see ``displayable``)."""
+    return atomic_write_bytes(path, displayable(text).encode("utf-8"), overwrite=overwrite)
 
 
 # ---- JSON and hashing ------------------------------------------------------------------------

@@ -178,6 +178,31 @@ class Effect:
 
 
 @dataclass(frozen=True)
+class ProvenanceStep:
+    """One step of a model's history: which nanocal command wrote it, from which inputs, when.
+
+    ``inputs`` are (file name, SHA-256, role) with role "record" or "model"; ``based_on`` is the
+    name of the model the command started from.
+    """
+
+    command: str
+    nanocal_version: str
+    created_utc: str
+    based_on: str
+    inputs: tuple[tuple[str, str, str], ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"command": self.command, "nanocal_version": self.nanocal_version, "created_utc": self.created_utc,
+                "based_on": self.based_on,
+                "inputs": [{"file": f, "sha256": h, "role": r} for f, h, r in self.inputs]}
+
+
+#: the past participle of each command that writes a model, for the model's name
+_MADE_BY = {"identify": "identified", "tune-feedforward": "tuned", "diagnose": "diagnosed",
+            "tune-pid": "PID-tuned", "calibrate": "calibrated"}
+
+
+@dataclass(frozen=True)
 class StageModel:
     name: str
     linear: Linear
@@ -187,6 +212,8 @@ class StageModel:
     rig: Rig
     controller: Controller
     effects: tuple[Effect, ...] = field(default_factory=tuple)
+    #: where the model came from, oldest step first (empty for a hand-written model)
+    provenance: tuple[ProvenanceStep, ...] = field(default_factory=tuple)
 
     # ---- convenience -------------------------------------------------------------------
     def replace(self, **changes: Any) -> "StageModel":
@@ -228,6 +255,22 @@ class StageModel:
     def with_effects(self, effects: list[Effect] | tuple[Effect, ...]) -> "StageModel":
         return self.replace(effects=tuple(effects))
 
+    def with_provenance(self, command: str, *, nanocal_version: str, created_utc: str,
+                        inputs: list[dict[str, str]] = (), source: str | None = None) -> "StageModel":
+        """The model as written by ``nanocal <command>``: named after the command and its input
+        records (e.g. "identified by nanocal identify from working.csv") or ``source`` (e.g. "the
+        virtual rig"), with one more history step (``inputs``: dicts with file, sha256 and role
+        "record" or "model")."""
+        step = ProvenanceStep(command, str(nanocal_version), str(created_utc), self.name,
+                              tuple((str(i["file"]), str(i["sha256"]), str(i.get("role", "record"))) for i in inputs))
+        records = [f for f, _, role in step.inputs if role == "record"] or \
+            [f"the model file {f}" for f, _, role in step.inputs if role == "model"]
+        source = source or ", ".join(records[:3]) + (f" and {len(records) - 3} more" if len(records) > 3 else "")
+        if not source:  # a model given in-process: its own name, unless nanocal named it (no nesting)
+            source = "an earlier nanocal model (see model.provenance)" if self.provenance else f"the model '{self.name}'"
+        name = f"{_MADE_BY.get(command, 'written')} by nanocal {command} from {source}"
+        return dataclasses.replace(self, name=name, provenance=self.provenance + (step,))
+
     def effect(self, name: str) -> Effect | None:
         for e in self.effects:
             if e.name == name:
@@ -259,6 +302,8 @@ class StageModel:
         }
         if self.effects:
             d["effects"] = [{"effect": e.name, "params": dict(e.params)} for e in self.effects]
+        if self.provenance:
+            d["model"]["provenance"] = [step.to_dict() for step in self.provenance]
         return d
 
     def to_toml(self) -> str:
@@ -267,7 +312,10 @@ class StageModel:
         header = (
             "# nanocal stage model (SI units). Sections: linear (eq. 3.3), flexure (App. A),\n"
             "# force_law (errorL [N/m] and errorN of eq. 5.3 per direction), plant.spring\n"
-            "# ('law' = eq. 5.3, 'linear' = k*x), rig (instruments), effects (extra physics).\n"
+            "# ('law' = eq. 5.3, 'linear' = k*x), rig (instruments), effects (extra physics),\n"
+            "# controller (kp, ki, kd in the thesis's Table 4.2 units: SI gain [V/m, V/(m s), V s/m]\n"
+            "# = value x pid_unit_V_per_m), model.provenance (which nanocal command wrote the file, from\n"
+            "# which inputs by SHA-256, when).\n"
         )
         return header + tomli_w.dumps(self.to_dict())
 
@@ -283,14 +331,30 @@ _SECTION_CLASSES = {"linear": Linear, "flexure": Flexure, "rig": Rig}
 _INT_FIELDS = {"dac_bits"}
 # fields that must be strictly positive; the rest must be >= 0
 _NONNEGATIVE = {"damping_Ns_per_m", "amplifier_noise_V_rms", "safety_factor"}
+#: magnitudes (SI) a model's numbers may have: far beyond any stage or benchmark system, and far from
+#: where products and quotients of a few of them overflow or underflow (mass_kg = 1e-300 passed the
+#: sign checks and then crashed the compiled kernels)
+MAGNITUDE_RANGE = (1e-30, 1e30)
+#: the fastest rates of the linear part, sqrt(k/m) and c/m [rad/s], at most this many radians per
+#: sample: a mode 16 times faster than the sampling shows in no record, and the simulator's RK4
+#: substeps (0.1 rad each) grow with it (mass_kg = 1e-9 kg asked for 10^8 substeps per sample)
+MAX_RAD_PER_SAMPLE = 100.0
 
 
 def _number(value: Any, where: str, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{where}.{key} must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # a TOML integer beyond float range
+        raise ValueError(f"{where}.{key} must be a finite number, got an integer of {len(str(abs(value)))} digits") \
+            from None
     if not math.isfinite(value):
         raise ValueError(f"{where}.{key} must be finite, got {value!r}")
+    lo, hi = MAGNITUDE_RANGE
+    if value != 0 and not lo <= abs(value) <= hi:
+        raise ValueError(f"{where}.{key} = {value!r} is outside the magnitudes nanocal computes with "
+                         f"({lo:g} to {hi:g} in SI units, or 0)")
     return value
 
 
@@ -357,7 +421,11 @@ def from_dict(d: Any) -> StageModel:
     for sec in allowed[:-1]:
         if sec not in d:
             raise ValueError(f"missing section [{sec}]")
-    meta = _check_table(d["model"], "model", ("format_version", "name"))
+    meta = d["model"]
+    provenance = _provenance(meta.get("provenance", []) if isinstance(meta, dict) else [])
+    if isinstance(meta, dict):  # provenance is optional (older files have none)
+        meta = {k: v for k, v in meta.items() if k != "provenance"}
+    meta = _check_table(meta, "model", ("format_version", "name"))
     if isinstance(meta["format_version"], bool) or meta["format_version"] != FORMAT_VERSION:
         raise ValueError(f"model.format_version {meta['format_version']!r} is not supported (expected {FORMAT_VERSION})")
     if not isinstance(meta["name"], str):
@@ -394,13 +462,65 @@ def from_dict(d: Any) -> StageModel:
         rig=_section(Rig, d["rig"], "rig"),
         controller=_controller(d["controller"]),
         effects=tuple(effects),
+        provenance=provenance,
     )
     validate(model, "model")
     return model
 
 
+def without_provenance_times(text: str) -> str:
+    """A model file's text without the times of its provenance steps (created_utc): what a re-run of
+    the command that wrote it cannot reproduce."""
+    import re
+
+    return re.sub(r'(?m)^created_utc = ".*"\n', "", text)
+
+
+def _provenance(raw: Any) -> tuple[ProvenanceStep, ...]:
+    """[[model.provenance]] tables -> ProvenanceStep (each key a string; inputs with file, sha256, role)."""
+    if not isinstance(raw, list):
+        raise ValueError("model.provenance must be an array of tables ([[model.provenance]])")
+    steps = []
+    for i, t in enumerate(raw):
+        where = f"model.provenance[{i}]"
+        t = _check_table(t, where, ("command", "nanocal_version", "created_utc", "based_on", "inputs"))
+        for key in ("command", "nanocal_version", "created_utc", "based_on"):
+            if not isinstance(t[key], str):
+                raise ValueError(f"{where}.{key} must be a string, got {t[key]!r}")
+        if not isinstance(t["inputs"], list):
+            raise ValueError(f"{where}.inputs must be an array of tables")
+        inputs = []
+        for j, e in enumerate(t["inputs"]):
+            e = _check_table(e, f"{where}.inputs[{j}]", ("file", "sha256", "role"))
+            if not all(isinstance(e[k], str) for k in ("file", "sha256", "role")):
+                raise ValueError(f"{where}.inputs[{j}]: file, sha256 and role must be strings")
+            inputs.append((e["file"], e["sha256"], e["role"]))
+        steps.append(ProvenanceStep(t["command"], t["nanocal_version"], t["created_utc"], t["based_on"], tuple(inputs)))
+    return tuple(steps)
+
+
+def _check_rates(model: StageModel, where: str) -> None:
+    """The linear part's rates against the sample rate (MAX_RAD_PER_SAMPLE); also catches values that
+    no single-field check refuses (a model built in code, a tiny mass with a usual stiffness)."""
+    lin, T = model.linear, 1.0 / model.rig.sample_rate_Hz
+    try:
+        rates = {"the natural frequency sqrt(k/m)": math.sqrt(lin.stiffness_N_per_m / lin.mass_kg),
+                 "the damping rate c/m": lin.damping_Ns_per_m / lin.mass_kg}
+    except (ZeroDivisionError, OverflowError, ValueError):
+        rates = {"the natural frequency sqrt(k/m)": math.inf}
+    for what, w in rates.items():
+        if not (math.isfinite(w) and w * T <= MAX_RAD_PER_SAMPLE):
+            raise ValueError(
+                f"{where}: linear: {what} = {w:.4g} rad/s ({w / (2 * math.pi):.4g} Hz) is "
+                f"{w * T / (2 * math.pi):.4g} times the sample rate rig.sample_rate_Hz = {model.rig.sample_rate_Hz:g} Hz; "
+                f"nanocal simulates up to {MAX_RAD_PER_SAMPLE / (2 * math.pi):.3g} times it (mass_kg = {lin.mass_kg:g}, "
+                f"damping_Ns_per_m = {lin.damping_Ns_per_m:g}, stiffness_N_per_m = {lin.stiffness_N_per_m:g})"
+            )
+
+
 def validate(model: StageModel, where: str) -> None:
     """Cross-field checks that the per-field ones cannot make. Raises ValueError."""
+    _check_rates(model, where)
     if model.flexure.safety_factor >= 1:
         raise ValueError(f"{where}: flexure.safety_factor must be below 1, got {model.flexure.safety_factor!r}")
     k0 = model.flexure.k_cbpm_N_per_m + model.flexure.k_xyz_N_per_m

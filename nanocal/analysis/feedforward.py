@@ -48,10 +48,13 @@ def settled_point(record, model: StageModel, *, min_hold_s: float = 0.2) -> Sett
     name = str(record.path or record.source)
     if not record.has_column("reference_m"):
         raise InputError(f"{name}: column 'reference_m' is missing; tune-feedforward needs closed-loop step records")
+    from nanocal.analysis.response import check_closed_loop
+
     ref = record.reference_m
     x = record.position_m
     v = record.voltage_V
     fs = record.sample_rate_Hz
+    check_closed_loop(ref, x, name)  # the position follows the reference (not noise, not another column)
     target = float(ref[-1])
     if abs(target) < 1e-9:
         raise InputError(f"{name}: the reference ends at {target:g} m; a step test must end away from zero")
@@ -85,7 +88,23 @@ def settled_point(record, model: StageModel, *, min_hold_s: float = 0.2) -> Sett
     xbar = float(np.mean(xs))
     kt = float(stiffness(xbar, model.flexure, model.force_law))
     r = f - model.linear.mass_kg * acc - model.linear.damping_Ns_per_m * vel - kt * (xs - xbar)
-    return SettledPoint(name, target, xbar, float(np.mean(r)), max(_block_standard_error(r), 1e-9 * abs(np.mean(f))), hold)
+    force, se = float(np.mean(r)), max(_block_standard_error(r), 1e-9 * abs(np.mean(f)))
+    _check_force(name, xbar, force, se, float(np.std(v[start:])))
+    return SettledPoint(name, target, xbar, force, se, hold)
+
+
+def _check_force(name: str, xbar: float, force: float, se: float, v_std: float) -> None:
+    """A settled stage is held by a force towards its position (the flexure is a spring, eq. 5.3):
+    a force of the other sign, or one indistinguishable from zero, means voltage_V is not the
+    command (a zeroed or sign-flipped column)."""
+    if abs(force) <= 3 * se or (force == 0.0 and v_std == 0.0):
+        raise InputError(f"{name}: the settled force kf kd * voltage_V is {force:.4g} N, zero within its standard "
+                         f"error {se:.3g} N, at the settled position {xbar:.4g} m: the flexure needs a force to hold "
+                         "the stage there (eq. 5.3); voltage_V is zero or not the command voltage (check the column)")
+    if force * xbar < 0:
+        raise InputError(f"{name}: the settled force kf kd * voltage_V is {force:.4g} N at the settled position "
+                         f"{xbar:.4g} m, pulling away from it; the flexure pushes the stage back (eq. 5.3), so "
+                         "voltage_V has the wrong sign (check the column and the amplifier's polarity)")
 
 
 def _regressors(x: np.ndarray, model: StageModel) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +142,17 @@ class FeedforwardFit:
         return ForceLaw(*sides)
 
 
+def _not_identifiable(xmax: float, start_errorN: float) -> str:
+    held = f"errorL was estimated with errorN held at {start_errorN:g}."
+    if xmax <= LINEAR_RANGE_M:
+        return (f"errorN is not identifiable from these records: every settled position is within "
+                f"{LINEAR_RANGE_M * 1e3:g} mm, where the cubic term of eq. 5.3 is negligible (largest |x| = "
+                f"{xmax * 1e3:.3g} mm); {held} Add a step beyond {LINEAR_RANGE_M * 1e3:g} mm.")
+    return (f"errorN is not identifiable from these records: their settled positions (largest |x| = {xmax * 1e3:.3g} "
+            "mm) do not separate the cubic term of eq. 5.3 from the linear one (one distance only, or too "
+            f"few records); {held} Add steps at two or more distances, one beyond {LINEAR_RANGE_M * 1e3:g} mm.")
+
+
 def fit_side(points: list[SettledPoint], model: StageModel, start_errorN: float) -> SideEstimate:
     x = np.array([p.position_m for p in points])
     F = np.array([p.force_N for p in points])
@@ -136,6 +166,9 @@ def fit_side(points: list[SettledPoint], model: StageModel, start_errorN: float)
     identifiable = bool(np.max(np.abs(x)) > LINEAR_RANGE_M and len(points) >= 2)
     if identifiable:
         A = np.stack([rx, rg], axis=1)
+        # the same settled position twice (a repeated target) does not separate errorL from errorN
+        identifiable = np.linalg.matrix_rank(A * w[:, None]) == 2
+    if identifiable:
         sol, *_ = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)
         resid = y - A @ sol
         cov = np.linalg.inv((A * w[:, None]).T @ (A * w[:, None]))
@@ -159,17 +192,36 @@ def fit_side(points: list[SettledPoint], model: StageModel, start_errorN: float)
             cov1 *= max(float(np.sum((resid * w) ** 2) / dof), 1.0)
         return SideEstimate(
             float(sol1[0]), None, float(math.sqrt(cov1[0, 0])), None, names, resid.tolist(), False,
-            f"errorN is not identifiable from these records: every settled position is within "
-            f"{LINEAR_RANGE_M * 1e3:g} mm, where the cubic term of eq. 5.3 is negligible "
-            f"(largest |x| = {np.max(np.abs(x)) * 1e3:.3g} mm); errorL was estimated with errorN held at "
-            f"{start_errorN:g}. Add a step beyond {LINEAR_RANGE_M * 1e3:g} mm.",
+            _not_identifiable(float(np.max(np.abs(x))), start_errorN),
         )
     return SideEstimate(float(sol[0]), float(sol[1]), float(sd[0]), float(sd[1]), names, resid.tolist(), True)
+
+
+def _check_duplicates(records) -> None:
+    """InputError naming the file when one step record is given twice (the same samples): it would
+    count twice in the fit as if it were a second, independent measurement."""
+    import hashlib
+
+    seen: dict[str, str] = {}
+    for rec in records:
+        h = hashlib.sha256()
+        for col in ("reference_m", "position_m", "voltage_V"):
+            if rec.has_column(col):
+                h.update(np.ascontiguousarray(rec.column(col), dtype=np.float64).tobytes())
+        name = str(rec.path or rec.source)
+        key = h.hexdigest()
+        if key in seen:
+            same = "given twice" if seen[key] == name else f"holds the same samples as {seen[key]}"
+            raise InputError(f"{name}: {same}; give each step test once (a repeat of a target is a new "
+                             "measurement, not a copy)")
+        seen[key] = name
 
 
 def fit_feedforward(records, model: StageModel, start_law: ForceLaw | None = None) -> FeedforwardFit:
     """errorL/errorN per direction from closed-loop step records (all records at once)."""
     start_law = model.force_law if start_law is None else start_law
+    records = list(records)
+    _check_duplicates(records)
     points = [settled_point(r, model) for r in records]
     pos = [p for p in points if p.position_m > 0]
     neg = [p for p in points if p.position_m < 0]
@@ -298,7 +350,11 @@ def tune_feedforward(step_records, model: StageModel, *, rise_s: float = 0.1, du
     fit = fit_feedforward(records, model)
     if fit.positive is None and fit.negative is None:
         raise InputError("no settled step in either direction")
-    tuned = tuned_model(model, fit)
+    try:
+        tuned = tuned_model(model, fit)
+    except ValueError as exc:  # the law the forces give is not a spring: the records' voltages are off
+        raise InputError(f"{', '.join(p.source for p in fit.points)}: the settled forces give no valid force law "
+                         f"({exc}); check voltage_V's column and scale") from None
     targets = [float(r.reference_m[-1]) for r in records]
     after = step_errors(simulate_steps(tuned, tuned, targets, rise_s=rise_s, duration_s=duration_s, seed=seed), targets)
     return FeedforwardResult(fit, model, tuned, record_step_errors(records), after,

@@ -208,6 +208,13 @@ class Estimate:
     usable: np.ndarray  # bool, per bin: inside the band, input energy present
     estimator: str
     resolution_Hz: float
+    averages: int | None = None  # segments (Welch) or periods (periodic) averaged; None: not known
+
+    @property
+    def coherence_is_evidence(self) -> bool:
+        """False with a single averaging segment: the coherence is then 1 by construction
+        (|S_uy|^2 = S_uu S_yy for one segment, whatever the output), so it shows nothing."""
+        return self.averages is None or self.averages >= 2
 
     @property
     def band_Hz(self) -> list[float] | None:
@@ -245,6 +252,18 @@ def _welch_name(nper: int, fs: float) -> str:
     return f"H1, Welch (Hann, 50 % overlap), segments of {nper / fs:g} s"
 
 
+def _welch_averages(n: int, nper: int) -> int:
+    """How many segments scipy's Welch averages (50 % overlap, a trailing partial segment dropped)."""
+    nper = min(nper, n)
+    step = nper - nper // 2
+    return 1 + (n - nper) // step if nper > 0 else 0
+
+
+def _no_evidence(frf: FRF) -> FRF:
+    """The FRF with its coherence blanked (NaN): one segment, coherence 1 by construction."""
+    return FRF(frf.frequency_Hz, frf.response, np.full(frf.coherence.shape, np.nan))
+
+
 def chirp_estimate(u, y, fs, *, f_lo, f_hi, segment_s) -> Estimate:
     """H1 (Welch) of u -> y for a chirp swept over [f_lo, f_hi] [Hz]."""
     frf = h1_estimate(u, y, fs, segment_s=segment_s)
@@ -252,7 +271,8 @@ def chirp_estimate(u, y, fs, *, f_lo, f_hi, segment_s) -> Estimate:
     f = frf.frequency_Hz
     usable = (f >= f_lo + margin) & (f <= f_hi - margin) & _energy_mask(_welch_psd(u, fs, segment_s))
     nper = min(round(segment_s * fs), len(u))
-    return Estimate(frf, usable, _welch_name(nper, fs), fs / nper)
+    k = _welch_averages(len(u), nper)
+    return Estimate(frf if k >= 2 else _no_evidence(frf), usable, _welch_name(nper, fs), fs / nper, k)
 
 
 def indirect_estimate(r, y, u, fs, *, f_lo, f_hi, segment_s) -> tuple[Estimate, Estimate]:
@@ -264,7 +284,7 @@ def indirect_estimate(r, y, u, fs, *, f_lo, f_hi, segment_s) -> tuple[Estimate, 
     g = np.where(np.isfinite(g), g, 0.0)
     plant = FRF(t.frf.frequency_Hz, g, np.minimum(t.frf.coherence, s.frf.coherence))
     est = Estimate(plant, t.usable & s.usable & np.isfinite(g) & (g != 0),
-                   t.estimator + "; plant indirectly as H1(r->position) / H1(r->voltage)", t.resolution_Hz)
+                   t.estimator + "; plant indirectly as H1(r->position) / H1(r->voltage)", t.resolution_Hz, t.averages)
     return t, est
 
 
@@ -300,20 +320,27 @@ def periodic_estimate(u, y, fs, n_period: int, resolution_m: float | None = None
     if resolution_m:
         floor = n_period * resolution_m**2 / 12.0
         usable &= syy / (P - 1) >= floor * 10 ** (OUTPUT_SNR_DB / 10)
+    if P - 1 < 2:
+        frf = _no_evidence(frf)
     return Estimate(frf, usable, f"H1 on the PRBS lines, periodic, averaged over {P - 1} period(s) after the first",
-                    fs / n_period)
+                    fs / n_period, P - 1)
 
 
 def welch_estimate(u, y, fs, segment_s: float) -> Estimate:
     """H1 (Welch) of u -> y over every bin with input energy (a broadband input, no band edges)."""
     frf = h1_estimate(u, y, fs, segment_s=segment_s)
     nper = min(round(segment_s * fs), len(u))
-    return Estimate(frf, _energy_mask(_welch_psd(u, fs, segment_s)), _welch_name(nper, fs), fs / nper)
+    k = _welch_averages(len(u), nper)
+    return Estimate(frf if k >= 2 else _no_evidence(frf), _energy_mask(_welch_psd(u, fs, segment_s)),
+                    _welch_name(nper, fs), fs / nper, k)
 
 
 def detect_resonances(est: Estimate, *, min_prominence_db: float = MIN_PROMINENCE_DB,
                       min_coherence: float = MIN_COHERENCE) -> list[Resonance]:
-    """Resonances of est.frf inside est.usable, with the checks of the module docstring."""
+    """Resonances of est.frf inside est.usable, with the checks of the module docstring; none from
+    an estimate of one averaging segment (its coherence is 1 by construction: no evidence)."""
+    if not est.coherence_is_evidence:
+        return []
     frf = est.frf
     f = frf.frequency_Hz
     ok = est.usable & (frf.coherence >= min_coherence) & (frf.magnitude > 0)
@@ -743,6 +770,7 @@ class ChirpResult:
              "sample_rate_Hz": float(self.sample_rate_Hz), "duration_s": float(self.duration_s),
              "estimator": self.estimate.estimator, "segment_s": self.segment_s,
              "frequency_resolution_Hz": self.estimate.resolution_Hz, "analysed_band_Hz": self.plant.band_Hz,
+             "averages": self.plant.averages, "coherence_is_evidence": self.plant.coherence_is_evidence,
              "frf_unit": "m/m" if self.loop == "closed" else "m/V", "encoder": dict(self.encoder),
              "max_abs_position_m": self.checks.max_abs_position_m}
         if self.loop == "closed":
@@ -802,7 +830,10 @@ def analyse_chirp(record, model, *, f0_Hz: float, f1_Hz: float, rate_Hz_per_s: f
     it from the record. generic: the record is not from the rig (no model overlays, no encoder
     or linear-range checks).
     """
+    from nanocal.analysis.response import check_record
+
     sweep = chirp_sweep(f0_Hz, f1_Hz, rate_Hz_per_s, direction)
+    check_record(record)  # a constant input, or a position that does not respond: no FRF to show
     loop, fs = record.kind, record.sample_rate_Hz
     x, u = record.position_m, record.voltage_V
     r = record.reference_m if loop == "closed" else None
@@ -890,6 +921,7 @@ class PrbsResult:
                 "sample_rate_Hz": float(fs), "duration_s": float(self.duration_s),
                 "period_s": self.n_period / fs if self.n_period else None, "estimator": est.estimator,
                 "frequency_resolution_Hz": est.resolution_Hz, "analysed_band_Hz": est.band_Hz, "frf_unit": "m/V",
+                "averages": est.averages, "coherence_is_evidence": est.coherence_is_evidence,
                 "encoder": {"limit_mps": self.checks.limit_mps, "record_max_speed_mps": self.checks.max_speed_mps},
                 "max_abs_position_m": self.checks.max_abs_position_m}
 
@@ -910,7 +942,10 @@ def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V:
     The search is limited to the PRBS's main lobe (below 1/bit period). amplitude_V: the level
     [V]; None reads it from the record. generic: not from the rig (no overlays, no encoder floor).
     """
+    from nanocal.analysis.response import check_record
+
     check_prbs_options(order, bit_period_s, 1)
+    check_record(record)  # a position that does not respond to the PRBS: its "resonances" would be noise
     fs = record.sample_rate_Hz
     u, x = record.voltage_V, record.position_m
     amp = float(amplitude_V) if amplitude_V is not None else half_range(u)
@@ -921,8 +956,9 @@ def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V:
     if n_period:
         est = periodic_estimate(u, x, fs, n_period, None if generic else model.rig.encoder_resolution_m)
     periodic = est is not None
-    if est is None:
-        seg = (n_period / fs) if n_period and n_period <= u.size else max(u.size / fs / 4, 256 / fs)
+    if est is None:  # fewer than two periods: Welch with three half-record segments (one period as a
+        # single segment would make the coherence 1 by construction); otherwise quarter-record ones
+        seg = (u.size // 4 * 2 / fs) if n_period and n_period <= u.size else max(u.size / fs / 4, 256 / fs)
         est = welch_estimate(u, x, fs, seg)
     if n_period:  # the main lobe of the PRBS spectrum only (below the first null at 1/T_b)
         est.usable &= est.frf.frequency_Hz < fs / n_bit
@@ -976,11 +1012,11 @@ def _unwrapped_deg(h: np.ndarray) -> np.ndarray:
     return ph
 
 
-def _frf_axes_limits(a1, a2, est: Estimate, db: np.ndarray, phase: np.ndarray) -> None:
-    f, good = est.frf.frequency_Hz, est.usable
-    band = est.band_Hz
-    if band:
-        a1.set_xlim(0, min(f[-1], band[1] * 1.15 + 5))
+def _frf_axes_limits(a1, a2, f: np.ndarray, good: np.ndarray, band, db: np.ndarray, phase: np.ndarray) -> None:
+    """Frequency limits around the analysed band (f > 0: a logarithmic axis), magnitude and phase
+    limits around the usable estimate."""
+    if band and f.size:
+        a1.set_xlim(max(float(band[0]) / 1.5, float(f[0])), min(f[-1], band[1] * 1.15 + 5))
         vals = db[good & np.isfinite(db)]
         if vals.size:
             a1.set_ylim(vals.min() - 10, vals.max() + 10)
@@ -991,15 +1027,17 @@ def _frf_axes_limits(a1, a2, est: Estimate, db: np.ndarray, phase: np.ndarray) -
 
 def frf_figure(name: str, title: str, est: Estimate, unit: str, resonances: list,
                overlays: list[tuple[np.ndarray, str, str]]):
-    """Bode plot and coherence of an estimate; grey outside the analysed band, the resonances
-    dotted, overlays [(response, style, label)] on the estimate's phase branch."""
-    from nanocal.plotting import FigureItem, new_figure
+    """Bode plot (dB re 1 ``unit``, log frequency: the one convention of every report) and coherence
+    of an estimate; grey outside the analysed band, the resonances dotted, overlays [(response,
+    style, label)] on the estimate's phase branch."""
+    from nanocal.plotting import FigureItem, bode_axes, legend, magnitude_db, new_figure
 
     frf = est.frf
-    f = frf.frequency_Hz
-    db = 20 * np.log10(np.where(frf.magnitude > 0, frf.magnitude, np.nan))
-    phase = frf.phase_deg
-    good = est.usable
+    pos = frf.frequency_Hz > 0  # a logarithmic frequency axis: the DC bin is not shown
+    f = frf.frequency_Hz[pos]
+    db = magnitude_db(frf.magnitude)[pos]
+    phase = frf.phase_deg[pos]
+    good = est.usable[pos]
     fig, (a1, a2, a3) = new_figure(3, 1, figsize=(9, 8.5), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1.2]})
     a1.plot(f, np.where(good, np.nan, db), color="0.75", lw=0.6, label="outside the analysed band")
     a1.plot(f, np.where(good, db, np.nan), "b-", lw=0.9, label="estimate (H1)")
@@ -1007,32 +1045,33 @@ def frf_figure(name: str, title: str, est: Estimate, unit: str, resonances: list
     a2.plot(f, np.where(good, phase, np.nan), "b-", lw=0.9)
     ref = phase[good][0] if good.any() else 0.0
     for h, style, label in overlays:
-        h = np.asarray(h, complex)
+        h = np.asarray(h, complex)[pos]
         ph = _unwrapped_deg(h)
         if good.any() and np.isfinite(ph[int(np.argmax(good))]):  # the estimate's phase branch at the band start
             i0 = int(np.argmax(good))
             ph = ph + 360.0 * np.round((ref - ph[i0]) / 360.0)
-        a1.plot(f, 20 * np.log10(np.where(np.abs(h) > 0, np.abs(h), np.nan)), style, lw=1.0, label=label)
+        a1.plot(f, magnitude_db(h), style, lw=1.0, label=label)
         a2.plot(f, ph, style, lw=1.0)
-    a3.plot(f, frf.coherence, "k-", lw=0.7)
-    a3.axhline(MIN_COHERENCE, color="r", ls=":", lw=0.8)
+    a3.plot(f, frf.coherence[pos], "k-", lw=0.7)
+    a3.axhline(MIN_COHERENCE, color="r", ls=":", lw=0.8, label=f"coherence {MIN_COHERENCE:g} (search threshold)")
     for r in resonances:
         for a in (a1, a2, a3):
-            a.axvline(r.frequency_Hz, color="m", ls=":", lw=0.8)
+            a.axvline(r.frequency_Hz, color="m", ls=":", lw=0.8, label="resonance found")
         a1.annotate(f"{r.frequency_Hz:.1f} Hz", (r.frequency_Hz, 20 * np.log10(r.peak_gain)),
                     textcoords="offset points", xytext=(4, 4), fontsize=8, color="m")
-    a1.set_ylabel(f"magnitude [dB re 1 {unit}]")
-    a2.set_ylabel("phase [deg]")
+    bode_axes(a1, a2, unit)
+    a2.set_xlabel("")
     a3.set_ylabel("coherence")
     a3.set_ylim(0, 1.05)
     a3.set_xlabel("frequency [Hz]")
-    for a in (a1, a2, a3):
-        a.grid(True, alpha=0.3)
-    _frf_axes_limits(a1, a2, est, db, phase)
-    a1.legend(fontsize=8)
+    a3.grid(True, which="both", alpha=0.3)
+    _frf_axes_limits(a1, a2, f, good, est.band_Hz, db, phase)
+    legend(a1, fontsize=8)
+    legend(a3, fontsize=7, loc="lower right")
     a1.set_title(title)
     return FigureItem(name, title,
-                      f"{est.estimator}; resolution {est.resolution_Hz:.3g} Hz. Resonances (dotted) are searched only "
+                      f"{est.estimator}; resolution {est.resolution_Hz:.3g} Hz. Magnitude in dB re 1 {unit} on a "
+                      "logarithmic frequency axis. Resonances (dotted) are searched only "
                       f"in the analysed band (blue), where the coherence is >= {MIN_COHERENCE:g} (red line) and with a "
                       f"prominence >= {MIN_PROMINENCE_DB:g} dB.", fig)
 

@@ -32,17 +32,26 @@ def check_exclusive(measured: Path | None, out: Path | None, export_only: Path |
 
 
 def default_out(kind: str, seed: int) -> Path:
-    """data/<kind>-<UTC time>-<seed>.csv under the cwd; a second run in the same second gets -2, -3, ...
+    """data/<kind>-<UTC time>-<seed>-<id>.csv under the cwd, unique per run by construction: the id
+    is this process's id (no two live processes share it) followed by a per-process count and two
+    random bytes (runs of one process, a reused pid, another machine on a shared folder). Runs
+    started in the same second with the same seed therefore never collide.
 
     (An --out the user names is refused if it exists; a default name is never an existing file.)
     """
+    import os
+    import secrets
+
+    global _DEFAULT_COUNT
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    base = Path("data") / f"{kind}-{stamp}-{seed}"
-    path, n = base.with_suffix(".csv"), 1
-    while path.exists():
-        n += 1
-        path = base.parent / f"{base.name}-{n}.csv"
-    return path
+    while True:
+        _DEFAULT_COUNT += 1
+        path = Path("data") / f"{kind}-{stamp}-{seed}-{os.getpid():x}{_DEFAULT_COUNT}{secrets.token_hex(2)}.csv"
+        if not os.path.lexists(path):
+            return path
+
+
+_DEFAULT_COUNT = 0
 
 
 def export_paths(path: Path) -> tuple[Path, Path]:
@@ -108,18 +117,25 @@ def export(run, mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarray, co
 
 
 def write_sim_record(run, out: Path, rec, description: str) -> None:
+    """The simulated record, written under a hidden temporary name that the run publishes as ``out``
+    when it completes (an interrupted run leaves no finished-looking record; see Run.stage_output)."""
     from nanocal import records
+    from nanocal.fileio import atomic_write_bytes
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    records.write_record(out, rec)
-    run.add_output(out, description)
+    out = Path(out)
+    data = records.record_bytes(rec, out.suffix.lower(), source=str(out))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot create the folder {out.parent} ({exc.strerror or exc})") from None
+    atomic_write_bytes(run.stage_output(out, description), data)
 
 
 def finish(run, results: dict) -> dict:
     """Finish the report; the --json dict (results, report, warnings)."""
     run.results = results
-    folder = run.finish()
-    return dict(results, report=str(folder), warnings=list(run.warnings))
+    run.finish()
+    return dict(results, report=run.report, warnings=list(run.warnings))
 
 
 # ---- report pieces -----------------------------------------------------------------------------------
@@ -186,8 +202,8 @@ def encoder_warning(check: fq.SpeedCheck) -> str | None:
     )
 
 
-def no_resonance_warning(run, resonances: list) -> None:
-    if not resonances:
+def no_resonance_warning(run, resonances: list, searched: bool = True) -> None:
+    if not resonances and searched:
         run.add_warning("no resonance stands out in the analysed band (coherence >= "
                         f"{fq.MIN_COHERENCE:g}, prominence >= {fq.MIN_PROMINENCE_DB:g} dB)")
 
@@ -201,10 +217,13 @@ def resonance_table(run, title: str, resonances: list, unit: str) -> None:
     )
 
 
-def write_frf(run, name: str, est: fq.Estimate, unit_col: str) -> Path:
-    """The estimate as a record in the report (frequency_Hz, magnitude, phase_deg, coherence); its final path."""
+def write_frf(run, name: str, est: fq.Estimate, unit_col: str) -> Path | None:
+    """The estimate as a record in the report (frequency_Hz, magnitude, phase_deg, coherence); its final path
+    (None: the run writes no report)."""
     from nanocal import records
 
+    if not run.writes_report:
+        return None
     frf = est.frf
     records.write_record(run.path_for(name), {
         "frequency_Hz": frf.frequency_Hz, unit_col: frf.magnitude, "phase_deg": frf.phase_deg,

@@ -260,15 +260,31 @@ def compare_results(recorded: Any, new: Any, *, mapping: dict[str, str] | None =
     return out
 
 
-def _compare_outputs(recorded: Any, new: Any) -> list[dict[str, Any]]:
-    """Output files (data and model files the run wrote) must be byte-identical."""
+def _same_model_file(a: Any, b: dict[str, Any], cwd: Path) -> bool:
+    """Model files (TOML) equal but for the time in their provenance, which a re-run cannot reproduce."""
+    from nanocal.model import without_provenance_times
+
+    try:
+        pa, pb = Path(a["path"]), Path(b["path"])
+        if pa.suffix.lower() != ".toml" or pb.suffix.lower() != ".toml":
+            return False
+        pa = pa if pa.is_absolute() else cwd / pa
+        texts = [without_provenance_times(p.read_text(encoding="utf-8")) for p in (pa, pb)]
+    except (OSError, KeyError, TypeError, UnicodeDecodeError):
+        return False
+    return texts[0] == texts[1]
+
+
+def _compare_outputs(recorded: Any, new: Any, cwd: Path) -> list[dict[str, Any]]:
+    """Output files (data and model files the run wrote) must be byte-identical (model files: but for
+    the time they were written, in their provenance)."""
     rec = recorded if isinstance(recorded, list) else []
     out: list[dict[str, Any]] = []
     if len(rec) != len(new):
         out.append({"where": "outputs", "recorded": f"{len(rec)} files", "new": f"{len(new)} files"})
     for j, (a, b) in enumerate(zip(rec, new)):
         a_sha = a.get("sha256") if isinstance(a, dict) else None
-        if a_sha != b.get("sha256"):
+        if a_sha != b.get("sha256") and not _same_model_file(a, b, cwd):
             out.append({"where": f"outputs[{j}] ({b.get('description')})", "recorded": a_sha, "new": b.get("sha256"),
                         "file": b.get("path")})
     return out
@@ -289,34 +305,81 @@ def _environment_changes(recorded: dict[str, Any], new: dict[str, Any]) -> dict[
 # ---- running --------------------------------------------------------------------------------------
 
 
-def _new_folder(report_dir: Path | None) -> Path:
-    """Create the re-run's folder (never an existing one) and return its absolute path."""
+def _new_folder(report_dir: Path | None) -> tuple[Path, Path]:
+    """(work, final): the re-run's folder is built as the hidden ``.<name>.partial`` (created here,
+    with an OWNER file) and published under ``<name>`` (never an existing one) when it is complete."""
+    from nanocal.fileio import OWNER_FILE, atomic_write_text, owner_tag, remove_stale
     from nanocal.report import run as runs
+
+    def claim(work: Path) -> Path:
+        atomic_write_text(work / OWNER_FILE, owner_tag() + "\n")
+        remove_stale(work.parent)
+        return work
 
     if report_dir is not None:
         folder = Path(report_dir).absolute()
         if os.path.lexists(folder):
             raise InputError(f"--report-dir {report_dir}: already exists; nanocal never overwrites a report")
+        if not folder.name or folder.name in (".", ".."):
+            raise InputError(f"--report-dir {report_dir}: not a usable folder name")
+        work = folder.parent / f".{folder.name}.partial"
         try:
-            folder.mkdir(parents=True)
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            work.mkdir()
+        except FileExistsError:
+            raise InputError(f"--report-dir {report_dir}: the work folder {work} of another or an interrupted run "
+                             "exists; remove it or choose another folder") from None
         except OSError as exc:
             raise InputError(f"--report-dir {report_dir}: cannot create the folder ({exc.strerror or exc})") from None
-        return folder
+        return claim(work), folder
     root = Path.cwd().absolute() / "reports"
     stamp = runs._utc_now().strftime("%Y%m%dT%H%M%SZ")
     for _ in range(1000):
-        folder = root / f"{stamp}-rerun-{runs._short_id()}"
+        name = f"{stamp}-rerun-{runs._short_id()}"
+        folder, work = root / name, root / f".{name}.partial"
+        if os.path.lexists(folder):
+            continue
         try:
-            folder.mkdir(parents=True)
+            root.mkdir(parents=True, exist_ok=True)
+            work.mkdir()
         except FileExistsError:
             continue
         except OSError as exc:
             raise InputError(f"{root}: cannot create a report folder ({exc.strerror or exc})") from None
-        return folder
+        return claim(work), folder
     raise RuntimeError(f"{root}: could not find a free report folder name")  # pragma: no cover
 
 
+def _publish(work: Path, folder: Path) -> None:
+    """The finished re-run under its name (the OWNER file removed first; never over an existing folder)."""
+    from nanocal.fileio import OWNER_FILE, _fsync_dir
+
+    with contextlib.suppress(OSError):
+        os.unlink(work / OWNER_FILE)
+    if os.path.lexists(folder):
+        raise InputError(f"{folder}: appeared while the re-run was working; nanocal never overwrites a report — "
+                         f"the re-run is in {work}")
+    try:
+        os.rename(work, folder)
+    except OSError as exc:
+        raise InputError(f"{folder}: cannot publish the re-run ({exc.strerror or exc}); it is in {work}") from None
+    _fsync_dir(folder.parent)
+
+
+def _mark_incomplete(work: Path, exc: BaseException) -> None:
+    from nanocal.fileio import atomic_write_text
+
+    why = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"failed: {type(exc).__name__}: {exc}"
+    with contextlib.suppress(Exception):
+        if work.is_dir():
+            atomic_write_text(work / "INCOMPLETE", f"nanocal rerun: the re-run was {why}\n", overwrite=True)
+
+
 def _remove_if_empty(folder: Path) -> None:
+    from nanocal.fileio import OWNER_FILE
+
+    with contextlib.suppress(OSError):
+        os.unlink(folder / OWNER_FILE)
     for p in sorted(folder.rglob("*"), key=lambda p: -len(p.parts)):
         if p.is_dir():
             with contextlib.suppress(OSError):
@@ -345,6 +408,31 @@ def _absolute(value: Any, inputs: dict[str, Path], cwd: Path) -> Any:
     return value
 
 
+#: controller gains that nanocal 0.2 took in Table 4.2 units and 0.3 takes in SI: old name -> new name
+_GAINS_IN_SI = {"step": {"kp": "kp_V_per_m", "ki": "ki_V_per_m_s", "kd": "kd_V_s_per_m"},
+                "tune-pid": {"ultimate_gain": "ultimate_gain_V_per_m"}}
+
+
+def _translate_old_arguments(command: str, arguments: dict[str, Any], inputs: dict[str, Path]) -> dict[str, Any]:
+    """The arguments of a call that nanocal 0.2 recorded, in today's names: gains in Table 4.2 units
+    become SI (times the pid_unit_V_per_m of the run's model), and ``no_report`` defaults to off."""
+    names = _GAINS_IN_SI.get(command, {})
+    if not any(old in arguments for old in names):
+        return arguments
+    from nanocal.model import load_or_default
+
+    model_file = arguments.get("model_file")
+    path = inputs.get(model_file, model_file) if isinstance(model_file, str) else None
+    unit = load_or_default(path).controller.pid_unit_V_per_m
+    out = {}
+    for key, value in arguments.items():
+        if key in names:
+            out[names[key]] = value * unit if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+        else:
+            out[key] = value
+    return out
+
+
 def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[str, Path], mapping: dict[str, str],
               argv: list[str]) -> tuple[Any, dict[str, Any]]:
     """(the command's run, its keyword arguments) for the re-run inside ``folder``."""
@@ -360,6 +448,9 @@ def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[s
                          f"through its command layer; run its command line again instead ({' '.join(meta['argv'])})")
     if call.get("command") != meta["command"] or call["command"] not in COMMANDS or call["command"] == "rerun":
         raise InputError(f"{run_json}: 'call' does not run the recorded command {meta['command']!r}")
+    run = command_module(call["command"]).run
+    call = {**call, "arguments": _translate_old_arguments(call["command"], call["arguments"], inputs)}
+    _check_argument_types(run, call["arguments"], run_json)
     cwd = _recorded_cwd(meta, run_json)
     kwargs = {}
     for key, value in call["arguments"].items():
@@ -373,12 +464,58 @@ def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[s
         kwargs["out"] = mapping.get(recorded if isinstance(recorded, str) else "", str(folder / "record.csv"))
     kwargs["report_dir"] = str(folder / "report")  # every command with a run.json writes a report
     kwargs["argv"] = ["nanocal", *argv]
-    run = command_module(call["command"]).run
     try:
         inspect.signature(run.__wrapped__).bind(**kwargs)
     except TypeError as exc:
         raise InputError(f"{run_json}: the recorded call does not fit the command {meta['command']!r} ({exc})") from None
     return run, kwargs
+
+
+def _fits(value: Any, annotation: str) -> bool:
+    """Whether a JSON value fits a command argument's annotation (the strings of ``from __future__
+    import annotations``: "float | None", "list[Path]", "bool", ...); unknown types are not checked."""
+    for alt in (a.strip() for a in annotation.split("|")):
+        base, _, inner = alt.partition("[")
+        inner = inner.rstrip("]").strip()
+        if base == "None" and value is None:
+            return True
+        if base == "bool" and isinstance(value, bool):
+            return True
+        if base == "int" and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if base == "float" and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if base in ("str", "Path") and isinstance(value, str):
+            return True
+        if base == "list" and isinstance(value, list) and (not inner or all(_fits(v, inner) for v in value)):
+            return True
+        if base == "dict" and isinstance(value, dict):
+            return True
+        if base not in ("None", "bool", "int", "float", "str", "Path", "list", "dict"):
+            return True  # a type this check does not know: the command checks it
+    return False
+
+
+def _check_argument_types(run, arguments: dict[str, Any], run_json: Path) -> None:
+    """A forged or damaged call: an argument of the wrong JSON type is refused here, naming it, rather
+    than failing inside the command as an internal error."""
+    import inspect
+
+    from nanocal.commands._common import UNRECORDED_ARGUMENTS
+
+    params = inspect.signature(run.__wrapped__).parameters
+    for key, value in arguments.items():
+        if key in UNRECORDED_ARGUMENTS or key == "report_dir":
+            if key != "report_dir":
+                raise InputError(f"{run_json}: the recorded call names {key!r}, which a run record never holds")
+            continue
+        p = params.get(key)
+        if p is None:
+            continue  # the signature check below names it
+        ann = p.annotation if isinstance(p.annotation, str) else getattr(p.annotation, "__name__", "")
+        if ann and not _fits(value, ann):
+            raise InputError(f"{run_json}: the recorded argument {key!r} = {json.dumps(value)[:80]} is not "
+                             f"a {ann} (a damaged or edited run record)")
 
 
 def _execute(run, kwargs: dict[str, Any], run_json: Path, meta: dict[str, Any], folder: Path) -> None:
@@ -408,21 +545,31 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
     command fails now.
     """
     from nanocal.fileio import atomic_write_text, to_jsonable
+    from nanocal.report.run import PUBLISH_AS
 
     run_json = Path(run_json)
     meta = _load_run_json(run_json)
     inputs = _check_inputs(meta, run_json)
-    folder = _new_folder(report_dir)
-    try:
+    work, folder = _new_folder(report_dir)
+    try:  # the call names the final folder; it runs in the work folder (_in_work) and records the final one
         args, mapping = _new_argv(meta, folder, inputs)
         run, kwargs = _new_call(meta, run_json, folder, inputs, mapping, args)
+        kwargs = {k: (_in_work(v, folder, work) if k != "argv" else v) for k, v in kwargs.items()}
     except InputError:
-        _remove_if_empty(folder)
+        _remove_if_empty(work)
         raise
     report = folder / "report"
-    _execute(run, kwargs, run_json, meta, folder)
-
-    new_meta = json.loads((report / "run.json").read_text(encoding="utf-8"))
+    token = PUBLISH_AS.set((work, folder))
+    try:
+        _execute(run, kwargs, run_json, meta, work)
+        new_meta = json.loads((work / "report" / "run.json").read_text(encoding="utf-8"))
+    except InputError:
+        raise
+    except BaseException as exc:  # interrupted or failed: the folder stays hidden, marked
+        _mark_incomplete(work, exc)
+        raise
+    finally:
+        PUBLISH_AS.reset(token)
     old_report = meta.get("report_dir")
     if not isinstance(old_report, str):
         old_report = str(run_json.absolute().parent)
@@ -430,7 +577,11 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
     differences = compare_results(meta["results"], new_meta["results"], mapping=mapping)
     differences += compare_results(meta.get("warnings", []), new_meta.get("warnings", []), mapping=mapping,
                                    where="warnings")
-    differences += _compare_outputs(meta.get("outputs"), new_meta.get("outputs", []))
+    # the new files are still in the work folder (their recorded paths name the final one)
+    new_outputs = [dict(o, path=_in_work(o.get("path"), folder, work)) if isinstance(o, dict) else o
+                   for o in new_meta.get("outputs", [])]
+    for d in _compare_outputs(meta.get("outputs"), new_outputs, _recorded_cwd(meta, run_json)):
+        differences.append(dict(d, file=_in_work(d["file"], work, folder)) if isinstance(d.get("file"), str) else d)
     result = {
         "rerun_of": str(run_json),
         "report": str(report),
@@ -442,5 +593,19 @@ def rerun_command(*, run_json: Path, report_dir: Path | None, argv: list[str]) -
         "relative_tolerance": REL_TOL,
     }
     record = dict(result, rerun_argv=[str(a) for a in argv])
-    atomic_write_text(folder / "rerun.json", json.dumps(to_jsonable(record), indent=2, allow_nan=False) + "\n")
+    try:
+        atomic_write_text(work / "rerun.json", json.dumps(to_jsonable(record), indent=2, allow_nan=False) + "\n")
+        _publish(work, folder)
+    except BaseException as exc:
+        _mark_incomplete(work, exc)
+        raise
     return result
+
+
+def _in_work(value: Any, folder: Path, work: Path) -> Any:
+    """An argument naming a path inside the re-run's final folder, moved into its work folder."""
+    if isinstance(value, list):
+        return [_in_work(v, folder, work) for v in value]
+    if isinstance(value, str) and (value == str(folder) or value.startswith(str(folder) + os.sep)):
+        return str(work) + value[len(str(folder)):]
+    return value

@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from nanocal.errors import InputError
-from nanocal.fileio import _fsync_dir, atomic_write_bytes, atomic_write_text, package_versions, sha256_file, to_jsonable
+from nanocal.fileio import (OWNER_FILE, _fsync_dir, atomic_write_bytes, atomic_write_text, owner_tag, package_versions,
+                            remove_stale, sha256_file, to_jsonable)
 from nanocal.plotting import FIGURE_DPI, close_figure
 
 __all__ = ["Run", "Terminated", "install_signal_handlers", "received_signal", "CALL"]
@@ -35,7 +36,12 @@ import contextvars
 CALL: contextvars.ContextVar[dict | None] = contextvars.ContextVar("nanocal_call", default=None)
 
 # Files that Run itself writes into a report folder; callers may not use these names.
-RESERVED_NAMES = ("run.json", "report.html", "INCOMPLETE")
+RESERVED_NAMES = ("run.json", "report.html", "INCOMPLETE", OWNER_FILE)
+
+#: (work folder, final folder) while ``nanocal rerun`` replays a run inside its hidden work folder: a
+#: report made inside it records the paths it will have once the re-run's folder is published
+PUBLISH_AS: contextvars.ContextVar[tuple[Path, Path] | None] = contextvars.ContextVar("nanocal_publish_as",
+                                                                                      default=None)
 
 
 # ---- interruption ----------------------------------------------------------------------------
@@ -194,8 +200,15 @@ class Run:
         inputs: Iterable[str | Path] = (),
         options: dict[str, Any] | None = None,
         outputs: Iterable[tuple[str, str | Path | None]] = (),
+        no_report: bool = False,
     ) -> None:
+        if no_report and report_dir is not None:
+            raise InputError("--report-dir and --no-report exclude each other: give one of them")
         self.command = command
+        #: False with no_report: no folder is made, figures are dropped, finish() returns None; files
+        #: a command still writes with path_for go to a private temporary folder, removed at the end
+        self.writes_report = not no_report
+        self._scratch: Path | None = None
         self.argv = [str(a) for a in argv]
         self.seed = seed
         self.model = model
@@ -246,7 +259,9 @@ class Run:
 
         # 3. the work folder
         self._created: list[Path] = []  # folders this run made (removed again if the input is refused)
-        if report_dir is not None:
+        if no_report:
+            self.final_dir = self.work_dir = None  # type: ignore[assignment]
+        elif report_dir is not None:
             for parent in final.parents:
                 if (parent / "run.json").is_file():
                     raise InputError(
@@ -266,6 +281,31 @@ class Run:
                 raise InputError(f"--report-dir {given}: cannot create {self.work_dir} ({exc.strerror or exc})") from None
         else:
             self.final_dir, self.work_dir = self._default_folder(command)
+        self._claim(outputs)
+
+    def _claim(self, outputs: Iterable[tuple[str, str | Path | None]]) -> None:
+        """Mark the work folder as this process's (OWNER) and remove what dead runs left beside it, beside
+        the files this run writes and in data/ (a killed run's temporary files and unfinished work
+        folders, nanocal.fileio.remove_stale), saying so in the report.
+
+        Why on the next run and not with a separate command: what is removed can never be finished or
+        used (a temporary file is never complete; a work folder without run.json never becomes a report),
+        only a process that is certainly dead is a file's owner, and a user who never learns of a clean
+        command keeps the 374 MB record of an interrupted run forever. Work folders holding finished
+        results (run.json: the publication was refused) and files of unknown owner are kept."""
+        folders = [Path(out).absolute().parent for _, out in outputs if out is not None]
+        if (self.cwd / "data").is_dir():  # where chirp-test and prbs-test write their records by default
+            folders.append(self.cwd / "data")
+        if self.work_dir is not None:
+            atomic_write_text(self.work_dir / OWNER_FILE, owner_tag() + "\n")
+            folders.insert(0, self.work_dir.parent)
+        removed = []
+        for folder in dict.fromkeys(folders):
+            removed += [str(folder / name) for name in remove_stale(folder)]
+        if removed:  # a note in the report (not a warning: it says nothing about this run's results)
+            self.add_text("Files of killed runs removed",
+                          f"{len(removed)} temporary file(s) or unfinished report folder(s) whose process had ended: "
+                          + ", ".join(removed[:20]) + (" ..." if len(removed) > 20 else ""))
 
     def _default_folder(self, command: str) -> tuple[Path, Path]:
         """(final, work) of a new folder reports/<UTC time>-<command>-<id>/ (the work folder made)."""
@@ -298,6 +338,25 @@ class Run:
             raise InputError(f"{what}: cannot create the folder {folder} ({exc.strerror or exc})") from None
 
     @property
+    def report(self) -> str | None:
+        """The published report folder as the results name it (None before finish() or without a report)."""
+        return str(self.final_dir) if self.finished and self.writes_report else None
+
+    def provenance(self) -> dict[str, Any]:
+        """Where a model this run writes comes from (StageModel.with_provenance): the command, the
+        inputs by file name and SHA-256, the nanocal version and the run's start (UTC)."""
+        from nanocal import __version__
+
+        model_file = None if self.model_file is None else self.model_file.absolute()
+
+        def role(path: Path) -> str:  # model files (--model, a rig's truth) are TOML; records are not
+            return "model" if model_file == path.absolute() or path.suffix.lower() == ".toml" else "record"
+
+        return {"command": self.command, "nanocal_version": __version__, "created_utc": self.started_utc,
+                "inputs": [{"file": Path(i["path"]).name, "sha256": i["sha256"], "role": role(Path(i["path"]))}
+                           for i in self.inputs]}
+
+    @property
     def recorded_dir(self) -> Path:
         """The folder's name in run.json and report.html: its final place, or, for a stage of an
         enclosing run, the place it will have once the enclosing run is published."""
@@ -309,6 +368,8 @@ class Run:
         It is written and published inside this run's work folder, and names the place it will have
         when this run is published (so no path in it has to be rewritten later).
         """
+        if not self.writes_report:
+            return Run(command, self.argv, no_report=True, **kw)
         child = Run(command, self.argv, report_dir=self.path_for(f"stages/{name}"), **kw)
         child._recorded_dir = self.final_dir / "stages" / name
         child.call = None  # a stage is not a command line of its own: it is re-run with its parent
@@ -327,22 +388,36 @@ class Run:
     def path_for(self, filename: str | Path) -> Path:
         """Where to write ``filename`` now (inside the work folder; sub-folders are created)."""
         rel = self._relative(filename)
+        if not self.writes_report:  # a private temporary folder, removed when the run ends
+            import tempfile
+
+            if self._scratch is None:
+                self._scratch = Path(tempfile.mkdtemp(prefix="nanocal-no-report-"))
+            path = self._scratch / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return path
         if self.finished:
             return self.final_dir / rel  # after finish: where the files are now
         path = self.work_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         return path
 
-    def final_path_for(self, filename: str | Path) -> Path:
-        """Where ``filename`` will be once the run is finished."""
-        return self.recorded_dir / self._relative(filename)
+    def final_path_for(self, filename: str | Path) -> Path | None:
+        """Where ``filename`` will be once the run is finished (None: the run writes no report)."""
+        rel = self._relative(filename)
+        return self.recorded_dir / rel if self.writes_report else None
 
-    def add_figure(self, fig: Any, name: str, title: str, caption: str = "") -> Path:
-        """Save ``fig`` as ``<name>.png`` (dpi 110), close it, and show it in the report."""
+    def add_figure(self, fig: Any, name: str, title: str, caption: str = "") -> Path | None:
+        """Save ``fig`` as ``<name>.png`` (dpi 110), close it, and show it in the report (without a
+        report: only close it; None)."""
         filename = name if name.lower().endswith(".png") else f"{name}.png"
         if any(it.get("file") == filename for it in self.items):
             close_figure(fig)
             raise ValueError(f"{filename}: a figure with this name was already added")
+        if not self.writes_report:  # no report: the figure is not drawn into a file
+            close_figure(fig)
+            self.items.append({"kind": "figure", "file": filename, "title": title, "caption": caption})
+            return None
         path = self.path_for(filename)
         import io
 
@@ -384,6 +459,44 @@ class Run:
         """Record a data or model file that the run wrote (its SHA-256 is taken at finish)."""
         self.outputs.append({"path": Path(path), "description": description})
 
+    def stage_output(self, path: str | Path, description: str) -> Path:
+        """A file the run writes beside the report (a simulated record in data/) that must not exist
+        under its name before the run is complete: returns the hidden temporary name to write it to
+        (``.<name>.<random>.<owner>.tmp``, removed by a later run if this process is killed). finish()
+        publishes it under ``path`` (never replacing a file); a run that does not finish removes it."""
+        import secrets
+
+        path = Path(path)
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
+        self.outputs.append({"path": path, "description": description, "staged": tmp})
+        return tmp
+
+    def _publish_staged(self) -> None:
+        """Give every staged output its name (the last step before the report folder's)."""
+        from nanocal.fileio import _publish_no_replace
+
+        for entry in self.outputs:
+            tmp = entry.pop("staged", None)
+            if tmp is None or not os.path.lexists(tmp):
+                continue
+            try:
+                _publish_no_replace(tmp, entry["path"])
+            except InputError:
+                kept = entry["path"].with_name(f"{entry['path'].stem}-{_short_id()}{entry['path'].suffix}")
+                os.replace(tmp, kept)
+                self._keep = True
+                raise InputError(f"{entry['path']}: appeared while the run was working; nanocal never overwrites "
+                                 f"files — the run's file is {kept}") from None
+
+    def _remove_staged(self) -> None:
+        for entry in self.outputs:
+            tmp = entry.get("staged")
+            if tmp is not None:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+
     # ---- finishing ------------------------------------------------------------------------
 
     def _output_record(self, entry: dict[str, Any]) -> dict[str, Any]:
@@ -396,10 +509,28 @@ class Run:
         else:
             shown = self.recorded_dir / rel
         try:
-            digest = sha256_file(path)
+            digest = sha256_file(entry.get("staged") or path)  # a staged file is hashed where it is written
         except OSError:
             digest = None
         return {"path": str(shown), "description": entry["description"], "sha256": digest}
+
+    def _relocated(self, obj: Any) -> Any:
+        """``obj`` (JSON) with the re-run's work folder replaced by its final place (PUBLISH_AS)."""
+        reloc = PUBLISH_AS.get()
+        if reloc is None or self.final_dir is None or reloc[0] not in self.final_dir.parents:
+            return obj
+        old, new = str(reloc[0]), str(reloc[1])
+
+        def walk(x: Any) -> Any:
+            if isinstance(x, str):
+                return new if x == old else x.replace(old + os.sep, new + os.sep)
+            if isinstance(x, list):
+                return [walk(v) for v in x]
+            if isinstance(x, dict):
+                return {k: walk(v) for k, v in x.items()}
+            return x
+
+        return walk(obj)
 
     def metadata(self, *, complete: bool = True) -> dict[str, Any]:
         """The run.json content (JSON types only)."""
@@ -426,12 +557,20 @@ class Run:
             "results": self.results,
             "complete": complete,
         }
-        return to_jsonable(meta)
+        return self._relocated(to_jsonable(meta))
 
     def finish(self) -> Path:
-        """Write run.json and report.html, publish the folder under its final name, return it."""
+        """Write run.json and report.html, publish the folder under its final name, return it.
+
+        Without a report (no_report): nothing is written and None is returned."""
         if self.finished:
             return self.final_dir
+        if not self.writes_report:
+            self.finished_utc = _iso(_utc_now())
+            self._publish_staged()
+            self.finished = True
+            self._remove_scratch()
+            return None
         try:
             from nanocal.report.html import render_html
 
@@ -440,12 +579,18 @@ class Run:
             run_json = json.dumps(meta, indent=2, sort_keys=False, allow_nan=False) + "\n"
             items = []
             for it in self.items:
+                it = self._relocated(dict(it))
                 if it["kind"] == "figure":
                     it = dict(it, png=(self.work_dir / it["file"]).read_bytes())
                 items.append(it)
-            page = render_html(dict(meta, report_dir=str(self.recorded_dir)), items)
+            page = render_html(self._relocated(dict(meta, report_dir=str(self.recorded_dir))), items)
             atomic_write_text(self.work_dir / "report.html", page)
             atomic_write_text(self.work_dir / "run.json", run_json)  # last: its presence means done
+            self._publish_staged()
+            try:
+                os.unlink(self.work_dir / OWNER_FILE)
+            except OSError:
+                pass
             if os.path.lexists(self.final_dir):
                 self._keep = True  # the results are complete: keep them in the work folder
                 raise InputError(
@@ -494,12 +639,24 @@ class Run:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        if not self.finished:
+            self._remove_staged()  # nothing unfinished under a name that looks finished
+        if not self.writes_report:
+            self._remove_scratch()
+            return False
         if not self.finished and isinstance(exc, InputError) and not self._keep:
             # refused input: nothing was computed, so nothing is left behind
             self._discard()
         elif not self.finished and not (self.work_dir / "INCOMPLETE").exists():
             self._mark_incomplete(exc)
         return False
+
+    def _remove_scratch(self) -> None:
+        import shutil
+
+        if self._scratch is not None:
+            shutil.rmtree(self._scratch, ignore_errors=True)
+            self._scratch = None
 
     def _discard(self) -> None:
         import shutil
@@ -513,4 +670,6 @@ class Run:
 
     def __repr__(self) -> str:
         state = "finished" if self.finished else "working"
+        if not self.writes_report:
+            return f"<Run {self.command} {state}, no report>"
         return f"<Run {self.command} {state} {self.final_dir if self.finished else self.work_dir}>"

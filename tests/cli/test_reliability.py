@@ -685,13 +685,83 @@ def test_property_generators_accept_or_refuse_with_input_error(which, a, b, c, d
 # ============================================================================================
 
 # seconds: 16 closed-loop step simulations of 60 s each and their records (about a million rows): several
-# seconds of work after the work folder appears, so that the signal (sent 0.3 s after it) never meets a
-# finished run (at 3 s a run under load once finished first)
+# seconds of work after the work folder appears. Only the slow cold-cache test below still signals such a
+# run at a moment chosen by time (its subject is the compiler, which a held run would not reach).
 LONG_COMMAND = ["tune-feedforward", "--simulate", "--duration", "60"]
 
 # What cli.main is asked to call first (the lead wires it); the same call made by hand below.
 WITH_HANDLERS = ("import sys; from nanocal.report.run import install_signal_handlers; install_signal_handlers(); "
                  "from nanocal.cli import main; sys.argv[0] = 'nanocal'; main()")
+
+# A run that cannot finish before the signal, by construction (no timing): the test's own wrapper
+# replaces one library function by one that first waits for a byte from a FIFO that the test opens
+# for writing and never writes to. The run waits there, inside its report's work folder, until the
+# signal arrives; the test knows it is blocked when a non-blocking open of the FIFO for writing
+# succeeds (the reader is there). nanocal itself is not changed for the test.
+HELD_COMMAND = ["tune-feedforward", "--simulate", "--duration", "0.5", "--targets", "0.0001,-0.0001"]
+HELD_AT = "nanocal.analysis.feedforward:fit_feedforward"  # after the steps are simulated, in the report's work
+
+
+def _holding_code(hold: str, fifo: Path, handlers: bool) -> str:
+    # The wait is a loop of short selects, not one blocking read: a signal that arrives between the
+    # open and a read would be noted by Python's C handler but run only when the read returned (never);
+    # between selects Python runs it. The loop ends only on data or EOF, which the test never gives.
+    module, function = hold.split(":")
+    return "\n".join([
+        "import importlib, os, select, sys",
+        *(["from nanocal.report.run import install_signal_handlers", "install_signal_handlers()"] if handlers else []),
+        f"m = importlib.import_module({module!r}); f = getattr(m, {function!r})",
+        "def held(*a, **k):",
+        f"    fd = os.open({str(fifo)!r}, os.O_RDONLY)  # returns once the test opens the FIFO for writing",
+        "    while not select.select([fd], [], [], 0.05)[0]:",
+        "        pass",
+        "    return f(*a, **k)",
+        f"setattr(m, {function!r}, held)",
+        "from nanocal.cli import main",
+        "sys.argv[0] = 'nanocal'",
+        "main()",
+    ])
+
+
+class Held:
+    """A nanocal run held at ``hold`` (module:function) until the test signals it."""
+
+    def __init__(self, cwd: Path, args, *, hold: str = HELD_AT, handlers: bool = False) -> None:
+        self.fifo = Path(cwd).parent / f".{Path(cwd).name}-{len(list(Path(cwd).parent.iterdir()))}.fifo"
+        os.mkfifo(self.fifo)
+        self.proc = subprocess.Popen([sys.executable, "-c", _holding_code(hold, self.fifo, handlers), *map(str, args)],
+                                     cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.fd: int | None = None
+
+    def wait_until_held(self, timeout: float = 600.0) -> "Held":
+        """Return once the run waits on the FIFO (it then cannot finish on its own)."""
+        import errno
+
+        end = time.monotonic() + timeout
+        while self.fd is None:
+            try:
+                self.fd = os.open(self.fifo, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError as exc:
+                if exc.errno != errno.ENXIO:  # ENXIO: no reader yet
+                    raise
+                if self.proc.poll() is not None:
+                    pytest.fail(f"the run ended before it reached the hold: {self.proc.returncode} {self.proc.stderr.read()}")
+                if time.monotonic() > end:
+                    pytest.fail("the run never reached the hold")
+                time.sleep(0.01)  # polling for a state, not a delay before the signal
+        return self
+
+    def signal(self, sig) -> "Held":
+        self.proc.send_signal(sig)
+        return self
+
+    def communicate(self):
+        try:
+            return self.proc.communicate(timeout=TIMEOUT)
+        finally:  # the write end stays open until the run has ended: it never sees an EOF that would release it
+            if self.fd is not None:
+                os.close(self.fd)
+            self.fifo.unlink()
 
 
 def _start(cwd: Path, args, *, handlers: bool) -> subprocess.Popen:
@@ -700,7 +770,8 @@ def _start(cwd: Path, args, *, handlers: bool) -> subprocess.Popen:
 
 
 def _wait_for_partial(cwd: Path, proc: subprocess.Popen, timeout: float = 300.0) -> None:
-    """Wait until the run's hidden work folder exists (the run is computing), then a little more."""
+    """Wait until the run's hidden work folder exists (the run is computing), then a little more
+    (only for the slow cold-cache test; the others hold their run, see Held)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if proc.poll() is not None:
@@ -722,8 +793,9 @@ def _is_complete(folder: Path) -> bool:
     return rj.is_file() and json.loads(rj.read_text()).get("complete") is True
 
 
-def _assert_interrupted_cleanly(cwd: Path, proc: subprocess.Popen, *, marked: bool = True) -> None:
-    _out, err = proc.communicate(timeout=TIMEOUT)
+def _assert_interrupted_cleanly(cwd: Path, proc, *, marked: bool = True) -> str:
+    _out, err = proc.communicate() if isinstance(proc, Held) else proc.communicate(timeout=TIMEOUT)
+    proc = proc.proc if isinstance(proc, Held) else proc
     assert proc.returncode != 0, err
     assert "Traceback" not in err, err
     folders = _reports(cwd)
@@ -738,14 +810,14 @@ def _assert_interrupted_cleanly(cwd: Path, proc: subprocess.Popen, *, marked: bo
         # no half-written file that looks complete: temporary files are removed
         assert not [p for p in f.rglob("*.tmp")], sorted(str(p) for p in f.rglob("*"))
     assert not [p for p in cwd.rglob("*.tmp")]
+    return err
 
 
 def test_sigint_leaves_only_a_partial_folder_marked_incomplete(tmp_path):
-    proc = _start(tmp_path, LONG_COMMAND, handlers=False)
-    _wait_for_partial(tmp_path, proc)
-    proc.send_signal(signal.SIGINT)
-    _assert_interrupted_cleanly(tmp_path, proc)
-    assert proc.returncode == 130
+    run = Held(tmp_path, HELD_COMMAND).wait_until_held().signal(signal.SIGINT)
+    err = _assert_interrupted_cleanly(tmp_path, run)
+    assert run.proc.returncode == 130
+    assert err.strip().splitlines()[-1] == "error: interrupted (SIGINT)"  # typer swallowed it once (issue 15, 9)
 
 
 @pytest.mark.slow  # a cold numba cache: the run compiles every kernel first (about 1.5 min)
@@ -766,30 +838,29 @@ def test_sigterm_while_numba_compiles_or_loads_is_not_lost(tmp_path):
 
 
 def test_sigterm_with_the_handlers_leaves_only_a_partial_folder_marked_incomplete(tmp_path):
-    proc = _start(tmp_path, LONG_COMMAND, handlers=True)
-    _wait_for_partial(tmp_path, proc)
-    proc.send_signal(signal.SIGTERM)
-    _assert_interrupted_cleanly(tmp_path, proc)
-    err = proc.stderr.read() if proc.stderr and not proc.stderr.closed else ""
-    assert "Traceback" not in err
+    run = Held(tmp_path, HELD_COMMAND, handlers=True).wait_until_held().signal(signal.SIGTERM)
+    err = _assert_interrupted_cleanly(tmp_path, run)
+    assert run.proc.returncode == 143 and "error: interrupted (SIGTERM)" in err
 
 
 def test_sigterm_as_a_user_sends_it(tmp_path):
-    proc = _start(tmp_path, LONG_COMMAND, handlers=False)
-    _wait_for_partial(tmp_path, proc)
-    proc.send_signal(signal.SIGTERM)
-    _assert_interrupted_cleanly(tmp_path, proc)
-    assert proc.returncode in (130, 143)
+    run = Held(tmp_path, HELD_COMMAND).wait_until_held().signal(signal.SIGTERM)
+    _assert_interrupted_cleanly(tmp_path, run)
+    assert run.proc.returncode == 143
 
 
-def test_sigterm_without_handlers_still_never_leaves_a_complete_looking_report(tmp_path):
-    """Even killed outright, the work folder stays hidden (.partial) and has no run.json."""
-    proc = _start(tmp_path, LONG_COMMAND, handlers=False)
-    _wait_for_partial(tmp_path, proc)
-    proc.kill()
-    proc.communicate(timeout=TIMEOUT)
+def test_sigkill_leaves_nothing_complete_looking_and_the_next_run_cleans_it(tmp_path):
+    """Killed outright (no unwinding), the work folder stays hidden (.partial) with no run.json; the
+    next run in the folder removes it (its owner is dead) and says so in its report."""
+    run = Held(tmp_path, HELD_COMMAND).wait_until_held().signal(signal.SIGKILL)
+    run.communicate()
     folders = _reports(tmp_path)
-    assert folders and all(f.name.startswith(".") and not _is_complete(f) for f in folders)
+    assert len(folders) == 1 and folders[0].name.startswith(".") and not _is_complete(folders[0])
+    assert (folders[0] / "OWNER").is_file()
+    p = nanocal(["range", "--json"], tmp_path, check_rc=0)
+    report = Path(json.loads(p.stdout)["report"])
+    assert _reports(tmp_path) == [report]  # the dead run's folder is gone, the new report is complete
+    assert folders[0].name in (report / "report.html").read_text("utf-8")
 
 
 def test_terminated_is_a_keyboard_interrupt_that_run_records():
@@ -993,7 +1064,12 @@ def test_rerun_with_model_and_record_inputs_is_identical(tmp_path, monkeypatch):
         assert out["identical"] is True, out["differences"]
         folder = Path(out["folder"])
         assert folder.parent == elsewhere / "reports"
-        if out_name:
+        if out_name and out_name.endswith(".toml"):  # a model file: the same but for when it was written
+            from nanocal.model import without_provenance_times
+
+            new, old = ((f / out_name).read_text() for f in (folder, tmp_path))
+            assert new != old and without_provenance_times(new) == without_provenance_times(old)
+        elif out_name:
             assert (folder / out_name).read_bytes() == (tmp_path / out_name).read_bytes()
     chirp_files = [p for p in Path(out["folder"]).iterdir() if p.suffix == ".csv"]
     assert len(chirp_files) == 1  # the simulated record went into the new folder, not data/
@@ -1126,8 +1202,12 @@ def test_names_inside_files_never_become_output_paths(tmp_path):
     """Column names, .mat variable names and the model's name are data, never paths."""
     import scipy.io as sio
 
+    from scipy.signal import lfilter
+
     evil = "../../escaped"
     frame = pd.read_csv(pd.io.common.StringIO(GOOD_OPEN))
+    # a position that responds to the voltage (a 40 Hz mode, ZOH-like), as the analyses require (issue 15)
+    frame["position_m"] = 1e-6 * lfilter([0.0, 0.06], [1.0, -1.85, 0.92], frame["voltage_V"].to_numpy())
     frame[evil] = 1.0
     (tmp_path / "work").mkdir()
     work = tmp_path / "work"
