@@ -3,7 +3,7 @@
 The Python API (CONTRACT.md, "Python API"): everything the commands do, without writing files::
 
     import nanocal
-    rec = nanocal.read_record("working.csv")             # columns=, time_unit=, window=, detrend=
+    rec = nanocal.read_record("working.csv")             # columns=, time_unit=, window=, detrend=, resample=
     model = nanocal.default_model()                      # nanocal.load_model(path); model.save(path)
     fit = nanocal.identify(rec, model=model)              # .model, .fit_percent, .uncertainty, .to_dict()
     sim = nanocal.simulate(model, voltage_V, sample_rate_Hz=1000.0, seed=0)   # a Record
@@ -19,7 +19,7 @@ alone). Nothing here prints or writes a file. The names are imported on first us
 
 from __future__ import annotations
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 # public name -> (module, attribute)
 _API = {

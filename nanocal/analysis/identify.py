@@ -39,6 +39,15 @@ times larger.
 with the stiffness kept (the thesis's "new model with original stiffness", section 6.3), m and c
 estimated with k fixed.
 
+A record that does not start at rest (cut mid-motion) is simulated from an estimated initial state,
+as MATLAB's compare does: the output is y_forced(u, from rest) + O x0 with O the free response of
+(position, velocity) (``free_response``), linear in x0. Whether a record starts at rest is decided
+by nanocal.analysis.metrics.rest_test (a Wald test of the least-squares x0 against 0 that allows for
+the residual's colour); a record at rest keeps the fit from rest. A working record that is not is
+refitted with x0 as two more linear parameters of the variable projection (not with the stiffness
+kept: then b0 = kf kd/m is tied to a0 = k/m; m and c are fitted from rest and the state is estimated
+for the fit % and the residuals only).
+
 ``identify(record, model, validation)`` is the whole identification of a record: the fit, the
 residual test, the check on a validation record and the model with the identified linear part,
 as an :class:`IdentifyResult` (its ``to_dict()`` and ``figures()`` are what ``nanocal identify``
@@ -53,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from nanocal.analysis.metrics import fit_percent
+from nanocal.analysis.metrics import InitialStateTest, fit_percent, rest_test
 from nanocal.errors import Failure, InputError
 from nanocal.sim.discretise import INTERSAMPLE, input_generator, sample_matrices, split_exponential
 from nanocal.sim.kernels import _gram_kernel, _residual_kernel, _simulate_kernel
@@ -70,7 +79,9 @@ __all__ = [
     "fit_percent",
     "fit_physical",
     "fit_second_order",
+    "free_response",
     "identify",
+    "initial_state_entry",
     "residual_analysis",
     "simulate_tf",
 ]
@@ -149,6 +160,34 @@ def _unit_columns(u: np.ndarray, a1: float, a0: float, fs_Hz: float, intersample
     return _simulate_kernel(u, Phi, H0, H1, *_NO_D)
 
 
+def _impulse_columns(n: int, a1: float, a0: float, fs_Hz: float, intersample: str, sens: bool) -> list[np.ndarray]:
+    """The output's response (with sens: and its derivatives, as _unit_columns) to a unit input at the
+    second and at the first sample before the record, over the record's n samples: two free responses
+    whose initial states (``_impulse_states``) span the state space."""
+    out = []
+    for j in (0, 1):
+        imp = np.zeros(n + 2)
+        imp[j] = 1.0
+        out.append(_unit_columns(imp, a1, a0, fs_Hz, intersample, sens)[2:])
+    return out
+
+
+def _impulse_states(a1: float, a0: float, fs_Hz: float, intersample: str) -> np.ndarray:
+    """(2, 2): the states (y, y') at the record's first sample that the two unit inputs of
+    ``_impulse_columns`` leave (x[k+1] = Phi x[k] + H0 u[k] + H1 u[k+1], from rest)."""
+    Phi, H0, H1 = discretise(a1, a0, fs_Hz, intersample)
+    return np.column_stack([Phi @ H0, Phi @ H1 + H0])
+
+
+def free_response(a1: float, a0: float, fs_Hz: float, n: int, intersample: str = "zoh") -> np.ndarray:
+    """(n, 2): the output of b0/(s^2 + a1 s + a0) with no input from a unit initial position [m]
+    (first column) and a unit initial velocity [m/s] (second), y[k] = [1, 0] Phi^k x0: the state of
+    the model is (y, y') whatever b0, so the output is y_forced(u, from rest) + free_response @ x0."""
+    Z = _impulse_columns(int(n), float(a1), float(a0), float(fs_Hz), intersample, False)
+    R = np.column_stack([Z[0][:, 0], Z[1][:, 0]])
+    return R @ np.linalg.inv(_impulse_states(float(a1), float(a0), float(fs_Hz), intersample))
+
+
 def simulate_tf(b0: float, a1: float, a0: float, u, fs_Hz: float, intersample: str = "zoh") -> np.ndarray:
     """Exact response of b0/(s^2 + a1 s + a0) to the sampled input u, from rest (y[0] = 0).
 
@@ -197,6 +236,8 @@ class Fit:
     fixed: tuple[str, ...] = ()  # parameters held fixed (their variance is 0)
     #: 3x3 over (b0, a1, a0) allowing for coloured residuals (see _coloured_covariance)
     covariance_coloured: np.ndarray | None = field(default=None, repr=False)
+    #: the initial state (position [m], velocity [m/s]) fitted with the model; None: from rest
+    initial_state: np.ndarray | None = None
 
     @property
     def std(self) -> dict[str, float]:
@@ -265,7 +306,10 @@ class PhysicalFit:
 
 
 def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
-    """Refuse (InputError naming ``source``) a record that cannot identify anything."""
+    """Refuse (InputError naming ``source``) a record that cannot identify anything: too short, or
+    an output that does not respond to its input (nanocal.analysis.response.check_response)."""
+    from nanocal.analysis.response import check_response
+
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     if u.shape != y.shape or u.ndim != 1:
@@ -277,14 +321,7 @@ def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
     if u.size < MIN_SAMPLES:
         raise InputError(f"{source}: {u.size} samples are too few to identify a second-order model "
                          f"(at least {MIN_SAMPLES})")
-    umax = float(np.max(np.abs(u)))
-    if umax == 0.0:
-        raise InputError(f"{source}: voltage_V is zero throughout; the input does not excite the system")
-    if np.ptp(u) == 0.0 or float(np.std(u)) < 1e-12 * umax:
-        raise InputError(f"{source}: voltage_V is constant ({u[0]:g}); the input does not excite the system "
-                         "(use a PRBS, chirp or multisine record)")
-    if np.ptp(y) == 0.0:
-        raise InputError(f"{source}: position_m is constant ({y[0]:g}); the output does not respond to the input")
+    check_response(u, y, fs_Hz, source)
 
 
 def _check_length(omega_n: float, n: int, fs_Hz: float, source: str) -> None:
@@ -368,7 +405,8 @@ def _frf_starts(u: np.ndarray, y: np.ndarray, fs_Hz: float) -> list[tuple[float,
 class _Problem:
     """Normalised data and the simulation of one record."""
 
-    def __init__(self, u, y, fs_Hz, intersample, offset):
+    def __init__(self, u, y, fs_Hz, intersample, offset, state=False):
+        self.state = state  # the initial state (y, y') estimated as two more linear parameters
         self.su = float(np.sqrt(np.mean(np.square(u)))) or 1.0
         self.sy = float(np.sqrt(np.mean(np.square(y - (y.mean() if offset else 0.0))))) or 1.0
         self.u = np.ascontiguousarray(u / self.su)
@@ -423,6 +461,10 @@ class _VarPro:
         key = tuple(np.asarray(theta, dtype=float))
         if key == self._key:
             return self._cache
+        if self.prob.state:
+            self._cache = self._eval_state(theta)
+            self._key = key
+            return self._cache
         prob = self.prob
         y, n, off = prob.y, prob.n, prob.offset
         a1, a0, D = self.mapping(theta)
@@ -461,6 +503,40 @@ class _VarPro:
         self._key = key
         self._cache = dict(f=f, J=J, rr=rr, coef=coef, a1=a1, a0=a0, X=X, r=r, XtX=XtX, sx=sx)
         return self._cache
+
+    def _eval_state(self, theta) -> dict:
+        """The same with the initial state as linear parameters: the columns are g (b0), [1 (offset),]
+        and the two free responses of _impulse_columns (their weights give the state, see
+        ``_state_of``). Kaufman's Jacobian -P (dPhi/dtheta) beta, P the projection off the columns:
+        the exact gradient J^T r (the Golub-Pereyra term it drops is orthogonal to r), so the same
+        optimum; a record that is not at rest is the rare case, so N-vectors are formed here."""
+        prob = self.prob
+        y, n, off = prob.y, prob.n, prob.offset
+        a1, a0, D = self.mapping(theta)
+        X = _unit_columns(prob.u, a1, a0, prob.fs, prob.intersample, True)
+        Z = _impulse_columns(n, a1, a0, prob.fs, prob.intersample, True)
+        ones = [np.ones(n)] if off else []
+        Phi = np.column_stack([X[:, 0]] + ones + [Z[0][:, 0], Z[1][:, 0]])
+        dPhi = [np.column_stack([X[:, j]] + ([np.zeros(n)] if off else []) + [Z[0][:, j], Z[1][:, j]])
+                for j in (1, 2)]
+        p = D.shape[1]
+        norms = np.linalg.norm(Phi, axis=0)
+        if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(dPhi[0])) and np.all(np.isfinite(dPhi[1]))
+                and np.all(norms > 0)):
+            r = y - (np.mean(y) if off else 0.0)
+            f, J = _compress(np.zeros((p, p)), np.zeros(p), 1e300)
+            return dict(f=f, J=J, rr=math.inf, coef=np.zeros(Phi.shape[1]), a1=a1, a0=a0, X=X, Z=Z, r=r)
+        Q, _ = np.linalg.qr(Phi / norms)
+        coef = np.linalg.lstsq(Phi / norms, y, rcond=None)[0] / norms
+        r = y - Phi @ coef
+        rr = float(r @ r)
+        M = np.column_stack([dPhi[0] @ coef, dPhi[1] @ coef]) @ D  # d(Phi beta)/d theta
+        J = -(M - Q @ (Q.T @ M))
+        A, b = J.T @ J, J.T @ r
+        if not (math.isfinite(rr) and np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+            rr, A, b = math.inf, np.zeros((p, p)), np.zeros(p)
+        f, Jc = _compress(A, b, rr if math.isfinite(rr) else 1e300)
+        return dict(f=f, J=Jc, rr=rr, coef=coef, a1=a1, a0=a0, X=X, Z=Z, r=r)
 
     def fun(self, theta):
         return self._eval(theta)["f"]
@@ -651,12 +727,16 @@ def fit_second_order(
     keep_stiffness_a0: float | None = None,
     offset: bool = False,
     source: str = "record",
+    initial_state: bool = False,
 ) -> Fit:
     """Output-error fit of b0/(s^2 + a1 s + a0) to input u and output y sampled at fs_Hz.
 
     The model starts from rest at the first sample (y[0] = 0, plus ``offset`` if estimated) and is
     simulated exactly for ``intersample`` ("zoh" or "foh"). ``keep_stiffness_a0`` fixes a0 (then
     b0 and a1 are estimated). ``offset=True`` also estimates a constant output offset.
+    ``initial_state=True`` also estimates the state (y, y') at the first sample (a record that does
+    not start at rest): two more linear parameters of the variable projection, started from the fit
+    from rest.
 
     Raises InputError (naming ``source``) for a record that cannot identify the model (constant
     input or output, fewer than MIN_PERIODS periods of the mode) and Failure for a fit that does
@@ -670,7 +750,9 @@ def fit_second_order(
     if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 > 0):
         raise InputError(f"keep_stiffness_a0 must be > 0, got {keep_stiffness_a0!r}", parameter="keep_stiffness_a0")
     prob = _Problem(u, y, fs_Hz, intersample, offset)
-    theta, sol, vp, _ = _optimise_free(prob, source, keep_stiffness_a0)
+    theta, sol, vp, mapping = _optimise_free(prob, source, keep_stiffness_a0)
+    if initial_state:
+        return _fit_with_state(u, y, fs_Hz, intersample, offset, keep_stiffness_a0, theta, mapping, source)
     e = vp._eval(theta)
     coef, a1, a0, X, r, XtX, sx = e["coef"], e["a1"], e["a0"], e["X"], e["r"], e["XtX"], e["sx"]
     b0n = float(coef[0])
@@ -716,6 +798,52 @@ def fit_second_order(
     )
 
 
+def _fit_with_state(u, y, fs_Hz, intersample, offset, keep_a0, theta0, mapping, source) -> Fit:
+    """fit_second_order with the initial state estimated too, from theta0 (the fit from rest).
+
+    The covariance of (b0, a1, a0[, offset]) allows for the two state parameters (nuisance columns
+    of the Jacobian)."""
+    prob = _Problem(u, y, fs_Hz, intersample, offset, state=True)
+    vp = _VarPro(prob, mapping)
+    sol = _least_squares(vp.fun, vp.jac, theta0)
+    e = vp._eval(sol.x)
+    coef, a1, a0, X, Z, r = e["coef"], e["a1"], e["a0"], e["X"], e["Z"], e["r"]
+    n = prob.n
+    b0n, gam = float(coef[0]), coef[-2:]
+    # Jacobian of yhat (normalised units) w.r.t. (b0, a1, a0[, offset], g1, g2)
+    J = np.column_stack([X[:, 0]] + [b0n * X[:, j] + gam[0] * Z[0][:, j] + gam[1] * Z[1][:, j] for j in (1, 2)]
+                        + ([np.ones(n)] if offset else []) + [Z[0][:, 0], Z[1][:, 0]])
+    free = [i for i in range(J.shape[1]) if not (i == 2 and keep_a0 is not None)]
+    Jf = J[:, free]
+    gram = Jf.T @ Jf
+    cov_f, sigma_n = _covariance(gram, float(e["rr"]), n, len(free))
+    cov_c = _coloured_covariance(Jf, r, len(free), _correlation_lags(a1, a0, fs_Hz, n), _gram_inverse(gram))
+    S = np.array([prob.sy / prob.su, 1.0, 1.0] + ([prob.sy] if offset else []) + [prob.sy, prob.sy])
+
+    def embed(c):
+        out = np.zeros((J.shape[1],) * 2)
+        out[np.ix_(free, free)] = c
+        return out * np.outer(S, S)
+
+    cov_all, cov_col = embed(cov_f), embed(cov_c)
+    b0 = b0n * prob.sy / prob.su
+    yhat = y - r * prob.sy
+    fp = fit_percent(y, yhat)
+    converged = bool(sol.status > 0)
+    fixed = ("a0",) if keep_a0 is not None else ()
+    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp)
+    x0 = _impulse_states(a1, a0, fs_Hz, intersample) @ gam * prob.sy  # (y, y') at the first sample
+    return Fit(
+        b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_all[:3, :3],
+        offset=float(coef[1]) * prob.sy if offset else 0.0,
+        offset_std=float(math.sqrt(max(cov_all[3, 3], 0.0))) if offset else 0.0,
+        fit_percent=fp, yhat=yhat, residuals=y - yhat, converged=converged,
+        n_iterations=int(sol.nfev), message=str(sol.message), intersample=intersample, sample_rate_Hz=fs_Hz,
+        sigma=sigma_n * prob.sy, n_parameters=len(free), fixed=fixed, covariance_coloured=cov_col[:3, :3],
+        initial_state=np.asarray(x0, dtype=float),
+    )
+
+
 def _tf_to_physical(b0, a1, a0, cov_tf, gain):
     """(m, c, k) = (G/b0, a1 G/b0, a0 G/b0) with first-order propagation of the covariance."""
     m = gain / b0
@@ -737,19 +865,25 @@ def fit_physical(
     intersample: str = "zoh",
     offset: bool = False,
     source: str = "record",
+    initial_state: bool = False,
 ) -> PhysicalFit:
     """The OE fit in the stage's terms: m x'' + c x' + k x = gain * v (gain = kf kd [N/V]).
 
     Without ``stiffness_N_per_m``: (m, c, k) from the free fit (m = gain/b0, c = a1 m, k = a0 m),
     covariance by first-order propagation. With it: k is kept and (m, c) are estimated (the
     thesis's new model with the original stiffness), covariance from the Jacobian in (m, c).
+    ``initial_state``: the record does not start at rest; its state is estimated with the model.
     """
     if not (math.isfinite(gain_N_per_V) and gain_N_per_V > 0):
         raise InputError(f"gain_N_per_V, the force constant kf*kd, must be > 0 N/V, got {gain_N_per_V!r}",
                          parameter="gain_N_per_V")
     if stiffness_N_per_m is not None:
+        if initial_state:  # k kept: b0 = gain/m is tied to a0 = k/m, not a linear parameter
+            raise InputError("initial_state: the fit with the stiffness kept starts from rest",
+                             parameter="initial_state")
         return _fit_keep_stiffness(u, y, fs_Hz, gain_N_per_V, float(stiffness_N_per_m), intersample, offset, source)
-    free = fit_second_order(u, y, fs_Hz, intersample=intersample, offset=offset, source=source)
+    free = fit_second_order(u, y, fs_Hz, intersample=intersample, offset=offset, source=source,
+                            initial_state=initial_state)
     m, c, k, cov = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance, gain_N_per_V)
     cov_col = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance_coloured, gain_N_per_V)[3]
     return PhysicalFit(m, c, k, cov, gain_N_per_V, False, free, cov_col)
@@ -932,8 +1066,10 @@ class IdentifyResult:
     #: how far errorL of both directions moved for the law's small-signal stiffness to be k [N/m]
     #: (None unless the identified model's plant spring is the force law and k was identified)
     law_errorL_shift_N_per_m: float | None = None
-    #: the warnings by topic ("start", "model", "residuals"), in the order they arose
+    #: the warnings by topic ("start", "initial_state", "model", "residuals"), in the order they arose
     warnings_by_topic: dict[str, str] = field(default_factory=dict)
+    #: per record ("working", "validation"): "rest" or "estimated", the state simulated from and the test
+    initial_state: dict[str, dict | None] = field(default_factory=dict)
 
     @property
     def fit(self) -> Fit:
@@ -986,6 +1122,7 @@ class IdentifyResult:
             "spring": self.model.spring,
             "gain_N_per_V": phys.gain_N_per_V,
             "offset": {"value": fit.offset, "std": fit.offset_std} if self.offset else None,
+            "initial_state": {k: (None if v is None else dict(v)) for k, v in self.initial_state.items()},
             "residual_std": fit.sigma,
             "n_samples": int(fit.yhat.size),
             "iterations": fit.n_iterations,
@@ -1038,6 +1175,57 @@ def _updated_model(model, phys: PhysicalFit, *, generic: bool, keep_stiffness: b
     return new, linearised, shift, mismatch
 
 
+def initial_state_entry(test: InitialStateTest, state=None) -> dict:
+    """The JSON of a record's initial state: "rest" or "estimated", the state the model was simulated
+    from (position [m], velocity [m/s]; 0 at rest) and the test that decided."""
+    x = (0.0, 0.0) if state is None else (float(state[0]), float(state[1]))
+    return {"state": "estimated" if test.estimated else "rest", "position_m": x[0], "velocity_mps": x[1],
+            **test.summary()}
+
+
+def _state_warning(source: str, entry: dict, how: str) -> str:
+    return (f"{source}: does not start at rest (Wald test p = {entry['p_value']:.3g} < {entry['level']:g}); "
+            f"{how} from an estimated initial state, position {entry['position_m']:.4g} m, velocity "
+            f"{entry['velocity_mps']:.4g} m/s (as MATLAB's compare)")
+
+
+def _validation_fit(fit: Fit, validation, intersample: str):
+    """(simulated output, fit %, initial-state entry) of the fit on the validation record: from rest,
+    or from its estimated initial state when the record does not start at rest."""
+    uv, yv, fsv = validation.voltage_V, validation.position_m, validation.sample_rate_Hz
+    check_excitation(uv, yv, fsv, validation.source)
+    yv_rest = simulate_tf(fit.b0, fit.a1, fit.a0, uv, fsv, intersample) + fit.offset
+    test = rest_test(yv - yv_rest, free_response(fit.a1, fit.a0, fsv, yv.size, intersample),
+                     max_lag=_correlation_lags(fit.a1, fit.a0, fsv, yv.size))
+    yv_hat = yv_rest + test.free_response if test.estimated else yv_rest
+    return yv_hat, fit_percent(yv, yv_hat), initial_state_entry(test, test.coefficients if test.estimated else None)
+
+
+def _working_state(phys: PhysicalFit, record, fit_again, keep_stiffness: bool):
+    """(physical fit, initial-state entry, warning or None) of the working record: the fit from rest
+    kept when the record starts at rest, else refitted with the initial state (fit_again())."""
+    fit, fs = phys.tf, record.sample_rate_Hz
+    n = fit.residuals.size
+    test = rest_test(fit.residuals, free_response(fit.a1, fit.a0, fs, n, fit.intersample),
+                     max_lag=_correlation_lags(fit.a1, fit.a0, fs, n))
+    if not test.estimated:
+        return phys, initial_state_entry(test), None
+    if keep_stiffness:  # k kept: b0 = gain/m is tied to a0 = k/m, the state is not a linear parameter
+        from dataclasses import replace
+
+        yhat = fit.yhat + test.free_response
+        y = record.position_m
+        tf = replace(fit, yhat=yhat, residuals=y - yhat, fit_percent=fit_percent(y, yhat),
+                     initial_state=np.array(test.coefficients, dtype=float))
+        entry = initial_state_entry(test, test.coefficients)
+        return replace(phys, tf=tf), entry, _state_warning(
+            record.source, entry, "with the stiffness kept m and c are fitted from rest (biased by the start's "
+            "transient) and the fit % is")
+    phys = fit_again()
+    entry = initial_state_entry(test, phys.tf.initial_state)
+    return phys, entry, _state_warning(record.source, entry, "the model was fitted")
+
+
 def identify(
     record,
     model=None,
@@ -1075,18 +1263,39 @@ def identify(
             "so a constant offset of the encoder biases the fit (estimate an offset)"
         )
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
-    phys = fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
-                        offset=offset, source=record.source)
+    def fit_once(initial_state=False):
+        return fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
+                            offset=offset, source=record.source, initial_state=initial_state)
+
+    try:
+        phys, states = fit_once(), {}
+    except (Failure, InputError) as exc:  # an offset or drift the model (from rest) cannot follow: say so
+        from nanocal.analysis.response import offset_drift_hint
+
+        hint = None if offset or getattr(exc, "parameter", None) == "detrend" else offset_drift_hint(u, y)
+        if hint is None:
+            raise
+        raise InputError(f"{exc}; {hint}", parameter="detrend") from None
+    # a record that does not start at rest (cut mid-motion) is fitted from its estimated initial state
+    phys, states["working"], state_warning = _working_state(phys, record, lambda: fit_once(True), keep_stiffness)
+    if state_warning is not None:
+        warnings.pop("start", None)  # the start is the estimated state, not an encoder offset
+        warnings["initial_state"] = state_warning
     fit = phys.tf
     resid = residual_analysis(u, fit.residuals)
-    yv_hat = fit_v = None
+    yv_hat = fit_v = states["validation"] = None
     if validation is not None:
-        uv, yv, fsv = validation.voltage_V, validation.position_m, validation.sample_rate_Hz
-        check_excitation(uv, yv, fsv, validation.source)
-        yv_hat = simulate_tf(fit.b0, fit.a1, fit.a0, uv, fsv, intersample) + fit.offset
-        fit_v = fit_percent(yv, yv_hat)
-    new, linearised, shift, mismatch = _updated_model(model, phys, generic=generic, keep_stiffness=keep_stiffness,
-                                                      keep_law=keep_law)
+        yv_hat, fit_v, states["validation"] = _validation_fit(fit, validation, intersample)
+        if states["validation"]["state"] == "estimated":
+            warnings["validation_state"] = _state_warning(validation.source, states["validation"],
+                                                          "the validation fit is simulated")
+    try:
+        new, linearised, shift, mismatch = _updated_model(model, phys, generic=generic,
+                                                          keep_stiffness=keep_stiffness, keep_law=keep_law)
+    except ValueError as exc:  # e.g. a natural frequency beyond what the model's sample rate can simulate
+        raise InputError(
+            f"{record.source}: the identified model does not fit the model's rig: {exc}; the record is sampled at "
+            f"{fs:.6g} Hz: if its time column is not in seconds, give its time_unit", parameter="time_unit") from None
     if mismatch:
         warnings["model"] = _MISMATCH_WARNING
     if not resid["passed"]:
@@ -1096,6 +1305,7 @@ def identify(
         validation_record=validation, validation_yhat=yv_hat, validation_fit_percent=fit_v,
         intersample=intersample, generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law,
         spring_linearised=linearised, law_errorL_shift_N_per_m=shift, warnings_by_topic=warnings,
+        initial_state=states,
     )
 
 
@@ -1118,10 +1328,13 @@ def _envelope(t: np.ndarray, y: np.ndarray, buckets: int = 3000) -> tuple[np.nda
 
 def _record_figure(name, title, t, u, y, yhat, fp, generic):
     """Input, measured and simulated output and the simulation error of one record."""
-    from nanocal.plotting import FigureItem, new_figure
+    from nanocal.plotting import FigureItem, length_unit, new_figure
 
-    # the rig's records are in m and V; a generic record keeps its own units
-    ys, yunit, es, eunit = (1.0, "record units", 1.0, "record units") if generic else (1e6, "µm", 1e9, "nm")
+    # the rig's records are in m and V, shown in nm, µm or mm by their scale; a generic record keeps its units
+    if generic:
+        ys, yunit, es, eunit = 1.0, "record units", 1.0, "record units"
+    else:
+        (ys, yunit), (es, eunit) = length_unit(y), length_unit(y - yhat)
     fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
     axes[0].plot(*_envelope(t, u), lw=0.6)
     axes[0].set_ylabel("voltage_V [V]")
@@ -1135,8 +1348,8 @@ def _record_figure(name, title, t, u, y, yhat, fp, generic):
     for a in axes:
         a.grid(True, alpha=0.3)
     axes[0].set_title(f"{title}: fit {fp:.2f} %")
-    return FigureItem(name, title, "Input, measured and simulated output (from rest, the model's own "
-                                   "simulation) and the simulation error.", fig)
+    return FigureItem(name, title, "Input, measured and simulated output (the model's own simulation) and the "
+                                   f"simulation error, in {eunit}.", fig)
 
 
 def _residual_figure(resid: dict):
@@ -1163,10 +1376,29 @@ def _residual_figure(resid: dict):
                       f"({'passed' if resid['passed'] else 'failed'}).", fig)
 
 
+def bode_band(b0: float, a1: float, a0: float, covariance, f_Hz):
+    """Magnitude [dB] and phase [deg] of b0/(s^2 + a1 s + a0) at ``f_Hz`` with one standard
+    deviation of each, propagated from the 3x3 ``covariance`` of (b0, a1, a0) by the delta method:
+    with g = ln H, dg/db0 = 1/b0, dg/da1 = -s/D, dg/da0 = -1/D (D = s^2 + a1 s + a0), and
+    20 log10|H| = (20/ln 10) Re g, phase = Im g, so var = Jr C Jr^T with Jr the real (or
+    imaginary) part of dg/dtheta. Returns (h, magnitude_dB, magnitude_std_dB, phase_deg, phase_std_deg)."""
+    f = np.asarray(f_Hz, dtype=float)
+    s = 2j * np.pi * f
+    d = s**2 + a1 * s + a0
+    h = b0 / d
+    grad = np.stack([np.full(s.shape, 1.0 / b0, dtype=complex), -s / d, -1.0 / d], axis=-1)
+    cov = np.asarray(covariance, dtype=float)
+    jm = (20.0 / math.log(10.0)) * grad.real
+    jp = np.degrees(grad.imag)
+    std_m = np.sqrt(np.clip(np.einsum("ni,ij,nj->n", jm, cov, jm), 0.0, None))
+    std_p = np.sqrt(np.clip(np.einsum("ni,ij,nj->n", jp, cov, jp), 0.0, None))
+    return h, 20.0 * np.log10(np.abs(h)), std_m, np.degrees(np.unwrap(np.angle(h))), std_p
+
+
 def _bode_figure(result: IdentifyResult):
-    """Bode plot: old model vs new (Fig. 6.14), the empirical FRF overlaid."""
+    """Bode plot: old model vs new (Fig. 6.14) with the new model's ±2σ band, the empirical FRF overlaid."""
     from nanocal.analysis.frequency import h1_estimate
-    from nanocal.plotting import FigureItem, new_figure
+    from nanocal.plotting import FigureItem, bode_axes, magnitude_db, new_figure
 
     rec, fit, intersample = result.record, result.fit, result.intersample
     mag_unit = "output unit / input unit" if result.generic else "m/V"
@@ -1175,36 +1407,36 @@ def _bode_figure(result: IdentifyResult):
     s = 2j * np.pi * f
     lin = result.input_model.linear
     h_old = lin.gain_N_per_V / (lin.mass_kg * s**2 + lin.damping_Ns_per_m * s + lin.stiffness_N_per_m)
-    h_new = fit.b0 / (s**2 + fit.a1 * s + fit.a0)
+    cov = fit.covariance_coloured if fit.covariance_coloured is not None else fit.covariance
+    h_new, m_new, sm, p_new, sp = bode_band(fit.b0, fit.a1, fit.a0, cov, f)
     h_dis = discrete_frequency_response(fit.b0, fit.a1, fit.a0, fs, f, intersample)
     frf = h1_estimate(rec.voltage_V, rec.position_m, fs)
     fig, (am, ap) = new_figure(2, 1, figsize=(8, 7), sharex=True)
-
-    def db(h):
-        return 20 * np.log10(np.abs(h))
-
-    good = frf.coherence > 0.5
+    good = (frf.coherence > 0.5) & (frf.frequency_Hz > 0)
     ef, eh = frf.frequency_Hz, frf.response
-    am.semilogx(ef, db(eh), ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
-    am.semilogx(f, db(h_old), "b-", lw=1.2, label="old model (input model file)")
-    am.semilogx(f, db(h_new), "r-", lw=1.2, label="new model" + (" (kept stiffness)" if result.keep_stiffness else ""))
-    am.semilogx(f, db(h_dis), "r:", lw=1.0, label=f"new model as sampled ({intersample})")
-    am.set_ylabel(f"magnitude [dB re 1 {mag_unit}]")
+    new_label = "new model" + (" (kept stiffness)" if result.keep_stiffness else "")
+    band_label = f"{new_label} ±2σ (parameter covariance, delta method)"
+    am.plot(ef[ef > 0], magnitude_db(eh)[ef > 0], ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
+    am.plot(f, magnitude_db(h_old), "b-", lw=1.2, label="old model (input model file)")
+    am.fill_between(f, m_new - 2 * sm, m_new + 2 * sm, color="r", alpha=0.25, lw=0, label=band_label)
+    am.plot(f, m_new, "r-", lw=1.2, label=new_label)
+    am.plot(f, magnitude_db(h_dis), "r:", lw=1.0, label=f"new model as sampled ({intersample})")
     am.legend(fontsize=8)
-    ap.semilogx(ef[good], np.degrees(np.unwrap(np.angle(eh)))[good], ".", color="0.6", ms=2)
-    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_old))), "b-", lw=1.2)
-    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_new))), "r-", lw=1.2)
-    ap.semilogx(f, np.degrees(np.unwrap(np.angle(h_dis))), "r:", lw=1.0)
-    ap.set_ylabel("phase [deg]")
-    ap.set_xlabel("frequency [Hz]")
-    for a in (am, ap):
-        a.grid(True, which="both", alpha=0.3)
+    ap.plot(ef[good], np.degrees(np.unwrap(np.angle(eh)))[good], ".", color="0.6", ms=2)
+    ap.plot(f, np.degrees(np.unwrap(np.angle(h_old))), "b-", lw=1.2)
+    ap.fill_between(f, p_new - 2 * sp, p_new + 2 * sp, color="r", alpha=0.25, lw=0, label=band_label)
+    ap.plot(f, p_new, "r-", lw=1.2)
+    ap.plot(f, np.degrees(np.unwrap(np.angle(h_dis))), "r:", lw=1.0)
+    bode_axes(am, ap, mag_unit)
     am.set_title("Bode plot: old vs new model (Fig. 6.14)")
+    i = int(np.argmax(sm))
     return FigureItem("bode", "Bode plot",
-                      "Magnitude (dB of m/V) and phase of the old model (eq. 6.2 form, the input model) and the "
-                      "identified one, with the measured frequency response (H1 estimate; phase where coherence "
-                      "> 0.5). The dotted line is the identified model as seen through the sampling (hold and "
-                      "sampling delay).", fig)
+                      f"Magnitude (dB re 1 {mag_unit}) and phase of the old model (eq. 6.2 form, the input model) and "
+                      "the identified one, with the measured frequency response (H1 estimate; phase where coherence "
+                      "> 0.5). The shaded band is ±2 standard deviations of the identified model, propagated from "
+                      "the covariance of b0, a1, a0 (the one of the reported uncertainties) by the delta method: at "
+                      f"most ±{2 * sm[i]:.3g} dB (at {f[i]:.4g} Hz) and ±{2 * sp.max():.3g}°. The dotted line is the "
+                      "identified model as seen through the sampling (hold and sampling delay).", fig)
 
 
 def _figures(result: IdentifyResult) -> list:

@@ -26,7 +26,7 @@ app = typer.Typer(
 )
 
 # ---- shared options ------------------------------------------------------------------------
-JsonOpt = typer.Option(False, "--json", help="Print exactly one JSON object on stdout (human output goes to stderr).")
+JsonOpt = typer.Option(False, "--json", help="Print exactly one JSON object on stdout instead of the human output (warnings and errors stay on stderr).")
 ModelOpt = typer.Option(
     None, "--model", help="Stage model file (TOML). Default: the thesis rig shipped with nanocal.",
     dir_okay=False,
@@ -36,14 +36,64 @@ ReportDirOpt = typer.Option(
     None, "--report-dir", help="Report folder to create (must not exist). Default: reports/<UTC time>-<command>-<id>/.",
     file_okay=False,
 )
+NoReportOpt = typer.Option(
+    False, "--no-report", help="Write no report folder (no reports/ either); the results are printed, and --out files are still written.",
+)
 MatColumnsOpt = typer.Option(
-    None, "--mat-columns",
+    None, "--mat-columns", metavar="COLUMN=VAR,...",
     help="For .mat files: which variable holds each column, e.g. time_s=t,voltage_V=u,position_m=y "
     "(default: variables named like the columns).",
 )
 GenericOpt = typer.Option(
     False, "--generic", help="The record is not from the rig: accept any units and scale of the columns."
 )
+
+
+# ---- reading options (CONTRACT "Reading options"): defined once, passed as one bundle ------------
+class TimeUnit(str, Enum):
+    s = "s"
+    ms = "ms"
+    us = "us"
+
+
+class Detrend(str, Enum):
+    none = "none"
+    offset = "offset"
+    linear = "linear"
+
+
+ColumnsOpt = typer.Option(
+    None, "--columns", metavar="COLUMN=NAME,...",
+    help="Which file column (CSV, Parquet) or .mat variable holds each signal, e.g. "
+    "time_s=t,voltage_V=u,position_m=y[,reference_m=r]; the data keep the columns' units (s, V, m; "
+    "see --time-unit). Default: columns named like the signals. Applies to every record the command reads.",
+)
+TimeUnitOpt = typer.Option(
+    TimeUnit.s, "--time-unit",
+    help="Unit of the file's time column: s, ms or us (converted to seconds). A rate below 5 times the "
+    "model's lowest natural frequency [Hz] is refused as a likely unit slip (not with --generic).",
+)
+WindowOpt = typer.Option(
+    None, "--window", metavar="START:STOP",
+    help="Use only the samples with START <= t <= STOP [s, in the record's own time]; either side may be "
+    "empty (e.g. 2:10, :5, 1.5:).",
+)
+DetrendOpt = typer.Option(
+    Detrend.none, "--detrend",
+    help="Remove from position_m [m] and voltage_V [V] before use: none, offset (the mean, e.g. an encoder "
+    "not zeroed) or linear (a least-squares straight line in time [m/s, V/s], e.g. a drift).",
+)
+ResampleOpt = typer.Option(
+    False, "--resample",
+    help="Time stamps that jitter (steps off by up to 10 % of the sample period [s]): interpolate every "
+    "column linearly onto a uniform grid of the same samples and span, with a warning.",
+)
+
+
+def _reading(columns: str | None, time_unit: TimeUnit, window: str | None, detrend: Detrend, resample: bool) -> dict:
+    """The reading options as the commands take them (JSON-serialisable: run.json records them)."""
+    return {"columns": columns, "time_unit": time_unit.value, "window": window, "detrend": detrend.value,
+            "resample": bool(resample)}
 
 
 class Intersample(str, Enum):
@@ -68,22 +118,35 @@ def _finite(options: dict) -> None:
             raise InputError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
 
 
-def _console():
+def _console(stderr: bool = False):
+    """A rich console on stdout (results) or stderr (warnings), markup off (paths print as they are).
+    On a terminal: colours, tables at the terminal's width, long lines left to the terminal (soft
+    wrap: a path copies as one line); to a pipe or file: plain text, no ANSI codes, nothing wrapped."""
     from rich.console import Console
 
-    return Console(stderr=True)
+    stream = sys.stderr if stderr else sys.stdout
+    if stream.isatty():
+        return Console(file=stream, highlight=False, markup=False, emoji=False, soft_wrap=True)
+    return Console(file=stream, highlight=False, markup=False, emoji=False, color_system=None,
+                   force_terminal=False, soft_wrap=True, width=100_000)
 
 
 def _emit(results: dict, as_json: bool, name: str) -> None:
-    """Print results: JSON on stdout, or a human rendering on stderr."""
+    """Print results: the JSON object alone on stdout, or the human rendering on stdout; the
+    results' warnings go to stderr either way."""
     if as_json:
         from nanocal.fileio import to_jsonable
 
         sys.stdout.write(json.dumps(to_jsonable(results), allow_nan=False) + "\n")
+        sys.stdout.flush()
     else:
         from nanocal.cli import render
 
         getattr(render, f"render_{name}")(_console(), results)
+    if results.get("warnings"):
+        from nanocal.cli import render
+
+        render.render_warnings(_console(stderr=True), results["warnings"])
 
 
 def _argv() -> list[str]:
@@ -113,7 +176,7 @@ class LawChoice(str, Enum):
     theoretical = "theoretical"
 
 
-@app.command("range")
+@app.command("range", short_help="Motion range [m]: stress limit (eq. 3.14) and actuator limits.")
 def range_cmd(
     law: LawChoice = typer.Option(
         LawChoice.model, "--law",
@@ -121,17 +184,23 @@ def range_cmd(
     ),
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Motion range [m]: stress-limited (eq. 3.14, 30 % safety) and actuator-limited (133.8 N continuous, 445 N peak)."""
     _finite(locals())
     from nanocal.commands import range as cmd
 
-    results = cmd.run(law=law.value, model_file=model, report_dir=report_dir, argv=_argv())
+    results = cmd.run(law=law.value, model_file=model, report_dir=report_dir, no_report=no_report, argv=_argv())
     _emit(results, as_json, "range")
 
 
 # ---- simulate ------------------------------------------------------------------------------
+class Direction(str, Enum):
+    up = "up"
+    down = "down"
+
+
 class SignalChoice(str, Enum):
     prbs = "prbs"
     chirp = "chirp"
@@ -140,7 +209,7 @@ class SignalChoice(str, Enum):
     step = "step"
 
 
-@app.command("simulate")
+@app.command("simulate", short_help="Write an open-loop record of the model on the simulated rig.")
 def simulate_cmd(
     out: Path = typer.Option(..., "--out", help="Record to write (.csv or .parquet); never overwritten.", dir_okay=False),
     signal: SignalChoice = typer.Option(SignalChoice.prbs, "--signal", help="Excitation of the open-loop test."),
@@ -149,18 +218,19 @@ def simulate_cmd(
     f0: float = typer.Option(1.0, "--f0", help="chirp start / multisine lowest frequency [Hz]."),
     f1: float = typer.Option(300.0, "--f1", help="chirp end / multisine highest frequency [Hz]."),
     rate: Optional[float] = typer.Option(None, "--rate", help="chirp sweep rate [Hz/s] (default: |f1-f0|/duration)."),
-    direction: str = typer.Option("up", "--direction", help="chirp direction: up (f0 -> f1) or down (f1 -> f0)."),
+    direction: Direction = typer.Option(Direction.up, "--direction", help="chirp direction: up (f0 -> f1 [Hz]) or down (f1 -> f0)."),
     frequency: float = typer.Option(40.0, "--frequency", help="sine frequency [Hz]."),
     order: int = typer.Option(10, "--order", help="prbs register order (period 2^order - 1 bits)."),
     bit_period: float = typer.Option(0.002, "--bit-period", help="prbs bit duration [s] (a whole number of samples)."),
     periods: Optional[int] = typer.Option(None, "--periods", help="prbs periods (default: as many as fit in --duration)."),
-    levels: str = typer.Option("0.5,-0.5,1,-1,0", "--levels", help="step levels [V], comma separated."),
+    levels: str = typer.Option("0.5,-0.5,1,-1,0", "--levels", metavar="V,V,...", help="step levels [V], comma separated."),
     dwell: float = typer.Option(1.0, "--dwell", help="step dwell time per level [s]."),
     ideal: bool = typer.Option(False, "--ideal", help="Bypass the instruments: no DAC or encoder quantisation, no noise."),
     intersample: Intersample = IntersampleOpt,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Write an open-loop record (time_s, voltage_V, position_m) of the model on the simulated rig."""
@@ -169,9 +239,9 @@ def simulate_cmd(
 
     results = cmd.run(
         out=out, signal=signal.value, duration=duration, amplitude=amplitude, f0=f0, f1=f1, rate=rate,
-        direction=direction, frequency=frequency, order=order, bit_period=bit_period, periods=periods,
+        direction=direction.value, frequency=frequency, order=order, bit_period=bit_period, periods=periods,
         levels=_floats(levels, "--levels"), dwell=dwell, ideal=ideal, intersample=intersample.value, model_file=model,
-        seed=seed, report_dir=report_dir, argv=_argv(),
+        seed=seed, report_dir=report_dir, no_report=no_report, argv=_argv(),
     )
     _emit(results, as_json, "simulate")
 
@@ -183,19 +253,30 @@ class KindChoice(str, Enum):
     closed = "closed"
 
 
-@app.command("check")
+@app.command("check", short_help="Validate a data record and summarise it (rate, duration, ranges).")
 def check_cmd(
     file: Path = typer.Argument(..., help="Data record (.csv, .parquet or .mat).", dir_okay=False),
     kind: KindChoice = typer.Option(KindChoice.auto, "--kind", help="open (time_s, voltage_V, position_m), closed (+ reference_m) or auto."),
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
+    model: Optional[Path] = typer.Option(
+        None, "--model", dir_okay=False,
+        help="Stage model file (TOML) whose lowest natural frequency [Hz] the record's rate is checked against. "
+        "Default: the thesis rig shipped with nanocal.",
+    ),
     as_json: bool = JsonOpt,
 ) -> None:
     """Validate a data record against the file rules and summarise it (rate [Hz], duration [s], ranges)."""
     _finite(locals())
     from nanocal.commands import check as cmd
 
-    results = cmd.run(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns)
+    results = cmd.run(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns, model_file=model,
+                      reading=_reading(columns, time_unit, window, detrend, resample))
     _emit(results, as_json, "check")
 
 
@@ -222,7 +303,7 @@ def _val(e):
     return None if e is None else e.value
 
 
-@app.command("step")
+@app.command("step", short_help="A closed-loop step on the simulated rig (Fig. 4.5 controller).")
 def step_cmd(
     target: float = typer.Option(..., "--target", help="Step size [m] (e.g. 0.0001 for 0.1 mm; negative moves the other way)."),
     rise: float = typer.Option(0.1, "--rise", help="Rise time of the s-curve reference (eq. 4.1) [s]."),
@@ -233,15 +314,16 @@ def step_cmd(
     velocity: Optional[VelocityChoice] = typer.Option(None, "--velocity", help="Velocity estimate: derivative or the observer of Table 4.3; default: the model's."),
     newton_gain: Optional[float] = typer.Option(None, "--newton-gain", help="Scale of the Newton block's k and c [-]; default: the model's."),
     newton_stiffness: Optional[StiffnessChoice] = typer.Option(None, "--newton-stiffness", help="Newton stiffness: constant k or position-dependent (eq. 3.19)."),
-    kp: Optional[float] = typer.Option(None, "--kp", help="PID proportional gain [Table 4.2 units, see README]."),
-    ki: Optional[float] = typer.Option(None, "--ki", help="PID integral gain [Table 4.2 units per s]."),
-    kd: Optional[float] = typer.Option(None, "--kd", help="PID derivative gain [Table 4.2 units times s]."),
+    kp: Optional[float] = typer.Option(None, "--kp", help="PID proportional gain [V/m: volts at the amplifier input per metre of error]; default: the model's (thesis: 0.21278 Table 4.2 units x 411.93 = 87.65 V/m)."),
+    ki: Optional[float] = typer.Option(None, "--ki", help="PID integral gain [V/(m s)]; default: the model's (thesis: 7622 V/(m s))."),
+    kd: Optional[float] = typer.Option(None, "--kd", help="PID derivative gain [V s/m]; default: the model's (thesis: 0.672 V s/m)."),
     rate_limit: Optional[float] = typer.Option(None, "--rate-limit", help="Limit the reference's speed [m/s] (section 6.1); off by default."),
     ideal: bool = typer.Option(False, "--ideal", help="No amplifier noise, no DAC or encoder quantisation."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the closed-loop record here (.csv or .parquet; never overwritten).", dir_okay=False),
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """A closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5 (errors in m and % of target)."""
@@ -250,9 +332,9 @@ def step_cmd(
 
     results = cmd.run(
         target=target, rise=rise, duration=duration, start=start, law=law.value, feedforward=_val(feedforward),
-        velocity=_val(velocity), newton_gain=newton_gain, newton_stiffness=_val(newton_stiffness), kp=kp, ki=ki,
-        kd=kd, rate_limit=rate_limit, ideal=ideal, out=out, model_file=model, seed=seed, report_dir=report_dir,
-        argv=_argv(),
+        velocity=_val(velocity), newton_gain=newton_gain, newton_stiffness=_val(newton_stiffness), kp_V_per_m=kp,
+        ki_V_per_m_s=ki, kd_V_s_per_m=kd, rate_limit=rate_limit, ideal=ideal, out=out, model_file=model, seed=seed,
+        report_dir=report_dir, no_report=no_report, argv=_argv(),
     )
     _emit(results, as_json, "step")
 
@@ -265,41 +347,53 @@ class RuleChoice(str, Enum):
     no_overshoot = "no-overshoot"
 
 
-@app.command("tune-pid")
+@app.command("tune-pid", short_help="Ziegler-Nichols PID tuning (the rules of Table 4.1).")
 def tune_pid_cmd(
     rule: RuleChoice = typer.Option(RuleChoice.no_overshoot, "--rule", help="Ziegler-Nichols rule of Table 4.1."),
-    ultimate_gain: Optional[float] = typer.Option(None, "--ultimate-gain", help="Skip the search: Ku [Table 4.2 units; 1 unit = the model's pid_unit_V_per_m V/m]."),
+    ultimate_gain: Optional[float] = typer.Option(None, "--ultimate-gain", help="Skip the search: the ultimate gain Ku [V/m] (the thesis's Table 4.2 Ku = 1.0639 units x 411.93 V/m = 438.25 V/m)."),
     ultimate_period: Optional[float] = typer.Option(None, "--ultimate-period", help="Skip the search: Tu [s]."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the model with the tuned gains to this TOML file (never overwritten).", dir_okay=False),
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Ziegler-Nichols PID tuning: find Ku [Table 4.2 units] and Tu [s] of the P-only loop, then apply a rule."""
+    """Ziegler-Nichols PID tuning: find Ku [V/m] and Tu [s] of the P-only loop, then apply a rule (gains in V/m, V/(m s), V s/m).
+
+    The JSON has the gains in SI (kp_V_per_m, ki_V_per_m_s, kd_V_s_per_m, ultimate_gain_V_per_m) and, as
+    extra fields, in the thesis's Table 4.2 units (kp, ki, kd, ultimate_gain; 1 unit = the model's
+    pid_unit_V_per_m, 411.93 V/m on the thesis rig).
+    """
     _finite(locals())
     from nanocal.commands import tune_pid as cmd
 
-    results = cmd.run(rule=rule.value, ultimate_gain=ultimate_gain, ultimate_period=ultimate_period,
-                     out=out, model_file=model, report_dir=report_dir, argv=_argv())
+    results = cmd.run(rule=rule.value, ultimate_gain_V_per_m=ultimate_gain, ultimate_period=ultimate_period,
+                     out=out, model_file=model, report_dir=report_dir, no_report=no_report, argv=_argv())
     _emit(results, as_json, "tune_pid")
 
 
 # ---- tune-feedforward ----------------------------------------------------------------------
-@app.command("tune-feedforward")
+@app.command("tune-feedforward", short_help="Tune errorL and errorN (eq. 5.3) from settled step tests.")
 def tune_feedforward_cmd(
     files: Optional[list[Path]] = typer.Argument(None, help="Closed-loop step records (time_s, reference_m, position_m, voltage_V).", dir_okay=False),
     simulate: bool = typer.Option(False, "--simulate", help="Run the standard steps on the simulator, tune, and re-run them."),
     rig: Optional[Path] = typer.Option(None, "--rig", help="With --simulate: the simulated truth (model TOML). Default: the thesis rig.", dir_okay=False),
     law: LawChoice = typer.Option(LawChoice.model, "--law", help="Starting law: the model's errorL/errorN or theoretical (0 N/m, 2.88)."),
-    targets: Optional[str] = typer.Option(None, "--targets", help="With --simulate: step targets [m], comma separated (default ±0.0001,±0.0005,±0.0008,±0.001)."),
+    targets: Optional[str] = typer.Option(None, "--targets", metavar="M,M,...", help="With --simulate: step targets [m], comma separated (default ±0.0001,±0.0005,±0.0008,±0.001)."),
     rise: float = typer.Option(0.1, "--rise", help="Rise time of the steps [s]."),
     duration: float = typer.Option(1.5, "--duration", help="Length of each step record [s]."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the tuned model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Estimate errorL [N/m] and errorN of eq. 5.3 for each direction from settled step tests."""
@@ -311,27 +405,33 @@ def tune_feedforward_cmd(
         results = cmd.run(
             files=list(files or []), simulate=simulate, rig_file=rig, law=law.value,
             targets=_floats(targets, "--targets", "distances in metres"), rise=rise, duration=duration, out=out,
-            generic=generic, mat_columns=mat_columns, model_file=model, seed=seed, report_dir=report_dir,
-            argv=_argv(), progress=progress,
+            generic=generic, mat_columns=mat_columns, model_file=model, seed=seed, report_dir=report_dir, no_report=no_report,
+            argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "tune_feedforward")
 
 
 # ---- cross-coupling ------------------------------------------------------------------------
-@app.command("cross-coupling")
+@app.command("cross-coupling", short_help="Cross-axis coupling force against y, beside eq. 7.5.")
 def cross_coupling_cmd(
     files: Optional[list[Path]] = typer.Argument(None, help="Settled closed-loop records with a position_y_m column [m].", dir_okay=False),
     simulate: bool = typer.Option(False, "--simulate", help="Produce the records on the simulator with a cross-coupling force."),
     table_7_1: bool = typer.Option(False, "--table-7-1", help="Analyse the thesis's Table 7.1 as shipped."),
     coupling_scale: float = typer.Option(0.5, "--coupling-scale", help="With --simulate: the simulated coupling as a multiple of eq. 7.5 [-]."),
-    x_targets: Optional[str] = typer.Option(None, "--x-targets", help="With --simulate: x targets [m], comma separated (default those of Table 7.1)."),
-    y_values: Optional[str] = typer.Option(None, "--y-values", help="With --simulate: y displacements [m], comma separated (default 0 to 0.002)."),
+    x_targets: Optional[str] = typer.Option(None, "--x-targets", metavar="M,M,...", help="With --simulate: x targets [m], comma separated (default those of Table 7.1)."),
+    y_values: Optional[str] = typer.Option(None, "--y-values", metavar="M,M,...", help="With --simulate: y displacements [m], comma separated (default 0 to 0.002)."),
     duration: float = typer.Option(1.5, "--duration", help="With --simulate: length of each record [s]."),
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Cross-axis coupling (chapter 7): x force [N] against the y displacement [m], beside eq. 7.5."""
@@ -341,7 +441,7 @@ def cross_coupling_cmd(
     results = cmd.run(
         files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=_floats(x_targets, "--x-targets", "distances in metres"),
         y_values=_floats(y_values, "--y-values", "displacements in metres"), duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-        report_dir=report_dir, argv=_argv(),
+        report_dir=report_dir, no_report=no_report, argv=_argv(), reading=_reading(columns, time_unit, window, detrend, resample),
     )
     _emit(results, as_json, "cross_coupling")
 
@@ -351,12 +451,12 @@ MeasuredOpt = typer.Option(None, "--measured", help="Analyse this measured recor
 ExportOpt = typer.Option(None, "--export-only", help="Only write the excitation for the rig: FILE.mat (Simulink structure with time, Appendix B) and a CSV beside it.", dir_okay=False)
 
 
-@app.command("chirp-test")
+@app.command("chirp-test", short_help="Swept-sine test (chapter 6): FRF, coherence, resonances.")
 def chirp_test_cmd(
     f0: float = typer.Option(0.0, "--f0", help="Start frequency [Hz]."),
     f1: float = typer.Option(300.0, "--f1", help="End frequency [Hz] (below the Nyquist frequency)."),
     rate: float = typer.Option(1.0, "--rate", help="Sweep rate [Hz/s] (chapter 6: 1 Hz/s)."),
-    direction: str = typer.Option("up", "--direction", help="up (f0 -> f1) or down (f1 -> f0)."),
+    direction: Direction = typer.Option(Direction.up, "--direction", help="up (f0 -> f1 [Hz]) or down (f1 -> f0)."),
     amplitude: Optional[float] = typer.Option(None, "--amplitude", help="Amplitude: of the reference [m] closed loop (default 3e-6) or of the command [V] open loop (default 0.02)."),
     closed_loop: bool = typer.Option(False, "--closed-loop", help="Sweep the position reference through the controller (as the thesis) instead of the voltage open loop."),
     measured: Optional[Path] = MeasuredOpt,
@@ -364,9 +464,15 @@ def chirp_test_cmd(
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Variable-frequency sine test (chapter 6): record, FRF [m/V or m/m] with coherence, resonances [Hz]."""
@@ -376,14 +482,14 @@ def chirp_test_cmd(
 
     with progress_bar("chirp-test") as progress:
         results = cmd.run(
-            measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction, amplitude=amplitude,
+            measured=measured, closed_loop=closed_loop, f0=f0, f1=f1, rate=rate, direction=direction.value, amplitude=amplitude,
             out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-            report_dir=report_dir, argv=_argv(), progress=progress,
+            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "chirp_test")
 
 
-@app.command("prbs-test")
+@app.command("prbs-test", short_help="Open-loop PRBS test (section 6.3): FRF and resonances.")
 def prbs_test_cmd(
     order: int = typer.Option(10, "--order", help="Shift-register order (period 2^order - 1 bits)."),
     bit_period: float = typer.Option(0.002, "--bit-period", help="Bit duration [s] (a whole number of samples)."),
@@ -394,9 +500,15 @@ def prbs_test_cmd(
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Open-loop maximum-length PRBS test: record, FRF [m/V] with coherence, resonances [Hz]."""
@@ -408,13 +520,13 @@ def prbs_test_cmd(
         results = cmd.run(
             measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
             export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-            report_dir=report_dir, argv=_argv(), progress=progress,
+            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "prbs_test")
 
 
 # ---- identify ------------------------------------------------------------------------------
-@app.command("identify")
+@app.command("identify", short_help="Identify b0/(s^2 + a1 s + a0) and the physical m, c, k.")
 def identify_cmd(
     working: Path = typer.Argument(..., help="Open-loop working record (time_s, voltage_V, position_m).", dir_okay=False),
     validation: Optional[Path] = typer.Option(None, "--validation", help="Open-loop validation record (fit % only).", dir_okay=False),
@@ -425,8 +537,14 @@ def identify_cmd(
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Identify b0/(s^2 + a1 s + a0) [m/V] by output error; physical m [kg], c [N s/m], k [N/m] through kf kd."""
@@ -438,13 +556,14 @@ def identify_cmd(
         results = cmd.run(
             working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
             intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
-            report_dir=report_dir, argv=_argv(), offset=offset, keep_law=keep_law, progress=progress,
+            report_dir=report_dir, no_report=no_report, argv=_argv(), offset=offset, keep_law=keep_law, progress=progress,
+            reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "identify")
 
 
 # ---- diagnose ------------------------------------------------------------------------------
-@app.command("diagnose")
+@app.command("diagnose", short_help="Which effect the model misses, and how much adding it helps.")
 def diagnose_cmd(
     measured: list[Path] = typer.Argument(..., help="Measured records (time_s [s], voltage_V [V], position_m [m]; open or closed loop): the model is driven with their voltage_V.", dir_okay=False),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the diagnosed model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
@@ -452,11 +571,17 @@ def diagnose_cmd(
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Where do model and measurement disagree, which effect is missing (CONTRACT vocabulary), and how much does adding it close the gap (fit %)."""
+    """Where do model and measurement disagree, which effect is missing (the effect vocabulary of the README), and how much does adding it close the gap (fit %)."""
     _finite(locals())
     from nanocal.cli.progress import progress_bar
     from nanocal.commands import diagnose as cmd
@@ -464,13 +589,14 @@ def diagnose_cmd(
     with progress_bar("diagnose") as progress:
         results = cmd.run(
             files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
-            model_file=model, max_effects=max_effects, report_dir=report_dir, argv=_argv(), progress=progress,
+            model_file=model, max_effects=max_effects, report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress,
+            reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "diagnose")
 
 
 # ---- calibrate -----------------------------------------------------------------------------
-@app.command("calibrate")
+@app.command("calibrate", short_help="The whole calibration, from PRBS and chirp to the final model.")
 def calibrate_cmd(
     data: Optional[Path] = typer.Option(None, "--data", help="Folder of measured records: prbs*.csv (open loop, working), chirp*.csv (open loop, validation), steps/*.csv (closed-loop steps), optional wide*.csv (open loop, wide range) and closed_chirp*.csv. Default: the built-in virtual rig.", file_okay=False),
     rig: Optional[Path] = typer.Option(None, "--rig", help="Virtual rig's truth (model TOML). Default: nanocal/resources/virtual_rig.toml.", dir_okay=False),
@@ -478,8 +604,14 @@ def calibrate_cmd(
     rig_damping: Optional[float] = typer.Option(None, "--rig-damping", help="Virtual rig's true damping [N s/m]."),
     rig_resonance: Optional[float] = typer.Option(None, "--rig-resonance", help="Virtual rig's base-frame mode frequency [Hz]."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the calibrated model here (TOML; never overwritten).", dir_okay=False),
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """The whole calibration: PRBS + chirp -> identify -> tune-pid -> steps -> tune-feedforward -> closed-loop chirp -> diagnose -> final model."""
@@ -489,16 +621,17 @@ def calibrate_cmd(
 
     with progress_bar("calibrate") as progress:
         results = cmd.run(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
-                          rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir, argv=_argv(),
-                          progress=progress)
+                          rig_resonance=rig_resonance, out=out, seed=seed, report_dir=report_dir, no_report=no_report, argv=_argv(),
+                          progress=progress, reading=_reading(columns, time_unit, window, detrend, resample))
     _emit(results, as_json, "calibrate")
 
 
 # ---- bench ---------------------------------------------------------------------------------
-@app.command("bench")
+@app.command("bench", short_help="Speed against the peer tools, and their agreement.")
 def bench_cmd(
     quick: bool = typer.Option(False, "--quick", help="Smaller sizes (about a tenth) for a fast check."),
     report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
 ) -> None:
     """Speed against the peers in one run: times [s], ratio = peer / nanocal (> 1: nanocal faster), agreement."""
@@ -506,12 +639,12 @@ def bench_cmd(
     from nanocal.commands import bench as cmd
 
     with progress_bar("bench") as progress:
-        results = cmd.run(quick=quick, report_dir=report_dir, argv=_argv(), progress=progress)
+        results = cmd.run(quick=quick, report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress)
     _emit(results, as_json, "bench")
 
 
 # ---- rerun ---------------------------------------------------------------------------------
-@app.command("rerun")
+@app.command("rerun", short_help="Re-run a report from its run.json and compare the results.")
 def rerun_cmd(
     run_json: Path = typer.Argument(..., help="run.json of a finished report; its inputs must still have their recorded SHA-256.", dir_okay=False),
     report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="Folder to create for the re-run (must not exist). Default: reports/<UTC time>-rerun-<id>/.", file_okay=False),
@@ -525,6 +658,69 @@ def rerun_cmd(
     if not results["identical"]:
         raise NanocalError(f"{run_json}: the re-run differs from the recorded run in {len(results['differences'])} "
                            f"place(s); see {results['report']}")
+
+
+# ---- version, metavars ----------------------------------------------------------------------
+def _print_version(value: bool) -> None:
+    if value:
+        from nanocal import __version__
+
+        sys.stdout.write(f"nanocal {__version__}\n")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _top(
+    version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                 help="Print the version (nanocal X.Y.Z) and exit."),
+) -> None:
+    """nanocal: identification and calibration of compliant nano-positioning stages (SI units throughout:
+    m, s, V, N, Hz)."""
+
+
+class _Command(typer.core.TyperCommand):
+    """A command whose arguments show their metavar alone in the help (FILE, FILE...), without the
+    parser's type name (<file>, <list[Path]>) after it."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        for param in self.params:
+            if isinstance(param, typer.core.TyperArgument) and param.metavar is not None:
+                shown = param.metavar + ("..." if param.nargs != 1 else "")
+                param.display_type_rich = lambda ctx: None
+                param._rich_display_name = lambda shown=shown: shown
+
+
+def _set_metavars() -> None:
+    """A plain metavar for every option and argument that has none of its own (FILE, DIR, FILE...,
+    N, NUMBER, TEXT) instead of the parser's type names (<list[Path]>, <int range>); flags and
+    choices keep their own display."""
+    import inspect
+    import typing
+
+    def plain(hint) -> type | None:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return plain(args[0]) if typing.get_origin(hint) is typing.Union and len(args) == 1 else hint
+
+    for info in app.registered_commands:
+        if info.cls in (None, typer.core.TyperCommand):
+            info.cls = _Command
+        hints = typing.get_type_hints(info.callback)
+        for name, param in inspect.signature(info.callback).parameters.items():
+            opt, hint = param.default, plain(hints.get(name))
+            if getattr(opt, "metavar", "") is not None or hint is bool:
+                continue
+            if isinstance(hint, type) and issubclass(hint, Enum):
+                continue
+            if typing.get_origin(hint) is list:
+                opt.metavar = "FILE"
+            elif hint is Path:
+                opt.metavar = "DIR" if getattr(opt, "file_okay", True) is False else "FILE"
+            else:
+                opt.metavar = {int: "N", float: "NUMBER", str: "TEXT"}.get(hint)
+
+
+_set_metavars()
 
 
 # ---- entry point ---------------------------------------------------------------------------
@@ -547,6 +743,7 @@ def main(argv: list[str] | None = None) -> int:
     from nanocal.report.run import install_signal_handlers, received_signal
 
     install_signal_handlers()  # SIGTERM/SIGHUP unwind like Ctrl-C: partial reports get INCOMPLETE
+    _displayable_streams()
     args = sys.argv[1:] if argv is None else argv
     click_exc = _click_exceptions()
     abort = getattr(click_exc, "Abort", None) or getattr(typer, "Abort", KeyboardInterrupt)
@@ -555,6 +752,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = app(args=args, prog_name="nanocal", standalone_mode=False)
         code = rv if isinstance(rv, int) else 0
+        if code == 130:  # typer turns a KeyboardInterrupt (Ctrl-C, or SIGTERM's Terminated) into 130, silently
+            print(_interrupted(), file=sys.stderr)
     except NanocalError as exc:
         print(f"error: {exc}".replace("\n", " "), file=sys.stderr)
         code = exc.exit_code
@@ -562,11 +761,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc.format_message()}".replace("\n", " "), file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, abort):
-        print("error: interrupted", file=sys.stderr)
+        print(_interrupted(), file=sys.stderr)
         code = 130
     except Exception as exc:  # a bug: say so in one line, never a traceback
         if received_signal() is not None:  # the signal surfaced as another exception
-            print("error: interrupted", file=sys.stderr)
+            print(_interrupted(), file=sys.stderr)
             return _exit(130, argv)
         if os.environ.get("NANOCAL_DEBUG"):
             raise
@@ -574,6 +773,44 @@ def main(argv: list[str] | None = None) -> int:
               .replace("\n", " "), file=sys.stderr)
         code = 1
     return _exit(code, argv)
+
+
+def _interrupted() -> str:
+    """The one line of an interrupted run (Ctrl-C, or the SIGTERM/SIGHUP that became one)."""
+    import signal
+
+    from nanocal.report.run import received_signal
+
+    sig = received_signal()
+    try:
+        name = signal.Signals(sig).name if sig is not None else "SIGINT"
+    except ValueError:
+        name = f"signal {sig}"
+    return f"error: interrupted ({name})"
+
+
+def _displayable_streams() -> None:
+    """Let stdout and stderr print any file name: the bytes of a name that is not UTF-8 (held as
+    lone surrogates by Python, e.g. b"\\xff") are written back as they were, instead of failing with
+    UnicodeEncodeError after the run's files were written; other unencodable text is escaped."""
+    import codecs
+
+    def display(exc):
+        if isinstance(exc, UnicodeEncodeError):
+            bad = exc.object[exc.start:exc.end]
+            name = "surrogateescape" if all("\udc80" <= c <= "\udcff" for c in bad) else "backslashreplace"
+            return codecs.lookup_error(name)(exc)
+        raise exc
+
+    try:
+        codecs.lookup_error("nanocal-display")
+    except LookupError:
+        codecs.register_error("nanocal-display", display)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.reconfigure(errors="nanocal-display")
+        except (AttributeError, ValueError, OSError):  # not a text stream we may reconfigure (a test's capture)
+            pass
 
 
 def _exit(code: int, argv) -> int:

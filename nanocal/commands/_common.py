@@ -220,6 +220,19 @@ def reading_options(reading: dict | None) -> dict:
             "window": parse_window(opts["window"]), "detrend": opts["detrend"], "resample": opts["resample"]}
 
 
+def refuse_reading_options(reading: dict | None, mat_columns: str | None, why: str) -> None:
+    """Refuse reading options (and --mat-columns) given to a run that reads no record: ``why`` says
+    what the run does instead (e.g. "--simulate simulates the steps"); silently ignored they would
+    look as if they had been applied."""
+    given = [PARAMETER_FLAGS[k] for k, v in {**READING_DEFAULTS, **(reading or {})}.items()
+             if k in READING_DEFAULTS and v != READING_DEFAULTS[k]]
+    if mat_columns:
+        given.append("--mat-columns")
+    if given:
+        raise InputError(f"{', '.join(given)}: reading options apply to measured records, and this run reads none "
+                         f"({why})")
+
+
 def lowest_natural_frequency_Hz(model) -> float | None:
     """The lowest natural frequency of ``model`` [Hz] (nanocal.records.lowest_natural_frequency_Hz)."""
     from nanocal.records import lowest_natural_frequency_Hz as lowest

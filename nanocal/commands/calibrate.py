@@ -77,7 +77,7 @@ def _stage_reports(run, cal, seed: int) -> None:
     models = dict(cal.models)
     models["diagnosed (before folding)"] = cal.diagnosis.model
     for key, path in MODEL_FILES.items():
-        models[key].save(run.path_for(path))
+        models[key].with_provenance(**run.provenance()).save(run.path_for(path))
     for name, module, result, in_model, out_model in _stage_list(cal):
         if result is None:
             continue
@@ -156,9 +156,11 @@ def report_sections(run, cal, r: dict) -> None:
                 run.add_figure(item.figure, f"4-chirp-test_{item.name}", title, "from stages/4-chirp-test/report.html")
 
 
-def _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out):
-    """The rig and its records, every input checked before any work."""
-    from nanocal.workflows.calibrate import load_truth
+def _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out, reading=None):
+    """The rig and its records, every input checked before any work (the records of ``data_dir``
+    read with the reading options ``reading``, commands._common.READING_DEFAULTS)."""
+    from nanocal.commands._common import reading_options, refuse_reading_options
+    from nanocal.workflows.calibrate import load_truth, theory_model
     from nanocal.workflows.rig import VirtualRig, scan_record_folder
 
     if out is not None and Path(out).exists():
@@ -167,7 +169,8 @@ def _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out):
         if rig_file is not None or rig_mass is not None or rig_damping is not None or rig_resonance is not None:
             raise InputError("--rig and --rig-* describe the virtual rig; they do not go with --data")
         folder = scan_record_folder(Path(data_dir))
-        return folder, folder.read(), list(folder.paths)
+        return folder, folder.read(theory_model(), **reading_options(reading)), list(folder.paths)
+    refuse_reading_options(reading, None, "without --data the virtual rig's records are simulated")
     truth = load_truth(rig_file, rig_mass, rig_damping, rig_resonance)
     return VirtualRig(truth), None, ([Path(rig_file)] if rig_file is not None else [])
 
@@ -175,39 +178,52 @@ def _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out):
 @command()
 def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None, rig_damping: float | None,
         rig_resonance: float | None, out: Path | None, seed: int, report_dir: Path | None, argv: list[str],
-        progress=None) -> dict:
+        progress=None, no_report: bool = False, reading: dict | None = None) -> dict:
+    """The calibration on the virtual rig or on the records of ``data_dir`` (read with the reading
+    options ``reading``, commands._common.READING_DEFAULTS)."""
+    from nanocal.commands._common import reading_report
     from nanocal.report.run import Run
     from nanocal.workflows.calibrate import calibrate_on, theory_model
 
     t_start = time.perf_counter()
-    rig, recs, inputs = _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out)
+    rig, recs, inputs = _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out, reading)
+    read = [] if recs is None else [recs["prbs"], recs["chirp"], *recs["wide"], *recs["steps"]] + \
+        ([recs["closed_chirp"]] if recs["closed_chirp"] is not None else [])
     r = Run("calibrate", argv, report_dir=report_dir, seed=seed, model=theory_model(), inputs=inputs,
             options=dict(data=None if data_dir is None else str(data_dir), rig=None if rig_file is None else str(rig_file),
                          rig_mass_kg=rig_mass, rig_damping_Ns_per_m=rig_damping, rig_resonance_Hz=rig_resonance,
                          out=None if out is None else str(out)),
-            outputs=[("--out", out)])
+            outputs=[("--out", out)], no_report=no_report)
     with r:
         if recs is None:
             rig.seed = seed
             recs = rig.open_records()
         cal = calibrate_on(rig, recs, seed=seed, progress=progress)
         results = cal.to_dict()
-        _write_records(r, cal)
-        _stage_reports(r, cal, seed)
-        report_sections(r, cal, results)
-        final_path = r.path_for("calibrated_model.toml")
-        cal.model.save(final_path)
-        r.add_output(final_path, "calibrated stage model")
+        model = cal.model.with_provenance(**r.provenance(), source=f"the virtual rig (seed {seed})" if cal.virtual else None)
+        if r.writes_report:
+            _write_records(r, cal)
+            _stage_reports(r, cal, seed)
+            report_sections(r, cal, results)
+            final_path = r.path_for("calibrated_model.toml")
+            model.save(final_path)
+            r.add_output(final_path, "calibrated stage model")
+        else:  # no report: no stage reports, records or figures; the stages name no report
+            for w in cal.warnings:
+                r.add_warning(w)
+            results["stages"] = [dict(s, report=None) for s in results["stages"]]
+        results["reading"] = reading_report(r, read)
         wrote_out = False
         if out is not None and not Path(out).exists():
-            cal.model.save(out)
+            model.save(out)
             r.add_output(out, "calibrated stage model (copy)")
             wrote_out = True
         elif out is not None:  # it appeared during the run: keep the work, say where the model is
             r.add_warning(f"--out {out}: appeared during the run and was not overwritten; the calibrated "
                           "model is calibrated_model.toml in the report folder")
-        results["model_file"] = str(out) if wrote_out else str(r.final_path_for("calibrated_model.toml"))
+        final = out if wrote_out else r.final_path_for("calibrated_model.toml")
+        results["model_file"] = None if final is None else str(final)
         results["wall_time_s"] = time.perf_counter() - t_start  # not compared by nanocal rerun
         r.results = results
-        folder = r.finish()
-    return dict(results, report=str(folder), warnings=list(r.warnings))
+        r.finish()
+    return dict(results, report=r.report, warnings=list(r.warnings))

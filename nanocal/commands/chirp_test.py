@@ -19,7 +19,7 @@ import numpy as np
 
 from nanocal.analysis import frequency as fq
 from nanocal.commands import _excitation as ex
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
 from nanocal.errors import Failure, InputError
 from nanocal.progress import Progress, notify
 
@@ -31,12 +31,14 @@ def run(
     *, measured: Path | None, closed_loop: bool, f0: float, f1: float, rate: float, direction: str,
     amplitude: float | None, out: Path | None, export_only: Path | None, generic: bool, mat_columns: str | None,
     model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress: Progress | None = None,
+    no_report: bool = False, reading: dict | None = None,
 ) -> dict:
     """Swept-sine test (chapter 6): simulate, analyse a measured record, or export the excitation.
 
     amplitude: metres of reference for a closed-loop chirp (default 3e-6 m, Fig. 6.3), volts at the
     amplifier input open loop (default 0.02 V); None takes the default. With `measured` the
-    record's columns decide the loop and the amplitude is read from the record.
+    record's columns decide the loop and the amplitude is read from the record, which is read with
+    the reading options ``reading`` (commands._common.READING_DEFAULTS).
     """
     from nanocal.report.run import Run
 
@@ -44,8 +46,11 @@ def run(
     sweep = fq.chirp_sweep(f0, f1, rate, direction)
     model, inputs = model_input(model_file)
     rec = None
+    if measured is None:
+        refuse_reading_options(reading, mat_columns, "without --measured the record is simulated or exported")
     if measured is not None:
-        (rec,) = read_records([Path(measured)], "auto", generic=generic, mat_columns=mat_columns)
+        (rec,) = read_records([Path(measured)], "auto", generic=generic, mat_columns=mat_columns, reading=reading,
+                              model=model)
         inputs = [Path(measured), *inputs]
         loop = rec.kind
         if closed_loop and loop != "closed":
@@ -66,7 +71,7 @@ def run(
                    amplitude=amp, amplitude_unit=amp_unit, measured=None if measured is None else str(measured),
                    export_only=None if export_only is None else str(export_only), generic=generic)
     report = Run("chirp-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-                 inputs=inputs, options=options, outputs=ex.outputs(out, export_only))
+                 inputs=inputs, options=options, outputs=ex.outputs(out, export_only), no_report=no_report)
     with report:
         if alias:
             report.add_warning(alias)
@@ -84,6 +89,7 @@ def run(
         results = report_sections(report, result)
         results.update(seed=seed, data_file=str(out if measured is None else Path(measured)),
                        simulated=measured is None)
+        results["reading"] = reading_report(report, [rec]) if measured is not None else []
         results = ex.finish(report, results)
     notify(progress, "chirp-test: done", 1.0)
     return results
@@ -173,11 +179,14 @@ def report_sections(report, result: fq.ChirpResult) -> dict:
     ex.harmonic_warnings(report, result.harmonics)
     if not result.generic:
         _encoder_section(report, result)
-    ex.no_resonance_warning(report, result.resonances)
+    if not result.plant.coherence_is_evidence:
+        report.add_warning("the estimate averages a single Welch segment (a very short record): its coherence is 1 "
+                           "by construction and is no evidence of a response, so no resonance is listed from it")
+    ex.no_resonance_warning(report, result.resonances, result.plant.coherence_is_evidence)
     results = result.to_dict()
-    results["frf_file"] = str(frf_file)
+    results["frf_file"] = None if frf_file is None else str(frf_file)
     if closed:
-        results["plant_frf_file"] = str(plant_file)
+        results["plant_frf_file"] = None if plant_file is None else str(plant_file)
     return results
 
 

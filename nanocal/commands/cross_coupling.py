@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nanocal.commands._common import command, model_input, read_records, reading_report
+from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
 from nanocal.errors import InputError
 
 
@@ -84,6 +84,8 @@ def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_t
     files = list(files or [])
     if sum([bool(files), simulate, table_7_1]) != 1:
         raise InputError("give records FILES with position_y_m, or --simulate, or --table-7-1 (exactly one)")
+    if not files:
+        refuse_reading_options(reading, mat_columns, "--simulate and --table-7-1 read no record")
     if not np.isfinite(scale) or scale < 0:
         raise InputError(f"--coupling-scale must be >= 0, got {scale:g}")
     if x_targets is not None and any(not np.isfinite(v) or v == 0 or abs(v) > 0.01 for v in x_targets):

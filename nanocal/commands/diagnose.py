@@ -9,14 +9,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report
 from nanocal.errors import InputError
 
 
 @command()
 def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_columns: str | None,
-        model_file: Path | None, max_effects: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
-    """Diagnose the model of ``model_file`` (default: the thesis rig) on the records ``files``.
+        model_file: Path | None, max_effects: int, report_dir: Path | None, argv: list[str], progress=None,
+        no_report: bool = False, reading: dict | None = None) -> dict:
+    """Diagnose the model of ``model_file`` (default: the thesis rig) on the records ``files``, read
+    with the reading options ``reading`` (commands._common.READING_DEFAULTS).
 
     out: where to write the diagnosed model (never overwritten; default: diagnosed_model.toml in the
     report folder). progress: ``progress(text, fraction)`` while the diagnosis runs.
@@ -31,29 +33,38 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
     model, inputs = model_input(model_file)
     if not files:
         raise InputError("give at least one measured record (time_s, voltage_V, position_m)")
-    records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns)
+    records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns,
+                           reading=reading, model=model)
     run_ = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
                inputs=[Path(f) for f in files] + inputs,
                options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
                             max_effects=max_effects, out=None if out is None else str(out)),
-               outputs=[("--out", out)])
+               outputs=[("--out", out)], no_report=no_report)
     with run_:
         result = dg.diagnose(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
                              progress=progress)
         results = result.to_dict()
-        results["model_file"] = str(save_model(run_, result.model, out))
+        saved = save_model(run_, result.model.with_provenance(**run_.provenance()), out)
+        results["model_file"] = None if saved is None else str(saved)
         report_sections(run_, result)
+        results["reading"] = reading_report(run_, records)
         run_.results = results
-        folder = run_.finish()
-    return dict(results, report=str(folder), warnings=list(run_.warnings))
+        run_.finish()
+    return dict(results, report=run_.report, warnings=list(run_.warnings))
 
 
-def save_model(run, model, out: Path | None) -> Path:
-    """Write the diagnosed model to ``out`` (or into the report folder) and return where it will be."""
+def save_model(run, model, out: Path | None) -> Path | None:
+    """Write the diagnosed model to ``out`` (or into the report folder) and return where it will be
+    (None: no ``out`` and no report)."""
     if out is not None and not Path(out).exists():
         model.save(out)
         run.add_output(out, "diagnosed stage model")
         return Path(out)
+    if out is not None and not run.writes_report:
+        raise InputError(f"--out {out}: appeared during the run; nanocal never overwrites files (the diagnosed "
+                         "model was not written)")
+    if out is None and not run.writes_report:
+        return None
     if out is not None:  # it appeared during the run: keep the work, say where the model is
         run.add_warning(f"--out {out}: appeared during the run and was not overwritten; the diagnosed model "
                         "is diagnosed_model.toml in the report folder")
@@ -65,12 +76,27 @@ def save_model(run, model, out: Path | None) -> Path:
 def report_sections(run, result) -> None:
     """The diagnosis in a report: the effects and why, the fit, each iteration's candidates, what the
     records cannot decide, and the figures."""
+    for w in getattr(result, "warnings", []):
+        run.add_warning(w)
+    _initial_state_text(run, result)
     _effect_tables(run, result)
     _iteration_tables(run, result)
     if result.undecidable:
         run.add_text("What these records cannot decide", " ".join(f"- {u}" for u in result.undecidable))
     for item in result.figures():
         run.add_figure(item.figure, item.name, item.title, item.caption)
+
+
+def _initial_state_text(run, result) -> None:
+    """Which records were simulated from an estimated initial state (not at rest at their start)."""
+    moved = [(seg.name, st) for seg, st in zip(result.segments, result.initial_states) if st["state"] == "estimated"]
+    if not moved:
+        return
+    run.add_text("Initial state", "; ".join(
+        f"{name} does not start at rest (Wald test p = {st['p_value']:.3g} < {st['level']:g}): every model is simulated "
+        f"on it from an initial state estimated by least squares, as MATLAB's compare does (diagnosed model: "
+        f"position {st['position_m']:.6g} m, velocity {st['velocity_mps']:.6g} m/s)" for name, st in moved)
+        + ". The other records start at rest and are simulated from rest.")
 
 
 def _effect_tables(run, result) -> None:

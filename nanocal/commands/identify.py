@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report
 from nanocal.errors import InputError
 from nanocal.progress import Progress, notify
 
@@ -33,12 +33,15 @@ def run(
     offset: bool = False,
     keep_law: bool = False,
     progress: Progress | None = None,
+    no_report: bool = False,
+    reading: dict | None = None,
 ) -> dict:
     """Identify the linear model from ``working`` (checked on ``validation``); write the model file
     (the input model with its linear part replaced; ``out`` or the report folder) and the report.
 
     The identified model's plant spring is linear (k x) unless ``keep_law`` (see
-    nanocal.analysis.identify.identify)."""
+    nanocal.analysis.identify.identify). ``reading``: the reading options of both records
+    (commands._common.READING_DEFAULTS)."""
     from nanocal.analysis.identify import check_intersample, identify
     from nanocal.report.run import Run
 
@@ -47,33 +50,38 @@ def run(
         raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
     notify(progress, "identify: reading the records", 0.0)
     files = [Path(working)] + ([Path(validation)] if validation is not None else [])
-    recs = read_records(files, "open", generic=generic, mat_columns=mat_columns)
     model, model_inputs = model_input(model_file)
+    recs = read_records(files, "open", generic=generic, mat_columns=mat_columns, reading=reading, model=model)
     options = dict(working=str(working), validation=None if validation is None else str(validation),
                    keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
                    keep_law=keep_law, out=None if out is None else str(out))
     report = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
-                 inputs=files + model_inputs, options=options, outputs=[("--out", out)])
+                 inputs=files + model_inputs, options=options, outputs=[("--out", out)], no_report=no_report)
     with report:
         notify(progress, "identify: fitting the model", 0.1)
         result = identify(recs[0], model, recs[1] if validation is not None else None, intersample=intersample,
                           generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law)
         notify(progress, "identify: writing the report", 0.7)
         results = result.to_dict()
-        results["model_file"] = str(_save_model(report, result.model, out))
+        saved = _save_model(report, result.model.with_provenance(**report.provenance()), out)
+        results["model_file"] = None if saved is None else str(saved)
         report_sections(report, result)
+        results["reading"] = reading_report(report, recs)
         report.results = {k: v for k, v in results.items() if k not in ("report", "warnings")}
-        folder = report.finish()
+        report.finish()
     notify(progress, "identify: done", 1.0)
-    return dict(results, report=str(folder), warnings=list(report.warnings))
+    return dict(results, report=report.report, warnings=list(report.warnings))
 
 
-def _save_model(run, model, out: Path | None) -> Path:
-    """Write the identified model to ``out`` or into the report; the path it will have."""
+def _save_model(run, model, out: Path | None) -> Path | None:
+    """Write the identified model to ``out`` or into the report; the path it will have (None: no
+    ``out`` and no report)."""
     if out is not None:
         model.save(out)
         run.add_output(out, "identified stage model")
         return Path(out)
+    if not run.writes_report:
+        return None
     model.save(run.path_for("identified_model.toml"))
     run.add_output(run.path_for("identified_model.toml"), "identified stage model")
     return run.final_path_for("identified_model.toml")
@@ -85,6 +93,10 @@ def report_sections(run, result) -> None:
     warnings = result.warnings_by_topic
     if "start" in warnings:
         run.add_warning(warnings["start"])
+    for topic in ("initial_state", "validation_state"):
+        if topic in warnings:
+            run.add_warning(warnings[topic])
+    _initial_state_note(run, result)
     _model_notes(run, result)
     if "model" in warnings:
         run.add_warning(warnings["model"])
@@ -104,6 +116,24 @@ def report_sections(run, result) -> None:
     _tables(run, result)
     for item in result.figures():
         run.add_figure(item.figure, item.name, item.title, item.caption)
+
+
+def _initial_state_note(run, result) -> None:
+    """Which records were simulated from rest and which from an estimated initial state."""
+    parts = []
+    for name, st in result.initial_state.items():
+        if st is None:
+            continue
+        if st["state"] == "estimated":
+            parts.append(f"the {name} record does not start at rest (Wald test p = {st['p_value']:.3g} < {st['level']:g}) "
+                         f"and is simulated from its estimated initial state, position {st['position_m']:.6g} m, "
+                         f"velocity {st['velocity_mps']:.6g} m/s (least squares, as MATLAB's compare)")
+        else:
+            parts.append(f"the {name} record starts at rest (p = {st['p_value']:.3g} ≥ {st['level']:g}) and is "
+                         "simulated from rest")
+    if parts:
+        run.add_text("Initial state", "; ".join(parts) + ". The test: the initial state (position, velocity) that best explains the simulation error from "
+                     "rest, against zero, a Wald test allowing for the residual's colour (Newey-West).")
 
 
 def _model_notes(run, result) -> None:
@@ -143,5 +173,12 @@ def _tables(run, result) -> None:
         note=f"output-error fit, intersample {fit.intersample}, kf kd = {phys.gain_N_per_V:.6g} N/V",
     )
     fp = result.fit_percent
-    run.add_table("Fit (MATLAB compare)", ["record", "fit [%]"],
-                  [["working", fp["working"]], ["validation", fp["validation"] if fp["validation"] is not None else "-"]])
+    st = result.initial_state
+
+    def start(name):
+        e = st.get(name)
+        return "-" if e is None else ("estimated initial state" if e["state"] == "estimated" else "rest")
+
+    run.add_table("Fit (MATLAB compare)", ["record", "fit [%]", "simulated from"],
+                  [["working", fp["working"], start("working")],
+                   ["validation", fp["validation"] if fp["validation"] is not None else "-", start("validation")]])

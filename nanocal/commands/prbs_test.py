@@ -15,7 +15,7 @@ from pathlib import Path
 
 from nanocal.analysis import frequency as fq
 from nanocal.commands import _excitation as ex
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
 from nanocal.errors import InputError
 from nanocal.progress import Progress, notify
 
@@ -26,11 +26,13 @@ __all__ = ["report_sections", "run"]
 def run(
     *, measured: Path | None, order: int, bit_period: float, amplitude: float, periods: int, out: Path | None,
     export_only: Path | None, generic: bool, mat_columns: str | None, model_file: Path | None, seed: int,
-    report_dir: Path | None, argv: list[str], progress: Progress | None = None,
+    report_dir: Path | None, argv: list[str], progress: Progress | None = None, no_report: bool = False,
+    reading: dict | None = None,
 ) -> dict:
     """Open-loop maximum-length PRBS test (section 6.3): simulate, analyse a record, or export it.
 
-    Defaults for the CLI: order 10, bit period 0.002 s, amplitude 0.05 V, 4 periods.
+    Defaults for the CLI: order 10, bit period 0.002 s, amplitude 0.05 V, 4 periods. ``reading``: the
+    reading options of the measured record (commands._common.READING_DEFAULTS).
     """
     from nanocal import records, signals
     from nanocal.report.run import Run
@@ -39,8 +41,11 @@ def run(
     fq.check_prbs_options(order, bit_period, periods)
     model, inputs = model_input(model_file)
     rec = None
+    if measured is None:
+        refuse_reading_options(reading, mat_columns, "without --measured the record is simulated or exported")
     if measured is not None:
-        (rec,) = read_records([Path(measured)], "auto", generic=generic, mat_columns=mat_columns)
+        (rec,) = read_records([Path(measured)], "auto", generic=generic, mat_columns=mat_columns, reading=reading,
+                              model=model)
         inputs = [Path(measured), *inputs]
         if rec.kind != "open":
             raise InputError(f"{measured}: a closed-loop record; prbs-test analyses open-loop records "
@@ -57,7 +62,7 @@ def run(
                    measured=None if measured is None else str(measured),
                    export_only=None if export_only is None else str(export_only), generic=generic)
     report = Run("prbs-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
-                 inputs=inputs, options=options, outputs=ex.outputs(out, export_only))
+                 inputs=inputs, options=options, outputs=ex.outputs(out, export_only), no_report=no_report)
     with report:
         base = {"loop": "open", "order": int(order), "bit_period_s": float(bit_period), "periods": int(periods),
                 "amplitude_V": amp, "seed": seed}
@@ -77,6 +82,7 @@ def run(
         results = report_sections(report, result)
         results.update(periods=int(periods), seed=seed, data_file=str(out if measured is None else Path(measured)),
                        simulated=measured is None)
+        results["reading"] = reading_report(report, [rec]) if measured is not None else []
         results = ex.finish(report, results)
     notify(progress, "prbs-test: done", 1.0)
     return results
@@ -116,9 +122,11 @@ def report_sections(report, result: fq.PrbsResult) -> dict:
         report.add_warning(f"the record holds {result.n_whole_periods} whole PRBS period(s) of "
                            f"{n_period / fs if n_period else 0:g} s: the periodic estimate needs two or more; Welch "
                            "was used (leakage, less accurate damping)")
-    elif result.n_whole_periods < 3:
-        report.add_warning("with only two periods one period is averaged and the coherence is 1 by construction; "
-                           "use --periods 3 or more for a meaningful coherence")
+    if not result.estimate.coherence_is_evidence:
+        report.add_warning("the estimate averages a single segment"
+                           + (" (two periods: the first is dropped as the transient)" if result.periodic else "")
+                           + ": its coherence is 1 by construction and is no evidence of a response, so it is not "
+                           "shown and no resonance is listed from it; use --periods 3 or more (a longer record)")
     if result.leftover_samples:
         report.add_warning(f"the record is not a whole number of PRBS periods ({result.n_samples} samples, period "
                            f"{n_period}); the samples after the last whole period are not used")
@@ -128,7 +136,7 @@ def report_sections(report, result: fq.PrbsResult) -> dict:
         ex.add_figure(report, item)
     ex.resonance_table(report, "Resonances (position / voltage)", result.resonances, "m/V")
     frf_file = ex.write_frf(report, "frf.csv", result.estimate, "magnitude_m_per_V")
-    ex.no_resonance_warning(report, result.resonances)
+    ex.no_resonance_warning(report, result.resonances, result.estimate.coherence_is_evidence)
     results = result.to_dict()
-    results["frf_file"] = str(frf_file)
+    results["frf_file"] = None if frf_file is None else str(frf_file)
     return results

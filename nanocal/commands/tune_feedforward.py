@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nanocal.commands._common import command, model_input, read_records
+from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
 from nanocal.errors import InputError
 
 
@@ -57,7 +57,10 @@ def _check(files, simulate: bool, out: Path | None, rise: float, targets) -> Non
 @command()
 def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, targets: list[float] | None,
         rise: float, duration: float, out: Path | None, generic: bool, mat_columns: str | None,
-        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None) -> dict:
+        model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress=None,
+        no_report: bool = False, reading: dict | None = None) -> dict:
+    """Tune errorL/errorN from the step records ``files`` (read with the reading options ``reading``,
+    commands._common.READING_DEFAULTS) or from steps on the simulator (``simulate``)."""
     from nanocal import records
     from nanocal.analysis.feedforward import STANDARD_TARGETS_M, tune_feedforward
     from nanocal.analysis.metrics import target_key
@@ -67,6 +70,8 @@ def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, t
 
     files = list(files or [])
     _check(files, simulate, out, rise, targets)
+    if simulate:
+        refuse_reading_options(reading, mat_columns, "--simulate simulates the steps")
     model, inputs = model_input(model_file)
     start = model.replace(force_law=THEORETICAL_LAW) if law == "theoretical" else model
     truth = None
@@ -79,23 +84,27 @@ def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, t
     r = Run("tune-feedforward", argv, report_dir=report_dir, seed=seed, model=start, model_file=model_file,
             inputs=inputs + [Path(f) for f in files],
             options=dict(simulate=simulate, law=law, targets_m=list(tlist), rise_s=rise, duration_s=duration),
-            outputs=[("--out", out)])
+            outputs=[("--out", out)], no_report=no_report)
     with r:
         if simulate:
             result, recs = VirtualRig(truth, seed).tune_feedforward(start, tlist, rise_s=rise, duration_s=duration,
                                                                      seed=seed, progress=progress)
-            for t, rec in zip(tlist, recs):
+            for t, rec in zip(tlist, recs) if r.writes_report else ():
                 records.write_record(r.path_for(f"steps/step_{target_key(t)}mm.csv"), rec)
         else:
-            recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns)
+            recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns, reading=reading,
+                                model=model)
             result = tune_feedforward(recs, start, rise_s=rise, duration_s=duration, seed=seed)
         results = result.to_dict()
+        results["reading"] = [] if simulate else reading_report(r, recs)
         report_sections(r, result)
-        model_path = Path(out) if out is not None else r.path_for("tuned_model.toml")
-        result.model.save(model_path)
-        results["model_file"] = str(out if out is not None else r.final_path_for("tuned_model.toml"))
+        model = result.model.with_provenance(**r.provenance())
+        if out is not None or r.writes_report:
+            model.save(Path(out) if out is not None else r.path_for("tuned_model.toml"))
+        model_path = out if out is not None else r.final_path_for("tuned_model.toml")
+        results["model_file"] = None if model_path is None else str(model_path)
         if out is not None:
             r.add_output(out, "model with the tuned force law")
         r.results = results
-        folder = r.finish()
-    return dict(results, report=str(folder))
+        r.finish()
+    return dict(results, report=r.report, warnings=list(r.warnings))

@@ -140,8 +140,8 @@ def test_cubic_effect_takes_either_form_in_the_model_file(tmp_path):
     assert r.returncode == 2 and "cubic_stiffness" in r.stderr and "unknown parameter" in r.stderr, r.stderr
 
 
-def test_pure_noise_gets_no_effect_and_says_why(tmp_path):
-    """A position that is noise, unrelated to the input: [] and the statement, no effect guessed."""
+def test_pure_noise_is_refused_and_says_why(tmp_path):
+    """A position that is noise, unrelated to the input: refused (exit 2, issue 15 item 6), no effect guessed."""
     model = _generic_stage()
     rng = np.random.default_rng(6)
     n = 20000
@@ -152,10 +152,8 @@ def test_pure_noise_gets_no_effect_and_says_why(tmp_path):
     model.save(tmp_path / "m.toml")
     r = run_cli(["diagnose", tmp_path / "noise.csv", "--model", tmp_path / "m.toml", "--json",
                  "--report-dir", tmp_path / "rep"])
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
-    assert out["effects"] == []
-    assert any("does not respond" in u for u in out["undecidable"])
+    assert r.returncode == 2, r.stderr
+    assert "noise.csv: position_m does not respond to voltage_V" in r.stderr and not (tmp_path / "rep").exists()
 
 
 def test_every_effect_has_its_compile_step_and_its_candidate():

@@ -14,7 +14,7 @@ import pytest
 from nanocal import records as data
 from nanocal.analysis import identify as idf
 from nanocal.commands import identify as identify_command
-from nanocal.errors import Failure, InputError
+from nanocal.errors import InputError
 from nanocal.model import default_model, load
 from nanocal.fileio import to_jsonable
 from nanocal.signals import chirp, multisine, prbs
@@ -205,13 +205,14 @@ def test_records_that_do_not_excite_are_refused_naming_the_file(tmp_path):
         idf.fit_second_order(u[:80], y[:80], FS, source="short.csv")
 
 
-def test_noise_only_output_is_a_failure(tmp_path):
+def test_noise_only_output_is_refused(tmp_path):
+    """A position unrelated to the input is bad input (issue 15, item 6), refused before any fit."""
     u = prbs_u(seed=8)
     y = 20e-9 * np.random.default_rng(3).standard_normal(u.size)
-    with pytest.raises(Failure, match="noise"):
+    with pytest.raises(InputError, match="noise.csv: position_m does not respond to voltage_V"):
         idf.fit_second_order(u, y, FS, source="noise.csv")
     path = write_open(tmp_path / "noise.csv", u, y)
-    with pytest.raises(Failure, match="noise.csv"):
+    with pytest.raises(InputError, match="noise.csv"):
         identify_command.run(working=path, validation=None, keep_stiffness=False, out=None, intersample="zoh",
                              generic=False, mat_columns=None, model_file=None, report_dir=tmp_path / "rep",
                              argv=["nanocal", "identify"])
