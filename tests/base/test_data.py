@@ -605,19 +605,18 @@ def test_window_errors(tmp_path):
 
 def test_detrend_offset_and_linear(tmp_path):
     n = 400
-    f = closed_frame(n)
+    f = open_frame(n)
     t = f.time_s.to_numpy()
     f["position_m"] = 2e-5 + 3e-4 * t + 1e-6 * np.sin(2 * np.pi * 7 * t) + 1e-6 * t**2
     f["voltage_V"] = 0.5 - 0.2 * t + 0.1 * np.cos(2 * np.pi * 3 * t)
     p = put(tmp_path, "d.csv", csv_text(f))
-    off = read_record(p, kind="closed", detrend="offset")
+    off = read_record(p, kind="open", detrend="offset")
     assert abs(off.position_m.mean()) < 1e-18 and abs(off.voltage_V.mean()) < 1e-14
     np.testing.assert_allclose(off.position_m, f.position_m - f.position_m.mean(), rtol=0, atol=1e-19)
     np.testing.assert_allclose(off.voltage_V, f.voltage_V - f.voltage_V.mean(), rtol=0, atol=1e-15)
-    np.testing.assert_array_equal(off.reference_m, f.reference_m.to_numpy())  # only position_m and voltage_V
     np.testing.assert_array_equal(off.time_s, t)
     assert off.processing[-1].startswith("detrend offset: removed the mean from position_m")
-    lin = read_record(p, kind="closed", detrend="linear")
+    lin = read_record(p, kind="open", detrend="linear")
     for c in ("position_m", "voltage_V"):
         x = f[c].to_numpy()
         expected = x - np.polyval(np.polyfit(t, x, 1), t)  # an independent least-squares line
@@ -625,10 +624,17 @@ def test_detrend_offset_and_linear(tmp_path):
         assert abs(np.polyfit(t, lin.column(c), 1)[0]) < 1e-9 * np.max(np.abs(x))
     assert lin.processing[-1].startswith("detrend linear: removed a straight line")
     # detrend acts on the window only
-    w = read_record(p, kind="closed", window=(0.1, 0.2), detrend="offset")
+    w = read_record(p, kind="open", window=(0.1, 0.2), detrend="offset")
     inside = f[(t >= 0.1) & (t <= 0.2)]
     np.testing.assert_allclose(w.position_m, inside.position_m - inside.position_m.mean(), rtol=0, atol=1e-19)
     assert [s.split()[0] for s in w.processing] == ["window", "detrend"]
+    # a closed-loop record is refused: its reference is in the encoder's frame, its voltage holds the stage
+    fc = closed_frame(n)
+    pc = put(tmp_path, "c.csv", csv_text(fc))
+    with pytest.raises(InputError) as exc:
+        read_record(pc, kind="closed", detrend="offset")
+    assert "open-loop records only" in str(exc.value) and exc.value.parameter == "detrend"
+    assert read_record(pc, kind="closed", detrend="none").position_m.size == n
     with pytest.raises(InputError) as exc:
         read_record(p, detrend="mean")
     assert str(exc.value) == "detrend must be one of none, offset, linear, got 'mean'"

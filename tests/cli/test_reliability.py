@@ -919,7 +919,11 @@ def test_two_calibrate_runs_started_together_both_finish_with_their_own_reports(
     assert a.pop("model_file") != b.pop("model_file")  # each in its own report folder
     a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b
-    assert len({(f / "calibrated_model.toml").read_bytes() for f in folders}) == 1
+    # (but for the time each run wrote it, in its provenance)
+    from nanocal.model import without_provenance_times
+
+    texts = {without_provenance_times((f / "calibrated_model.toml").read_text("utf-8")) for f in folders}
+    assert len(texts) == 1
 
 
 def test_every_write_goes_through_the_atomic_writer():
