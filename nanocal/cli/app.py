@@ -80,7 +80,7 @@ WindowOpt = typer.Option(
 )
 DetrendOpt = typer.Option(
     Detrend.none, "--detrend",
-    help="Remove from position_m [m] and voltage_V [V] before use: none, offset (the mean, e.g. an encoder "
+    help="Remove from position_m [m] and voltage_V [V] of an open-loop record before use (closed-loop records are refused): none, offset (the mean, e.g. an encoder "
     "not zeroed) or linear (a least-squares straight line in time [m/s, V/s], e.g. a drift).",
 )
 ResampleOpt = typer.Option(
