@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from nanocal.analysis.metrics import InitialStateTest, fit_percent, rest_test
+from nanocal.analysis.metrics import InitialStateTest, fit_percent, hac_covariance, rest_test
 from nanocal.errors import Failure, InputError
 from nanocal.sim.discretise import INTERSAMPLE, input_generator, sample_matrices, split_exponential
 from nanocal.sim.kernels import _gram_kernel, _residual_kernel, _simulate_kernel
@@ -308,14 +308,9 @@ class PhysicalFit:
 def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
     """Refuse (InputError naming ``source``) a record that cannot identify anything: too short, or
     an output that does not respond to its input (nanocal.analysis.response.check_response)."""
-    from nanocal.analysis.response import check_response
+    from nanocal.analysis.response import check_arrays, check_response
 
-    u = np.asarray(u, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if u.shape != y.shape or u.ndim != 1:
-        raise InputError(f"{source}: input and output must be 1-D arrays of the same length")
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
-        raise InputError(f"{source}: the input or the output holds non-finite values")
+    u, y = check_arrays(u, y, source)
     if not (np.isfinite(fs_Hz) and fs_Hz > 0):
         raise InputError(f"{source}: the sample rate must be > 0 Hz, got {fs_Hz!r}")
     if u.size < MIN_SAMPLES:
@@ -579,27 +574,9 @@ def _coloured_covariance(J: np.ndarray, r: np.ndarray, n_free: int, max_lag: int
     entered before the plant, unmodelled dynamics); about sigma^2 (J^T J)^-1 for white ones.
     ``inv`` is (J^T J)^-1.
     """
-    from scipy.fft import irfft, next_fast_len, rfft
-
-    n = r.size
     if not np.all(np.isfinite(inv)):
         return inv
-    L = int(max(0, min(max_lag, n - 1)))
-    nfft = next_fast_len(n + L + 1, real=True)
-    Er = rfft(r, nfft)
-    gamma = irfft(Er.real**2 + Er.imag**2, nfft)[: L + 1] / max(n - n_free, 1)
-    wg = (1.0 - np.arange(L + 1) / (L + 1.0)) * gamma
-    F = rfft(J, nfft, axis=0)
-    p = J.shape[1]
-    B = np.empty((p, p))
-    for j in range(p):
-        for k in range(j, p):
-            c = irfft(np.conj(F[:, j]) * F[:, k], nfft)
-            v = wg[0] * c[0]
-            if L:
-                v += float(np.sum(wg[1:] * (c[1: L + 1] + c[nfft - 1: nfft - L - 1: -1])))
-            B[j, k] = B[k, j] = v
-    return inv @ B @ inv
+    return hac_covariance(J, r, max_lag, inv=inv, n_free=n_free)
 
 
 def _correlation_lags(a1: float, a0: float, fs_Hz: float, n: int) -> int:

@@ -52,17 +52,20 @@ class InitialStateTest:
                 "dof": int(self.coefficients.size), "max_lag": self.max_lag}
 
 
-def _hac_covariance(X: np.ndarray, r: np.ndarray, max_lag: int) -> np.ndarray:
+def hac_covariance(X: np.ndarray, r: np.ndarray, max_lag: int, *, inv: np.ndarray | None = None,
+                   n_free: int | None = None) -> np.ndarray:
     """(X^T X)^-1 X^T R X (X^T X)^-1, R the autocovariance of r with a Bartlett window to max_lag (Newey-West):
     the covariance of a least-squares estimate whose residual is coloured (noise filtered by the plant, and
-    the model's own error)."""
+    the model's own error). ``inv``: (X^T X)^-1 if known; ``n_free``: the estimated parameters (default
+    the columns of X) for the residual's degrees of freedom."""
     from scipy.fft import irfft, next_fast_len, rfft
 
     n, q = X.shape
+    n_free = q if n_free is None else n_free
     L = int(max(0, min(max_lag, n - 1)))
     nfft = next_fast_len(n + L + 1, real=True)
     Er = rfft(r, nfft)
-    gamma = irfft(Er.real**2 + Er.imag**2, nfft)[: L + 1] / max(n - q, 1)
+    gamma = irfft(Er.real**2 + Er.imag**2, nfft)[: L + 1] / max(n - n_free, 1)
     w = (1.0 - np.arange(L + 1) / (L + 1.0)) * gamma
     F = rfft(X, nfft, axis=0)
     B = np.empty((q, q))
@@ -73,7 +76,7 @@ def _hac_covariance(X: np.ndarray, r: np.ndarray, max_lag: int) -> np.ndarray:
             if L:
                 v += float(np.sum(w[1:] * (c[1: L + 1] + c[nfft - 1: nfft - L - 1: -1])))
             B[j, k] = B[k, j] = v
-    inv = np.linalg.pinv(X.T @ X)
+    inv = np.linalg.pinv(X.T @ X) if inv is None else inv
     return inv @ B @ inv
 
 
@@ -101,7 +104,7 @@ def rest_test(e, O, *, max_lag: int, level: float = REST_LEVEL) -> InitialStateT
         coef = cn / norms
         r = e - On @ cn
         try:
-            cov = _hac_covariance(On, r, max_lag)
+            cov = hac_covariance(On, r, max_lag)
             stat = float(cn @ np.linalg.solve(cov, cn))
         except np.linalg.LinAlgError:
             stat = 0.0

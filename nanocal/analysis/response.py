@@ -199,14 +199,20 @@ def offset_drift_hint(u, y) -> str | None:
     return None
 
 
-def check_signals(u, y, source: str, *, input_name: str = "voltage_V", output_name: str = "position_m") -> None:
-    """InputError (naming ``source``) for an input or output that is constant or non-finite."""
+def check_arrays(u, y, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(u, y) as float arrays; InputError (naming ``source``) unless both are 1-D, alike and finite."""
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     if u.shape != y.shape or u.ndim != 1:
         raise InputError(f"{source}: input and output must be 1-D arrays of the same length")
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise InputError(f"{source}: the input or the output holds non-finite values")
+    return u, y
+
+
+def check_signals(u, y, source: str, *, input_name: str = "voltage_V", output_name: str = "position_m") -> None:
+    """InputError (naming ``source``) for an input or output that is constant or non-finite."""
+    u, y = check_arrays(u, y, source)
     umax = float(np.max(np.abs(u))) if u.size else 0.0
     if umax == 0.0:
         raise InputError(f"{source}: {input_name} is zero throughout; the input does not excite the system")
