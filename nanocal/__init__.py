@@ -34,6 +34,7 @@ _API = {
     "identify": ("nanocal.analysis.identify", "identify"),
     "simulate": ("nanocal.workflows.rig", "simulate"),
     "diagnose": ("nanocal.analysis.diagnose", "diagnose"),
+    "compare": ("nanocal.analysis.compare", "compare"),
     "tune_pid": ("nanocal.analysis.pid", "tune_pid"),
     "tune_feedforward": ("nanocal.analysis.feedforward", "tune_feedforward"),
     "calibrate": ("nanocal.workflows.calibrate", "calibrate"),

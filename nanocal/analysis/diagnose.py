@@ -188,9 +188,10 @@ def _state_response(model: StageModel, seg: Segment, s0: np.ndarray, intersample
 class _StartState:
     """How a record is simulated: from rest (``start`` None), or from an initial state estimated for each
     model: a start from the data refined by least squares on the linearised response (MATLAB compare's
-    estimated initial state). ``test`` decided, with the model as given, whether the record is at rest."""
+    estimated initial state). ``test`` decided, with the model as given, whether the record is at rest;
+    ``estimate`` estimates the state whatever the test says (``nanocal compare --initial-state estimate``)."""
 
-    def __init__(self, model: StageModel, seg: Segment, intersample: str):
+    def __init__(self, model: StageModel, seg: Segment, intersample: str, *, estimate: bool = False):
         from nanocal.analysis.metrics import rest_test
         from nanocal.sim.plant import compile_plant
 
@@ -201,7 +202,8 @@ class _StartState:
         lags = 10 * 2.0 * lin.mass_kg / max(lin.damping_Ns_per_m, 1e-300) * seg.fs
         self.test = rest_test(seg.y - y_rest, full, max_lag=int(min(max(25, math.ceil(lags)), max(seg.y.size // 10, 1))))
         self.start = None
-        if self.test.estimated:  # the state the test estimated (the response linearised about rest)
+        self.estimated = bool(estimate or self.test.estimated)
+        if self.estimated:  # the state the test estimated (the response linearised about rest)
             self.start = _state_guess(compile_plant(model), seg)
             for (j, _), c in zip(perturb, self.test.coefficients):
                 self.start[j] = c
@@ -231,7 +233,7 @@ class _StartState:
         """The JSON of the record's initial state (for the model that gave ``state``; ``current``: the
         model has an actuator lag, the coil current was estimated too)."""
         x = (0.0, 0.0) if state is None else (float(state[0]), float(state[1]))
-        out = {"state": "estimated" if self.test.estimated else "rest", "position_m": x[0], "velocity_mps": x[1]}
+        out = {"state": "estimated" if self.estimated else "rest", "position_m": x[0], "velocity_mps": x[1]}
         if state is not None and current:
             out["coil_current_A"] = float(state[2])
         return {**out, **self.test.summary()}

@@ -612,6 +612,43 @@ def diagnose_cmd(
     _emit(results, as_json, "diagnose")
 
 
+# ---- compare -------------------------------------------------------------------------------
+class InitialState(str, Enum):
+    zero = "zero"
+    estimate = "estimate"
+
+
+@app.command("compare", short_help="How well a model follows records it was not fitted on (MATLAB's compare).")
+def compare_cmd(
+    records: list[Path] = typer.Argument(..., help="Records (time_s [s], voltage_V [V], position_m [m]; open or closed loop): each model is driven with their measured voltage_V.", dir_okay=False),
+    model: list[Path] = typer.Option(..., "--model", help="Stage model file (TOML) to compare; repeat (--model A --model B) to compare several side by side.", dir_okay=False),
+    initial_state: InitialState = typer.Option(
+        InitialState.zero, "--initial-state",
+        help="Simulate from rest (zero) or from an initial position [m] and velocity [m/s] estimated by least squares from the record (estimate), as MATLAB's compare."),
+    intersample: Intersample = IntersampleOpt,
+    generic: bool = GenericOpt,
+    mat_columns: Optional[str] = MatColumnsOpt,
+    columns: Optional[str] = ColumnsOpt,
+    time_unit: TimeUnit = TimeUnitOpt,
+    window: Optional[str] = WindowOpt,
+    detrend: Detrend = DetrendOpt,
+    resample: bool = ResampleOpt,
+    report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Simulate each model driven by each record's measured voltage_V and compare with its position_m: fit [%], RMS and largest error (in the record's position unit: m, or the record's own with --generic) per record and over all records."""
+    _finite(locals())
+    from nanocal.commands import compare as cmd
+
+    results = cmd.run(
+        files=records, model_files=model, generic=generic, intersample=intersample.value,
+        initial_state=initial_state.value, mat_columns=mat_columns, report_dir=report_dir, no_report=no_report,
+        argv=_argv(), reading=_reading(columns, time_unit, window, detrend, resample),
+    )
+    _emit(results, as_json, "compare")
+
+
 # ---- calibrate -----------------------------------------------------------------------------
 @app.command("calibrate", short_help="The whole calibration, from PRBS and chirp to the final model.")
 def calibrate_cmd(

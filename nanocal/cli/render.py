@@ -124,6 +124,20 @@ def render_diagnose(console, r: dict) -> None:
     _paths(console, r)
 
 
+def render_compare(console, r: dict) -> None:
+    unit = "" if r.get("generic") else " m"
+    for m in r["models"]:
+        console.print(f"{m['model']}: fit {m['fit_percent']:.3f} %, RMS error {m['rms_error']:.4g}{unit}, "
+                      f"largest {m['max_abs_error']:.4g}{unit}", markup=False)
+        if len(m["records"]) > 1:
+            for rec in m["records"]:
+                console.print(f"  {rec['name']}: fit {rec['fit_percent']:.3f} %, RMS error {rec['rms_error']:.4g}{unit}, "
+                              f"largest {rec['max_abs_error']:.4g}{unit} ({rec['samples']} samples)", markup=False)
+    _initial_states(console, {f"{rec['name']} ({m['model']})": rec.get("initial_state")
+                              for m in r["models"] for rec in m["records"]})
+    _paths(console, r)
+
+
 def render_rerun(console, r: dict) -> None:
     if r["identical"]:
         console.print(f"re-run of {r['rerun_of']}: identical results (numbers within {r['relative_tolerance']:g} relative, "

@@ -78,9 +78,7 @@ def open_loop(model: StageModel, voltage_V, *, seed: int = 0, ideal: bool = Fals
     from nanocal import records
     from nanocal.sim.plant import simulate_open_loop
 
-    u = np.asarray(voltage_V, dtype=float)
-    if u.ndim != 1 or not np.all(np.isfinite(u)):
-        raise InputError("voltage_V must be a 1-D array of finite numbers [V]", parameter="voltage_V")
+    u = _input_array(voltage_V)
     if u.size and np.max(np.abs(u)) > model.rig.dac_range_V:
         raise InputError(f"voltage_V reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V",
                          parameter="voltage_V")
@@ -97,19 +95,55 @@ def open_loop(model: StageModel, voltage_V, *, seed: int = 0, ideal: bool = Fals
 
 
 def simulate(model: StageModel, voltage_V, sample_rate_Hz: float | None = None, seed: int = 0, *,
-             ideal: bool = False, intersample: str = "zoh"):
+             ideal: bool = False, intersample: str = "zoh", generic: bool = False):
     """The public API's simulator: the open-loop Record of ``model`` driven with ``voltage_V`` [V].
 
     ``sample_rate_Hz`` defaults to the model's (1 kHz on the thesis rig); another rate simulates
-    the same stage on a rig sampled at that rate.
+    the same stage on a rig sampled at that rate. ``model`` may also be a model file's path.
+
+    ``generic=True`` simulates any model in its own units (a system that is not the rig, e.g. one
+    identified with ``generic=True``): the bare plant with ideal instruments (no DAC, amplifier
+    noise or encoder: those are the rig's), no refusal of a motion beyond the rig's ±10 mm or of an
+    input beyond the DAC's range; the Record is generic (columns in the model's units).
     """
+    from nanocal.analysis.compare import _as_model
+
+    model = _as_model(model)[0]
     if sample_rate_Hz is not None and sample_rate_Hz != model.rig.sample_rate_Hz:
         if not math.isfinite(sample_rate_Hz) or sample_rate_Hz <= 0:
             raise InputError(f"sample_rate_Hz must be > 0 Hz, got {sample_rate_Hz:g}", parameter="sample_rate_Hz")
-        import dataclasses
-
-        model = model.replace(rig=dataclasses.replace(model.rig, sample_rate_Hz=float(sample_rate_Hz)))
+        try:
+            model = model.with_rig(sample_rate_Hz=float(sample_rate_Hz))
+        except ValueError as exc:
+            raise InputError(f"the model cannot be simulated at sample_rate_Hz = {sample_rate_Hz:g}: {exc}",
+                             parameter="sample_rate_Hz") from None
+    if generic:
+        return _generic_run(model, voltage_V, intersample)
     return open_loop(model, voltage_V, seed=seed, ideal=ideal, intersample=intersample).record
+
+
+def _generic_run(model: StageModel, voltage_V, intersample: str):
+    """The bare plant in the model's own units (``simulate(..., generic=True)``)."""
+    from nanocal import records
+    from nanocal.sim.plant import simulate_open_loop
+
+    u = _input_array(voltage_V)
+    with np.errstate(all="ignore"):
+        sim = simulate_open_loop(model, u, seed=None, ideal=True, intersample=intersample)
+    if not np.all(np.isfinite(sim.true_position_m)):
+        raise Failure("the simulation diverged (the position is not finite): the model is unstable for this input "
+                      "(a softening spring driven beyond its range?)")
+    cols = {k: v for k, v in sim.to_columns().items() if k != "encoder_overspeed"}
+    return records.record_from_arrays(cols, kind="open", generic=True, source="simulation (generic)")
+
+
+def _input_array(voltage_V) -> np.ndarray:
+    if hasattr(voltage_V, "voltage_V") and not isinstance(voltage_V, np.ndarray):
+        raise TypeError("voltage_V must be an array of the input [V]; for a Record pass record.voltage_V")
+    u = np.asarray(voltage_V, dtype=float)
+    if u.ndim != 1 or not np.all(np.isfinite(u)):
+        raise InputError("voltage_V must be a 1-D array of finite numbers [V]", parameter="voltage_V")
+    return u
 
 
 # ---- one closed-loop step ---------------------------------------------------------------------
