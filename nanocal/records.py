@@ -519,11 +519,32 @@ def _stat_file(path: Path, source: str) -> None:
         raise _fail(source, "the file is empty")
 
 
+#: the most text a gzipped CSV may unpack to [bytes] (a record of 10^6 samples is about 100 MB)
+MAX_GZIP_TEXT_BYTES = 1 << 30
+
+
 def _read_bytes(path: Path, source: str) -> bytes:
     try:
+        if path.name.lower().endswith(".gz"):
+            return _gunzip(path, source)
         return path.read_bytes()
     except OSError as exc:
         raise _fail(source, f"cannot read the file ({exc.strerror or exc})") from None
+
+
+def _gunzip(path: Path, source: str) -> bytes:
+    """The text of a gzipped CSV (.csv.gz), refused beyond MAX_GZIP_TEXT_BYTES or when not gzip."""
+    import gzip
+    import zlib
+
+    try:
+        with gzip.open(path, "rb") as f:
+            data = f.read(MAX_GZIP_TEXT_BYTES + 1)
+    except (gzip.BadGzipFile, EOFError, zlib.error) as exc:
+        raise _fail(source, f"is not a readable gzip file ({exc})") from None
+    if len(data) > MAX_GZIP_TEXT_BYTES:
+        raise _fail(source, f"unpacks to more than {MAX_GZIP_TEXT_BYTES >> 20} MiB of text; unpack it and read the CSV")
+    return data
 
 
 def _looks_binary(data: bytes) -> bool:
@@ -1049,10 +1070,10 @@ def read_record(
         raise InputError(f"resample must be True or False, got {resample!r}", parameter="resample")
     source = str(path)
     path = Path(path)
-    ext = path.suffix.lower()
+    ext = ".csv" if path.name.lower().endswith(".csv.gz") else path.suffix.lower()
     if ext not in READ_EXTENSIONS:
         shown = ext or "(none)"
-        raise _fail(source, f"unknown extension '{shown}'; use .csv, .parquet or .mat")
+        raise _fail(source, f"unknown extension '{shown}'; use .csv (also gzipped, .csv.gz), .parquet or .mat")
     if mat_columns and ext != ".mat":
         raise _fail(source, "a .mat column mapping (mat_columns) applies to .mat files only", parameter="mat_columns")
     _stat_file(path, source)

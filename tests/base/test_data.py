@@ -735,3 +735,22 @@ def test_million_identical_rows_read_fast(tmp_path):
     assert rec.sample_rate_Hz == pytest.approx(1000.0, rel=1e-12)
     np.testing.assert_array_equal(rec.time_s, t)
     assert elapsed < 5.0, f"reading 10^6 rows took {elapsed:.2f} s"
+
+
+def test_a_gzipped_csv_reads_as_the_csv_it_holds_and_a_broken_one_is_refused(tmp_path):
+    import gzip
+
+    from nanocal.errors import InputError
+    from nanocal.records import read_record
+
+    text = "time_s,voltage_V,position_m\n" + "".join(f"{i / 1000:.3f},{0.01 * (i % 7):.3f},{1e-6 * (i % 5):.6g}\n"
+                                                     for i in range(200))
+    (tmp_path / "r.csv").write_text(text)
+    with gzip.open(tmp_path / "r.csv.gz", "wt") as f:
+        f.write(text)
+    a = read_record(tmp_path / "r.csv", "open")
+    b = read_record(tmp_path / "r.csv.gz", "open")
+    assert a.frame.equals(b.frame) and b.sample_rate_Hz == a.sample_rate_Hz
+    (tmp_path / "bad.csv.gz").write_bytes(b"not gzip at all")
+    with pytest.raises(InputError, match="bad.csv.gz: is not a readable gzip file"):
+        read_record(tmp_path / "bad.csv.gz", "open")
