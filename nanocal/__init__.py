@@ -11,13 +11,17 @@ The Python API (CONTRACT.md, "Python API"): everything the commands do, without 
     pid = nanocal.tune_pid(model, rule="no-overshoot")    # .model, .to_dict()
     ff = nanocal.tune_feedforward(step_records, model)    # .model, .to_dict()
     cal = nanocal.calibrate()                             # the virtual rig, or calibrate(data="DIR")
+    ch = nanocal.chirp_test(chirp_rec, model, f0_Hz=1.0, f1_Hz=250.0, rate_Hz_per_s=10.0)  # .resonances
+    pr = nanocal.prbs_test(prbs_rec, model, order=10, bit_period_s=0.002)                 # .resonances
+    st = nanocal.step(model, target_m=1e-4)              # the simulated rig's closed loop; .metrics, .record
+    rg = nanocal.motion_range(model)                     # stress and actuator limits [m]
+    cc = nanocal.cross_coupling(simulate=True)           # or cross_coupling(records) / (table_7_1=True)
 
-Every result has ``.figures()``: matplotlib Figures (never pyplot; the global backend is left
-alone). Nothing here prints or writes a file. The names are imported on first use, so that
+Every result has ``.to_dict()`` (the command's ``--json`` keys, but for the files the command
+writes and its report) and ``.figures()``: matplotlib Figures (never pyplot; the global backend is
+left alone). Nothing here prints or writes a file. The names are imported on first use, so that
 ``import nanocal`` (and ``nanocal --help``) stays fast.
 """
-
-from __future__ import annotations
 
 __version__ = "0.3.0"
 
@@ -38,6 +42,11 @@ _API = {
     "tune_pid": ("nanocal.analysis.pid", "tune_pid"),
     "tune_feedforward": ("nanocal.analysis.feedforward", "tune_feedforward"),
     "calibrate": ("nanocal.workflows.calibrate", "calibrate"),
+    "chirp_test": ("nanocal.analysis.frequency", "chirp_test"),
+    "prbs_test": ("nanocal.analysis.frequency", "prbs_test"),
+    "step": ("nanocal.workflows.rig", "step"),
+    "motion_range": ("nanocal.analysis.ranges", "motion_range"),
+    "cross_coupling": ("nanocal.workflows.coupling", "cross_coupling"),
     "fit_percent": ("nanocal.analysis.metrics", "fit_percent"),
     "InputError": ("nanocal.errors", "InputError"),
     "Failure": ("nanocal.errors", "Failure"),
@@ -60,4 +69,5 @@ def __getattr__(name: str):
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_API))
+    """The public API and the package's dunder names (not the submodules imported on the way)."""
+    return sorted({n for n in globals() if n.startswith("__") and n.endswith("__")} | set(_API))

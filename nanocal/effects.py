@@ -16,18 +16,28 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from nanocal.force_terms import TERM_NAMES
+
+__all__ = ["ParamSpec", "EffectSpec", "CATALOGUE", "EFFECT_NAMES", "validate_effect"]
+
 
 @dataclass(frozen=True)
 class ParamSpec:
+    """One parameter of an effect: its name, unit and allowed bounds."""
+
     name: str
     description: str
     lower: float  # exclusive lower bound unless lower_inclusive
     upper: float
     lower_inclusive: bool = False
+    #: a text parameter: one of these names (bounds unused), e.g. force_term's term
+    choices: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
 class EffectSpec:
+    """An effect of the catalogue: its name, its parameters (ParamSpec), whether it may repeat."""
+
     name: str
     description: str
     params: tuple[ParamSpec, ...]
@@ -96,6 +106,18 @@ CATALOGUE: dict[str, EffectSpec] = {
             (ParamSpec("limit_A", "current limit [A]", 0.0, 1e4),),
         ),
         EffectSpec(
+            "force_term",
+            "a force coefficient * term(x, v) from the force-term library (nanocal.force_terms), on the side of "
+            "the spring and the damping: m x'' = F - c x' - F_spring(x) - ... - coefficient * term(x, v)",
+            (
+                ParamSpec("term", "the library term: " + ", ".join(TERM_NAMES), 0.0, 0.0, choices=TERM_NAMES),
+                ParamSpec("coefficient", "its coefficient [N per m^a (m/s)^b of the term; the model's force unit on "
+                          "a generic system]; a damping term has a positive one, a force towards +x a negative one",
+                          -1e30, 1e30),
+            ),
+            repeatable=True,
+        ),
+        EffectSpec(
             "linear_mismatch",
             "the structure is right but the true m, c, k differ from the model's linear part",
             (
@@ -110,7 +132,7 @@ CATALOGUE: dict[str, EffectSpec] = {
 EFFECT_NAMES: tuple[str, ...] = tuple(CATALOGUE)
 
 
-def validate_effect(name: object, params: object, where: str) -> dict[str, float]:
+def validate_effect(name: object, params: object, where: str) -> dict[str, float | str]:
     """Check one effect entry; return its parameters as floats.
 
     Raises ValueError with a message that names `where` (e.g. "effects[2]") and the problem.
@@ -140,6 +162,11 @@ def validate_effect(name: object, params: object, where: str) -> dict[str, float
         if p.name not in params:
             raise ValueError(f"{where}: effect {name!r} is missing parameter {p.name!r} ({p.description})")
         value = params[p.name]
+        if p.choices:
+            if value not in p.choices:
+                raise ValueError(f"{where}: {name}.{p.name} must be one of {', '.join(p.choices)}, got {value!r}")
+            out[p.name] = value
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{where}: {name}.{p.name} must be a number, got {value!r}")
         value = float(value)

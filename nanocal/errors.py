@@ -10,8 +10,12 @@ name on the command line, so a notebook reads "amplitude_V must be > 0 V" and a 
 option they typed.
 """
 
+__all__ = ["NanocalError", "InputError", "Failure"]
+
 
 class NanocalError(Exception):
+    """The base of nanocal's errors (InputError: bad input; Failure: a computation that failed)."""
+
     exit_code = 1
 
 

@@ -22,6 +22,9 @@ from typing import Any, Iterable
 
 from nanocal.errors import InputError
 
+__all__ = ["PACKAGES", "owner_tag", "owner_alive", "OWNER_FILE", "remove_stale", "atomic_write_bytes", "displayable",
+           "atomic_write_text", "to_jsonable", "sha256_file", "package_versions"]
+
 # Packages whose versions every run.json records.
 PACKAGES = ("numpy", "scipy", "control", "numba", "pandas", "matplotlib", "typer")
 

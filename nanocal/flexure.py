@@ -26,6 +26,13 @@ from scipy.optimize import brentq
 from nanocal.errors import InputError
 from nanocal.model import THEORETICAL_LAW, Flexure, ForceLaw, LawSide, StageModel
 
+__all__ = ["CONTINUOUS_FORCE_N", "PEAK_FORCE_N", "THESIS_PRINTED_STRESS_RANGE_M", "LAW_NAMES", "elastic_force",
+           "stiffness", "max_stress", "stress_limited_range", "MechanicalRange", "mechanical_range",
+           "actuator_range", "range_report", "ENCODER_TABLE_AMPLITUDES_M", "DuffingCoefficients",
+           "duffing_coefficients", "duffing_amplitudes", "duffing_fold_points", "encoder_frequency_limit",
+           "xyz_actuation_force_normalised", "cross_coupling_force_normalised", "cross_coupling_force",
+           "load_table_7_1"]
+
 # Table 2.1 (LA30-48-000A voice coil)
 CONTINUOUS_FORCE_N = 133.8
 PEAK_FORCE_N = 445.0
@@ -135,6 +142,8 @@ def stress_limited_range(flexure: Flexure) -> float:
 
 @dataclass(frozen=True)
 class MechanicalRange:
+    """The stress-limited range of the CBPM beams (eq. 3.14) and the safe range after the safety factor [m]."""
+
     stress_limit_m: float  # X_S where eq. 3.14 reaches the yield strength
     safe_range_m: float  # stress_limit_m * (1 - safety_factor)
     safety_factor: float
@@ -223,6 +232,8 @@ ENCODER_TABLE_AMPLITUDES_M = (1e-6, 10e-6, 33e-6, 67e-6, 100e-6, 1e-3)
 
 
 class DuffingCoefficients(NamedTuple):
+    """The Duffing oscillator of eq. 3.21 per unit mass: x'' + zeta x' + alpha x + beta x^3 = gamma F."""
+
     zeta: float  # c/m [1/s]
     alpha: float  # linear stiffness / m [1/s^2]
     beta: float  # cubic stiffness / m [1/(m^2 s^2)]

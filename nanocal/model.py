@@ -26,12 +26,21 @@ from typing import Any
 from nanocal.effects import validate_effect
 from nanocal.errors import InputError
 
+__all__ = ["FORMAT_VERSION", "SPRINGS", "Linear", "Flexure", "LawSide", "ForceLaw", "THEORETICAL_LAW", "Rig",
+           "Controller", "CONTROLLER_CHOICES", "Effect", "ProvenanceStep", "StageModel", "MAGNITUDE_RANGE",
+           "MAX_RAD_PER_SAMPLE", "from_dict", "without_provenance_times", "validate", "loads", "load",
+           "default_model", "load_or_default"]
+
 FORMAT_VERSION = 1
 SPRINGS = ("law", "linear")
 
 
 @dataclass(frozen=True)
 class Linear:
+    """The second-order model of eq. 3.2/3.3 and the actuator chain: mass m [kg], damping c
+    [N s/m], stiffness k [N/m], the voice coil's force constant kf [N/A] and the amplifier's
+    gain kd [A/V] (force per volt at the amplifier input kf kd [N/V])."""
+
     mass_kg: float
     damping_Ns_per_m: float
     stiffness_N_per_m: float
@@ -48,12 +57,25 @@ class Linear:
         return math.sqrt(self.stiffness_N_per_m / self.mass_kg)  # eq. 3.4
 
     @property
+    def characteristic_rate_rad_s(self) -> float:
+        """The stage's own time scale [rad/s]: sqrt(k/m) (eq. 3.4), or c/m without a spring (k = 0)."""
+        if self.stiffness_N_per_m > 0:
+            return self.natural_frequency_rad_s
+        return self.damping_Ns_per_m / self.mass_kg
+
+    @property
     def damping_ratio(self) -> float:
+        """c / (2 sqrt(k m)); infinite without a spring (k = 0: a drive on a rail)."""
+        if self.stiffness_N_per_m <= 0:
+            return math.inf
         return self.damping_Ns_per_m / (2.0 * math.sqrt(self.stiffness_N_per_m * self.mass_kg))
 
 
 @dataclass(frozen=True)
 class Flexure:
+    """The flexure's material and geometry (Appendix A): Young's modulus and yield strength [Pa],
+    the CBPM sheets and the XYZ stage's beams [m], and the safety factor of the range (sec. 3.2.4)."""
+
     youngs_modulus_Pa: float
     yield_strength_Pa: float
     cbpm_sheet_width_m: float  # U
@@ -104,12 +126,17 @@ class Flexure:
 
 @dataclass(frozen=True)
 class LawSide:
+    """The correction factors of eq. 5.3 for one direction: errorL [N/m] (added to the linear
+    stiffness) and errorN [-] (scale of the cubic term)."""
+
     errorL_N_per_m: float
     errorN: float
 
 
 @dataclass(frozen=True)
 class ForceLaw:
+    """The elastic force law of eq. 5.3: a LawSide for x >= 0 (``positive``) and for x < 0."""
+
     positive: LawSide
     negative: LawSide
 
@@ -129,6 +156,10 @@ THEORETICAL_LAW = ForceLaw(LawSide(0.0, 2.88), LawSide(0.0, 2.88))  # eq. 3.18
 
 @dataclass(frozen=True)
 class Rig:
+    """The instruments between the controller and the stage: the sampling rate [Hz], the DAC (bits,
+    range ±V), the amplifier's current limit [A] and input noise [V rms], the encoder's resolution
+    [m] and the speed [m/s] beyond which it loses counts."""
+
     sample_rate_Hz: float
     dac_bits: int
     dac_range_V: float  # output spans +-dac_range_V
@@ -177,6 +208,10 @@ _CONTROLLER_OPTIONAL = {f.name: f.default for f in dataclasses.fields(Controller
 
 @dataclass(frozen=True)
 class Effect:
+    """One extra piece of physics of a model, from the CONTRACT's vocabulary (nanocal.effects.CATALOGUE):
+    its ``name`` ("cubic_stiffness", "resonance", "time_delay", ...) and ``params`` in SI units
+    (e.g. {"frequency_hz": 107.0, "damping_ratio": 0.02, "weight": 0.05}); what ``diagnose`` adds."""
+
     name: str
     params: dict[str, float]
 
@@ -211,6 +246,13 @@ _MADE_BY = {"identify": "identified", "tune-feedforward": "tuned", "diagnose": "
 
 @dataclass(frozen=True)
 class StageModel:
+    """The model of a stage, shared by the simulator, the controller, identification, tuning and
+    diagnosis (module docstring): ``linear`` (m, c, k, kf, kd), ``flexure``, ``force_law``
+    (eq. 5.3), ``spring`` ("law" or "linear": the plant's elastic force), ``rig``, ``controller``
+    (Fig. 4.5), ``effects`` and ``provenance``. All values SI. Immutable: ``replace``,
+    ``with_linear``, ``with_controller``, ``with_effects``, ... return new models; ``save(path)``
+    writes the TOML file that nanocal.model.load (``nanocal.load_model``) reads back equal."""
+
     name: str
     linear: Linear
     flexure: Flexure
@@ -343,7 +385,7 @@ class StageModel:
 _SECTION_CLASSES = {"linear": Linear, "flexure": Flexure, "rig": Rig}
 _INT_FIELDS = {"dac_bits"}
 # fields that must be strictly positive; the rest must be >= 0
-_NONNEGATIVE = {"damping_Ns_per_m", "amplifier_noise_V_rms", "safety_factor"}
+_NONNEGATIVE = {"damping_Ns_per_m", "stiffness_N_per_m", "amplifier_noise_V_rms", "safety_factor"}  # k = 0: no spring
 #: magnitudes (SI) a model's numbers may have: far beyond any stage or benchmark system, and far from
 #: where products and quotients of a few of them overflow or underflow (mass_kg = 1e-300 passed the
 #: sign checks and then crashed the compiled kernels)

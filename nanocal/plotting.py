@@ -6,7 +6,13 @@ A notebook shows such a figure by evaluating it; ``fig.savefig`` writes it on an
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["FIGURE_DPI", "FigureItem", "new_figure", "length_unit", "magnitude_db", "bode_axes", "legend",
+           "close_figure"]
 
 FIGURE_DPI = 110
 
@@ -18,7 +24,7 @@ class FigureItem:
     name: str
     title: str
     caption: str
-    figure: Any  # matplotlib.figure.Figure
+    figure: Figure
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, **kw: Any):

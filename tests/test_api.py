@@ -63,6 +63,9 @@ def test_the_readme_example_runs_and_matches_the_cli(tmp_path):
     assert p.returncode == 0, p.stderr
     cli = json.loads(p.stdout)
     assert set(api) <= set(cli) and {"transfer_function", "physical", "fit_percent", "uncertainty"} <= set(api)
+    # the command adds the files it wrote and its report; the library has no placeholders for them
+    assert set(cli) - set(api) == {"model_file", "report", "reading"} and cli["model_file"] and cli["report"]
+    assert [k for k in cli if k in api] == list(api)  # in the library's order
     a, c = _numbers({k: api[k] for k in ("transfer_function", "physical", "fit_percent", "uncertainty")}), \
         _numbers({k: cli[k] for k in ("transfer_function", "physical", "fit_percent", "uncertainty")})
     assert a.keys() == c.keys()
@@ -123,3 +126,213 @@ def test_library_errors_name_the_parameter_and_the_cli_the_option(tmp_path):
     assert "ultimate_gain" in str(exc.value) and "--" not in str(exc.value)
     p = run_cli(["tune-pid", "--ultimate-gain", "1"], tmp_path)
     assert p.returncode == 2 and "--ultimate-gain and --ultimate-period go together" in p.stderr
+
+
+
+# ---- the rest of the commands as library calls (issue 23) ------------------------------------------------
+
+
+def _same_json(obj):
+    """obj as the CLI's --json gives it (to_jsonable, then through JSON)."""
+    from nanocal.fileio import to_jsonable
+
+    return json.loads(json.dumps(to_jsonable(obj)))
+
+
+def _assert_like_cli(result, cli: dict, command_keys: set[str], wording_differs=("warnings",)) -> dict:
+    """result.to_dict() holds the command's JSON but for ``command_keys`` (the files it wrote, its
+    report, ...), the same values (numbers equal) in the command's order."""
+    api = _same_json(result.to_dict())
+    assert set(cli) - set(api) == set(command_keys), (set(cli) - set(api), set(api) - set(cli))
+    assert set(api) <= set(cli), set(api) - set(cli)
+    assert [k for k in cli if k in api] == list(api)
+    for key in api:
+        if key in wording_differs:
+            continue
+        assert api[key] == cli[key], (key, api[key], cli[key])
+    a, c = _numbers({k: api[k] for k in api if k not in wording_differs}), \
+        _numbers({k: cli[k] for k in api if k not in wording_differs})
+    assert a == c and a, "no number to compare"
+    return api
+
+
+def _cli_json(args, cwd) -> dict:
+    p = run_cli([*args, "--json", "--no-report"], cwd)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def test_step_is_the_step_command(tmp_path):
+    import nanocal
+
+    st = nanocal.step(target_m=2e-4, rise_s=0.05, duration_s=0.6, seed=3)
+    cli = _cli_json(["step", "--target", "0.0002", "--rise", "0.05", "--duration", "0.6", "--seed", "3"], tmp_path)
+    api = _assert_like_cli(st, cli, {"data_file", "report"})
+    assert {"target_m", "max_transient_error_m", "max_transient_error_percent", "steady_state_error_m",
+            "noise_std_m", "controller"} <= set(api)
+    assert st.metrics["target_m"] == 2e-4 and st.record.kind == "closed"
+    assert [f.name for f in st.figures()] == ["step"]
+    # a controller changed in the model is the one that runs the step
+    slow = nanocal.step(nanocal.default_model().with_controller(kp=0.5 * nanocal.default_model().controller.kp),
+                        target_m=2e-4, rise_s=0.05, duration_s=0.6, seed=3)
+    assert slow.to_dict()["controller"]["kp"] == pytest.approx(0.5 * api["controller"]["kp"])
+    with pytest.raises(nanocal.InputError, match="^law must be one of model, theoretical"):
+        nanocal.step(target_m=1e-4, law="tuned")
+
+
+def test_motion_range_is_the_range_command(tmp_path):
+    import nanocal
+
+    for law in ("model", "theoretical"):
+        rg = nanocal.motion_range(law=law)
+        cli = _cli_json(["range", "--law", law], tmp_path)
+        api = _assert_like_cli(rg, cli, {"report"})
+        assert api["actuator_range_m"]["peak"]["negative"] < 0 < api["actuator_range_m"]["peak"]["positive"]
+    assert rg.safe_range_m < rg.mechanical_range_m
+    assert [f.name for f in rg.figures()] == ["force_law", "stress", "encoder_limit", "cross_coupling", "duffing"]
+    with pytest.raises(nanocal.InputError, match="^law must be one of"):
+        nanocal.motion_range(law="tuned")
+
+
+def test_chirp_and_prbs_tests_on_records_are_the_commands(tmp_path):
+    import nanocal
+
+    sweep = ["--f0", "1", "--f1", "200", "--rate", "25"]
+    for made in (["chirp-test", *sweep, "--out", "open.csv"], ["chirp-test", *sweep, "--closed-loop", "--out", "closed.csv"],
+                 ["simulate", "--signal", "prbs", "--amplitude", "0.05", "--seed", "2", "--out", "prbs.csv"]):
+        assert run_cli([*made, "--no-report"], tmp_path).returncode == 0
+    chirp_keys = {"seed", "data_file", "frf_file", "simulated", "observer_force", "reading", "report", "warnings"}
+    for name, loop in (("open.csv", "open"), ("closed.csv", "closed")):
+        rec = nanocal.read_record(tmp_path / name)
+        ch = nanocal.chirp_test(rec, f0_Hz=1.0, f1_Hz=200.0, rate_Hz_per_s=25.0)
+        cli = _cli_json(["chirp-test", "--measured", name, *sweep], tmp_path)
+        api = _assert_like_cli(ch, cli, chirp_keys | ({"plant_frf_file"} if loop == "closed" else set()))
+        assert api["loop"] == loop and api["resonances_hz"]
+        assert [f.name for f in ch.figures()] == ["time_response", "frf"] + (["plant_frf"] if loop == "closed" else [])
+    pr = nanocal.prbs_test(nanocal.read_record(tmp_path / "prbs.csv"))
+    cli = _cli_json(["prbs-test", "--measured", "prbs.csv"], tmp_path)
+    api = _assert_like_cli(pr, cli, {"periods", "seed", "data_file", "simulated", "frf_file", "reading", "report",
+                                     "warnings"})
+    assert api["resonances_hz"] and [f.name for f in pr.figures()] == ["time_response", "frf"]
+    with pytest.raises(nanocal.InputError, match="closed-loop record"):
+        nanocal.prbs_test(nanocal.read_record(tmp_path / "closed.csv"))
+    with pytest.raises(nanocal.InputError, match="^f1_Hz = 900 Hz is above the Nyquist"):
+        nanocal.chirp_test(nanocal.read_record(tmp_path / "open.csv"), f0_Hz=1.0, f1_Hz=900.0)
+
+
+def test_cross_coupling_is_the_cross_coupling_command(tmp_path):
+    import nanocal
+
+    grid = dict(x_targets_m=[2e-4, -2e-4], y_values_m=[0.0, 1e-3, 2e-3], duration_s=1.0, seed=4)
+    cc = nanocal.cross_coupling(simulate=True, coupling_scale=0.7, **grid)
+    cli = _cli_json(["cross-coupling", "--simulate", "--coupling-scale", "0.7", "--x-targets", "0.0002,-0.0002",
+                     "--y-values", "0,0.001,0.002", "--duration", "1", "--seed", "4"], tmp_path)
+    api = _assert_like_cli(cc, cli, {"reading", "report", "warnings"})
+    assert api["mode"] == "simulated" and len(api["lines"]) == 2 and api["simulated_coupling_scale"] == 0.7
+    assert [f.name for f in cc.figures()] == ["cross_coupling"]
+    # the same records, written and analysed as measured ones
+    names = []
+    for x, y, rec in cc.simulated:
+        names.append(f"x{x * 1e3:+g}_y{y * 1e3:g}.csv")
+        nanocal.write_record(tmp_path / names[-1], rec)
+    measured = nanocal.cross_coupling([nanocal.read_record(tmp_path / n) for n in names])
+    cli = _cli_json(["cross-coupling", *names], tmp_path)
+    api = _assert_like_cli(measured, cli, {"reading", "report", "warnings"})
+    assert api["mode"] == "records" and api["lines"] == _same_json(cc.to_dict())["lines"]
+    table = nanocal.cross_coupling(table_7_1=True)
+    _assert_like_cli(table, _cli_json(["cross-coupling", "--table-7-1"], tmp_path), {"reading", "report", "warnings"})
+    with pytest.raises(nanocal.InputError, match="exactly one"):
+        nanocal.cross_coupling(simulate=True, table_7_1=True)
+    with pytest.raises(nanocal.InputError, match="^coupling_scale must be >= 0"):
+        nanocal.cross_coupling(simulate=True, coupling_scale=-1.0)
+
+
+#: keys only a command knows: the files it wrote and its report folder
+COMMAND_PLACEHOLDERS = {"model_file", "report", "data_file", "frf_file", "plant_frf_file", "mat_file"}
+
+
+def test_library_results_hold_no_command_placeholders():
+    """to_dict() of the library's results has no model_file/report (None until a command fills them)."""
+    import nanocal
+
+    model = nanocal.default_model()
+    u = nanocal.signals.prbs(10, 0.002, 0.05, model.rig.sample_rate_Hz, periods=3, seed=1).signal
+    rec = nanocal.simulate(model, u, seed=1)
+    steps = [nanocal.step(model, target_m=t, duration_s=1.5, seed=i).record
+             for i, t in enumerate((1e-4, 5e-4, -1e-4, -5e-4))]
+    results = {
+        "identify": nanocal.identify(rec, model=model),
+        "tune_pid": nanocal.tune_pid(model, rule="no-overshoot"),
+        "tune_feedforward": nanocal.tune_feedforward(steps, model),
+        "prbs_test": nanocal.prbs_test(rec, model),
+        "chirp_test": nanocal.chirp_test(rec, model, f0_Hz=1.0, f1_Hz=200.0, rate_Hz_per_s=10.0),
+        "step": nanocal.step(model, target_m=1e-4, duration_s=0.5),
+        "motion_range": nanocal.motion_range(model),
+        "cross_coupling": nanocal.cross_coupling(table_7_1=True),
+    }
+    for name, result in results.items():
+        d = result.to_dict()
+        assert not COMMAND_PLACEHOLDERS & set(d), (name, COMMAND_PLACEHOLDERS & set(d))
+        assert all(f.figure.__class__.__name__ == "Figure" for f in result.figures()), name
+
+
+def test_dir_of_nanocal_lists_the_api_only():
+    code = ("import nanocal; before = dir(nanocal); nanocal.identify; nanocal.step; import nanocal.model; "
+            "print(sorted(before) == sorted(dir(nanocal))); "
+            "print(sorted(n for n in dir(nanocal) if not (n.startswith('__') and n.endswith('__'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    import nanocal
+
+    public = eval(out[1])
+    assert out[0] == "True"  # names imported on first use, and submodules, do not show up
+    assert public == sorted(nanocal.__all__[1:]) and "annotations" not in public
+    assert set(public) == {"read_record", "record_from_arrays", "write_record", "Record", "default_model",
+                           "load_model", "StageModel", "Effect", "identify", "simulate", "diagnose", "compare",
+                           "tune_pid", "tune_feedforward", "calibrate", "fit_percent", "chirp_test", "prbs_test",
+                           "step", "motion_range", "cross_coupling", "InputError", "Failure", "NanocalError"}
+    for name in public:
+        assert getattr(nanocal, name) is not None, name
+
+
+def _public_modules() -> list[str]:
+    import pkgutil
+
+    import nanocal
+
+    names = ["nanocal"]
+    for info in pkgutil.walk_packages(nanocal.__path__, "nanocal."):
+        if not any(part.startswith("_") for part in info.name.split(".")[1:]):
+            names.append(info.name)
+    return names
+
+
+@pytest.mark.parametrize("module", _public_modules())
+def test_every_public_module_defines_all_and_its_names_exist(module):
+    import importlib
+
+    mod = importlib.import_module(module)
+    assert "__all__" in vars(mod), f"{module} has no __all__"
+    names = list(mod.__all__)
+    assert all(isinstance(n, str) for n in names) and len(set(names)) == len(names), module
+    missing = [n for n in names if not hasattr(mod, n)]
+    assert not missing, f"{module}.__all__ names what it does not define: {missing}"
+
+
+def test_public_classes_and_results_have_docstrings_and_typed_fields():
+    import dataclasses
+    import inspect
+
+    import nanocal
+    from nanocal import model
+    from nanocal.analysis import coupling, feedforward, frequency, identify, pid, ranges
+    from nanocal.workflows import calibrate, rig
+
+    for name in ("StageModel", "Effect", "Record", "InputError", "Failure", "NanocalError"):
+        assert inspect.getdoc(getattr(nanocal, name)), name
+    for cls in (model.StageModel, model.Effect, model.Linear, model.Flexure, model.ForceLaw, model.LawSide, model.Rig, model.Controller,
+                identify.IdentifyResult, pid.PidResult, feedforward.FeedforwardResult, frequency.ChirpResult,
+                frequency.PrbsResult, rig.StepTest, rig.OpenLoopRun, ranges.RangeResult, coupling.CouplingResult,
+                calibrate.Calibration):
+        assert cls.__doc__ and not cls.__doc__.startswith(cls.__name__ + "("), cls  # not the dataclass default
+        hints = {f.name: f.type for f in dataclasses.fields(cls)}
+        assert not [k for k, t in hints.items() if t in ("Any", "object", "object | None")], (cls, hints)

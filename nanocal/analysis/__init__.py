@@ -1,1 +1,3 @@
 """Analysis layer: identification, diagnosis, tuning, frequency estimators, metrics."""
+
+__all__ = []

@@ -36,6 +36,7 @@ physics into ``nanocal.sim.plant``'s compile step, and its candidate there.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -49,6 +50,12 @@ from nanocal.model import Effect, StageModel
 from nanocal.plotting import FigureItem, new_figure
 from nanocal.progress import Progress, notify, part
 from nanocal.sim.discretise import INTERSAMPLE
+
+__all__ = ["DiagnoseResult", "diagnose", "check_options", "check_record", "responds", "model_fit_percent",
+           "fit_percent", "simulate", "Segment", "segments_from_records", "held_out_mask", "runs_of", "NoiseModel",
+           "sandwich_covariance", "Evidence", "gather_evidence", "Candidate", "CandidateFit", "missing_candidates",
+           "CANDIDATES", "LINEAR", "HELD_OUT_BLOCKS", "N_BLOCKS", "TRAIN_FRACTION", "READY", "term_candidates",
+           "remaining", "equation_error_base"]
 
 READY = True  # nanocal bench measures the diagnosis when it is ready
 N_BLOCKS = 10
@@ -65,6 +72,7 @@ MAIN_MODE_BAND = math.log(1.2)  # residual peaks within a factor 1.2 of the main
 MAX_ERROR_N = 100.0  # the cubic candidate's range: 35 times the theory's 2.88
 MAX_DUFFING = 100.0  # ... on other systems: k3 up to 100 times what doubles the stiffness at the rms position
 MAX_SUBSTEP_GROWTH = 16  # a candidate needing this many times the substeps of a fit's start is not simulated
+MAX_SUBSTEPS = 4096  # ... nor one that needs more RK4 substeps per sample than this
 
 
 # ---- data --------------------------------------------------------------------------------------
@@ -145,7 +153,7 @@ def _state_span(model: StageModel, seg: Segment) -> int:
     """Samples over which an initial state's response is followed (it has decayed after them)."""
     lin = model.linear
     decay_s = 2.0 * lin.mass_kg / max(lin.damping_Ns_per_m, 1e-300)
-    periods_s = 20.0 * 2 * math.pi / lin.natural_frequency_rad_s
+    periods_s = 20.0 * 2 * math.pi / max(lin.characteristic_rate_rad_s, 1e-300)
     return int(min(seg.y.size, max(200, math.ceil(max(STATE_DECAY_TIMES * decay_s, periods_s) * seg.fs))))
 
 
@@ -170,7 +178,7 @@ def _state_response(model: StageModel, seg: Segment, s0: np.ndarray, intersample
     span = _state_span(model, seg)
     scale = float(np.std(seg.y)) or 1.0
     dx = 1e-4 * scale
-    perturb = [(0, dx), (1, dx * model.linear.natural_frequency_rad_s)]
+    perturb = [(0, dx), (1, dx * model.linear.characteristic_rate_rad_s)]
     if plant.p[P_TAU] > 0.0:  # the coil current is a state (actuator_lag)
         perturb.append((2, 1e-4 * (float(np.max(np.abs(seg.u))) * plant.p[P_KD] or 1.0)))
     pieces = [(seg.u, s0)]
@@ -189,7 +197,7 @@ class _StartState:
     """How a record is simulated: from rest (``start`` None), or from an initial state estimated for each
     model: a start from the data refined by least squares on the linearised response (MATLAB compare's
     estimated initial state). ``test`` decided, with the model as given, whether the record is at rest;
-    ``estimate`` estimates the state whatever the test says (``nanocal compare --initial-state estimate``)."""
+    ``estimate`` estimates the state whatever the test says (compare's estimated initial state)."""
 
     def __init__(self, model: StageModel, seg: Segment, intersample: str, *, estimate: bool = False):
         from nanocal.analysis.metrics import rest_test
@@ -201,6 +209,12 @@ class _StartState:
         lin = model.linear  # the residual's correlation: 10 decay times 2m/c, 25 samples to a tenth of the record
         lags = 10 * 2.0 * lin.mass_kg / max(lin.damping_Ns_per_m, 1e-300) * seg.fs
         self.test = rest_test(seg.y - y_rest, full, max_lag=int(min(max(25, math.ceil(lags)), max(seg.y.size // 10, 1))))
+        #: without a spring an initial position or velocity never decays: any drift of a model that lacks a force
+        #: would pass for one, so such a record is taken to start where its position starts, at rest (no test)
+        self.no_spring = _plant_stiffness(model) <= 0
+        if self.no_spring and not estimate:
+            self.test = dataclasses.replace(self.test, estimated=False, coefficients=np.zeros_like(self.test.coefficients),
+                                            free_response=np.zeros_like(self.test.free_response))
         self.start = None
         self.estimated = bool(estimate or self.test.estimated)
         if self.estimated:  # the state the test estimated (the response linearised about rest)
@@ -236,6 +250,8 @@ class _StartState:
         out = {"state": "estimated" if self.estimated else "rest", "position_m": x[0], "velocity_mps": x[1]}
         if state is not None and current:
             out["coil_current_A"] = float(state[2])
+        if self.no_spring and not self.estimated:
+            return {**out, "test": "not made: without a spring the initial position's response never decays"}
         return {**out, **self.test.summary()}
 
 
@@ -364,7 +380,7 @@ def _residual_peaks(model: StageModel, f: np.ndarray, pe: np.ndarray, pu: np.nda
         idx, prop = signal.find_peaks(db_s, prominence=6.0)
         order = np.argsort(-prop["prominences"])
         # a peak at the main mode is that mode's own mismatch (m, c, k), not a second mode
-        f_main = model.linear.natural_frequency_rad_s / (2 * math.pi)
+        f_main = model.linear.characteristic_rate_rad_s / (2 * math.pi)
         peaks = [float(f[idx[i]]) for i in order if abs(math.log(f[idx[i]] / f_main)) > MAIN_MODE_BAND][:5]
     return peaks, (f_lo, f_hi)
 
@@ -465,6 +481,22 @@ class Candidate:
     read_back: Callable[[StageModel], dict] | None = None
     # (params, uncertainty, model) -> the same with the other form of the vocabulary added
     other_form: Callable[[dict, dict, StageModel], tuple[dict, dict]] | None = None
+    # what tells two candidates of one effect apart (force_term: the term); "" for the effect's one candidate
+    variant: str = ""
+    # the physical reading of what the candidate found (force_term: the term's meaning)
+    meaning: str = ""
+    # a force of this shape (x, v) -> f on the spring's side, linear in one coefficient, and that coefficient
+    # back to the internal parameter (model, value) -> z[own_from]: the equation-error start (None: not a
+    # force shape, e.g. a delay)
+    shape: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    from_value: Callable[[StageModel, float], float] | None = None
+    # a force of the position and velocity alone, which a term of the force-term library could be instead
+    state_force: bool = False
+
+    @property
+    def key(self) -> str:
+        """The candidate's name in the iterations' records ("force_term v^3"; else the effect's name)."""
+        return f"{self.name} {self.variant}" if self.variant else self.name
 
     @property
     def repeatable(self) -> bool:
@@ -551,7 +583,8 @@ def _candidate(name: str):
 
 
 def _make_candidates(generic: bool, ev: Evidence | None = None) -> list[Candidate]:
-    return [make(generic, ev) for make in CANDIDATES.values()]
+    """The catalogue's candidates, in screening order (the force-term library is a stage of its own)."""
+    return [make(generic, ev) for name, make in CANDIDATES.items() if name not in CATALOGUE_STAGE_SKIPS]
 
 
 LINEAR = "linear_mismatch"  # the simplest explanation: m, c and k re-fitted, nothing added
@@ -643,9 +676,11 @@ def _coulomb_friction(generic: bool, ev: Evidence | None) -> Candidate:
         return (f"the residual force follows the velocity's sign (mean {ev.by_velocity['mean_residual_force_positive_v_N']:+.3g} N "
                 f"for v > 0, {ev.by_velocity['mean_residual_force_negative_v_N']:+.3g} N for v < 0)")
 
-    return _simple("coulomb_friction", "force_N", lambda b, z: z * z,
+    cand = _simple("coulomb_friction", "force_N", lambda b, z: z * z,
                    lambda ev, m: [math.sqrt(max(_friction_guess(ev), 1e-6))],
                    lambda p, ev: p["force_N"], "the friction force", signature, diff_step=1e-4)
+    return dataclasses.replace(cand, shape=lambda x, v: np.sign(v), from_value=lambda b, f: math.sqrt(max(f, 0.0)),
+                               state_force=True)
 
 
 @_candidate("saturation")
@@ -700,12 +735,17 @@ def _cubic_stiffness(generic: bool, ev: Evidence | None) -> Candidate:
         g = fx.EI_Nm2 * x**3 / (fx.cubic_denominator_m5 + fx.cubic_x2_coefficient_m3 * x**2)
         return [math.sqrt(max(max(_regression(ev, g), 0.0), 1e-3))]
 
-    return _simple("cubic_stiffness", "errorN", lambda b, z: min(z * z, MAX_ERROR_N), start,
-                   lambda p, ev: p["errorN"], "errorN", _cubic_signature, precondition, other_form=_with_duffing_form)
+    return dataclasses.replace(
+        _simple("cubic_stiffness", "errorN", lambda b, z: min(z * z, MAX_ERROR_N), start, lambda p, ev: p["errorN"],
+                "errorN", _cubic_signature, precondition, other_form=_with_duffing_form), state_force=True)
 
 
 def _duffing(ev: Evidence | None) -> Candidate:
-    unit = ev.k_small / max(ev.rms_x, 1e-300) ** 2 if ev is not None else 1.0
+    if ev is not None:  # what doubles the stiffness at the rms position (no spring: the residual force's scale)
+        k_ref = ev.k_small if ev.k_small > 0 else float(np.sqrt(np.mean(ev.residual_force_N**2))) / max(ev.rms_x, 1e-300)
+        unit = max(k_ref, 1e-300) / max(ev.rms_x, 1e-300) ** 2
+    else:
+        unit = 1.0
 
     def value(base, z):
         return max(-MAX_DUFFING, min(MAX_DUFFING, z)) * unit
@@ -714,8 +754,9 @@ def _duffing(ev: Evidence | None) -> Candidate:
         g = _regression(ev, ev.x**3) / unit
         return [g, 0.1] if abs(g) > 1e-6 else [0.1, -0.1]
 
-    return _simple("cubic_stiffness", "cubic_coefficient", value, starts,
+    cand = _simple("cubic_stiffness", "cubic_coefficient", value, starts,
                    lambda p, ev: abs(p["cubic_coefficient"]), "the cubic coefficient", _cubic_signature)
+    return dataclasses.replace(cand, shape=lambda x, v: x**3, from_value=lambda b, k3: k3 / unit, state_force=True)
 
 
 @_candidate("asymmetric_stiffness")
@@ -739,6 +780,8 @@ def _asymmetric_stiffness(generic: bool, ev: Evidence | None) -> Candidate:
         return [np.array([0, 0, math.log(max(kp, 1e-9) / k), math.log(max(kn, 1e-9) / k)]), np.zeros(4)]
 
     def precondition(ev, m):
+        if _plant_stiffness(m) <= 0:
+            return "cannot decide on asymmetric stiffness: the model has no spring (k = 0)"
         if ev.frac_positive < 0.1 or ev.frac_positive > 0.9:
             return "cannot decide on asymmetric stiffness: the record hardly moves in one of the directions"
         return None
@@ -752,9 +795,250 @@ def _asymmetric_stiffness(generic: bool, ev: Evidence | None) -> Candidate:
     return Candidate("asymmetric_stiffness", 4, build, starts, lambda b, z: dict(build(b, z).effects[-1].params),
                      precondition, 2, lambda p, ev: abs(p["stiffness_positive_N_per_m"] - p["stiffness_negative_N_per_m"]),
                      "k+ - k-",
+                     state_force=True,
                      signature=lambda ev, params: "the residual force against position has different slopes for x > 0 "
                                                   "and x < 0",
                      restart=restart)
+
+
+# ---- the force-term library (what the catalogue does not hold) -------------------------------------
+
+
+def _term_candidate(term: str, ev: Evidence | None) -> Candidate:
+    """coefficient * term(x, v) (nanocal.force_terms) with m, c, k refitted; the coefficient in units of
+    the residual force's rms over the term's rms on the record (so that 1 is a force of the gap's size)."""
+    from nanocal.force_terms import TERMS, coefficient_unit
+
+    spec = TERMS[term]
+    unit = 1.0
+    if ev is not None:
+        g = spec(ev.x, ev.v)
+        g_rms = float(np.sqrt(np.mean(g * g)))
+        f_rms = float(np.sqrt(np.mean(ev.residual_force_N**2)))
+        unit = f_rms / g_rms if g_rms > 0 and f_rms > 0 else 1.0
+
+    def value(base, z):
+        return float(z) * unit
+
+    def starts(ev, m):
+        g = _regression(ev, spec(ev.x, ev.v)) / unit
+        return [g] + ([0.5 * g] if g else [0.1, -0.1])
+
+    def precondition(ev, m):
+        if spec.depends_on_velocity and not np.any(ev.v):
+            return f"cannot decide on the force term {term}: the stage does not move"
+        both = 0.1 <= ev.frac_positive <= 0.9
+        if term == "x|x|" and not both:
+            return ("cannot tell the force terms x^2 and x|x| apart: the record stays on one side of x = 0 "
+                    "(x^2 is tested)")
+        return None
+
+    def signature(ev, params):
+        return (f"the residual force follows {term} (a force {params['coefficient']:.4g} {coefficient_unit(term)} x "
+                f"{term} on the spring's side)")
+
+    def build(base, z):
+        return _with_effect(_lin_build(base, z[:3]), Effect("force_term", {"term": term, "coefficient": value(base, z[3])}))
+
+    return Candidate("force_term", 4, build, lambda ev, m: [np.array([0.0, 0.0, 0.0, z]) for z in starts(ev, m)],
+                     lambda b, z: {"term": term, "coefficient": value(b, float(z[3]))}, precondition, 3,
+                     lambda p, ev: abs(p["coefficient"]), f"the coefficient of {term}", 1e-6, signature,
+                     variant=term, meaning=spec.meaning, shape=spec, from_value=lambda b, c: c / unit, state_force=True)
+
+
+def term_candidates(generic: bool, ev: Evidence | None = None) -> list[Candidate]:
+    """One candidate per term of the force-term library, in the library's order."""
+    from nanocal.force_terms import TERM_NAMES
+
+    return [_term_candidate(t, ev) for t in TERM_NAMES]
+
+
+@_candidate("force_term")
+def _force_term(generic: bool, ev: Evidence | None) -> Candidate:
+    """The library's first term stands for the effect in the registry check; the search screens every
+    term (term_candidates) after the catalogue, while the held-out residual is still structured."""
+    return _term_candidate("1", ev)
+
+
+CATALOGUE_STAGE_SKIPS = ("force_term",)  # tested by their own stage, not with the catalogue
+
+
+# ---- the equation-error start ---------------------------------------------------------------------
+
+#: effect -> (its parameter, its force shape (x, v)) for effects that are one force linear in one parameter
+_FORCE_SHAPES = {
+    "coulomb_friction": ("force_N", lambda x, v: np.sign(v)),
+    "force_term": ("coefficient", None),  # the term's own shape
+    "cubic_stiffness": ("cubic_coefficient", lambda x, v: x**3),
+}
+
+
+def _shape_of(e: Effect):
+    from nanocal.force_terms import TERMS
+
+    key, f = _FORCE_SHAPES[e.name]
+    return key, (TERMS[e.params["term"]] if e.name == "force_term" else f)
+
+
+def equation_error_base(current: StageModel, cand: Candidate, segs: list[Segment]) -> tuple[StageModel, float] | None:
+    """(the current model with m, c, k and its force-shaped effects re-estimated by equation error, the
+    candidate's own coefficient) from the measured motion: kf kd u = m x'' + c x' + k x + sum theta_j f_j(x, v),
+    the acceleration and velocity by central differences, the input held over the two intervals. A start
+    that does not drift: a simulation from rest of an integrating plant (no spring) wanders with every
+    error of its forces, so a fit that starts from the current model may stay in its basin. None when the
+    candidate or an effect of the model is not a force shape (a delay, a lag, a mode, a limit) or the
+    estimate is not physical."""
+    if cand.shape is None or any(e.name not in _FORCE_SHAPES or (e.name == "cubic_stiffness" and
+                                                                 "cubic_coefficient" not in e.params)
+                                 for e in current.effects):
+        return None
+    lin = current.linear
+    spring = _plant_stiffness(current) > 0
+    rows, target = [], []
+    for seg in segs:
+        y, u, T = seg.y, seg.u, 1.0 / seg.fs
+        x, v = y[1:-1], (y[2:] - y[:-2]) / (2 * T)
+        a = (y[2:] - 2 * y[1:-1] + y[:-2]) / T**2
+        cols = [a, v] + ([x] if spring else []) + [_shape_of(e)[1](x, v) for e in current.effects] + [cand.shape(x, v)]
+        rows.append(np.column_stack(cols))
+        target.append(lin.gain_N_per_V * 0.5 * (u[1:-1] + u[:-2]))
+    X, b = np.vstack(rows), np.concatenate(target)
+    scale = np.sqrt(np.mean(X**2, axis=0))
+    if not np.all(scale > 0):
+        return None
+    theta = np.linalg.lstsq(X / scale, b, rcond=None)[0] / scale
+    m, c = float(theta[0]), float(theta[1])
+    k = float(theta[2]) if spring else 0.0
+    i = 3 if spring else 2
+    if not (m > 0 and c >= 0 and k >= 0 and np.all(np.isfinite(theta))):
+        return None
+    effects = []
+    for e, th in zip(current.effects, theta[i:-1]):
+        key = _shape_of(e)[0]
+        if e.name == "coulomb_friction" and th <= 0:
+            return None
+        effects.append(Effect(e.name, {**e.params, key: float(th)}))
+    try:
+        base = current.with_linear(mass_kg=m, damping_Ns_per_m=max(c, 1e-9 * m)).with_effects(effects)
+        if spring:
+            base = base.replace(spring="linear").with_stiffness(k) if current.spring == "linear" else base
+    except ValueError:
+        return None
+    return base, float(theta[-1])
+
+
+# ---- what remains --------------------------------------------------------------------------------
+
+REMAINING_LEVEL = 1e-6  # the held-out residual's structure must be this unlikely under the noise model
+#: force shapes the test for remaining structure looks for (beyond the library: x, v, x^3, sign(v), the input)
+_REMAINING_FEATURES = ("1", "x", "v", "x^2", "x|x|", "x^3", "v|v|", "v^3", "x^2*v", "sign(v)", "input", "input rate")
+
+
+def _feature(name: str, x: np.ndarray, v: np.ndarray, u: np.ndarray, gain: float, fs: float) -> np.ndarray:
+    from nanocal.force_terms import TERMS
+
+    if name in TERMS:
+        return TERMS[name](x, v)
+    if name == "x":
+        return x
+    if name == "v":
+        return v
+    if name == "x^3":
+        return x**3
+    if name == "sign(v)":
+        return np.sign(v)
+    if name == "input":
+        return gain * u
+    return gain * np.diff(u, prepend=u[:1]) * fs  # input rate: a lag or delay of the force
+
+
+def _force_responses(model: StageModel, segs: list[Segment], x_all: np.ndarray, v_all: np.ndarray,
+                     intersample: str) -> np.ndarray:
+    """(samples of all records, features): the model's linear response m q'' + c q' + k q = f(x, v) to each
+    force shape f along the measured trajectory (each record from rest)."""
+    from nanocal.analysis.identify import simulate_tf
+
+    lin = model.linear
+    m, c, k = lin.mass_kg, lin.damping_Ns_per_m, _plant_stiffness(model)
+    cols, i = [], 0
+    for seg in segs:
+        n = seg.y.size
+        x, v = x_all[i: i + n], v_all[i: i + n]
+        i += n
+        rows = [simulate_tf(1.0 / m, c / m, k / m, _feature(f, x, v, seg.u, lin.gain_N_per_V, seg.fs), seg.fs,
+                            intersample) for f in _REMAINING_FEATURES]
+        cols.append(np.column_stack(rows))
+    return np.vstack(cols)
+
+
+def _region(values: np.ndarray, s: np.ndarray) -> tuple[float, float]:
+    """The fifth of ``values`` (by quantiles) where the structured residual ``s`` is largest (rms)."""
+    edges = np.quantile(values, np.linspace(0, 1, 6))
+    best, where = -1.0, (float(edges[0]), float(edges[-1]))
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (values >= lo) & (values <= hi)
+        if sel.any():
+            r = float(np.sqrt(np.mean(s[sel] ** 2)))
+            if r > best:
+                best, where = r, (float(lo), float(hi))
+    return where
+
+
+def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev: Evidence,
+              intersample: str) -> dict:
+    """Does the held-out residual of ``model`` still carry structure beyond the noise model, and where?
+
+    The residual is regressed, on the held-out blocks and through the noise model (an AR model of the
+    training residual, as the criterion), on the model's response to force shapes of x and v (the
+    force-term library, x, v, x^3, sign(v)) and of the input and its rate. It is structured when that
+    regression is significant (F-test, p < REMAINING_LEVEL) and worth a size that matters (MIN_FIT_GAIN
+    points of held-out fit). Where: the band of the structured part's spectrum, the fifths of position
+    and velocity where it is largest, and the force shape that carries most of it."""
+    from scipy import signal, stats
+
+    parts_t, parts_h = _Parts(segs, held_out=False), _Parts(segs, held_out=True)
+    e = [s.y - yh for s, yh in zip(segs, yhat)]
+    noise = NoiseModel.fit(parts_t.take(e), parts_t.slices)
+    X = _force_responses(model, segs, ev.x, ev.v, intersample)
+    held = np.concatenate([s.held_out for s in segs])
+    Xh, eh = X[held], parts_h.take(e)
+    yh_meas = parts_h.take([s.y for s in segs])
+    scale = np.sqrt(np.mean(Xh**2, axis=0))
+    use = scale > 0
+    Xh = Xh[:, use] / scale[use]
+    names = [f for f, u_ in zip(_REMAINING_FEATURES, use) if u_]
+    we = noise.innovations(eh, parts_h.slices)
+    WX = np.column_stack([noise.innovations(Xh[:, j], parts_h.slices) for j in range(Xh.shape[1])])
+    beta, *_ = np.linalg.lstsq(WX, we, rcond=None)
+    rss0, rss1 = float(we @ we), float(np.sum((we - WX @ beta) ** 2))
+    q, n = WX.shape[1], we.size
+    F = ((rss0 - rss1) / q) / max(rss1 / max(n - q, 1), 1e-300)
+    p = float(stats.f.sf(F, q, max(n - q, 1))) if math.isfinite(F) else 0.0
+    struct = Xh @ beta
+    # its size in points of held-out fit: the share of the innovations it explains, of the fit still missing
+    missing = 100.0 - fit_percent(yh_meas, yh_meas - eh)
+    gain = max(missing, 0.0) * (1.0 - math.sqrt(max(rss1, 0.0) / max(rss0, 1e-300)))
+    structured = bool(p < REMAINING_LEVEL and gain > MIN_FIT_GAIN)
+    out = {"structured": structured, "p_value": p, "fit_gain_points": float(gain), "test":
+           f"F-test of the held-out residual on {q} force shapes through the noise model (AR({noise.order}))"}
+    if not structured:
+        out["statement"] = ("nothing missing that these records can show: what force shapes of x, v and the input "
+                            f"could still explain of the held-out residual beyond the noise model is {gain:.3g} points "
+                            f"of fit, under the {MIN_FIT_GAIN:g} that count" + (f" (p = {p:.3g})" if p < REMAINING_LEVEL
+                                                                                 else f" and no more than chance (p = {p:.3g})"))
+        return out
+    f, P = signal.welch(struct, segs[0].fs, nperseg=min(_welch_size(struct.size), struct.size))
+    band = f[P >= 0.1 * P.max()]
+    contrib = np.abs(beta) * np.sqrt(np.mean(Xh**2, axis=0))
+    dominant = names[int(np.argmax(contrib))]
+    xr, vr = _region(ev.x[held], struct), _region(np.abs(ev.v[held]), struct)
+    out.update(band_Hz=[float(band.min()), float(band.max())], position_region=list(xr),
+               speed_region=list(vr), dominant_shape=dominant)
+    out["statement"] = (f"structure remains that nothing named explains: the held-out residual follows force shapes "
+                        f"of x and v beyond the noise model (p = {p:.3g}; worth {gain:.3g} points of fit), mostly like "
+                        f"{dominant}, in {band.min():.3g}-{band.max():.3g} Hz, largest for x in "
+                        f"[{xr[0]:.3g}, {xr[1]:.3g}] and |v| in [{vr[0]:.3g}, {vr[1]:.3g}] (the record's units)")
+    return out
 
 
 def missing_candidates() -> list[str]:
@@ -870,7 +1154,7 @@ class _WindowData:
 
         plant = compile_plant(model)
         n = plant.n_state
-        dv = self.dx * model.linear.natural_frequency_rad_s
+        dv = self.dx * model.linear.characteristic_rate_rad_s
         # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it)
         perturb = [(0, self.dx), (1, dv)]
         pieces = []
@@ -1010,6 +1294,8 @@ def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
             need = required_substeps(compile_plant(m), Ts, u_max, data.intersample)
         except (ValueError, InputError, OverflowError):
             return np.full(data.n, 1e3)
+        if need > MAX_SUBSTEPS:  # a stiffness or rate far beyond what the sample rate resolves
+            return np.full(data.n, 1e3)
         if "n" not in held:
             held["n"] = held["start"] = need
         if need > MAX_SUBSTEP_GROWTH * held["start"]:  # far from any plausible correction, and slow to simulate
@@ -1050,6 +1336,8 @@ class CandidateFit:
     fit_gain: float = float("nan")  # held-out fit % over the current model's [points]
     significance: float | None = None  # contrast / its standard deviation
     linear_change: float = 0.0  # largest relative change of m, c, k against the current model
+    #: the model the candidate was added to when that was not the current one (the equation-error start)
+    base: StageModel | None = None
 
 
 def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
@@ -1060,6 +1348,14 @@ def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarra
     return full.train.take(e), full.held.take(e), sims
 
 
+def _linear_change(base: StageModel, model: StageModel) -> float:
+    """The largest relative change of m, c and the plant's stiffness from base to model."""
+    lin0, lin1 = base.linear, model.linear
+    return float(max(abs(lin1.mass_kg / lin0.mass_kg - 1),
+                     abs(lin1.damping_Ns_per_m / max(lin0.damping_Ns_per_m, 1e-300) - 1),
+                     abs(_plant_stiffness(model) / _plant_stiffness(base) - 1) if _plant_stiffness(base) > 0 else 0.0))
+
+
 def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n_params: int,
            max_nfev: int = 50) -> CandidateFit | None:
     sol = _fit(cand, base, full, [z0], max_nfev, 1e-10)
@@ -1067,9 +1363,7 @@ def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n
         return None
     model = cand.build(base, sol.z)
     e_t, e_h, _ = _evaluate(model, full)
-    lin0, lin1 = base.linear, model.linear
-    change = max(abs(lin1.mass_kg / lin0.mass_kg - 1), abs(lin1.damping_Ns_per_m / max(lin0.damping_Ns_per_m, 1e-300) - 1),
-                 abs(_plant_stiffness(model) / _plant_stiffness(base) - 1))
+    change = _linear_change(base, model)
     return CandidateFit(cand.name, cand, sol.z, cand.report(base, sol.z), model, n_params, e_t, e_h,
                         fit_percent(full.y_train, full.y_train - e_t), fit_percent(full.y_held, full.y_held - e_h), sol,
                         linear_change=float(change))
@@ -1086,6 +1380,8 @@ def _delta_std(values: Callable[[np.ndarray], dict], z: np.ndarray, cov: np.ndar
         grads.append((values(z + dz), h))
     out = {}
     for key, val in base.items():
+        if isinstance(val, str):  # a text parameter (force_term's term) has no spread
+            continue
         g = np.array([(r[key] - val) / h for r, h in grads])
         out[key] = float(math.sqrt(max(g @ cov @ g, 0.0)))
     return out
@@ -1152,7 +1448,7 @@ def _linear_log_ratio(orig: StageModel, cur: StageModel) -> np.ndarray:
     """z of _lin_build that takes orig's linear part to cur's."""
     return np.array([math.log(cur.linear.mass_kg / orig.linear.mass_kg),
                      math.log(max(cur.linear.damping_Ns_per_m, 1e-9) / max(orig.linear.damping_Ns_per_m, 1e-9)),
-                     math.log(_plant_stiffness(cur) / _plant_stiffness(orig))])
+                     math.log(_plant_stiffness(cur) / _plant_stiffness(orig)) if _plant_stiffness(orig) > 0 else 0.0])
 
 
 class _Composite:
@@ -1272,7 +1568,7 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
     score0 = n * math.log(max(float(r0 @ r0), 1e-300) / n)
     screened = []
     for j, cand in enumerate(cands):
-        if any(a.cand.name == cand.name for a in accepted) and not cand.repeatable:
+        if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
             continue
         if cand.name == LINEAR and accepted:
             continue  # the joint refit has re-fitted m, c and k already
@@ -1297,7 +1593,7 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
 
 
 def _candidate_record(c: CandidateFit) -> dict:
-    return {"effect": c.name, "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
+    return {"effect": c.name, **({"term": c.cand.variant} if c.cand.variant else {}), "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
             "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
             "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
             "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
@@ -1312,6 +1608,15 @@ def _choose(fits: list[CandidateFit]) -> CandidateFit | None:
     if best is not None and simplest and best.name != LINEAR and simplest[0].delta_bic - best.delta_bic < MIN_BIC_GAIN:
         best = simplest[0] if _passes(simplest[0]) else None
     return best
+
+
+def _prefer_catalogue(catalogue_best: "CandidateFit | None", best: "CandidateFit | None") -> "CandidateFit | None":
+    """The catalogue's winner unless a force term is better by the BIC margin (m, c, k alone always yields
+    to a better term: _choose decided that already)."""
+    if (catalogue_best is None or catalogue_best.name == LINEAR or best is None or best.name != "force_term"
+            or best.delta_bic < catalogue_best.delta_bic - MIN_BIC_GAIN):
+        return best
+    return catalogue_best
 
 
 class _Search:
@@ -1335,12 +1640,15 @@ class _Search:
     def fit_now(self) -> float:
         return fit_percent(self.y_all, np.concatenate(self.yhat))
 
-    def _refits(self, screened, progress: Progress | None) -> list[CandidateFit]:
+    def _refits(self, screened, progress: Progress | None, skip: int = 0) -> list[CandidateFit]:
         """The best screened candidates refitted on all the training samples: the runner-up too unless
         screening left no doubt; re-fitting m, c, k alone is the simplest explanation: always a contender
-        while it is one."""
-        n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
-        refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
+        while it is one. ``skip``: the first ``skip`` screened were refitted already; the next N_REFINE are."""
+        if skip:
+            refit = [t for t in screened[skip:] if t[1].name != LINEAR][:N_REFINE]
+        else:
+            n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
+            refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
         fits: list[CandidateFit] = []
         for j, (_, cand, z) in enumerate(refit):
             got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur))
@@ -1349,28 +1657,80 @@ class _Search:
                 fits.append(got)
         return fits
 
-    def iteration(self, it: int, progress: Progress | None) -> bool:
-        """Screen, refit and judge the candidates, add the winner; False when none passes."""
-        screened = _screen(_make_candidates(self.generic, self.ev), self.accepted, self.current, self.ev,
-                           self.screen_data, self.undecidable, self.p_cur, part(progress, 0.0, 0.6))
-        fits = self._refits(screened, part(progress, 0.6, 0.85))
-        if not fits:
-            self.iterations.append({"iteration": it + 1, "screened": [], "candidates": [], "chosen": None})
-            return False
-        # the noise model of this iteration: from the best refitted candidate's residual, then held fixed
-        best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
-        noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
+    def remaining_now(self) -> dict:
+        """What remains in the current model's held-out residual (see ``remaining``)."""
+        return remaining(self.current, self.segs, self.yhat, self.ev, self.full.intersample)
+
+    def _stage(self, cands: list[Candidate], noise: "NoiseModel | None", progress: Progress | None):
+        """(screened, refitted and judged fits, the noise model) of one stage of candidates; the noise
+        model is the one given, or (None) made from the best refitted candidate's residual."""
+        screened = _screen(cands, self.accepted, self.current, self.ev, self.screen_data, self.undecidable,
+                           self.p_cur, part(progress, 0.0, 0.7))
+        fits = self._refits(screened, part(progress, 0.7, 0.9))
+        if fits and noise is None:  # the noise model of this iteration, then held fixed for every candidate
+            best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
+            noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
         for f in fits:
             _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+        if noise is not None and not any(_passes(f) for f in fits):
+            # screening ranks on short windows; what led there may not hold over whole records: the next ones
+            done = {id(f.cand) for f in fits}
+            n_done = next((i for i, t in enumerate(screened) if id(t[1]) not in done and t[1].name != LINEAR), len(screened))
+            more = self._refits(screened, part(progress, 0.9, 0.95), skip=max(n_done, 1))
+            for f in more:
+                _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+            fits += more
+        if noise is not None and not any(_passes(f) for f in fits):
+            fits += self._equation_error_refits(screened, noise)
+        return screened, fits, noise
+
+    def _equation_error_refits(self, screened, noise: "NoiseModel") -> list[CandidateFit]:
+        """The best screened force-shaped candidates refitted once more, each added to the model re-estimated
+        by equation error with it (equation_error_base): a start the simulation from rest cannot mislead."""
+        out = []
+        for _, cand, _z in [t for t in screened if t[1].shape is not None][:N_REFINE]:
+            got = equation_error_base(self.current, cand, self.segs)
+            if got is None:
+                continue
+            base, value = got
+            z0 = np.zeros(cand.n_params)
+            z0[cand.own_from] = cand.from_value(base, value)
+            fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur))
+            if fit is None:
+                continue
+            fit.base = base
+            fit.linear_change = _linear_change(self.current, fit.model)
+            _judge(fit, base, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+            out.append(fit)
+        return out
+
+    def iteration(self, it: int, progress: Progress | None) -> bool:
+        """Screen, refit and judge the catalogue's candidates and, when none but m, c, k alone passes while
+        the held-out residual is still structured, the force-term library's; add the winner. False when
+        none passes."""
+        screened, fits, noise = self._stage(_make_candidates(self.generic, self.ev), None, part(progress, 0.0, 0.55))
         fits.sort(key=lambda f: f.delta_bic)
         best = _choose(fits)
+        record = {"iteration": it + 1}
+        # the force-term library: when no catalogue effect but m, c, k alone passes, or the winner is itself a
+        # force of x and v (which a term of the library could be instead), while the held-out residual is
+        # still structured; a term replaces a catalogue winner only when clearly better (MIN_BIC_GAIN)
+        if best is None or best.name == LINEAR or best.cand.state_force:
+            rem = self.remaining_now()
+            record["remaining_before_terms"] = {k: rem[k] for k in ("structured", "p_value", "fit_gain_points")}
+            if rem["structured"]:
+                more, term_fits, noise = self._stage(term_candidates(self.generic, self.ev), noise,
+                                                     part(progress, 0.55, 0.85))
+                screened, fits = screened + more, fits + term_fits
+                fits.sort(key=lambda f: f.delta_bic)
+                best = _prefer_catalogue(best, _choose(fits))
         self.iterations.append({
-            "iteration": it + 1,
-            "screened": [{"effect": cd.name, "delta_score_screen": b, "params": cd.report(self.current, z)}
-                         for b, cd, z in screened],
+            **record,
+            "screened": [{"effect": cd.name, **({"term": cd.variant} if cd.variant else {}), "delta_score_screen": b,
+                          "params": cd.report(self.current, z)} for b, cd, z in screened],
             "candidates": [_candidate_record(c) for c in fits],
-            "noise_model_order": noise.order,
-            "chosen": best.name if best is not None else None,
+            "noise_model_order": None if noise is None else noise.order,
+            "chosen": best.cand.key if best is not None else None,
         })
         if best is None:
             return False
@@ -1380,6 +1740,10 @@ class _Search:
 
     def _accept(self, best: CandidateFit, noise: NoiseModel) -> None:
         """Add the winner, refit everything together, and gather the evidence anew."""
+        if best.base is not None:  # added to the equation-error model: the earlier effects start from there
+            n0 = len(self.orig.effects)
+            for a, e in zip(self.accepted, best.base.effects[n0:]):
+                a.z_own = np.array([a.cand.from_value(best.base, e.params[_shape_of(e)[0]])], dtype=float)
         self.accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
                                        best.cand.signature(self.ev, best.params), self.fit_now(), float("nan")))
         self.current, self.params, self.unc, self.p_cur = _joint_refit(self.orig, self.accepted, best.model, self.full,
@@ -1396,7 +1760,8 @@ class _Search:
             if a.cand.other_form is not None:
                 pr, un = a.cand.other_form(pr, un, self.current)
             out.append({"effect": a.cand.name, "params": dict(pr), "uncertainty": dict(un),
-                        "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature})
+                        "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature,
+                        **({"meaning": a.cand.meaning} if a.cand.meaning else {})})
         return out
 
 
@@ -1459,7 +1824,11 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     notify(progress, "done", 1.0)
     fit0 = fit_percent(search.y_all, np.concatenate(search.yhat0))
     states = search.full.initial_states(search.current)
-    return DiagnoseResult(effects=search.effects(), model=search.current,
+    notify(progress, "what remains", 1.0)
+    rem = search.remaining_now()
+    if not search.accepted and rem["structured"]:
+        rem["statement"] = "no effect named, but " + rem["statement"]
+    return DiagnoseResult(effects=search.effects(), model=search.current, remaining=rem,
                           fit_percent={"before": fit0, "after": search.fit_now()}, model_before=model,
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
@@ -1501,10 +1870,11 @@ def check_record(s: Segment, model: StageModel, generic: bool = False) -> None:
     if not generic and np.std(s.y) < WEAK_COUNTS * model.rig.encoder_resolution_m:
         raise InputError(f"{s.name}: too weakly excited to diagnose: position_m moves {np.std(s.y) * 1e9:.3g} nm rms, under "
                          f"{WEAK_COUNTS} encoder counts; nothing can be told from quantisation noise (drive it harder)")
-    f_n = model.linear.natural_frequency_rad_s / (2 * math.pi)
+    f_n = model.linear.characteristic_rate_rad_s / (2 * math.pi)
+    what = "periods of the {:.3g} Hz mode" if model.linear.stiffness_N_per_m > 0 else "time constants m/c ({:.3g} Hz)"
     if s.u.size / fs < 5 / f_n or s.u.size < MIN_SAMPLES:
         raise InputError(f"{s.name}: {s.u.size} samples ({s.u.size / fs:.3g} s) is too short to diagnose: at least "
-                         f"{MIN_SAMPLES} samples and five periods of the {f_n:.3g} Hz mode are needed")
+                         f"{MIN_SAMPLES} samples and five {what.format(f_n)} are needed")
 
 
 # ---- the result ----------------------------------------------------------------------------------
@@ -1530,6 +1900,8 @@ class DiagnoseResult:
     generic: bool = False
     #: per record: "rest" or "estimated", the diagnosed model's initial state, the test (see _StartState)
     initial_states: list[dict] = field(default_factory=list)
+    #: after the last effect: does the held-out residual still carry structure beyond the noise model, and where
+    remaining: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
     def held_out(self) -> dict:
@@ -1549,7 +1921,7 @@ class DiagnoseResult:
                 "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
 
     def to_dict(self) -> dict:
-        """Exactly the keys the diagnose command prints as JSON ("model_file": None until a command saves the model)."""
+        """The keys the diagnose command prints as JSON (the command adds "model_file", where it saved the model)."""
         ev = self.evidence_before
         return {
             "effects": [dict(e, params=dict(e["params"]), uncertainty=dict(e["uncertainty"]),
@@ -1576,14 +1948,14 @@ class DiagnoseResult:
                 "min_fit_gain_points": MIN_FIT_GAIN, "significance_sigma": SIGNIFICANCE,
                 "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
             },
-            "model_file": None,
+            "remaining": dict(self.remaining),
         }
 
     def figures(self) -> list[FigureItem]:
         """Measured against simulated, the FRFs (when the record is coherent enough), the residual
         spectrum, and the residual force against position and velocity, before and after."""
         items = [_fig_measured_vs_simulated(self), _fig_frf(self), _fig_residual_spectrum(self),
-                 _fig_residual_vs_position_velocity(self)]
+                 _fig_residual_vs_position_velocity(self), _fig_force_terms(self)]
         return [it for it in items if it is not None]
 
 
@@ -1670,6 +2042,51 @@ def _fig_residual_spectrum(r: DiagnoseResult) -> FigureItem:
     legend(ax, fontsize=8)
     return FigureItem("residual_spectrum", "Residual spectrum before and after",
                       "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.", fig)
+
+
+def _binned(values: np.ndarray, force: np.ndarray, bins: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres, mean force) over equal-count bins of ``values``."""
+    edges = np.unique(np.quantile(values, np.linspace(0, 1, bins + 1)))
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, max(edges.size - 2, 0))
+    centres, means = [], []
+    for j in range(edges.size - 1):
+        sel = idx == j
+        if sel.any():
+            centres.append(0.5 * (edges[j] + edges[j + 1]))
+            means.append(float(np.mean(force[sel])))
+    return np.array(centres), np.array(means)
+
+
+def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
+    """Where force terms were found: the residual force against position and against velocity, before and
+    after, with each found term's force."""
+    from nanocal.force_terms import TERMS
+
+    found = [e for e in r.effects if e["effect"] == "force_term"]
+    if not found:
+        return None
+    fig, axes = new_figure(1, 2, figsize=(9, 4))
+    for ev, colour, label in ((r.evidence_before, "C3", "before"), (r.evidence_after, "C2", "after")):
+        for ax, values in zip(axes, (ev.x, ev.v)):
+            c, f = _binned(values, ev.residual_force_N)
+            ax.plot(c, f, "o-", color=colour, ms=3, lw=0.8, label=f"residual force, {label}")
+    ev = r.evidence_before
+    for j, e in enumerate(found):
+        term, coef = e["params"]["term"], e["params"]["coefficient"]
+        for ax, values in zip(axes, (ev.x, ev.v)):
+            c, f = _binned(values, coef * TERMS[term](ev.x, ev.v))
+            ax.plot(c, f, "--", color=f"C{j + 4}", lw=1.2, label=f"found: {coef:.4g} × {term}")
+    unit = "record units" if r.generic else "m"
+    axes[0].set_xlabel(f"position [{unit}]")
+    axes[1].set_xlabel(f"velocity [{unit}/s]")
+    for ax in axes:
+        ax.set_ylabel("mean residual force [N]" if not r.generic else "mean residual force [model's force unit]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    return FigureItem("force_terms", "Force terms: residual force against position and velocity",
+                      "The force the model misses, −(m e'' + c e' + k e), in twenty equal-count bins of the measured "
+                      "position and velocity, before and after the diagnosis, beside the force of each term found "
+                      "(on the spring's side: what the model gained). Flat and zero after: the terms explain it.", fig)
 
 
 def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:

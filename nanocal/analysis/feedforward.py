@@ -19,6 +19,10 @@ import numpy as np
 from nanocal.errors import InputError
 from nanocal.model import ForceLaw, LawSide, StageModel
 
+__all__ = ["LINEAR_RANGE_M", "SettledPoint", "settled_point", "SideEstimate", "FeedforwardFit", "fit_side",
+           "fit_feedforward", "STANDARD_TARGETS_M", "tuned_model", "simulate_steps", "step_errors",
+           "record_step_errors", "FeedforwardResult", "tune_feedforward", "force_law_figure"]
+
 # below this the cubic term of the CBPM law is under a few per cent of the force (section 3.1:
 # the stage is linear up to 0.2 mm); errorN needs at least one step beyond it
 LINEAR_RANGE_M = 0.2e-3
@@ -26,6 +30,9 @@ LINEAR_RANGE_M = 0.2e-3
 
 @dataclass
 class SettledPoint:
+    """A closed-loop step record where it has settled: the target and mean position [m], the mean
+    force kf kd <voltage> [N] with its standard error, and how long it held [s]."""
+
     source: str
     target_m: float
     position_m: float  # mean over the hold
@@ -115,6 +122,9 @@ def _regressors(x: np.ndarray, model: StageModel) -> tuple[np.ndarray, np.ndarra
 
 @dataclass
 class SideEstimate:
+    """errorL [N/m] and errorN [-] of one direction with their standard deviations, the records
+    they rest on and the force residuals [N]."""
+
     errorL_N_per_m: float
     errorN: float | None  # None: not identifiable from these records
     sd_errorL: float
@@ -127,6 +137,8 @@ class SideEstimate:
 
 @dataclass
 class FeedforwardFit:
+    """The estimates of both directions (None: no record of that direction) and the settled points."""
+
     positive: SideEstimate | None
     negative: SideEstimate | None
     points: list[SettledPoint] = field(default_factory=list)
@@ -310,7 +322,8 @@ class FeedforwardResult:
     truth: StageModel | None = None
 
     def to_dict(self) -> dict:
-        """The keys of the tune-feedforward command's JSON output (the command fills in model_file and report)."""
+        """The keys of the tune-feedforward command's JSON output but for those the command adds
+        (``model_file``, the model it wrote, and ``report``)."""
         from nanocal import flexure
 
         res = {
@@ -325,7 +338,6 @@ class FeedforwardResult:
         }
         if self.truth is not None:
             res["truth"] = _law_dict(self.truth.force_law)
-        res["model_file"] = None
         res["actuator_range_m"] = flexure.range_report(self.model, "model")["actuator_range_m"]
         return res
 

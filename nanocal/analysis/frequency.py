@@ -64,7 +64,7 @@ __all__ = [
     "encoder_speeds", "public_speeds", "SpeedCheck", "speed_check", "predicted_speed_check",
     "Sweep", "chirp_sweep", "check_nyquist", "alias_risk", "chirp_amplitude", "check_prbs_options",
     "prbs_amplitude", "prbs_samples_per_bit", "RecordChecks", "record_checks", "half_range",
-    "ChirpResult", "analyse_chirp", "closed_loop_chirp", "PrbsResult", "analyse_prbs",
+    "ChirpResult", "analyse_chirp", "closed_loop_chirp", "chirp_test", "PrbsResult", "analyse_prbs", "prbs_test",
     "chirp_time_figure", "frf_figure", "prbs_time_figure",
 ]
 
@@ -87,6 +87,9 @@ DEFAULT_OPEN_AMPLITUDE_V = 0.02  # keeps the 42 Hz peak within ~0.1 mm, the line
 
 @dataclass(frozen=True)
 class FRF:
+    """A frequency response: frequencies [Hz], the complex response (output per input unit, e.g.
+    m/V) and the coherence [0, 1] at each."""
+
     frequency_Hz: np.ndarray  # (F,)
     response: np.ndarray  # (F,) complex, output unit per input unit (e.g. m/V)
     coherence: np.ndarray  # (F,) in [0, 1]
@@ -125,6 +128,9 @@ def h1_estimate(u: np.ndarray, y: np.ndarray, fs_Hz: float, *, segment_s: float 
 
 @dataclass(frozen=True)
 class Resonance:
+    """A resonance found in an FRF: modal frequency [Hz] and damping ratio from a local single-mode
+    fit, the peak's gain (output per input unit) and where |H| peaks [Hz]."""
+
     frequency_Hz: float  # modal frequency from a local single-mode fit (not the raw |H| peak)
     peak_gain: float  # |H| at the peak, output per input unit
     damping_ratio: float  # modal damping ratio from the same fit
@@ -759,14 +765,13 @@ class ChirpResult:
         return abs(self.duration_s - expected) > max(1.0, 0.05 * expected)
 
     def to_dict(self) -> dict:
-        """The keys of the command's JSON, in its order; seed, data_file, simulated and the FRF files
-        are the command's to fill (None here)."""
+        """The keys of the JSON of ``nanocal chirp-test`` that the analysis computes, in its order (the
+        command adds what it knows besides: seed, data_file, simulated and the FRF files it writes)."""
         s = self.sweep
         d = {"loop": self.loop, "f0_Hz": float(s.f0_Hz), "f1_Hz": float(s.f1_Hz), "rate_Hz_per_s": s.rate_Hz_per_s,
-             "direction": s.direction, f"amplitude_{self.amplitude_unit}": self.amplitude, "seed": None,
-             "data_file": None,
-             "resonances_hz": [float(q.frequency_Hz) for q in self.resonances], "frf_file": None,
-             "resonances": resonance_rows(self.resonances), "simulated": None, "n_samples": int(self.n_samples),
+             "direction": s.direction, f"amplitude_{self.amplitude_unit}": self.amplitude,
+             "resonances_hz": [float(q.frequency_Hz) for q in self.resonances],
+             "resonances": resonance_rows(self.resonances), "n_samples": int(self.n_samples),
              "sample_rate_Hz": float(self.sample_rate_Hz), "duration_s": float(self.duration_s),
              "estimator": self.estimate.estimator, "segment_s": self.segment_s,
              "frequency_resolution_Hz": self.estimate.resolution_Hz, "analysed_band_Hz": self.plant.band_Hz,
@@ -774,7 +779,7 @@ class ChirpResult:
              "frf_unit": "m/m" if self.loop == "closed" else "m/V", "encoder": dict(self.encoder),
              "max_abs_position_m": self.checks.max_abs_position_m}
         if self.loop == "closed":
-            d.update(plant_frf_file=None, closed_loop_resonances=resonance_rows(self.closed_loop_resonances),
+            d.update(closed_loop_resonances=resonance_rows(self.closed_loop_resonances),
                      closed_loop_resonances_hz=[float(q.frequency_Hz) for q in self.closed_loop_resonances])
         return d
 
@@ -877,6 +882,40 @@ def closed_loop_chirp(record, model, *, f0_Hz: float, f1_Hz: float, rate_Hz_per_
                          generic=generic)
 
 
+def _model_or_default(record, model):
+    """The model of a library test (None: the thesis rig), after checking that record is a Record."""
+    from nanocal.model import StageModel, default_model
+    from nanocal.records import Record
+
+    if not isinstance(record, Record):
+        raise InputError(f"record must be a nanocal Record (nanocal.read_record), got {type(record).__name__}",
+                         parameter="record")
+    if model is None:
+        return default_model()
+    if not isinstance(model, StageModel):
+        raise InputError(f"model must be a nanocal StageModel, got {type(model).__name__}", parameter="model")
+    return model
+
+
+def chirp_test(record, model=None, *, f0_Hz: float = 0.0, f1_Hz: float = 300.0, rate_Hz_per_s: float = 1.0,
+               direction: str = "up", amplitude: float | None = None, generic: bool = False) -> ChirpResult:
+    """The swept-sine test of chapter 6 on a measured record (``nanocal chirp-test`` of a measured record).
+
+    record: a nanocal.records.Record of the sweep f0_Hz -> f1_Hz [Hz] at rate_Hz_per_s [Hz/s]
+    (``direction`` "up" or "down"), starting at t = 0; open loop (time_s, voltage_V, position_m:
+    the FRF position / voltage [m/V]) or closed loop (with reference_m: the FRF position /
+    reference [m/m] and the plant's by the indirect estimate). model: the nanocal.model.StageModel
+    for the encoder check and the overlays (None: nanocal.model.default_model()). amplitude: of
+    the reference [m] or the command [V]; None reads it from the record (half its range).
+    generic: the record is not from the rig. Returns a ChirpResult (``.resonances``,
+    ``.estimate``, ``.plant``, ``.to_dict()``, ``.figures()``).
+    """
+    model = _model_or_default(record, model)
+    check_nyquist(record.sample_rate_Hz, {"f0_Hz": float(f0_Hz), "f1_Hz": float(f1_Hz)})
+    return analyse_chirp(record, model, f0_Hz=f0_Hz, f1_Hz=f1_Hz, rate_Hz_per_s=rate_Hz_per_s, direction=direction,
+                         amplitude=amplitude, generic=generic)
+
+
 # ---- PRBS analysis ---------------------------------------------------------------------------------------
 
 
@@ -911,12 +950,12 @@ class PrbsResult:
         return self.n_samples % self.n_period if self.n_period else 0
 
     def to_dict(self) -> dict:
-        """The keys of the command's JSON, in its order; periods, seed, data_file, simulated and
-        frf_file are the command's to fill (None here)."""
+        """The keys of the JSON of ``nanocal prbs-test`` that the analysis computes, in its order (the
+        command adds periods, seed, data_file, simulated and the frf_file it writes)."""
         fs, est = self.sample_rate_Hz, self.estimate
-        return {"loop": "open", "order": int(self.order), "bit_period_s": float(self.bit_period_s), "periods": None,
-                "amplitude_V": self.amplitude_V, "seed": None, "data_file": None, "simulated": None,
-                "resonances_hz": [float(q.frequency_Hz) for q in self.resonances], "frf_file": None,
+        return {"loop": "open", "order": int(self.order), "bit_period_s": float(self.bit_period_s),
+                "amplitude_V": self.amplitude_V,
+                "resonances_hz": [float(q.frequency_Hz) for q in self.resonances],
                 "resonances": resonance_rows(self.resonances), "n_samples": int(self.n_samples),
                 "sample_rate_Hz": float(fs), "duration_s": float(self.duration_s),
                 "period_s": self.n_period / fs if self.n_period else None, "estimator": est.estimator,
@@ -972,6 +1011,27 @@ def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V:
         generic=generic, time_s=t - t[0], voltage_V=u, position_m=x,
         overlays=[] if generic else _model_overlays(model, est.frf.frequency_Hz, fs),
     )
+
+
+def prbs_test(record, model=None, *, order: int = 10, bit_period_s: float = 0.002, amplitude_V: float | None = None,
+              generic: bool = False) -> PrbsResult:
+    """The open-loop PRBS test of section 6.3 on a measured record (``nanocal prbs-test`` of a measured record).
+
+    record: an open-loop nanocal.records.Record (time_s, voltage_V, position_m) of a
+    maximum-length PRBS of the given order (period 2^order - 1 bits) and bit period [s]; a
+    closed-loop record is refused. model: the nanocal.model.StageModel for the encoder floor and
+    the overlays (None: nanocal.model.default_model()). amplitude_V: the PRBS level [V]; None
+    reads it from the record. Returns a PrbsResult (``.resonances``, ``.estimate``,
+    ``.to_dict()``, ``.figures()``): the FRF position / voltage [m/V].
+    """
+    model = _model_or_default(record, model)
+    if record.kind != "open":
+        raise InputError(f"{record.source}: a closed-loop record; the PRBS test analyses open-loop records "
+                         "(time_s, voltage_V, position_m) — section 6.3 applied the PRBS without control")
+    check_prbs_options(order, bit_period_s, 1)
+    prbs_samples_per_bit(bit_period_s, record.sample_rate_Hz)
+    return analyse_prbs(record, model, order=order, bit_period_s=bit_period_s, amplitude_V=amplitude_V,
+                        generic=generic)
 
 
 # ---- figures ------------------------------------------------------------------------------------------

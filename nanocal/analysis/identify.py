@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -66,6 +66,11 @@ from nanocal.analysis.metrics import InitialStateTest, fit_percent, hac_covarian
 from nanocal.errors import Failure, InputError
 from nanocal.sim.discretise import INTERSAMPLE, input_generator, sample_matrices, split_exponential
 from nanocal.sim.kernels import _gram_kernel, _residual_kernel, _simulate_kernel
+
+if TYPE_CHECKING:
+    from nanocal.model import StageModel
+    from nanocal.plotting import FigureItem
+    from nanocal.records import Record
 
 __all__ = [
     "INTERSAMPLE",
@@ -253,19 +258,21 @@ class Fit:
 
     @property
     def natural_frequency_rad_s(self) -> float:
-        return math.sqrt(self.a0)
+        """sqrt(a0) [rad/s]; 0 for an integrating plant (a0 = 0, no spring)."""
+        return math.sqrt(max(self.a0, 0.0))
 
     @property
     def natural_frequency_Hz(self) -> float:
-        return math.sqrt(self.a0) / (2 * math.pi)
+        return self.natural_frequency_rad_s / (2 * math.pi)
 
     @property
     def damping_ratio(self) -> float:
-        return self.a1 / (2.0 * math.sqrt(self.a0))
+        """a1 / (2 sqrt(a0)); infinite for an integrating plant (no spring)."""
+        return self.a1 / (2.0 * math.sqrt(self.a0)) if self.a0 > 0 else math.inf
 
     @property
     def static_gain(self) -> float:
-        return self.b0 / self.a0
+        return self.b0 / self.a0 if self.a0 > 0 else math.inf
 
     def to_tf(self):
         import control
@@ -620,6 +627,8 @@ def _optimise_free(prob: _Problem, source: str, keep_a0: float | None):
             a1 = math.exp(theta[0])
             return a1, a0, np.array([[a1], [0.0]])
     vp = _VarPro(prob, mapping)
+    if keep_a0 == 0.0:  # no spring (a drive): b0 / (s^2 + a1 s), a1 = c/m from a grid of time constants
+        return _optimise_integrating(prob, vp, mapping)
     starts = _candidates(prob, keep_a0)
     if not starts:
         # no data-driven start: a coarse grid of natural frequencies up to Nyquist
@@ -655,6 +664,21 @@ def _optimise_free(prob: _Problem, source: str, keep_a0: float | None):
     return theta, sol, vp, mapping
 
 
+def _optimise_integrating(prob: _Problem, vp: "_VarPro", mapping):
+    """The variable-projection fit of b0 / (s^2 + a1 s) (a0 = 0: an integrating plant, no spring):
+    a1 started from the best of a grid of mechanical time constants 1/a1 from the record's length
+    down to two samples; returns (theta, sol, varpro, mapping) as _optimise_free."""
+    duration = prob.n / prob.fs
+    a1s = np.geomspace(0.2 / duration, 0.5 * prob.fs, 24)
+    thetas = [np.array([math.log(a)]) for a in a1s]
+    costs = [vp.cost(t) for t in thetas]
+    best = int(np.argmin(costs))
+    if not math.isfinite(costs[best]):
+        raise Failure("no initial integrating model gives a finite simulation; the fit cannot start")
+    sol = _least_squares(vp.fun, vp.jac, thetas[best])
+    return sol.x, sol, vp, mapping
+
+
 def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=(), fit=100.0):
     """Failure for a fit that did not converge or is not physical; InputError for too short a record."""
     vals = {"b0": b0, "a1": a1, "a0": a0}
@@ -686,13 +710,14 @@ def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=()
             f"{source}: the fit did not converge to a determined model: the data do not determine "
             + ", ".join(f"{k} (relative standard deviation {r:.3g})" for k, r in loose.items())
         )
-    bad = [k for k, v in vals.items() if v <= 0]
+    bad = [k for k, v in vals.items() if v <= 0 and k not in fixed]
     if bad:
         raise Failure(
             f"{source}: the fit gave a non-physical model ({', '.join(f'{k} = {vals[k]:.4g}' for k in bad)} <= 0: "
             "unstable or inverted); check the signs and columns of the record"
         )
-    _check_length(wn, n, fs_Hz, source)
+    if a0 > 0:
+        _check_length(wn, n, fs_Hz, source)
 
 
 def fit_second_order(
@@ -724,8 +749,8 @@ def fit_second_order(
     y = np.asarray(y, dtype=float)
     fs_Hz = float(fs_Hz)
     check_excitation(u, y, fs_Hz, source)
-    if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 > 0):
-        raise InputError(f"keep_stiffness_a0 must be > 0, got {keep_stiffness_a0!r}", parameter="keep_stiffness_a0")
+    if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 >= 0):
+        raise InputError(f"keep_stiffness_a0 must be >= 0, got {keep_stiffness_a0!r}", parameter="keep_stiffness_a0")
     prob = _Problem(u, y, fs_Hz, intersample, offset)
     theta, sol, vp, mapping = _optimise_free(prob, source, keep_stiffness_a0)
     if initial_state:
@@ -1021,16 +1046,16 @@ class IdentifyResult:
 
     ``model`` is the input model with the identified linear part (see ``identify``);
     ``input_model`` the model it started from. ``to_dict()`` holds the keys of the JSON output of
-    ``nanocal identify`` (``model_file`` and ``report`` None: the command fills them in);
+    ``nanocal identify`` but for the files the command writes (``model_file``, ``report``);
     ``figures()`` the report's figures.
     """
 
-    model: Any  # nanocal.model.StageModel
-    input_model: Any
+    model: StageModel
+    input_model: StageModel
     physical: PhysicalFit
     residual_test: dict[str, Any] = field(repr=False)
-    record: Any = field(repr=False)  # the working nanocal.records.Record
-    validation_record: Any = field(default=None, repr=False)
+    record: Record = field(repr=False)  # the working record
+    validation_record: Record | None = field(default=None, repr=False)
     validation_yhat: np.ndarray | None = field(default=None, repr=False)
     validation_fit_percent: float | None = None
     intersample: str = "zoh"
@@ -1078,7 +1103,8 @@ class IdentifyResult:
         return list(self.warnings_by_topic.values())
 
     def to_dict(self) -> dict[str, Any]:
-        """The keys of ``nanocal identify``'s JSON output, in its order; ``model_file`` and ``report`` None."""
+        """The keys of ``nanocal identify``'s JSON output, in its order, but for those the command adds
+        (``model_file``, the model it wrote, and ``report``, its report folder)."""
         fit, phys, resid = self.fit, self.physical, self.residual_test
         return {
             "transfer_function": {"num": [fit.b0], "den": [1.0, fit.a1, fit.a0]},
@@ -1087,7 +1113,6 @@ class IdentifyResult:
             "fit_percent": self.fit_percent,
             "uncertainty": self.uncertainty,
             "uncertainty_white_noise": self.uncertainty_white_noise,
-            "model_file": None,
             "natural_frequency_Hz": fit.natural_frequency_Hz,
             "damping_ratio": fit.damping_ratio,
             "residual_test": {key: resid[key] for key in (
@@ -1104,11 +1129,10 @@ class IdentifyResult:
             "n_samples": int(fit.yhat.size),
             "iterations": fit.n_iterations,
             "generic": self.generic,
-            "report": None,
             "warnings": self.warnings,
         }
 
-    def figures(self) -> list:
+    def figures(self) -> list[FigureItem]:
         """The fits on the working (and validation) record, the residual test and the Bode plot,
         as nanocal.plotting.FigureItem."""
         return _figures(self)
@@ -1203,6 +1227,68 @@ def _working_state(phys: PhysicalFit, record, fit_again, keep_stiffness: bool):
     return phys, entry, _state_warning(record.source, entry, "the model was fitted")
 
 
+def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: str) -> PhysicalFit:
+    """b0 / (s^2 + a1 s): an integrating plant (no spring, k = 0). The output-error fit from rest when it
+    explains the record (fit above MIN_FIT_PERCENT); otherwise, since an integrator's simulation from rest
+    drifts with every force the linear model lacks (friction, a constant force), the equation-error
+    estimate on the measured motion: the acceleration (second difference) regressed on the input held
+    over the sample and the velocity (central difference), b0 u - a1 v. Its fit % is still the
+    simulation's from rest, as for every model."""
+    try:
+        free = fit_second_order(u, y, fs_Hz, intersample=intersample, keep_stiffness_a0=0.0, source=source)
+    except Failure:
+        free = _equation_error_integrating(u, y, fs_Hz, intersample)
+    m, c, k, cov = _tf_to_physical(free.b0, free.a1, 0.0, free.covariance, gain)
+    cov_col = _tf_to_physical(free.b0, free.a1, 0.0, free.covariance_coloured, gain)[3]
+    return PhysicalFit(m, c, 0.0, cov, gain, True, free, cov_col)
+
+
+def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
+    T = 1.0 / fs_Hz
+    acc = (y[2:] - 2.0 * y[1:-1] + y[:-2]) / T**2
+    vel = (y[2:] - y[:-2]) / (2.0 * T)
+    u_held = 0.5 * (u[1:-1] + u[:-2])  # the input over the two intervals the second difference spans
+    X = np.column_stack([u_held, -vel])
+    theta, *_ = np.linalg.lstsq(X, acc, rcond=None)
+    b0, a1 = float(theta[0]), float(theta[1])
+    if not (b0 > 0 and a1 > 0):
+        raise Failure(f"the equation-error fit of an integrating plant gave b0 = {b0:.4g}, a1 = {a1:.4g}: not a "
+                      "physical drive (check the signs and columns of the record)")
+    r = acc - X @ theta
+    inv = np.linalg.pinv(X.T @ X)
+    s2 = float(r @ r) / max(r.size - 2, 1)
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = s2 * inv
+    cov_col = np.zeros((3, 3))
+    cov_col[:2, :2] = hac_covariance(X, r, max(25, int(10 * fs_Hz / a1)) if a1 > 0 else 25, inv=inv)
+    yhat = simulate_tf(b0, a1, 0.0, u, fs_Hz, intersample)
+    return Fit(b0=b0, a1=a1, a0=0.0, covariance=cov, offset=0.0, offset_std=0.0, fit_percent=fit_percent(y, yhat),
+               yhat=yhat, residuals=y - yhat, converged=True, n_iterations=0, message="equation error",
+               intersample=intersample, sample_rate_Hz=fs_Hz, sigma=float(np.std(y - yhat)), n_parameters=2,
+               fixed=("a0",), covariance_coloured=cov_col)
+
+
+def _integrating_choice(phys: PhysicalFit | None, u, y, fs_Hz, gain, intersample, source):
+    """(the fit to use, a note or None): the free fit, or the integrating one (k = 0) when the free fit
+    failed or the integrator explains the record as well with one parameter fewer (BIC)."""
+    try:
+        integ = _integrating_fit(u, y, fs_Hz, gain, intersample, source)
+    except Failure:
+        return phys, None
+    n = y.size
+    sse_i = float(integ.tf.residuals @ integ.tf.residuals)
+    if phys is not None:
+        sse_f = float(phys.tf.residuals @ phys.tf.residuals)
+        if n * math.log(max(sse_i, 1e-300) / max(sse_f, 1e-300)) - math.log(n) > 0:
+            return phys, None  # the spring is worth its parameter
+    how = ("the equation-error estimate on the measured motion (the simulation from rest of a linear integrator "
+           f"drifts here: fit {integ.tf.fit_percent:.3g} %; the forces it lacks, e.g. friction or a constant force, "
+           "are what nanocal diagnose looks for)") if integ.tf.message == "equation error" else "the output-error fit"
+    return integ, (f"{source}: no spring (k = 0): the data are those of an integrating plant, b0 / (s^2 + a1 s) "
+                   f"({'the fit with a spring failed' if phys is None else 'a spring does not improve the fit'}); "
+                   f"m and c are {how}")
+
+
 def identify(
     record,
     model=None,
@@ -1244,17 +1330,30 @@ def identify(
         return fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
                             offset=offset, source=record.source, initial_state=initial_state)
 
+    states: dict = {}
     try:
-        phys, states = fit_once(), {}
-    except (Failure, InputError) as exc:  # an offset or drift the model (from rest) cannot follow: say so
+        phys, failed = fit_once(), None
+    except (Failure, InputError) as exc:
+        phys, failed = None, exc
+    if generic and not keep_stiffness and not offset and not (failed is not None and not isinstance(failed, Failure)):
+        # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
+        phys, spring_note = _integrating_choice(phys, u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
+        if spring_note:
+            warnings["spring"] = spring_note
+    if phys is None:  # an offset or drift the model (from rest) cannot follow: say so
         from nanocal.analysis.response import offset_drift_hint
 
-        hint = None if offset or getattr(exc, "parameter", None) == "detrend" else offset_drift_hint(u, y)
+        hint = None if offset or getattr(failed, "parameter", None) == "detrend" else offset_drift_hint(u, y)
         if hint is None:
-            raise
-        raise InputError(f"{exc}; {hint}", parameter="detrend") from None
+            raise failed
+        raise InputError(f"{failed}; {hint}", parameter="detrend") from None
     # a record that does not start at rest (cut mid-motion) is fitted from its estimated initial state
-    phys, states["working"], state_warning = _working_state(phys, record, lambda: fit_once(True), keep_stiffness)
+    if phys.stiffness_N_per_m == 0.0:  # no spring: a position offset never decays, so no rest test is made
+        states["working"] = {"state": "rest", "position_m": 0.0, "velocity_mps": 0.0,
+                             "test": "not made: without a spring the initial position's response never decays"}
+        state_warning = None
+    else:
+        phys, states["working"], state_warning = _working_state(phys, record, lambda: fit_once(True), keep_stiffness)
     if state_warning is not None:
         warnings.pop("start", None)  # the start is the estimated state, not an encoder offset
         warnings["initial_state"] = state_warning

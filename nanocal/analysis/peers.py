@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["IREF", "python_control_closed_loop"]
+
 # Table 4.3, (L1, L2) of the discrete observer, copied from the thesis (not from nanocal.control)
 _OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}
 _U_MAX_V = 10.0  # DAC range: the command is clipped to +-10 V, anti-windup threshold

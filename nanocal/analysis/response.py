@@ -29,6 +29,12 @@ the largest shifted value, nanocal's own PRBS, chirp, multisine and level-step r
 times. With fewer than MIN_SHIFTS usable shifts (a single sine, a few slow steps) the test cannot
 decide and is not made.
 
+An output that integrates its input (a drive without a spring, a very slow stage) is not a finite FIR
+of it: its increments are (the velocity responds to the force like a first-order system). When the
+position fails the test, its first difference is tested the same way against its own shifted-input
+distribution; either passing is a response. Pure noise fails both (white, AR(1) and random-walk
+outputs: a random walk's increments are white).
+
 Closed loop (time_s, reference_m, position_m, voltage_V): the voltage is computed from the
 position by the controller, so voltage and position are always related, noise or not; what
 "responds" means there is that the position follows the reference. It does when either the
@@ -244,6 +250,11 @@ def check_response(u, y, fs_Hz: float, source: str = "record", *, input_name: st
         raise InputError(f"{source}: the sample rate must be > 0 Hz, got {fs_Hz!r}")
     test = response_test(u, y)
     if test is not None and not test.responds:
+        # an integrating (or very slow) plant: the position is the integral of what responds, so its
+        # increments (the velocity) are tested too, against the same noise-only distribution
+        rate = response_test(u[1:], np.diff(y))
+        if rate is not None and rate.decided and rate.responds:
+            return rate
         raise _refusal(source, test, u, y, input_name, output_name, "")
     return test
 

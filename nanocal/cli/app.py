@@ -16,6 +16,12 @@ import typer
 
 from nanocal.errors import NanocalError
 
+__all__ = ["app", "ObserverForce", "TimeUnit", "Detrend", "Intersample", "LawChoice", "range_cmd", "Direction",
+           "SignalChoice", "simulate_cmd", "KindChoice", "check_cmd", "FeedforwardChoice", "VelocityChoice",
+           "StiffnessChoice", "step_cmd", "RuleChoice", "tune_pid_cmd", "tune_feedforward_cmd", "cross_coupling_cmd",
+           "chirp_test_cmd", "prbs_test_cmd", "identify_cmd", "diagnose_cmd", "InitialState", "compare_cmd",
+           "calibrate_cmd", "bench_cmd", "rerun_cmd", "main"]
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -50,6 +56,8 @@ GenericOpt = typer.Option(
 
 
 class ObserverForce(str, Enum):
+    """The values the CLI accepts for an option (ObserverForce); .value is the library's string."""
+
     commanded = "commanded"
     applied = "applied"
 
@@ -64,12 +72,16 @@ ObserverForceOpt = typer.Option(
 
 # ---- reading options (CONTRACT "Reading options"): defined once, passed as one bundle ------------
 class TimeUnit(str, Enum):
+    """The values the CLI accepts for an option (TimeUnit); .value is the library's string."""
+
     s = "s"
     ms = "ms"
     us = "us"
 
 
 class Detrend(str, Enum):
+    """The values the CLI accepts for an option (Detrend); .value is the library's string."""
+
     none = "none"
     offset = "offset"
     linear = "linear"
@@ -110,6 +122,8 @@ def _reading(columns: str | None, time_unit: TimeUnit, window: str | None, detre
 
 
 class Intersample(str, Enum):
+    """The values the CLI accepts for an option (Intersample); .value is the library's string."""
+
     zoh = "zoh"
     foh = "foh"
 
@@ -185,6 +199,8 @@ def _floats(text: str | None, option: str, what: str = "numbers") -> list[float]
 
 # ---- range ---------------------------------------------------------------------------------
 class LawChoice(str, Enum):
+    """The values the CLI accepts for an option (LawChoice); .value is the library's string."""
+
     model = "model"
     theoretical = "theoretical"
 
@@ -210,11 +226,15 @@ def range_cmd(
 
 # ---- simulate ------------------------------------------------------------------------------
 class Direction(str, Enum):
+    """The values the CLI accepts for an option (Direction); .value is the library's string."""
+
     up = "up"
     down = "down"
 
 
 class SignalChoice(str, Enum):
+    """The values the CLI accepts for an option (SignalChoice); .value is the library's string."""
+
     prbs = "prbs"
     chirp = "chirp"
     multisine = "multisine"
@@ -261,6 +281,8 @@ def simulate_cmd(
 
 # ---- check ---------------------------------------------------------------------------------
 class KindChoice(str, Enum):
+    """The values the CLI accepts for an option (KindChoice); .value is the library's string."""
+
     auto = "auto"
     open = "open"
     closed = "closed"
@@ -295,12 +317,16 @@ def check_cmd(
 
 # ---- step ----------------------------------------------------------------------------------
 class FeedforwardChoice(str, Enum):
+    """The values the CLI accepts for an option (FeedforwardChoice); .value is the library's string."""
+
     none = "none"
     linear = "linear"
     nonlinear = "nonlinear"
 
 
 class VelocityChoice(str, Enum):
+    """The values the CLI accepts for an option (VelocityChoice); .value is the library's string."""
+
     derivative = "derivative"
     observer_low = "observer-low"
     observer_medium = "observer-medium"
@@ -308,6 +334,8 @@ class VelocityChoice(str, Enum):
 
 
 class StiffnessChoice(str, Enum):
+    """The values the CLI accepts for an option (StiffnessChoice); .value is the library's string."""
+
     constant = "constant"
     position = "position"
 
@@ -355,6 +383,8 @@ def step_cmd(
 
 # ---- tune-pid ------------------------------------------------------------------------------
 class RuleChoice(str, Enum):
+    """The values the CLI accepts for an option (RuleChoice); .value is the library's string."""
+
     pi = "pi"
     classic = "classic"
     pessen = "pessen"
@@ -614,6 +644,8 @@ def diagnose_cmd(
 
 # ---- compare -------------------------------------------------------------------------------
 class InitialState(str, Enum):
+    """The values the CLI accepts for an option (InitialState); .value is the library's string."""
+
     zero = "zero"
     estimate = "estimate"
 

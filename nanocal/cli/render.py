@@ -13,6 +13,11 @@ import math
 from nanocal.commands.calibrate import _fmt_param
 from nanocal.workflows.calibrate import PARAM_ROWS
 
+__all__ = ["render_warnings", "render_calibrate", "render_bench", "render_identify", "render_diagnose",
+           "render_compare", "render_rerun", "render_chirp_test", "render_prbs_test", "render_range",
+           "render_simulate", "render_check", "render_step", "render_tune_pid", "render_tune_feedforward",
+           "render_cross_coupling"]
+
 def render_warnings(console, warnings: list) -> None:
     """Each warning as one line ``warning: ...`` (on stderr in the CLI)."""
     from rich.text import Text
@@ -113,7 +118,8 @@ def render_diagnose(console, r: dict) -> None:
     if not r["effects"]:
         console.print("effects: [] (no candidate explains the gap better than noise)")
     for e in r["effects"]:
-        ps = ", ".join(f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}" for k, v in e["params"].items())
+        ps = ", ".join(f"{k} = {v}" if isinstance(v, str) else f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}"
+                       for k, v in e["params"].items())
         console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
     fp, h = r["fit_percent"], r["held_out"]
     console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
@@ -121,6 +127,8 @@ def render_diagnose(console, r: dict) -> None:
     _initial_states(console, {s["name"]: s.get("initial_state") for s in r.get("records", [])})
     for u in r.get("undecidable", []):
         console.print(f"cannot decide: {u}")
+    if r.get("remaining"):
+        console.print(f"remaining: {r['remaining']['statement']}", markup=False)
     _paths(console, r)
 
 

@@ -4,6 +4,8 @@ Each module has ``run(**options)`` (decorated with ``_common.command``); ``COMMA
 command's name on the command line to its module, for the CLI and for ``rerun``.
 """
 
+__all__ = ["COMMANDS", "command_module"]
+
 COMMANDS = {
     "range": "range", "simulate": "simulate", "check": "check", "step": "step", "tune-pid": "tune_pid",
     "tune-feedforward": "tune_feedforward", "cross-coupling": "cross_coupling", "chirp-test": "chirp_test",

@@ -296,6 +296,29 @@ def reading_report(run, recs) -> list[dict]:
     return out
 
 
+def place(d: dict, after: str | None, /, **items) -> dict:
+    """A copy of d with ``items`` right after the key ``after`` (first when None; last when d has no
+    such key): the command's own keys (the files it wrote, seed, report) where its JSON has them."""
+    out = dict(items) if after is None else {}
+    for key, value in d.items():
+        if key not in items:
+            out[key] = value
+        if key == after:
+            out.update(items)
+    if after is not None and after not in d:
+        out.update(items)
+    return out
+
+
+def place_before(d: dict, before: str, /, **items) -> dict:
+    """A copy of d with ``items`` right before the key ``before`` (last when d has no such key)."""
+    keys = [k for k in d if k not in items]
+    if before not in keys:
+        return place(d, keys[-1] if keys else None, **items)
+    i = keys.index(before)
+    return place(d, keys[i - 1] if i else None, **items)
+
+
 def check_out_path(out: Path, option: str = "--out") -> None:
     """A record to write: .csv or .parquet, and not there yet (nanocal never overwrites)."""
     out = Path(out)

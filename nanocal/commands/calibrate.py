@@ -7,8 +7,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from nanocal.commands._common import command
+from nanocal.commands._common import command, place
 from nanocal.errors import InputError
+
+__all__ = ["STAGE_FOLDERS", "MODEL_FILES", "report_sections", "run"]
 
 #: the stage report folders, in order
 STAGE_FOLDERS = {"identify": "1-identify", "tune-pid": "2-tune-pid", "tune-feedforward": "3-tune-feedforward",
@@ -59,12 +61,13 @@ def _stage_list(cal) -> list[tuple]:
             ("diagnose", diagnose, cal.diagnosis, "feedforward tuned", "diagnosed (before folding)")]
 
 
-def _stage_results(run, name: str, written, result, out_model: str | None, seed: int) -> dict:
+def _stage_results(run, name: str, module, written, result, out_model: str | None, seed: int) -> dict:
     """A stage's results as its command gives them: the model file it wrote, the record it read."""
     d = dict(written) if isinstance(written, dict) else result.to_dict()
     d.pop("report", None)  # the stage's report is the folder itself
     if out_model is not None:
-        d["model_file"] = str(run.final_path_for(MODEL_FILES[out_model]))
+        path = str(run.final_path_for(MODEL_FILES[out_model]))
+        d = module.with_model_file(d, path) if hasattr(module, "with_model_file") else dict(d, model_file=path)
     if name == "chirp-test":
         source = Path(result.source)
         d.update(data_file=str(run.final_path_for("data/closed_chirp.csv")) if not source.is_absolute() else str(source),
@@ -86,7 +89,7 @@ def _stage_reports(run, cal, seed: int) -> None:
                           options={"stage_of": "calibrate", "stage": name})
         with stage:
             written = module.report_sections(stage, result)  # chirp-test's gives its JSON with the FRF files
-            stage.results = _stage_results(run, name, written, result, out_model, seed)
+            stage.results = _stage_results(run, name, module, written, result, out_model, seed)
             stage.finish()
 
 
@@ -206,6 +209,8 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
             r.add_warning(observer_note)
         cal = calibrate_on(rig, recs, seed=seed, progress=progress, start=start)
         results = cal.to_dict()
+        results["stages"] = [dict(s, report=f"stages/{STAGE_FOLDERS[s['name']]}/report.html" if r.writes_report
+                                  else None) for s in results["stages"]]
         results["observer_force"] = start.controller.observer_force  # of the controller it tuned and ran
         model = cal.model.with_provenance(**r.provenance(), source=f"the virtual rig (seed {seed})" if cal.virtual else None)
         if r.writes_report:
@@ -218,7 +223,6 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
         else:  # no report: no stage reports, records or figures; the stages name no report
             for w in cal.warnings:
                 r.add_warning(w)
-            results["stages"] = [dict(s, report=None) for s in results["stages"]]
         results["reading"] = reading_report(r, read)
         wrote_out = False
         if out is not None and not Path(out).exists():
@@ -229,7 +233,7 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
             r.add_warning(f"--out {out}: appeared during the run and was not overwritten; the calibrated "
                           "model is calibrated_model.toml in the report folder")
         final = out if wrote_out else r.final_path_for("calibrated_model.toml")
-        results["model_file"] = None if final is None else str(final)
+        results = place(results, "resonances_hz", model_file=None if final is None else str(final))
         results["wall_time_s"] = time.perf_counter() - t_start  # not compared by nanocal rerun
         r.results = results
         r.finish()

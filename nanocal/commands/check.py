@@ -7,6 +7,8 @@ from typing import Any
 
 from nanocal.commands._common import command, lowest_natural_frequency_Hz, model_input, read_records
 
+__all__ = ["run"]
+
 
 @command()
 def run(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None, model_file: Path | None = None,

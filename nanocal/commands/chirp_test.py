@@ -19,8 +19,8 @@ import numpy as np
 
 from nanocal.analysis import frequency as fq
 from nanocal.commands import _excitation as ex
-from nanocal.commands._common import (command, model_input, read_records, reading_report, refuse_reading_options,
-                                      with_observer_force)
+from nanocal.commands._common import (command, model_input, place, read_records, reading_report,
+                                      refuse_reading_options, with_observer_force)
 from nanocal.errors import Failure, InputError
 from nanocal.progress import Progress, notify
 
@@ -164,8 +164,8 @@ def report_sections(report, result: fq.ChirpResult) -> dict:
     """A chirp analysis in a report: its warnings, the time and FRF figures, the resonance tables,
     the FRF files (frf.csv; closed loop also plant_frf.csv) and the encoder check.
 
-    Returns result.to_dict() with frf_file (and plant_frf_file) filled in; seed, data_file and
-    simulated stay the caller's to fill.
+    Returns result.to_dict() with frf_file (and plant_frf_file) filled in and the keys seed,
+    data_file and simulated (None) the caller fills, in the order of the command's JSON.
     """
     closed = result.loop == "closed"
     if result.duration_mismatch:
@@ -197,10 +197,11 @@ def report_sections(report, result: fq.ChirpResult) -> dict:
         report.add_warning("the estimate averages a single Welch segment (a very short record): its coherence is 1 "
                            "by construction and is no evidence of a response, so no resonance is listed from it")
     ex.no_resonance_warning(report, result.resonances, result.plant.coherence_is_evidence)
-    results = result.to_dict()
-    results["frf_file"] = None if frf_file is None else str(frf_file)
+    results = place(result.to_dict(), f"amplitude_{result.amplitude_unit}", seed=None, data_file=None)
+    results = place(results, "resonances_hz", frf_file=None if frf_file is None else str(frf_file))
+    results = place(results, "resonances", simulated=None)
     if closed:
-        results["plant_frf_file"] = None if plant_file is None else str(plant_file)
+        results = place(results, "max_abs_position_m", plant_frf_file=None if plant_file is None else str(plant_file))
     return results
 
 

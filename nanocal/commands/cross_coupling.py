@@ -1,4 +1,5 @@
-"""`nanocal cross-coupling`: the x force [N] against the y displacement [m], beside eq. 7.5 (chapter 7)."""
+"""`nanocal cross-coupling`: the x force [N] against the y displacement [m], beside eq. 7.5 (chapter 7)
+(nanocal.workflows.coupling.cross_coupling; here the options, the records read and the report)."""
 
 from __future__ import annotations
 
@@ -9,66 +10,27 @@ import numpy as np
 from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
 from nanocal.errors import InputError
 
-
-def coupling_figure(model, lines):
-    from nanocal import flexure
-    from nanocal.plotting import FigureItem, new_figure
-
-    fig, ax = new_figure(figsize=(8, 4.5))
-    x = np.array([ln.x_m for ln in lines])
-    order = np.argsort(x)
-    ax.plot(x[order] * 1e3, np.array([ln.delta_F_at_ymax_N for ln in lines])[order], "o-",
-            label="measured ΔF at y_max (line fit)")
-    xx = np.linspace(-1.1e-3, 1.1e-3, 221)
-    ymax = max(ln.y_max_m for ln in lines)
-    ax.plot(xx * 1e3, np.abs(flexure.cross_coupling_force(xx, ymax, model.flexure)), "--",
-            label=f"eq. 7.5 at y = {ymax * 1e3:g} mm")
-    ax.set_xlabel("X [mm]")
-    ax.set_ylabel("|ΔF_x| [N]")
-    ax.set_title("Cross-axis coupling: force increase against X (Fig. 7.3 section)")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    return FigureItem("cross_coupling", "Cross-coupling",
-                      "Force increase caused by the y displacement, measured and eq. 7.5.", fig)
+__all__ = ["run"]
 
 
-def _points(recs, model) -> list:
-    from nanocal.analysis.feedforward import settled_point
-
-    points = []
-    for rec in recs:
-        if not rec.has_column("position_y_m"):
-            raise InputError(f"{rec.path or rec.source}: column 'position_y_m' is missing; cross-coupling needs the "
-                             "second axis's displacement")
-        p = settled_point(rec, model)
-        points.append((p.target_m, p.position_m, float(np.mean(rec.column("position_y_m"))), p.force_N))
-    return points
-
-
-def _lines(run, model, files, simulate, table_7_1, scale, x_targets, y_values, duration, generic, mat_columns, seed,
-           reading=None, read=None):
-    """(lines, scale fit, mode); ``read`` (a list) gets what reading did to each record read."""
+def _result(run, model, files, simulate, table_7_1, scale, x_targets, y_values, duration, generic, mat_columns,
+            seed, reading=None, read=None):
+    """The CouplingResult of nanocal.cross_coupling on the records read from ``files``, or simulated
+    (their records written into the report), or Table 7.1; ``read`` (a list) gets what reading did
+    to each record read."""
     from nanocal import records
-    from nanocal.analysis import coupling
-    from nanocal.workflows.rig import cross_coupling_records
+    from nanocal.workflows.coupling import cross_coupling
 
-    if table_7_1:
-        return coupling.table_7_1_lines(model), None, "table 7.1 (thesis, as given)"
-    if simulate:
-        xs = coupling.DEFAULT_X_TARGETS_M if x_targets is None else tuple(x_targets)
-        ys = coupling.DEFAULT_Y_M if y_values is None else tuple(y_values)
-        made = cross_coupling_records(model, xs, ys, coupling_scale=scale, duration_s=duration, seed=seed)
-        for x, y, rec in made if run.writes_report else ():
-            records.write_record(run.path_for(f"records/x{x * 1e3:+g}mm_y{y * 1e3:g}mm.csv"), rec)
-        recs = [rec for _, _, rec in made]
-        mode = "simulated"
-    else:
+    recs = None
+    if files:
         recs = read_records(files, "closed", generic=generic, mat_columns=mat_columns, reading=reading, model=model)
         if read is not None:
             read.extend(reading_report(run, recs))
-        mode = "records"
-    lines, scale_fit = coupling.analyse_points(_points(recs, model), model)
-    return lines, scale_fit, mode
+    result = cross_coupling(recs, model, simulate=simulate, table_7_1=table_7_1, coupling_scale=scale,
+                            x_targets_m=x_targets, y_values_m=y_values, duration_s=duration, seed=seed)
+    for x, y, rec in result.simulated if run.writes_report else ():
+        records.write_record(run.path_for(f"records/x{x * 1e3:+g}mm_y{y * 1e3:g}mm.csv"), rec)
+    return result
 
 
 @command({"target_m": "--x-targets"})
@@ -98,24 +60,17 @@ def run(*, files: list[Path], simulate: bool, table_7_1: bool, scale: float, x_t
             options=dict(simulate=simulate, table_7_1=table_7_1, coupling_scale=scale), no_report=no_report)
     with r:
         read: list[dict] = []
-        lines, scale_fit, mode = _lines(r, model, files, simulate, table_7_1, scale, x_targets, y_values, duration,
-                                        generic, mat_columns, seed, reading, read)
+        result = _result(r, model, files, simulate, table_7_1, scale, x_targets, y_values, duration, generic,
+                         mat_columns, seed, reading, read)
+        lines = result.lines
         rows = [[ln.x_m * 1e3, ln.slope_N_per_m * 1e-3, ln.intercept_N, ln.r, ln.delta_F_at_ymax_N, ln.y_max_m * 1e3,
                  ln.theory_delta_F_N] for ln in lines]
         r.add_table("Cross-axis coupling (Table 7.1 layout)",
                     ["X [mm]", "slope [N/mm]", "intercept [N]", "R", "ΔF at y_max [N]", "y_max [mm]", "eq. 7.5 ΔF [N]"],
                     rows)
-        item = coupling_figure(model, lines)
-        r.add_figure(item.figure, item.name, item.title, item.caption)
-        results = {
-            "mode": mode,
-            "lines": [{"x_m": ln.x_m, "slope_N_per_m": ln.slope_N_per_m, "intercept_N": ln.intercept_N, "r": ln.r,
-                       "delta_F_at_ymax_N": ln.delta_F_at_ymax_N, "y_max_m": ln.y_max_m,
-                       "theory_delta_F_N": ln.theory_delta_F_N} for ln in lines],
-            "coupling_scale": scale_fit,
-            "simulated_coupling_scale": scale if simulate else None,
-            "reading": read,
-        }
+        for item in result.figures():
+            r.add_figure(item.figure, item.name, item.title, item.caption)
+        results = dict(result.to_dict(), reading=read)
         r.results = results
         r.finish()
     return dict(results, report=r.report, warnings=list(r.warnings))

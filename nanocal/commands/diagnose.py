@@ -12,6 +12,8 @@ from pathlib import Path
 from nanocal.commands._common import command, model_input, read_records, reading_report
 from nanocal.errors import InputError
 
+__all__ = ["run", "save_model", "report_sections"]
+
 
 @command()
 def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_columns: str | None,
@@ -118,7 +120,13 @@ def _effect_tables(run, result) -> None:
                                       f"{dg.SIGNIFICANCE:g} standard deviations, a fit gain of at least "
                                       f"{dg.MIN_FIT_GAIN:g} points) — the model explains the data as far as they can tell.")
     for e in result.effects:
-        run.add_text(f"Why {e['effect']}", e["signature"])
+        name = e["effect"] + (f" {e['params']['term']}" if "term" in e["params"] else "")
+        run.add_text(f"Why {name}", e["signature"] + (f". Physical reading: {e['meaning']}" if e.get("meaning") else ""))
+    rem = getattr(result, "remaining", None) or {}
+    if rem:
+        run.add_text("What remains", rem["statement"][0].upper() + rem["statement"][1:] + ".")
+        if rem["structured"]:
+            run.add_warning("diagnose: " + rem["statement"])
     h, fp = result.held_out(), result.fit_percent
     run.add_table("Fit (MATLAB compare)", ["", "all samples: fit [%]", "held-out blocks: fit [%]",
                                            "held-out blocks: RMS error [position_m's unit]"],
@@ -131,10 +139,11 @@ def _iteration_tables(run, result) -> None:
     from nanocal.analysis import diagnose as dg
 
     for it in result.iterations:
-        cand_rows = [[c["effect"], c["delta_bic"], c["held_out_log_likelihood_gain"], c["fit_gain_points"],
+        cand_rows = [[c["effect"] + (f" {c['term']}" if c.get("term") else ""), c["delta_bic"], c["held_out_log_likelihood_gain"], c["fit_gain_points"],
                       "-" if c["significance_sigma"] is None else c["significance_sigma"],
                       "yes" if c["passes"] else "no"] for c in it.get("candidates", [])]
-        scr = ", ".join(f"{s['effect']} ({s['delta_score_screen']:.0f})" for s in it.get("screened", [])) or "none beat the model"
+        scr = ", ".join(f"{s['effect']}{' ' + s['term'] if s.get('term') else ''} ({s['delta_score_screen']:.0f})"
+                        for s in it.get("screened", [])) or "none beat the model"
         run.add_table(f"Iteration {it['iteration']}: chosen {it['chosen'] or 'none'}",
                       ["candidate (refitted)", "ΔBIC (training)", "log-likelihood gain (held out)",
                        "held-out fit gain [points]", "own parameter [σ]", "passes"],

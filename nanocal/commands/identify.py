@@ -10,11 +10,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nanocal.commands._common import command, model_input, read_records, reading_report
+from nanocal.commands._common import command, model_input, place, place_before, read_records, reading_report
 from nanocal.errors import InputError
 from nanocal.progress import Progress, notify
 
-__all__ = ["report_sections", "run"]
+__all__ = ["report_sections", "run", "with_model_file"]
+
+
+def with_model_file(results: dict, path: Path | None) -> dict:
+    """The command's JSON with ``model_file`` (the model it wrote, None: none) where it has it."""
+    return place(results, "uncertainty_white_noise", model_file=None if path is None else str(path))
 
 
 @command()
@@ -64,13 +69,13 @@ def run(
         notify(progress, "identify: writing the report", 0.7)
         results = result.to_dict()
         saved = _save_model(report, result.model.with_provenance(**report.provenance()), out)
-        results["model_file"] = None if saved is None else str(saved)
+        results = with_model_file(results, saved)
         report_sections(report, result)
         results["reading"] = reading_report(report, recs)
         report.results = {k: v for k, v in results.items() if k not in ("report", "warnings")}
         report.finish()
     notify(progress, "identify: done", 1.0)
-    return dict(results, report=report.report, warnings=list(report.warnings))
+    return place_before(results, "warnings", report=report.report) | {"warnings": list(report.warnings)}
 
 
 def _save_model(run, model, out: Path | None) -> Path | None:
@@ -100,6 +105,8 @@ def report_sections(run, result) -> None:
     _model_notes(run, result)
     if "model" in warnings:
         run.add_warning(warnings["model"])
+    if "spring" in warnings:
+        run.add_warning(warnings["spring"])
     phys = result.physical
     if result.generic:
         run.add_text(
@@ -128,6 +135,8 @@ def _initial_state_note(run, result) -> None:
             parts.append(f"the {name} record does not start at rest (Wald test p = {st['p_value']:.3g} < {st['level']:g}) "
                          f"and is simulated from its estimated initial state, position {st['position_m']:.6g} m, "
                          f"velocity {st['velocity_mps']:.6g} m/s (least squares, as MATLAB's compare)")
+        elif "p_value" not in st:  # no test made (no spring)
+            parts.append(f"the {name} record is simulated from rest (the rest test was {st['test']})")
         else:
             parts.append(f"the {name} record starts at rest (p = {st['p_value']:.3g} ≥ {st['level']:g}) and is "
                          "simulated from rest")

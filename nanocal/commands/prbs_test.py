@@ -15,7 +15,8 @@ from pathlib import Path
 
 from nanocal.analysis import frequency as fq
 from nanocal.commands import _excitation as ex
-from nanocal.commands._common import command, model_input, read_records, reading_report, refuse_reading_options
+from nanocal.commands._common import (command, model_input, place, read_records, reading_report,
+                                      refuse_reading_options)
 from nanocal.errors import InputError
 from nanocal.progress import Progress, notify
 
@@ -109,8 +110,8 @@ def _export(report, p, fs: float, bit_period: float, base: dict, mat: Path, csv:
 
 def report_sections(report, result: fq.PrbsResult) -> dict:
     """A PRBS analysis in a report: the spectrum note, its warnings, the figures, the resonance
-    table and frf.csv. Returns result.to_dict() with frf_file filled in (periods, seed, data_file
-    and simulated stay the caller's)."""
+    table and frf.csv. Returns result.to_dict() with frf_file filled in and the keys periods, seed,
+    data_file and simulated (None) the caller fills, in the order of the command's JSON."""
     fs = result.sample_rate_Hz
     if not result.whole_bits:
         report.add_warning(f"--bit-period {result.bit_period_s:g} s is not a whole number of samples at {fs:g} Hz: "
@@ -137,6 +138,6 @@ def report_sections(report, result: fq.PrbsResult) -> dict:
     ex.resonance_table(report, "Resonances (position / voltage)", result.resonances, "m/V")
     frf_file = ex.write_frf(report, "frf.csv", result.estimate, "magnitude_m_per_V")
     ex.no_resonance_warning(report, result.resonances, result.estimate.coherence_is_evidence)
-    results = result.to_dict()
-    results["frf_file"] = None if frf_file is None else str(frf_file)
-    return results
+    results = place(result.to_dict(), "bit_period_s", periods=None)
+    results = place(results, "amplitude_V", seed=None, data_file=None, simulated=None)
+    return place(results, "resonances_hz", frf_file=None if frf_file is None else str(frf_file))

@@ -9,6 +9,8 @@ import numpy as np
 from nanocal.commands._common import check_out_path, command, model_input
 from nanocal.errors import InputError
 
+__all__ = ["build_excitation", "record_figure", "run"]
+
 
 def build_excitation(
     signal: str, *, fs: float, duration: float, amplitude: float, f0: float, f1: float, rate: float | None,

@@ -1,4 +1,5 @@
-"""`nanocal step`: a closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5."""
+"""`nanocal step`: a closed-loop s-curve step on the simulated rig with the controller of Fig. 4.5
+(nanocal.workflows.rig.step: the run, its metrics and figure; here the options and the report)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from nanocal.commands._common import check_out_path, command, model_input, with_
 from nanocal.errors import InputError
 from nanocal.model import StageModel
 
+__all__ = ["SI_GAINS", "controller_overrides", "run"]
 
 #: the SI gains of the command line -> (the controller's field in Table 4.2 units, the option, its unit)
 SI_GAINS = {"kp_V_per_m": ("kp", "--kp", "V/m"), "ki_V_per_m_s": ("ki", "--ki", "V/(m s)"),
@@ -34,42 +36,6 @@ def controller_overrides(model: StageModel, **overrides) -> StageModel:
     return model.with_controller(**changes) if changes else model
 
 
-def controller_dict(model: StageModel) -> dict:
-    """The controller section of the model with the PID gains also in SI (kp_V_per_m, ...)."""
-    import dataclasses
-
-    d = dataclasses.asdict(model.controller)  # every key, also those a saved model leaves out
-    u = model.controller.pid_unit_V_per_m
-    return dict(d, kp_V_per_m=d["kp"] * u, ki_V_per_m_s=d["ki"] * u, kd_V_s_per_m=d["kd"] * u)
-
-
-def step_figure(res, metrics):
-    from nanocal.plotting import FigureItem, new_figure
-
-    t = res.time_s
-    fig, axes = new_figure(4, 1, figsize=(8, 9), sharex=True)
-    axes[0].plot(t, res.reference_m * 1e3, "r-", lw=1, label="reference")
-    axes[0].plot(t, res.position_m * 1e3, "b-", lw=0.8, label="position (encoder)")
-    axes[0].set_ylabel("position [mm]")
-    axes[0].legend()
-    axes[1].plot(t, (res.reference_m - res.position_m) * 1e6, lw=0.8)
-    axes[1].axhline(metrics["max_transient_error_m"] * 1e6, color="k", ls=":", lw=0.8)
-    axes[1].set_ylabel("error [µm]")
-    axes[2].plot(t, res.voltage_V, lw=0.8)
-    axes[2].set_ylabel("voltage_V [V]")
-    axes[3].plot(t, res.velocity_mps * 1e3, "k-", lw=1.0, label="true")
-    axes[3].plot(t, res.velocity_estimate_mps * 1e3, "g-", lw=0.7, label="estimate")
-    axes[3].set_ylabel("velocity [mm/s]")
-    axes[3].set_xlabel("time [s]")
-    axes[3].legend()
-    for a in axes:
-        a.grid(True, alpha=0.3)
-    axes[0].set_title(f"Closed-loop step to {metrics['target_m'] * 1e3:g} mm: max transient error "
-                      f"{metrics['max_transient_error_percent']:+.2f} %")
-    return FigureItem("step", "Step response",
-                      "Reference and position, error, command voltage, and velocity (true and estimated).", fig)
-
-
 @command({key: option for key, (_, option, _) in SI_GAINS.items()})
 def run(*, target: float, rise: float, duration: float, start: float, law: str, feedforward: str | None,
         velocity: str | None, newton_gain: float | None, newton_stiffness: str | None, kp_V_per_m: float | None,
@@ -80,7 +46,7 @@ def run(*, target: float, rise: float, duration: float, start: float, law: str, 
     "commanded" or "applied" (None: the model's controller.observer_force)."""
     from nanocal import records
     from nanocal.report.run import Run
-    from nanocal.workflows.rig import step_test
+    from nanocal.workflows.rig import controller_dict, step
 
     if out is not None:
         check_out_path(Path(out))
@@ -96,12 +62,12 @@ def run(*, target: float, rise: float, duration: float, start: float, law: str, 
     with r:
         if observer_note:
             r.add_warning(observer_note)
-        st = step_test(model, target, rise_s=rise, duration_s=duration, start_s=start, law=law, seed=seed,
-                       ideal=ideal, rate_limit_mps=rate_limit)
+        st = step(model, target_m=target, rise_s=rise, duration_s=duration, start_s=start, law=law, seed=seed,
+                  ideal=ideal, rate_limit_mps=rate_limit)
         for w in st.warnings:
             r.add_warning(w.replace("a longer rise time or a rate limit", "a longer --rise or --rate-limit")
                           .replace("try a longer duration", "try a longer --duration"))
-        rec = records.record_from_arrays(st.result.to_columns(), kind="closed", source="step record")
+        rec = st.record
         data_file = None
         if r.writes_report:
             records.write_record(r.path_for("step.csv"), rec)
@@ -109,13 +75,13 @@ def run(*, target: float, rise: float, duration: float, start: float, law: str, 
         if out is not None:
             records.write_record(out, rec)
             r.add_output(out, "closed-loop step record")
-        item = step_figure(st.result, st.metrics)
-        r.add_figure(item.figure, item.name, item.title, item.caption)
+        for item in st.figures():
+            r.add_figure(item.figure, item.name, item.title, item.caption)
         r.add_table("Step response", ["quantity", "value"], [[k, v] for k, v in st.metrics.items()],
                     note="errors are reference - position; percentages of |target|")
         data_file = out if out is not None else data_file
-        results = dict(st.metrics, law=law, controller=controller_dict(model),
-                       data_file=None if data_file is None else str(data_file))
+        results = {k: v for k, v in st.to_dict().items() if k != "warnings"}  # the run's warnings, reworded
+        results["data_file"] = None if data_file is None else str(data_file)
         r.results = results
         r.finish()
     return dict(results, report=r.report, warnings=list(r.warnings))

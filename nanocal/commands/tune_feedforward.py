@@ -6,9 +6,16 @@ from pathlib import Path
 
 import numpy as np
 
-from nanocal.commands._common import (command, model_input, read_records, reading_report, refuse_reading_options,
-                                      with_observer_force)
+from nanocal.commands._common import (command, model_input, place_before, read_records, reading_report,
+                                      refuse_reading_options, with_observer_force)
 from nanocal.errors import InputError
+
+__all__ = ["with_model_file", "report_sections", "run"]
+
+
+def with_model_file(results: dict, path: Path | None) -> dict:
+    """The command's JSON with ``model_file`` (the model it wrote, None: none) where it has it."""
+    return place_before(results, "actuator_range_m", model_file=None if path is None else str(path))
 
 
 def report_sections(run, result) -> None:
@@ -112,7 +119,7 @@ def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, t
         if out is not None or r.writes_report:
             model.save(Path(out) if out is not None else r.path_for("tuned_model.toml"))
         model_path = out if out is not None else r.final_path_for("tuned_model.toml")
-        results["model_file"] = None if model_path is None else str(model_path)
+        results = with_model_file(results, model_path)
         if out is not None:
             r.add_output(out, "model with the tuned force law")
         r.results = results

@@ -7,6 +7,8 @@ from pathlib import Path
 from nanocal.commands._common import command, model_input
 from nanocal.errors import InputError
 
+__all__ = ["report_sections", "run"]
+
 
 def report_sections(run, result) -> None:
     """The tune-pid report: the figure of the experiment and the table of Ku, Tu and the gains."""

@@ -1,1 +1,3 @@
 """Simulation layer: compiled kernels, discretisation, the plant and the controller."""
+
+__all__ = []

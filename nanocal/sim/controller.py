@@ -47,6 +47,11 @@ from nanocal.sim.kernels import (
 )
 from nanocal.sim.plant import Plant, amplifier_noise, compile_plant, integration_setup, split_delay
 
+__all__ = ["OBSERVER_GAINS", "VELOCITY_MODES", "OBSERVER_FORCES", "FEEDFORWARD_MODES", "NEWTON_STIFFNESS",
+           "ZN_RULES", "zn_gains", "References", "step_references", "references_from_position", "observe",
+           "ClosedLoopResult", "controller_vector", "simulate_closed_loop", "require_stable",
+           "ultimate_by_simulation", "ultimate_by_margin"]
+
 # Table 4.3 (L1, L2)
 OBSERVER_GAINS = {"low": (0.01125, 0.10), "medium": (0.024726, 0.1715728), "high": (0.035, 0.3)}
 VELOCITY_MODES = ("derivative", "observer-low", "observer-medium", "observer-high")
@@ -78,6 +83,8 @@ def zn_gains(ku: float, tu_s: float, rule: str) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class References:
+    """The references of a closed-loop run: position [m], velocity [m/s], acceleration [m/s^2] against time [s]."""
+
     time_s: np.ndarray
     position_m: np.ndarray
     velocity_mps: np.ndarray
@@ -136,6 +143,10 @@ def observe(position_m: np.ndarray, gains: str = "medium", fs_Hz: float = 1000.0
 
 @dataclass
 class ClosedLoopResult:
+    """A simulated closed-loop run (Fig. 4.5): the reference, the encoder and true positions [m],
+    the command voltages [V], velocities [m/s] and the controller's signals against time [s];
+    ``to_columns()`` gives a closed-loop record's columns."""
+
     time_s: np.ndarray
     reference_m: np.ndarray
     position_m: np.ndarray  # encoder

@@ -13,13 +13,19 @@ import math
 import numpy as np
 from numba import njit
 
+__all__ = ["N_P", "C_OBSF", "N_C", "P_NFT", "P_FT", "FT_WIDTH", "MAX_FT", "expm_small"]
+
 # --- parameter vector layout (numba-friendly) ----------------------------------------------
 P_M, P_C, P_KD, P_KF = 0, 1, 2, 3
 P_KPOS, P_KNEG, P_NPOS, P_NNEG = 4, 5, 6, 7
 P_EI, P_LDEN, P_LX2 = 8, 9, 10
 P_FRIC, P_K3, P_TAU, P_ILIM = 11, 12, 13, 14  # P_K3: Duffing coefficient [N/m^3] (k3 x^3)
 P_XCS, P_XCY, P_XCK, P_XCT2 = 15, 16, 17, 18  # cross-coupling (eq. 7.5): scale, y [m], E I_xyz / l^3, T_xyz^2
-N_P = 19
+P_NFT = 19  # force terms (nanocal.force_terms): their count, then per term its exponents of x, |x|, v, |v| and coefficient
+P_FT = 20
+FT_WIDTH = 5
+MAX_FT = 8
+N_P = P_FT + FT_WIDTH * MAX_FT
 
 
 
@@ -66,6 +72,24 @@ def _spring(x, p):
 
 
 @njit(cache=True, inline="always")
+def _ipow(x, n):
+    r = 1.0
+    for _ in range(int(n)):
+        r *= x
+    return r
+
+
+@njit(cache=True, inline="always")
+def _terms(x, v, p):
+    """The force terms' sum [N]: coefficient * x^a |x|^b v^c |v|^d over the model's terms."""
+    f = 0.0
+    for j in range(int(p[P_NFT])):
+        o = P_FT + FT_WIDTH * j
+        f += p[o + 4] * _ipow(x, p[o]) * _ipow(abs(x), p[o + 1]) * _ipow(v, p[o + 2]) * _ipow(abs(v), p[o + 3])
+    return f
+
+
+@njit(cache=True, inline="always")
 def _clip_current(i, p):
     """The coil current within the amplifier's limit [A]."""
     lim = p[P_ILIM]
@@ -94,7 +118,7 @@ def _deriv(s, u, p, modes, out, fric, stuck):
         out[1] = 0.0
     else:
         out[0] = v
-        out[1] = (f - p[P_C] * v - _spring(x, p) - fric) / p[P_M]
+        out[1] = (f - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric) / p[P_M]
     if p[P_TAU] > 0.0:
         out[2] = (p[P_KD] * u - s[2]) / p[P_TAU]
     else:
@@ -111,7 +135,7 @@ def _deriv(s, u, p, modes, out, fric, stuck):
 def _friction_at_rest(s, u, p):
     """Friction for a stage whose velocity has just passed through zero (Karnopp): stuck while the other
     forces stay within F_c, else F_c opposing their resultant."""
-    net = _force(s, u, p) - _spring(s[0], p)
+    net = _force(s, u, p) - _spring(s[0], p) - _terms(s[0], 0.0, p)
     if abs(net) <= p[P_FRIC]:
         return net, True
     return (p[P_FRIC] if net > 0.0 else -p[P_FRIC]), False
@@ -185,7 +209,7 @@ def _held_net_force(x, i0, u0, u1, h, t, p):
     """The force other than friction on a stage held at x, at time t of a step of length h whose input
     ramps from u0 to u1 (the coil current from i0, exactly)."""
     cur = _lag_current(i0, u0, u1, h, t, p) if p[P_TAU] > 0.0 else p[P_KD] * (u0 + (u1 - u0) * (t / h))
-    return p[P_KF] * _clip_current(cur, p) - _spring(x, p)
+    return p[P_KF] * _clip_current(cur, p) - _spring(x, p) - _terms(x, 0.0, p)
 
 
 @njit(cache=True, inline="always")
@@ -273,7 +297,7 @@ def _acc_lag(x, v, i, u, p, fric, stuck):
     cur = _clip_current(i if p[P_TAU] > 0.0 else p[P_KD] * u, p)
     if stuck:
         return 0.0
-    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - fric) / p[P_M]
+    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric) / p[P_M]
 
 
 @njit(cache=True, inline="always")
@@ -426,7 +450,7 @@ def _rk4_fast(s, ua, ub, T, nsub, p):
 @njit(cache=True, inline="always")
 def _fast_plant(p, modes):
     """True when _rk4_fast applies to this plant."""
-    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0
+    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0 and p[P_NFT] == 0.0
 
 
 @njit(cache=True, inline="always")

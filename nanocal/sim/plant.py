@@ -23,10 +23,14 @@ import numpy as np
 
 from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
-    P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
+    FT_WIDTH, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
 )
 from nanocal.effects import CATALOGUE, EFFECT_NAMES
 from nanocal.model import Effect, StageModel
+
+__all__ = ["Plant", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
+           "encoder", "amplifier_noise", "split_delay", "Integration", "integration_setup", "propagate",
+           "required_substeps", "propagate_many", "measurement_row", "measured_point", "simulate_open_loop"]
 
 @dataclass(frozen=True)
 class Plant:
@@ -103,6 +107,26 @@ def _time_delay(c: _Compiling, e: Effect) -> None:
     c.delay_s = e.params["delay_s"]
 
 
+def _force_term(c: _Compiling, e: Effect) -> None:
+    """coefficient * x^a |x|^b v^c |v|^d on the spring's side (nanocal.force_terms); a term given twice adds."""
+    from nanocal.force_terms import TERMS
+
+    expo = [float(k) for k in TERMS[e.params["term"]].exponents]
+    p = c.p
+    for j in range(int(p[P_NFT])):
+        o = P_FT + FT_WIDTH * j
+        if list(p[o: o + 4]) == expo:
+            p[o + 4] += e.params["coefficient"]
+            return
+    j = int(p[P_NFT])
+    if j >= MAX_FT:
+        raise ValueError(f"a model holds at most {MAX_FT} distinct force terms")
+    o = P_FT + FT_WIDTH * j
+    p[o: o + 4] = expo
+    p[o + 4] = e.params["coefficient"]
+    p[P_NFT] = j + 1
+
+
 def _resonance(c: _Compiling, e: Effect) -> None:
     c.modes.append([2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]])
 
@@ -119,6 +143,7 @@ COMPILE_STEPS: dict[str, Callable[[_Compiling, Effect], None]] = {
     "saturation": _saturation,
     "time_delay": _time_delay,
     "resonance": _resonance,
+    "force_term": _force_term,
 }
 assert set(COMPILE_STEPS) == set(EFFECT_NAMES), "every effect of the vocabulary needs its compile step"
 
@@ -141,7 +166,7 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
         p[P_XCT2] = fx.xyz_beam_thickness_m**2
     modes = np.array(c.modes, dtype=float).reshape(-1, 3)
     linear = (p[P_NPOS] == 0 and p[P_NNEG] == 0 and p[P_K3] == 0 and p[P_KPOS] == p[P_KNEG] and p[P_FRIC] == 0
-              and p[P_XCS] == 0)
+              and p[P_XCS] == 0 and p[P_NFT] == 0)
     return Plant(p, modes, float(c.delay_s), bool(linear))
 
 
@@ -215,6 +240,9 @@ def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V:
 
 @dataclass
 class SimResult:
+    """A simulated open-loop run: the command [V], the encoder and true positions [m], the
+    velocity [m/s] and force [N] against time [s]; ``to_columns()`` gives an open-loop record's columns."""
+
     time_s: np.ndarray
     voltage_V: np.ndarray  # the command at the amplifier input (DAC output), as recorded
     position_m: np.ndarray  # encoder reading

@@ -1,1 +1,3 @@
 """Workflows: calibration and the virtual rig, built from analysis calls in memory."""
+
+__all__ = []

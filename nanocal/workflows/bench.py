@@ -41,6 +41,12 @@ from nanocal.progress import Progress, notify
 if TYPE_CHECKING:
     import numpy as np
 
+__all__ = ["FULL", "QUICK", "FS_HZ", "REPEATS", "REPEAT_BUDGET_S", "GOAL_LINEAR_RATIO", "GOAL_CLOSED_LOOP_RATIO",
+           "GOAL_REAL_TIME_FACTOR", "GOAL_IDENTIFY_RATIO", "GOAL_STARTUP_OVERHEAD_S", "CLOSED_LOOP_TOL_M", "timed",
+           "linear_case", "closed_loop_case", "IDENTIFY_PEER_START", "lsim_output_error_fit", "identify_case",
+           "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case", "nanocal_executable", "startup_case",
+           "run_cases", "format_seconds", "case_notes", "ratio_figure", "BenchResult", "run_bench"]
+
 # sizes of the full run and of the quick one (about a tenth)
 FULL = {
     "linear_samples": 300_000,

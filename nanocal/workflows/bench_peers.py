@@ -27,6 +27,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+__all__ = ["PEERS_EXTRA", "NARX_TUTORIAL", "NFOURSID_BLOCK_ROWS", "SILVERBOX_RATE_HZ", "d2c_second_order",
+           "NFOURSID_ADAPTER", "nfoursid_fit", "arx_fit", "narx_fit", "narx_simulate", "eq_6_4_model",
+           "identify_records", "identify_accuracy_case", "duffing_truth", "duffing_record", "silverbox_path",
+           "silverbox_record", "TEST_FRACTION", "diagnose_duffing_case", "peer_cases"]
+
 PEERS_EXTRA = "install .[peers]"
 #: SysIdentPy's Silverbox tutorial, its degree-3 model
 NARX_TUTORIAL = {"xlag": 14, "ylag": 14, "degree": 3, "err_tol": 0.9999, "n_terms": 80}

@@ -25,9 +25,19 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from nanocal.errors import InputError
 from nanocal.model import THEORETICAL_LAW, StageModel
 from nanocal.progress import notify, part
+
+if TYPE_CHECKING:
+    from nanocal.analysis.diagnose import DiagnoseResult
+    from nanocal.analysis.feedforward import FeedforwardResult
+    from nanocal.analysis.frequency import ChirpResult
+    from nanocal.analysis.identify import IdentifyResult
+    from nanocal.analysis.pid import PidResult
+    from nanocal.plotting import FigureItem
 
 __all__ = ["Calibration", "calibrate", "theory_model", "virtual_rig_path", "load_truth", "effective_parameters",
            "errors_against_truth", "fold_into_law", "PARAM_ROWS", "STAGE_NAMES", "MAX_STEP_ERROR_PERCENT"]
@@ -161,17 +171,25 @@ def fits_on(models: dict, records) -> dict:
 
 @dataclass
 class Calibration:
-    """Every stage's result, the models they produced and the records they used (all in memory)."""
+    """A calibration (``nanocal.calibrate``): every stage's result, the models they produced and the
+    records they used (all in memory).
+
+    ``model`` is the calibrated StageModel; ``models`` the model after each stage ("theory",
+    "identified", "PID tuned", "feedforward tuned", "diagnosed"); ``truth`` the virtual rig's model
+    (None on measured records); ``before``/``after`` the max transient error [% of target] of the
+    steps by target [mm]. ``to_dict()`` holds the keys of the JSON of ``nanocal calibrate`` but for
+    those the command adds (model_file, each stage's report, report, wall_time_s).
+    """
 
     virtual: bool
     truth: StageModel | None
     models: dict[str, StageModel]
     records: dict  # prbs, chirp, wide [..], steps [..], closed_chirp, steps_after [..] (virtual rig only)
-    identify: object
-    pid: object
-    feedforward: object
-    chirp: object | None
-    diagnosis: object
+    identify: IdentifyResult
+    pid: PidResult
+    feedforward: FeedforwardResult
+    chirp: ChirpResult | None
+    diagnosis: DiagnoseResult
     before: dict
     after: dict
     fit_percent_by_model: dict
@@ -183,26 +201,24 @@ class Calibration:
         return self.models["diagnosed"]
 
     def stages(self) -> list[dict]:
-        """The stage entries of the calibrate command's JSON output (each with its report's place)."""
+        """The stage entries of the calibrate command's JSON output (the command adds each stage's report)."""
         idr, pr, ffr, dg = self.identify.to_dict(), self.pid.to_dict(), self.feedforward.to_dict(), self.diagnosis.to_dict()
 
         def side(d):
             return None if d is None else {k: d[k] for k in ("errorL", "errorN", "uncertainty") if k in d}
 
         out = [{"name": "identify", "fit_percent": idr["fit_percent"]["validation"],
-                "fit_percent_working": idr["fit_percent"]["working"], "report": "stages/1-identify/report.html"},
+                "fit_percent_working": idr["fit_percent"]["working"]},
                {"name": "tune-pid", "fit_percent": None, "kp": pr["kp"], "ki": pr["ki"], "kd": pr["kd"],
-                "ultimate_gain": pr["ultimate_gain"], "ultimate_period_s": pr["ultimate_period_s"],
-                "report": "stages/2-tune-pid/report.html"},
+                "ultimate_gain": pr["ultimate_gain"], "ultimate_period_s": pr["ultimate_period_s"]},
                {"name": "tune-feedforward", "fit_percent": None, "positive": side(ffr["positive"]),
-                "negative": side(ffr["negative"]), "report": "stages/3-tune-feedforward/report.html"}]
+                "negative": side(ffr["negative"])}]
         if self.chirp is not None:
-            out.append({"name": "chirp-test", "fit_percent": None, "resonances_hz": self.chirp.to_dict()["resonances_hz"],
-                        "report": "stages/4-chirp-test/report.html"})
+            out.append({"name": "chirp-test", "fit_percent": None,
+                        "resonances_hz": self.chirp.to_dict()["resonances_hz"]})
         out.append({"name": "diagnose", "fit_percent": dg["fit_percent"]["after"],
                     "fit_percent_before": dg["fit_percent"]["before"],
-                    "effects": [{"effect": e["effect"], "params": e["params"]} for e in dg["effects"]],
-                    "report": "stages/5-diagnose/report.html"})
+                    "effects": [{"effect": e["effect"], "params": e["params"]} for e in dg["effects"]]})
         return out
 
     def to_dict(self) -> dict:
@@ -223,10 +239,10 @@ class Calibration:
             "max_step_error_after_percent": max(abs(v) for v in self.after.values()),
             "resonances_hz": {"chirp_test": None if self.chirp is None else self.chirp.to_dict()["resonances_hz"],
                               "model": recovered["resonance_frequencies_hz"]},
-            "model_file": None,
         }
 
-    def figures(self) -> list:
+    def figures(self) -> list[FigureItem]:
+        """The calibration's figures (nanocal.plotting.FigureItem): the Bode plot of the models, the step errors."""
         from nanocal.workflows import calibrate_figures
 
         return calibrate_figures.figures(self)

@@ -7,6 +7,8 @@ import numpy as np
 
 from nanocal.plotting import FigureItem, bode_axes, magnitude_db, new_figure
 
+__all__ = ["bode_figure", "step_error_figure", "figures"]
+
 
 def bode_figure(cal) -> FigureItem:
     """The validation chirp's H1 estimate and the same estimate of each model's simulated response."""

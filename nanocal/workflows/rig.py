@@ -19,10 +19,19 @@ from pathlib import Path
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from nanocal.errors import Failure, InputError
 from nanocal.model import StageModel
 
-__all__ = ["OpenLoopRun", "simulate", "open_loop", "StepTest", "step_test", "VirtualRig", "RecordFolder",
+if TYPE_CHECKING:
+    from nanocal.plotting import FigureItem
+    from nanocal.records import Record
+    from nanocal.sim.controller import ClosedLoopResult
+    from nanocal.sim.plant import SimResult
+
+__all__ = ["OpenLoopRun", "simulate", "open_loop", "StepTest", "step", "step_test", "controller_dict", "step_figure",
+           "check_duration", "cross_coupling_records", "wide_range_input", "VirtualRig", "RecordFolder",
            "scan_record_folder", "RECORD_EXTENSIONS", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
 
 RECORD_EXTENSIONS = (".csv", ".parquet", ".mat")
@@ -46,8 +55,8 @@ MAX_MOTION_M = 0.01
 class OpenLoopRun:
     """An open-loop record of the simulated rig with what the simulator saw beside it."""
 
-    record: object  # nanocal.records.Record (time_s, voltage_V, position_m, extra columns)
-    sim: object  # nanocal.sim.plant.SimResult
+    record: Record  # time_s, voltage_V, position_m, extra columns
+    sim: SimResult
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -151,11 +160,77 @@ def _input_array(voltage_V) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StepTest:
-    """A closed-loop step on the simulated rig: the loop's record, its figures, the warnings."""
+    """A closed-loop step on the simulated rig (``nanocal.step``, ``nanocal step``).
 
-    result: object  # nanocal.sim.controller.ClosedLoopResult
-    metrics: dict
+    ``result`` is the simulated loop (time_s, reference_m, position_m, voltage_V, velocity_mps,
+    ...), ``metrics`` the step's figures (target_m, max_transient_error_m and _percent,
+    steady_state_error_m, noise_std_m, settling_time_s, ...; SI units, percentages of |target|),
+    ``warnings`` what the run noticed. ``model`` is the model whose controller ran the step, ``law``
+    the controller's force law ("model" or "theoretical"). ``to_dict()`` holds the keys of
+    the JSON of ``nanocal step`` but for those the command adds (data_file, report); ``figures()`` the
+    report's figure.
+    """
+
+    result: ClosedLoopResult
+    metrics: dict[str, float]
     warnings: list[str]
+    model: StageModel | None = None
+    law: str = "model"
+
+    @property
+    def record(self) -> Record:
+        """The closed-loop record of the step (time_s, reference_m, position_m, voltage_V, ...)."""
+        return _closed_record(self.result, "step record")
+
+    def to_dict(self) -> dict:
+        """The step's metrics, the law and the controller (its PID gains also in SI), the warnings."""
+        d = dict(self.metrics, law=self.law)
+        if self.model is not None:
+            d["controller"] = controller_dict(self.model)
+        d["warnings"] = list(self.warnings)
+        return d
+
+    def figures(self) -> list[FigureItem]:
+        """The step: reference and position, error, command voltage, velocity (true and estimated)."""
+        return [step_figure(self.result, self.metrics)]
+
+
+def controller_dict(model: StageModel) -> dict:
+    """The controller section of the model with the PID gains also in SI (kp_V_per_m [V/m],
+    ki_V_per_m_s [V/(m s)], kd_V_s_per_m [V s/m])."""
+    import dataclasses
+
+    d = dataclasses.asdict(model.controller)  # every key, also those a saved model leaves out
+    u = model.controller.pid_unit_V_per_m
+    return dict(d, kp_V_per_m=d["kp"] * u, ki_V_per_m_s=d["ki"] * u, kd_V_s_per_m=d["kd"] * u)
+
+
+def step_figure(res: ClosedLoopResult, metrics: dict) -> FigureItem:
+    """The figure of a closed-loop step: position [mm], error [µm], voltage [V], velocity [mm/s]."""
+    from nanocal.plotting import FigureItem, new_figure
+
+    t = res.time_s
+    fig, axes = new_figure(4, 1, figsize=(8, 9), sharex=True)
+    axes[0].plot(t, res.reference_m * 1e3, "r-", lw=1, label="reference")
+    axes[0].plot(t, res.position_m * 1e3, "b-", lw=0.8, label="position (encoder)")
+    axes[0].set_ylabel("position [mm]")
+    axes[0].legend()
+    axes[1].plot(t, (res.reference_m - res.position_m) * 1e6, lw=0.8)
+    axes[1].axhline(metrics["max_transient_error_m"] * 1e6, color="k", ls=":", lw=0.8)
+    axes[1].set_ylabel("error [µm]")
+    axes[2].plot(t, res.voltage_V, lw=0.8)
+    axes[2].set_ylabel("voltage_V [V]")
+    axes[3].plot(t, res.velocity_mps * 1e3, "k-", lw=1.0, label="true")
+    axes[3].plot(t, res.velocity_estimate_mps * 1e3, "g-", lw=0.7, label="estimate")
+    axes[3].set_ylabel("velocity [mm/s]")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend()
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    axes[0].set_title(f"Closed-loop step to {metrics['target_m'] * 1e3:g} mm: max transient error "
+                      f"{metrics['max_transient_error_percent']:+.2f} %")
+    return FigureItem("step", "Step response",
+                      "Reference and position, error, command voltage, and velocity (true and estimated).", fig)
 
 
 def check_duration(duration_s: float, fs: float, parameter: str = "duration_s") -> None:
@@ -217,7 +292,34 @@ def step_test(model: StageModel, target_m: float, *, rise_s: float = 0.1, durati
     metrics = step_metrics(res.time_s, res.reference_m, res.position_m, target_m, start_s + rise_s)
     if np.isnan(metrics["settling_time_s"]):
         warnings.append("the position did not settle within the record; try a longer duration")
-    return StepTest(res, metrics, warnings)
+    return StepTest(res, metrics, warnings, model, law)
+
+
+def step(model: StageModel | None = None, *, target_m: float, rise_s: float = 0.1, duration_s: float = 1.0,
+         start_s: float = 0.05, law: str = "model", seed: int = 0, ideal: bool = False,
+         rate_limit_mps: float | None = None) -> StepTest:
+    """One closed-loop s-curve step (eq. 4.1) on the simulated rig, as ``nanocal step``.
+
+    model: the stage and its controller (Fig. 4.5; None: nanocal.model.default_model(); change the
+    controller with ``model.with_controller(...)``). target_m: the step [m] (negative moves the
+    other way); rise_s: the s-curve's rise time [s]; duration_s: the record's length [s];
+    start_s: the rest before the rise [s]; law: the controller's feedforward force law, "model"
+    (the model's errorL/errorN) or "theoretical" (errorL = 0, errorN = 2.88); seed: of the
+    amplifier noise; ideal: no noise and no quantisation; rate_limit_mps: a limit of the
+    reference's speed [m/s] (None: none). Returns a StepTest (``.metrics``, ``.record``,
+    ``.to_dict()``, ``.figures()``).
+    """
+    from nanocal.flexure import LAW_NAMES
+    from nanocal.model import default_model
+
+    if model is None:
+        model = default_model()
+    elif not isinstance(model, StageModel):
+        raise InputError(f"model must be a nanocal StageModel, got {type(model).__name__}", parameter="model")
+    if law not in LAW_NAMES:
+        raise InputError(f"law must be one of {', '.join(LAW_NAMES)}, got {law!r}", parameter="law")
+    return step_test(model, float(target_m), rise_s=rise_s, duration_s=duration_s, start_s=start_s, law=law,
+                     seed=seed, ideal=ideal, rate_limit_mps=rate_limit_mps)
 
 
 # ---- the virtual rig ----------------------------------------------------------------------------

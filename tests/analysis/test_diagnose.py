@@ -105,12 +105,63 @@ def test_two_hidden_effects_resonance_and_cubic_stiffness():
         assert e["fit_percent"]["after"] > e["fit_percent"]["before"]
 
 
+#: a force term of the library hidden from the model, each about 1.5 N rms on this excitation (2 % of the
+#: actuator's force); the coefficient recovered within 10 %
+HIDDEN_TERMS = {"1": 1.5, "x^2": 2.0e6, "x|x|": -2.0e6, "v|v|": 120.0, "v^3": 600.0, "x^2*v": 2.5e7}
+
+
+@pytest.mark.parametrize("term", list(HIDDEN_TERMS))
+def test_hidden_force_term_is_named_with_its_meaning(term, tmp_path):
+    """Model file -> simulator -> diagnose: a record of a stage whose model file holds the term (written and
+    read back), diagnosed with the stage's model without it, names that term alone."""
+    from nanocal.force_terms import TERMS
+    from nanocal.model import load
+
+    base = stage()
+    base.with_effects([Effect("force_term", {"term": term, "coefficient": HIDDEN_TERMS[term]})]).save(tmp_path / "t.toml")
+    truth = load(tmp_path / "t.toml")
+    d = D.diagnose([measured(truth)], base)
+    assert [(e["effect"], e["params"].get("term")) for e in d.effects] == [("force_term", term)], d.effects
+    assert d.effects[0]["params"]["coefficient"] == pytest.approx(HIDDEN_TERMS[term], rel=0.10)
+    assert d.effects[0]["meaning"] == TERMS[term].meaning
+    assert d.fit_percent["after"] > 99.9 and d.remaining["structured"] is False
+    assert [f.name for f in d.figures()].count("force_terms") == 1
+
+
 @pytest.mark.parametrize("seed", [11, 12])
 def test_a_right_model_gets_no_effect(seed):
     base = stage()
     d = D.diagnose([measured(base, seed=seed)], base)
     assert d.effects == []
     assert d.fit_percent["after"] == d.fit_percent["before"]
+    assert d.remaining["structured"] is False and d.to_dict()["remaining"]["statement"].startswith("nothing missing")
+
+
+def test_an_effect_outside_every_list_is_said_to_remain():
+    """A force no candidate holds (a dead zone of the spring: no force within +-0.2 mm, then k (|x| - 0.2 mm)
+    added beyond), simulated here by scipy: effects may be named or not, but what is left is called
+    structured, never "nothing missing"."""
+    from scipy.integrate import solve_ivp
+
+    base = stage()
+    lin = base.linear
+    u = excitation(12000, 7)
+    t = np.arange(u.size) / FS
+    kd = 0.25 * lin.stiffness_N_per_m
+
+    def rhs(tt, s):
+        i = min(int(tt * FS), u.size - 1)
+        x = s[0]
+        extra = kd * np.sign(x) * max(abs(x) - 2e-4, 0.0)
+        return [s[1], (lin.gain_N_per_V * u[i] - lin.damping_Ns_per_m * s[1] - lin.stiffness_N_per_m * x - extra)
+                / lin.mass_kg]
+
+    sol = solve_ivp(rhs, (0, t[-1]), [0.0, 0.0], t_eval=t, max_step=1.0 / FS / 4, rtol=1e-8, atol=1e-12)
+    y = sol.y[0] + np.random.default_rng(3).normal(0, 5e-9, t.size)
+    rec = record_from_arrays({"time_s": t, "voltage_V": u, "position_m": y}, kind="open", source="dead zone")
+    d = D.diagnose([rec], base)
+    if d.fit_percent["after"] < 99.99:
+        assert d.remaining["structured"] is True, (d.effects, d.remaining)
 
 
 def test_a_right_law_model_gets_no_effect():

@@ -165,8 +165,11 @@ def test_every_effect_has_its_compile_step_and_its_candidate():
     assert set(COMPILE_STEPS) == set(EFFECT_NAMES)
     assert D.missing_candidates() == []
     assert set(D.CANDIDATES) == set(EFFECT_NAMES)
-    for generic in (False, True):
-        assert [c.name for c in D._make_candidates(generic)] == list(D.CANDIDATES)
+    for generic in (False, True):  # the catalogue's stage, then the force-term library's (one per term)
+        assert [c.name for c in D._make_candidates(generic)] == [n for n in D.CANDIDATES if n != "force_term"]
+        from nanocal.force_terms import TERM_NAMES
+
+        assert [(c.name, c.variant) for c in D.term_candidates(generic)] == [("force_term", t) for t in TERM_NAMES]
 
 
 def test_identified_model_has_a_linear_spring_unless_asked(tmp_path):

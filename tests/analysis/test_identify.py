@@ -297,3 +297,33 @@ def test_identify_command_keep_stiffness_and_out(tmp_path):
     assert load(out).linear.stiffness_N_per_m == OTHER["stiffness_N_per_m"]
     with pytest.raises(InputError, match="already exists"):
         identify_command.run(out=out, report_dir=tmp_path / "rep2", **kw)
+
+
+def test_a_drive_without_spring_is_identified_with_k_zero():
+    """An integrating plant (m x'' + c x' = G u, no spring), simulated here by scipy's exact ZOH
+    discretisation with white noise on the position: identify (generic) returns k = 0 and m, c within 1 %;
+    the same data with a spring added keep their spring."""
+    from scipy.signal import cont2discrete, dlsim
+
+    import nanocal
+    from nanocal.records import record_from_arrays
+
+    G, m, c, fs = 35.14, 87.85, 234.3, 1000.0
+    rng = np.random.default_rng(4)
+    u = np.repeat(rng.choice([-1.0, 1.0], 1500), 10) * 0.5
+    t = np.arange(u.size) / fs
+    for k in (0.0, 2.0e4):
+        A = np.array([[0.0, 1.0], [-k / m, -c / m]])
+        B = np.array([[0.0], [G / m]])
+        Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, np.array([[1.0, 0.0]]), np.zeros((1, 1))), 1 / fs, method="zoh")
+        y = dlsim((Ad, Bd, Cd, Dd, 1 / fs), u)[1][:, 0] + rng.normal(0, 1e-6, u.size)
+        rec = record_from_arrays({"time_s": t, "voltage_V": u, "position_m": y}, kind="open", generic=True)
+        fit = nanocal.identify(rec, generic=True)
+        phys = fit.to_dict()["physical"]
+        assert phys["mass_kg"] == pytest.approx(m, rel=0.01) and phys["damping_Ns_per_m"] == pytest.approx(c, rel=0.01)
+        if k == 0.0:
+            assert phys["stiffness_N_per_m"] == 0.0 and fit.model.linear.stiffness_N_per_m == 0.0
+            assert "no spring" in " ".join(fit.warnings)
+            assert fit.fit_percent["working"] > 99.0
+        else:
+            assert phys["stiffness_N_per_m"] == pytest.approx(k, rel=0.02)

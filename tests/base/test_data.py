@@ -307,7 +307,7 @@ MALFORMED = [
      "positions must be in metres; this looks like micrometres or millimetres; convert, or pass generic"),
     ("fifty_volts.csv", _replace_cell(GOOD, 4, 1, "50"), "column 'voltage_V' reaches 50 V at row 4"),
     ("garbage.csv", bytes(np.random.default_rng(7).integers(0, 256, 3000, dtype=np.uint8)), "binary data"),
-    ("data.xyz", GOOD, "unknown extension '.xyz'; use .csv, .parquet or .mat"),
+    ("data.xyz", GOOD, "unknown extension '.xyz'; use .csv (also gzipped, .csv.gz), .parquet or .mat"),
     ("truncated.parquet", _parquet_bytes()[:300], "not a readable Parquet file"),
     ("semicolon.csv", GOOD.replace(",", ";"), "columns must be separated by commas; this file uses ';'"),
     ("tabs.csv", GOOD.replace(",", "\t"), "this file uses tabs"),

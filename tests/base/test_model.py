@@ -91,7 +91,7 @@ BASE = default_model().to_toml()
     [
         ("mass_kg = 1.824", "mass_kg = -1.824", "linear.mass_kg must be > 0"),
         ("mass_kg = 1.824", "mass_kg = 0.0", "linear.mass_kg must be > 0"),
-        ("stiffness_N_per_m = 129460.0", "stiffness_N_per_m = 0", "linear.stiffness_N_per_m must be > 0"),
+        ("stiffness_N_per_m = 129460.0", "stiffness_N_per_m = -1", "linear.stiffness_N_per_m must be >= 0"),
         ("force_constant_N_per_A = 35.14", "force_constant_N_per_A = -1", "force_constant_N_per_A must be > 0"),
         ("mass_kg = 1.824", "mass_kg = nan", "linear.mass_kg must be finite"),
         ("mass_kg = 1.824", "mass_kg = \"heavy\"", "linear.mass_kg must be a number"),

@@ -87,7 +87,7 @@ def test_report_and_json_of_the_contract(tmp_path):
     assert all(len(i["sha256"]) == 64 for i in manifest["inputs"])
     html = (rep / "report.html").read_text("utf-8")
     assert "Fit of each model on each record" in html and "data:image/png;base64," in html
-    again = run_cli(["rerun", rep / "run.json", "--no-report"], tmp_path)
+    again = run_cli(["rerun", rep / "run.json", "--report-dir", tmp_path / "rerun"], tmp_path)
     assert again.returncode == 0 and "identical results" in again.stdout, (again.stdout, again.stderr)
 
 

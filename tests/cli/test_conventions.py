@@ -99,7 +99,7 @@ def test_errors_stay_on_stderr(tmp_path):
 # ---- --no-report -----------------------------------------------------------------------------
 
 REPORT_COMMANDS = ["range", "simulate", "step", "tune-pid", "tune-feedforward", "cross-coupling", "chirp-test",
-                   "prbs-test", "identify", "diagnose", "calibrate", "bench"]
+                   "prbs-test", "identify", "diagnose", "calibrate", "bench", "compare"]
 
 
 def test_the_list_of_report_commands_is_complete():

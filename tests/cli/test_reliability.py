@@ -300,8 +300,9 @@ BAD_MODELS = [
     ("zero_mass", _sub("mass_kg = 1.824", "mass_kg = 0.0"), ["range"], "mass_kg"),
     ("negative_stiffness", _sub("stiffness_N_per_m = 129460.0", "stiffness_N_per_m = -129460.0"),
      ["simulate", "--out", "x.csv"], "stiffness_N_per_m"),
-    ("zero_stiffness", _sub("stiffness_N_per_m = 129460.0", "stiffness_N_per_m = 0"), ["step", "--target", "0.0001"],
-     "stiffness_N_per_m"),
+    # (k = 0 is a drive without a spring since CONTRACT revision 3; a negative k is no stage)
+    ("negative_stiffness_step", _sub("stiffness_N_per_m = 129460.0", "stiffness_N_per_m = -1"),
+     ["step", "--target", "0.0001"], "stiffness_N_per_m"),
     ("zero_force_constant", _sub("force_constant_N_per_A = 35.14", "force_constant_N_per_A = 0.0"), ["tune-pid"],
      "force_constant_N_per_A"),
     ("negative_force_constant", _sub("force_constant_N_per_A = 35.14", "force_constant_N_per_A = -35.14"),

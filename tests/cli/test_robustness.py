@@ -72,9 +72,12 @@ def test_every_devset_record_and_silverbox_respond():
 
     for f in sorted(DEVSET.glob("*/*.csv.gz")):
         d = _devset(f.parent.name, f.name)
-        t = response.response_test(d["voltage_V"].to_numpy(), d["position_m"].to_numpy())
-        assert t.decided and t.responds, (f, t)
-        assert t.explained > 10 * response.MARGIN * t.noise_max, (f, t)  # far from the threshold
+        u, y = d["voltage_V"].to_numpy(), d["position_m"].to_numpy()
+        t = response.response_test(u, y)
+        rate = response.response_test(u[1:], np.diff(y))  # the drive without a spring integrates its input
+        best = max(t.explained / t.noise_max, rate.explained / rate.noise_max)
+        assert best > 10 * response.MARGIN, (f, t, rate)  # far from the threshold
+        assert response.check_response(u, y, 1000.0, str(f)) is not None
 
 
 def test_noise_only_positions_are_all_refused():
@@ -89,6 +92,21 @@ def test_noise_only_positions_are_all_refused():
             for seed in range(10):
                 t = response.response_test(u, _noise(u.size, kind, seed))
                 assert t.decided and not t.responds, (kind, seed, t)
+
+
+def test_noise_only_positions_are_refused_by_the_position_and_by_its_increments():
+    """The check's second chance for integrating plants (the position's increments) refuses noise too: 60
+    noise-only positions (white, AR(1), random walk: a walk's increments are white) through check_response."""
+    from nanocal.analysis import response
+    from nanocal.errors import InputError
+
+    u = _devset("none", "identify.csv.gz")["voltage_V"].to_numpy()
+    for kind in ("white", "ar", "walk"):
+        for seed in range(20):
+            y = _noise(u.size, kind, seed)
+            assert not response.response_test(u[1:], np.diff(y)).responds, (kind, seed)
+            with pytest.raises(InputError, match="does not respond"):
+                response.check_response(u, y, 1000.0, "noise.csv")
 
 
 def test_closed_loop_records_respond_through_their_reference(step_records):

@@ -185,7 +185,8 @@ def test_the_library_call_gives_the_command_s_numbers(default_run):
     _cwd, out = default_run
     cal = nanocal.calibrate(seed=0)
     d = cal.to_dict()
-    assert set(d) <= set(out) and d["model_file"] is None
+    assert set(d) <= set(out) and "model_file" not in d and "model_file" in out  # the command adds the file
+    assert all("report" not in s for s in d["stages"]) and all("report" in s for s in out["stages"])
     for name, value in d["fit_percent_by_model"].items():
         assert value == pytest.approx(out["fit_percent_by_model"][name], rel=1e-12), name
     for key, value in d["recovered"].items():
