@@ -46,6 +46,8 @@ class EffectSpec:
     alternative: tuple[ParamSpec, ...] = ()
     # a model may hold it more than once (an extra mode each)
     repeatable: bool = False
+    # linear dynamics (the plant keeps a frequency response): a mode, a delay, a lag
+    linear: bool = False
 
     def param_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.params)
@@ -84,16 +86,19 @@ CATALOGUE: dict[str, EffectSpec] = {
                 ParamSpec("weight", "modal participation relative to the main mass [-]", 0.0, 1e3),
             ),
             repeatable=True,
+            linear=True,
         ),
         EffectSpec(
             "time_delay",
             "pure delay between the voltage command and the force",
             (ParamSpec("delay_s", "delay [s]", 0.0, 1.0, lower_inclusive=True),),
+            linear=True,
         ),
         EffectSpec(
             "actuator_lag",
             "first-order lag of the coil current (electrical time constant; datasheet 1.12 ms)",
             (ParamSpec("time_constant_s", "time constant [s]", 0.0, 1.0),),
+            linear=True,
         ),
         EffectSpec(
             "coulomb_friction",

@@ -160,10 +160,8 @@ def _state_span(model: StageModel, seg: Segment) -> int:
 def _state_guess(plant, seg: Segment) -> np.ndarray:
     """A start for the states the test does not estimate: the coil current at its steady state for the
     first input (without an actuator lag the kernels take it from the input), the extra modes at rest."""
-    from nanocal.sim.plant import P_KD
-
     s0 = np.zeros(plant.n_state)
-    s0[2] = plant.p[P_KD] * float(seg.u[0])  # (x, v, i): i as the amplifier drives it
+    s0[2] = plant.amplifier_gain_A_per_V * float(seg.u[0])  # (x, v, i): i as the amplifier drives it
     return s0
 
 
@@ -172,15 +170,15 @@ def _state_response(model: StageModel, seg: Segment, s0: np.ndarray, intersample
     the initial position, velocity (and coil current, with an actuator lag) over the first samples,
     the perturbed indices): the stage's response by simulating perturbed starts, so a nonlinear spring
     is included (one Gauss-Newton step of the initial state, as the screening windows do)."""
-    from nanocal.sim.plant import P_KD, P_TAU, compile_plant, measurement_row, propagate_many
+    from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
 
     plant = compile_plant(model)
     span = _state_span(model, seg)
     scale = float(np.std(seg.y)) or 1.0
     dx = 1e-4 * scale
     perturb = [(0, dx), (1, dx * model.linear.characteristic_rate_rad_s)]
-    if plant.p[P_TAU] > 0.0:  # the coil current is a state (actuator_lag)
-        perturb.append((2, 1e-4 * (float(np.max(np.abs(seg.u))) * plant.p[P_KD] or 1.0)))
+    if plant.current_is_state:  # (actuator_lag)
+        perturb.append((2, 1e-4 * (float(np.max(np.abs(seg.u))) * plant.amplifier_gain_A_per_V or 1.0)))
     pieces = [(seg.u, s0)]
     for j, d in perturb:
         sp = np.array(s0, dtype=float)
@@ -600,6 +598,12 @@ def _linear_mismatch(generic: bool, ev: Evidence | None) -> Candidate:
                                               "stiffness_N_per_m": _plant_stiffness(model)})
 
 
+def _mode_contrast(p: dict, ev) -> float:
+    """A resonance is a lightly damped mode: its weight counts only while it is underdamped (zeta < 1); an
+    overdamped "mode" is a slow drift of the residual, not a resonance."""
+    return p["weight"] if p["damping_ratio"] < 1.0 else 0.0
+
+
 @_candidate("resonance")
 def _resonance(generic: bool, ev: Evidence | None) -> Candidate:
     """Frequency, damping ratio and weight, each by its logarithm; seeded by the residual's peaks."""
@@ -630,7 +634,8 @@ def _resonance(generic: bool, ev: Evidence | None) -> Candidate:
         return f"a peak in the residual spectrum near {near:.4g} Hz (the mode was fitted at {f:.4g} Hz)"
 
     return Candidate("resonance", 6, build, starts, lambda base, z: dict(build(base, z).effects[-1].params),
-                     precondition, 3, lambda p, ev: p["weight"], "the mode's weight", signature=signature)
+                     precondition, 3, _mode_contrast, "the mode's weight (0 unless it is underdamped)",
+                     signature=signature)
 
 
 def _phase_lag_signature(ev: Evidence, params: dict) -> str:
@@ -1069,9 +1074,9 @@ class _FullData:
 
     def initial_states(self, model: StageModel) -> list[dict]:
         """Each record's initial state for ``model`` ("rest" or "estimated", position, velocity, the test)."""
-        from nanocal.sim.plant import P_TAU, compile_plant
+        from nanocal.sim.plant import compile_plant
 
-        lag = bool(compile_plant(model).p[P_TAU] > 0.0)
+        lag = compile_plant(model).current_is_state
         return [st.entry(st.simulate(model, s, self.intersample, None)[1] if st.start is not None else None, lag)
                 for st, s in zip(self.starts, self.segs)]
 
@@ -1150,7 +1155,7 @@ class _WindowData:
         return np.hstack(cols) if cols else np.zeros((w, 0))
 
     def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
-        from nanocal.sim.plant import P_KD, compile_plant, measurement_row, propagate_many
+        from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
 
         plant = compile_plant(model)
         n = plant.n_state
@@ -1160,7 +1165,7 @@ class _WindowData:
         pieces = []
         for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
             s0 = np.zeros(n)
-            s0[0], s0[1], s0[2] = x0, v0, plant.p[P_KD] * u0  # (x, v, i); modes at rest
+            s0[0], s0[1], s0[2] = x0, v0, plant.amplifier_gain_A_per_V * u0  # (x, v, i); modes at rest
             u = self.segs[i].u[a - WINDOW_PRE: a + w]
             pieces.append((u, s0))
             for j, d in perturb:
@@ -1658,8 +1663,11 @@ class _Search:
         return fits
 
     def remaining_now(self) -> dict:
-        """What remains in the current model's held-out residual (see ``remaining``)."""
-        return remaining(self.current, self.segs, self.yhat, self.ev, self.full.intersample)
+        """What remains in the current model's held-out residual (see ``remaining``; once per model)."""
+        if getattr(self, "_remaining_of", None) is not self.current:
+            self._remaining = remaining(self.current, self.segs, self.yhat, self.ev, self.full.intersample)
+            self._remaining_of = self.current
+        return self._remaining
 
     def _stage(self, cands: list[Candidate], noise: "NoiseModel | None", progress: Progress | None):
         """(screened, refitted and judged fits, the noise model) of one stage of candidates; the noise
@@ -1672,7 +1680,8 @@ class _Search:
             noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
         for f in fits:
             _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
-        if noise is not None and not any(_passes(f) for f in fits):
+        if noise is not None and not any(_passes(f) and f.name != LINEAR for f in fits) \
+                and self.remaining_now()["structured"]:
             # screening ranks on short windows; what led there may not hold over whole records: the next ones
             done = {id(f.cand) for f in fits}
             n_done = next((i for i, t in enumerate(screened) if id(t[1]) not in done and t[1].name != LINEAR), len(screened))
@@ -1680,7 +1689,8 @@ class _Search:
             for f in more:
                 _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
             fits += more
-        if noise is not None and not any(_passes(f) for f in fits):
+        if noise is not None and not any(_passes(f) and f.name != LINEAR for f in fits) \
+                and self.remaining_now()["structured"]:
             fits += self._equation_error_refits(screened, noise)
         return screened, fits, noise
 

@@ -474,9 +474,10 @@ def model_linear_response(model, f_Hz: np.ndarray, fs: float) -> np.ndarray:
 
 def model_effects_response(model, f_Hz: np.ndarray, fs: float) -> np.ndarray | None:
     """The model's small-signal plant with its linear effects (modes, lag, delay), or None without them."""
+    from nanocal.effects import CATALOGUE
     from nanocal.sim.plant import compile_plant, linear_state_space, measurement_row
 
-    if not any(e.name in ("resonance", "time_delay", "actuator_lag") for e in model.effects):
+    if not any(CATALOGUE[e.name].linear for e in model.effects):
         return None
     plant = compile_plant(model)
     A, B = linear_state_space(plant)

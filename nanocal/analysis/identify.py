@@ -1237,10 +1237,29 @@ def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: 
     try:
         free = fit_second_order(u, y, fs_Hz, intersample=intersample, keep_stiffness_a0=0.0, source=source)
     except Failure:
-        free = _equation_error_integrating(u, y, fs_Hz, intersample)
+        free = None
+    if free is None or not _determined_integrator(free):
+        try:
+            free = _equation_error_integrating(u, y, fs_Hz, intersample)
+        except Failure:
+            if free is None:
+                raise
     m, c, k, cov = _tf_to_physical(free.b0, free.a1, 0.0, free.covariance, gain)
     cov_col = _tf_to_physical(free.b0, free.a1, 0.0, free.covariance_coloured, gain)[3]
     return PhysicalFit(m, c, 0.0, cov, gain, True, free, cov_col)
+
+
+#: an integrator's output-error fit from rest is kept when it explains this much of the record and its
+#: b0 and a1 are determined allowing for the residual's colour; below, the simulation drifts with forces
+#: the linear model lacks and its b0 and a1 are whatever best bends that drift
+INTEGRATOR_MIN_FIT_PERCENT = 50.0
+
+
+def _determined_integrator(fit: Fit) -> bool:
+    if not fit.fit_percent >= INTEGRATOR_MIN_FIT_PERCENT or fit.covariance_coloured is None:
+        return False
+    std = np.sqrt(np.clip(np.diag(fit.covariance_coloured)[:2], 0.0, None))
+    return bool(std[0] <= MAX_RELATIVE_STD * abs(fit.b0) and std[1] <= MAX_RELATIVE_STD * abs(fit.a1))
 
 
 def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
@@ -1273,7 +1292,7 @@ def _integrating_choice(phys: PhysicalFit | None, u, y, fs_Hz, gain, intersample
     failed or the integrator explains the record as well with one parameter fewer (BIC)."""
     try:
         integ = _integrating_fit(u, y, fs_Hz, gain, intersample, source)
-    except Failure:
+    except (Failure, InputError):  # not an integrator either: the free fit's answer (or its error) stands
         return phys, None
     n = y.size
     sse_i = float(integ.tf.residuals @ integ.tf.residuals)
@@ -1285,7 +1304,7 @@ def _integrating_choice(phys: PhysicalFit | None, u, y, fs_Hz, gain, intersample
            f"drifts here: fit {integ.tf.fit_percent:.3g} %; the forces it lacks, e.g. friction or a constant force, "
            "are what nanocal diagnose looks for)") if integ.tf.message == "equation error" else "the output-error fit"
     return integ, (f"{source}: no spring (k = 0): the data are those of an integrating plant, b0 / (s^2 + a1 s) "
-                   f"({'the fit with a spring failed' if phys is None else 'a spring does not improve the fit'}); "
+                   f"({'the fit with a spring failed' if phys is None else 'a spring does not pay for its parameter'}); "
                    f"m and c are {how}")
 
 
@@ -1335,7 +1354,7 @@ def identify(
         phys, failed = fit_once(), None
     except (Failure, InputError) as exc:
         phys, failed = None, exc
-    if generic and not keep_stiffness and not offset and not (failed is not None and not isinstance(failed, Failure)):
+    if generic and not keep_stiffness and not offset:
         # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
         phys, spring_note = _integrating_choice(phys, u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
         if spring_note:

@@ -45,6 +45,16 @@ class Plant:
     def n_state(self) -> int:
         return 3 + 2 * self.modes.shape[0]
 
+    @property
+    def current_is_state(self) -> bool:
+        """True when the coil current is a state of its own (an actuator lag), not the amplifier's input x kd."""
+        return bool(self.p[P_TAU] > 0.0)
+
+    @property
+    def amplifier_gain_A_per_V(self) -> float:
+        """kd: the coil current per volt at the amplifier's input [A/V]."""
+        return float(self.p[P_KD])
+
 
 class _Compiling:
     """A plant being compiled: the kernels' parameter vector, the extra modes, the delay."""
