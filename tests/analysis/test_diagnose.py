@@ -110,7 +110,12 @@ def test_two_hidden_effects_resonance_and_cubic_stiffness():
 HIDDEN_TERMS = {"1": 1.5, "x^2": 2.0e6, "x|x|": -2.0e6, "v|v|": 120.0, "v^3": 600.0, "x^2*v": 2.5e7}
 
 
-@pytest.mark.parametrize("term", list(HIDDEN_TERMS))
+# three terms in the default run, the other three with `pytest -m slow` (the CI's time)
+_SLOW_TERMS = ("x^2", "v|v|", "x^2*v")
+
+
+@pytest.mark.parametrize("term", [pytest.param(t, marks=pytest.mark.slow) if t in _SLOW_TERMS else t
+                                  for t in HIDDEN_TERMS])
 def test_hidden_force_term_is_named_with_its_meaning(term, tmp_path):
     """Model file -> simulator -> diagnose: a record of a stage whose model file holds the term (written and
     read back), diagnosed with the stage's model without it, names that term alone."""
@@ -137,6 +142,7 @@ def test_a_right_model_gets_no_effect(seed):
     assert d.remaining["structured"] is False and d.to_dict()["remaining"]["statement"].startswith("nothing missing")
 
 
+@pytest.mark.slow  # about 40 s (scipy's ODE solver in Python, then the whole diagnosis)
 def test_an_effect_outside_every_list_is_said_to_remain():
     """A force no candidate holds (a dead zone of the spring: no force within +-0.2 mm, then k (|x| - 0.2 mm)
     added beyond), simulated here by scipy: effects may be named or not, but what is left is called

@@ -36,6 +36,7 @@ def _refused(args, cwd, *words):
     return lines[0]
 
 
+@pytest.mark.slow  # about 65 s; the README's compare example (tests/test_readme.py) runs the same split by default
 def test_silverbox_estimated_on_one_part_and_tested_on_the_rest(tmp_path):
     """The README's "Test a model on new data": identify and diagnose on the first 150 s of the real
     Silverbox record, compare on the rest (from an estimated initial state: the test part starts
