@@ -173,7 +173,9 @@ def _simulate(model: StageModel, rec, name: str, intersample: str, initial_state
         else:
             start = _StartState(m, seg, intersample, estimate=True)
             yhat, state = start.simulate(m, seg, intersample, None)
-            entry = start.entry(state, current=state is not None and state.size > 2 and _has_lag(m))
+            from nanocal.sim.plant import compile_plant
+
+            entry = start.entry(state, current=compile_plant(m).current_is_state)
     peak = float(np.max(np.abs(y))) if y.size else 0.0
     ok = np.all(np.isfinite(yhat))
     top = float(np.max(np.abs(yhat))) if ok and yhat.size else math.inf
@@ -185,10 +187,6 @@ def _simulate(model: StageModel, rec, name: str, intersample: str, initial_state
             "the record (another system, other units or another sample time: check generic, time_unit and "
             "the model file)", parameter=("generic", "time_unit"))
     return yhat, entry
-
-
-def _has_lag(model: StageModel) -> bool:
-    return model.effect("actuator_lag") is not None
 
 
 def _scores(y: np.ndarray, yhat: np.ndarray) -> tuple[float, float, float]:

@@ -925,8 +925,8 @@ def equation_error_base(current: StageModel, cand: Candidate, segs: list[Segment
         effects.append(Effect(e.name, {**e.params, key: float(th)}))
     try:
         base = current.with_linear(mass_kg=m, damping_Ns_per_m=max(c, 1e-9 * m)).with_effects(effects)
-        if spring:
-            base = base.replace(spring="linear").with_stiffness(k) if current.spring == "linear" else base
+        if spring and current.spring == "linear":  # (a law's stiffness stays the law's)
+            base = base.with_stiffness(k)
     except ValueError:
         return None
     return base, float(theta[-1])

@@ -1229,7 +1229,7 @@ def _working_state(phys: PhysicalFit, record, fit_again, keep_stiffness: bool):
 
 def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: str) -> PhysicalFit:
     """b0 / (s^2 + a1 s): an integrating plant (no spring, k = 0). The output-error fit from rest when it
-    explains the record (fit above MIN_FIT_PERCENT); otherwise, since an integrator's simulation from rest
+    explains the record and determines b0 and a1 (_determined_integrator); otherwise, since an integrator's simulation from rest
     drifts with every force the linear model lacks (friction, a constant force), the equation-error
     estimate on the measured motion: the acceleration (second difference) regressed on the input held
     over the sample and the velocity (central difference), b0 u - a1 v. Its fit % is still the
@@ -1287,24 +1287,18 @@ def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
                fixed=("a0",), covariance_coloured=cov_col)
 
 
-def _integrating_choice(phys: PhysicalFit | None, u, y, fs_Hz, gain, intersample, source):
-    """(the fit to use, a note or None): the free fit, or the integrating one (k = 0) when the free fit
-    failed or the integrator explains the record as well with one parameter fewer (BIC)."""
+def _integrating_choice(u, y, fs_Hz, gain, intersample, source):
+    """(the integrating fit (k = 0), a note) for a record the fit with a spring failed on (a free fit that
+    succeeds has a determined a0 > 0, and nests the integrator), or (None, None) when it fails too."""
     try:
         integ = _integrating_fit(u, y, fs_Hz, gain, intersample, source)
-    except (Failure, InputError):  # not an integrator either: the free fit's answer (or its error) stands
-        return phys, None
-    n = y.size
-    sse_i = float(integ.tf.residuals @ integ.tf.residuals)
-    if phys is not None:
-        sse_f = float(phys.tf.residuals @ phys.tf.residuals)
-        if n * math.log(max(sse_i, 1e-300) / max(sse_f, 1e-300)) - math.log(n) > 0:
-            return phys, None  # the spring is worth its parameter
+    except (Failure, InputError):  # not an integrator either: the free fit's error stands
+        return None, None
     how = ("the equation-error estimate on the measured motion (the simulation from rest of a linear integrator "
            f"drifts here: fit {integ.tf.fit_percent:.3g} %; the forces it lacks, e.g. friction or a constant force, "
            "are what nanocal diagnose looks for)") if integ.tf.message == "equation error" else "the output-error fit"
     return integ, (f"{source}: no spring (k = 0): the data are those of an integrating plant, b0 / (s^2 + a1 s) "
-                   f"({'the fit with a spring failed' if phys is None else 'a spring does not pay for its parameter'}); "
+                   "(the fit with a spring failed); "
                    f"m and c are {how}")
 
 
@@ -1354,9 +1348,9 @@ def identify(
         phys, failed = fit_once(), None
     except (Failure, InputError) as exc:
         phys, failed = None, exc
-    if generic and not keep_stiffness and not offset:
+    if phys is None and generic and not keep_stiffness and not offset:
         # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
-        phys, spring_note = _integrating_choice(phys, u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
+        phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
         if spring_note:
             warnings["spring"] = spring_note
     if phys is None:  # an offset or drift the model (from rest) cannot follow: say so
