@@ -597,9 +597,10 @@ def validate(model: StageModel, where: str) -> None:
         if (spec is None or not spec.repeatable) and names.count(n) > 1:
             raise ValueError(f"{where}: effect {n!r} is listed more than once")
     for e in model.effects:
-        if e.name == "resonance" and e.params["frequency_hz"] >= model.rig.sample_rate_Hz / 2:
+        f = e.params.get("frequency_hz")  # a mode's frequency (resonance) must be below Nyquist
+        if isinstance(f, float) and f >= model.rig.sample_rate_Hz / 2:
             raise ValueError(
-                f"{where}: resonance at {e.params['frequency_hz']:g} Hz is at or above the Nyquist "
+                f"{where}: {e.name} at {f:g} Hz is at or above the Nyquist "
                 f"frequency {model.rig.sample_rate_Hz / 2:g} Hz"
             )
 

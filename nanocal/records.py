@@ -1234,8 +1234,8 @@ def lowest_natural_frequency_Hz(model: Any) -> float | None:
     if lin.mass_kg > 0 and lin.stiffness_N_per_m > 0:
         freqs.append(math.sqrt(lin.stiffness_N_per_m / lin.mass_kg) / (2 * math.pi))
     for e in model.effects:
-        f = e.params.get("frequency_hz") if e.name == "resonance" else None
-        if f is not None and math.isfinite(f) and f > 0:
+        f = e.params.get("frequency_hz")  # an extra mode's frequency (resonance)
+        if isinstance(f, float) and math.isfinite(f) and f > 0:
             freqs.append(float(f))
     return min(freqs) if freqs else None
 

@@ -19,7 +19,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "nanocal"
 RANKS = {"cli": 6, "commands": 5, "report": 5, "workflows": 4, "analysis": 3, "sim": 2}
-BASE = {"model", "effects", "force_terms", "flexure", "signals", "records", "errors", "fileio", "plotting", "progress", "resources"}
+BASE = {"model", "effects", "flexure", "signals", "records", "errors", "fileio", "plotting", "progress", "resources"}
 COMMANDS_RANK = 5
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 MAX_LINES = 100

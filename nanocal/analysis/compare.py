@@ -162,7 +162,7 @@ def _at_rate(model: StageModel, fs: float, source: str, name: str) -> StageModel
 
 def _simulate(model: StageModel, rec, name: str, intersample: str, initial_state: str):
     """(simulated position, initial-state entry or None) of one record."""
-    from nanocal.analysis.diagnose import Segment, _StartState, held_out_mask, simulate
+    from nanocal.analysis.diagnose.data import Segment, _StartState, held_out_mask, simulate
 
     u, y, fs = rec.voltage_V, rec.position_m, rec.sample_rate_Hz
     m = _at_rate(model, fs, rec.source, name)

@@ -25,10 +25,11 @@ from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tool
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
     FT_WIDTH, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
 )
-from nanocal.effects import CATALOGUE, EFFECT_NAMES
-from nanocal.model import Effect, StageModel
+from nanocal.effects import CATALOGUE, MODULES
+from nanocal.effects.base import SLOT_NAMES
+from nanocal.model import StageModel
 
-__all__ = ["Plant", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
+__all__ = ["Plant", "PlantBuilder", "SLOTS", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
            "encoder", "amplifier_noise", "split_delay", "Integration", "integration_setup", "propagate",
            "required_substeps", "propagate_many", "measurement_row", "measured_point", "simulate_open_loop"]
 
@@ -56,8 +57,16 @@ class Plant:
         return float(self.p[P_KD])
 
 
-class _Compiling:
-    """A plant being compiled: the kernels' parameter vector, the extra modes, the delay."""
+#: the named slots of nanocal.effects.base.SLOT_NAMES -> the kernels' parameter vector
+SLOTS = {"mass_kg": P_M, "damping_Ns_per_m": P_C, "stiffness_positive_N_per_m": P_KPOS,
+         "stiffness_negative_N_per_m": P_KNEG, "errorN_positive": P_NPOS, "errorN_negative": P_NNEG,
+         "cubic_coefficient": P_K3, "friction_N": P_FRIC, "lag_time_constant_s": P_TAU, "current_limit_A": P_ILIM}
+assert set(SLOTS) == set(SLOT_NAMES), "every named slot of nanocal.effects.base maps to the kernels' vector"
+
+
+class PlantBuilder:
+    """A plant being compiled: what an effect's compile step may set (nanocal.effects.base): the named
+    slots of the kernels' parameter vector, the extra modes, the force terms, the delay."""
 
     def __init__(self, model: StageModel):
         self.model = model
@@ -65,8 +74,37 @@ class _Compiling:
         self.modes: list[list[float]] = []
         self.delay_s = 0.0
 
+    def set(self, slot: str, value: float) -> None:
+        self.p[SLOTS[slot]] = value
 
-def _stage(c: _Compiling) -> None:
+    def add(self, slot: str, value: float) -> None:
+        self.p[SLOTS[slot]] += value
+
+    def get(self, slot: str) -> float:
+        return float(self.p[SLOTS[slot]])
+
+    def add_mode(self, omega_rad_s: float, zeta: float, weight: float) -> None:
+        self.modes.append([omega_rad_s, zeta, weight])
+
+    def add_force_term(self, exponents, coefficient: float) -> None:
+        """coefficient * x^a |x|^b v^c |v|^d on the spring's side; a term given twice adds."""
+        expo = [float(k) for k in exponents]
+        p = self.p
+        for j in range(int(p[P_NFT])):
+            o = P_FT + FT_WIDTH * j
+            if list(p[o: o + 4]) == expo:
+                p[o + 4] += coefficient
+                return
+        j = int(p[P_NFT])
+        if j >= MAX_FT:
+            raise ValueError(f"a model holds at most {MAX_FT} distinct force terms")
+        o = P_FT + FT_WIDTH * j
+        p[o: o + 4] = expo
+        p[o + 4] = coefficient
+        p[P_NFT] = j + 1
+
+
+def _stage(c: PlantBuilder) -> None:
     """The stage without any effect: the linear part, the spring (eq. 5.3's law or k x), the rig's
     amplifier and current limit, the flexure's constants."""
     model, p = c.model, c.p
@@ -82,90 +120,22 @@ def _stage(c: _Compiling) -> None:
     p[P_ILIM] = model.rig.amplifier_current_limit_A
 
 
-def _linear_mismatch(c: _Compiling, e: Effect) -> None:
-    """The true m, c, k replace the linear part's (the law's errorN stays)."""
-    c.p[P_M], c.p[P_C] = e.params["mass_kg"], e.params["damping_Ns_per_m"]
-    c.p[P_KPOS] = c.p[P_KNEG] = e.params["stiffness_N_per_m"]
-
-
-def _asymmetric_stiffness(c: _Compiling, e: Effect) -> None:
-    c.p[P_KPOS] = e.params["stiffness_positive_N_per_m"]
-    c.p[P_KNEG] = e.params["stiffness_negative_N_per_m"]
-
-
-def _cubic_stiffness(c: _Compiling, e: Effect) -> None:
-    if "errorN" in e.params:  # eq. 5.3's cubic term, in both directions
-        c.p[P_NPOS] += e.params["errorN"]
-        c.p[P_NNEG] += e.params["errorN"]
-    else:  # a Duffing term k3 x^3
-        c.p[P_K3] = e.params["cubic_coefficient"]
-
-
-def _coulomb_friction(c: _Compiling, e: Effect) -> None:
-    c.p[P_FRIC] = e.params["force_N"]
-
-
-def _actuator_lag(c: _Compiling, e: Effect) -> None:
-    c.p[P_TAU] = e.params["time_constant_s"]
-
-
-def _saturation(c: _Compiling, e: Effect) -> None:
-    c.p[P_ILIM] = min(c.p[P_ILIM], e.params["limit_A"])
-
-
-def _time_delay(c: _Compiling, e: Effect) -> None:
-    c.delay_s = e.params["delay_s"]
-
-
-def _force_term(c: _Compiling, e: Effect) -> None:
-    """coefficient * x^a |x|^b v^c |v|^d on the spring's side (nanocal.force_terms); a term given twice adds."""
-    from nanocal.force_terms import TERMS
-
-    expo = [float(k) for k in TERMS[e.params["term"]].exponents]
-    p = c.p
-    for j in range(int(p[P_NFT])):
-        o = P_FT + FT_WIDTH * j
-        if list(p[o: o + 4]) == expo:
-            p[o + 4] += e.params["coefficient"]
-            return
-    j = int(p[P_NFT])
-    if j >= MAX_FT:
-        raise ValueError(f"a model holds at most {MAX_FT} distinct force terms")
-    o = P_FT + FT_WIDTH * j
-    p[o: o + 4] = expo
-    p[o + 4] = e.params["coefficient"]
-    p[P_NFT] = j + 1
-
-
-def _resonance(c: _Compiling, e: Effect) -> None:
-    c.modes.append([2 * math.pi * e.params["frequency_hz"], e.params["damping_ratio"], e.params["weight"]])
-
-
-#: effect name -> its compile step, applied in this order (an effect that sets the linear part comes
-#: first, one that replaces the stiffness before one that adds to it). Every effect of
-#: nanocal.effects.CATALOGUE has one; a new effect's step goes here (and its slot in the kernels).
-COMPILE_STEPS: dict[str, Callable[[_Compiling, Effect], None]] = {
-    "linear_mismatch": _linear_mismatch,
-    "asymmetric_stiffness": _asymmetric_stiffness,
-    "cubic_stiffness": _cubic_stiffness,
-    "coulomb_friction": _coulomb_friction,
-    "actuator_lag": _actuator_lag,
-    "saturation": _saturation,
-    "time_delay": _time_delay,
-    "resonance": _resonance,
-    "force_term": _force_term,
+#: effect name -> its compile step (the effect module's compile), in the order they are applied: an
+#: effect that sets the linear part first, one that replaces the stiffness next, then those that add
+#: (each module's COMPILE_RANK, then the catalogue's order)
+COMPILE_STEPS: dict[str, Callable[[PlantBuilder, dict], None]] = {
+    name: mod.compile for name, mod in sorted(MODULES.items(), key=lambda kv: getattr(kv[1], "COMPILE_RANK", 2))
 }
-assert set(COMPILE_STEPS) == set(EFFECT_NAMES), "every effect of the vocabulary needs its compile step"
 
 
 def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | None = None) -> Plant:
     """cross_coupling: (y displacement [m], scale of eq. 7.5) of a second axis held still."""
-    c = _Compiling(model)
+    c = PlantBuilder(model)
     _stage(c)
     for name, step in COMPILE_STEPS.items():
         for e in model.effects:
             if e.name == name:
-                step(c, e)
+                step(c, e.params)
                 if not CATALOGUE[name].repeatable:
                     break  # (a model holds it once; the first entry counts)
     p = c.p

@@ -88,6 +88,32 @@ def two_mass_response(truth: dict, u: np.ndarray, fs: float) -> np.ndarray:
     return y[:, 0]
 
 
+def best_modal_sum_fit(truth: dict, u: np.ndarray, y: np.ndarray, fs: float) -> float:
+    """The fit on the record of the best model the vocabulary's ``resonance`` can express for the end mass:
+    the main mode m, c, k plus one mode in parallel (modal sum, a real weight), fitted by scipy's
+    least_squares to the exact two-mass response (noise-free), from the truth's small-signal modes."""
+    from scipy.optimize import least_squares
+    from scipy.signal import cont2discrete, lfilter, ss2tf
+
+    p = truth["plant"]
+    kf, target = p["kf_N_per_V"], two_mass_response(truth, u, fs)
+
+    def response(z):
+        m, c, k, f, zeta, w = np.exp(z)
+        om = 2 * np.pi * f
+        A = np.array([[0, 1, 0, 0], [-k / m, -c / m, 0, 0], [0, 0, 0, 1], [0, 0, -om**2, -2 * zeta * om]])
+        B = np.array([[0], [kf / m], [0], [w * kf / m]])
+        Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, np.array([[1.0, 0, 1, 0]]), np.zeros((1, 1))), 1.0 / fs, method="zoh")
+        num, den = ss2tf(Ad, Bd, Cd, Dd)
+        return lfilter(num[0], den, u)
+
+    z0 = np.log([p["m_kg"] + p["m_e_kg"], p["c_Ns_per_m"], p["k_pos_N_per_m"], p["small_signal_modes_hz"][1],
+                 p["small_signal_damping"][1], p["m_e_kg"] / p["m_kg"]])
+    scale = 1.0 / np.std(target)
+    z = least_squares(lambda z: (response(z) - target) * scale, z0, diff_step=1e-6).x
+    return fit_percent(y, response(z))
+
+
 def floor(case: str, measured: Path) -> float:
     from nanocal.sim.plant import simulate_open_loop
 
@@ -137,6 +163,11 @@ def test_devset_case_named_exactly_at_the_floor(case, tmp_path):
             assert found[name][key] == pytest.approx(value, rel=TOL), (name, key)
     fl = floor(case, meas)
     assert out["fit_percent"]["after"] >= fl - FLOOR_MARGIN, (out["fit_percent"], fl)
+    if case == "resonance":  # the end mass: as close as the vocabulary's modal sum can come (issue 24)
+        truth = json.loads((DEVSET / case / "truth.json").read_text())
+        rec = pd.read_csv(meas)
+        best = best_modal_sum_fit(truth, rec["voltage_V"].to_numpy(), rec["position_m"].to_numpy(), 1000.0)
+        assert out["fit_percent"]["after"] >= best - 0.02, (out["fit_percent"], best, fl)
     if not want:  # nothing missing: the model is left as it was
         assert out["fit_percent"]["after"] == out["fit_percent"]["before"]
 

@@ -53,17 +53,24 @@ def test_cubic_damping_is_named_as_a_v3_force_term_at_the_floor(tmp_path):
     assert [e.params["term"] for e in load(tmp_path / "d.toml").effects if e.name == "force_term"] == ["v^3"]
 
 
-def test_drive_without_spring_in_closed_loop_names_friction_and_a_constant_force(tmp_path):
+#: drives without a spring, in closed loop: the development set's, and one of another simulator of ours
+#: (tests/data/independent_drive, its README) with other numbers in every respect
+DRIVES = {"devset": "drive_friction_offset", "independent": "../independent_drive"}
+
+
+@pytest.mark.parametrize("drive", list(DRIVES))
+def test_drive_without_spring_in_closed_loop_names_friction_and_a_constant_force(drive, tmp_path):
     """A carriage on a rail (k = 0) run in a PD loop, --generic: identify gives b0 / (s^2 + a1 s), diagnose
     names coulomb_friction and a constant force_term (the cable's pull, negative: towards +x), both
-    within 5 % of the truth in the model's force units (kf kd of the model against the drive's 12 N/V),
+    within 5 % of the truth in the model's force units (kf kd of the model against the drive's N/V),
     m and c too, and the fit at its floor."""
     from nanocal.model import Effect, default_model
 
-    truth = json.loads((DEVSET / "drive_friction_offset" / "truth.json").read_text())
+    folder = DRIVES[drive]
+    truth = json.loads((DEVSET / folder / "truth.json").read_text())
     p = truth["plant"]
-    ident = unpack("drive_friction_offset/identify.csv.gz", tmp_path)
-    meas = unpack("drive_friction_offset/measured.csv.gz", tmp_path)
+    ident = unpack(f"{folder}/identify.csv.gz", tmp_path)
+    meas = unpack(f"{folder}/measured.csv.gz", tmp_path)
     r = run_cli(["identify", ident, "--generic", "--out", tmp_path / "m.toml", "--no-report", "--json"], check_rc=0)
     ident_out = json.loads(r.stdout)
     assert ident_out["physical"]["stiffness_N_per_m"] == 0.0 and ident_out["transfer_function"]["den"][2] == 0.0

@@ -2,7 +2,7 @@
 
 Each case simulates a stage with one effect (or two) switched on, with the rig's noise and
 quantisation, and gives the diagnosis the stage's model without it. The generating values and
-the excitation are chosen here and differ from every starting point of nanocal/analysis/diagnose.py
+the excitation are chosen here and differ from every starting point of the effect modules (nanocal/effects/)
 (delay 0.5/1.5/3 samples, lag 0.5/3 samples, saturation 0.5/0.8 of the largest current; the
 others start from the data).
 """
@@ -68,8 +68,21 @@ def _check_params(found: dict, truth: dict, tol: dict):
             assert found[key] == pytest.approx(truth[key], rel=t), key
 
 
+def test_every_effect_module_has_its_round_trip_case():
+    """A new effect module (nanocal/effects/) fails here until it has its case: model file -> simulator ->
+    diagnose names it (force_term: one case per term of its library, below)."""
+    from nanocal.effects import EFFECT_NAMES, module_names
+
+    assert set(HIDDEN) | {"force_term"} == set(EFFECT_NAMES) == set(module_names())
+
+
 @pytest.mark.parametrize("name", list(HIDDEN))
-def test_hidden_effect_is_named_first_and_recovered(name):
+def test_hidden_effect_is_named_first_and_recovered(name, tmp_path):
+    """Model file -> simulator -> diagnose: the stage with the effect, written to a model file and read back,
+    simulated; diagnosed with the stage's model without it, the effect alone is named with its reading."""
+    from nanocal.effects import CATALOGUE
+    from nanocal.model import load
+
     effects, tol = HIDDEN[name]
     base = stage()
     if effects == "linear":
@@ -78,8 +91,10 @@ def test_hidden_effect_is_named_first_and_recovered(name):
     else:
         truth = base.with_effects(effects)
         truth_params = effects[0].params
-    d = D.diagnose([measured(truth)], base)
+    truth.save(tmp_path / "truth.toml")
+    d = D.diagnose([measured(load(tmp_path / "truth.toml"))], base)
     assert [e["effect"] for e in d.effects] == [name]
+    assert d.effects[0]["meaning"] == CATALOGUE[name].meaning != ""
     _check_params(d.effects[0]["params"], truth_params, tol)
     assert d.fit_percent["after"] > d.fit_percent["before"] + 0.05
     assert d.fit_percent["after"] > 99.9
@@ -119,7 +134,7 @@ _SLOW_TERMS = ("x^2", "v|v|", "x^2*v")
 def test_hidden_force_term_is_named_with_its_meaning(term, tmp_path):
     """Model file -> simulator -> diagnose: a record of a stage whose model file holds the term (written and
     read back), diagnosed with the stage's model without it, names that term alone."""
-    from nanocal.force_terms import TERMS
+    from nanocal.effects.force_term import TERMS
     from nanocal.model import load
 
     base = stage()

@@ -157,19 +157,53 @@ def test_pure_noise_is_refused_and_says_why(tmp_path):
 
 
 def test_every_effect_has_its_compile_step_and_its_candidate():
-    """The vocabulary (nanocal.effects) and its two registries agree: a new effect cannot be
-    simulated or diagnosed half-way."""
-    from nanocal.effects import EFFECT_NAMES
+    """The effect modules (nanocal/effects/, one per effect) and the registries built from them agree: the
+    model file's vocabulary, the simulator's compile steps and the diagnosis's candidates hold the same
+    effects, and each module's candidates test its own effect."""
+    from nanocal.effects import CATALOGUE, EFFECT_NAMES, MODULES, module_names
+    from nanocal.effects.force_term import TERM_NAMES
     from nanocal.sim.plant import COMPILE_STEPS
 
-    assert set(COMPILE_STEPS) == set(EFFECT_NAMES)
+    assert sorted(module_names()) == sorted(EFFECT_NAMES) == sorted(MODULES)
+    assert set(COMPILE_STEPS) == set(EFFECT_NAMES) == set(D.CANDIDATES) == set(CATALOGUE)
     assert D.missing_candidates() == []
-    assert set(D.CANDIDATES) == set(EFFECT_NAMES)
+    for name, mod in MODULES.items():
+        assert mod.SPEC is CATALOGUE[name] and COMPILE_STEPS[name] is mod.compile
+        for generic in (False, True):
+            cands = D.CANDIDATES[name](generic, None)
+            assert cands and all(isinstance(c, D.Candidate) and c.name == name for c in cands)
     for generic in (False, True):  # the catalogue's stage, then the force-term library's (one per term)
-        assert [c.name for c in D._make_candidates(generic)] == [n for n in D.CANDIDATES if n != "force_term"]
-        from nanocal.force_terms import TERM_NAMES
+        assert [c.name for c in D.term_candidates(generic)] == ["force_term"] * len(TERM_NAMES)
+        assert [c.variant for c in D.term_candidates(generic)] == list(TERM_NAMES)
+        assert "force_term" not in {c.name for c in D.CANDIDATES["linear_mismatch"](generic)}
 
-        assert [(c.name, c.variant) for c in D.term_candidates(generic)] == [("force_term", t) for t in TERM_NAMES]
+
+def test_a_registry_that_disagrees_with_its_modules_fails(tmp_path, monkeypatch):
+    """Planted disagreements: a module that lacks its compile step, one whose SPEC names another effect, and
+    a registry that lost a module are refused (check_module; the comparison above)."""
+    import types
+
+    from nanocal.effects import MODULES, module_names
+    from nanocal.effects.base import EffectSpec, ParamSpec, check_module
+
+    broken = types.ModuleType("nanocal.effects.stiction")
+    broken.SPEC = EffectSpec("stiction", "a breakaway force", (ParamSpec("force_N", "force [N]", 0.0, 1e4),))
+    broken.ORDER = 45
+    broken.candidates = lambda generic, ev, kit: []
+    with pytest.raises(TypeError, match="must define compile"):
+        check_module(broken)
+    broken.compile = lambda plant, params: None
+    check_module(broken)  # complete now
+    misnamed = types.ModuleType("nanocal.effects.backlash")
+    misnamed.__dict__.update({k: getattr(broken, k) for k in ("SPEC", "ORDER", "compile", "candidates")})
+    with pytest.raises(TypeError, match="SPEC must be the EffectSpec of effect 'backlash'"):
+        check_module(misnamed)
+    # a module on disk that the registry does not hold is seen
+    import nanocal.effects as effects_pkg
+
+    (tmp_path / "stiction.py").write_text("")
+    monkeypatch.setattr(effects_pkg, "__path__", list(effects_pkg.__path__) + [str(tmp_path)])
+    assert "stiction" in module_names() and "stiction" not in MODULES
 
 
 def test_identified_model_has_a_linear_spring_unless_asked(tmp_path):

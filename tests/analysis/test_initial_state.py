@@ -129,7 +129,9 @@ def test_diagnosis_fit_of_a_cut_record_uses_its_state(rig):
     cut = _record(sim.voltage_V[CUT:], sim.position_m[CUT:], "cut")
     assert dg.model_fit_percent(model, [whole]) > 99.999  # at rest: simulated from rest as before
     seg = dg.segments_from_records([cut])[0]
-    st = dg._StartState(model, seg, "zoh")
+    from nanocal.analysis.diagnose.data import _StartState
+
+    st = _StartState(model, seg, "zoh")
     assert st.test.estimated
     yhat, state = st.simulate(model, seg, "zoh", None)
     assert state[0] == pytest.approx(sim.true_position_m[CUT], rel=1e-3)

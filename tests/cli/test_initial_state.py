@@ -87,6 +87,8 @@ def test_diagnose_cut_devset_record(tmp_path):
     from nanocal.model import load
     from nanocal.records import read_record
 
-    segs, model = dg._prepare([read_record(cut)], load(tmp_path / "m.toml"), False)
+    from nanocal.analysis.diagnose.search import _prepare
+
+    segs, model = _prepare([read_record(cut)], load(tmp_path / "m.toml"), False)
     from_rest = dg.fit_percent(segs[0].y, dg.simulate(model, segs[0]))
     assert from_rest < out["fit_percent"]["before"] - 2.0

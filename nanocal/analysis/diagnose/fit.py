@@ -1,0 +1,448 @@
+"""Fitting one candidate: what a fit is judged on (all training samples, or screening windows from
+estimated states), the least-squares problem, refits and their uncertainty.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from nanocal.analysis.diagnose.candidates import Candidate
+from nanocal.analysis.diagnose.data import (
+    Segment, _Parts, _StartState, _plant_stiffness, runs_of, segments_from_records,
+)
+from nanocal.analysis.metrics import fit_percent
+from nanocal.errors import InputError
+from nanocal.model import StageModel
+
+__all__ = ["CLEAR_SCREEN_MARGIN", "CandidateFit", "MAX_SUBSTEPS", "MAX_SUBSTEP_GROWTH", "MIN_SAMPLES",
+           "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "SCREEN_NFEV", "SCREEN_SAMPLES", "WINDOW_PRE",
+           "model_fit_percent"]
+
+
+MAX_SUBSTEP_GROWTH = 16  # a candidate needing this many times the substeps of a fit's start is not simulated
+MAX_SUBSTEPS = 4096  # ... nor one that needs more RK4 substeps per sample than this
+
+
+def model_fit_percent(model: StageModel, records, *, intersample: str = "zoh",
+                      decided_with: StageModel | None = None) -> float:
+    """Fit % (MATLAB compare) of the model on the records, all samples together: each record simulated
+    with its measured voltage_V (ideal instruments), the model at the records' sample rate, from rest or,
+    for a record that does not start at rest, from its estimated initial state (``_FullData``).
+
+    ``decided_with``: the model that decides whether each record starts at rest (default ``model``);
+    models compared on the same records pass the same one, so that each record is taken alike."""
+    segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
+    y = np.concatenate([s.y for s in segs])
+    m = model.with_rig(sample_rate_Hz=segs[0].fs)
+    judge = m if decided_with is None else decided_with.with_rig(sample_rate_Hz=segs[0].fs)
+    return fit_percent(y, np.concatenate(_FullData(segs, intersample, judge).simulate(m)))
+
+
+class _FullData:
+    """The training blocks of every record, each record simulated over its whole length: from rest, or
+    (a record that does not start at rest, decided with ``model``) from its estimated initial state."""
+
+    def __init__(self, segs: list[Segment], intersample: str, model: StageModel):
+        self.segs = segs
+        self.intersample = intersample
+        self.starts = [_StartState(model, s, intersample) for s in segs]
+        self.train = _Parts(segs, held_out=False)
+        self.held = _Parts(segs, held_out=True)
+        self.y_train = self.train.take([s.y for s in segs])
+        self.y_held = self.held.take([s.y for s in segs])
+        self.target = self.y_train
+        self.n = self.train.n
+
+    def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
+        return [st.simulate(model, s, self.intersample, substeps)[0] for st, s in zip(self.starts, self.segs)]
+
+    def initial_states(self, model: StageModel) -> list[dict]:
+        """Each record's initial state for ``model`` ("rest" or "estimated", position, velocity, the test)."""
+        from nanocal.sim.plant import compile_plant
+
+        lag = compile_plant(model).current_is_state
+        return [st.entry(st.simulate(model, s, self.intersample, None)[1] if st.start is not None else None, lag)
+                for st, s in zip(self.starts, self.segs)]
+
+    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
+        return self.y_train - self.train.take(self.simulate(model, substeps))
+
+    def localise(self, model: StageModel, X: np.ndarray) -> np.ndarray:
+        """Responses (rows: the samples of all records) as this judge sees them: whole records, unchanged."""
+        return X
+
+
+SCREEN_SAMPLES = 8000  # samples of all records together that screening ranks the candidates on
+N_WINDOWS = 8  # ... in this many windows spread over the training blocks
+WINDOW_PRE = 20  # samples simulated before each window's first counted one (delays, the input's history)
+
+
+class _WindowData:
+    """Short windows spread over the training blocks of every record. Each window is simulated from a
+    state taken from the data (position and velocity by a local fit, the modes at rest) a few samples
+    before it. What that state gets wrong shows in the window as the model's response to an initial
+    state error, which is projected out: the initial state is estimated by least squares, as MATLAB's
+    compare does. That response is linearised along the window's own trajectory (the stage's by
+    simulating perturbed starts, a nonlinear spring included; the extra modes' exactly, since they are
+    linear and the stage does not feed back into them)."""
+
+    def __init__(self, segs: list[Segment], intersample: str, windows: list[tuple[int, int, int]]):
+        self.segs = segs
+        self.intersample = intersample
+        self.windows = windows  # (segment, first counted sample, length)
+        self.target = np.concatenate([segs[i].y[a: a + w] for i, a, w in windows])
+        self.n = self.target.size
+        self.x0 = []
+        for i, a, _ in windows:
+            s = segs[i]
+            b = a - WINDOW_PRE
+            lo, hi = max(b - 5, 0), min(b + 6, s.y.size)
+            t = (np.arange(lo, hi) - b) / s.fs
+            c = np.polyfit(t, s.y[lo:hi], 2)
+            self.x0.append((float(c[2]), float(c[1]), float(s.u[b - 1]) if b > 0 else 0.0))
+        scale = float(np.std(self.target)) or 1.0
+        self.dx = 1e-4 * scale  # perturbations of the start for the stage's linearised response
+
+    @classmethod
+    def spread(cls, segs: list[Segment], intersample: str) -> "_WindowData | None":
+        """N_WINDOWS windows at evenly spaced places of the training blocks; None when the training part
+        is so short that screening on all of it costs little more."""
+        n_train = sum(s.n_train for s in segs)
+        if n_train <= 2 * SCREEN_SAMPLES:
+            return None
+        w = SCREEN_SAMPLES // N_WINDOWS
+        runs = [(i, a, b) for i, s in enumerate(segs) for a, b in runs_of(s.train) if b - a >= w + WINDOW_PRE + 6]
+        if not runs:
+            return None
+        total = sum(b - a for _, a, b in runs)
+        windows = []
+        for j in range(N_WINDOWS):
+            target = (j + 0.5) / N_WINDOWS * total
+            for i, a, b in runs:
+                if target < b - a:
+                    start = int(min(max(a + target - w / 2, a + WINDOW_PRE + 6), b - w))
+                    windows.append((i, start, w))
+                    break
+                target -= b - a
+        return cls(segs, intersample, windows)
+
+    def _mode_responses(self, plant, w: int) -> np.ndarray:
+        """(w, 2 n_modes): each mode's displacement after a unit q or q' at the window's start."""
+        from nanocal.sim.discretise import hold_ramp
+
+        Ts = 1.0 / self.segs[0].fs
+        cols = []
+        for om, z, _ in plant.modes:
+            F, _, _ = hold_ramp(np.array([[0.0, 1.0], [-om * om, -2.0 * z * om]]), np.zeros(2), Ts)  # the free response
+            out = np.empty((w, 2))
+            row = np.array([1.0, 0.0])
+            for k in range(w):
+                out[k] = row
+                row = row @ F
+            cols.append(out)
+        return np.hstack(cols) if cols else np.zeros((w, 0))
+
+    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
+        from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
+
+        plant = compile_plant(model)
+        n = plant.n_state
+        dv = self.dx * model.linear.characteristic_rate_rad_s
+        # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it)
+        perturb = [(0, self.dx), (1, dv)]
+        pieces = []
+        for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
+            s0 = np.zeros(n)
+            s0[0], s0[1], s0[2] = x0, v0, plant.amplifier_gain_A_per_V * u0  # (x, v, i); modes at rest
+            u = self.segs[i].u[a - WINDOW_PRE: a + w]
+            pieces.append((u, s0))
+            for j, d in perturb:
+                sp = s0.copy()
+                sp[j] += d
+                pieces.append((u, sp))
+        Ts = 1.0 / self.segs[0].fs
+        states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps)
+        C = measurement_row(plant)
+        w_max = max(w for _, _, w in self.windows)
+        modes = self._mode_responses(plant, w_max)
+        out = []
+        k = 1 + len(perturb)
+        for j, (i, a, w) in enumerate(self.windows):
+            with np.errstate(invalid="ignore", over="ignore"):  # a candidate that diverged gives nan (below)
+                ys = [st[WINDOW_PRE:] @ C for st in states[k * j: k * (j + 1)]]
+            r = self.segs[i].y[a: a + w] - ys[0]
+            cols = [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
+            Phi = np.column_stack(cols + [modes[:w]]) if modes.shape[1] else np.column_stack(cols)
+            if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(r))):  # a candidate that diverged
+                out.append(np.full(w, np.nan))
+                continue
+            out.append(r - _projection(Phi, r))
+        return np.concatenate(out)
+
+
+TILE_TIME_CONSTANTS = 4.0  # a tile of an integrating plant spans this many of its time constants m/c ...
+MIN_TILE_S = 0.2  # ... and at least this long [s]
+
+
+class _TiledData(_FullData):
+    """An integrating plant (no spring) judged on tiles: the training and the held-out blocks of every
+    record cut into pieces of a few time constants m/c, each simulated from the state the data give a few
+    samples before it, with that state's error projected out (as _WindowData does). A simulation from rest
+    of an integrator over a whole record wanders with every error of its forces (a missing constant force
+    moves it quadratically in time), so that one missing effect hides what another one adds and the least
+    squares have a basin for every way to wander; on tiles each error stays local. The search judges the
+    candidates on the tiles; the fits it reports are those of the whole records (``whole``)."""
+
+    def __init__(self, segs: list[Segment], intersample: str, model: StageModel):
+        super().__init__(segs, intersample, model)
+        self.whole = _FullData(segs, intersample, model)
+        lin = model.linear
+        tau = lin.mass_kg / lin.damping_Ns_per_m if lin.damping_Ns_per_m > 0 else 1.0
+        fs = segs[0].fs
+        length = max(int(round(TILE_TIME_CONSTANTS * tau * fs)), int(round(MIN_TILE_S * fs)))
+        windows, train = [], []
+        for i, seg in enumerate(segs):
+            for is_train, mask in ((True, seg.train), (False, ~seg.train)):
+                for a, b in runs_of(mask):
+                    a = max(a, WINDOW_PRE + 6)
+                    if b - a < 20:
+                        continue
+                    edges = np.linspace(a, b, max(1, int(round((b - a) / length))) + 1).astype(int)
+                    got = [(i, int(e0), int(e1 - e0)) for e0, e1 in zip(edges[:-1], edges[1:])]
+                    windows += got
+                    train += got if is_train else []
+        self.tiles = _WindowData(segs, intersample, windows)
+        # screening ranks the candidates on the training tiles (all of them: a few windows cannot tell a
+        # constant force from one that grows with the position over a drive's travel)
+        self.screen = _WindowData(segs, intersample, train)
+
+    def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
+        """Each record's output as the tiles simulate it (the measured output where no tile lies: the first
+        samples, which give the first tile its state)."""
+        r = self.tiles.residual(model, substeps)
+        out = [seg.y.astype(float).copy() for seg in self.segs]
+        k = 0
+        for i, a, w in self.tiles.windows:
+            out[i][a: a + w] = self.segs[i].y[a: a + w] - r[k: k + w]
+            k += w
+        return out
+
+
+    def localise(self, model: StageModel, X: np.ndarray) -> np.ndarray:
+        """Responses over the whole records (rows: the samples of all records, from rest) as the tiles see
+        them: in each tile with the linear stage's free response from the tile's start projected out, as the
+        tiles' own residuals have it (what a response owes to the state at a tile's start is not counted)."""
+        from scipy.linalg import expm
+
+        lin = model.linear
+        m, c, k = lin.mass_kg, lin.damping_Ns_per_m, _plant_stiffness(model)
+        F = expm(np.array([[0.0, 1.0], [-k / m, -c / m]]) / self.segs[0].fs)
+        offsets = np.cumsum([0] + [seg.y.size for seg in self.segs])
+        out = X.copy()
+        for i, a, w in self.tiles.windows:
+            free = np.empty((WINDOW_PRE + w, 2))
+            row = np.eye(2)
+            for j in range(WINDOW_PRE + w):  # x and v of the free response from a unit x and a unit v
+                free[j] = row[0]
+                row = F @ row
+            Phi = free[WINDOW_PRE:]
+            rows = slice(offsets[i] + a, offsets[i] + a + w)
+            coef, *_ = np.linalg.lstsq(Phi, X[rows], rcond=None)
+            out[rows] = X[rows] - Phi @ coef
+        return out
+
+
+def judge_data(segs: list[Segment], intersample: str, model: StageModel) -> _FullData:
+    """What the search judges a model on: the whole records, or for an integrating plant (no spring) tiles."""
+    if _plant_stiffness(model) <= 0:
+        return _TiledData(segs, intersample, model)
+    return _FullData(segs, intersample, model)
+
+
+PROJECTION_RCOND = 1e-3  # directions of the initial-state response weaker than this (relative) are not fitted
+
+
+def _projection(Phi: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The part of r in the span of Phi's columns, over the well-determined directions only: columns of
+    nearly the same shape (a mode near the main one) would make the projection, and so the residual,
+    jump with tiny changes of the parameters."""
+    norms = np.linalg.norm(Phi, axis=0)
+    keep = norms > 0
+    if not keep.any():
+        return np.zeros_like(r)
+    U, sv, _ = np.linalg.svd(Phi[:, keep] / norms[keep], full_matrices=False)
+    U = U[:, sv > PROJECTION_RCOND * sv[0]]
+    return U @ (U.T @ r)
+
+
+@dataclass
+class _Solution:
+    z: np.ndarray
+    cost: float  # 0.5 * sum of the scaled residual's squares
+    jac: np.ndarray  # of the scaled residual
+    scale: float
+
+
+_POOL = None
+
+
+def _pool():
+    """Threads for the Jacobian's columns (the simulation kernels release the GIL)."""
+    global _POOL
+    if _POOL is None:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(n, 8)), thread_name_prefix="nanocal-jac")
+    return _POOL
+
+
+class _Problem:
+    """The residual and its forward-difference Jacobian (scipy's '2-point' steps), the Jacobian's columns
+    simulated in parallel; the residual at the point is the one least_squares evaluated just before."""
+
+    def __init__(self, resid, diff_step: float):
+        self.resid = resid
+        self.diff_step = diff_step
+        self._last = (None, None)
+
+    def fun(self, z):
+        r = self.resid(z)
+        self._last = (np.array(z, dtype=float), r)
+        return r
+
+    def jac(self, z):
+        z = np.asarray(z, dtype=float)
+        zl, f0 = self._last
+        if zl is None or not np.array_equal(zl, z):
+            f0 = self.resid(z)
+        steps = self.diff_step * np.where(z >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(z))
+
+        def column(i):
+            zi = z.copy()
+            zi[i] += steps[i]
+            return (self.resid(zi) - f0) / (zi[i] - z[i])
+
+        return np.column_stack(list(_pool().map(column, range(z.size))))
+
+
+def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int, diff_step: float,
+                   tol: float) -> _Solution | None:
+    from scipy.optimize import least_squares
+
+    best = None
+    for z0 in starts:
+        prob = _Problem(resid, diff_step)
+        try:
+            sol = least_squares(prob.fun, z0, jac=prob.jac, method="trf", x_scale="jac", max_nfev=max_nfev,
+                                ftol=tol, xtol=tol, gtol=tol)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            continue
+        if best is None or sol.cost < best.cost:
+            best = sol
+    if best is None:
+        return None
+    return _Solution(best.x, float(best.cost), best.jac, scale)
+
+
+def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
+    """The scaled residual as a function of a candidate's internal parameters. The RK4 substeps are held
+    at what the first model evaluated needs (more only when a model needs more than twice that): a count
+    that followed every parameter would make the residual jump where it changes, and a finite-difference
+    Jacobian across such a jump is wrong (the fit then stalls short of its optimum). A model that needs
+    MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation."""
+    from nanocal.sim.plant import compile_plant, required_substeps
+
+    held: dict[str, int] = {}
+    Ts = 1.0 / data.segs[0].fs
+    u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
+
+    def resid(z):
+        try:
+            m = build(z)
+            need = required_substeps(compile_plant(m), Ts, u_max, data.intersample)
+        except (ValueError, InputError, OverflowError):
+            return np.full(data.n, 1e3)
+        if need > MAX_SUBSTEPS:  # a stiffness or rate far beyond what the sample rate resolves
+            return np.full(data.n, 1e3)
+        if "n" not in held:
+            held["n"] = held["start"] = need
+        if need > MAX_SUBSTEP_GROWTH * held["start"]:  # far from any plausible correction, and slow to simulate
+            return np.full(data.n, 1e3)
+        if need > 2 * held["n"]:
+            held["n"] = need
+        r = data.residual(m, max(need, held["n"])) / scale
+        return np.where(np.isfinite(r), r, 1e3)
+
+    return resid
+
+
+def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_nfev: int,
+         tol: float) -> _Solution | None:
+    scale = float(np.std(data.target)) or 1.0
+    return _least_squares(_objective(lambda z: cand.build(base, z), data, scale), starts, scale, max_nfev,
+                          cand.diff_step, tol)
+
+
+@dataclass
+class CandidateFit:
+    """A candidate refitted on all the training samples, then judged with the iteration's noise model."""
+
+    name: str
+    cand: Candidate
+    z: np.ndarray
+    params: dict
+    model: StageModel
+    n_params: int  # parameters fitted on these records in all (m, c, k, earlier effects', its own)
+    e_train: np.ndarray  # raw residuals
+    e_held: np.ndarray
+    fit_train: float
+    fit_val: float
+    sol: _Solution
+    uncertainty: dict = field(default_factory=dict)
+    delta_bic: float = float("nan")
+    held_out_gain: float = float("nan")
+    fit_gain: float = float("nan")  # held-out fit % over the current model's [points]
+    significance: float | None = None  # contrast / its standard deviation
+    linear_change: float = 0.0  # largest relative change of m, c, k against the current model
+    #: the model the candidate was added to when that was not the current one (the equation-error start)
+    base: StageModel | None = None
+
+
+def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(training residual, held-out residual, simulated outputs) of a model."""
+    sims = full.simulate(model)
+    ys = [s.y for s in full.segs]
+    e = [y - yh for y, yh in zip(ys, sims)]
+    return full.train.take(e), full.held.take(e), sims
+
+
+def _linear_change(base: StageModel, model: StageModel) -> float:
+    """The largest relative change of m, c and the plant's stiffness from base to model."""
+    lin0, lin1 = base.linear, model.linear
+    return float(max(abs(lin1.mass_kg / lin0.mass_kg - 1),
+                     abs(lin1.damping_Ns_per_m / max(lin0.damping_Ns_per_m, 1e-300) - 1),
+                     abs(_plant_stiffness(model) / _plant_stiffness(base) - 1) if _plant_stiffness(base) > 0 else 0.0))
+
+
+def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n_params: int,
+           max_nfev: int = 50) -> CandidateFit | None:
+    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10)
+    if sol is None:
+        return None
+    model = cand.build(base, sol.z)
+    e_t, e_h, _ = _evaluate(model, full)
+    change = _linear_change(base, model)
+    return CandidateFit(cand.name, cand, sol.z, cand.report(base, sol.z), model, n_params, e_t, e_h,
+                        fit_percent(full.y_train, full.y_train - e_t), fit_percent(full.y_held, full.y_held - e_h), sol,
+                        linear_change=float(change))
+
+
+N_REFINE = 2  # the best screened candidates refitted on all the training samples
+CLEAR_SCREEN_MARGIN = 200.0  # screening BIC lead beyond which the runner-up is not refitted
+MIN_SAMPLES = 2000
+SCREEN_NFEV = 15  # function evaluations per starting point when screening (a ranking, not the answer)

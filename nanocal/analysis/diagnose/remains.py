@@ -1,0 +1,133 @@
+"""What remains: whether the held-out residual still carries structure beyond the noise model, and
+where (band; position or velocity region).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nanocal.analysis.diagnose.criterion import MIN_FIT_GAIN
+from nanocal.analysis.diagnose.data import Segment, _Parts, _plant_stiffness
+from nanocal.analysis.diagnose.evidence import Evidence, _welch_size
+from nanocal.analysis.diagnose.noise import NoiseModel
+from nanocal.analysis.metrics import fit_percent
+from nanocal.model import StageModel
+
+__all__ = ["REMAINING_LEVEL", "remaining"]
+
+
+REMAINING_LEVEL = 1e-6  # the held-out residual's structure must be this unlikely under the noise model
+#: force shapes the test for remaining structure looks for (beyond the library: x, v, x^3, sign(v), the input)
+_REMAINING_FEATURES = ("1", "x", "v", "x^2", "x|x|", "x^3", "v|v|", "v^3", "x^2*v", "sign(v)", "input", "input rate")
+
+
+def _feature(name: str, x: np.ndarray, v: np.ndarray, u: np.ndarray, gain: float, fs: float) -> np.ndarray:
+    from nanocal.effects.force_term import TERMS
+
+    if name in TERMS:
+        return TERMS[name](x, v)
+    if name == "x":
+        return x
+    if name == "v":
+        return v
+    if name == "x^3":
+        return x**3
+    if name == "sign(v)":
+        return np.sign(v)
+    if name == "input":
+        return gain * u
+    return gain * np.diff(u, prepend=u[:1]) * fs  # input rate: a lag or delay of the force
+
+
+def _force_responses(model: StageModel, segs: list[Segment], x_all: np.ndarray, v_all: np.ndarray,
+                     intersample: str) -> np.ndarray:
+    """(samples of all records, features): the model's linear response m q'' + c q' + k q = f(x, v) to each
+    force shape f along the measured trajectory (each record from rest)."""
+    from nanocal.analysis.identify import simulate_tf
+
+    lin = model.linear
+    m, c, k = lin.mass_kg, lin.damping_Ns_per_m, _plant_stiffness(model)
+    cols, i = [], 0
+    for seg in segs:
+        n = seg.y.size
+        x, v = x_all[i: i + n], v_all[i: i + n]
+        i += n
+        rows = [simulate_tf(1.0 / m, c / m, k / m, _feature(f, x, v, seg.u, lin.gain_N_per_V, seg.fs), seg.fs,
+                            intersample) for f in _REMAINING_FEATURES]
+        cols.append(np.column_stack(rows))
+    return np.vstack(cols)
+
+
+def _region(values: np.ndarray, s: np.ndarray) -> tuple[float, float]:
+    """The fifth of ``values`` (by quantiles) where the structured residual ``s`` is largest (rms)."""
+    edges = np.quantile(values, np.linspace(0, 1, 6))
+    best, where = -1.0, (float(edges[0]), float(edges[-1]))
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (values >= lo) & (values <= hi)
+        if sel.any():
+            r = float(np.sqrt(np.mean(s[sel] ** 2)))
+            if r > best:
+                best, where = r, (float(lo), float(hi))
+    return where
+
+
+def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev: Evidence,
+              intersample: str, localise=None) -> dict:
+    """Does the held-out residual of ``model`` still carry structure beyond the noise model, and where?
+
+    The residual is regressed, on the held-out blocks and through the noise model (an AR model of the
+    training residual, as the criterion), on the model's response to force shapes of x and v (the
+    force-term library, x, v, x^3, sign(v)) and of the input and its rate. It is structured when that
+    regression is significant (F-test, p < REMAINING_LEVEL) and worth a size that matters (MIN_FIT_GAIN
+    points of held-out fit). Where: the band of the structured part's spectrum, the fifths of position
+    and velocity where it is largest, and the force shape that carries most of it. ``localise(model, X)``: the
+    responses as the judge of the residual sees them (tiles for an integrating plant; None: whole records)."""
+    from scipy import signal, stats
+
+    parts_t, parts_h = _Parts(segs, held_out=False), _Parts(segs, held_out=True)
+    e = [s.y - yh for s, yh in zip(segs, yhat)]
+    noise = NoiseModel.fit(parts_t.take(e), parts_t.slices)
+    X = _force_responses(model, segs, ev.x, ev.v, intersample)
+    if localise is not None:
+        X = localise(model, X)
+    held = np.concatenate([s.held_out for s in segs])
+    Xh, eh = X[held], parts_h.take(e)
+    yh_meas = parts_h.take([s.y for s in segs])
+    scale = np.sqrt(np.mean(Xh**2, axis=0))
+    use = scale > 0
+    Xh = Xh[:, use] / scale[use]
+    names = [f for f, u_ in zip(_REMAINING_FEATURES, use) if u_]
+    we = noise.innovations(eh, parts_h.slices)
+    WX = np.column_stack([noise.innovations(Xh[:, j], parts_h.slices) for j in range(Xh.shape[1])])
+    beta, *_ = np.linalg.lstsq(WX, we, rcond=None)
+    rss0, rss1 = float(we @ we), float(np.sum((we - WX @ beta) ** 2))
+    q, n = WX.shape[1], we.size
+    F = ((rss0 - rss1) / q) / max(rss1 / max(n - q, 1), 1e-300)
+    p = float(stats.f.sf(F, q, max(n - q, 1))) if math.isfinite(F) else 0.0
+    struct = Xh @ beta
+    # its size in points of held-out fit: the share of the innovations it explains, of the fit still missing
+    missing = 100.0 - fit_percent(yh_meas, yh_meas - eh)
+    gain = max(missing, 0.0) * (1.0 - math.sqrt(max(rss1, 0.0) / max(rss0, 1e-300)))
+    structured = bool(p < REMAINING_LEVEL and gain > MIN_FIT_GAIN)
+    out = {"structured": structured, "p_value": p, "fit_gain_points": float(gain), "test":
+           f"F-test of the held-out residual on {q} force shapes through the noise model (AR({noise.order}))"}
+    if not structured:
+        out["statement"] = ("nothing missing that these records can show: what force shapes of x, v and the input "
+                            f"could still explain of the held-out residual beyond the noise model is {gain:.3g} points "
+                            f"of fit, under the {MIN_FIT_GAIN:g} that count" + (f" (p = {p:.3g})" if p < REMAINING_LEVEL
+                                                                                 else f" and no more than chance (p = {p:.3g})"))
+        return out
+    f, P = signal.welch(struct, segs[0].fs, nperseg=min(_welch_size(struct.size), struct.size))
+    band = f[P >= 0.1 * P.max()]
+    contrib = np.abs(beta) * np.sqrt(np.mean(Xh**2, axis=0))
+    dominant = names[int(np.argmax(contrib))]
+    xr, vr = _region(ev.x[held], struct), _region(np.abs(ev.v[held]), struct)
+    out.update(band_Hz=[float(band.min()), float(band.max())], position_region=list(xr),
+               speed_region=list(vr), dominant_shape=dominant)
+    out["statement"] = (f"structure remains that nothing named explains: the held-out residual follows force shapes "
+                        f"of x and v beyond the noise model (p = {p:.3g}; worth {gain:.3g} points of fit), mostly like "
+                        f"{dominant}, in {band.min():.3g}-{band.max():.3g} Hz, largest for x in "
+                        f"[{xr[0]:.3g}, {xr[1]:.3g}] and |v| in [{vr[0]:.3g}, {vr[1]:.3g}] (the record's units)")
+    return out

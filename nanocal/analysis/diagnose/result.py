@@ -1,0 +1,262 @@
+"""The diagnosis's result: DiagnoseResult (effects, model, fits, what remains, JSON) and its figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nanocal.analysis.diagnose.criterion import (
+    LINEAR_TOLERANCE, MIN_BIC_GAIN, MIN_FIT_GAIN, MIN_HELD_OUT_GAIN, SIGNIFICANCE,
+)
+from nanocal.analysis.diagnose.data import HELD_OUT_BLOCKS, Segment, TRAIN_FRACTION, runs_of
+from nanocal.analysis.diagnose.evidence import Evidence, _welch_size
+from nanocal.analysis.diagnose.noise import AR_ORDER
+from nanocal.analysis.metrics import fit_percent
+from nanocal.model import StageModel
+from nanocal.plotting import FigureItem, new_figure
+
+__all__ = ["DiagnoseResult"]
+
+
+@dataclass
+class DiagnoseResult:
+    """What the diagnosis found: ``effects`` (in the order found, as `nanocal diagnose` reports them),
+    ``model`` (the diagnosed StageModel), ``fit_percent`` ({"before", "after"} on all the samples), and
+    what they rest on (the iterations, the evidence, the simulated outputs)."""
+
+    effects: list[dict]  # {"effect", "params", "uncertainty", "fit_percent": {"before", "after"}, "signature"}
+    model: StageModel
+    fit_percent: dict
+    model_before: StageModel
+    iterations: list[dict]
+    undecidable: list[str]
+    evidence_before: Evidence
+    evidence_after: Evidence
+    segments: list[Segment]
+    yhat_before: list[np.ndarray]
+    yhat_after: list[np.ndarray]
+    generic: bool = False
+    #: per record: "rest" or "estimated", the diagnosed model's initial state, the test (see _StartState)
+    initial_states: list[dict] = field(default_factory=list)
+    #: after the last effect: does the held-out residual still carry structure beyond the noise model, and where
+    remaining: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def held_out(self) -> dict:
+        """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
+        segs = self.segments
+        y = np.concatenate([s.y[s.held_out] for s in segs])
+
+        def rms(yh):
+            e = y - np.concatenate([h[s.held_out] for s, h in zip(segs, yh)])
+            return float(np.sqrt(np.mean(e**2)))
+
+        yb = np.concatenate([h[s.held_out] for s, h in zip(segs, self.yhat_before)])
+        ya = np.concatenate([h[s.held_out] for s, h in zip(segs, self.yhat_after)])
+        return {"blocks": f"the tenths {', '.join(str(b + 1) for b in HELD_OUT_BLOCKS)} of each record",
+                "records": [{"name": s.name, "samples": [list(r) for r in runs_of(s.held_out)]} for s in segs],
+                "rms_error_before": rms(self.yhat_before), "rms_error_after": rms(self.yhat_after),
+                "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
+
+    def to_dict(self) -> dict:
+        """The keys the diagnose command prints as JSON (the command adds "model_file", where it saved the model)."""
+        ev = self.evidence_before
+        return {
+            "effects": [dict(e, params=dict(e["params"]), uncertainty=dict(e["uncertainty"]),
+                             fit_percent=dict(e["fit_percent"])) for e in self.effects],
+            "fit_percent": dict(self.fit_percent),
+            "held_out": self.held_out(),
+            "iterations": [dict(it) for it in self.iterations],
+            "undecidable": list(self.undecidable),
+            "evidence": {
+                "residual_peaks_Hz": ev.residual_peaks_Hz,
+                "excited_band_Hz": list(ev.excited_band_Hz),
+                "max_abs_position_m": ev.max_abs_x,
+                "residual_force_by_velocity_sign_N": ev.by_velocity,
+                "residual_rms_by_time_m": ev.by_time["segment_rms_m"],
+            },
+            "records": [{"name": s.name, "n_samples": int(s.y.size), "n_train": s.n_train,
+                         **({"initial_state": dict(st)} if st is not None else {})}
+                        for s, st in zip(self.segments, self.initial_states or [None] * len(self.segments))],
+            "criterion": {
+                "noise_model": f"AR({AR_ORDER}) of the best refitted candidate's residual, fixed for every candidate "
+                               "of an iteration",
+                "bic": "N ln(innovation RSS / N) + p ln N on the training blocks",
+                "min_bic_gain": MIN_BIC_GAIN, "min_held_out_log_likelihood_gain": MIN_HELD_OUT_GAIN,
+                "min_fit_gain_points": MIN_FIT_GAIN, "significance_sigma": SIGNIFICANCE,
+                "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
+            },
+            "remaining": dict(self.remaining),
+        }
+
+    def figures(self) -> list[FigureItem]:
+        """Measured against simulated, the FRFs (when the record is coherent enough), the residual
+        spectrum, and the residual force against position and velocity, before and after."""
+        items = [_fig_measured_vs_simulated(self), _fig_frf(self), _fig_residual_spectrum(self),
+                 _fig_residual_vs_position_velocity(self), _fig_force_terms(self)]
+        return [it for it in items if it is not None]
+
+
+def _units(r: DiagnoseResult, values_m=None) -> tuple[float, str]:
+    """(factor, unit) of a length axis: nm, µm or mm by the scale of ``values_m``; record units if generic."""
+    from nanocal.plotting import length_unit
+
+    if r.generic:
+        return 1.0, "record units"
+    return length_unit(r.segments[0].y if values_m is None else values_m)
+
+
+def _fig_measured_vs_simulated(r: DiagnoseResult) -> FigureItem:
+    s0 = r.segments[0]
+    t = np.arange(s0.y.size) / s0.fs
+    yb, ya = r.yhat_before[0], r.yhat_after[0]
+    ys, yunit = _units(r, s0.y)
+    (bs, bunit), (as_, aunit) = _units(r, s0.y - yb), _units(r, s0.y - ya)
+    fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(t, s0.y * ys, "b-", lw=0.6, label="measured")
+    axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
+    axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model")
+    axes[0].set_ylabel(f"position_m [{yunit}]")
+    axes[1].plot(t, (s0.y - yb) * bs, "r-", lw=0.5)
+    axes[1].set_ylabel(f"residual before [{bunit}]")
+    axes[2].plot(t, (s0.y - ya) * as_, "g-", lw=0.5)
+    axes[2].set_ylabel(f"residual after [{aunit}]")
+    axes[2].set_xlabel("time_s [s]")
+    for ax in axes:
+        for j, (a, b) in enumerate(runs_of(s0.held_out)):
+            ax.axvspan(a / s0.fs, b / s0.fs, color="0.85", lw=0, label="held out" if ax is axes[0] and j == 0 else None)
+    axes[0].legend(fontsize=8)
+    fp = r.fit_percent
+    return FigureItem("measured_vs_simulated", "Measured and simulated, before and after",
+                      f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
+                      f"training). Fit {fp['before']:.3f} % before, {fp['after']:.3f} % after.", fig)
+
+
+def _fig_frf(r: DiagnoseResult) -> FigureItem | None:
+    """By frequency: the measured FRF against the model's (the same H1 estimate of the simulated output)."""
+    from nanocal.analysis.frequency import h1_estimate
+    from nanocal.plotting import bode_axes, magnitude_db
+
+    s0 = r.segments[0]
+    meas = h1_estimate(s0.u, s0.y, s0.fs)
+    band = (meas.frequency_Hz > 1.0) & (meas.coherence > 0.8)
+    if band.sum() <= 3:
+        return None
+    fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+    f = meas.frequency_Hz[band]
+    for resp, style, label in ((meas.response, "k-", "measured"),
+                               (h1_estimate(s0.u, r.yhat_before[0], s0.fs).response, "r--", "model as given"),
+                               (h1_estimate(s0.u, r.yhat_after[0], s0.fs).response, "g:", "diagnosed model")):
+        axes[0].plot(f, magnitude_db(resp[band]), style, lw=0.9, label=label)
+        axes[1].plot(f, np.degrees(np.unwrap(np.angle(resp[band]))), style, lw=0.9)
+    bode_axes(axes[0], axes[1], "record unit / input unit" if r.generic else "m/V")
+    axes[0].legend(fontsize=8)
+    return FigureItem("frf", "Measured FRF against the model's, before and after",
+                      f"{s0.name}: H1 estimates of voltage_V -> position_m, measured and simulated with the same input "
+                      "(coherence above 0.8 shown).", fig)
+
+
+def _fig_residual_spectrum(r: DiagnoseResult) -> FigureItem:
+    from scipy import signal
+
+    from nanocal.plotting import legend
+
+    fs = r.segments[0].fs
+    fig, ax = new_figure(1, 1, figsize=(8, 4))
+    eb = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_before)])
+    ea = np.concatenate([s.y - yh for s, yh in zip(r.segments, r.yhat_after)])
+    ys, yunit = _units(r, eb)
+    nper = _welch_size(eb.size)
+    f, pb = signal.welch(eb * ys, fs, nperseg=min(nper, eb.size))
+    _, pa = signal.welch(ea * ys, fs, nperseg=min(nper, ea.size))
+    pos = f > 0
+    ax.loglog(f[pos], pb[pos], "r-", lw=0.7, label="before")
+    ax.loglog(f[pos], pa[pos], "g-", lw=0.7, label="after")
+    for pk in r.evidence_before.residual_peaks_Hz:
+        ax.axvline(pk, color="r", lw=0.4, ls=":", label="residual peak (resonance candidate)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"residual PSD [{yunit}²/Hz]")
+    legend(ax, fontsize=8)
+    return FigureItem("residual_spectrum", "Residual spectrum before and after",
+                      "Welch estimate; dotted lines: the peaks that pointed to resonance candidates.", fig)
+
+
+def _binned(values: np.ndarray, force: np.ndarray, bins: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres, mean force) over equal-count bins of ``values``."""
+    edges = np.unique(np.quantile(values, np.linspace(0, 1, bins + 1)))
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, max(edges.size - 2, 0))
+    centres, means = [], []
+    for j in range(edges.size - 1):
+        sel = idx == j
+        if sel.any():
+            centres.append(0.5 * (edges[j] + edges[j + 1]))
+            means.append(float(np.mean(force[sel])))
+    return np.array(centres), np.array(means)
+
+
+def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
+    """Where forces of the position and velocity were found (force terms, friction, a Duffing spring: every
+    effect whose module gives its force shape): the residual force against position and against velocity,
+    before and after, with each found force."""
+    from nanocal.effects import MODULES
+
+    found = []
+    for e in r.effects:
+        shape = getattr(MODULES[e["effect"]], "force_shape", None)
+        got = shape(e["params"]) if shape is not None else None
+        if got is not None:
+            key, f = got
+            label = f"{e['params'][key]:.4g} × {e['params']['term']}" if "term" in e["params"] else \
+                f"{e['effect']} {key} = {e['params'][key]:.4g}"
+            found.append((label, e["params"][key], f))
+    if not found:
+        return None
+    fig, axes = new_figure(1, 2, figsize=(9, 4))
+    for ev, colour, label in ((r.evidence_before, "C3", "before"), (r.evidence_after, "C2", "after")):
+        for ax, values in zip(axes, (ev.x, ev.v)):
+            c, f = _binned(values, ev.residual_force_N)
+            ax.plot(c, f, "o-", color=colour, ms=3, lw=0.8, label=f"residual force, {label}")
+    ev = r.evidence_before
+    for j, (label, coef, shape) in enumerate(found):
+        for ax, values in zip(axes, (ev.x, ev.v)):
+            c, f = _binned(values, coef * shape(ev.x, ev.v))
+            ax.plot(c, f, "--", color=f"C{j + 4}", lw=1.2, label=f"found: {label}")
+    unit = "record units" if r.generic else "m"
+    axes[0].set_xlabel(f"position [{unit}]")
+    axes[1].set_xlabel(f"velocity [{unit}/s]")
+    for ax in axes:
+        ax.set_ylabel("mean residual force [N]" if not r.generic else "mean residual force [model's force unit]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    return FigureItem("force_terms", "Forces found: residual force against position and velocity",
+                      "The force the model misses, −(m e'' + c e' + k e), in twenty equal-count bins of the measured "
+                      "position and velocity, before and after the diagnosis, beside each force found (force terms, "
+                      "friction, a Duffing spring; on the spring's side: what the model gained). Flat and zero "
+                      "after: the forces found explain it.", fig)
+
+
+def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:
+    fig, axes = new_figure(1, 2, figsize=(9, 4))
+    for ev, colour, label in ((r.evidence_before, "r", "before"), (r.evidence_after, "g", "after")):
+        bp = ev.by_position
+        axes[0].plot(np.array(bp["x_centres_m"]) * (1.0 if r.generic else 1e3), bp["mean_residual_force_N"],
+                     colour + "o-", ms=3, lw=0.8, label=label)
+        bv = ev.by_velocity
+        axes[1].bar([0 if label == "before" else 0.35, 1 if label == "before" else 1.35],
+                    [bv["mean_residual_force_negative_v_N"], bv["mean_residual_force_positive_v_N"]], width=0.3,
+                    color=colour, label=label)
+    axes[0].set_xlabel("position [record units]" if r.generic else "position [mm]")
+    axes[0].set_ylabel("mean residual force [N]")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xticks([0.17, 1.17], ["v < 0", "v > 0"])
+    axes[1].set_ylabel("mean residual force [N]")
+    axes[1].legend(fontsize=8)
+    return FigureItem("residual_vs_position_velocity", "Residual force against position and velocity sign",
+                      "The force the residual stands for, −(m e'' + c e' + k e) with e = measured − simulated and the "
+                      "model's m, c and small-signal k (numerical derivatives): the force the model misses, to first "
+                      "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
+                      "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
+                      "v > 0 friction; flat and zero when the model explains the data.", fig)

@@ -1,0 +1,492 @@
+"""The loop: screen every candidate, refit the best, judge them with one noise model, accept the
+winner, refit everything together, until no candidate passes; then what remains.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nanocal.analysis.diagnose.candidates import (
+    Candidate, LINEAR, _lin_build, _make_candidates, _shape_of, equation_error_base, term_candidates,
+)
+from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, _choose, _judge, _passes, _prefer_catalogue
+from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_from_records
+from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
+from nanocal.analysis.diagnose.fit import (
+    CLEAR_SCREEN_MARGIN, CandidateFit, MIN_SAMPLES, N_REFINE, SCREEN_NFEV, _FullData, _WindowData, _evaluate,
+    judge_data, _fit, _least_squares, _linear_change, _objective, _refit,
+)
+from nanocal.analysis.diagnose.noise import NoiseModel, _delta_std, sandwich_covariance
+from nanocal.analysis.diagnose.remains import remaining
+from nanocal.analysis.diagnose.result import DiagnoseResult
+from nanocal.effects import CATALOGUE
+from nanocal.analysis.metrics import fit_percent
+from nanocal.errors import InputError
+from nanocal.model import StageModel
+from nanocal.progress import Progress, notify, part
+from nanocal.sim.discretise import INTERSAMPLE
+
+__all__ = ["MIN_COHERENCE", "N_COHERENCE_SEGMENTS", "WEAK_COUNTS", "check_options", "check_record", "diagnose",
+           "responds", "run_diagnosis"]
+
+
+@dataclass
+class _Accepted:
+    cand: Candidate
+    z_own: np.ndarray  # the effect's own internal parameters
+    signature: str
+    fit_before: float
+    fit_after: float
+
+
+def _linear_log_ratio(orig: StageModel, cur: StageModel) -> np.ndarray:
+    """z of _lin_build that takes orig's linear part to cur's."""
+    return np.array([math.log(cur.linear.mass_kg / orig.linear.mass_kg),
+                     math.log(max(cur.linear.damping_Ns_per_m, 1e-9) / max(orig.linear.damping_Ns_per_m, 1e-9)),
+                     math.log(_plant_stiffness(cur) / _plant_stiffness(orig)) if _plant_stiffness(orig) > 0 else 0.0])
+
+
+class _Composite:
+    """The model with every accepted effect, as one function of one parameter vector
+    w = [free linear log-scales] + [each effect's own parameters], for the joint refit."""
+
+    def __init__(self, orig: StageModel, accepted: list[_Accepted]):
+        self.orig = orig
+        self.accepted = accepted
+        # an effect that sets the stiffness itself (asymmetric) leaves the common k-scale free of meaning
+        self.lin_free = [0, 1] if any(a.cand.own_from < 3 for a in accepted) else [0, 1, 2]
+        self.sizes = [a.cand.n_params - a.cand.own_from for a in accepted]
+
+    @property
+    def n_params(self) -> int:
+        return len(self.lin_free) + sum(self.sizes)
+
+    def build(self, w: np.ndarray) -> StageModel:
+        zl = np.zeros(3)
+        zl[self.lin_free] = w[: len(self.lin_free)]
+        m = _lin_build(self.orig, zl)
+        i = len(self.lin_free)
+        for a, k in zip(self.accepted, self.sizes):
+            zz = np.zeros(a.cand.n_params)
+            zz[a.cand.own_from:] = w[i: i + k]
+            i += k
+            m = a.cand.build(m, zz)
+        return m
+
+    def start(self, current: StageModel) -> np.ndarray:
+        zl = _linear_log_ratio(self.orig, current)[self.lin_free]
+        own = []
+        for a in self.accepted:
+            z = np.array(a.z_own, dtype=float)
+            if a.cand.restart is not None:  # relative to the model's k, now the original one
+                z = a.cand.restart(self.orig, current)
+            own.append(z)
+        return np.concatenate([zl] + own)
+
+    def reported(self, model: StageModel) -> list[dict]:
+        """Each accepted effect's parameters as the model holds them (in acceptance order)."""
+        out, seen = [], {}
+        for a in self.accepted:
+            if a.cand.read_back is not None:
+                out.append(a.cand.read_back(model))
+                continue
+            same = [e for e in model.effects if e.name == a.cand.name]
+            j = seen.get(a.cand.name, 0)
+            seen[a.cand.name] = j + 1
+            # repeated effects (resonances) were appended in order after the ones the model had before
+            n_before = sum(1 for e in self.orig.effects if e.name == a.cand.name)
+            out.append(dict(same[n_before + j].params if a.cand.repeatable else same[-1].params))
+        return out
+
+
+def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageModel, full: _FullData,
+                 noise: NoiseModel, max_nfev: int = 100):
+    """Refit the linear part and every accepted effect together (an effect fitted before the next one
+    was found has absorbed part of it). Returns (model, params per effect, uncertainty per effect)."""
+    comp = _Composite(orig, accepted)
+    scale = float(np.std(full.y_train)) or 1.0
+    resid = _objective(comp.build, full, scale)
+    w0 = comp.start(current)
+    sol = _least_squares(resid, [w0], scale, max_nfev, min(a.cand.diff_step for a in accepted) if accepted else 1e-6,
+                         1e-10)
+    r_cur = resid(w0)
+    if sol is not None and sol.cost <= 0.5 * float(r_cur @ r_cur):
+        w = sol.z
+        model = comp.build(w)
+    else:  # the joint refit did not improve on the accepted candidate's fit: keep that
+        w = w0
+        model = current
+    # the effects' own parameters now stand at the refit values (the next refit starts there)
+    i = len(comp.lin_free)
+    for a, k in zip(accepted, comp.sizes):
+        if a.cand.own_from >= 3:
+            a.z_own = np.array(w[i: i + k], dtype=float)
+        i += k
+    params = comp.reported(model)
+    unc = [{} for _ in params]
+    if sol is not None:
+        e_t = full.residual(model) / scale
+        try:
+            cov = sandwich_covariance(sol.jac, e_t, noise, full.train.slices)
+            unc = _uncertainty(cov, lambda ww: comp.reported(comp.build(ww)), w)
+        except (np.linalg.LinAlgError, ValueError):
+            pass
+    return model, params, unc, comp.n_params
+
+
+def _uncertainty(cov: np.ndarray, report, w: np.ndarray) -> list[dict]:
+    """One standard deviation of every reported parameter of every effect, by the delta method."""
+    try:
+        std = _delta_std(lambda ww: {(k, key): v for k, eff in enumerate(report(ww)) for key, v in eff.items()}, w, cov)
+    except (np.linalg.LinAlgError, ValueError, KeyError, IndexError):
+        return [{} for _ in report(w)]
+    out = [{} for _ in report(w)]
+    for (k, key), v in std.items():
+        out[k][key] = v
+    return out
+
+
+def _extra_params(cand: Candidate, p_cur: int) -> int:
+    """Parameters a candidate fits beyond the current model's (m, c, k the first time; asymmetry
+    replaces the one stiffness by two)."""
+    own = cand.n_params - cand.own_from - (1 if cand.own_from < 3 else 0)
+    return own + (0 if p_cur else 3)
+
+
+def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence, screen_data,
+            undecidable: list[str], p_cur: int, progress: Progress | None) -> list[tuple[float, Candidate, np.ndarray]]:
+    """Fit every admissible candidate on the screening data. Returns (score, candidate, z), best first,
+    of those whose score (N ln(RSS/N) + p ln N of the extra parameters) beats the current model's by
+    more than MIN_BIC_GAIN: the others cannot pass the criterion on all the data either."""
+    r0 = screen_data.residual(current)
+    n = screen_data.n
+    score0 = n * math.log(max(float(r0 @ r0), 1e-300) / n)
+    screened = []
+    for j, cand in enumerate(cands):
+        if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
+            continue
+        if cand.name == LINEAR and accepted:
+            continue  # the joint refit has re-fitted m, c and k already
+        why = cand.precondition(ev, current)
+        if why is not None:
+            if why not in undecidable:
+                undecidable.append(why)
+            continue
+        starts = cand.starts(ev, current)
+        if len(starts) > 1:  # several starting points: screening goes on from the one that already fits best
+            obj = _objective(lambda z: cand.build(current, z), screen_data, 1.0)
+            starts = [min(starts, key=lambda z: float(np.sum(obj(z) ** 2)))]
+        sol = _fit(cand, current, screen_data, starts, SCREEN_NFEV, 1e-8)
+        notify(progress, f"screened {cand.name}", (j + 1) / len(cands))
+        if sol is not None:
+            rss = 2 * sol.cost * sol.scale**2
+            score = n * math.log(max(rss, 1e-300) / n) + _extra_params(cand, p_cur) * math.log(n)
+            if score < score0 - MIN_BIC_GAIN:
+                screened.append((score - score0, cand, sol.z))
+    screened.sort(key=lambda t: t[0])
+    return screened
+
+
+def _candidate_record(c: CandidateFit) -> dict:
+    return {"effect": c.name, **({"term": c.cand.variant} if c.cand.variant else {}), "delta_bic": c.delta_bic, "held_out_log_likelihood_gain": c.held_out_gain,
+            "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
+            "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
+            "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
+            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty}
+
+
+class _Search:
+    """The state of the diagnosis between iterations: the model so far, its residuals and evidence."""
+
+    def __init__(self, model: StageModel, segs: list[Segment], generic: bool, intersample: str):
+        self.orig, self.segs, self.generic = model, segs, generic
+        self.full = judge_data(segs, intersample, model)  # tiles for an integrating plant
+        self.whole = getattr(self.full, "whole", self.full)  # the whole records: the fits reported
+        self.tiled = self.whole is not self.full
+        self.noise: NoiseModel | None = None
+        self.screen_data = self.full.screen if self.tiled else (_WindowData.spread(segs, intersample) or self.full)
+        self.y_all = np.concatenate([s.y for s in segs])
+        self.cur_train, self.cur_held, self.yhat0 = _evaluate(model, self.full)
+        self.ev0 = gather_evidence(model, segs, self.yhat0)
+        self.current, self.yhat, self.ev = model, self.yhat0, self.ev0
+        self.p_cur = 0  # parameters fitted on these records so far
+        self.accepted: list[_Accepted] = []
+        self.params: list[dict] = []
+        self.unc: list[dict] = []
+        self.iterations: list[dict] = []
+        self.undecidable: list[str] = []
+
+    def fit_now(self) -> float:
+        return fit_percent(self.y_all, np.concatenate(self.yhat))
+
+    def fit_whole(self, model: StageModel | None = None) -> float:
+        """Fit % of a model (the current one) simulated over the whole records, as reported."""
+        model = self.current if model is None else model
+        if not self.tiled and model is self.current:
+            return self.fit_now()
+        return fit_percent(self.y_all, np.concatenate(self.whole.simulate(model)))
+
+    def finish(self) -> None:
+        """An integrating plant's effects were chosen on tiles: all of them and m, c refitted together once
+        more on the whole records, kept when that raises the whole records' fit."""
+        if not self.tiled or not self.accepted or self.noise is None:
+            return
+        model, params, unc, p_cur = _joint_refit(self.orig, self.accepted, self.current, self.whole, self.noise)
+        if self.fit_whole(model) > self.fit_whole():
+            self.current, self.params, self.unc, self.p_cur = model, params, unc, p_cur
+            self.cur_train, self.cur_held, self.yhat = _evaluate(self.current, self.full)
+            self.ev = gather_evidence(self.current, self.segs, self.yhat)
+            self.accepted[-1].fit_after = self.fit_whole()
+
+    def _refits(self, screened, progress: Progress | None, skip: int = 0) -> list[CandidateFit]:
+        """The best screened candidates refitted on all the training samples: the runner-up too unless
+        screening left no doubt; re-fitting m, c, k alone is the simplest explanation: always a contender
+        while it is one. ``skip``: the first ``skip`` screened were refitted already; the next N_REFINE are."""
+        if skip:
+            refit = [t for t in screened[skip:] if t[1].name != LINEAR][:N_REFINE]
+        else:
+            n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
+            refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
+        fits: list[CandidateFit] = []
+        for j, (_, cand, z) in enumerate(refit):
+            got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur))
+            notify(progress, f"refitted {cand.name}", (j + 1) / len(refit))
+            if got is not None:
+                fits.append(got)
+        return fits
+
+    def remaining_now(self) -> dict:
+        """What remains in the current model's held-out residual (see ``remaining``; once per model)."""
+        if getattr(self, "_remaining_of", None) is not self.current:
+            self._remaining = remaining(self.current, self.segs, self.yhat, self.ev, self.full.intersample,
+                                        self.full.localise)
+            self._remaining_of = self.current
+        return self._remaining
+
+    def _stage(self, cands: list[Candidate], noise: "NoiseModel | None", progress: Progress | None):
+        """(screened, refitted and judged fits, the noise model) of one stage of candidates; the noise
+        model is the one given, or (None) made from the best refitted candidate's residual."""
+        screened = _screen(cands, self.accepted, self.current, self.ev, self.screen_data, self.undecidable,
+                           self.p_cur, part(progress, 0.0, 0.7))
+        fits = self._refits(screened, part(progress, 0.7, 0.9))
+        if fits and noise is None:  # the noise model of this iteration, then held fixed for every candidate
+            best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
+            noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
+        for f in fits:
+            _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+        if noise is not None and not any(_passes(f) and f.name != LINEAR for f in fits) \
+                and self.remaining_now()["structured"]:
+            # screening ranks on short windows; what led there may not hold over whole records: the next ones
+            done = {id(f.cand) for f in fits}
+            n_done = next((i for i, t in enumerate(screened) if id(t[1]) not in done and t[1].name != LINEAR), len(screened))
+            more = self._refits(screened, part(progress, 0.9, 0.95), skip=max(n_done, 1))
+            for f in more:
+                _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+            fits += more
+        # the equation-error start when nothing passed from the current model, and always for an integrating
+        # plant: its forces trade off in the drift (a constant force against the friction and the damping), so
+        # a candidate fitted with the earlier effects held where they were may take another's place
+        if noise is not None and (self.tiled or (not any(_passes(f) and f.name != LINEAR for f in fits)
+                                                 and self.remaining_now()["structured"])):
+            fits += self._equation_error_refits(screened, noise)
+        return screened, fits, noise
+
+    def _equation_error_refits(self, screened, noise: "NoiseModel") -> list[CandidateFit]:
+        """The best screened force-shaped candidates refitted once more, each added to the model re-estimated
+        by equation error with it (equation_error_base): a start the simulation from rest cannot mislead."""
+        out = []
+        for _, cand, _z in [t for t in screened if t[1].shape is not None][:N_REFINE]:
+            got = equation_error_base(self.current, cand, self.segs)
+            if got is None:
+                continue
+            base, value = got
+            z0 = np.zeros(cand.n_params)
+            z0[cand.own_from] = cand.from_value(base, value)
+            fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur))
+            if fit is None:
+                continue
+            fit.base = base
+            fit.linear_change = _linear_change(self.current, fit.model)
+            _judge(fit, base, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+            out.append(fit)
+        return out
+
+    def iteration(self, it: int, progress: Progress | None) -> bool:
+        """Screen, refit and judge the catalogue's candidates and, when none but m, c, k alone passes while
+        the held-out residual is still structured, the force-term library's; add the winner. False when
+        none passes."""
+        screened, fits, noise = self._stage(_make_candidates(self.generic, self.ev), None, part(progress, 0.0, 0.55))
+        fits.sort(key=lambda f: f.delta_bic)
+        best = _choose(fits)
+        record = {"iteration": it + 1}
+        # the force-term library: when no catalogue effect but m, c, k alone passes, or the winner is itself a
+        # force of x and v (which a term of the library could be instead), while the held-out residual is
+        # still structured; a term replaces a catalogue winner only when clearly better (MIN_BIC_GAIN)
+        if best is None or best.name == LINEAR or best.cand.state_force:
+            rem = self.remaining_now()
+            record["remaining_before_terms"] = {k: rem[k] for k in ("structured", "p_value", "fit_gain_points")}
+            if rem["structured"]:
+                more, term_fits, noise = self._stage(term_candidates(self.generic, self.ev), noise,
+                                                     part(progress, 0.55, 0.85))
+                screened, fits = screened + more, fits + term_fits
+                fits.sort(key=lambda f: f.delta_bic)
+                best = _prefer_catalogue(best, _choose(fits))
+        self.iterations.append({
+            **record,
+            "screened": [{"effect": cd.name, **({"term": cd.variant} if cd.variant else {}), "delta_score_screen": b,
+                          "params": cd.report(self.current, z)} for b, cd, z in screened],
+            "candidates": [_candidate_record(c) for c in fits],
+            "noise_model_order": None if noise is None else noise.order,
+            "chosen": best.cand.key if best is not None else None,
+        })
+        if best is None:
+            return False
+        notify(progress, f"joint refit with {best.name}", 0.85)
+        self._accept(best, noise)
+        return True
+
+    def _accept(self, best: CandidateFit, noise: NoiseModel) -> None:
+        """Add the winner, refit everything together, and gather the evidence anew."""
+        if best.base is not None:  # added to the equation-error model: the earlier effects start from there
+            n0 = len(self.orig.effects)
+            for a, e in zip(self.accepted, best.base.effects[n0:]):
+                a.z_own = np.array([a.cand.from_value(best.base, e.params[_shape_of(e)[0]])], dtype=float)
+        self.noise = noise
+        self.accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
+                                       best.cand.signature(self.ev, best.params), self.fit_whole(), float("nan")))
+        self.current, self.params, self.unc, self.p_cur = _joint_refit(self.orig, self.accepted, best.model, self.full,
+                                                                      noise)
+        self.cur_train, self.cur_held, self.yhat = _evaluate(self.current, self.full)
+        self.accepted[-1].fit_after = self.fit_whole()
+        self.iterations[-1]["after_joint_refit"] = {"fit_percent": self.accepted[-1].fit_after, "params": self.params}
+        self.ev = gather_evidence(self.current, self.segs, self.yhat)
+
+    def effects(self) -> list[dict]:
+        """The accepted effects as reported (the other form of the vocabulary added where there is one)."""
+        out = []
+        for a, pr, un in zip(self.accepted, self.params, self.unc):
+            if a.cand.other_form is not None:
+                pr, un = a.cand.other_form(pr, un, self.current)
+            out.append({"effect": a.cand.name, "params": dict(pr), "uncertainty": dict(un),
+                        "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature,
+                        "meaning": a.cand.meaning or CATALOGUE[a.cand.name].meaning})
+        return out
+
+
+def check_options(*, intersample: str, max_effects: int) -> None:
+    """Refuse an intersample behaviour other than zoh or foh, and a max_effects outside 1..8."""
+    if intersample not in INTERSAMPLE:
+        raise InputError(f"intersample must be zoh or foh, got {intersample!r}", parameter="intersample")
+    if not isinstance(max_effects, int) or max_effects < 1 or max_effects > 8:
+        raise InputError(f"max_effects must be a whole number from 1 to 8, got {max_effects!r}", parameter="max_effects")
+
+
+def _prepare(records, model: StageModel, generic: bool) -> tuple[list[Segment], StageModel]:
+    """The records as segments, checked, and the model at their sample rate."""
+    segs = segments_from_records(records if isinstance(records, (list, tuple)) else [records])
+    if not segs:
+        raise InputError("records: give at least one measured record (time_s, voltage_V, position_m)",
+                         parameter="records")
+    fs = segs[0].fs
+    if any(abs(s.fs - fs) > 1e-9 * fs for s in segs):
+        rates = ", ".join(f"{s.name}: {s.fs:.6g} Hz" for s in segs)
+        raise InputError(f"all records of one diagnosis must have the same sample rate ({rates})")
+    if abs(model.rig.sample_rate_Hz - fs) > 1e-9 * fs:
+        try:
+            model = model.with_rig(sample_rate_Hz=fs)
+        except ValueError as exc:
+            raise InputError(f"model (sampled at {model.rig.sample_rate_Hz:.6g} Hz) does not fit {segs[0].name} at "
+                             f"{fs:.6g} Hz: {exc}", parameter="model") from None
+    for s in segs:
+        check_record(s, model, generic)
+    return segs, model
+
+
+def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: bool = False, max_effects: int = 4,
+             progress: Progress | None = None) -> "DiagnoseResult":
+    """Find the effects the model misses in the records (see the module docstring).
+
+    records: nanocal.records.Record objects (open or closed loop: the model is driven with their
+    voltage_V); generic: the records are not from the rig (any units; the cubic candidate is a
+    Duffing term); progress: ``progress(text, fraction)`` as the work goes on.
+    """
+    from nanocal.analysis.response import check_record as check_responds
+
+    check_options(intersample=intersample, max_effects=max_effects)
+    segs, model = _prepare(records, model, generic)
+    # a position that does not respond to its input holds nothing to diagnose
+    for rec in (records if isinstance(records, (list, tuple)) else [records]):
+        check_responds(rec)
+    notify(progress, "simulating the model as given", 0.0)
+    search = _Search(model, segs, generic, intersample)
+    silent = [s.name for s in segs if not responds(s)]
+    if silent:
+        search.undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence "
+                                  f"stays below {MIN_COHERENCE:g} at every frequency): the record holds noise, nothing "
+                                  "to diagnose")
+        max_effects = 0
+    for it in range(max_effects):
+        step = part(progress, it / max_effects, (it + 1) / max_effects, f"effect {it + 1}: ")
+        if not search.iteration(it, step):
+            break
+    search.finish()
+    notify(progress, "done", 1.0)
+    fit0 = search.fit_whole(model)
+    states = search.full.initial_states(search.current)
+    notify(progress, "what remains", 1.0)
+    rem = search.remaining_now()
+    if not search.accepted and rem["structured"]:
+        rem["statement"] = "no effect named, but " + rem["statement"]
+    # the figures show the whole records' simulations (an integrating plant was judged on tiles)
+    yhat0, yhat1 = (search.whole.simulate(model), search.whole.simulate(search.current)) if search.tiled else \
+        (search.yhat0, search.yhat)
+    return DiagnoseResult(effects=search.effects(), model=search.current, remaining=rem,
+                          fit_percent={"before": fit0, "after": search.fit_whole()}, model_before=model,
+                          iterations=search.iterations, undecidable=search.undecidable,
+                          evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
+                          yhat_before=yhat0, yhat_after=yhat1, generic=generic,
+                          initial_states=states, warnings=_state_warnings(segs, states))
+
+
+def _state_warnings(segs: list[Segment], states: list[dict]) -> list[str]:
+    """A warning for each record that does not start at rest (simulated from an estimated state)."""
+    return [f"{s.name}: does not start at rest (Wald test p = {st['p_value']:.3g} < {st['level']:g}); every model is "
+            "simulated on it from an estimated initial state (as MATLAB's compare), for the diagnosed model "
+            f"position {st['position_m']:.4g} m, velocity {st['velocity_mps']:.4g} m/s"
+            for s, st in zip(segs, states) if st["state"] == "estimated"]
+
+
+run_diagnosis = diagnose  # the name nanocal bench times (and earlier code called)
+
+
+MIN_COHERENCE = 0.5  # a record whose input-output coherence stays below this everywhere holds noise only
+N_COHERENCE_SEGMENTS = 32  # Welch segments of the coherence test (noise alone reaches 0.5 with odds 0.5^31)
+
+
+def responds(s: Segment) -> bool:
+    """Does the record's output respond to its input at all (coherence above MIN_COHERENCE somewhere)?"""
+    from nanocal.analysis.frequency import h1_estimate
+
+    frf = h1_estimate(s.u, s.y, s.fs, segment_s=s.u.size / N_COHERENCE_SEGMENTS / s.fs)
+    return bool(np.any(frf.coherence > MIN_COHERENCE))
+
+
+WEAK_COUNTS = 20  # a record whose position moves less than this many encoder counts rms is too weak
+
+
+def check_record(s: Segment, model: StageModel, generic: bool = False) -> None:
+    """Refuse records from which nothing can be decided."""
+    fs = s.fs
+    if np.ptp(s.u) == 0:
+        raise InputError(f"{s.name}: the input is constant; nothing can be decided from a record that does not excite the stage")
+    if not generic and np.std(s.y) < WEAK_COUNTS * model.rig.encoder_resolution_m:
+        raise InputError(f"{s.name}: too weakly excited to diagnose: position_m moves {np.std(s.y) * 1e9:.3g} nm rms, under "
+                         f"{WEAK_COUNTS} encoder counts; nothing can be told from quantisation noise (drive it harder)")
+    f_n = model.linear.characteristic_rate_rad_s / (2 * math.pi)
+    what = "periods of the {:.3g} Hz mode" if model.linear.stiffness_N_per_m > 0 else "time constants m/c ({:.3g} Hz)"
+    if s.u.size / fs < 5 / f_n or s.u.size < MIN_SAMPLES:
+        raise InputError(f"{s.name}: {s.u.size} samples ({s.u.size / fs:.3g} s) is too short to diagnose: at least "
+                         f"{MIN_SAMPLES} samples and five {what.format(f_n)} are needed")
