@@ -15,6 +15,18 @@ import numpy as np
 from tests.helpers import REPO, run_cli
 
 DATA = REPO / "data"
+
+
+def tracked(folder: Path, pattern: str) -> list[Path]:
+    """The files under ``folder`` matching ``pattern`` that git tracks (what a clone ships; a run of the
+    README's examples may leave other files there); every match when the tree is not a git clone."""
+    r = subprocess.run(["git", "ls-files", "-z", "--", str(folder.relative_to(REPO))], cwd=REPO,
+                       capture_output=True, text=True)
+    found = sorted(folder.rglob(pattern))
+    if r.returncode != 0 or not r.stdout:
+        return found
+    shipped = {REPO / f for f in r.stdout.split("\0") if f}
+    return [p for p in found if p in shipped]
 MAX_FILE_BYTES = 400_000  # "a few hundred kB at most" per record
 
 
@@ -32,14 +44,14 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 def test_example_files_are_small_and_in_the_contract_layout():
-    files = sorted((DATA / "example-rig").rglob("*.csv")) + [DATA / "lab_record.csv"]
+    files = tracked(DATA / "example-rig", "*.csv") + [DATA / "lab_record.csv"]
     assert {p.relative_to(DATA / "example-rig").as_posix() for p in files[:-1]} >= {"prbs.csv", "chirp.csv"}
     assert any(p.parent.name == "steps" for p in files)
     for p in files:
         assert p.stat().st_size <= MAX_FILE_BYTES, (p, p.stat().st_size)
     head = (DATA / "example-rig" / "prbs.csv").read_text("utf-8").splitlines()[0].split(",")
     assert head[:3] == ["time_s", "voltage_V", "position_m"]
-    step = next((DATA / "example-rig" / "steps").glob("*.csv")).read_text("utf-8").splitlines()[0].split(",")
+    step = tracked(DATA / "example-rig" / "steps", "*.csv")[0].read_text("utf-8").splitlines()[0].split(",")
     assert step[:4] == ["time_s", "reference_m", "position_m", "voltage_V"]
 
 
@@ -61,7 +73,7 @@ def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
     snippet = re.search(r"python - <<'EOF'\n(.*?)\nEOF", block, re.S).group(1)
     subprocess.run([sys.executable, "-c", snippet], cwd=tmp_path, check=True, timeout=120)
     outs.append("data/lab_record.csv")
-    shipped = sorted(str(p.relative_to(REPO)) for p in DATA.rglob("*.csv") if p.name != "table_7_1.csv")
+    shipped = sorted(str(p.relative_to(REPO)) for p in tracked(DATA, "*.csv") if p.name != "table_7_1.csv")
     assert sorted(outs) == shipped
     for rel in outs:
         new, old = _read_csv(tmp_path / rel), _read_csv(REPO / rel)

@@ -32,7 +32,8 @@ def check_exclusive(measured: Path | None, out: Path | None, export_only: Path |
 
 
 def default_out(kind: str, seed: int) -> Path:
-    """data/<kind>-<UTC time>-<seed>-<id>.csv under the cwd, unique per run by construction: the id
+    """<kind>-<UTC time>-<seed>-<id>.csv in the working directory (never inside a folder of example data:
+    the run's record belongs with the run), unique per run by construction: the id
     is this process's id (no two live processes share it) followed by a per-process count and two
     random bytes (runs of one process, a reused pid, another machine on a shared folder). Runs
     started in the same second with the same seed therefore never collide.
@@ -46,7 +47,7 @@ def default_out(kind: str, seed: int) -> Path:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     while True:
         _DEFAULT_COUNT += 1
-        path = Path("data") / f"{kind}-{stamp}-{seed}-{os.getpid():x}{_DEFAULT_COUNT}{secrets.token_hex(2)}.csv"
+        path = Path(f"{kind}-{stamp}-{seed}-{os.getpid():x}{_DEFAULT_COUNT}{secrets.token_hex(2)}.csv")
         if not os.path.lexists(path):
             return path
 

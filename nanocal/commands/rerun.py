@@ -45,7 +45,7 @@ _OUTPUT_OPTIONS = ("--out", "--export-only")
 # ... and options dropped from the recorded command line (the re-run chooses its own).
 _DROPPED_FLAGS = ("--json",)
 _DROPPED_OPTIONS = ("--report-dir",)
-# Commands that write a simulated record to data/<default name> when no --out is given.
+# Commands that write a simulated record to a default name in the working directory when no --out is given.
 _DEFAULT_RECORD_COMMANDS = ("chirp-test", "prbs-test")
 
 

@@ -285,7 +285,7 @@ class Run:
 
     def _claim(self, outputs: Iterable[tuple[str, str | Path | None]]) -> None:
         """Mark the work folder as this process's (OWNER) and remove what dead runs left beside it, beside
-        the files this run writes and in data/ (a killed run's temporary files and unfinished work
+        the files this run writes (a killed run's temporary files and unfinished work
         folders, nanocal.fileio.remove_stale), saying so in the report.
 
         Why on the next run and not with a separate command: what is removed can never be finished or
@@ -294,8 +294,6 @@ class Run:
         command keeps the 374 MB record of an interrupted run forever. Work folders holding finished
         results (run.json: the publication was refused) and files of unknown owner are kept."""
         folders = [Path(out).absolute().parent for _, out in outputs if out is not None]
-        if (self.cwd / "data").is_dir():  # where chirp-test and prbs-test write their records by default
-            folders.append(self.cwd / "data")
         if self.work_dir is not None:
             atomic_write_text(self.work_dir / OWNER_FILE, owner_tag() + "\n")
             folders.insert(0, self.work_dir.parent)
@@ -460,7 +458,7 @@ class Run:
         self.outputs.append({"path": Path(path), "description": description})
 
     def stage_output(self, path: str | Path, description: str) -> Path:
-        """A file the run writes beside the report (a simulated record in data/) that must not exist
+        """A file the run writes beside the report (a simulated record) that must not exist
         under its name before the run is complete: returns the hidden temporary name to write it to
         (``.<name>.<random>.<owner>.tmp``, removed by a later run if this process is killed). finish()
         publishes it under ``path`` (never replacing a file); a run that does not finish removes it."""

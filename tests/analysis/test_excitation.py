@@ -1,7 +1,7 @@
 """chirp-test and prbs-test (nanocal.commands.chirp_test and prbs_test): resonances on the simulated
 rig, warnings, export for Simulink (Appendix B), analysis of measured records, the JSON of the CONTRACT.
 
-Every test runs in its own tmp folder (monkeypatch.chdir), so data/ and reports land there.
+Every test runs in its own tmp folder (monkeypatch.chdir), so simulated records and reports land there.
 """
 
 import json
@@ -110,14 +110,14 @@ def test_prbs_finds_the_modes_and_nothing_else(here, model107):
 
 
 def test_thesis_default_sweep_closed_loop(here, model107):
-    """0 -> 300 Hz at 1 Hz/s, 3 µm (Fig. 6.3): a 300 s record written under data/."""
+    """0 -> 300 Hz at 1 Hz/s, 3 µm (Fig. 6.3): a 300 s record written in the working directory."""
     r = chirp(here, "rep", closed_loop=True, model_file=model107, f0=0.0, f1=300.0, rate=1.0)
     check_contract(r, "closed")
     assert len(r["resonances_hz"]) == 2
     assert near(r["resonances_hz"], 107.0, 1.0) and near(r["resonances_hz"], 42.0, 1.0)
     assert r["amplitude_m"] == 3e-6 and r["frequency_resolution_Hz"] <= 0.2
     data_file = Path(r["data_file"])
-    assert data_file.parent == Path("data") and data_file.name.startswith("chirp-") and data_file.exists()
+    assert data_file.parent == Path(".") and data_file.name.startswith("chirp-") and data_file.exists()
     rec = pd.read_csv(data_file)
     assert list(rec.columns[:4]) == ["time_s", "reference_m", "position_m", "voltage_V"]
     assert len(rec) == 300_001
@@ -155,7 +155,7 @@ def test_encoder_check_uses_the_peak_speed_not_eq_6_1s_mean(here):
 def test_f1_above_nyquist_is_refused_and_above_0_3_fs_warned(here):
     with pytest.raises(InputError, match="--f1"):
         chirp(here, "rep", f1=600.0)
-    assert not (here / "rep").exists() and not (here / "data").exists()
+    assert not (here / "rep").exists() and not list(here.glob("chirp-*"))
     r = chirp(here, "rep2", f1=400.0, export_only=here / "c.mat")
     assert [w for w in r["warnings"] if "0.3 fs" in w and "--f1" in w]
 
@@ -201,7 +201,7 @@ def test_export_only_writes_mat_struct_and_csv_never_overwriting(here, closed):
     col = "reference_m" if closed else "voltage_V"
     assert list(df.columns) == ["time_s", col]
     np.testing.assert_array_equal(df[col].to_numpy(), ch.signal)
-    assert not (here / "data").exists()  # nothing simulated
+    assert not list(here.glob("chirp-*")) and not list(here.glob("prbs-*"))  # nothing simulated
     before = mat.read_bytes()
     with pytest.raises(InputError, match="already exists"):
         chirp(here, "rep2", closed_loop=closed, amplitude=amp, export_only=mat)

@@ -348,7 +348,13 @@ def test_three_runs_with_one_seed_started_together_all_succeed(tmp_path, command
     files = {json.loads(o)["data_file"] for o, _ in outs}
     assert len(files) == 3 and all((tmp_path / f).is_file() for f in files)
     assert len({(tmp_path / f).read_bytes() for f in files}) == 1  # the same seed: the same data
-    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == sorted(Path(f).name for f in files)
+    assert sorted(p.name for p in _records(tmp_path)) == sorted(Path(f).name for f in files)
+    assert not (tmp_path / "data").exists()  # the working directory, never a data/ folder
+
+
+def _records(folder: Path) -> list[Path]:
+    """The simulated records (and their temporary files) a chirp-test or prbs-test wrote in ``folder``."""
+    return [p for p in folder.iterdir() if p.is_file() and ("prbs-" in p.name or "chirp-" in p.name)]
 
 
 def test_default_record_names_differ_within_one_process(tmp_path, monkeypatch):
@@ -364,33 +370,33 @@ HELD_PRBS = ["prbs-test", "--order", "8"]
 HELD_AT_ANALYSIS = "nanocal.analysis.frequency:analyse_prbs"  # after the record is simulated and written
 
 
-def test_interrupted_prbs_test_leaves_no_record_in_data(tmp_path):
+def test_interrupted_prbs_test_leaves_no_record(tmp_path):
     run = Held(tmp_path, HELD_PRBS, hold=HELD_AT_ANALYSIS).wait_until_held()
-    staged = [p.name for p in (tmp_path / "data").iterdir()]
+    staged = [p.name for p in _records(tmp_path)]
     assert len(staged) == 1 and staged[0].startswith(".") and staged[0].endswith(".tmp")  # written, hidden
     _out, err = run.signal(signal.SIGINT).communicate()
     assert run.proc.returncode == 130 and "error: interrupted (SIGINT)" in err
-    assert list((tmp_path / "data").iterdir()) == []  # removed on the interrupt
+    assert list(_records(tmp_path)) == []  # removed on the interrupt
     assert all(f.name.startswith(".") for f in _reports(tmp_path))
 
 
 def test_a_killed_runs_leftovers_are_removed_by_the_next_run_but_a_live_runs_are_kept(tmp_path):
     dead = Held(tmp_path, HELD_PRBS, hold=HELD_AT_ANALYSIS).wait_until_held()
     dead.signal(signal.SIGKILL).communicate()
-    left_data = sorted(p.name for p in (tmp_path / "data").iterdir())
+    left_data = sorted(p.name for p in _records(tmp_path))
     left_reports = sorted(p.name for p in _reports(tmp_path))
     assert len(left_data) == 1 and len(left_reports) == 1  # SIGKILL: nothing could unwind
     r = json.loads(nanocal([*HELD_PRBS, "--json"], tmp_path, 0).stdout)
-    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [Path(r["data_file"]).name]
+    assert sorted(p.name for p in _records(tmp_path)) == [Path(r["data_file"]).name]
     assert _reports(tmp_path) == [Path(r["report"])]  # the dead run's folder is gone ...
     assert left_reports[0] in (Path(r["report"]) / "report.html").read_text("utf-8")  # ... and the report says so
     live = Held(tmp_path, HELD_PRBS, hold=HELD_AT_ANALYSIS).wait_until_held()
     try:
-        live_data = {p.name for p in (tmp_path / "data").iterdir()} - {Path(r["data_file"]).name}
+        live_data = {p.name for p in _records(tmp_path)} - {Path(r["data_file"]).name}
         live_reports = {p.name for p in _reports(tmp_path)} - {Path(r["report"]).name}
         assert len(live_data) == 1 and len(live_reports) == 1
         nanocal([*HELD_PRBS, "--json"], tmp_path, 0)
-        assert live_data <= {p.name for p in (tmp_path / "data").iterdir()}  # a live run's files are kept
+        assert live_data <= {p.name for p in _records(tmp_path)}  # a live run's files are kept
         assert live_reports <= {p.name for p in _reports(tmp_path)}
     finally:
         live.signal(signal.SIGINT).communicate()
