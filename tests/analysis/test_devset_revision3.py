@@ -58,7 +58,7 @@ def test_cubic_damping_is_named_as_a_v3_force_term_at_the_floor(tmp_path):
 DRIVES = {"devset": "drive_friction_offset", "independent": "../independent_drive"}
 
 
-@pytest.mark.parametrize("drive", list(DRIVES))
+@pytest.mark.parametrize("drive", ["devset", pytest.param("independent", marks=pytest.mark.slow)])  # (CI's time)
 def test_drive_without_spring_in_closed_loop_names_friction_and_a_constant_force(drive, tmp_path):
     """A carriage on a rail (k = 0) run in a PD loop, --generic: identify gives b0 / (s^2 + a1 s), diagnose
     names coulomb_friction and a constant force_term (the cable's pull, negative: towards +x), both
