@@ -1142,15 +1142,19 @@ _MISMATCH_WARNING = ("the input model's linear_mismatch effect was removed: the 
                      "replaces it")
 
 
-def _residual_warning(resid: dict) -> str:
-    return (
-        "the residual test failed (Ljung-Box p = "
-        f"{resid['ljung_box_p']:.3g}, input cross-correlation p = {resid['cross_p']:.3g}; lags outside the "
-        f"99 % bounds: {resid['failed_autocorrelation_lags']} and {resid['failed_cross_correlation_lags']}): "
-        "the residuals are not white. Either the model misses dynamics (nanocal diagnose tests which), or "
-        "the noise itself is coloured: the rig's amplifier noise enters at the input and the stage filters "
-        "it, which colours the output error of even a perfect model (the uncertainties allow for that)"
-    )
+RESIDUAL_WARN_P = 1e-6  # the input cross-correlation test warns when its p-value is below this
+
+
+def _residual_warning(resid: dict) -> str | None:
+    """A one-line warning when the residual test changes what the user should do: the residuals still follow
+    the input (the model misses dynamics that nanocal diagnose can look for). Residuals that are only
+    coloured are not warned of: the rig's amplifier noise enters at the input and the stage filters it,
+    which colours the output error of even a perfect model, and the uncertainties allow for that. The
+    whole test is in the JSON (residual_test) and the report's table."""
+    if not resid["cross_p"] < RESIDUAL_WARN_P:  # (a coloured residual crosses the white bounds by chance)
+        return None
+    return (f"the residuals still follow the input (cross-correlation p = {resid['cross_p']:.2g}): the model misses "
+            "some dynamics; nanocal diagnose tests which")
 
 
 def _updated_model(model, phys: PhysicalFit, *, generic: bool, keep_stiffness: bool, keep_law: bool):
@@ -1387,7 +1391,7 @@ def identify(
             f"{fs:.6g} Hz: if its time column is not in seconds, give its time_unit", parameter="time_unit") from None
     if mismatch:
         warnings["model"] = _MISMATCH_WARNING
-    if not resid["passed"]:
+    if not resid["passed"] and _residual_warning(resid) is not None:
         warnings["residuals"] = _residual_warning(resid)
     return IdentifyResult(
         model=new, input_model=model, physical=phys, residual_test=resid, record=record,

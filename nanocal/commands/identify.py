@@ -120,9 +120,26 @@ def report_sections(run, result) -> None:
                                        "estimated with k fixed (section 6.3, Fig. 6.13).")
     if "residuals" in warnings:
         run.add_warning(warnings["residuals"])
+    _residual_table(run, result.residual_test)
     _tables(run, result)
     for item in result.figures():
         run.add_figure(item.figure, item.name, item.title, item.caption)
+
+
+def _residual_table(run, resid: dict) -> None:
+    """The residual test as a table: whiteness (Ljung-Box) and independence of the input."""
+    def lags(v):
+        return ", ".join(str(k) for k in v) if v else "none"
+
+    run.add_table(
+        "Residual test", ["test", "p", f"lags outside the 99 % bounds (of ±{resid['max_lag']})"],
+        [["whiteness (Ljung-Box)", f"{resid['ljung_box_p']:.3g}", lags(resid["failed_autocorrelation_lags"])],
+         ["independence of the input (cross-correlation)", f"{resid['cross_p']:.3g}",
+          lags(resid["failed_cross_correlation_lags"])]],
+        note=("Passed." if resid["passed"] else
+              "Residuals that are only coloured are expected on the rig (its amplifier noise enters at the input "
+              "and the stage filters it; the uncertainties allow for that). Residuals that follow the input mean "
+              "the model misses dynamics: nanocal diagnose tests which."))
 
 
 def _initial_state_note(run, result) -> None:

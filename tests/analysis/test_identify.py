@@ -235,6 +235,33 @@ def test_residual_analysis_flags_coloured_residuals():
     assert 3 in rl["failed_cross_correlation_lags"]
 
 
+def test_residual_warning_only_when_the_residuals_follow_the_input():
+    """Issue 25 item 4: coloured residuals alone are no warning (the rig's amplifier noise colours even a right
+    model's error); residuals that follow the input are, in one short line pointing to diagnose."""
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal(20000)
+    white = rng.standard_normal(20000)
+    coloured = idf.residual_analysis(u, np.convolve(white, np.ones(5) / 5, mode="same"))
+    assert not coloured["passed"] and idf._residual_warning(coloured) is None
+    leaky = idf.residual_analysis(u, white + 0.2 * np.concatenate([np.zeros(3), u[:-3]]))
+    w = idf._residual_warning(leaky)
+    assert w is not None and "diagnose" in w and len(w) < 160 and "\n" not in w
+
+
+def test_identify_of_the_shipped_example_warns_in_short_lines_and_tables_the_test(tmp_path):
+    """`nanocal identify data/example-rig/prbs.csv`: no 600-character lag list on stderr; the residual test is a
+    table in the report."""
+    from tests.helpers import REPO, run_cli
+
+    r = run_cli(["identify", REPO / "data" / "example-rig" / "prbs.csv", "--out", tmp_path / "m.toml",
+                 "--report-dir", tmp_path / "rep", "--json"], check_rc=0)
+    out = json.loads(r.stdout)
+    assert all(len(w) < 200 for w in out["warnings"]), out["warnings"]
+    assert "lags outside" not in r.stderr
+    html = (tmp_path / "rep" / "report.html").read_text("utf-8")
+    assert "Residual test" in html and "whiteness (Ljung-Box)" in html
+
+
 # ---- the command -------------------------------------------------------------------------------
 
 
