@@ -40,5 +40,30 @@ def run(*, file: Path, kind: str, generic: bool, mat_columns: str | None = None,
             "lowest_natural_frequency_Hz": f0, "minimum_rate_Hz": None if f0 is None else RATE_FACTOR * f0,
         },
         "reading": [{"file": rec.source, "processing": list(rec.processing)}],
-        "warnings": [f"{rec.source}: {w}" for w in rec.warnings],
+        "warnings": [f"{rec.source}: {w}" for w in rec.warnings] + _fit_warnings(rec, model, model_file, generic),
     }
+
+
+def _fit_warnings(rec, model, model_file: Path | None, generic: bool) -> list[str]:
+    """What identify and diagnose would refuse the record for: an offset or drift of the position that the
+    input does not have, and (with --model) a model that explains far less than nothing of it."""
+    from nanocal.analysis.response import offset_drift_hint
+
+    if rec.voltage_V is None or rec.position_m is None:
+        return []
+    out = []
+    hint = offset_drift_hint(rec.voltage_V, rec.position_m)
+    if hint:
+        out.append(f"{rec.source}: " + hint.replace("use detrend ", "use --detrend "))
+    if model_file is not None:
+        from nanocal.analysis.diagnose import model_fit_percent
+        from nanocal.analysis.diagnose.search import MIN_START_FIT
+
+        try:
+            fit = model_fit_percent(model, [rec])
+        except Exception as exc:  # noqa: BLE001 - a summary, not a run: say what could not be simulated
+            return out + [f"{rec.source}: the model {model_file} could not be simulated on it ({exc})"]
+        if fit < MIN_START_FIT:
+            out.append(f"{rec.source}: the model {model_file} explains {fit:.4g} % of position_m (below "
+                       f"{MIN_START_FIT:g} %): diagnose refuses such a record or model")
+    return out

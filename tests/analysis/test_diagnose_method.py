@@ -225,3 +225,29 @@ def test_identified_model_has_a_linear_spring_unless_asked(tmp_path):
     assert kept.spring == "law"
     # one idea of the stiffness: the law's small-signal slope is the identified k
     assert kept.law_small_signal_stiffness() == pytest.approx(json.loads(b.stdout)["physical"]["stiffness_N_per_m"], rel=1e-9)
+
+
+def test_a_record_with_an_encoder_offset_is_refused_not_diagnosed(tmp_path):
+    """Issue 25 item 2: `nanocal diagnose off.csv --model m.toml` on a record whose position carries a 2 mm
+    offset (encoder not zeroed) exits 2 with one line naming the file and --detrend, instead of "no effects"
+    at a fit of -5 000 %; `nanocal check off.csv --model m.toml` warns of both."""
+    import pandas as pd
+
+    from tests.helpers import REPO
+
+    src = REPO / "data" / "example-rig" / "prbs.csv"
+    d = pd.read_csv(src)
+    d["position_m"] += 2e-3
+    d.to_csv(tmp_path / "off.csv", index=False)
+    run_cli(["identify", src, "--out", tmp_path / "m.toml", "--no-report"], check_rc=0)
+    r = run_cli(["diagnose", tmp_path / "off.csv", "--model", tmp_path / "m.toml", "--out", tmp_path / "d.toml",
+                 "--no-report"])
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert "off.csv" in lines[0] and "--detrend offset" in lines[0] and not (tmp_path / "d.toml").exists()
+    ok = run_cli(["diagnose", tmp_path / "off.csv", "--detrend", "offset", "--model", tmp_path / "m.toml",
+                  "--out", tmp_path / "d.toml", "--no-report", "--json"], check_rc=0)
+    assert json.loads(ok.stdout)["fit_percent"]["before"] > 90
+    c = json.loads(run_cli(["check", tmp_path / "off.csv", "--model", tmp_path / "m.toml", "--json"],
+                           check_rc=0).stdout)
+    assert any("--detrend offset" in w for w in c["warnings"]) and any("diagnose refuses" in w for w in c["warnings"])

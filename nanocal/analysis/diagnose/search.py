@@ -422,6 +422,7 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
         check_responds(rec)
     notify(progress, "simulating the model as given", 0.0)
     search = _Search(model, segs, generic, intersample)
+    _check_start(search, model, segs)
     silent = [s.name for s in segs if not responds(s)]
     if silent:
         search.undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence "
@@ -449,6 +450,30 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,
                           initial_states=states, warnings=_state_warnings(segs, states))
+
+
+MIN_START_FIT = -100.0  # a model with a spring that explains less than this [fit %] of a record is not its model
+
+
+def _check_start(search: "_Search", model: StageModel, segs: list[Segment]) -> None:
+    """Refuse a record that the model as given cannot be the model of: a fit far below zero (an error twice
+    the record's own variation) is a broken record (an encoder not zeroed, a unit slip) or another stage's
+    model, never a missing effect. A drive without a spring is exempt: its simulation from rest drifts with
+    every force it lacks."""
+    from nanocal.analysis.response import offset_drift_hint
+
+    if search.tiled:
+        return
+    fit0 = search.fit_whole(model)
+    if fit0 >= MIN_START_FIT:
+        return
+    names = ", ".join(s.name for s in segs)
+    hint = next((h for h in (offset_drift_hint(s.u, s.y) for s in segs) if h), None)
+    why = (hint if hint else "is it the model of this stage, in these units? (identify the stage on its own records "
+           "first)")
+    raise InputError(f"{names}: the model as given explains {fit0:.4g} % of position_m (below {MIN_START_FIT:g} %): "
+                     f"the record or the model is wrong, not an effect missing; {why}",
+                     parameter="detrend" if hint else "model")
 
 
 def _state_warnings(segs: list[Segment], states: list[dict]) -> list[str]:
