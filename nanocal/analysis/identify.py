@@ -706,7 +706,7 @@ def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=()
         )
     loose = {k: r for k, r in rel.items() if not (r <= MAX_RELATIVE_STD)}
     if loose:
-        raise Failure(
+        raise Undetermined(
             f"{source}: the fit did not converge to a determined model: the data do not determine "
             + ", ".join(f"{k} (relative standard deviation {r:.3g})" for k, r in loose.items())
         )
@@ -1145,6 +1145,10 @@ _MISMATCH_WARNING = ("the input model's linear_mismatch effect was removed: the 
 RESIDUAL_WARN_P = 1e-6  # the input cross-correlation test warns when its p-value is below this
 
 
+class Undetermined(Failure):
+    """The fit converged but the record does not determine a parameter: too little excitation."""
+
+
 def _residual_warning(resid: dict) -> str | None:
     """A one-line warning when the residual test changes what the user should do: the residuals still follow
     the input (the model misses dynamics that nanocal diagnose can look for). Residuals that are only
@@ -1361,6 +1365,11 @@ def identify(
         from nanocal.analysis.response import offset_drift_hint
 
         hint = None if offset or getattr(failed, "parameter", None) == "detrend" else offset_drift_hint(u, y)
+        if hint is None and isinstance(failed, Undetermined):  # the record's fault, not the fit's: exit 2
+            raise InputError(
+                f"{failed}: the record does not excite the stage enough to identify it (a step, a slow move or "
+                "a single tone holds too little of its dynamics); record a broadband excitation instead: a PRBS "
+                "or a chirp (prbs-test, chirp-test)") from None
         if hint is None:
             raise failed
         raise InputError(f"{failed}; {hint}", parameter="detrend") from None

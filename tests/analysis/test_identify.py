@@ -354,3 +354,17 @@ def test_a_drive_without_spring_is_identified_with_k_zero():
             assert fit.fit_percent["working"] > 99.0
         else:
             assert phys["stiffness_N_per_m"] == pytest.approx(k, rel=0.02)
+
+
+def test_a_closed_loop_step_record_is_refused_as_too_little_excitation(tmp_path):
+    """Issue 25 item 9: `nanocal identify data/example-rig/steps/step_+1mm.csv` exits 2 with one line that says
+    the record does not excite the stage enough and what would (a PRBS or a chirp), not exit 1 "the data do
+    not determine a1"."""
+    from tests.helpers import REPO, run_cli
+
+    r = run_cli(["identify", REPO / "data" / "example-rig" / "steps" / "step_+1mm.csv", "--out", tmp_path / "m.toml",
+                 "--no-report"])
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "step_+1mm.csv" in lines[0] and "does not excite" in lines[0] and "PRBS" in lines[0]
+    assert not (tmp_path / "m.toml").exists()
