@@ -1145,6 +1145,47 @@ _MISMATCH_WARNING = ("the input model's linear_mismatch effect was removed: the 
 RESIDUAL_WARN_P = 1e-6  # the input cross-correlation test warns when its p-value is below this
 
 
+UNIT_SLIP_FACTOR = 100.0  # a mass or stiffness this many times the model's (either way) is a unit slip
+
+
+def _check_unit_slip(phys: "PhysicalFit", model, source: str) -> None:
+    """Refuse a stage whose m or k is UNIT_SLIP_FACTOR times the model's or more, either way: the physical
+    values scale with the units of the record's columns (m, c, k = kf kd / b0 x ...: a voltage recorded in
+    mV makes them 1000 times larger, a position in mm 1000 times smaller)."""
+    lin = model.linear
+    pairs = [("m", phys.mass_kg, lin.mass_kg, "kg")]
+    if phys.stiffness_N_per_m > 0 and lin.stiffness_N_per_m > 0:
+        pairs.append(("k", phys.stiffness_N_per_m, lin.stiffness_N_per_m, "N/m"))
+    far = [(n, v, v0, u) for n, v, v0, u in pairs if v > 0 and v0 > 0 and not (1 / UNIT_SLIP_FACTOR < v / v0 < UNIT_SLIP_FACTOR)]
+    if not far:
+        return
+    ratio = far[0][1] / far[0][2]
+    values = ", ".join(f"{n} = {v:.4g} {u} against the model's {v0:.4g} {u}" for n, v, v0, u in far)
+    likely = ("voltage_V holds numbers too large for volts (millivolts?) or position_m too small for metres"
+              if ratio > 1 else "position_m holds numbers too large for metres (millimetres, micrometres?) or "
+              "voltage_V too small for volts")
+    raise InputError(
+        f"{source}: the identified stage is {ratio:.3g} times the model's ({values}): a unit slip until shown "
+        f"otherwise: {likely}; convert the column, or if the stage really is that different, say so with "
+        "unusual_stage", parameter="unusual_stage")
+
+
+def _refuse_unfitted(failed: Exception, offset: bool, u, y) -> None:
+    """Raise what a record that gave no model is told: an offset or drift that the model (from rest) cannot
+    follow (the detrend hint), too little excitation (exit 2), or the fit's own failure."""
+    from nanocal.analysis.response import offset_drift_hint
+
+    hint = None if offset or getattr(failed, "parameter", None) == "detrend" else offset_drift_hint(u, y)
+    if hint is None and isinstance(failed, Undetermined):  # the record's fault, not the fit's: exit 2
+        raise InputError(
+            f"{failed}: the record does not excite the stage enough to identify it (a step, a slow move or "
+            "a single tone holds too little of its dynamics); record a broadband excitation instead: a PRBS "
+            "or a chirp (prbs-test, chirp-test)") from None
+    if hint is None:
+        raise failed
+    raise InputError(f"{failed}; {hint}", parameter="detrend") from None
+
+
 class Undetermined(Failure):
     """The fit converged but the record does not determine a parameter: too little excitation."""
 
@@ -1320,6 +1361,7 @@ def identify(
     keep_stiffness: bool = False,
     offset: bool = False,
     keep_law: bool = False,
+    unusual_stage: bool = False,
 ) -> IdentifyResult:
     """Identify the linear model from an open-loop working record (a nanocal.records.Record) and
     check it on a ``validation`` record (fit % only).
@@ -1331,6 +1373,10 @@ def identify(
     says nothing of the flexure law's errorL/errorN, which the model keeps for the controller's
     feedforward; ``keep_law`` keeps the input model's law as the plant's spring (a model whose law
     was tuned), except for a ``generic`` record (not from the rig).
+
+    On the rig's records (not ``generic``), a mass or stiffness more than UNIT_SLIP_FACTOR times the
+    model's either way is refused as a unit slip (a voltage in mV, a position in mm) unless
+    ``unusual_stage`` says that the stage really is that different.
 
     Raises InputError (naming the record) for a record that cannot identify the model and
     Failure for a fit that does not converge or gives no physical model.
@@ -1361,18 +1407,10 @@ def identify(
         phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
         if spring_note:
             warnings["spring"] = spring_note
-    if phys is None:  # an offset or drift the model (from rest) cannot follow: say so
-        from nanocal.analysis.response import offset_drift_hint
-
-        hint = None if offset or getattr(failed, "parameter", None) == "detrend" else offset_drift_hint(u, y)
-        if hint is None and isinstance(failed, Undetermined):  # the record's fault, not the fit's: exit 2
-            raise InputError(
-                f"{failed}: the record does not excite the stage enough to identify it (a step, a slow move or "
-                "a single tone holds too little of its dynamics); record a broadband excitation instead: a PRBS "
-                "or a chirp (prbs-test, chirp-test)") from None
-        if hint is None:
-            raise failed
-        raise InputError(f"{failed}; {hint}", parameter="detrend") from None
+    if phys is None:
+        _refuse_unfitted(failed, offset, u, y)
+    if not generic and not unusual_stage:
+        _check_unit_slip(phys, model, record.source)
     # a record that does not start at rest (cut mid-motion) is fitted from its estimated initial state
     if phys.stiffness_N_per_m == 0.0:  # no spring: a position offset never decays, so no rest test is made
         states["working"] = {"state": "rest", "position_m": 0.0, "velocity_mps": 0.0,

@@ -580,6 +580,7 @@ def identify_cmd(
     keep_stiffness: bool = typer.Option(False, "--keep-stiffness", help="Keep the model's stiffness k [N/m]; estimate mass [kg] and damping [N s/m] only (Fig. 6.13)."),
     offset: bool = typer.Option(False, "--offset", help="Also estimate a constant output offset [m]."),
     keep_law: bool = typer.Option(False, "--keep-law", help="Keep the model's force law (eq. 5.3, errorL [N/m], errorN) as the identified plant's spring, for a model whose law was tuned. Default: the identified plant's spring is linear, k x [N/m]."),
+    unusual_stage: bool = typer.Option(False, "--unusual-stage", help="The stage really differs from the model by 100 times or more in mass [kg] or stiffness [N/m]; without it such a result is refused as a unit slip (a voltage in mV, a position in mm)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the updated model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
@@ -603,7 +604,8 @@ def identify_cmd(
         results = cmd.run(
             working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
             intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
-            report_dir=report_dir, no_report=no_report, argv=_argv(), offset=offset, keep_law=keep_law, progress=progress,
+            report_dir=report_dir, no_report=no_report, argv=_argv(), offset=offset, keep_law=keep_law,
+            unusual_stage=unusual_stage, progress=progress,
             reading=_reading(columns, time_unit, window, detrend, resample),
         )
     _emit(results, as_json, "identify")

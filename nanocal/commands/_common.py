@@ -73,6 +73,7 @@ PARAMETER_FLAGS: dict[str, str] = {
     "time_unit": "--time-unit",
     "window": "--window",
     "detrend": "--detrend",
+    "unusual_stage": "--unusual-stage",
     "resample": "--resample",
 }
 

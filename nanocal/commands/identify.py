@@ -37,6 +37,7 @@ def run(
     argv: list[str],
     offset: bool = False,
     keep_law: bool = False,
+    unusual_stage: bool = False,
     progress: Progress | None = None,
     no_report: bool = False,
     reading: dict | None = None,
@@ -59,13 +60,14 @@ def run(
     recs = read_records(files, "open", generic=generic, mat_columns=mat_columns, reading=reading, model=model)
     options = dict(working=str(working), validation=None if validation is None else str(validation),
                    keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
-                   keep_law=keep_law, out=None if out is None else str(out))
+                   keep_law=keep_law, unusual_stage=unusual_stage, out=None if out is None else str(out))
     report = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
                  inputs=files + model_inputs, options=options, outputs=[("--out", out)], no_report=no_report)
     with report:
         notify(progress, "identify: fitting the model", 0.1)
         result = identify(recs[0], model, recs[1] if validation is not None else None, intersample=intersample,
-                          generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law)
+                          generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law,
+                          unusual_stage=unusual_stage)
         notify(progress, "identify: writing the report", 0.7)
         results = result.to_dict()
         saved = _save_model(report, result.model.with_provenance(**report.provenance()), out)

@@ -254,7 +254,8 @@ def _open_stages(rig, start: StageModel, recs: dict, progress) -> tuple:
     from nanocal.analysis.pid import tune_pid
 
     notify(progress, STAGE_NAMES[1], 1 / len(STAGE_NAMES))
-    idr = identify(recs["prbs"], start, validation=recs["chirp"])
+    # (a rig set far from the start model on purpose, --rig-mass, is no unit slip)
+    idr = identify(recs["prbs"], start, validation=recs["chirp"], unusual_stage=True)
     notify(progress, STAGE_NAMES[2], 2 / len(STAGE_NAMES))
     pid = tune_pid(idr.model, "no-overshoot")  # Table 4.1, no overshoot as in the thesis
     return idr, pid

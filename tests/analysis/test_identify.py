@@ -368,3 +368,34 @@ def test_a_closed_loop_step_record_is_refused_as_too_little_excitation(tmp_path)
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "step_+1mm.csv" in lines[0] and "does not excite" in lines[0] and "PRBS" in lines[0]
     assert not (tmp_path / "m.toml").exists()
+
+
+@pytest.mark.parametrize("slip", ["millivolts", "millimetres"])
+def test_a_unit_slip_under_the_limits_is_refused_naming_the_unit(tmp_path, slip):
+    """Issue 25 item 1: a record whose voltage is in mV (a 4.9 mV command read as volts through --columns
+    voltage_V=voltage_mV) or whose position is in mm (a 6.7 um motion read as metres) stays within the rig's
+    limits; `nanocal identify` refuses the 1000-fold mass and stiffness with exit 2, naming the likely unit and
+    --unusual-stage, which accepts it."""
+    import pandas as pd
+
+    from tests.helpers import REPO, run_cli
+
+    d = pd.read_csv(REPO / "data" / "example-rig" / "prbs.csv")
+    if slip == "millivolts":
+        s = 0.0049 / d["voltage_V"].abs().max()
+        d["voltage_mV"], d["position_m"] = d["voltage_V"] * s * 1000, d["position_m"] * s
+        d = d.drop(columns=["voltage_V"])
+        extra = ["--columns", "voltage_V=voltage_mV"]
+    else:
+        s = 6.7e-6 / d["position_m"].abs().max()
+        d["voltage_V"], d["position_m"] = d["voltage_V"] * s, d["position_m"] * s * 1000
+        extra = []
+    d.to_csv(tmp_path / "r.csv", index=False)
+    r = run_cli(["identify", tmp_path / "r.csv", *extra, "--out", tmp_path / "m.toml", "--no-report"])
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert slip in lines[0] and "--unusual-stage" in lines[0] and "r.csv" in lines[0]
+    assert not (tmp_path / "m.toml").exists()
+    run_cli(["identify", tmp_path / "r.csv", *extra, "--unusual-stage", "--out", tmp_path / "m.toml", "--no-report"],
+            check_rc=0)
+    assert (tmp_path / "m.toml").exists()
