@@ -1156,7 +1156,8 @@ def _check_unit_slip(phys: "PhysicalFit", model, source: str) -> None:
     pairs = [("m", phys.mass_kg, lin.mass_kg, "kg")]
     if phys.stiffness_N_per_m > 0 and lin.stiffness_N_per_m > 0:
         pairs.append(("k", phys.stiffness_N_per_m, lin.stiffness_N_per_m, "N/m"))
-    far = [(n, v, v0, u) for n, v, v0, u in pairs if v > 0 and v0 > 0 and not (1 / UNIT_SLIP_FACTOR < v / v0 < UNIT_SLIP_FACTOR)]
+    far = [(n, v, v0, u) for n, v, v0, u in pairs
+           if v > 0 and v0 > 0 and not (1 / UNIT_SLIP_FACTOR < v / v0 < UNIT_SLIP_FACTOR)]
     if not far:
         return
     ratio = far[0][1] / far[0][2]

@@ -25,6 +25,7 @@ __all__ = ["app", "ObserverForce", "TimeUnit", "Detrend", "Intersample", "LawCho
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    context_settings={"help_option_names": ["-h", "--help"]},  # -h as --help, for every command
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
     help="nanocal: identification and calibration of compliant nano-positioning stages "

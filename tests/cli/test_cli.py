@@ -1,6 +1,8 @@
 """The command line as a user runs it: subprocesses, exit codes, JSON, files written or not."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -247,3 +249,13 @@ def test_identify_chirp_and_prbs_commands_as_a_user_runs_them(tmp_path):
     assert (tmp_path / c["data_file"]).is_file()  # the simulated record under data/
     p = json.loads(run(["prbs-test", "--export-only", "ex.mat", "--json"], tmp_path, 0).stdout)
     assert p["export_only"] is True and (tmp_path / "ex.mat").is_file() and (tmp_path / "ex.csv").is_file()
+
+
+@pytest.mark.parametrize("args", [[], ["identify"], ["diagnose"]])
+def test_dash_h_is_help(args):
+    """Issue 25 item 11: `nanocal -h` and `nanocal identify -h` print the help, as --help does."""
+    short = subprocess.run([sys.executable, "-m", "nanocal", *args, "-h"], capture_output=True, text=True, timeout=120)
+    long = subprocess.run([sys.executable, "-m", "nanocal", *args, "--help"], capture_output=True, text=True,
+                          timeout=120)
+    assert short.returncode == 0 == long.returncode, short.stderr
+    assert short.stdout == long.stdout and short.stdout.startswith("Usage: nanocal")
