@@ -165,3 +165,16 @@ def test_the_layer_rules_can_fail(tmp_path):
     assert any(FLAG.findall(n.value) for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str))
     assert rank("nanocal.analysis.identify") < rank("nanocal.commands.identify") < rank("nanocal.cli.app")
     assert rank("nanocal.sim.kernels") > rank("nanocal.model")
+
+
+def test_every_package_is_in_the_wheel():
+    """pyproject.toml's [tool.setuptools] packages lists every package of nanocal/ (a folder with an
+    __init__.py): a package left out installs without it, and only a non-editable install shows that."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib
+
+    listed = set(tomllib.loads((ROOT.parent / "pyproject.toml").read_text("utf-8"))["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(ROOT.parent).parts) for p in ROOT.rglob("__init__.py")}
+    assert found <= listed, sorted(found - listed)
