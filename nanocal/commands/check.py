@@ -58,10 +58,11 @@ def _fit_warnings(rec, model, model_file: Path | None, generic: bool) -> list[st
     if model_file is not None:
         from nanocal.analysis.diagnose import model_fit_percent
         from nanocal.analysis.diagnose.search import MIN_START_FIT
+        from nanocal.errors import NanocalError
 
         try:
             fit = model_fit_percent(model, [rec])
-        except Exception as exc:  # noqa: BLE001 - a summary, not a run: say what could not be simulated
+        except (NanocalError, ValueError) as exc:  # a summary, not a run: say what could not be simulated
             return out + [f"{rec.source}: the model {model_file} could not be simulated on it ({exc})"]
         if fit < MIN_START_FIT:
             out.append(f"{rec.source}: the model {model_file} explains {fit:.4g} % of position_m (below "
