@@ -47,7 +47,7 @@ def _write_records(run, cal) -> None:
 #: the model files of the stages (models/): each stage's input model and the models it produced
 MODEL_FILES = {"theory": "models/0-theory.toml", "identified": "models/1-identified.toml",
                "PID tuned": "models/2-pid.toml", "feedforward tuned": "models/3-feedforward.toml",
-               "diagnosed (before folding)": "models/4-diagnosed.toml"}
+               "diagnosed (before folding)": "models/4-diagnosed.toml", "diagnosed": "models/5-diagnosed-folded.toml"}
 
 
 def _stage_list(cal) -> list[tuple]:
@@ -118,9 +118,17 @@ def _tables(run, r: dict, cal) -> None:
                   note="simulated with the measured input of "
                        f"{', '.join(Path(rec.source).name for rec in cal.records['diagnosis'])} (MATLAB compare)")
     run.add_table("Stages", ["stage", "fit [%]", "report"],
-                  [[s["name"], "-" if s["fit_percent"] is None else s["fit_percent"], s["report"]] for s in r["stages"]],
-                  note="identify: validation fit (chirp); diagnose: fit after, on its record")
-    run.add_links("Each stage's own report", [(f"{s['name']}", s["report"]) for s in r["stages"]])
+                  [[s["name"], "-" if s["fit_percent"] is None else s["fit_percent"], s["report"] or "this report"] for s in r["stages"]],
+                  note="identify: validation fit (chirp); diagnose: fit after, on its record; joint-fit: on every record")
+    run.add_links("Each stage's own report", [(f"{s['name']}", s["report"]) for s in r["stages"] if s["report"]])
+    joint = next((s for s in r["stages"] if s["name"] == "joint-fit"), None)
+    if joint is not None:
+        run.add_table("Joint fit: m, c, the law and the effects' parameters together on every record",
+                      ["parameter", "value", "standard deviation"],
+                      [[k, v, joint["uncertainty"][k]] for k, v in joint["params"].items()],
+                      note=f"output error on all {joint['n_samples']} samples of the open-loop and closed-loop records, "
+                           f"each simulated with its measured voltage; fit {joint['fit_percent_before']:.3f} % -> "
+                           f"{joint['fit_percent']:.3f} % (SI units, as in the model file)")
     mt = r["max_transient_error_percent"]
     run.add_table("Table 5.1 analogue: max transient error [% of target]",
                   ["target [mm]", "before (theoretical law)", "after (calibrated model)"],
@@ -209,8 +217,9 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
             r.add_warning(observer_note)
         cal = calibrate_on(rig, recs, seed=seed, progress=progress, start=start)
         results = cal.to_dict()
-        results["stages"] = [dict(s, report=f"stages/{STAGE_FOLDERS[s['name']]}/report.html" if r.writes_report
-                                  else None) for s in results["stages"]]
+        results["stages"] = [dict(s, report=f"stages/{STAGE_FOLDERS[s['name']]}/report.html"
+                                  if r.writes_report and s["name"] in STAGE_FOLDERS else None)
+                             for s in results["stages"]]
         results["observer_force"] = start.controller.observer_force  # of the controller it tuned and ran
         model = cal.model.with_provenance(**r.provenance(), source=f"the virtual rig (seed {seed})" if cal.virtual else None)
         if r.writes_report:

@@ -10,7 +10,9 @@ theoretical force law):
    (errorL/errorN per direction);
 4. a closed-loop chirp -> FRF and resonances;
 5. a wide-range open-loop record -> diagnosis (the missing effects);
-6. the final model, and the step tests again with it (the Table 5.1 analogue after).
+6. m, c, the law and the diagnosed effects' parameters fitted together on every record (the stages
+   before each fit a part with the rest held, and a part fitted around a biased one inherits the bias);
+7. the final model, and the step tests again with it (the Table 5.1 analogue after).
 
 Each stage is the same analysis the single command runs, called on in-memory Records; the result
 keeps every stage's result so that the command layer writes each stage's report with the same
@@ -36,6 +38,7 @@ if TYPE_CHECKING:
     from nanocal.analysis.feedforward import FeedforwardResult
     from nanocal.analysis.frequency import ChirpResult
     from nanocal.analysis.identify import IdentifyResult
+    from nanocal.analysis.joint import JointFit
     from nanocal.analysis.pid import PidResult
     from nanocal.plotting import FigureItem
 
@@ -46,7 +49,7 @@ from nanocal.workflows.rig import MAX_STEP_ERROR_PERCENT  # noqa: E402,F401  (pa
 
 #: the stages as the progress callback names them
 STAGE_NAMES = ("records", "identify", "tune-pid", "step tests", "tune-feedforward", "closed-loop chirp",
-               "diagnose", "final step tests")
+               "diagnose", "joint fit", "final step tests")
 
 
 def virtual_rig_path() -> Path:
@@ -175,7 +178,8 @@ class Calibration:
     records they used (all in memory).
 
     ``model`` is the calibrated StageModel; ``models`` the model after each stage ("theory",
-    "identified", "PID tuned", "feedforward tuned", "diagnosed"); ``truth`` the virtual rig's model
+    "identified", "PID tuned", "feedforward tuned", "diagnosed", "jointly fitted"); ``joint`` the joint
+    fit (None when it was refused: ``warnings`` says why, and the model is the diagnosed one); ``truth`` the virtual rig's model
     (None on measured records); ``before``/``after`` the max transient error [% of target] of the
     steps by target [mm]. ``to_dict()`` holds the keys of the JSON of ``nanocal calibrate`` but for
     those the command adds (model_file, each stage's report, report, wall_time_s).
@@ -193,12 +197,14 @@ class Calibration:
     before: dict
     after: dict
     fit_percent_by_model: dict
+    joint: JointFit | None = None
     warnings: list[str] = field(default_factory=list)
 
     @property
     def model(self) -> StageModel:
-        """The calibrated model (the diagnosed one, its stiffness corrections folded into the law)."""
-        return self.models["diagnosed"]
+        """The calibrated model: the diagnosed one (its stiffness corrections folded into the law) with
+        m, c, the law and its effects' parameters fitted together on every record."""
+        return self.models.get("jointly fitted", self.models["diagnosed"])
 
     def stages(self) -> list[dict]:
         """The stage entries of the calibrate command's JSON output (the command adds each stage's report)."""
@@ -219,6 +225,11 @@ class Calibration:
         out.append({"name": "diagnose", "fit_percent": dg["fit_percent"]["after"],
                     "fit_percent_before": dg["fit_percent"]["before"],
                     "effects": [{"effect": e["effect"], "params": e["params"]} for e in dg["effects"]]})
+        if self.joint is not None:
+            jd = self.joint.to_dict()
+            out.append({"name": "joint-fit", "fit_percent": jd["fit_percent"]["after"],
+                        "fit_percent_before": jd["fit_percent"]["before"], "params": jd["params"],
+                        "uncertainty": jd["uncertainty"], "n_samples": jd["n_samples"]})
         return out
 
     def to_dict(self) -> dict:
@@ -303,13 +314,31 @@ def _diagnosis_stage(recs: dict, tuned: StageModel, warnings: list, progress):
     return dg, diag_recs
 
 
+def _joint_stage(recs: dict, diagnosed: StageModel, warnings: list, progress):
+    """Stage 7: m, c, the law and the effects' parameters fitted together on every record with a voltage
+    (open loop and closed loop) at the first record's rate; None (and a warning) when it is refused."""
+    from nanocal.analysis.joint import fit_plant_jointly
+
+    notify(progress, STAGE_NAMES[7], 7 / len(STAGE_NAMES))
+    every = [recs["prbs"], recs["chirp"], *recs["wide"], *(recs.get("steps") or [])]
+    if recs.get("closed_chirp") is not None:
+        every.append(recs["closed_chirp"])
+    every = [r for r in every if r.sample_rate_Hz == every[0].sample_rate_Hz]
+    try:
+        return fit_plant_jointly(diagnosed, every)
+    except InputError as exc:
+        warnings.append(f"the joint fit of m, c and the law was not kept: {exc}; the calibrated model is the "
+                        "diagnosed one")
+        return None
+
+
 def _final_steps(rig, recs: dict, final: StageModel, before: dict, seed: int, progress) -> dict:
-    """Stage 7: the step tests with the final model (on the rig; from measured data: predicted by it)."""
+    """Stage 8: the step tests with the final model (on the rig; from measured data: predicted by it)."""
     from nanocal.analysis.feedforward import STANDARD_TARGETS_M, simulate_steps, step_errors
     from nanocal.analysis.metrics import max_transient_error_percent, target_key
     from nanocal.workflows.rig import STEP
 
-    notify(progress, STAGE_NAMES[7], 7 / len(STAGE_NAMES))
+    notify(progress, STAGE_NAMES[8], 8 / len(STAGE_NAMES))
     if rig.virtual:
         recs["steps_after"] = rig.step_records(final, STANDARD_TARGETS_M, seed + 30)
         return {target_key(float(r.reference_m[-1])): max_transient_error_percent(r.reference_m, r.position_m, t)
@@ -356,12 +385,16 @@ def calibrate_on(rig, recs: dict, *, seed: int = 0, progress=None, start: StageM
     ffr, before = _feedforward_stage(rig, recs, pid.model, seed, progress)
     chirp = _chirp_stage(rig, recs, ffr.model, seed, warnings, progress)
     dg, diag_recs = _diagnosis_stage(recs, ffr.model, warnings, progress)
-    final = fold_into_law(dg.model)
+    diagnosed = fold_into_law(dg.model)
+    joint = _joint_stage(recs, diagnosed, warnings, progress)
+    final = diagnosed if joint is None else joint.model
     after = _final_steps(rig, recs, final, before, seed, progress)
     models = {"theory": start, "identified": idr.model, "PID tuned": pid.model, "feedforward tuned": ffr.model,
-              "diagnosed": final}
+              "diagnosed": diagnosed}
+    if joint is not None:
+        models["jointly fitted"] = joint.model
     recs["diagnosis"] = diag_recs
     fits = fits_on(models, diag_recs)
     notify(progress, "done", 1.0)
     return Calibration(rig.virtual, getattr(rig, "truth", None), models, recs, idr, pid, ffr, chirp, dg, before, after,
-                       fits, warnings)
+                       fits, joint, warnings)

@@ -17,8 +17,11 @@ from nanocal.model import Effect, LawSide, load
 from tests.helpers import RESOURCES, run_cli
 
 TIMEOUT = 600
-TOL = {"mass_kg": 0.03, "damping_Ns_per_m": 0.03, "errorL_positive_N_per_m": 0.05, "errorL_negative_N_per_m": 0.05,
-       "errorN_positive": 0.10, "errorN_negative": 0.10}
+#: issue 25: every recovered value within 0.1 % of the truth (the calibration ends with m, c, the law and
+#: the effects fitted together on all its records)
+TOL = {key: 1e-3 for key in ("mass_kg", "damping_Ns_per_m", "errorL_positive_N_per_m", "errorL_negative_N_per_m",
+                             "errorN_positive", "errorN_negative", "stiffness_N_per_m")}
+INDEPENDENT_RIG = Path(__file__).resolve().parents[1] / "data" / "independent_rig"
 
 
 def run(args, cwd):
@@ -42,7 +45,7 @@ def check_accuracy(out, truth):
         assert rec[key] == pytest.approx(truth[key], rel=tol), key
     assert len(truth["resonance_frequencies_hz"]) == 1
     f_true = truth["resonance_frequencies_hz"][0]
-    assert min(abs(f / f_true - 1) for f in rec["resonance_frequencies_hz"]) < 0.03
+    assert min(abs(f / f_true - 1) for f in rec["resonance_frequencies_hz"]) < 1e-3
     after = out["max_transient_error_percent"]["after"]
     assert len(after) == 8 and all(abs(v) <= 2.0 for v in after.values()), after
 
@@ -65,7 +68,7 @@ def test_virtual_rig_calibration_recovers_the_truth(default_run):
     assert set(out["truth"]) == set(out["recovered"])
     assert out["truth"]["mass_kg"] == pytest.approx(truth["mass_kg"])
     names = [s["name"] for s in out["stages"]]
-    assert names == ["identify", "tune-pid", "tune-feedforward", "chirp-test", "diagnose"]
+    assert names == ["identify", "tune-pid", "tune-feedforward", "chirp-test", "diagnose", "joint-fit"]
     assert all("fit_percent" in s for s in out["stages"])
     # before calibration (theoretical law) the large steps were off by more than the 2 % after
     assert max(abs(v) for v in out["max_transient_error_percent"]["before"].values()) > 5.0
@@ -75,8 +78,9 @@ def test_virtual_rig_calibration_recovers_the_truth(default_run):
     pngs = sorted(p.name for p in report.glob("*.png"))
     assert len(pngs) >= 5
     assert html.count('<img src="data:image/png;base64,') == len(pngs)
-    for s in out["stages"]:
+    for s in out["stages"][:-1]:
         assert (report / s["report"]).is_file() and f'href="{s["report"]}"' in html
+    assert out["stages"][-1]["report"] is None and "Joint fit" in html  # the joint fit is in this report
     assert load(out["model_file"]).effect("resonance") is not None
     assert Path(out["model_file"]).parent == report
     # the stage reports name their published place, not the work folder they were written in
@@ -97,6 +101,26 @@ def test_calibrate_from_the_data_folder(default_run, tmp_path):
     truth = truth_values(load(RESOURCES / "virtual_rig.toml"))
     check_accuracy(out, truth)
     assert "predicted" in out["max_transient_error_percent"]["after_is"]
+
+
+def test_calibrate_recovers_an_independent_simulator_s_truth(tmp_path):
+    """A --data folder made by a simulator that shares no code with nanocal (tests/data/independent_rig:
+    its own plant, loop and instruments, truth beside it), every value within 0.1 %."""
+    t = json.loads((INDEPENDENT_RIG / "truth.json").read_text())
+    data = tmp_path / "measured"
+    shutil.copytree(INDEPENDENT_RIG, data, ignore=shutil.ignore_patterns("*.py", "*.json", "*.md"))
+    p = run(["calibrate", "--data", str(data), "--json", "--no-report"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    rec = json.loads(p.stdout)["recovered"]
+    truth = {"mass_kg": t["m_kg"], "damping_Ns_per_m": t["c_Ns_per_m"]}
+    for side in ("positive", "negative"):
+        truth[f"errorL_{side}_N_per_m"] = t[f"errorL_{side}_N_per_m"]
+        truth[f"errorN_{side}"] = t[f"errorN_{side}"]
+    truth["stiffness_N_per_m"] = t["k0_N_per_m"] + 0.5 * (t["errorL_positive_N_per_m"] + t["errorL_negative_N_per_m"])
+    for key, tol in TOL.items():
+        assert rec[key] == pytest.approx(truth[key], rel=tol), key
+    f_true = t["resonance"]["frequency_hz"]
+    assert min(abs(f / f_true - 1) for f in rec["resonance_frequencies_hz"]) < 1e-3
 
 
 def test_another_truth_from_a_rig_file_and_the_command_line(tmp_path):
