@@ -135,11 +135,15 @@ def _fail(source: str, message: str, parameter: str | None = None) -> InputError
     return InputError(f"{source}: {_one_line(message)}", parameter=parameter)
 
 
-def _where(index: int, line_offset: int | None) -> str:
-    """'row N' (1-based data row), plus the file line when the data row maps onto one."""
+def _where(index: int, line_offset) -> str:
+    """'row N' (1-based data row), plus the file line when the data row maps onto one: ``line_offset``
+    is the lines before the first data row, or an array of each data row's file line (a CSV read with
+    comment lines or skipped rows)."""
     row = index + 1
     if line_offset is None:
         return f"row {row}"
+    if isinstance(line_offset, np.ndarray):
+        return f"row {row} (line {int(line_offset[index])})" if index < line_offset.size else f"row {row}"
     return f"row {row} (line {row + line_offset})"
 
 
@@ -595,29 +599,115 @@ def _csv_text(path: Path, source: str) -> str:
     return text
 
 
-def _csv_header(text: str, source: str) -> tuple[list[str], str]:
-    """(the column names of line 1, the text after it); refused unless a valid header row."""
+#: the separators a CSV may use (``sep``): comma, semicolon, tab, bar; "tab" names the tab
+SEPARATORS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "|": "|"}
+DECIMALS = (".", ",")
+_SEP_LABEL = {",": "commas", ";": "';'", "\t": "tabs", "|": "'|'"}
+_SEP_HINT = {";": "';'", "\t": "tab", "|": "'|'", ",": "','"}
+#: what a logger's comment line starts with, for the hint (comment lines are read only when asked)
+_COMMENT_STARTS = ("#", "%", "//", ";")
+
+
+@dataclass
+class CsvDialect:
+    """How a CSV file is written (read_record's ``comment``, ``skip_rows``, ``sep``, ``decimal``):
+    lines starting with ``comment`` (after blanks) are not rows, ``skip_rows`` lines before the header
+    are skipped (a logger's preamble), cells are separated by ``sep`` and use ``decimal`` as the
+    decimal mark."""
+
+    comment: str | None = None
+    skip_rows: int = 0
+    sep: str = ","
+    decimal: str = "."
+
+    @classmethod
+    def checked(cls, comment: Any = None, skip_rows: Any = 0, sep: Any = ",", decimal: Any = ".") -> "CsvDialect":
+        if comment is not None and (not isinstance(comment, str) or len(comment) != 1 or comment.isspace()
+                                    or comment.isalnum() or comment in "-+.\"'"):
+            raise InputError(f"comment must be one character that starts a comment line (e.g. '#'), got {comment!r}",
+                             parameter="comment")
+        if isinstance(skip_rows, bool) or not isinstance(skip_rows, numbers.Integral) or skip_rows < 0:
+            raise InputError(f"skip_rows must be a whole number >= 0 (lines before the header), got {skip_rows!r}",
+                             parameter="skip_rows")
+        if not isinstance(sep, str) or sep not in SEPARATORS:
+            raise InputError(f"sep must be one of ',', ';', 'tab', '|', got {sep!r}", parameter="sep")
+        if not isinstance(decimal, str) or decimal not in DECIMALS:
+            raise InputError(f"decimal must be '.' or ',', got {decimal!r}", parameter="decimal")
+        sep = SEPARATORS[sep]
+        if sep == decimal:
+            raise InputError(f"sep and decimal are both {decimal!r}; a decimal comma needs another separator "
+                             "(e.g. sep ';')", parameter=("sep", "decimal"))
+        return cls(comment, int(skip_rows), sep, decimal)
+
+    @property
+    def is_default(self) -> bool:
+        return self == CsvDialect()
+
+    def notes(self) -> list[str]:
+        out = []
+        if self.skip_rows:
+            out.append(f"skip_rows {self.skip_rows}: the first {self.skip_rows} line(s) of the file were skipped")
+        if self.sep != ",":
+            out.append(f"sep {_SEP_HINT[self.sep]}: cells separated by {_SEP_LABEL[self.sep]}")
+        if self.decimal != ".":
+            out.append(f"decimal {self.decimal!r}: numbers with a decimal comma")
+        return out
+
+
+def _csv_lines(text: str, source: str, dialect: CsvDialect) -> tuple[str, np.ndarray, list[str]]:
+    """(the text from the header on, without comment lines; each remaining line's number in the file;
+    notes of what was left out)."""
+    lines = text.split("\n")
+    numbers_ = np.arange(1, len(lines) + 1)
+    notes = []
+    if dialect.skip_rows:
+        if dialect.skip_rows >= len(lines):
+            raise _fail(source, f"skip_rows {dialect.skip_rows}: the file has only {len(lines)} lines",
+                        parameter="skip_rows")
+        lines, numbers_ = lines[dialect.skip_rows:], numbers_[dialect.skip_rows:]
+    if dialect.comment is not None:
+        keep = np.array([not ln.lstrip().startswith(dialect.comment) for ln in lines], dtype=bool)
+        dropped = int((~keep).sum())
+        if dropped:
+            notes.append(f"comment {dialect.comment!r}: {dropped} comment line(s) left out")
+        lines = [ln for ln, k in zip(lines, keep) if k]
+        numbers_ = numbers_[keep]
+        if not "".join(lines).strip():
+            raise _fail(source, f"holds only comment lines (starting with {dialect.comment!r})")
+    return "\n".join(lines), numbers_, notes
+
+
+def _csv_header(text: str, source: str, dialect: CsvDialect = CsvDialect(), line: int = 1) -> tuple[list[str], str]:
+    """(the column names of the header line, the text after it); refused unless a valid header row.
+    ``line`` is the header's line in the file (for the messages)."""
     nl = text.find("\n")
     header = (text if nl < 0 else text[:nl]).rstrip("\r")
     if not header.strip():
-        raise _fail(source, "line 1 is empty; the first line must be the header row (e.g. time_s,voltage_V,position_m)")
+        raise _fail(source, f"line {line} is empty; the first line must be the header row (e.g. time_s,voltage_V,position_m)")
+    start = header.lstrip()
+    if dialect.comment is None and start[:1] in "#%/" and any(start.startswith(c) for c in _COMMENT_STARTS):
+        c = start[0]
+        raise _fail(source, f"line {line} starts with {c!r}, a comment; the first line must be the header row "
+                            f"(to leave out comment lines, pass comment {c!r}; a preamble of N lines: skip_rows N)",
+                    parameter="comment")
     try:
-        names = [n.strip() for n in next(csv.reader([header]))]
+        names = [n.strip() for n in next(csv.reader([header], delimiter=dialect.sep))]
     except (csv.Error, StopIteration) as exc:
         raise _fail(source, f"cannot read the header row ({exc})") from None
     if len(names) == 1:
-        for sep, label in ((";", "';'"), ("\t", "tabs"), ("|", "'|'")):
-            if sep in header:
-                raise _fail(source, f"columns must be separated by commas; this file uses {label}")
-    if any(names) and all(_is_number(n) for n in names if n):
+        for sep in (";", "\t", "|", ","):
+            if sep != dialect.sep and sep in header:
+                raise _fail(source, f"columns must be separated by {_SEP_LABEL[dialect.sep]}; this file uses "
+                                    f"{_SEP_LABEL[sep]} (pass sep {_SEP_HINT[sep]})", parameter="sep")
+    if any(names) and all(_is_number(n.replace(dialect.decimal, ".")) for n in names if n):
         raise _fail(
             source,
-            "line 1 holds numbers, not column names; the first line must be the header row "
+            f"line {line} holds numbers, not column names; the first line must be the header row "
             "(e.g. time_s,voltage_V,position_m)",
         )
     for j, name in enumerate(names):
         if not name:
-            hint = " (a trailing comma?)" if j == len(names) - 1 else ""
+            hint = f" (a trailing {'comma' if dialect.sep == ',' else 'separator'}?)" if j == len(names) - 1 else ""
             raise _fail(source, f"column {j + 1} of the header has no name{hint}")
     _check_duplicates(source, names)
 
@@ -627,31 +717,69 @@ def _csv_header(text: str, source: str) -> tuple[list[str], str]:
     return names, body
 
 
-def _check_first_row(body: str, names: list[str], source: str) -> None:
+def _columns(n: int) -> str:
+    return f"{n} column" if n == 1 else f"{n} columns"
+
+
+def _fields(line: str, sep: str) -> list[str]:
+    try:
+        return next(csv.reader([line.rstrip("\r")], delimiter=sep), [])
+    except csv.Error:
+        return []
+
+
+def _units_row(body: str, names: list[str], dialect: CsvDialect) -> list[str] | None:
+    """The first data line's cells when it is a units row (every cell text, none a number, as many as
+    the header's, and the next line numeric); else None."""
+    rows = body.split("\n", 2)
+    if len(rows) < 2:
+        return None
+    first, second = _fields(rows[0], dialect.sep), _fields(rows[1], dialect.sep)
+    if len(first) != len(names) or not any(c.strip() for c in first):
+        return None
+    if any(_is_number(c.strip().replace(dialect.decimal, ".")) for c in first if c.strip()):
+        return None
+    if not second or not all(_is_number(c.strip().replace(dialect.decimal, ".")) for c in second if c.strip()):
+        return None
+    return [c.strip() for c in first]
+
+
+def _check_first_row(body: str, names: list[str], source: str, dialect: CsvDialect = CsvDialect(),
+                     line: int = 2) -> None:
     """Refuse a first data row with more fields than the header (pandas would misread it)."""
     # pandas takes a first data row with more fields than the header for an implicit index (or,
     # with index_col=False, drops the extra fields), so that row is checked here; later rows with
     # too many fields raise a ParserError below.
     nl2 = body.find("\n")
     first = (body if nl2 < 0 else body[:nl2]).rstrip("\r")
-    try:
-        first_fields = next(csv.reader([first]), [])
-    except csv.Error:
-        first_fields = []
+    first_fields = _fields(first, dialect.sep)
     if len(first_fields) > len(names):
-        hint = "; columns must be separated by commas; this line uses ';'" if ";" in first else ""
-        raise _fail(source, f"line 2 has {len(first_fields)} fields but the header has {len(names)} columns{hint}")
+        hint, param = _sep_hint(first, dialect, len(names))
+        raise _fail(source, f"line {line} has {len(first_fields)} fields but the header has {_columns(len(names))}{hint}",
+                    parameter=param)
 
 
-def _parse_csv(text: str, names: list[str], source: str) -> pd.DataFrame:
-    """The parsed table (cells as pandas reads them); a ragged or unparsable file is refused."""
+def _sep_hint(line: str, dialect: CsvDialect, n_names: int = 0) -> tuple[str, Any]:
+    """(the hint for a row with more fields than the header, the parameters it names)."""
+    if dialect.sep == "," and ";" in line:
+        return "; with ';' between columns and ',' as the decimal mark, pass sep ';' and decimal ','", ("sep", "decimal")
+    if n_names == 1:
+        return "; is the header a logger's preamble line? pass skip_rows N to skip N lines before the header", "skip_rows"
+    return "", None
+
+
+def _parse_csv(text: str, names: list[str], source: str, dialect: CsvDialect = CsvDialect(),
+               lines: np.ndarray | None = None) -> pd.DataFrame:
+    """The parsed table (cells as pandas reads them); a ragged or unparsable file is refused.
+    ``lines``: each line of ``text``'s file line number (default: line i is line i)."""
     text = text.rstrip() + "\n"  # trailing blank lines are not rows
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             frame = pd.read_csv(
                 io.StringIO(text),
-                sep=",",
+                sep=dialect.sep,
+                decimal=dialect.decimal,
                 header=0,
                 engine="c",
                 keep_default_na=False,
@@ -666,12 +794,12 @@ def _parse_csv(text: str, names: list[str], source: str) -> pd.DataFrame:
         if m:
             line = int(m.group(2))
             text_line = text.split("\n", line)[line - 1] if line > 0 else ""
-            hint = ""
-            if ";" in text_line:
-                hint = "; columns must be separated by commas; this line uses ';'"
+            hint, param = _sep_hint(text_line, dialect, len(names))
+            shown = int(lines[line - 1]) if lines is not None and 0 < line <= lines.size else line
             raise _fail(
                 source,
-                f"line {line} has {m.group(3)} fields but the header has {len(names)} columns{hint}",
+                f"line {shown} has {m.group(3)} fields but the header has {_columns(len(names))}{hint}",
+                parameter=param,
             ) from None
         raise _fail(source, f"cannot be parsed as CSV ({msg})") from None
     except (ValueError, UnicodeError) as exc:
@@ -681,19 +809,58 @@ def _parse_csv(text: str, names: list[str], source: str) -> pd.DataFrame:
     return frame
 
 
-def _read_csv(path: Path, source: str) -> tuple[list[str], list[np.ndarray]]:
+#: the columns a record is made of (a text cell in any of them is an error; other text columns are left out)
+SIGNAL_COLUMNS = ("time_s", "voltage_V", "position_m", "reference_m")
+
+
+def _read_csv(path: Path, source: str, dialect: CsvDialect = CsvDialect(),
+              needed: frozenset = frozenset()) -> tuple[list[str], list[np.ndarray], Any, list[str], list[str] | None]:
+    """(column names, float64 columns, each data row's file line, notes, the units row or None).
+
+    A column that holds text and is not one the record is made of (SIGNAL_COLUMNS, the names in
+    ``needed``, a position column) is left out with a note rather than refused."""
     text = _csv_text(path, source)
-    names, body = _csv_header(text, source)
-    _check_first_row(body, names, source)
-    frame = _parse_csv(text, names, source)
-    arrays = []
+    body_text, lines, notes = _csv_lines(text, source, dialect)
+    notes = dialect.notes() + notes
+    names, body = _csv_header(body_text, source, dialect, int(lines[0]))
+    units = _units_row(body, names, dialect)
+    if units is not None:  # a units row under the header: not data
+        nl = body_text.find("\n")
+        nl2 = body_text.find("\n", nl + 1)
+        body_text = body_text[: nl + 1] + body_text[nl2 + 1:]
+        units_line = int(lines[1])
+        lines = np.delete(lines, 1)
+        body = body[body.find("\n") + 1:]
+        notes.append(f"line {units_line} read as a units row ({', '.join(f'{n}: {u}' for n, u in zip(names, units))}), "
+                     "not data")
+    _check_first_row(body, names, source, dialect, int(lines[1]) if lines.size > 1 else 2)
+    frame = _parse_csv(body_text, names, source, dialect, lines)
+    row_lines = lines[1:]
+    out_names, arrays = [], []
     for j, name in enumerate(names):
-        arrays.append(_csv_column(source, name, frame.iloc[:, j]))
-    return names, arrays
+        col = frame.iloc[:, j]
+        keep_strict = name in SIGNAL_COLUMNS or name in needed or bool(_POSITION_NAME.match(name))
+        if not keep_strict and col.dtype.kind not in "fiu" and _text_column(col, dialect):
+            notes.append(f"column '{name}' holds text, not numbers: left out")
+            continue
+        out_names.append(name)
+        arrays.append(_csv_column(source, name, col, row_lines, dialect))
+    return out_names, arrays, row_lines, notes, units
 
 
-def _csv_column(source: str, name: str, col: pd.Series) -> np.ndarray:
-    """Convert one parsed CSV column to float64, or refuse it naming the first bad cell."""
+def _text_column(col: pd.Series, dialect: CsvDialect) -> bool:
+    """Whether a column is text (most of its cells are not numbers), not a numeric column with a bad cell."""
+    raw = col.astype(str).str.strip()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ok = pd.to_numeric(raw, errors="coerce").notna()
+    return bool(ok.mean() < 0.5)
+
+
+def _csv_column(source: str, name: str, col: pd.Series, lines: Any = 1,
+                dialect: CsvDialect = CsvDialect()) -> np.ndarray:
+    """Convert one parsed CSV column to float64, or refuse it naming the first bad cell (``lines``: the
+    data rows' file lines, or the lines before the first)."""
     if col.dtype.kind in "fiu":
         return col.to_numpy(dtype=np.float64)
     raw = col.astype(str)
@@ -706,14 +873,18 @@ def _csv_column(source: str, name: str, col: pd.Series) -> np.ndarray:
     if bad.any():
         i = int(np.argmax(bad))
         cell = str(raw.iloc[i])
-        where = _where(i, 1)
+        where = _where(i, lines)
         if not cell.strip():
             raise _fail(source, f"column '{name}' has an empty cell at {where}; every cell must be a finite number")
         if cell.strip().lower() in _NAN_TEXT:
             raise _fail(source, f"column '{name}' has NaN at {where}; every cell must be a finite number")
         shown = cell if len(cell) <= 40 else cell[:37] + "..."
-        hint = "; columns must be separated by commas; this line uses ';'" if ";" in cell else ""
-        raise _fail(source, f"column '{name}' has text {shown!r} at {where}, not a number{hint}")
+        hint, param = "", None
+        if dialect.sep == "," and ";" in cell:
+            hint, param = "; columns must be separated by commas; this line uses ';' (pass sep ';')", "sep"
+        elif dialect.decimal == "." and re.fullmatch(r"[+-]?\d+,\d+([eE][+-]?\d+)?", cell.strip()):
+            hint, param = "; a decimal comma? pass decimal ','", "decimal"
+        raise _fail(source, f"column '{name}' has text {shown!r} at {where}, not a number{hint}", parameter=param)
     return values
 
 
@@ -1019,6 +1190,45 @@ def _apply_detrend(rec: Record, mode: str) -> None:
     rec.processing.append(f"detrend {mode}: removed {what} from " + " and ".join(parts))
 
 
+_TIME_UNIT_TEXT = {"s": "s", "sec": "s", "seconds": "s", "ms": "ms", "msec": "ms", "us": "us", "µs": "us",
+                   "μs": "us", "usec": "us"}
+
+
+def _check_units_row(source: str, names: list[str], units: list[str], mapping: Mapping[str, str] | None,
+                     time_unit: str) -> None:
+    """Refuse a units row whose time unit contradicts ``time_unit`` (it was read as s but says ms)."""
+    time_col = (mapping or {}).get("time_s", "time_s")
+    cells = dict(zip(names, units)) if len(units) == len(names) else {}
+    said = cells.get(time_col, "").strip().strip("[]()").strip().lower()
+    unit = _TIME_UNIT_TEXT.get(said)
+    if unit is not None and unit != time_unit:
+        raise _fail(source, f"the units row gives the time column '{time_col}' in {said}, but it is read in {time_unit}; "
+                            f"pass time_unit {unit}", parameter="time_unit")
+
+
+def _read_file(path: Path, source: str, ext: str, kind: str, mapping: Mapping[str, str] | None,
+               mat_columns: Mapping[str, str] | None, dialect: CsvDialect, time_unit: str) -> tuple:
+    """(column names, float64 columns, the data rows' file lines or None, notes) of a file of any format."""
+    if ext != ".csv" and not dialect.is_default:
+        given = [k for k, v, d in (("comment", dialect.comment, None), ("skip_rows", dialect.skip_rows, 0),
+                                   ("sep", dialect.sep, ","), ("decimal", dialect.decimal, ".")) if v != d]
+        raise _fail(source, f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to CSV files only",
+                    parameter=tuple(given))
+    _stat_file(path, source)
+    if ext == ".csv":
+        names, arrays, lines, notes, units = _read_csv(path, source, dialect, frozenset((mapping or {}).values()))
+        if units is not None:
+            _check_units_row(source, names, units, mapping, time_unit)
+        return names, arrays, lines, notes
+    if ext == ".parquet":
+        names, arrays = _read_parquet(path, source)
+    elif mapping is not None:
+        names, arrays = _read_mat(path, source, kind, mapping, "columns")
+    else:
+        names, arrays = _read_mat(path, source, kind, mat_columns)
+    return names, arrays, None, []
+
+
 def read_record(
     path: str | Path,
     kind: str = "open",
@@ -1030,6 +1240,10 @@ def read_record(
     window: tuple[float | None, float | None] | None = None,
     detrend: str = "none",
     resample: bool = False,
+    comment: str | None = None,
+    skip_rows: int = 0,
+    sep: str = ",",
+    decimal: str = ".",
 ) -> Record:
     """Read and validate a record from ``.csv``, ``.parquet`` or ``.mat``.
 
@@ -1052,6 +1266,11 @@ def read_record(
       is refused with a message that names ``resample``; larger jitter is refused either way.
     - ``detrend``: "none" (default), "offset" (remove the mean) or "linear" (remove the
       least-squares straight line in time) from ``position_m`` and ``voltage_V``, over the window.
+    - CSV only: ``comment`` (one character: lines starting with it are left out), ``skip_rows`` (lines
+      before the header, a logger's preamble), ``sep`` (",", ";", "tab" or "|") and ``decimal`` ("." or
+      ","). A units row right under the header (every cell text, e.g. ``s,V,m``) is read as such and
+      left out; a time unit it names that contradicts ``time_unit`` is refused. A text column that is
+      not one of the record's signals (a status or comment column) is left out.
 
     What the options did is listed in ``Record.processing``. Raises InputError (one line,
     starting with the path) for a file that breaks the rules; a bad option value raises
@@ -1068,6 +1287,7 @@ def read_record(
     detrend = _check_detrend(detrend)
     if not isinstance(resample, (bool, np.bool_)):
         raise InputError(f"resample must be True or False, got {resample!r}", parameter="resample")
+    dialect = CsvDialect.checked(comment, skip_rows, sep, decimal)
     source = str(path)
     path = Path(path)
     ext = ".csv" if path.name.lower().endswith(".csv.gz") else path.suffix.lower()
@@ -1076,22 +1296,12 @@ def read_record(
         raise _fail(source, f"unknown extension '{shown}'; use .csv (also gzipped, .csv.gz), .parquet or .mat")
     if mat_columns and ext != ".mat":
         raise _fail(source, "a .mat column mapping (mat_columns) applies to .mat files only", parameter="mat_columns")
-    _stat_file(path, source)
-    line_offset: int | None = None
-    if ext == ".csv":
-        names, arrays = _read_csv(path, source)
-        line_offset = 1
-    elif ext == ".parquet":
-        names, arrays = _read_parquet(path, source)
-    elif mapping is not None:
-        names, arrays = _read_mat(path, source, kind, mapping, "columns")
-    else:
-        names, arrays = _read_mat(path, source, kind, mat_columns)
+    names, arrays, line_offset, csv_notes = _read_file(path, source, ext, kind, mapping, mat_columns, dialect, time_unit)
     if not names:
         raise _fail(source, "has no columns")
     if mapping is not None and ext != ".mat":
         names, arrays = _map_columns(source, names, arrays, mapping)
-    processing = []
+    processing = list(csv_notes)
     note = _mapping_note(mapping if mapping is not None else (mat_columns or {}))
     if note:
         processing.append(note)
@@ -1219,11 +1429,14 @@ def sha256_file(path: str | Path) -> str:
 
 def read(path: str | Path, columns: Mapping[str, str] | None = None, time_unit: str = "s",
          window: tuple[float | None, float | None] | None = None, detrend: str = "none", *, kind: str = "auto",
-         generic: bool = False, resample: bool = False) -> Record:
+         generic: bool = False, resample: bool = False, comment: str | None = None, skip_rows: int = 0,
+         sep: str = ",", decimal: str = ".") -> Record:
     """The public API's reader (``nanocal.read_record``): :func:`read_record` with the contract's
-    argument order and ``kind="auto"`` (a ``reference_m`` column makes it a closed-loop record)."""
+    argument order and ``kind="auto"`` (a ``reference_m`` column makes it a closed-loop record); the CSV
+    dialect options as read_record's."""
     return read_record(path, kind, generic=generic, columns=columns, time_unit=time_unit, window=window,
-                       detrend=detrend, resample=resample)
+                       detrend=detrend, resample=resample, comment=comment, skip_rows=skip_rows, sep=sep,
+                       decimal=decimal)
 
 
 def lowest_natural_frequency_Hz(model: Any) -> float | None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+import typing
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -116,10 +117,63 @@ ResampleOpt = typer.Option(
 )
 
 
-def _reading(columns: str | None, time_unit: TimeUnit, window: str | None, detrend: Detrend, resample: bool) -> dict:
-    """The reading options as the commands take them (JSON-serialisable: run.json records them)."""
-    return {"columns": columns, "time_unit": time_unit.value, "window": window, "detrend": detrend.value,
-            "resample": bool(resample)}
+CommentOpt = typer.Option(
+    None, "--comment", metavar="CHAR",
+    help="CSV: lines that start with this character (e.g. '#') are comments, not rows.",
+)
+SkipRowsOpt = typer.Option(
+    0, "--skip-rows", min=0,
+    help="CSV: skip this many lines before the header row (a logger's preamble), a whole number >= 0. "
+    "A units row right under the header (e.g. s,V,m) is recognised on its own.",
+)
+SepOpt = typer.Option(
+    ",", "--sep", metavar="SEP",
+    help="CSV: the column separator: ',' (default), ';', tab or '|'.",
+)
+DecimalOpt = typer.Option(
+    ".", "--decimal", metavar="MARK",
+    help="CSV: the decimal mark of the numbers: '.' (default) or ',' (then the separator is not ',').",
+)
+
+#: the reading options (CONTRACT "Reading options" and the CSV dialect) as one bundle: every command that
+#: reads records declares a parameter ``reading`` and gets these options in its place (``reading_options``)
+_READING_PARAMETERS = (
+    ("columns", Optional[str], ColumnsOpt), ("time_unit", TimeUnit, TimeUnitOpt), ("window", Optional[str], WindowOpt),
+    ("detrend", Detrend, DetrendOpt), ("resample", bool, ResampleOpt), ("comment", Optional[str], CommentOpt),
+    ("skip_rows", int, SkipRowsOpt), ("sep", str, SepOpt), ("decimal", str, DecimalOpt),
+)
+
+
+def reading_options(fn):
+    """Decorator of a command that reads records: its parameter ``reading`` becomes the reading options
+    on the command line (_READING_PARAMETERS), handed to it as one dict (JSON-serialisable: run.json
+    records it) in the commands' terms (commands._common.READING_DEFAULTS)."""
+    import functools
+    import inspect
+
+    sig = inspect.signature(fn)
+    params = list(sig.parameters.values())
+    at = [p.name for p in params].index("reading")
+    added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=opt, annotation=hint)
+             for name, hint, opt in _READING_PARAMETERS]
+    params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in params]
+
+    @functools.wraps(fn)
+    def wrapper(**kwargs):
+        got = {name: kwargs.pop(name) for name, _, _ in _READING_PARAMETERS}
+        _finite(got)
+        kwargs["reading"] = {"columns": got["columns"], "time_unit": got["time_unit"].value, "window": got["window"],
+                             "detrend": got["detrend"].value, "resample": bool(got["resample"]),
+                             "comment": got["comment"], "skip_rows": int(got["skip_rows"]),
+                             "sep": "tab" if got["sep"] == "\t" else got["sep"], "decimal": got["decimal"]}
+        return fn(**kwargs)
+
+    del wrapper.__wrapped__  # typer reads the signature below, not the function's own
+    wrapper.__signature__ = sig.replace(parameters=params[:at] + added + params[at + 1:])
+    hints = {k: v for k, v in typing.get_type_hints(fn).items() if k != "reading"}
+    hints.update({name: hint for name, hint, _ in _READING_PARAMETERS})
+    wrapper.__annotations__ = hints
+    return wrapper
 
 
 class Intersample(str, Enum):
@@ -290,16 +344,13 @@ class KindChoice(str, Enum):
 
 
 @app.command("check", short_help="Validate a data record and summarise it (rate, duration, ranges).")
+@reading_options
 def check_cmd(
     file: Path = typer.Argument(..., help="Data record (.csv, .parquet or .mat).", dir_okay=False),
     kind: KindChoice = typer.Option(KindChoice.auto, "--kind", help="open (time_s, voltage_V, position_m), closed (+ reference_m) or auto."),
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = typer.Option(
         None, "--model", dir_okay=False,
         help="Stage model file (TOML) whose lowest natural frequency [Hz] the record's rate is checked against. "
@@ -312,7 +363,7 @@ def check_cmd(
     from nanocal.commands import check as cmd
 
     results = cmd.run(file=file, kind=kind.value, generic=generic, mat_columns=mat_columns, model_file=model,
-                      reading=_reading(columns, time_unit, window, detrend, resample))
+                      reading=reading)
     _emit(results, as_json, "check")
 
 
@@ -419,6 +470,7 @@ def tune_pid_cmd(
 
 # ---- tune-feedforward ----------------------------------------------------------------------
 @app.command("tune-feedforward", short_help="Tune errorL and errorN (eq. 5.3) from settled step tests.")
+@reading_options
 def tune_feedforward_cmd(
     files: Optional[list[Path]] = typer.Argument(None, help="Closed-loop step records (time_s, reference_m, position_m, voltage_V).", dir_okay=False),
     simulate: bool = typer.Option(False, "--simulate", help="Run the standard steps on the simulator, tune, and re-run them."),
@@ -431,11 +483,7 @@ def tune_feedforward_cmd(
     observer_force: Optional[ObserverForce] = ObserverForceOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
@@ -453,13 +501,14 @@ def tune_feedforward_cmd(
             targets=_floats(targets, "--targets", "distances in metres"), rise=rise, duration=duration, out=out,
             observer_force=_val(observer_force),
             generic=generic, mat_columns=mat_columns, model_file=model, seed=seed, report_dir=report_dir, no_report=no_report,
-            argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
+            argv=_argv(), progress=progress, reading=reading,
         )
     _emit(results, as_json, "tune_feedforward")
 
 
 # ---- cross-coupling ------------------------------------------------------------------------
 @app.command("cross-coupling", short_help="Cross-axis coupling force against y, beside eq. 7.5.")
+@reading_options
 def cross_coupling_cmd(
     files: Optional[list[Path]] = typer.Argument(None, help="Settled closed-loop records with a position_y_m column [m].", dir_okay=False),
     simulate: bool = typer.Option(False, "--simulate", help="Produce the records on the simulator with a cross-coupling force."),
@@ -470,11 +519,7 @@ def cross_coupling_cmd(
     duration: float = typer.Option(1.5, "--duration", help="With --simulate: length of each record [s]."),
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
@@ -488,7 +533,7 @@ def cross_coupling_cmd(
     results = cmd.run(
         files=list(files or []), simulate=simulate, table_7_1=table_7_1, scale=coupling_scale, x_targets=_floats(x_targets, "--x-targets", "distances in metres"),
         y_values=_floats(y_values, "--y-values", "displacements in metres"), duration=duration, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-        report_dir=report_dir, no_report=no_report, argv=_argv(), reading=_reading(columns, time_unit, window, detrend, resample),
+        report_dir=report_dir, no_report=no_report, argv=_argv(), reading=reading,
     )
     _emit(results, as_json, "cross_coupling")
 
@@ -499,6 +544,7 @@ ExportOpt = typer.Option(None, "--export-only", help="Only write the excitation 
 
 
 @app.command("chirp-test", short_help="Swept-sine test (chapter 6): FRF, coherence, resonances.")
+@reading_options
 def chirp_test_cmd(
     f0: float = typer.Option(0.0, "--f0", help="Start frequency [Hz]."),
     f1: float = typer.Option(300.0, "--f1", help="End frequency [Hz] (below the Nyquist frequency)."),
@@ -512,11 +558,7 @@ def chirp_test_cmd(
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
@@ -532,12 +574,13 @@ def chirp_test_cmd(
         results = cmd.run(
             measured=measured, closed_loop=closed_loop, observer_force=_val(observer_force), f0=f0, f1=f1, rate=rate, direction=direction.value, amplitude=amplitude,
             out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
+            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=reading,
         )
     _emit(results, as_json, "chirp_test")
 
 
 @app.command("prbs-test", short_help="Open-loop PRBS test (section 6.3): FRF and resonances.")
+@reading_options
 def prbs_test_cmd(
     order: int = typer.Option(10, "--order", help="Shift-register order (period 2^order - 1 bits)."),
     bit_period: float = typer.Option(0.002, "--bit-period", help="Bit duration [s] (a whole number of samples)."),
@@ -548,11 +591,7 @@ def prbs_test_cmd(
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
@@ -568,13 +607,14 @@ def prbs_test_cmd(
         results = cmd.run(
             measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
             export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
-            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=_reading(columns, time_unit, window, detrend, resample),
+            report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=reading,
         )
     _emit(results, as_json, "prbs_test")
 
 
 # ---- identify ------------------------------------------------------------------------------
 @app.command("identify", short_help="Identify b0/(s^2 + a1 s + a0) and the physical m, c, k.")
+@reading_options
 def identify_cmd(
     working: Path = typer.Argument(..., help="Open-loop working record (time_s, voltage_V, position_m).", dir_okay=False),
     validation: Optional[Path] = typer.Option(None, "--validation", help="Open-loop validation record (fit % only).", dir_okay=False),
@@ -586,11 +626,7 @@ def identify_cmd(
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
     no_report: bool = NoReportOpt,
@@ -607,13 +643,14 @@ def identify_cmd(
             intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
             report_dir=report_dir, no_report=no_report, argv=_argv(), offset=offset, keep_law=keep_law,
             unusual_stage=unusual_stage, progress=progress,
-            reading=_reading(columns, time_unit, window, detrend, resample),
+            reading=reading,
         )
     _emit(results, as_json, "identify")
 
 
 # ---- diagnose ------------------------------------------------------------------------------
 @app.command("diagnose", short_help="Which effect the model misses, and how much adding it helps.")
+@reading_options
 def diagnose_cmd(
     measured: list[Path] = typer.Argument(..., help="Measured records (time_s [s], voltage_V [V], position_m [m]; open or closed loop): the model is driven with their voltage_V.", dir_okay=False),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the diagnosed model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
@@ -621,11 +658,7 @@ def diagnose_cmd(
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     model: Optional[Path] = ModelOpt,
     report_dir: Optional[Path] = ReportDirOpt,
     no_report: bool = NoReportOpt,
@@ -640,7 +673,7 @@ def diagnose_cmd(
         results = cmd.run(
             files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
             model_file=model, max_effects=max_effects, report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress,
-            reading=_reading(columns, time_unit, window, detrend, resample),
+            reading=reading,
         )
     _emit(results, as_json, "diagnose")
 
@@ -654,6 +687,7 @@ class InitialState(str, Enum):
 
 
 @app.command("compare", short_help="How well a model follows records it was not fitted on (MATLAB's compare).")
+@reading_options
 def compare_cmd(
     records: list[Path] = typer.Argument(..., help="Records (time_s [s], voltage_V [V], position_m [m]; open or closed loop): each model is driven with their measured voltage_V.", dir_okay=False),
     model: list[Path] = typer.Option(..., "--model", help="Stage model file (TOML) to compare; repeat (--model A --model B) to compare several side by side.", dir_okay=False),
@@ -663,11 +697,7 @@ def compare_cmd(
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     report_dir: Optional[Path] = ReportDirOpt,
     no_report: bool = NoReportOpt,
     as_json: bool = JsonOpt,
@@ -679,13 +709,14 @@ def compare_cmd(
     results = cmd.run(
         files=records, model_files=model, generic=generic, intersample=intersample.value,
         initial_state=initial_state.value, mat_columns=mat_columns, report_dir=report_dir, no_report=no_report,
-        argv=_argv(), reading=_reading(columns, time_unit, window, detrend, resample),
+        argv=_argv(), reading=reading,
     )
     _emit(results, as_json, "compare")
 
 
 # ---- calibrate -----------------------------------------------------------------------------
 @app.command("calibrate", short_help="The whole calibration, from PRBS and chirp to the final model.")
+@reading_options
 def calibrate_cmd(
     data: Optional[Path] = typer.Option(None, "--data", help="Folder of measured records: prbs*.csv (open loop, working), chirp*.csv (open loop, validation), steps/*.csv (closed-loop steps), optional wide*.csv (open loop, wide range) and closed_chirp*.csv. Default: the built-in virtual rig.", file_okay=False),
     rig: Optional[Path] = typer.Option(None, "--rig", help="Virtual rig's truth (model TOML). Default: nanocal/resources/virtual_rig.toml.", dir_okay=False),
@@ -694,11 +725,7 @@ def calibrate_cmd(
     rig_resonance: Optional[float] = typer.Option(None, "--rig-resonance", help="Virtual rig's base-frame mode frequency [Hz]."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the calibrated model here (TOML; never overwritten).", dir_okay=False),
     observer_force: Optional[ObserverForce] = ObserverForceOpt,
-    columns: Optional[str] = ColumnsOpt,
-    time_unit: TimeUnit = TimeUnitOpt,
-    window: Optional[str] = WindowOpt,
-    detrend: Detrend = DetrendOpt,
-    resample: bool = ResampleOpt,
+    reading: dict = None,
     seed: int = SeedOpt,
     report_dir: Optional[Path] = ReportDirOpt,
     no_report: bool = NoReportOpt,
@@ -712,7 +739,7 @@ def calibrate_cmd(
     with progress_bar("calibrate") as progress:
         results = cmd.run(data_dir=data, rig_file=rig, rig_mass=rig_mass, rig_damping=rig_damping,
                           rig_resonance=rig_resonance, out=out, observer_force=_val(observer_force), seed=seed, report_dir=report_dir, no_report=no_report, argv=_argv(),
-                          progress=progress, reading=_reading(columns, time_unit, window, detrend, resample))
+                          progress=progress, reading=reading)
     _emit(results, as_json, "calibrate")
 
 

@@ -222,8 +222,11 @@ def render_simulate(console, r: dict) -> None:
 def render_check(console, r: dict) -> None:
     console.print(
         f"{r['file']}: valid {r['kind']}-loop record, {r['n_samples']} samples at {r['sample_rate_Hz']:g} Hz "
-        f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}"
+        f"({r['duration_s']:g} s); columns: {', '.join(r['columns'])}", markup=False
     )
+    for entry in r.get("reading") or []:
+        for line in entry.get("processing") or []:
+            console.print(f"  read: {line}", markup=False)
 
 
 def render_step(console, r: dict) -> None:

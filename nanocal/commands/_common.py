@@ -75,6 +75,10 @@ PARAMETER_FLAGS: dict[str, str] = {
     "detrend": "--detrend",
     "unusual_stage": "--unusual-stage",
     "resample": "--resample",
+    "comment": "--comment",
+    "skip_rows": "--skip-rows",
+    "sep": "--sep",
+    "decimal": "--decimal",
 }
 
 
@@ -202,7 +206,8 @@ def parse_window(text: str | None) -> tuple[float | None, float | None] | None:
 #: the reading options of every command that reads records (CONTRACT "Reading options") and their
 #: defaults, as the CLI passes them in one JSON-serialisable bundle (``reading``): the texts of
 #: --columns and --window, the choices of --time-unit and --detrend, the flag --resample
-READING_DEFAULTS: dict = {"columns": None, "time_unit": "s", "window": None, "detrend": "none", "resample": False}
+READING_DEFAULTS: dict = {"columns": None, "time_unit": "s", "window": None, "detrend": "none", "resample": False,
+                          "comment": None, "skip_rows": 0, "sep": ",", "decimal": "."}
 
 
 def reading_options(reading: dict | None) -> dict:
@@ -219,7 +224,8 @@ def reading_options(reading: dict | None) -> dict:
     if not isinstance(opts["resample"], bool):
         raise InputError(f"--resample must be true or false, got {opts['resample']!r}")
     return {"columns": parse_mat_columns(opts["columns"], "--columns"), "time_unit": opts["time_unit"],
-            "window": parse_window(opts["window"]), "detrend": opts["detrend"], "resample": opts["resample"]}
+            "window": parse_window(opts["window"]), "detrend": opts["detrend"], "resample": opts["resample"],
+            "comment": opts["comment"], "skip_rows": opts["skip_rows"], "sep": opts["sep"], "decimal": opts["decimal"]}
 
 
 def refuse_reading_options(reading: dict | None, mat_columns: str | None, why: str) -> None:

@@ -438,7 +438,8 @@ class RecordFolder:
     def read(self, model: StageModel | None = None, **options) -> dict:
         """Every record read and checked (a refusal names the file): {"prbs", "chirp", "wide", "steps", "closed_chirp"}.
 
-        ``options``: read_record's reading options (columns, time_unit, window, detrend, resample),
+        ``options``: read_record's reading options (columns, time_unit, window, detrend, resample, comment,
+        skip_rows, sep, decimal),
         the same for every record (a ``reference_m`` entry of ``columns`` is for the closed-loop ones).
         With ``model``, a rate below 5 times its lowest natural frequency is refused (a time unit slip)."""
         from nanocal import records

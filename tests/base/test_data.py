@@ -25,17 +25,6 @@ from nanocal.records import (
 from nanocal.errors import InputError
 
 
-def _has_atomic_write() -> bool:
-    try:
-        from nanocal.fileio import atomic_write_bytes  # noqa: F401
-    except Exception:
-        return False
-    return True
-
-
-needs_writer = pytest.mark.skipif(not _has_atomic_write(), reason="nanocal.runs.atomic_write_bytes not available yet")
-
-
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
@@ -88,7 +77,6 @@ def refused(path, phrase: str, **kw) -> str:
 # --------------------------------------------------------------------------------------------
 
 
-@needs_writer
 @pytest.mark.parametrize("ext", [".csv", ".parquet"])
 @pytest.mark.parametrize("kind", ["open", "closed"])
 def test_round_trip_exact_and_byte_identical(tmp_path, ext, kind):
@@ -110,7 +98,6 @@ def test_round_trip_exact_and_byte_identical(tmp_path, ext, kind):
     assert rec.path == p1
 
 
-@needs_writer
 def test_csv_format_is_plain(tmp_path):
     p = write_record(tmp_path / "a.csv", {"time_s": np.arange(10) / 1e3, "voltage_V": np.ones(10), "position_m": np.full(10, 0.1 + 0.2)})
     text = p.read_bytes().decode()
@@ -119,7 +106,6 @@ def test_csv_format_is_plain(tmp_path):
     assert text.splitlines()[1] == "0.0,1.0,0.30000000000000004"
 
 
-@needs_writer
 def test_write_never_overwrites(tmp_path):
     frame = open_frame()
     p = write_record(tmp_path / "a.csv", frame)
@@ -317,8 +303,8 @@ MALFORMED = [
     ("dup_names.csv", "time_s,voltage_V,position_m,voltage_V\n" + "".join(f"{i / 1e3},1,1e-6,2\n" for i in range(20)),
      "duplicate column name 'voltage_V' (columns 2 and 4)"),
     ("no_header.csv", "\n".join(GOOD_LINES[1:]) + "\n", "holds numbers, not column names"),
-    ("extra_text_column.csv", "time_s,voltage_V,position_m,note\n" + "".join(f"{i / 1e3},1,1e-6,ok\n" for i in range(20)),
-     "column 'note' has text 'ok' at row 1 (line 2), not a number"),
+    ("text_in_a_signal.csv", "time_s,voltage_V,position_m,reference_m\n" + "".join(f"{i / 1e3},1,1e-6,ok\n" for i in range(20)),
+     "column 'reference_m' has text 'ok' at row 1 (line 2), not a number"),
     ("semicolon_rows.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3};1;0\n" for i in range(20)),
      "this line uses ';'"),
     ("first_row_extra.csv", GOOD.replace(GOOD_LINES[1] + "\n", GOOD_LINES[1] + ",7\n"), "line 2 has 4 fields but the header has 3"),
@@ -328,8 +314,8 @@ MALFORMED = [
     ("blank_line.csv", GOOD.replace(GOOD_LINES[8] + "\n", GOOD_LINES[8] + "\n\n"), "has an empty cell at row 9 (line 10)"),
     ("trailing_comma.csv", "\n".join(line + "," for line in GOOD_LINES) + "\n", "column 4 of the header has no name (a trailing comma?)"),
     ("utf16.csv", b"\xff\xfe" + GOOD.encode("utf-16-le"), "UTF-16"),
-    ("bool.csv", "time_s,voltage_V,position_m,flag\n" + "".join(f"{i / 1e3},1,1e-6,{'True' if i % 2 else 'False'}\n" for i in range(20)),
-     "column 'flag' has text 'False' at row 1"),
+    ("bool.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},{'True' if i % 2 else 'False'},1e-6\n" for i in range(20)),
+     "column 'voltage_V' has text 'False' at row 1"),
     ("not_parquet.parquet", GOOD, "not a readable Parquet file"),
     ("not_mat.mat", GOOD, "not a readable MATLAB .mat file"),
     ("reference_mm.csv", "time_s,reference_m,position_m,voltage_V\n" + "".join(f"{i / 1e3},0.5,1e-6,1\n" for i in range(20)),
@@ -674,7 +660,6 @@ def frames(draw):
     return pd.DataFrame(cols), kind, generic
 
 
-@needs_writer
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=frames(), ext=st.sampled_from([".csv", ".parquet"]))
 def test_property_round_trip(tmp_path_factory, case, ext):
@@ -754,3 +739,115 @@ def test_a_gzipped_csv_reads_as_the_csv_it_holds_and_a_broken_one_is_refused(tmp
     (tmp_path / "bad.csv.gz").write_bytes(b"not gzip at all")
     with pytest.raises(InputError, match="bad.csv.gz: is not a readable gzip file"):
         read_record(tmp_path / "bad.csv.gz", "open")
+
+
+# --------------------------------------------------------------------------------------------
+# CSV files as a lab's logger writes them (issue 25 item 6): comments, a preamble, a units row,
+# other separators and decimal marks, a text column
+
+
+def _same_as_good(rec):
+    ref = read_record(put_good_once(), "open")
+    for col in OPEN_COLUMNS:
+        np.testing.assert_array_equal(rec.column(col), ref.column(col))
+
+
+_GOOD_PATH: list = []
+
+
+def put_good_once():
+    if not _GOOD_PATH:
+        import tempfile
+        from pathlib import Path
+
+        d = Path(tempfile.mkdtemp())
+        _GOOD_PATH.append(put(d, "good.csv", GOOD))
+    return _GOOD_PATH[0]
+
+
+def test_comment_lines_are_refused_with_the_option_and_read_with_it(tmp_path):
+    text = "# logger v1.2, stage 3\n# 2026-12-20\n" + GOOD_LINES[0] + "\n# started\n" + "\n".join(GOOD_LINES[1:]) + "\n"
+    p = put(tmp_path, "comments.csv", text)
+    refused(p, "line 1 starts with '#', a comment; the first line must be the header row (to leave out comment "
+               "lines, pass comment '#'")
+    rec = read_record(p, comment="#")
+    _same_as_good(rec)
+    assert any("3 comment line(s) left out" in n for n in rec.processing)
+    # a bad cell is named with its line in the file (comment lines counted)
+    bad = text.replace(GOOD_LINES[5] + "\n", GOOD_LINES[5].rsplit(",", 1)[0] + ",x\n")
+    refused(put(tmp_path, "bad.csv", bad), "column 'position_m' has text 'x' at row 5 (line 9)", comment="#")
+
+
+def test_a_preamble_is_skipped_with_skip_rows_and_named_without(tmp_path):
+    p = put(tmp_path, "pre.csv", "Logger XYZ\nDate 2026-12-20\n" + GOOD)
+    refused(p, "line 3 has 3 fields but the header has 1 column; is the header a logger's preamble line? "
+               "pass skip_rows N")
+    rec = read_record(p, skip_rows=2)
+    _same_as_good(rec)
+    refused(p, "skip_rows 99: the file has only", skip_rows=99)
+
+
+def test_a_units_row_is_read_as_units_and_checked_against_the_time_unit(tmp_path):
+    rows = "\n".join(GOOD_LINES[1:]) + "\n"
+    rec = read_record(put(tmp_path, "units.csv", GOOD_LINES[0] + "\n[s],[V],[m]\n" + rows))
+    _same_as_good(rec)
+    assert any("line 2 read as a units row (time_s: [s], voltage_V: [V], position_m: [m])" in n for n in rec.processing)
+    ms = put(tmp_path, "ms.csv", GOOD_LINES[0] + "\nms,V,m\n" + rows)
+    refused(ms, "the units row gives the time column 'time_s' in ms, but it is read in s; pass time_unit ms")
+
+
+@pytest.mark.parametrize("sep, decimal", [(";", ","), ("tab", "."), ("tab", ","), ("|", ".")])
+def test_other_separators_and_decimal_commas(tmp_path, sep, decimal):
+    char = "\t" if sep == "tab" else sep
+    text = "\n".join(line.replace(",", char) if decimal == "." else line.replace(",", char).replace(".", ",")
+                     for line in GOOD_LINES) + "\n"
+    p = put(tmp_path, f"sep{ord(char)}{decimal == ','}.csv", text)
+    refused(p, "columns must be separated by commas; this file uses")
+    rec = read_record(p, sep=sep, decimal=decimal)
+    _same_as_good(rec)
+    if decimal == ",":  # the separator right, the decimal mark not: named
+        with pytest.raises(InputError, match=r"a decimal comma\? pass decimal ','"):
+            read_record(p, sep=sep)
+
+
+def test_dialect_options_are_checked_and_apply_to_csv_only(tmp_path):
+    p = put(tmp_path, "good.csv", GOOD)
+    for kw, phrase in (({"comment": "ab"}, "comment must be one character"), ({"skip_rows": -1}, "skip_rows must be"),
+                       ({"sep": "x"}, "sep must be one of"), ({"decimal": ";"}, "decimal must be"),
+                       ({"decimal": ","}, "sep and decimal are both ','")):
+        with pytest.raises(InputError, match=re.escape(phrase)):
+            read_record(p, **kw)
+    q = tmp_path / "r.parquet"
+    write_record(q, read_record(p))
+    refused(str(q), "sep applies to CSV files only", sep=";")
+
+
+def test_a_text_column_that_is_not_a_signal_is_left_out(tmp_path):
+    text = GOOD_LINES[0] + ",status,position_y_m\n" + "".join(f"{line},OK,0\n" for line in GOOD_LINES[1:])
+    rec = read_record(put(tmp_path, "status.csv", text))
+    _same_as_good(rec)
+    assert "status" not in rec.columns and "position_y_m" in rec.columns
+    assert any("column 'status' holds text, not numbers: left out" in n for n in rec.processing)
+    # a numeric extra column with one bad cell is still refused (it is data, not a text column)
+    bad = GOOD_LINES[0] + ",temp_C\n" + "".join(f"{line},{'x' if i == 3 else 20}\n" for i, line in enumerate(GOOD_LINES[1:]))
+    refused(put(tmp_path, "bad.csv", bad), "column 'temp_C' has text 'x' at row 4 (line 5)")
+
+
+def test_the_reading_options_reach_every_command(tmp_path):
+    """The CLI's one bundle of reading options: the dialect options on check, identify and diagnose."""
+    from tests.helpers import run_cli
+
+    text = "# a logger\n" + "\n".join(line.replace(",", ";").replace(".", ",") for line in GOOD_LINES) + "\n"
+    put(tmp_path, "lab.csv", text)
+    for cmd in ("check", "identify", "diagnose", "compare"):
+        p = run_cli([cmd, "--help"], tmp_path)
+        assert all(opt in p.stdout for opt in ("--comment", "--skip-rows", "--sep", "--decimal")), cmd
+    p = run_cli(["check", "lab.csv", "--comment", "#", "--sep", ";", "--decimal", ",", "--json"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    import json
+
+    out = json.loads(p.stdout)
+    assert out["n_samples"] == len(GOOD_LINES) - 1
+    assert any("decimal ','" in n for n in out["reading"][0]["processing"])
+    p = run_cli(["check", "lab.csv", "--sep", ";"], tmp_path)
+    assert p.returncode == 2 and "pass --comment '#'" in p.stderr and "Traceback" not in p.stderr

@@ -302,12 +302,14 @@ def test_a_run_with_reading_options_is_rerun_identically(lab):
     d, cols, _clean = lab
     write_csv(d / "rr.csv", {"t": cols["time_s"] * 1e3, "u": cols["voltage_V"], "y": cols["position_m"] + 1e-4},
               {"t": "%.0f"})
+    text = (d / "rr.csv").read_text()
+    (d / "rr.csv").write_text("# from the lab's logger\n" + text.replace(",", ";"))
     r = as_json(["identify", "rr.csv", "--columns", "time_s=t,voltage_V=u,position_m=y", "--time-unit", "ms",
-                 "--window", "0.5:", "--detrend", "offset"], d)
+                 "--window", "0.5:", "--detrend", "offset", "--comment", "#", "--sep", ";"], d)
     run_json = Path(r["report"]) / "run.json"
     assert json.loads(run_json.read_text())["call"]["arguments"]["reading"] == {
         "columns": "time_s=t,voltage_V=u,position_m=y", "time_unit": "ms", "window": "0.5:", "detrend": "offset",
-        "resample": False}
+        "resample": False, "comment": "#", "skip_rows": 0, "sep": ";", "decimal": "."}
     again = as_json(["rerun", str(run_json)], d)
     assert again["identical"] is True, again["differences"]
 
