@@ -11,7 +11,9 @@ from typing import Callable, Optional
 
 Progress = Callable[[str, float], None]
 
-__all__ = ["Progress", "notify", "part"]
+__all__ = ["Progress", "notify", "part", "on_kernel_compile", "kernel_compile_started"]
+
+_COMPILE_NOTICE: list = []  # [callback] set by the user interface; called once, at the first kernel compilation
 
 
 def notify(progress: Optional[Progress], text: str, fraction: float) -> None:
@@ -29,3 +31,17 @@ def part(progress: Optional[Progress], start: float, stop: float, prefix: str = 
         notify(progress, f"{prefix}{text}", start + (stop - start) * min(max(fraction, 0.0), 1.0))
 
     return sub
+
+
+def on_kernel_compile(callback: Optional[Callable[[str], None]]) -> None:
+    """Ask to be told (once per process) when a compiled kernel is built rather than loaded from the
+    on-disk cache: ``callback(kernel name)``, e.g. to say that the first run after an install takes longer.
+    None removes it. The library itself says nothing."""
+    _COMPILE_NOTICE[:] = [] if callback is None else [callback]
+
+
+def kernel_compile_started(name: str) -> None:
+    """Called by nanocal.sim.kernels when numba starts compiling one of its kernels (a cache miss)."""
+    if _COMPILE_NOTICE:
+        callback = _COMPILE_NOTICE.pop()
+        callback(name)

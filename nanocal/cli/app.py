@@ -861,6 +861,7 @@ def main(argv: list[str] | None = None) -> int:
 
     install_signal_handlers()  # SIGTERM/SIGHUP unwind like Ctrl-C: partial reports get INCOMPLETE
     _displayable_streams()
+    _say_when_kernels_compile()
     args = sys.argv[1:] if argv is None else argv
     click_exc = _click_exceptions()
     abort = getattr(click_exc, "Abort", None) or getattr(typer, "Abort", KeyboardInterrupt)
@@ -890,6 +891,18 @@ def main(argv: list[str] | None = None) -> int:
               .replace("\n", " "), file=sys.stderr)
         code = 1
     return _exit(code, argv)
+
+
+#: what the first run after an install says when it builds the compiled kernels (measured: benchmarks and README)
+COMPILE_NOTICE = ("nanocal: building the compiled simulation kernels (once after an install or upgrade; "
+                  "about 1 min on a 2-core machine, each kernel when a command first needs it); later runs load them "
+                  "in about a second")
+
+
+def _say_when_kernels_compile() -> None:
+    from nanocal.progress import on_kernel_compile
+
+    on_kernel_compile(lambda name: print(COMPILE_NOTICE, file=sys.stderr, flush=True))
 
 
 def _interrupted() -> str:

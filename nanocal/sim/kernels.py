@@ -131,7 +131,7 @@ def _deriv(s, u, p, modes, out, fric, stuck):
         out[4 + 2 * j] = modes[j, 2] * f / p[P_M] - 2.0 * modes[j, 1] * w * qd - w * w * q
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _friction_at_rest(s, u, p):
     """Friction for a stage whose velocity has just passed through zero (Karnopp): stuck while the other
     forces stay within F_c, else F_c opposing their resultant."""
@@ -141,7 +141,7 @@ def _friction_at_rest(s, u, p):
     return (p[P_FRIC] if net > 0.0 else -p[P_FRIC]), False
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _friction_state(s, u, p):
     """Coulomb friction over the next substep (Karnopp): (force [N], stuck).
 
@@ -204,7 +204,7 @@ def _ramp(ua, ub, T, t):
     return ua + (ub - ua) * (t / T)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _held_net_force(x, i0, u0, u1, h, t, p):
     """The force other than friction on a stage held at x, at time t of a step of length h whose input
     ramps from u0 to u1 (the coil current from i0, exactly)."""
@@ -212,7 +212,7 @@ def _held_net_force(x, i0, u0, u1, h, t, p):
     return p[P_KF] * _clip_current(cur, p) - _spring(x, p) - _terms(x, 0.0, p)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _breakaway(x, i0, u0, u1, h, p):
     """When a stage held by static friction breaks away within a step of length h: (t, the other forces
     at t), t = h when it stays held. Located by regula falsi on |force| - F_c (the current is exact)."""
@@ -231,16 +231,24 @@ def _breakaway(x, i0, u0, u1, h, p):
     return hi, _held_net_force(x, i0, u0, u1, h, hi, p)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
+def _rk4_step_rare(s, u0, um, u1, h, p, modes, work, fr, stuck):
+    """_rk4_step as a call, for the rare steps (a velocity crossing, a held stage): inlining the step at
+    every call site multiplies the compile time (minutes on a cold cache) for no speed."""
+    _rk4_step(s, u0, um, u1, h, p, modes, work, fr, stuck)
+
+
+@njit(cache=True)
 def _held_step(s, u0, u1, h, p, modes, work):
     """A step of length h (input ramping u0 -> u1) that starts with the stage held by static friction:
     held until the other forces exceed F_c, then sliding against them for the rest of the step."""
     tb, net = _breakaway(s[0], s[2], u0, u1, h, p)
     s[1] = 0.0
     ub = u0 + (u1 - u0) * (tb / h)
-    _rk4_step(s, u0, 0.5 * (u0 + ub), ub, tb, p, modes, work, 0.0, True)
+    _rk4_step_rare(s, u0, 0.5 * (u0 + ub), ub, tb, p, modes, work, 0.0, True)
     if tb < h:
-        _rk4_step(s, ub, 0.5 * (ub + u1), u1, h - tb, p, modes, work, p[P_FRIC] if net > 0.0 else -p[P_FRIC], False)
+        _rk4_step_rare(s, ub, 0.5 * (ub + u1), u1, h - tb, p, modes, work, p[P_FRIC] if net > 0.0 else -p[P_FRIC],
+                       False)
 
 
 @njit(cache=True)
@@ -272,8 +280,8 @@ def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
             for it in range(_CROSSING_ITERATIONS):
                 for i in range(n):
                     s[i] = save[i]
-                _rk4_step(s, u0, _ramp(ua, ub, T, t0 + 0.5 * h1), _ramp(ua, ub, T, t0 + h1), h1, p, modes, work, fr,
-                          False)
+                _rk4_step_rare(s, u0, _ramp(ua, ub, T, t0 + 0.5 * h1), _ramp(ua, ub, T, t0 + h1), h1, p, modes, work,
+                               fr, False)
                 if it == _CROSSING_ITERATIONS - 1 or abs(s[1]) <= 1e-12 * abs(v_before):
                     break
                 if s[1] * vlo > 0.0:
@@ -287,7 +295,8 @@ def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
             if stuck2:
                 _held_step(s, _ramp(ua, ub, T, ta), u1, h2, p, modes, work)
             else:
-                _rk4_step(s, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2), u1, h2, p, modes, work, fr2, False)
+                _rk4_step_rare(s, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2), u1, h2, p, modes, work, fr2,
+                               False)
 
 
 @njit(cache=True, inline="always")
@@ -318,7 +327,13 @@ def _rk4_step_scalar(x, v, i, u0, um, u1, h, p, fr, stuck):
     return (x + h / 6.0 * (vx1 + 2.0 * vx2 + 2.0 * vx3 + vx4), v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4), i1)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
+def _rk4_step_scalar_rare(x, v, i, u0, um, u1, h, p, fr, stuck):
+    """_rk4_step_scalar as a call, for the rare steps (see _rk4_step_rare)."""
+    return _rk4_step_scalar(x, v, i, u0, um, u1, h, p, fr, stuck)
+
+
+@njit(cache=True)
 def _held_step_scalar(x, i, u0, u1, h, p):
     """_held_step for the state (x, v, i) without modes: (x, v, i) after the step."""
     tb, net = _breakaway(x, i, u0, u1, h, p)
@@ -326,8 +341,8 @@ def _held_step_scalar(x, i, u0, u1, h, p):
     if tb >= h:
         return x, 0.0, ib
     ub = u0 + (u1 - u0) * (tb / h)
-    return _rk4_step_scalar(x, 0.0, ib, ub, 0.5 * (ub + u1), u1, h - tb, p, p[P_FRIC] if net > 0.0 else -p[P_FRIC],
-                            False)
+    return _rk4_step_scalar_rare(x, 0.0, ib, ub, 0.5 * (ub + u1), u1, h - tb, p,
+                                 p[P_FRIC] if net > 0.0 else -p[P_FRIC], False)
 
 
 @njit(cache=True)
@@ -350,8 +365,8 @@ def _rk4_part_scalar(s, ua, ub, T, nsub, p):
             lo, vlo, hi, vhi = 0.0, v, h, vn
             h1 = h * v / (v - vn)
             for it in range(_CROSSING_ITERATIONS):
-                xn, vn, i_n = _rk4_step_scalar(x, v, i, u0, _ramp(ua, ub, T, t0 + 0.5 * h1), _ramp(ua, ub, T, t0 + h1),
-                                               h1, p, fr, False)
+                xn, vn, i_n = _rk4_step_scalar_rare(x, v, i, u0, _ramp(ua, ub, T, t0 + 0.5 * h1),
+                                                    _ramp(ua, ub, T, t0 + h1), h1, p, fr, False)
                 if it == _CROSSING_ITERATIONS - 1 or abs(vn) <= 1e-12 * abs(v):
                     break
                 if vn * vlo > 0.0:
@@ -365,8 +380,8 @@ def _rk4_part_scalar(s, ua, ub, T, nsub, p):
             if stuck2:
                 xn, vn, i_n = _held_step_scalar(xn, i_n, _ramp(ua, ub, T, ta), u1, h2, p)
             else:
-                xn, vn, i_n = _rk4_step_scalar(xn, vn, i_n, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2), u1,
-                                               h2, p, fr2, False)
+                xn, vn, i_n = _rk4_step_scalar_rare(xn, vn, i_n, _ramp(ua, ub, T, ta), _ramp(ua, ub, T, ta + 0.5 * h2),
+                                                    u1, h2, p, fr2, False)
         x, v, i = xn, vn, i_n
     s[0], s[1], s[2] = x, v, i
 
@@ -480,7 +495,7 @@ def _part_inputs(u, k, frac, foh):
     return mid1, u0, u0, mid2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     # (no row views of `work` here: each view costs atomic reference counting, per sample)
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
@@ -525,7 +540,7 @@ def _advance_exact(s, u, k, frac, foh, mats, work):
             s[i] = work[0, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _advance_modes(s, wa1, wb1, wa2, wb2, frac, mm):
     """Exact update of the extra modes over one interval.
 
@@ -877,3 +892,30 @@ def expm_small(A):
     for _ in range(sq):
         E = _matmul_small(E, E)
     return E
+
+
+# ============================================================================================
+# A kernel built rather than loaded from the cache (the first run after an install): the user
+# interface may say so (nanocal.progress.on_kernel_compile); numba fires the event on a cache miss only
+# ============================================================================================
+
+
+def _install_compile_listener() -> None:
+    from numba.core import event
+
+    class _Listener(event.Listener):
+        def on_start(self, ev):
+            data = ev.data if isinstance(ev.data, dict) else {}
+            fn = getattr(data.get("dispatcher"), "py_func", None)
+            if fn is not None and getattr(fn, "__module__", "") == __name__:
+                from nanocal.progress import kernel_compile_started
+
+                kernel_compile_started(fn.__name__)
+
+        def on_end(self, ev):
+            pass
+
+    event.register("numba:compile", _Listener())
+
+
+_install_compile_listener()
