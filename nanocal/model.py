@@ -218,6 +218,29 @@ class Effect:
     def __hash__(self) -> int:  # params is a dict; hash on its items
         return hash((self.name, tuple(sorted(self.params.items()))))
 
+    def __eq__(self, other: object) -> bool:  # a DiagnosedEffect equals the Effect of the same name and params
+        if not isinstance(other, Effect):
+            return NotImplemented
+        return (self.name, self.params) == (other.name, other.params)
+
+
+@dataclass(frozen=True, eq=False)
+class DiagnosedEffect(Effect):
+    """An Effect as the diagnosis reports it (``nanocal.diagnose(...).effects``): its ``name`` and ``params``
+    (in the form the contract reports, e.g. errorN for a cubic stiffness on the rig), and what the
+    diagnosis says of it: the parameters' standard deviations ``uncertainty``, ``fit_percent``
+    ({"before", "after"} its addition), the ``signature`` of the evidence that pointed to it and its physical
+    ``meaning``. ``to_dict()`` is its entry in the diagnose command's JSON."""
+
+    uncertainty: dict[str, float] = field(default_factory=dict)
+    fit_percent: dict[str, float] = field(default_factory=dict)
+    signature: str = ""
+    meaning: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"effect": self.name, "params": dict(self.params), "uncertainty": dict(self.uncertainty),
+                "fit_percent": dict(self.fit_percent), "signature": self.signature, "meaning": self.meaning}
+
 
 @dataclass(frozen=True)
 class ProvenanceStep:
@@ -633,6 +656,19 @@ def load(path: str | Path) -> StageModel:
     except UnicodeDecodeError:
         raise InputError(f"{path}: model file is not UTF-8 text") from None
     return loads(text, str(path))
+
+
+def as_model(model: Any, parameter: str = "model", *, default: bool = False) -> StageModel:
+    """``model`` as a StageModel: a StageModel as it is, a model file's path loaded (None: the default model
+    when ``default``); anything else is a TypeError that says what to pass."""
+    if isinstance(model, StageModel):
+        return model
+    if model is None and default:
+        return default_model()
+    if isinstance(model, (str, Path)):
+        return load(model)
+    raise TypeError(f"{parameter} must be a nanocal.StageModel (nanocal.load_model(path), nanocal.default_model()) "
+                    f"or the path of a model file, not {type(model).__name__}")
 
 
 def default_model() -> StageModel:

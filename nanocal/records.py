@@ -1439,6 +1439,27 @@ def read(path: str | Path, columns: Mapping[str, str] | None = None, time_unit: 
                        decimal=decimal)
 
 
+def as_record(record: Any, parameter: str = "record", *, kind: str = "auto", generic: bool = False) -> Record:
+    """``record`` as a Record: a Record as it is, a record file's path read (``kind``, ``generic``); anything
+    else is a TypeError that says what to pass."""
+    if isinstance(record, Record):
+        return record
+    if isinstance(record, (str, Path)):
+        return read_record(record, kind, generic=generic)
+    raise TypeError(f"{parameter} must be a nanocal Record (nanocal.read_record(path)) or the path of a record file, "
+                    f"not {type(record).__name__}")
+
+
+def as_records(records: Any, parameter: str = "records", *, kind: str = "auto", generic: bool = False) -> list[Record]:
+    """A Record, a path or a sequence of them, as a list of Records (see as_record)."""
+    if isinstance(records, (Record, str, Path)):
+        return [as_record(records, parameter, kind=kind, generic=generic)]
+    if not isinstance(records, (list, tuple)):
+        raise TypeError(f"{parameter} must be a list of nanocal Records or record file paths, not "
+                        f"{type(records).__name__}")
+    return [as_record(r, f"{parameter}[{i}]", kind=kind, generic=generic) for i, r in enumerate(records)]
+
+
 def lowest_natural_frequency_Hz(model: Any) -> float | None:
     """The lowest natural frequency of a StageModel [Hz]: its linear part's sqrt(k/m) / 2 pi
     (eq. 3.4) and every extra ``resonance`` mode's frequency_hz; None when it has neither."""

@@ -336,3 +336,51 @@ def test_public_classes_and_results_have_docstrings_and_typed_fields():
         assert cls.__doc__ and not cls.__doc__.startswith(cls.__name__ + "("), cls  # not the dataclass default
         hints = {f.name: f.type for f in dataclasses.fields(cls)}
         assert not [k for k, t in hints.items() if t in ("Any", "object", "object | None")], (cls, hints)
+
+
+def test_paths_are_taken_where_a_record_or_model_is_meant_and_other_types_are_told_what_to_pass(tmp_path):
+    """Issue 25 item 10: a path where a record or model is meant is read; any other type is a TypeError
+    that names the parameter and what to pass, never a raw AttributeError."""
+    import nanocal
+
+    prbs = str(REPO / "data" / "example-rig" / "prbs.csv")
+    nanocal.default_model().save(tmp_path / "m.toml")
+    by_path = nanocal.identify(prbs, model=str(tmp_path / "m.toml"))
+    by_object = nanocal.identify(nanocal.read_record(prbs), model=nanocal.default_model())
+    assert by_path.to_dict()["physical"] == by_object.to_dict()["physical"]
+    rec = nanocal.read_record(prbs)
+    cases = [
+        (lambda: nanocal.identify(42), r"^record must be a nanocal Record \(nanocal.read_record\(path\)\) or the path"),
+        (lambda: nanocal.identify(rec, validation=3.5), r"^validation must be a nanocal Record"),
+        (lambda: nanocal.identify(rec, model=object()), r"^model must be a nanocal.StageModel"),
+        (lambda: nanocal.diagnose([rec, 7], by_path.model), r"^records\[1\] must be a nanocal Record"),
+        (lambda: nanocal.diagnose(rec, {"m": 1}), r"^model must be a nanocal.StageModel"),
+        (lambda: nanocal.simulate(nanocal.default_model(), rec), r"^voltage_V must be an array of the input \[V\]; "
+                                                                 r"for a Record pass record.voltage_V"),
+        (lambda: nanocal.tune_pid(1.0), r"^model must be a nanocal.StageModel"),
+        (lambda: nanocal.tune_feedforward(rec, 3), r"^model must be a nanocal.StageModel"),
+        (lambda: nanocal.prbs_test(b"bytes"), r"^record must be a nanocal Record"),
+        (lambda: nanocal.motion_range([1]), r"^model must be a nanocal.StageModel"),
+    ]
+    for call, message in cases:
+        with pytest.raises(TypeError, match=message):
+            call()
+
+
+def test_diagnosed_effects_are_effects_of_one_type():
+    """dg.effects holds Effects (DiagnosedEffect: an Effect with what the diagnosis says of it), equal to the
+    diagnosed model's own where the reported form is the model's."""
+    import numpy as np
+
+    import nanocal
+
+    truth = nanocal.default_model().replace(spring="linear").with_effects(
+        [nanocal.Effect("time_delay", {"delay_s": 2.5e-3})])
+    u = 0.05 * np.sign(np.sin(np.arange(6000) * 0.05)) + 0.02 * np.random.default_rng(3).standard_normal(6000)
+    rec = nanocal.simulate(truth, u, seed=1)
+    dg = nanocal.diagnose([rec], truth.with_effects([]))
+    assert [e.name for e in dg.effects] == ["time_delay"]
+    found = dg.effects[0]
+    assert isinstance(found, nanocal.Effect) and found == dg.model.effects[-1]
+    assert found.params["delay_s"] == pytest.approx(2.5e-3, rel=0.02)
+    assert found.to_dict() == dg.to_dict()["effects"][0] and found.meaning and found.uncertainty["delay_s"] > 0

@@ -183,7 +183,7 @@ def test_identify_and_diagnose_figures_follow_the_conventions(example_records):
     fit = nanocal.identify(prbs, validation=chirp)
     assert _check_conventions(fit.figures(), "identify") == 1
     dg = nanocal.diagnose([prbs, chirp], fit.model)
-    assert "resonance" in [e["effect"] for e in dg.effects]  # the 172 Hz base-frame mode
+    assert "resonance" in [e.name for e in dg.effects]  # the 172 Hz base-frame mode
     assert dg.evidence_before.residual_peaks_Hz  # dotted lines to check in the residual spectrum
     assert _check_conventions(dg.figures(), "diagnose") == 1
 

@@ -128,25 +128,15 @@ class CompareResult:
 
 
 def _as_model(model) -> tuple[StageModel, str]:
-    if isinstance(model, StageModel):
-        return model, model.name
-    if isinstance(model, (str, Path)):
-        from nanocal.model import load
+    from nanocal.model import as_model
 
-        return load(model), str(model)
-    raise TypeError(f"model must be a nanocal.StageModel or the path of a model file, not {type(model).__name__}")
+    return as_model(model), (model.name if isinstance(model, StageModel) else str(model))
 
 
 def _as_record(record, generic: bool):
-    from nanocal.records import Record
+    from nanocal.records import as_record
 
-    if isinstance(record, Record):
-        return record
-    if isinstance(record, (str, Path)):
-        from nanocal.records import read
-
-        return read(record, generic=generic)
-    raise TypeError(f"records must be nanocal.Record objects or paths of record files, not {type(record).__name__}")
+    return as_record(record, "records", generic=generic)
 
 
 def _at_rate(model: StageModel, fs: float, source: str, name: str) -> StageModel:

@@ -353,8 +353,11 @@ def tune_feedforward(step_records, model: StageModel, *, rise_s: float = 0.1, du
     steps with the tuned law as plant and in the controller (there is no rig to re-run them on).
     """
     from nanocal.errors import InputError
+    from nanocal.model import as_model
+    from nanocal.records import as_records
 
-    records = list(step_records)
+    records = as_records(step_records, "step_records", kind="closed")
+    model = as_model(model)
     for rec in records:
         if not rec.has_column("reference_m"):
             raise InputError(f"{rec.path or rec.source}: column 'reference_m' is missing; tuning the feedforward "

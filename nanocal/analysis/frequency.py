@@ -883,19 +883,13 @@ def closed_loop_chirp(record, model, *, f0_Hz: float, f1_Hz: float, rate_Hz_per_
                          generic=generic)
 
 
-def _model_or_default(record, model):
-    """The model of a library test (None: the thesis rig), after checking that record is a Record."""
-    from nanocal.model import StageModel, default_model
-    from nanocal.records import Record
+def _record_and_model(record, model, generic: bool = False):
+    """The record and the model of a library test: a Record or a record file's path, a StageModel or a
+    model file's path (None: the thesis rig); another type is a TypeError that says what to pass."""
+    from nanocal.model import as_model
+    from nanocal.records import as_record
 
-    if not isinstance(record, Record):
-        raise InputError(f"record must be a nanocal Record (nanocal.read_record), got {type(record).__name__}",
-                         parameter="record")
-    if model is None:
-        return default_model()
-    if not isinstance(model, StageModel):
-        raise InputError(f"model must be a nanocal StageModel, got {type(model).__name__}", parameter="model")
-    return model
+    return as_record(record, generic=generic), as_model(model, default=True)
 
 
 def chirp_test(record, model=None, *, f0_Hz: float = 0.0, f1_Hz: float = 300.0, rate_Hz_per_s: float = 1.0,
@@ -911,7 +905,7 @@ def chirp_test(record, model=None, *, f0_Hz: float = 0.0, f1_Hz: float = 300.0, 
     generic: the record is not from the rig. Returns a ChirpResult (``.resonances``,
     ``.estimate``, ``.plant``, ``.to_dict()``, ``.figures()``).
     """
-    model = _model_or_default(record, model)
+    record, model = _record_and_model(record, model, generic)
     check_nyquist(record.sample_rate_Hz, {"f0_Hz": float(f0_Hz), "f1_Hz": float(f1_Hz)})
     return analyse_chirp(record, model, f0_Hz=f0_Hz, f1_Hz=f1_Hz, rate_Hz_per_s=rate_Hz_per_s, direction=direction,
                          amplitude=amplitude, generic=generic)
@@ -1025,7 +1019,7 @@ def prbs_test(record, model=None, *, order: int = 10, bit_period_s: float = 0.00
     reads it from the record. Returns a PrbsResult (``.resonances``, ``.estimate``,
     ``.to_dict()``, ``.figures()``): the FRF position / voltage [m/V].
     """
-    model = _model_or_default(record, model)
+    record, model = _record_and_model(record, model, generic)
     if record.kind != "open":
         raise InputError(f"{record.source}: a closed-loop record; the PRBS test analyses open-loop records "
                          "(time_s, voltage_V, position_m) — section 6.3 applied the PRBS without control")

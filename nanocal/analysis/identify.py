@@ -1364,8 +1364,8 @@ def identify(
     keep_law: bool = False,
     unusual_stage: bool = False,
 ) -> IdentifyResult:
-    """Identify the linear model from an open-loop working record (a nanocal.records.Record) and
-    check it on a ``validation`` record (fit % only).
+    """Identify the linear model from an open-loop working record (a nanocal.records.Record, or a record
+    file's path) and check it on a ``validation`` record (fit % only).
 
     ``model`` (default: nanocal.model.default_model()) gives kf kd for the physical values and,
     with ``keep_stiffness``, the stiffness k that is kept (m and c estimated, section 6.3).
@@ -1382,10 +1382,14 @@ def identify(
     Raises InputError (naming the record) for a record that cannot identify the model and
     Failure for a fit that does not converge or gives no physical model.
     """
-    from nanocal.model import default_model
+    from nanocal.model import as_model
+    from nanocal.records import as_record
 
     intersample = check_intersample(str(getattr(intersample, "value", intersample)))
-    model = default_model() if model is None else model
+    model = as_model(model, default=True)
+    record = as_record(record, kind="open", generic=generic)
+    if validation is not None:
+        validation = as_record(validation, "validation", kind="open", generic=generic)
     warnings: dict[str, str] = {}
     u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
     if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):

@@ -97,7 +97,11 @@ def tune_pid(model: StageModel, rule: str = "no-overshoot", *, ultimate_gain_V_p
              ultimate_period_s: float | None = None, ultimate_gain: float | None = None) -> PidResult:
     """Ziegler-Nichols tuning of the model's PID (Table 4.1's ``rule``): Ku and Tu [s] are searched on
     the model unless given, Ku in V/m (``ultimate_gain_V_per_m``) or in Table 4.2 units
-    (``ultimate_gain``, 1 unit = controller.pid_unit_V_per_m V/m) together with Tu."""
+    (``ultimate_gain``, 1 unit = controller.pid_unit_V_per_m V/m) together with Tu. ``model``: a StageModel or
+    a model file's path."""
+    from nanocal.model import as_model
+
+    model = as_model(model)
     from nanocal.sim.controller import zn_gains
 
     check_options(rule, ultimate_gain, ultimate_period_s, ultimate_gain_V_per_m=ultimate_gain_V_per_m)

@@ -66,12 +66,11 @@ def motion_range(model: StageModel | None = None, law: str = "model") -> RangeRe
     or "theoretical" (errorL = 0, errorN = 2.88, eq. 3.18) for the actuator ranges and figures.
     """
     from nanocal import flexure
-    from nanocal.model import THEORETICAL_LAW, default_model
+    from nanocal.model import THEORETICAL_LAW
 
-    if model is None:
-        model = default_model()
-    elif not isinstance(model, StageModel):
-        raise InputError(f"model must be a nanocal StageModel, got {type(model).__name__}", parameter="model")
+    from nanocal.model import as_model
+
+    model = as_model(model, default=True)
     if law not in flexure.LAW_NAMES:
         raise InputError(f"law must be one of {', '.join(flexure.LAW_NAMES)}, got {law!r}", parameter="law")
     results = flexure.range_report(model, law)

@@ -106,9 +106,8 @@ def _effect_tables(run, result) -> None:
 
     rows = []
     for e in result.effects:
-        for k, v in e["params"].items():
-            rows.append([e["effect"], k, v, e["uncertainty"].get(k, float("nan")), e["fit_percent"]["before"],
-                         e["fit_percent"]["after"]])
+        for k, v in e.params.items():
+            rows.append([e.name, k, v, e.uncertainty.get(k, float("nan")), e.fit_percent["before"], e.fit_percent["after"]])
     if rows:
         run.add_table("Effects added (in the order found)", ["effect", "parameter [SI]", "estimate", "standard deviation",
                                                              "fit before [%]", "fit after [%]"], rows,
@@ -120,8 +119,8 @@ def _effect_tables(run, result) -> None:
                                       f"{dg.SIGNIFICANCE:g} standard deviations, a fit gain of at least "
                                       f"{dg.MIN_FIT_GAIN:g} points) — the model explains the data as far as they can tell.")
     for e in result.effects:
-        name = e["effect"] + (f" {e['params']['term']}" if "term" in e["params"] else "")
-        run.add_text(f"Why {name}", e["signature"] + (f". Physical reading: {e['meaning']}" if e.get("meaning") else ""))
+        name = e.name + (f" {e.params['term']}" if "term" in e.params else "")
+        run.add_text(f"Why {name}", e.signature + (f". Physical reading: {e.meaning}" if e.meaning else ""))
     rem = getattr(result, "remaining", None) or {}
     if rem:
         run.add_text("What remains", rem["statement"][0].upper() + rem["statement"][1:] + ".")

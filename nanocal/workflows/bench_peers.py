@@ -304,13 +304,10 @@ def duffing_record(n_samples: int, seed: int = 5):
 
 
 def silverbox_path() -> Path | None:
-    """The Silverbox record: the copy in the repository's tests/data, or the development set beside it."""
-    root = Path(__file__).resolve().parents[2]
-    for p in (root / "tests" / "data" / "devset" / "silverbox" / "schroeder80mV.csv.gz",
-              root.parent / "shared" / "devset" / "silverbox" / "schroeder80mV.csv"):
-        if p.is_file():
-            return p
-    return None
+    """The Silverbox record, shipped with nanocal (nanocal/resources/silverbox_schroeder80mV.csv.gz, also
+    after a non-editable install; data/silverbox/ and tests/data/devset/silverbox/ link to it)."""
+    p = Path(__file__).resolve().parents[1] / "resources" / "silverbox_schroeder80mV.csv.gz"
+    return p if p.is_file() else None
 
 
 def silverbox_record(n_samples: int | None = None):
@@ -354,7 +351,7 @@ def diagnose_duffing_case(which: str, n_samples: int | None, narx_train: int) ->
     if reason:
         return _skipped(name, description, peer, reason)
     if which == "silverbox" and silverbox_path() is None:
-        return _skipped(name, description, peer, "the Silverbox record is not here (tests/data/devset/silverbox/)")
+        return _skipped(name, description, peer, "the Silverbox record is not in nanocal/resources/ (an install without its package data)")
     rec = silverbox_record(n_samples) if which == "silverbox" else duffing_record(n_samples)
     n = rec.n_samples
     n_fit = int(round(n * (1 - TEST_FRACTION)))
@@ -398,7 +395,7 @@ def diagnose_duffing_case(which: str, n_samples: int | None, narx_train: int) ->
         "accuracy_ratio": accuracy_ratio,
         "max_abs_difference": None,
         "held_out_rms_error": {"nanocal": rms_n, "peer": rms_p if math.isfinite(rms_p) else None, "unit": "V"},
-        "effects_found": [e["effect"] for e in dg.effects],
+        "effects_found": [e.name for e in dg.effects],
         "narx_terms": int(len(narx.final_model)),
         "narx_training_samples": int(narx_train),
         "samples": int(n),

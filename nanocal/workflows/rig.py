@@ -310,12 +310,10 @@ def step(model: StageModel | None = None, *, target_m: float, rise_s: float = 0.
     ``.to_dict()``, ``.figures()``).
     """
     from nanocal.flexure import LAW_NAMES
-    from nanocal.model import default_model
 
-    if model is None:
-        model = default_model()
-    elif not isinstance(model, StageModel):
-        raise InputError(f"model must be a nanocal StageModel, got {type(model).__name__}", parameter="model")
+    from nanocal.model import as_model
+
+    model = as_model(model, default=True)
     if law not in LAW_NAMES:
         raise InputError(f"law must be one of {', '.join(LAW_NAMES)}, got {law!r}", parameter="law")
     return step_test(model, float(target_m), rise_s=rise_s, duration_s=duration_s, start_s=start_s, law=law,

@@ -93,9 +93,9 @@ def test_hidden_effect_is_named_first_and_recovered(name, tmp_path):
         truth_params = effects[0].params
     truth.save(tmp_path / "truth.toml")
     d = D.diagnose([measured(load(tmp_path / "truth.toml"))], base)
-    assert [e["effect"] for e in d.effects] == [name]
-    assert d.effects[0]["meaning"] == CATALOGUE[name].meaning != ""
-    _check_params(d.effects[0]["params"], truth_params, tol)
+    assert [e.name for e in d.effects] == [name]
+    assert d.effects[0].meaning == CATALOGUE[name].meaning != ""
+    _check_params(d.effects[0].params, truth_params, tol)
     assert d.fit_percent["after"] > d.fit_percent["before"] + 0.05
     assert d.fit_percent["after"] > 99.9
     # the model file holds it (the linear part, for a mismatch)
@@ -110,7 +110,7 @@ def test_two_hidden_effects_resonance_and_cubic_stiffness():
     res = {"frequency_hz": 161.0, "damping_ratio": 0.02, "weight": 0.03}
     truth = base.with_effects([Effect("resonance", res), Effect("cubic_stiffness", {"errorN": 2.5})])
     d = D.diagnose([measured(truth, seed=8)], base)
-    assert sorted(e["effect"] for e in d.effects) == ["cubic_stiffness", "resonance"]
+    assert sorted(e.name for e in d.effects) == ["cubic_stiffness", "resonance"]
     found = {e["effect"]: e["params"] for e in d.effects}
     assert found["cubic_stiffness"]["errorN"] == pytest.approx(2.5, rel=0.1)
     assert found["resonance"]["frequency_hz"] == pytest.approx(161.0, rel=0.02)
@@ -141,9 +141,9 @@ def test_hidden_force_term_is_named_with_its_meaning(term, tmp_path):
     base.with_effects([Effect("force_term", {"term": term, "coefficient": HIDDEN_TERMS[term]})]).save(tmp_path / "t.toml")
     truth = load(tmp_path / "t.toml")
     d = D.diagnose([measured(truth)], base)
-    assert [(e["effect"], e["params"].get("term")) for e in d.effects] == [("force_term", term)], d.effects
-    assert d.effects[0]["params"]["coefficient"] == pytest.approx(HIDDEN_TERMS[term], rel=0.10)
-    assert d.effects[0]["meaning"] == TERMS[term].meaning
+    assert [(e.name, e.params.get("term")) for e in d.effects] == [("force_term", term)], d.effects
+    assert d.effects[0].params["coefficient"] == pytest.approx(HIDDEN_TERMS[term], rel=0.10)
+    assert d.effects[0].meaning == TERMS[term].meaning
     assert d.fit_percent["after"] > 99.9 and d.remaining["structured"] is False
     assert [f.name for f in d.figures()].count("force_terms") == 1
 
@@ -199,7 +199,7 @@ def test_small_amplitude_record_cannot_decide_cubic_stiffness():
     rec = measured(truth, seed=9, slow_V=0.3, noise_V=0.03)
     assert np.max(np.abs(rec.position_m)) < 0.2e-3
     d = D.diagnose([rec], base)
-    assert "cubic_stiffness" not in [e["effect"] for e in d.effects]
+    assert "cubic_stiffness" not in [e.name for e in d.effects]
     assert any("cannot decide on cubic stiffness" in u for u in d.undecidable)
 
 
@@ -210,7 +210,7 @@ def test_one_sided_record_cannot_decide_asymmetry():
     rec = record_from_arrays({"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m}, kind="open")
     d = D.diagnose([rec], base)
     assert any("asymmetric stiffness" in u for u in d.undecidable)
-    assert "asymmetric_stiffness" not in [e["effect"] for e in d.effects]
+    assert "asymmetric_stiffness" not in [e.name for e in d.effects]
 
 
 def test_too_short_and_too_weak_records_are_refused():

@@ -26,7 +26,7 @@ class DiagnoseResult:
     ``model`` (the diagnosed StageModel), ``fit_percent`` ({"before", "after"} on all the samples), and
     what they rest on (the iterations, the evidence, the simulated outputs)."""
 
-    effects: list[dict]  # {"effect", "params", "uncertainty", "fit_percent": {"before", "after"}, "signature"}
+    effects: list  # nanocal.model.DiagnosedEffect (an Effect with its uncertainty, fit %, signature, meaning)
     model: StageModel
     fit_percent: dict
     model_before: StageModel
@@ -64,8 +64,7 @@ class DiagnoseResult:
         """The keys the diagnose command prints as JSON (the command adds "model_file", where it saved the model)."""
         ev = self.evidence_before
         return {
-            "effects": [dict(e, params=dict(e["params"]), uncertainty=dict(e["uncertainty"]),
-                             fit_percent=dict(e["fit_percent"])) for e in self.effects],
+            "effects": [e.to_dict() for e in self.effects],
             "fit_percent": dict(self.fit_percent),
             "held_out": self.held_out(),
             "iterations": [dict(it) for it in self.iterations],
@@ -205,13 +204,13 @@ def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
 
     found = []
     for e in r.effects:
-        shape = getattr(MODULES[e["effect"]], "force_shape", None)
-        got = shape(e["params"]) if shape is not None else None
+        shape = getattr(MODULES[e.name], "force_shape", None)
+        got = shape(e.params) if shape is not None else None
         if got is not None:
             key, f = got
-            label = f"{e['params'][key]:.4g} × {e['params']['term']}" if "term" in e["params"] else \
-                f"{e['effect']} {key} = {e['params'][key]:.4g}"
-            found.append((label, e["params"][key], f))
+            label = f"{e.params[key]:.4g} × {e.params['term']}" if "term" in e.params else \
+                f"{e.name} {key} = {e.params[key]:.4g}"
+            found.append((label, e.params[key], f))
     if not found:
         return None
     fig, axes = new_figure(1, 2, figsize=(9, 4))

@@ -364,15 +364,16 @@ class _Search:
         self.iterations[-1]["after_joint_refit"] = {"fit_percent": self.accepted[-1].fit_after, "params": self.params}
         self.ev = gather_evidence(self.current, self.segs, self.yhat)
 
-    def effects(self) -> list[dict]:
-        """The accepted effects as reported (the other form of the vocabulary added where there is one)."""
+    def effects(self) -> list:
+        """The accepted effects as reported (DiagnosedEffect; the other form of the vocabulary where there is one)."""
+        from nanocal.model import DiagnosedEffect
+
         out = []
         for a, pr, un in zip(self.accepted, self.params, self.unc):
             if a.cand.other_form is not None:
                 pr, un = a.cand.other_form(pr, un, self.current)
-            out.append({"effect": a.cand.name, "params": dict(pr), "uncertainty": dict(un),
-                        "fit_percent": {"before": a.fit_before, "after": a.fit_after}, "signature": a.signature,
-                        "meaning": a.cand.meaning or CATALOGUE[a.cand.name].meaning})
+            out.append(DiagnosedEffect(a.cand.name, dict(pr), dict(un), {"before": a.fit_before, "after": a.fit_after},
+                                       a.signature, a.cand.meaning or CATALOGUE[a.cand.name].meaning))
         return out
 
 
@@ -409,13 +410,17 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
              progress: Progress | None = None) -> "DiagnoseResult":
     """Find the effects the model misses in the records (see the module docstring).
 
-    records: nanocal.records.Record objects (open or closed loop: the model is driven with their
-    voltage_V); generic: the records are not from the rig (any units; the cubic candidate is a
+    records: nanocal.records.Record objects or record files' paths (open or closed loop: the model is
+    driven with their voltage_V); model: a StageModel or a model file's path; generic: the records are not from the rig (any units; the cubic candidate is a
     Duffing term); progress: ``progress(text, fraction)`` as the work goes on.
     """
     from nanocal.analysis.response import check_record as check_responds
+    from nanocal.model import as_model
+    from nanocal.records import as_records
 
     check_options(intersample=intersample, max_effects=max_effects)
+    records = as_records(records, generic=generic)
+    model = as_model(model)
     segs, model = _prepare(records, model, generic)
     # a position that does not respond to its input holds nothing to diagnose
     for rec in (records if isinstance(records, (list, tuple)) else [records]):
