@@ -74,7 +74,8 @@ def render_bench(console, results: dict) -> None:
             "—" if c.get("ratio") is None else f"{c['ratio']:.3g}x",
             "—" if c.get("accuracy_ratio") is None else f"{c['accuracy_ratio']:.3g}x",
             _fmt(c.get("max_abs_difference"), ".2e"), Text(c.get("goal", "")),
-            "—" if met is None else (Text("yes", style="green") if met else Text("NO", style="red")),
+            (Text("not tested") if c.get("goal_note") or c.get("skipped") else "—") if met is None else
+            (Text("yes", style="green") if met else Text("NO", style="red")),
         )
     console.print(table)
     for n in case_notes(results["cases"]):

@@ -12,6 +12,12 @@ Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose,
   with the record length as an exponent (log time ratio / log length ratio).
 - startup: a command line (the CLI's help, given by the command layer) against `python -c pass`
   (subprocesses, best of a few).
+- cold_start: `nanocal simulate` (1 s of the default model) with numba's kernel cache empty, as on the
+  first run after an install, against the same command once the kernels are cached (subprocesses with
+  their own NUMBA_CACHE_DIR; the full run only, it takes about a minute).
+
+A quick run (``--quick``, a tenth of the sizes) does not test the goals set for the full sizes: those
+cases' ``met`` is None and their ``goal_note`` says so.
 
 With the optional extra ``.[peers]``, nanocal.workflows.bench_peers adds four cases against the
 identification tools a user would pick instead (nfoursid's N4SID, SysIdentPy's ARX and NARX), each
@@ -45,6 +51,7 @@ __all__ = ["FULL", "QUICK", "FS_HZ", "REPEATS", "REPEAT_BUDGET_S", "GOAL_LINEAR_
            "GOAL_REAL_TIME_FACTOR", "GOAL_IDENTIFY_RATIO", "GOAL_STARTUP_OVERHEAD_S", "CLOSED_LOOP_TOL_M", "timed",
            "linear_case", "closed_loop_case", "IDENTIFY_PEER_START", "lsim_output_error_fit", "identify_case",
            "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case", "nanocal_executable", "startup_case",
+           "GOAL_COLD_START_S", "cold_start_case", "SIZED_GOALS",
            "run_cases", "format_seconds", "case_notes", "ratio_figure", "BenchResult", "run_bench"]
 
 # sizes of the full run and of the quick one (about a tenth)
@@ -88,6 +95,7 @@ GOAL_CLOSED_LOOP_RATIO = 100.0
 GOAL_REAL_TIME_FACTOR = 5000.0
 GOAL_IDENTIFY_RATIO = 10.0
 GOAL_STARTUP_OVERHEAD_S = 0.5
+GOAL_COLD_START_S = 90.0  # a first simulation after an install (the kernels built from an empty cache) [s]
 CLOSED_LOOP_TOL_M = 1e-9
 
 
@@ -409,7 +417,7 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
     out["growth_times_s"] = {str(growth[0]): t_a, str(growth[1]): t_b}
     out["growth_exponent"] = math.log(t_b / t_a) / math.log(growth[1] / growth[0])
     out["met"] = bool(out["growth_exponent"] <= GOAL_DIAGNOSE_EXPONENT and (n_samples != 60_000 or t_main < GOAL_DIAGNOSE_S))
-    out["effects_found"] = [e.get("effect") for e in getattr(diag, "effects", [])]
+    out["effects_found"] = [e.name for e in getattr(diag, "effects", [])]
     return out
 
 
@@ -458,6 +466,57 @@ def startup_case(command: list[str], runs: int = 5) -> dict:
     }
 
 
+def cold_start_case(command: list[str]) -> dict:
+    """``command`` + ``simulate`` of 1 s with an empty kernel cache (every kernel it needs compiled) against
+    the same once cached: wall times of subprocesses, each with its own NUMBA_CACHE_DIR."""
+    import os
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="nanocal-cold-") as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "cache"))
+
+        def timed_run(name):
+            cmd = [*command, "simulate", "--duration", "1", "--no-report", "--out", str(Path(tmp) / name)]
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, env=env, cwd=tmp)
+            if p.returncode != 0:
+                raise RuntimeError(f"{_shown(cmd)} exited with {p.returncode}: {p.stderr.decode(errors='replace')[-300:]}")
+            return time.perf_counter() - t0, p.stderr.decode(errors="replace")
+
+        cold, said = timed_run("cold.csv")
+        warm, _ = timed_run("warm.csv")
+    shown = _shown([*command, "simulate", "--duration", "1"])
+    return {
+        "name": "cold_start",
+        "description": "the first simulation after an install: the compiled kernels built from an empty cache",
+        "nanocal": f"{shown} (empty kernel cache)",
+        "nanocal_s": cold,
+        "peer": f"{shown} (kernels cached)",
+        "peer_s": warm,
+        "ratio": _ratio(warm, cold),
+        "max_abs_difference": None,
+        "compile_notice_shown": "building the compiled simulation kernels" in said,
+        "repeats": {"nanocal": 1, "peer": 1},
+        "goal": f"a cold start under {GOAL_COLD_START_S:g} s, said on stderr",
+        "met": bool(cold < GOAL_COLD_START_S and "building the compiled simulation kernels" in said),
+    }
+
+
+#: the cases whose goal is set for the full sizes: a quick run times them but does not test the goal
+SIZED_GOALS = ("linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "identify_accuracy_nfoursid",
+               "identify_accuracy_sysidentpy_arx", "diagnose_duffing_sysidentpy_narx",
+               "diagnose_duffing_sysidentpy_narx_silverbox")
+
+
+def _quick_goals(cases: list[dict]) -> None:
+    for c in cases:
+        if c.get("name") in SIZED_GOALS and not c.get("skipped"):
+            c["met_at_quick_sizes"] = c.get("met")
+            c["met"] = None
+            c["goal_note"] = "not tested by --quick: the goal is set for the full sizes (run nanocal bench)"
+
+
 # ---- the whole bench ---------------------------------------------------------------------------
 
 
@@ -471,6 +530,8 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
         ("diagnose", lambda: diagnose_case(s["diagnose_samples"], tuple(s["diagnose_growth"]))),
         ("startup", lambda: startup_case(startup_command, s["startup_runs"])),
     ]
+    if not quick:
+        steps.append(("cold start", lambda: cold_start_case(startup_command[:-1])))
     cases = []
     # the peers of .[peers] take about as long as the rest together: half of the progress bar
     total = 2 * len(steps)
@@ -481,6 +542,11 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
     from nanocal.workflows.bench_peers import peer_cases
 
     cases.extend(peer_cases(s, part(progress, len(steps) / total, 1.0, "")))
+    if quick:
+        _quick_goals(cases)
+        cases.append({"name": "cold_start", "description": "the first simulation after an install", "nanocal": None,
+                      "nanocal_s": None, "peer": "the same command, kernels cached", "peer_s": None, "ratio": None, "max_abs_difference": None,
+                      "met": None, "skipped": "not run by --quick (a cold start takes about a minute; run nanocal bench)"})
     notify(progress, "done", 1.0)
     return cases
 
@@ -525,6 +591,12 @@ def case_notes(cases: list[dict]) -> list[str]:
                          f"on {c['narx_training_samples']} samples)")
         if c.get("growth_exponent") is not None:
             notes.append(f"{c['name']}: time grows as n^{c['growth_exponent']:.2f}")
+        if c.get("goal_note"):
+            notes.append(f"{c['name']}: {c['goal_note']}")
+        if c.get("name") == "cold_start" and c.get("nanocal_s") is not None:
+            notes.append(f"{c['name']}: {format_seconds(c['nanocal_s'])} with an empty kernel cache, "
+                         f"{format_seconds(c['peer_s'])} once cached"
+                         + ("" if c.get("compile_notice_shown") else "; the compile notice was NOT shown"))
         if "overhead_s" in c:
             notes.append(f"{c['name']}: start-up overhead {c['overhead_s']:.3f} s over a bare interpreter")
     return notes
