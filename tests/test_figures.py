@@ -152,11 +152,24 @@ def _legend_texts(fig):
     return {t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()}
 
 
+_COLUMN_LABEL = re.compile(r"\b\w+_(m|s|V|mps|N)\s*\[")  # "position_m [µm]": a column name with another unit
+
+
 def _check_conventions(items, where: str):
     n_frf = 0
     for it in items:
         fig = it.figure
         texts = _legend_texts(fig)
+        # every axis says what it shows, in words with the unit of its numbers (issue 25 item 11)
+        shown = [ax for ax in fig.axes if ax.get_visible() and (ax.lines or ax.patches or ax.collections)]
+        bottoms = [ax for ax in shown if not any(o is not ax and o.get_position().y0 < ax.get_position().y0 - 1e-3
+                                                 and abs(o.get_position().x0 - ax.get_position().x0) < 1e-3
+                                                 for o in shown)]
+        for ax in bottoms:
+            assert ax.get_xlabel(), f"{where}/{it.name}: an x axis with no title"
+        for ax in shown:
+            for label in (ax.get_xlabel(), ax.get_ylabel()):
+                assert not _COLUMN_LABEL.search(label), f"{where}/{it.name}: axis label {label!r} names a column"
         for ax in fig.axes:
             for ln in _vertical_lines(ax):
                 assert not ln.get_label().startswith("_") and ln.get_label() in texts, (

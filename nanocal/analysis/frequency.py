@@ -790,14 +790,14 @@ class ChirpResult:
         if self.loop == "closed":
             rows = [("position [µm]", [(r * 1e6, "r-", "reference"), (x * 1e6, "b-", "position (encoder)")]),
                     ("error [µm]", [((r - x) * 1e6, "k-", "reference - position")]),
-                    ("voltage_V [V]", [(u, "g-", "command")])]
+                    ("voltage [V]", [(u, "g-", "command")])]
             title = f"Closed-loop chirp, amplitude {self.amplitude * 1e6:.4g} µm, {s.rate_Hz_per_s:g} Hz/s (Fig. 6.2)"
             return [chirp_time_figure(t, rows, s.start_Hz, s.slope_Hz_per_s, title),
                     frf_figure("frf", "Closed-loop frequency response position / reference", self.estimate, "m/m",
                                self.closed_loop_resonances, self.closed_loop_overlays),
                     frf_figure("plant_frf", "Plant frequency response position / voltage (indirect)", self.plant, "m/V",
                                self.resonances, self.overlays)]
-        rows = [("voltage_V [V]", [(u, "r-", "command")]), ("position [µm]", [(x * 1e6, "b-", "position (encoder)")])]
+        rows = [("voltage [V]", [(u, "r-", "command")]), ("position [µm]", [(x * 1e6, "b-", "position (encoder)")])]
         title = f"Open-loop chirp, amplitude {self.amplitude:g} V, {s.rate_Hz_per_s:g} Hz/s (Fig. 6.10)"
         return [chirp_time_figure(t, rows, s.start_Hz, s.slope_Hz_per_s, title),
                 frf_figure("frf", "Open-loop frequency response position / voltage", self.estimate, "m/V",
@@ -1139,7 +1139,7 @@ def prbs_time_figure(t, u, x, n_period: int, fs: float):
     fig, axes = new_figure(rows, 2, figsize=(11, 2.8 * rows + 0.6), squeeze=False,
                            gridspec_kw={"width_ratios": [3, 1]})
     zoom = slice(max(0, min(n_period, t.size - 1)), min(t.size, max(0, n_period) + int(0.25 * fs)))
-    curves = [("voltage_V [V]", u, "r-")] + ([("position [µm]", x * 1e6, "b-")] if x is not None else [])
+    curves = [("voltage [V]", u, "r-")] + ([("position [µm]", x * 1e6, "b-")] if x is not None else [])
     for i, (label, y, style) in enumerate(curves):
         axes[i, 0].plot(t, y, style, lw=0.4)
         axes[i, 1].plot(t[zoom], y[zoom], style, lw=0.8, drawstyle="steps-post" if i == 0 else "default")

@@ -876,7 +876,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}".replace("\n", " "), file=sys.stderr)
         code = exc.exit_code
     except click_exc.UsageError as exc:
-        print(f"error: {exc.format_message()}".replace("\n", " "), file=sys.stderr)
+        print(f"error: {_usage_message(exc.format_message())}".replace("\n", " "), file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, abort):
         print(_interrupted(), file=sys.stderr)
@@ -903,6 +903,18 @@ def _say_when_kernels_compile() -> None:
     from nanocal.progress import on_kernel_compile
 
     on_kernel_compile(lambda name: print(COMPILE_NOTICE, file=sys.stderr, flush=True))
+
+
+def _usage_message(text: str) -> str:
+    """The parser's message in nanocal's wording: "--intersample must be one of zoh, foh, got 'cubic'"
+    rather than "Invalid value for '--intersample': Value error, 'cubic' is not one of 'zoh', 'foh'."."""
+    import re
+
+    m = re.match(r"Invalid value for '([^']+)': (?:Value error, )?'(.*)' is not one of (.*?)\.?$", text.strip(), re.S)
+    if m:
+        choices = ", ".join(c.strip().strip("'") for c in m.group(3).split(","))
+        return f"{m.group(1)} must be one of {choices}, got '{m.group(2)}'"
+    return text.replace("Value error, ", "")
 
 
 def _interrupted() -> str:

@@ -48,10 +48,10 @@ def record_figure(sim):
 
     fig, (a1, a2) = new_figure(2, 1, figsize=(8, 5.5), sharex=True)
     a1.plot(sim.time_s, sim.voltage_V, lw=0.6)
-    a1.set_ylabel("voltage_V [V]")
+    a1.set_ylabel("voltage [V]")
     a1.grid(True, alpha=0.3)
     a2.plot(sim.time_s, sim.position_m * 1e6, lw=0.6)
-    a2.set_ylabel("position_m [µm]")
+    a2.set_ylabel("position [µm]")
     a2.set_xlabel("time [s]")
     a2.grid(True, alpha=0.3)
     a1.set_title("Simulated open-loop record")

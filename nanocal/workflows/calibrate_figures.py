@@ -51,6 +51,7 @@ def step_error_figure(cal) -> FigureItem:
     ax.axhline(MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":", label=f"±{MAX_STEP_ERROR_PERCENT:g} % (acceptance)")
     ax.axhline(-MAX_STEP_ERROR_PERCENT, color="k", lw=0.6, ls=":")
     ax.set_xticks(x, [f"{k} mm" for k in keys])
+    ax.set_xlabel("step target [mm]")
     ax.set_ylabel("max transient error [% of target]")
     ax.legend(fontsize=8)
     return FigureItem("step_errors", "Step tests before and after calibration (Table 5.1 analogue)",

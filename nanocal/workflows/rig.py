@@ -219,7 +219,7 @@ def step_figure(res: ClosedLoopResult, metrics: dict) -> FigureItem:
     axes[1].axhline(metrics["max_transient_error_m"] * 1e6, color="k", ls=":", lw=0.8)
     axes[1].set_ylabel("error [µm]")
     axes[2].plot(t, res.voltage_V, lw=0.8)
-    axes[2].set_ylabel("voltage_V [V]")
+    axes[2].set_ylabel("voltage [V]")
     axes[3].plot(t, res.velocity_mps * 1e3, "k-", lw=1.0, label="true")
     axes[3].plot(t, res.velocity_estimate_mps * 1e3, "g-", lw=0.7, label="estimate")
     axes[3].set_ylabel("velocity [mm/s]")

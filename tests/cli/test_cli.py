@@ -259,3 +259,15 @@ def test_dash_h_is_help(args):
                           timeout=120)
     assert short.returncode == 0 == long.returncode, short.stderr
     assert short.stdout == long.stdout and short.stdout.startswith("Usage: nanocal")
+
+
+def test_an_invalid_choice_is_said_in_nanocal_s_words(tmp_path):
+    """Issue 25 item 11: "--intersample must be one of zoh, foh, got 'cubic'", not the parser's "Value error, ..."."""
+    from tests.helpers import run_cli
+
+    p = run_cli(["simulate", "--signal", "cubic", "--out", "x.csv"], tmp_path)
+    assert p.returncode == 2
+    assert p.stderr.strip() == "error: --signal must be one of prbs, chirp, multisine, sine, step, got 'cubic'"
+    p = run_cli(["identify", "x.csv", "--detrend", "quadratic"], tmp_path)
+    assert p.returncode == 2 and "error: --detrend must be one of none, offset, linear, got 'quadratic'" in p.stderr
+    assert "Value error" not in p.stderr and not (tmp_path / "x.csv").exists()

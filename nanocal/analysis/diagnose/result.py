@@ -108,28 +108,39 @@ def _units(r: DiagnoseResult, values_m=None) -> tuple[float, str]:
 
 
 def _fig_measured_vs_simulated(r: DiagnoseResult) -> FigureItem:
-    s0 = r.segments[0]
-    t = np.arange(s0.y.size) / s0.fs
-    yb, ya = r.yhat_before[0], r.yhat_after[0]
-    ys, yunit = _units(r, s0.y)
-    (bs, bunit), (as_, aunit) = _units(r, s0.y - yb), _units(r, s0.y - ya)
+    """Every record, one after the other on one time axis (a dotted line where the next one starts)."""
+    segs = r.segments
+    starts = np.cumsum([0.0] + [s.y.size / s.fs for s in segs])
+    y_all = np.concatenate([s.y for s in segs])
+    ys, yunit = _units(r, y_all)
+    (bs, bunit) = _units(r, y_all - np.concatenate(r.yhat_before))
+    (as_, aunit) = _units(r, y_all - np.concatenate(r.yhat_after))
     fig, axes = new_figure(3, 1, figsize=(8, 7), sharex=True)
-    axes[0].plot(t, s0.y * ys, "b-", lw=0.6, label="measured")
-    axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given")
-    axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model")
-    axes[0].set_ylabel(f"position_m [{yunit}]")
-    axes[1].plot(t, (s0.y - yb) * bs, "r-", lw=0.5)
+    for i, (s, yb, ya, t0) in enumerate(zip(segs, r.yhat_before, r.yhat_after, starts)):
+        t = t0 + np.arange(s.y.size) / s.fs
+        first = i == 0
+        axes[0].plot(t, s.y * ys, "b-", lw=0.6, label="measured" if first else None)
+        axes[0].plot(t, yb * ys, "r--", lw=0.6, label="model as given" if first else None)
+        axes[0].plot(t, ya * ys, "g:", lw=0.8, label="diagnosed model" if first else None)
+        axes[1].plot(t, (s.y - yb) * bs, "r-", lw=0.5)
+        axes[2].plot(t, (s.y - ya) * as_, "g-", lw=0.5)
+        for ax in axes:
+            for j, (a, b) in enumerate(runs_of(s.held_out)):
+                ax.axvspan(t0 + a / s.fs, t0 + b / s.fs, color="0.85", lw=0,
+                           label="held out" if ax is axes[0] and first and j == 0 else None)
+            if i > 0:
+                ax.axvline(t0, color="k", ls=":", lw=0.8, label="the next record starts")
+    axes[0].set_ylabel(f"position [{yunit}]")
     axes[1].set_ylabel(f"residual before [{bunit}]")
-    axes[2].plot(t, (s0.y - ya) * as_, "g-", lw=0.5)
     axes[2].set_ylabel(f"residual after [{aunit}]")
-    axes[2].set_xlabel("time_s [s]")
-    for ax in axes:
-        for j, (a, b) in enumerate(runs_of(s0.held_out)):
-            ax.axvspan(a / s0.fs, b / s0.fs, color="0.85", lw=0, label="held out" if ax is axes[0] and j == 0 else None)
-    axes[0].legend(fontsize=8)
+    axes[2].set_xlabel("time, the records one after the other [s]" if len(segs) > 1 else "time [s]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    keep = {lab: h for h, lab in zip(handles, labels)}  # one entry per label
+    axes[0].legend(keep.values(), keep.keys(), fontsize=8)
     fp = r.fit_percent
+    names = "; ".join(f"{s.name} from {t0:g} s" for s, t0 in zip(segs, starts)) if len(segs) > 1 else segs[0].name
     return FigureItem("measured_vs_simulated", "Measured and simulated, before and after",
-                      f"{s0.name}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
+                      f"{names}: the grey blocks are held out (never fitted; {TRAIN_FRACTION:.0%} of the samples are "
                       f"training). Fit {fp['before']:.3f} % before, {fp['after']:.3f} % after.", fig)
 
 
@@ -251,6 +262,7 @@ def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:
     axes[0].set_ylabel("mean residual force [N]")
     axes[0].legend(fontsize=8)
     axes[1].set_xticks([0.17, 1.17], ["v < 0", "v > 0"])
+    axes[1].set_xlabel("direction of motion")
     axes[1].set_ylabel("mean residual force [N]")
     axes[1].legend(fontsize=8)
     return FigureItem("residual_vs_position_velocity", "Residual force against position and velocity sign",
