@@ -12,7 +12,7 @@ from typing import Any
 from nanocal.commands._common import command
 from nanocal.progress import Progress
 
-__all__ = ["report_sections", "run", "startup_command"]
+__all__ = ["report_sections", "run", "startup_command", "cold_start_command"]
 
 
 def startup_command() -> list[str]:
@@ -20,6 +20,13 @@ def startup_command() -> list[str]:
     from nanocal.workflows.bench import nanocal_executable
 
     return [*nanocal_executable(), "--help"]
+
+
+def cold_start_command(out: Path) -> list[str]:
+    """The command line of the bench's cold start: 1 s simulated on the default model, written to ``out``."""
+    from nanocal.workflows.bench import nanocal_executable
+
+    return [*nanocal_executable(), "simulate", "--duration", "1", "--no-report", "--out", str(out)]
 
 
 @command()
@@ -31,7 +38,7 @@ def run(*, quick: bool, report_dir: Path | None, argv: list[str], progress: Prog
 
     report = Run("bench", argv, report_dir=report_dir, options={"quick": quick}, no_report=no_report)
     with report:
-        result = run_bench(quick, startup_command(), progress)
+        result = run_bench(quick, startup_command(), progress, cold_start_command)
         report_sections(report, result)
         results = result.to_dict()
         report.results = results

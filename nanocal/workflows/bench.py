@@ -16,7 +16,7 @@ Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose,
   first run after an install, against the same command once the kernels are cached (subprocesses with
   their own NUMBA_CACHE_DIR; the full run only, it takes about a minute).
 
-A quick run (``--quick``, a tenth of the sizes) does not test the goals set for the full sizes: those
+A quick run (``quick``, a tenth of the sizes) does not test the goals set for the full sizes: those
 cases' ``met`` is None and their ``goal_note`` says so.
 
 With the optional extra ``.[peers]``, nanocal.workflows.bench_peers adds four cases against the
@@ -466,9 +466,10 @@ def startup_case(command: list[str], runs: int = 5) -> dict:
     }
 
 
-def cold_start_case(command: list[str]) -> dict:
-    """``command`` + ``simulate`` of 1 s with an empty kernel cache (every kernel it needs compiled) against
-    the same once cached: wall times of subprocesses, each with its own NUMBA_CACHE_DIR."""
+def cold_start_case(command: Callable[[Path], list[str]]) -> dict:
+    """The command line ``command(out_path)`` (the command layer's: a short simulation that writes out_path)
+    with an empty kernel cache (every kernel it needs compiled) against the same once cached: wall times
+    of subprocesses, each with its own NUMBA_CACHE_DIR."""
     import os
     import subprocess
     import tempfile
@@ -477,7 +478,7 @@ def cold_start_case(command: list[str]) -> dict:
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "cache"))
 
         def timed_run(name):
-            cmd = [*command, "simulate", "--duration", "1", "--no-report", "--out", str(Path(tmp) / name)]
+            cmd = command(Path(tmp) / name)
             t0 = time.perf_counter()
             p = subprocess.run(cmd, capture_output=True, env=env, cwd=tmp)
             if p.returncode != 0:
@@ -486,7 +487,7 @@ def cold_start_case(command: list[str]) -> dict:
 
         cold, said = timed_run("cold.csv")
         warm, _ = timed_run("warm.csv")
-    shown = _shown([*command, "simulate", "--duration", "1"])
+        shown = _shown(command(Path("out.csv")))
     return {
         "name": "cold_start",
         "description": "the first simulation after an install: the compiled kernels built from an empty cache",
@@ -514,14 +515,16 @@ def _quick_goals(cases: list[dict]) -> None:
         if c.get("name") in SIZED_GOALS and not c.get("skipped"):
             c["met_at_quick_sizes"] = c.get("met")
             c["met"] = None
-            c["goal_note"] = "not tested by --quick: the goal is set for the full sizes (run nanocal bench)"
+            c["goal_note"] = "not tested by a quick run: the goal is set for the full sizes (run the full bench)"
 
 
 # ---- the whole bench ---------------------------------------------------------------------------
 
 
-def run_cases(quick: bool, startup_command: list[str], progress: Progress | None = None) -> list[dict]:
-    """Every case at the sizes of QUICK or FULL; ``progress(case name, fraction done)``."""
+def run_cases(quick: bool, startup_command: list[str], progress: Progress | None = None,
+              cold_command: Callable[[Path], list[str]] | None = None) -> list[dict]:
+    """Every case at the sizes of QUICK or FULL; ``progress(case name, fraction done)``; ``cold_command``:
+    the command line of the cold start case (none: not run)."""
     s = QUICK if quick else FULL
     steps = [
         ("linear", lambda: linear_case(s["linear_samples"])),
@@ -530,8 +533,8 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
         ("diagnose", lambda: diagnose_case(s["diagnose_samples"], tuple(s["diagnose_growth"]))),
         ("startup", lambda: startup_case(startup_command, s["startup_runs"])),
     ]
-    if not quick:
-        steps.append(("cold start", lambda: cold_start_case(startup_command[:-1])))
+    if not quick and cold_command is not None:
+        steps.append(("cold start", lambda: cold_start_case(cold_command)))
     cases = []
     # the peers of .[peers] take about as long as the rest together: half of the progress bar
     total = 2 * len(steps)
@@ -546,7 +549,7 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
         _quick_goals(cases)
         cases.append({"name": "cold_start", "description": "the first simulation after an install", "nanocal": None,
                       "nanocal_s": None, "peer": "the same command, kernels cached", "peer_s": None, "ratio": None, "max_abs_difference": None,
-                      "met": None, "skipped": "not run by --quick (a cold start takes about a minute; run nanocal bench)"})
+                      "met": None, "skipped": "not run by a quick run (a cold start takes about a minute; run the full bench)"})
     notify(progress, "done", 1.0)
     return cases
 
@@ -665,7 +668,8 @@ class BenchResult:
         return [ratio_figure(self.cases, self.startup)]
 
 
-def run_bench(quick: bool, startup_command: list[str], progress: Progress | None = None) -> BenchResult:
+def run_bench(quick: bool, startup_command: list[str], progress: Progress | None = None,
+              cold_command: Callable[[Path], list[str]] | None = None) -> BenchResult:
     """Run every case (the sizes of QUICK or FULL); ``startup_command`` is the command line the
     start-up case times (the CLI's help)."""
-    return BenchResult(run_cases(quick, startup_command, progress), quick, _shown(list(startup_command)))
+    return BenchResult(run_cases(quick, startup_command, progress, cold_command), quick, _shown(list(startup_command)))

@@ -106,7 +106,7 @@ def test_startup_case_runs_both_commands():
 def test_cold_start_case_builds_the_kernels_from_an_empty_cache_and_says_so():
     """`nanocal simulate` with an empty NUMBA_CACHE_DIR (every kernel it needs compiled, about a minute)
     against the same run once cached; the CLI's notice that it is building them is on stderr."""
-    c = bench.cold_start_case(bench.nanocal_executable())
+    c = bench.cold_start_case(bench_command.cold_start_command)
     assert CASE_KEYS <= set(c) and c["name"] == "cold_start"
     assert c["compile_notice_shown"] is True
     assert c["nanocal_s"] > c["peer_s"] > 0  # the cold run compiles; the warm one loads the cache
@@ -142,9 +142,9 @@ def test_bench_command_json_and_report(tmp_path, tiny):
     # a quick run says which goals it does not test (issue 25 item 8): those set for the full sizes
     by_name = {c["name"]: c for c in back["cases"]}
     for name in ("linear_open_loop", "closed_loop", "identify_second_order"):
-        assert by_name[name]["met"] is None and "not tested by --quick" in by_name[name]["goal_note"], name
+        assert by_name[name]["met"] is None and "not tested by a quick run" in by_name[name]["goal_note"], name
     assert by_name["startup"]["met"] in (True, False) and "goal_note" not in by_name["startup"]
-    assert "not run by --quick" in by_name["cold_start"]["skipped"]
+    assert "not run by a quick run" in by_name["cold_start"]["skipped"]
     for c in back["cases"]:
         assert CASE_KEYS <= set(c), c
         if c["nanocal_s"] is not None and c["peer_s"] is not None:
