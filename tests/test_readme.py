@@ -32,7 +32,6 @@ import math
 import re
 import shlex
 import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -188,9 +187,6 @@ def workdir(tmp_path_factory):
     return d
 
 
-TIMES: dict[str, float] = {}
-
-
 def test_every_shell_block_is_marked():
     """A new example cannot be forgotten: each bash/console block says run or skip (and why)."""
     text = README.read_text("utf-8")
@@ -212,9 +208,7 @@ def _run_block(block: Block, workdir: Path, lines: set[int]) -> None:
         if i not in lines:
             continue
         before = set((workdir / "reports").glob("*/run.json"))
-        t0 = time.perf_counter()
         p = run_cli(argv_of(line, workdir), workdir, timeout=COMMAND_TIMEOUT_S)
-        TIMES[f"README line {block.line} #{i} `{' '.join(line.split('#')[0].split())}`"] = time.perf_counter() - t0
         assert p.returncode == 0, f"README line {block.line}: `{line}` exited {p.returncode}\n{p.stderr[-3000:]}"
         if any(c.command == i for c in block.checks):
             results[i] = _results(p, workdir, before)
@@ -241,22 +235,6 @@ def test_readme_block_runs_and_prints_what_the_readme_quotes(block: Block, workd
 def test_readme_slow_lines_run_and_print_what_the_readme_quotes(block: Block, tmp_path: Path):
     shutil.copytree(REPO / "data", tmp_path / "data")
     _run_block(block, tmp_path, set(block.slow))
-
-
-def test_skipped_examples_are_listed(capsys):
-    """What is not run, and why (shown with pytest -s / -rA), and how long the run blocks took."""
-    with capsys.disabled():
-        for b in BLOCKS:
-            if b.mode == "skip":
-                print(f"\nREADME line {b.line} not run: {b.reason}")
-            for n, why in b.skipped.items():
-                print(f"\nREADME line {b.line} `{b.commands[n - 1]}` not run: {why}")
-            for n, why in b.slow.items():
-                print(f"\nREADME line {b.line} `{b.commands[n - 1]}` run only with -m slow: {why}")
-        for name, t in TIMES.items():
-            print(f"\n{t:6.1f} s  {name}")
-        if TIMES:
-            print(f"\n{sum(TIMES.values()):6.1f} s  in all")
 
 
 def test_bring_your_own_csv_options_exist():

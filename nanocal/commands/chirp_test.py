@@ -15,8 +15,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from nanocal.analysis import frequency as fq
 from nanocal.commands import _excitation as ex
 from nanocal.commands._common import (command, model_input, place, read_records, reading_report,
@@ -110,28 +108,16 @@ def run(
 
 
 def _simulate(report, model, sweep: fq.Sweep, loop: str, amp: float, fs: float, seed: int, out: Path):
-    """The chirp on the simulated rig (closed loop: as the reference of the model's controller), written to out."""
-    from nanocal import records, signals
+    """The chirp on the simulated rig (nanocal.workflows.rig.simulated_chirp), written to out."""
+    from nanocal.workflows.rig import simulated_chirp
 
-    ch = signals.chirp(sweep.f0_Hz, sweep.f1_Hz, sweep.rate_Hz_per_s, amp, fs, direction=sweep.direction)
-    if loop == "closed":
-        from nanocal.sim.controller import references_from_position, simulate_closed_loop
-
-        res = simulate_closed_loop(model, references_from_position(ch.signal, fs), seed=seed)
-        if res.unstable_at >= 0:
-            t = res.time_s[res.unstable_at]
-            raise Failure(f"chirp-test: the closed loop diverged at t = {t:.3f} s "
-                          f"({sweep.start_Hz + sweep.slope_Hz_per_s * t:.4g} Hz); check the controller or lower "
-                          "--amplitude")
-        rec = records.record_from_arrays(res.to_columns(), kind="closed", source=str(out))
-        if np.max(np.abs(res.voltage_V)) >= 0.999 * model.rig.dac_range_V:
-            report.add_warning(f"the controller's command reached the DAC's ±{model.rig.dac_range_V:g} V: the loop "
-                               "saturated and the response is not linear there; lower --amplitude")
-    else:
-        from nanocal.sim.plant import simulate_open_loop
-
-        sim = simulate_open_loop(model, ch.signal, seed=seed)
-        rec = records.record_from_arrays(sim.to_columns(), kind="open", source=str(out))
+    try:
+        rec, saturated = simulated_chirp(model, sweep, loop, amp, fs, seed, source=str(out))
+    except Failure as exc:
+        raise Failure(f"chirp-test: {exc}; check the controller or lower --amplitude") from None
+    if saturated:
+        report.add_warning(f"the controller's command reached the DAC's ±{model.rig.dac_range_V:g} V: the loop "
+                           "saturated and the response is not linear there; lower --amplitude")
     ex.write_sim_record(report, out, rec, f"simulated {loop}-loop chirp record")
     return rec
 

@@ -68,7 +68,7 @@ def run(
 ) -> dict:
     from nanocal import records
     from nanocal.report.run import Run
-    from nanocal.workflows.rig import open_loop
+    from nanocal.workflows.rig import check_command_range, open_loop
 
     out = Path(out)
     check_out_path(out)
@@ -79,9 +79,7 @@ def run(
         frequency=frequency, order=order, bit_period=bit_period, periods=periods, levels=levels, dwell=dwell,
         seed=seed,
     )
-    if np.max(np.abs(u)) > model.rig.dac_range_V:
-        opt = "--levels" if signal == "step" else "--amplitude"
-        raise InputError(f"{opt}: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's ±{model.rig.dac_range_V:g} V")
+    check_command_range(model, u, "levels_V" if signal == "step" else "amplitude_V")
     options = dict(signal=signal, duration_s=duration, amplitude_V=amplitude, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate,
                    direction=direction, frequency_Hz=frequency, order=order, bit_period_s=bit_period,
                    periods=periods, levels_V=[float(v) for v in levels], dwell_s=dwell, ideal=ideal,

@@ -8,7 +8,7 @@ Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose,
   model, 10 s at 1 kHz, against the python-control peer `nanocal.analysis.peers.python_control_closed_loop`.
 - identify: `fit_second_order` against a plain output-error fit, `scipy.signal.lsim` inside
   `scipy.optimize.least_squares`, started near the truth.
-- diagnose: `nanocal.analysis.diagnose.run_diagnosis` on one record (time only) and the growth of its time
+- diagnose: `nanocal.analysis.diagnose.diagnose` on one record (time only) and the growth of its time
   with the record length as an exponent (log time ratio / log length ratio).
 - startup: a command line (the CLI's help, given by the command layer) against `python -c pass`
   (subprocesses, best of a few).
@@ -379,7 +379,7 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
         "name": "diagnose",
         "description": f"diagnose with the full catalogue, {n_samples} samples, two effects hidden (cubic stiffness, "
                        f"delay); growth {growth[0]} -> {growth[1]} samples",
-        "nanocal": "nanocal.analysis.diagnose.run_diagnosis",
+        "nanocal": "nanocal.analysis.diagnose.diagnose",
         "nanocal_s": None,
         "peer": "none (time and growth only)",
         "peer_s": None,
@@ -389,19 +389,11 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
         "goal": f"growth exponent <= {GOAL_DIAGNOSE_EXPONENT} (and 60 000 samples in under {GOAL_DIAGNOSE_S:g} s, issue 6)",
         "met": None,
     }
-    try:
-        from nanocal.analysis import diagnose
-    except ImportError:
-        out["skipped"] = "diagnose not available"
-        return out
-    if not getattr(diagnose, "READY", False):
-        out["skipped"] = "diagnose is not finished yet (issue 6): not measured"
-        return out
-    run_diagnosis = diagnose.run_diagnosis
+    from nanocal.analysis.diagnose import diagnose
 
     def once(n):
         rec, model = _diagnose_record(n)
-        return timed(lambda: run_diagnosis(rec, model), repeats)
+        return timed(lambda: diagnose([rec], model), repeats)
 
     try:
         once(min(growth[0], n_samples))  # warm-up

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from nanocal.sim.controller import ClosedLoopResult
     from nanocal.sim.plant import SimResult
 
-__all__ = ["OpenLoopRun", "simulate", "open_loop", "StepTest", "step", "step_test", "controller_dict", "step_figure",
+__all__ = ["OpenLoopRun", "simulate", "open_loop", "simulated_chirp", "check_command_range", "StepTest", "step", "step_test", "controller_dict", "step_figure",
            "check_duration", "cross_coupling_records", "wide_range_input", "VirtualRig", "RecordFolder",
            "scan_record_folder", "RECORD_EXTENSIONS", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
 
@@ -129,6 +129,37 @@ def simulate(model: StageModel, voltage_V, sample_rate_Hz: float | None = None, 
     if generic:
         return _generic_run(model, voltage_V, intersample)
     return open_loop(model, voltage_V, seed=seed, ideal=ideal, intersample=intersample).record
+
+
+def simulated_chirp(model: StageModel, sweep, loop: str, amplitude: float, fs: float, seed: int, *,
+                    source: str = "<simulated chirp>"):
+    """A chirp test on the simulated rig: the sweep (nanocal.analysis.frequency.Sweep) of ``amplitude`` as the
+    command [V] (``loop`` "open") or as the reference [m] of the model's controller ("closed"). Returns
+    (the Record, whether the closed loop's command reached the DAC's range); Failure when the loop diverges."""
+    from nanocal import records, signals
+
+    ch = signals.chirp(sweep.f0_Hz, sweep.f1_Hz, sweep.rate_Hz_per_s, amplitude, fs, direction=sweep.direction)
+    if loop == "closed":
+        from nanocal.sim.controller import references_from_position, simulate_closed_loop
+
+        res = simulate_closed_loop(model, references_from_position(ch.signal, fs), seed=seed)
+        if res.unstable_at >= 0:
+            t = res.time_s[res.unstable_at]
+            raise Failure(f"the closed loop diverged at t = {t:.3f} s ({sweep.start_Hz + sweep.slope_Hz_per_s * t:.4g} Hz)")
+        rec = records.record_from_arrays(res.to_columns(), kind="closed", source=source)
+        return rec, bool(np.max(np.abs(res.voltage_V)) >= 0.999 * model.rig.dac_range_V)
+    from nanocal.sim.plant import simulate_open_loop
+
+    sim = simulate_open_loop(model, ch.signal, seed=seed)
+    return records.record_from_arrays(sim.to_columns(), kind="open", source=source), False
+
+
+def check_command_range(model: StageModel, voltage_V, parameter: str = "amplitude_V") -> None:
+    """Refuse a command beyond the DAC's range (InputError naming ``parameter``, the option that sized it)."""
+    u = np.asarray(voltage_V, dtype=float)
+    if u.size and np.max(np.abs(u)) > model.rig.dac_range_V:
+        raise InputError(f"{parameter}: the command reaches {np.max(np.abs(u)):g} V, beyond the DAC's "
+                         f"±{model.rig.dac_range_V:g} V", parameter=parameter)
 
 
 def _generic_run(model: StageModel, voltage_V, intersample: str):

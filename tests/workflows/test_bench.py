@@ -68,26 +68,6 @@ def test_lsim_peer_recovers_a_noise_free_system():
     np.testing.assert_allclose(x, truth, rtol=1e-6)
 
 
-def test_diagnose_case_without_the_module_is_skipped(monkeypatch):
-    import sys
-
-    import nanocal.analysis
-
-    monkeypatch.setitem(sys.modules, "nanocal.analysis.diagnose", None)  # importing it raises ImportError
-    monkeypatch.delattr(nanocal.analysis, "diagnose", raising=False)
-    c = bench.diagnose_case(1000, (500, 2000))
-    assert c["skipped"] == "diagnose not available"
-    assert CASE_KEYS <= set(c) and "diagnose" in c["name"]
-
-
-def test_diagnose_case_is_skipped_while_diagnose_is_unfinished(monkeypatch):
-    from nanocal.analysis import diagnose
-
-    monkeypatch.setattr(diagnose, "READY", False)
-    c = bench.diagnose_case(1000, (500, 2000))
-    assert c["skipped"].startswith("diagnose is not finished") and c["nanocal_s"] is None
-
-
 def test_diagnose_case_measures_time_and_growth():
     c = bench.diagnose_case(3000, (2500, 5000), repeats=1)
     assert "skipped" not in c

@@ -56,14 +56,13 @@ from nanocal.analysis.diagnose.fit import N_WINDOWS, CandidateFit, model_fit_per
 from nanocal.analysis.diagnose.noise import NoiseModel, sandwich_covariance
 from nanocal.analysis.diagnose.remains import remaining
 from nanocal.analysis.diagnose.result import DiagnoseResult
-from nanocal.analysis.diagnose.search import check_options, check_record, diagnose, responds, run_diagnosis
+from nanocal.analysis.diagnose.search import check_options, check_record, diagnose, responds
 from nanocal.analysis.metrics import fit_percent
 
-READY = True  # nanocal bench measures the diagnosis when it is ready
 
 __all__ = ["DiagnoseResult", "diagnose", "check_options", "check_record", "responds", "model_fit_percent",
            "fit_percent", "simulate", "Segment", "segments_from_records", "held_out_mask", "runs_of", "NoiseModel",
            "sandwich_covariance", "Evidence", "gather_evidence", "Candidate", "CandidateFit", "missing_candidates",
-           "CANDIDATES", "KIT", "LINEAR", "HELD_OUT_BLOCKS", "N_BLOCKS", "TRAIN_FRACTION", "READY", "term_candidates",
+           "CANDIDATES", "KIT", "LINEAR", "HELD_OUT_BLOCKS", "N_BLOCKS", "TRAIN_FRACTION", "term_candidates",
            "remaining", "equation_error_base", "MIN_BIC_GAIN", "MIN_HELD_OUT_GAIN", "MIN_FIT_GAIN", "SIGNIFICANCE",
-           "LINEAR_TOLERANCE", "N_WINDOWS", "run_diagnosis"]
+           "LINEAR_TOLERANCE", "N_WINDOWS"]

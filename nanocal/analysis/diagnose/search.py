@@ -30,7 +30,7 @@ from nanocal.progress import Progress, notify, part
 from nanocal.sim.discretise import INTERSAMPLE
 
 __all__ = ["MIN_COHERENCE", "N_COHERENCE_SEGMENTS", "WEAK_COUNTS", "check_options", "check_record", "diagnose",
-           "responds", "run_diagnosis"]
+           "responds"]
 
 
 @dataclass
@@ -489,7 +489,6 @@ def _state_warnings(segs: list[Segment], states: list[dict]) -> list[str]:
             for s, st in zip(segs, states) if st["state"] == "estimated"]
 
 
-run_diagnosis = diagnose  # the name nanocal bench times (and earlier code called)
 
 
 MIN_COHERENCE = 0.5  # a record whose input-output coherence stays below this everywhere holds noise only
