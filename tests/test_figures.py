@@ -115,7 +115,7 @@ def test_length_unit_keeps_axis_numbers_below_a_thousand(peak_m, unit):
 
 def test_a_large_residual_is_not_shown_in_hundreds_of_thousands_of_nm():
     """The issue's ±200 000 nm: a 0.2 mm residual is drawn in µm, a 300 nm one in nm."""
-    from nanocal.analysis.identify import _record_figure
+    from nanocal.analysis.identify.figures import _record_figure
 
     t = np.arange(2000) / 1000.0
     y = 3e-4 * np.sin(2 * np.pi * 5 * t)

@@ -253,7 +253,7 @@ def _unit(result: CompareResult, values) -> tuple[float, str]:
 
 
 def _time_figure(result: CompareResult, residual: bool) -> FigureItem:
-    from nanocal.analysis.identify import _envelope
+    from nanocal.analysis.identify.figures import _envelope
     from nanocal.plotting import legend, new_figure
 
     recs = result.models[0].records

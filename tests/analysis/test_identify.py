@@ -238,13 +238,15 @@ def test_residual_analysis_flags_coloured_residuals():
 def test_residual_warning_only_when_the_residuals_follow_the_input():
     """Issue 25 item 4: coloured residuals alone are no warning (the rig's amplifier noise colours even a right
     model's error); residuals that follow the input are, in one short line pointing to diagnose."""
+    from nanocal.analysis.identify.record import _residual_warning as residual_warning
+
     rng = np.random.default_rng(0)
     u = rng.standard_normal(20000)
     white = rng.standard_normal(20000)
     coloured = idf.residual_analysis(u, np.convolve(white, np.ones(5) / 5, mode="same"))
-    assert not coloured["passed"] and idf._residual_warning(coloured) is None
+    assert not coloured["passed"] and residual_warning(coloured) is None
     leaky = idf.residual_analysis(u, white + 0.2 * np.concatenate([np.zeros(3), u[:-3]]))
-    w = idf._residual_warning(leaky)
+    w = residual_warning(leaky)
     assert w is not None and "diagnose" in w and len(w) < 160 and "\n" not in w
 
 
