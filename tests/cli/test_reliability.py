@@ -1205,7 +1205,7 @@ def test_no_pickle_no_eval_and_no_object_arrays_from_mat_files():
     hits = [f"{py.name}:{i}" for py in root.rglob("*.py") for i, line in enumerate(py.read_text().splitlines(), 1)
             if banned.search(line)]
     assert hits == []
-    src = (root / "records.py").read_text()
+    src = "".join(p.read_text() for p in (root / "records").glob("*.py"))
     assert "whosmat" in src and '"cell", "struct", "object"' in src  # classes refused before loadmat
 
 
