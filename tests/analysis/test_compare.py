@@ -124,7 +124,7 @@ def test_a_record_the_model_cannot_follow_is_refused_not_scored():
         nanocal.compare(model, _record(u, y * 1e6, fs), generic=True)  # positions in µV read as V
     with pytest.raises(nanocal.InputError, match="initial_state must be one of"):
         nanocal.compare(model, _record(u, y, fs), generic=True, initial_state="guess")
-    with pytest.raises(TypeError, match="StageModel or the path"):
+    with pytest.raises(TypeError, match=r"StageModel \(nanocal.load_model\(path\), nanocal.default_model\(\)\) or the path"):
         nanocal.compare(42, _record(u, y, fs))
     # a 42 Hz stage cannot be simulated at 1 Hz (a record whose time column was in ms)
     rig = nanocal.default_model()

@@ -111,13 +111,13 @@ def test_two_hidden_effects_resonance_and_cubic_stiffness():
     truth = base.with_effects([Effect("resonance", res), Effect("cubic_stiffness", {"errorN": 2.5})])
     d = D.diagnose([measured(truth, seed=8)], base)
     assert sorted(e.name for e in d.effects) == ["cubic_stiffness", "resonance"]
-    found = {e["effect"]: e["params"] for e in d.effects}
+    found = {e.name: e.params for e in d.effects}
     assert found["cubic_stiffness"]["errorN"] == pytest.approx(2.5, rel=0.1)
     assert found["resonance"]["frequency_hz"] == pytest.approx(161.0, rel=0.02)
     assert found["resonance"]["weight"] == pytest.approx(0.03, rel=0.1)
     # each addition raised the fit
     for e in d.effects:
-        assert e["fit_percent"]["after"] > e["fit_percent"]["before"]
+        assert e.fit_percent["after"] > e.fit_percent["before"]
 
 
 #: a force term of the library hidden from the model, each about 1.5 N rms on this excitation (2 % of the
@@ -318,7 +318,7 @@ def test_three_hidden_effects_with_the_joint_refit():
     truth = base.with_effects([Effect("resonance", {"frequency_hz": 137.0, "damping_ratio": 0.025, "weight": 0.035}),
                                Effect("cubic_stiffness", {"errorN": 1.9}), Effect("time_delay", {"delay_s": 1.3e-3})])
     d = D.diagnose([measured(truth, seed=13)], base)
-    found = {e["effect"]: e["params"] for e in d.effects}
+    found = {e.name: e.params for e in d.effects}
     assert set(found) == {"resonance", "cubic_stiffness", "time_delay"}
     assert found["resonance"]["frequency_hz"] == pytest.approx(137.0, rel=0.02)
     assert found["cubic_stiffness"]["errorN"] == pytest.approx(1.9, rel=0.1)
