@@ -27,6 +27,7 @@ from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tool
 )
 from nanocal.effects import CATALOGUE, MODULES
 from nanocal.effects.base import SLOT_NAMES
+from nanocal.errors import InputError
 from nanocal.model import StageModel
 
 __all__ = ["Plant", "PlantBuilder", "SLOTS", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
@@ -194,6 +195,12 @@ def _part_matrices(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 
 # RK4 substep: omega*h at most this for the fastest time scale (phase error ~ (omega h)^5/120 a step)
 ACCURACY_OMEGA_H = 0.1
+#: a model needing more RK4 sub-steps per sample than this is refused (a rate the sample rate cannot resolve:
+#: errorN = 1e14 asks for 3.8e7 per sample, a simulation of days)
+MAX_SUBSTEPS_PER_SAMPLE = 4096
+#: RK4 sub-steps per call of the open-loop kernel: a long simulation is run in pieces this size, so that it
+#: returns to Python (where Ctrl-C and SIGTERM are answered) well within a second
+CHUNK_STEPS = 1_000_000
 
 
 def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V: float = 0.0) -> int:
@@ -212,7 +219,13 @@ def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V:
         k = max(min(p[P_KPOS], p[P_KNEG]), 1e-30)
         x = 3.0 * p[P_KF] * min(p[P_KD] * max_abs_input_V, p[P_ILIM]) / k
         rates.append(math.sqrt(max(k + 3.0 * abs(p[P_K3]) * x * x, 0.0) / p[P_M]))
-    return max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))
+    n = max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))
+    if n > MAX_SUBSTEPS_PER_SAMPLE:  # checked before any kernel runs (a kernel cannot be interrupted)
+        raise InputError(
+            f"the stage's fastest rate, {max(rates):.3g} rad/s (its stiffness k, errorN or a mode, over the mass), needs "
+            f"{n} RK4 sub-steps per sample at {1.0 / Ts:g} Hz, more than the simulator's {MAX_SUBSTEPS_PER_SAMPLE}: the "
+            "sample rate cannot resolve it; check the values in model (a unit slip?)", parameter="model")
+    return n
 
 
 # --- public API --------------------------------------------------------------------------------
@@ -345,7 +358,35 @@ def propagate(
     foh = intersample == "foh"
     s0 = np.zeros(plant.n_state)
     ig = integration_setup(plant, Ts, frac, float(np.max(np.abs(u))) if u.size else 0.0, substeps, foh)
-    return _open_loop_kernel(u, s0, Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
+    return _chunked(plant, u, s0, Ts, frac, foh, ig)
+
+
+def _chunked(plant: Plant, u: np.ndarray, s0: np.ndarray, Ts: float, frac: float, foh: bool, ig: Integration):
+    """The open-loop kernel over u from s0, in pieces of at most CHUNK_STEPS sub-steps: each piece but the last
+    takes one more input sample (a ramped input's next value) and hands its last state to the next piece, so
+    the result is the one call's, sample for sample. A fractional delay (frac > 0) reads the sample before
+    each interval too, which a piece's start does not have: such a plant is run in one call (bounded by
+    MAX_SUBSTEPS_PER_SAMPLE and the record's length)."""
+    n = u.size
+    per = max(1, CHUNK_STEPS // max(int(ig.substeps), 1))
+    args = (Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
+    if n <= per or frac > 0.0:
+        return _open_loop_kernel(u, s0, *args)
+    states, forces = [], []
+    s, a = s0, 0
+    while a < n:
+        b = min(n, a + per)
+        if b < n:
+            st, f = _open_loop_kernel(u[a: b + 1], s, *args)
+            states.append(st[:-1])
+            forces.append(f[:-1])
+            s = st[-1].copy()
+        else:
+            st, f = _open_loop_kernel(u[a:b], s, *args)
+            states.append(st)
+            forces.append(f)
+        a = b
+    return np.vstack(states), np.concatenate(forces)
 
 
 def required_substeps(plant: Plant, Ts: float, max_abs_input_V: float, intersample: str = "zoh") -> int:
