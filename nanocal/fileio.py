@@ -23,7 +23,7 @@ from typing import Any, Iterable
 from nanocal.errors import InputError
 
 __all__ = ["PACKAGES", "owner_tag", "owner_alive", "OWNER_FILE", "remove_stale", "atomic_write_bytes", "displayable",
-           "atomic_write_text", "to_jsonable", "sha256_file", "package_versions"]
+           "atomic_write_text", "to_jsonable", "sha256_file", "not_a_regular_file", "package_versions"]
 
 # Packages whose versions every run.json records.
 PACKAGES = ("numpy", "scipy", "control", "numba", "pandas", "matplotlib", "typer")
@@ -315,8 +315,33 @@ def _json_key(key: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
+def not_a_regular_file(path: str | Path) -> str | None:
+    """Why ``path`` is not a regular file that can be read to its end (a FIFO would block, /dev/zero never
+    ends, a folder is not a file), or None when it is one. Follows symbolic links; a missing path is None
+    (the caller's open says so)."""
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a folder, not a file"
+    if stat.S_ISFIFO(mode):
+        return "is a named pipe (FIFO), not a regular file: reading it would wait for a writer"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "is a device, not a regular file"
+    return "is not a regular file"
+
+
 def sha256_file(path: str | Path, *, chunk_size: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes as 64 hex digits, read in chunks."""
+    """SHA-256 of a file's bytes as 64 hex digits, read in chunks; a path that is not a regular file (a FIFO,
+    a device such as /dev/zero) raises OSError rather than blocking or reading forever."""
+    why = not_a_regular_file(path)
+    if why is not None:
+        raise OSError(errno.EINVAL, why)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while True:

@@ -643,8 +643,24 @@ def loads(text: str, source: str = "<string>") -> StageModel:
         raise InputError(f"{source}: {exc}") from None
 
 
+#: the largest model file read [bytes] (the shipped ones are about 2 kB): a bigger one is not a model
+MAX_MODEL_FILE_BYTES = 1 << 20
+
+
 def load(path: str | Path) -> StageModel:
+    from nanocal.fileio import not_a_regular_file
+
     path = Path(path)
+    why = not_a_regular_file(path)
+    if why is not None:
+        raise InputError(f"{path}: {why}; a model file is a TOML text file")
+    try:
+        size = path.stat().st_size
+    except OSError:
+        size = 0
+    if size > MAX_MODEL_FILE_BYTES:
+        raise InputError(f"{path}: {size} bytes, more than a model file's limit of {MAX_MODEL_FILE_BYTES} bytes "
+                         "(a model file is a few kB of TOML); is it the right file?")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:

@@ -44,11 +44,13 @@ __all__ = [
     "sine",
     "export_matlab_struct",
     "MAX_SAMPLES",
+    "check_samples",
 ]
 
-#: Largest signal any generator builds (2**27 samples = 1 GiB of float64); beyond this a typo in
-#: an option is far more likely than a real need, and the user gets a message, not a MemoryError.
-MAX_SAMPLES = 2**27
+#: Largest signal any generator builds or any simulation runs (5 million samples: 83 min at 1 kHz, 40 MB
+#: per float64 column); beyond this a typo in an option or a model's sample rate is far more likely than a real
+#: need, and the user gets a message, not a MemoryError (one limit for every command, issue 26).
+MAX_SAMPLES = 5_000_000
 
 _WHOLE_TOL = 1e-9  # tolerance, in samples (relative for long durations), of "whole number"
 
@@ -188,6 +190,14 @@ def _count(n: int) -> str:
     """A sample count for a message: exact up to 10**15, else as d.dde+N (any size of int)."""
     digits = str(int(n))
     return digits if len(digits) <= 15 else f"{digits[0]}.{digits[1:3]}e+{len(digits) - 1}"
+
+
+def check_samples(n: float, what: str, parameter=None) -> None:
+    """Refuse a run of more than MAX_SAMPLES samples before anything is allocated: ``what`` says what would have
+    that many (e.g. "the step test, 1 s at 1e+08 Hz"), ``parameter`` names what sized it."""
+    if not math.isfinite(n) or n > MAX_SAMPLES:
+        raise InputError(f"{what} would have {_count(int(n)) if math.isfinite(n) else 'infinitely many'} samples, more "
+                         f"than the limit of {MAX_SAMPLES}", parameter=parameter)
 
 
 def _check_size(n: int, hint: str, parameter: tuple[str, ...]) -> None:

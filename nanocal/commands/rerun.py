@@ -52,7 +52,19 @@ _DEFAULT_RECORD_COMMANDS = ("chirp-test", "prbs-test")
 # ---- reading and checking the record --------------------------------------------------------------
 
 
+#: the largest run.json read [bytes] (a report's is some kB; its results, a few MB at most)
+MAX_RUN_JSON_BYTES = 64 << 20
+
+
 def _load_run_json(run_json: Path) -> dict[str, Any]:
+    from nanocal.fileio import not_a_regular_file
+
+    why = not_a_regular_file(run_json)
+    if why is not None and not run_json.is_dir():
+        raise InputError(f"{run_json}: {why}; give the run.json inside a report folder")
+    if run_json.is_file() and run_json.stat().st_size > MAX_RUN_JSON_BYTES:
+        raise InputError(f"{run_json}: {run_json.stat().st_size} bytes, more than a run record's limit of "
+                         f"{MAX_RUN_JSON_BYTES} bytes; is it the right file?")
     try:
         text = run_json.read_text(encoding="utf-8")
     except FileNotFoundError:

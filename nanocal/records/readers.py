@@ -30,6 +30,11 @@ __all__ = ["MAX_GZIP_TEXT_BYTES", "SEPARATORS", "DECIMALS", "CsvDialect", "SIGNA
 
 
 def _stat_file(path: Path, source: str) -> None:
+    from nanocal.fileio import not_a_regular_file
+
+    why = not_a_regular_file(path)
+    if why is not None and not path.is_dir():
+        raise _fail(source, f"{why}; a record is a file (.csv, .csv.gz, .parquet or .mat)")
     try:
         st = path.stat()
     except FileNotFoundError:

@@ -218,6 +218,9 @@ def simulate_closed_loop(
     ideal: no amplifier noise, no DAC or encoder quantisation.
     cross_coupling: (y [m], scale): a second axis held at y adds scale * eq. 7.5 to the x force.
     """
+    from nanocal.signals import check_samples
+
+    check_samples(refs.position_m.size, f"the closed-loop run at {plant_model.rig.sample_rate_Hz:g} Hz", "model")
     cm = plant_model if controller_model is None else controller_model
     ctrl = cm.controller if controller is None else controller
     c = controller_vector(cm, ctrl, law)
@@ -274,8 +277,12 @@ def _zn_plant(model: StageModel) -> StageModel:
 
 
 def _oscillation(model: StageModel, K: float, seconds: float = 3.0):
+    from nanocal.signals import check_samples
+
     plant = _zn_plant(model)
     fs = model.rig.sample_rate_Hz
+    check_samples(seconds * fs, f"the Ziegler-Nichols search ({seconds:g} s at the rig's sample_rate_Hz = {fs:g} Hz)",
+                  "model")
     n = int(seconds * fs)
     X = np.full(n, 1e-6)
     refs = References(np.arange(n) / fs, X, np.zeros(n), np.zeros(n))

@@ -351,7 +351,10 @@ def propagate(
 
     Returns (states at the sample times, shape (N, n_state); force at each sample [N]).
     """
+    from nanocal.signals import check_samples
+
     u = np.ascontiguousarray(u_V, dtype=float)
+    check_samples(u.size, "the simulation", "voltage_V")
     nd, frac = split_delay(plant, Ts)
     if nd:
         u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)

@@ -81,3 +81,76 @@ def test_the_sub_step_limit_is_the_simulator_s_and_names_the_model():
     with pytest.raises(nanocal.InputError, match=f"more than the simulator's {MAX_SUBSTEPS_PER_SAMPLE}") as exc:
         nanocal.simulate(m, np.full(100, 0.01))
     assert exc.value.parameter == "model"
+
+
+@pytest.mark.parametrize("rate", ["1e8", "1e9"])
+@pytest.mark.parametrize("args", [["tune-pid", "--model", "fs.toml", "--no-report"],
+                                  ["step", "--model", "fs.toml", "--target", "1e-4", "--no-report"]],
+                         ids=["tune-pid", "step"])
+def test_a_sample_rate_that_would_size_a_huge_run_is_refused_not_allocated(tmp_path, rate, args):
+    """`rig.sample_rate_Hz = 1e9` in a model file: `nanocal tune-pid --model fs.toml` grew to 22 GB and was
+    killed; at 1e8 tune-pid and step gave `internal error (MemoryError)`. One sample limit for every run."""
+    from nanocal.signals import MAX_SAMPLES
+
+    _rig_with(tmp_path, "sample_rate_Hz = 1000.0", f"sample_rate_Hz = {rate}", "fs.toml")
+    p = run_cli(args, tmp_path, timeout=600)
+    assert p.returncode == 2, p.stderr
+    assert f"more than the limit of {MAX_SAMPLES}" in p.stderr and "MemoryError" not in p.stderr, p.stderr
+
+
+def _fifo(path):
+    import os
+
+    os.mkfifo(path)
+    return path
+
+
+@pytest.mark.parametrize("make, args, said", [
+    (lambda d: _fifo(d / "m.toml"), ["simulate", "--duration", "1", "--out", "o.csv", "--model", "m.toml", "--no-report"],
+     "is a named pipe (FIFO), not a regular file"),
+    (lambda d: None, ["simulate", "--duration", "1", "--out", "o.csv", "--model", "/dev/zero", "--no-report"],
+     "/dev/zero: is a device, not a regular file"),
+    (lambda d: (d / "m.toml").write_text("# padding\n" * 200_000), ["simulate", "--duration", "1", "--out", "o.csv",
+                                                                     "--model", "m.toml", "--no-report"],
+     "more than a model file's limit"),
+    (lambda d: _fifo(d / "r.csv"), ["check", "r.csv"], "r.csv: is a named pipe (FIFO)"),
+    (lambda d: _fifo(d / "r.csv"), ["identify", "r.csv", "--no-report"], "r.csv: is a named pipe (FIFO)"),
+    (lambda d: _fifo(d / "run.json"), ["rerun", "run.json"], "run.json: is a named pipe (FIFO)"),
+    (lambda d: None, ["rerun", "/dev/zero"], "/dev/zero: is a device"),
+], ids=["model-fifo", "model-dev-zero", "model-2-MB", "record-fifo-check", "record-fifo-identify", "run-json-fifo",
+        "run-json-dev-zero"])
+def test_a_file_that_is_not_a_regular_file_or_is_far_too_big_is_refused_without_reading_it(tmp_path, make, args, said):
+    """`--model /dev/zero` was read until memory ran out; a FIFO as `--model` blocked forever."""
+    make(tmp_path)
+    p = run_cli(args, tmp_path, timeout=600)  # a FIFO that is opened blocks: the timeout is the failure
+    assert p.returncode == 2, p.stderr
+    assert said in p.stderr and p.stderr.count("\n") == 1 and not (tmp_path / "o.csv").exists(), p.stderr
+
+
+def test_rerun_of_a_forged_run_json_naming_dev_zero_is_refused_not_hashed(tmp_path):
+    """A run.json whose input is /dev/zero hung `nanocal rerun` while hashing it."""
+    import json
+
+    (tmp_path / "prbs.csv").write_bytes((RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv").read_bytes())
+    p = run_cli(["identify", "prbs.csv", "--report-dir", "rep", "--json"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    meta = json.loads((tmp_path / "rep" / "run.json").read_text())
+    meta["inputs"][0]["path"] = "/dev/zero"
+    (tmp_path / "forged.json").write_text(json.dumps(meta))
+    p = run_cli(["rerun", "forged.json"], tmp_path, timeout=600)
+    assert p.returncode == 2 and "/dev/zero" in p.stderr and "is a device, not a regular file" in p.stderr, p.stderr
+
+
+def test_a_million_sample_simulation_stays_under_two_gigabytes(tmp_path):
+    """The stated memory bound: `nanocal simulate` of 10^6 samples (1000 s at 1 kHz), written to CSV, under 2 GB
+    of peak resident memory (the child's ru_maxrss; nothing here depends on the machine's speed)."""
+    import subprocess
+    import sys
+
+    code = ("import resource, sys; from nanocal.cli import main; rc = main(sys.argv[1:]); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
+    p = subprocess.run([sys.executable, "-c", code, "simulate", "--duration", "1000", "--out", "o.csv", "--no-report"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=1200)
+    assert p.returncode == 0, p.stderr
+    peak_kb = int(p.stderr.strip().splitlines()[-1])
+    assert peak_kb < 2 * 1024 * 1024, f"{peak_kb / 1024:.0f} MB"
