@@ -75,9 +75,16 @@ def load_truth(rig_file: Path | None = None, mass_kg: float | None = None, dampi
         if v is not None and (not math.isfinite(v) or v <= 0):
             raise InputError(f"{name} must be > 0, got {v:g}", parameter=name)
     if mass_kg is not None or damping_Ns_per_m is not None:
-        truth = truth.with_linear(mass_kg=mass_kg if mass_kg is not None else truth.linear.mass_kg,
-                                  damping_Ns_per_m=damping_Ns_per_m if damping_Ns_per_m is not None
-                                  else truth.linear.damping_Ns_per_m)
+        try:  # the model file's own checks (a rate the sample rate cannot resolve, ...)
+            truth = truth.with_linear(mass_kg=mass_kg if mass_kg is not None else truth.linear.mass_kg,
+                                      damping_Ns_per_m=damping_Ns_per_m if damping_Ns_per_m is not None
+                                      else truth.linear.damping_Ns_per_m)
+        except ValueError as exc:
+            given = tuple(n for n, v in (("rig_mass_kg", mass_kg), ("rig_damping_Ns_per_m", damping_Ns_per_m))
+                          if v is not None)
+            raise InputError(f"{' and '.join(given)}: the virtual rig cannot be simulated with "
+                             f"{'these values' if len(given) > 1 else 'this value'} "
+                             f"({str(exc).removeprefix('model: ')})", parameter=given) from None
     if resonance_Hz is not None:
         if resonance_Hz >= 0.45 * truth.rig.sample_rate_Hz:
             raise InputError(f"rig_resonance_Hz {resonance_Hz:g} Hz must lie below 0.45 of the sample rate "
@@ -86,7 +93,11 @@ def load_truth(rig_file: Path | None = None, mass_kg: float | None = None, dampi
         others = [e for e in truth.effects if e.name != "resonance"]
         params = dict(res[0].params) if res else {"damping_ratio": 0.02, "weight": 0.03}
         params["frequency_hz"] = float(resonance_Hz)
-        truth = truth.with_effects(others + [Effect("resonance", params)] + res[1:])
+        try:
+            truth = truth.with_effects(others + [Effect("resonance", params)] + res[1:])
+        except ValueError as exc:
+            raise InputError(f"rig_resonance_Hz: the virtual rig cannot be simulated with this value "
+                             f"({str(exc).removeprefix('model: ')})", parameter="rig_resonance_Hz") from None
     return truth
 
 

@@ -393,6 +393,13 @@ class VirtualRig:
         for name, u, s in (("prbs", pr.signal, seed + 1), ("chirp", ch.signal, seed + 2),
                            ("wide", wide_range_input(fs, seed + 3), seed + 4)):
             r = simulate_open_loop(self.truth, u, seed=s)
+            peak = float(np.max(np.abs(r.position_m)))
+            if peak > records.POSITION_LIMIT_M:  # a virtual rig far from the stage: say so, not "convert the file"
+                raise InputError(
+                    f"the virtual stage set by rig, rig_mass_kg, rig_damping_Ns_per_m and rig_resonance_Hz moves "
+                    f"{peak * 1e3:.3g} mm in the calibration's {name} experiment, beyond the ±{records.POSITION_LIMIT_M * 1e3:g} "
+                    "mm a record may hold: its values are too far from the stage the calibration's excitation is made for",
+                    parameter=("rig", "rig_mass_kg", "rig_damping_Ns_per_m", "rig_resonance_Hz"))
             cols = {"time_s": r.time_s, "voltage_V": r.voltage_V, "position_m": r.position_m}
             out[name] = records.record_from_arrays(cols, kind="open", source=f"data/{name}.csv")
         out["wide"] = [out["wide"]]

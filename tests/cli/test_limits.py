@@ -154,3 +154,20 @@ def test_a_million_sample_simulation_stays_under_two_gigabytes(tmp_path):
     assert p.returncode == 0, p.stderr
     peak_kb = int(p.stderr.strip().splitlines()[-1])
     assert peak_kb < 2 * 1024 * 1024, f"{peak_kb / 1024:.0f} MB"
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--rig-mass", "1e-300"], "error: --rig-mass: the virtual rig cannot be simulated with this value"),
+    (["--rig-mass", "1e-12"], "error: --rig-mass: the virtual rig cannot be simulated with this value"),
+    (["--rig-mass", "1e-6"], "error: --rig-mass: the virtual rig cannot be simulated with this value"),
+    (["--rig-damping", "1e9"], "error: --rig-damping: the virtual rig cannot be simulated with this value"),
+    (["--rig-mass", "1e-3"], "error: the virtual stage set by --rig, --rig-mass, --rig-damping and --rig-resonance moves"),
+], ids=["mass-1e-300", "mass-1e-12", "mass-1e-6", "damping-1e9", "mass-1e-3"])
+def test_calibrate_s_single_value_overrides_go_through_the_model_file_s_checks(tmp_path, args, said):
+    """`nanocal calibrate --rig-mass 1e-300` (also 1e-12, 1e-6) and `--rig-damping 1e9` gave `internal error
+    (ValueError)`; `--rig-mass 1e-3` blamed data/wide.csv, a file that does not exist, and suggested --generic."""
+    p = run_cli(["calibrate", *args, "--no-report"], tmp_path, timeout=600)
+    assert p.returncode == 2, p.stderr
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith(said) and "internal error" not in line and "--generic" not in line, line
+    assert "data/wide.csv" not in line
