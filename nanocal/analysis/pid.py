@@ -116,8 +116,22 @@ def tune_pid(model: StageModel, rule: str = "no-overshoot", *, ultimate_gain_V_p
         searched = model
     else:
         ku, tu = float(ultimate_gain), float(ultimate_period_s)
+        fs = model.rig.sample_rate_Hz
+        if tu < 2.0 / fs:  # an oscillation shorter than two samples cannot be seen at the rig's rate (Nyquist)
+            raise InputError(f"ultimate_period_s = {tu:g} s is shorter than two samples at the rig's {fs:g} Hz "
+                             f"({2.0 / fs:g} s): no loop sampled at that rate oscillates that fast",
+                             parameter="ultimate_period_s")
     kp, ki, kd = zn_gains(ku, tu, rule)
-    return PidResult(model=model.with_controller(kp=kp, ki=ki, kd=kd), rule=rule, ultimate_gain=ku,
+    if not all(math.isfinite(g) for g in (kp, ki, kd)):
+        raise InputError(f"ultimate_gain and ultimate_period_s give gains that are not finite (kp {kp:g}, ki {ki:g}, "
+                         f"kd {kd:g} in Table 4.2 units): a model with them could not be read back",
+                         parameter=("ultimate_gain", "ultimate_period_s"))
+    try:
+        tuned = model.with_controller(kp=kp, ki=ki, kd=kd)
+    except ValueError as exc:  # the model file's own checks: never a model nanocal refuses to read
+        raise InputError(f"ultimate_gain and ultimate_period_s: the tuned controller is refused by the model "
+                         f"file's checks ({exc})", parameter=("ultimate_gain", "ultimate_period_s")) from None
+    return PidResult(model=tuned, rule=rule, ultimate_gain=ku,
                      ultimate_period_s=tu, kp=kp, ki=ki, kd=kd, gain_unit_V_per_m=unit, margin_check=check,
                      _searched_model=searched)
 

@@ -171,3 +171,16 @@ def test_calibrate_s_single_value_overrides_go_through_the_model_file_s_checks(t
     line = p.stderr.strip().splitlines()[-1]
     assert line.startswith(said) and "internal error" not in line and "--generic" not in line, line
     assert "data/wide.csv" not in line
+
+
+@pytest.mark.parametrize("gain, period, said", [
+    ("1e300", "1e300", "error: --ultimate-gain and --ultimate-period give gains that are not finite"),
+    ("80", "1e-9", "error: --ultimate-period = 1e-09 s is shorter than two samples at the rig's 1000 Hz"),
+])
+def test_tune_pid_never_writes_a_model_nanocal_refuses_to_read(tmp_path, gain, period, said):
+    """`tune-pid --ultimate-gain 1e300 --ultimate-period 1e300 --out t.toml` wrote kd = inf (exit 0) and `step
+    --model t.toml` refused it; a Tu of 1e-9 s gave ki = 1.75e11 and a step with 857 % error."""
+    p = run_cli(["tune-pid", "--ultimate-gain", gain, "--ultimate-period", period, "--out", "t.toml", "--no-report"],
+                tmp_path)
+    assert p.returncode == 2 and p.stderr.strip().startswith(said), p.stderr
+    assert not (tmp_path / "t.toml").exists()
