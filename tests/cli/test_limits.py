@@ -184,3 +184,44 @@ def test_tune_pid_never_writes_a_model_nanocal_refuses_to_read(tmp_path, gain, p
                 tmp_path)
     assert p.returncode == 2 and p.stderr.strip().startswith(said), p.stderr
     assert not (tmp_path / "t.toml").exists()
+
+
+def test_prbs_test_of_a_record_of_another_order_is_refused_with_the_order_it_has(tmp_path):
+    """`prbs-test --measured` of a record whose PRBS order differs from `--order` exited 0 with a "resonance"
+    of damping ratio 12 571 241 and missed the real 41.7 Hz mode."""
+    p = run_cli(["prbs-test", "--order", "8", "--periods", "3", "--out", "p8.csv", "--no-report"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    p = run_cli(["prbs-test", "--measured", "p8.csv", "--order", "10", "--no-report"], tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert "repeats every 510 samples, the period of a PRBS of order 8" in p.stderr and "pass --order 8" in p.stderr
+    import json
+
+    p = run_cli(["prbs-test", "--measured", "p8.csv", "--order", "8", "--no-report", "--json"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    modes = json.loads(p.stdout)["resonances_hz"]
+    assert any(abs(f - 41.7) < 1.5 for f in modes), modes
+
+
+def test_no_resonance_is_reported_with_a_damping_ratio_a_mode_cannot_have(monkeypatch):
+    """A local fit that gives a damping ratio of 12 571 241 (the issue's) or any >= 1 is no resonance:
+    detect_resonances drops it and keeps the real one."""
+    import numpy as np
+
+    from nanocal.analysis.frequency import FRF, Estimate, Resonance, detect_resonances
+    from nanocal.analysis.frequency import estimates as E
+
+    f = np.linspace(1, 200, 400)
+    s_ = 2j * np.pi * f
+    w = 2 * np.pi * 41.7
+    h = w * w / (s_ * s_ + 2 * 0.03 * w * s_ + w * w)
+    est = Estimate(FRF(f, h, np.ones_like(f)), np.ones_like(f, dtype=bool), "test", float(f[1] - f[0]), 8)
+    real = E.find_resonances(est.frf)
+    assert real, "the test's FRF has its 41.7 Hz mode"
+    i = int(np.argmin(np.abs(f - 31.57)))
+    bogus = Resonance(31.57, float(abs(h[i])) * 1.5, 12_571_241.0, float(f[i]))
+    monkeypatch.setattr(E, "find_resonances", lambda *a, **k: [bogus] + list(real))
+    mag = np.abs(h).copy()
+    mag[i] = 10 * mag.max()  # make the bogus one a local maximum, as it was in the record
+    est = Estimate(FRF(f, h * (mag / np.abs(h)), np.ones_like(f)), est.usable, "test", est.resolution_Hz, 8)
+    found = detect_resonances(est)
+    assert [round(r.frequency_Hz) for r in found] == [round(real[0].frequency_Hz)], found

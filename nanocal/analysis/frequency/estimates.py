@@ -312,6 +312,8 @@ def detect_resonances(est: Estimate, *, min_prominence_db: float = MIN_PROMINENC
             continue
         if not (np.isfinite(r.frequency_Hz) and np.isfinite(r.damping_ratio)):
             continue
+        if not 0.0 < r.damping_ratio < 1.0:  # an overdamped "mode" (or a fit gone astray) is no resonance
+            continue
         if out and abs(r.peak_frequency_Hz - out[-1].peak_frequency_Hz) <= 2 * (f[1] - f[0]):
             if r.peak_gain > out[-1].peak_gain:
                 out[-1] = r

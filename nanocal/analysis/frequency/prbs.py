@@ -74,6 +74,32 @@ class PrbsResult:
                            self.resonances, self.overlays)]
 
 
+def repeating_order(u, n_bit: int, orders=range(2, 21)) -> int | None:
+    """The order whose PRBS period ((2^order - 1) bits of n_bit samples) the input repeats with, sample for sample,
+    over at least two periods; None when no order's does (a record shorter than two periods of every order, or
+    an input that is not a periodic PRBS)."""
+    u = np.asarray(u, dtype=float)
+    scale = float(np.max(np.abs(u))) or 1.0
+    for n in orders:
+        p = (2 ** n - 1) * n_bit
+        if 2 * p > u.size:
+            break
+        if np.max(np.abs(u[p:] - u[:-p])) <= 1e-9 * scale:
+            return n
+    return None
+
+
+def _check_period(source: str, u, n_bit: int, order: int, bit_period_s: float) -> None:
+    """Refuse a record whose input repeats with another PRBS order's period than ``order`` (its FRF at the
+    wrong period is leakage, and the "resonances" in it are not the stage's)."""
+    found = repeating_order(u, n_bit)
+    if found is not None and found != order:
+        p = (2 ** found - 1) * n_bit
+        raise InputError(f"{source}: its voltage_V repeats every {p} samples, the period of a PRBS of order {found} "
+                         f"at bit_period_s = {bit_period_s:g} s, not of order {order}; pass order {found}",
+                         parameter="order")
+
+
 def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V: float | None = None,
                  generic: bool = False) -> PrbsResult:
     """FRF and resonances of an open-loop PRBS record (section 6.3) of the given order and bit period.
@@ -91,6 +117,8 @@ def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V:
     u, x = record.voltage_V, record.position_m
     amp = float(amplitude_V) if amplitude_V is not None else half_range(u)
     n_bit, whole = prbs_samples_per_bit(bit_period_s, fs)
+    if whole:
+        _check_period(record.source, u, n_bit, order, bit_period_s)
     n_period = (2 ** order - 1) * n_bit if whole else 0
     checks = record_checks(record, model.rig.encoder_max_speed_m_per_s, generic)
     est = None
