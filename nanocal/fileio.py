@@ -146,8 +146,9 @@ def _open_temp(folder: Path, name: str) -> tuple[int, Path]:
 
     Opened with mode 0o666 so that the published file gets the usual umask permissions.
     """
-    for _ in range(100):
-        tmp = folder / f".{name}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
+    short = os.fsencode(name)[:120].decode("utf-8", "ignore") if len(os.fsencode(name)) > 120 else name
+    for _ in range(100):  # (a long name is cut: the temporary name stays within the file system's 255 bytes)
+        tmp = folder / f".{short}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
         except FileExistsError:

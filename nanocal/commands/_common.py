@@ -326,10 +326,28 @@ def place_before(d: dict, before: str, /, **items) -> dict:
     return place(d, keys[i - 1] if i else None, **items)
 
 
+#: the longest file name (one path component) the file systems nanocal writes to allow [bytes]
+MAX_NAME_BYTES = 255
+
+
+def check_new_file(out, option: str = "--out") -> None:
+    """A file to write (any kind): a name the file system can hold, and not there yet (nanocal never overwrites)."""
+    import os
+
+    if out is None:
+        return
+    out = Path(out)
+    n = len(os.fsencode(out.name))
+    if n > MAX_NAME_BYTES:
+        raise InputError(f"{option}: the file name is {n} bytes long, more than the {MAX_NAME_BYTES} a file name may "
+                         f"have; choose a shorter one")
+    if out.exists():
+        raise InputError(f"{option} {out}: already exists; nanocal never overwrites files — choose another name")
+
+
 def check_out_path(out: Path, option: str = "--out") -> None:
-    """A record to write: .csv or .parquet, and not there yet (nanocal never overwrites)."""
+    """A record to write: .csv or .parquet, a name the file system can hold, and not there yet."""
     out = Path(out)
     if out.suffix.lower() not in (".csv", ".parquet"):
         raise InputError(f"{option} {out}: unknown extension {out.suffix!r}; use .csv or .parquet")
-    if out.exists():
-        raise InputError(f"{option} {out}: already exists; nanocal never overwrites files — choose another name")
+    check_new_file(out, option)

@@ -174,8 +174,9 @@ def _prepare(data_dir, rig_file, rig_mass, rig_damping, rig_resonance, out, read
     from nanocal.workflows.calibrate import load_truth, theory_model
     from nanocal.workflows.rig import VirtualRig, scan_record_folder
 
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    from nanocal.commands._common import check_new_file
+
+    check_new_file(out)
     if data_dir is not None:
         if rig_file is not None or rig_mass is not None or rig_damping is not None or rig_resonance is not None:
             raise InputError("--rig and --rig-* describe the virtual rig; they do not go with --data")

@@ -30,8 +30,9 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
 
     intersample = str(getattr(intersample, "value", intersample))
     dg.check_options(intersample=intersample, max_effects=max_effects)
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    from nanocal.commands._common import check_new_file
+
+    check_new_file(out)
     model, inputs = model_input(model_file)
     if not files:
         raise InputError("give at least one measured record (time_s, voltage_V, position_m)")

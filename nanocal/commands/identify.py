@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from nanocal.commands._common import command, model_input, place, place_before, read_records, reading_report
-from nanocal.errors import InputError
 from nanocal.progress import Progress, notify
 
 __all__ = ["report_sections", "run", "with_model_file"]
@@ -52,8 +51,9 @@ def run(
     from nanocal.report.run import Run
 
     intersample = check_intersample(str(getattr(intersample, "value", intersample)))
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    from nanocal.commands._common import check_new_file
+
+    check_new_file(out)
     notify(progress, "identify: reading the records", 0.0)
     files = [Path(working)] + ([Path(validation)] if validation is not None else [])
     model, model_inputs = model_input(model_file)

@@ -54,8 +54,9 @@ def report_sections(run, result) -> None:
 def _check(files, simulate: bool, out: Path | None, rise: float, targets) -> None:
     if simulate == bool(files):
         raise InputError("give step-test record FILES or --simulate (not both, not neither)")
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    from nanocal.commands._common import check_new_file
+
+    check_new_file(out)
     if not np.isfinite(rise) or rise <= 0:
         raise InputError(f"--rise must be > 0 s, got {rise:g}")
     if targets is not None and (not targets or any(not np.isfinite(v) or v == 0 or abs(v) > 0.01 for v in targets)):

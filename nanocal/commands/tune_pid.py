@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from nanocal.commands._common import command, model_input
-from nanocal.errors import InputError
 
 __all__ = ["report_sections", "run"]
 
@@ -32,8 +31,9 @@ def run(*, rule: str, ultimate_gain_V_per_m: float | None, ultimate_period: floa
     from nanocal.analysis.pid import check_options, tune_pid
     from nanocal.report.run import Run
 
-    if out is not None and Path(out).exists():
-        raise InputError(f"--out {out}: already exists; nanocal never overwrites files — choose another name")
+    from nanocal.commands._common import check_new_file
+
+    check_new_file(out)
     model, inputs = model_input(model_file)
     # refused before the report folder exists
     check_options(rule, None, ultimate_period, ultimate_gain_V_per_m=ultimate_gain_V_per_m)

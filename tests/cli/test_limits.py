@@ -225,3 +225,19 @@ def test_no_resonance_is_reported_with_a_damping_ratio_a_mode_cannot_have(monkey
     est = Estimate(FRF(f, h * (mag / np.abs(h)), np.ones_like(f)), est.usable, "test", est.resolution_Hz, 8)
     found = detect_resonances(est)
     assert [round(r.frequency_Hz) for r in found] == [round(real[0].frequency_Hz)], found
+
+
+@pytest.mark.parametrize("args", [["simulate", "--duration", "1", "--no-report", "--out"],
+                                  ["identify", "prbs.csv", "--no-report", "--out"]], ids=["simulate", "identify"])
+def test_out_names_the_file_system_can_hold_are_written_and_longer_ones_refused(tmp_path, args):
+    """`--out` names of 256+ bytes gave `internal error (OSError: [Errno 36])`; a legal 255-byte name was refused
+    because the temporary name was longer."""
+    (tmp_path / "prbs.csv").write_bytes((RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv").read_bytes())
+    ext = ".csv" if args[0] == "simulate" else ".toml"
+    ok, long = "a" * (255 - len(ext)) + ext, "b" * (256 - len(ext)) + ext
+    p = run_cli([*args, ok], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / ok).is_file() and not [f for f in tmp_path.iterdir() if f.name.endswith(".tmp")]
+    p = run_cli([*args, long], tmp_path)
+    assert p.returncode == 2 and "the file name is 256 bytes long, more than the 255" in p.stderr, p.stderr
+    assert "internal error" not in p.stderr
