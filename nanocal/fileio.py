@@ -140,15 +140,22 @@ def remove_stale(folder: str | Path) -> list[str]:
     return removed
 
 
+def temp_name(name: str) -> str:
+    """A hidden temporary name for a file to be published as ``name``: ``.<name>.<random>.<owner>.tmp``, a long
+    ``name`` cut to its first 120 bytes so that the temporary name stays within a file system's 255."""
+    raw = os.fsencode(name)
+    short = raw[:120].decode("utf-8", "ignore") if len(raw) > 120 else name
+    return f".{short}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
+
+
 def _open_temp(folder: Path, name: str) -> tuple[int, Path]:
     """Create a new, empty temporary file ``.<name>.<random>.<owner>.tmp`` in ``folder`` (owner:
     ``owner_tag()``, so that a later run can tell a dead process's leftover from a live run's file).
 
     Opened with mode 0o666 so that the published file gets the usual umask permissions.
     """
-    short = os.fsencode(name)[:120].decode("utf-8", "ignore") if len(os.fsencode(name)) > 120 else name
-    for _ in range(100):  # (a long name is cut: the temporary name stays within the file system's 255 bytes)
-        tmp = folder / f".{short}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
+    for _ in range(100):
+        tmp = folder / temp_name(name)
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
         except FileExistsError:

@@ -26,9 +26,8 @@ def main(argv: list[str] | None = None) -> int:
 
     NANOCAL_DEBUG=1 re-raises unexpected exceptions with their traceback.
     """
-    import os
 
-    from nanocal.report.run import install_signal_handlers, received_signal
+    from nanocal.report.run import install_signal_handlers
 
     install_signal_handlers()  # SIGTERM/SIGHUP unwind like Ctrl-C: partial reports get INCOMPLETE
     _displayable_streams()
@@ -52,16 +51,59 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, abort):
         print(_interrupted(), file=sys.stderr)
         code = 130
+    except OSError as exc:  # the file system refused a write: say which and why, in one line
+        said = _file_system_error(exc)
+        if said is None:
+            return _internal_error(exc, argv)
+        print(f"error: {said}", file=sys.stderr)
+        code = said_code(exc)
     except Exception as exc:  # a bug: say so in one line, never a traceback
-        if received_signal() is not None:  # the signal surfaced as another exception
-            print(_interrupted(), file=sys.stderr)
-            return _exit(130, argv)
-        if os.environ.get("NANOCAL_DEBUG"):
-            raise
-        print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with NANOCAL_DEBUG=1 for the traceback"
-              .replace("\n", " "), file=sys.stderr)
-        code = 1
+        return _internal_error(exc, argv)
     return _exit(code, argv)
+
+
+def _internal_error(exc: BaseException, argv) -> int:
+    import os
+
+    from nanocal.report.run import received_signal
+
+    if received_signal() is not None:  # the signal surfaced as another exception
+        print(_interrupted(), file=sys.stderr)
+        return _exit(130, argv)
+    if os.environ.get("NANOCAL_DEBUG"):
+        raise exc
+    print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with NANOCAL_DEBUG=1 for the traceback"
+          .replace("\n", " "), file=sys.stderr)
+    return _exit(1, argv)
+
+
+#: errors of the file system that are the place's, not nanocal's: (errno names, exit code, what to say)
+_FILE_SYSTEM_ERRORS = (
+    (("ENOSPC", "EDQUOT"), 1, "no space left on the device"),
+    (("EROFS",), 2, "the file system is read-only"),
+    (("EACCES", "EPERM"), 2, "permission denied"),
+)
+
+
+def _file_system_error(exc: OSError) -> str | None:
+    """The one line for a write the file system refused (full, read-only, not permitted), or None."""
+    import errno
+
+    for names, _, what in _FILE_SYSTEM_ERRORS:
+        if exc.errno in {getattr(errno, n) for n in names if hasattr(errno, n)}:
+            where = f" ({exc.filename})" if exc.filename else ""
+            return f"{what}{where}: the run stopped and published nothing (no --out file, no report)"
+    return None
+
+
+def said_code(exc: OSError) -> int:
+    """The exit code of a file-system error: 1 for a full disk (the run failed), 2 for a place it may not write."""
+    import errno
+
+    for names, code, _ in _FILE_SYSTEM_ERRORS:
+        if exc.errno in {getattr(errno, n) for n in names if hasattr(errno, n)}:
+            return code
+    return 1
 
 
 #: what the first run after an install says when it builds the compiled kernels (measured: benchmarks and README)
@@ -136,4 +178,4 @@ def _exit(code: int, argv) -> int:
     return code
 
 
-__all__ = ["main", "COMPILE_NOTICE"]
+__all__ = ["main", "COMPILE_NOTICE", "said_code"]

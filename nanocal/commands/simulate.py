@@ -66,7 +66,6 @@ def run(
     dwell: float = 1.0, ideal: bool = False, intersample: str = "zoh", model_file: Path | None = None, seed: int = 0,
     report_dir: Path | None = None, argv: list[str] = ("nanocal", "simulate"), progress=None, no_report: bool = False,
 ) -> dict:
-    from nanocal import records
     from nanocal.report.run import Run
     from nanocal.workflows.rig import check_command_range, open_loop
 
@@ -107,7 +106,8 @@ def run(
             "ideal": ideal,
         }
         r.results = results
-        records.write_record(out, ol.record)
-        r.add_output(out, "simulated open-loop record")
+        from nanocal.commands._excitation import write_sim_record
+
+        write_sim_record(r, out, ol.record, "simulated open-loop record")  # published when the run completes
         r.finish()
     return dict(results, report=r.report, warnings=list(r.warnings))

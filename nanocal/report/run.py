@@ -462,10 +462,10 @@ class Run:
         under its name before the run is complete: returns the hidden temporary name to write it to
         (``.<name>.<random>.<owner>.tmp``, removed by a later run if this process is killed). finish()
         publishes it under ``path`` (never replacing a file); a run that does not finish removes it."""
-        import secrets
+        from nanocal.fileio import temp_name
 
         path = Path(path)
-        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.{owner_tag()}.tmp"
+        tmp = path.parent / temp_name(path.name)
         self.outputs.append({"path": path, "description": description, "staged": tmp})
         return tmp
 

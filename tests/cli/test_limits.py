@@ -241,3 +241,29 @@ def test_out_names_the_file_system_can_hold_are_written_and_longer_ones_refused(
     p = run_cli([*args, long], tmp_path)
     assert p.returncode == 2 and "the file name is 256 bytes long, more than the 255" in p.stderr, p.stderr
     assert "internal error" not in p.stderr
+
+
+def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp_path, monkeypatch, capsys):
+    """`simulate --out o.csv --report-dir <full disk>/rep` gave `internal error (OSError: [Errno 28])`, exit 1,
+    and still published o.csv. The disk fills while the report is written (report.html)."""
+    import errno
+
+    import nanocal.report.run as run_mod
+    from nanocal.cli import main
+
+    real = run_mod.atomic_write_text
+
+    def full(path, *args, **kwargs):
+        if str(path).endswith("report.html"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(run_mod, "atomic_write_text", full)
+    monkeypatch.chdir(tmp_path)
+    rc = main(["simulate", "--duration", "1", "--out", "o.csv", "--report-dir", "rep"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1, err
+    assert err.startswith("error: no space left on the device (") and "published nothing" in err and "\n" not in err
+    assert "internal error" not in err
+    assert not (tmp_path / "o.csv").exists() and not (tmp_path / "rep").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.csv")]  # no staged record left
