@@ -712,7 +712,7 @@ def sine(
     Parameters
     ----------
     frequency_Hz : float
-        f (Hz), 0 <= f <= fs/2.
+        f (Hz), 0 < f < fs/2.
     amplitude : float
         Peak (signal unit), > 0.
     duration_s : float
@@ -728,7 +728,7 @@ def sine(
         ``time_s``, ``signal`` of shape (N,).
     """
     fs = _fs(fs_Hz)
-    f = _non_negative(frequency_Hz, "frequency_Hz", "Hz")
+    f = _positive(frequency_Hz, "frequency_Hz", "Hz")  # (0 Hz would be an all-zero command, or a constant)
     _below_nyquist(f, fs, "frequency_Hz", strict=True)  # a sine at Nyquist samples as zeros
     amp = _positive(amplitude, "amplitude", "")
     duration = _positive(duration_s, "duration_s", "s")

@@ -216,7 +216,7 @@ def test_chirp_and_prbs_tests_on_records_are_the_commands(tmp_path):
     assert api["resonances_hz"] and [f.name for f in pr.figures()] == ["time_response", "frf"]
     with pytest.raises(nanocal.InputError, match="closed-loop record"):
         nanocal.prbs_test(nanocal.read_record(tmp_path / "closed.csv"))
-    with pytest.raises(nanocal.InputError, match="^f1_Hz = 900 Hz is above the Nyquist"):
+    with pytest.raises(nanocal.InputError, match="^f1_Hz = 900 Hz is not below the Nyquist"):
         nanocal.chirp_test(nanocal.read_record(tmp_path / "open.csv"), f0_Hz=1.0, f1_Hz=900.0)
 
 

@@ -227,8 +227,13 @@ def _floats(text: str | None, option: str, what: str = "numbers") -> list[float]
 
     if text is None:
         return None
+    items = text.split(",")
+    if text.strip().endswith(","):
+        items = items[:-1]  # one trailing comma is harmless
+    if any(not s.strip() for s in items):
+        raise InputError(f"{option} has an empty item in {text!r}: give {what} separated by single commas")
     try:
-        values = [float(s) for s in text.split(",") if s.strip()]
+        values = [float(s) for s in items]
     except ValueError:
         raise InputError(f"{option} must be {what} separated by commas, got {text!r}") from None
     if not values or not all(math.isfinite(v) for v in values):

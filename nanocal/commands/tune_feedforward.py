@@ -51,9 +51,13 @@ def report_sections(run, result) -> None:
                    ["peak 445 N", rng["peak"]["positive"] * 1e3, rng["peak"]["negative"] * 1e3]])
 
 
-def _check(files, simulate: bool, out: Path | None, rise: float, targets) -> None:
+def _check(files, simulate: bool, out: Path | None, rise: float, targets, rig_file=None) -> None:
     if simulate == bool(files):
         raise InputError("give step-test record FILES or --simulate (not both, not neither)")
+    ignored = [flag for flag, v in (("--rig", rig_file), ("--targets", targets)) if files and v is not None]
+    if ignored:  # silently ignored they would look as if they had been applied
+        raise InputError(f"{' and '.join(ignored)}: {'they apply' if len(ignored) > 1 else 'it applies'} to the "
+                         "simulated steps (--simulate) only; with record FILES the steps are the records'")
     from nanocal.commands._common import check_new_file
 
     check_new_file(out)
@@ -82,7 +86,7 @@ def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, t
     from nanocal.workflows.rig import VirtualRig, check_duration
 
     files = list(files or [])
-    _check(files, simulate, out, rise, targets)
+    _check(files, simulate, out, rise, targets, rig_file)
     if simulate:
         refuse_reading_options(reading, mat_columns, "--simulate simulates the steps")
     model, inputs = model_input(model_file)

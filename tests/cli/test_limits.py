@@ -267,3 +267,27 @@ def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp
     assert "internal error" not in err
     assert not (tmp_path / "o.csv").exists() and not (tmp_path / "rep").exists()
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.csv")]  # no staged record left
+
+
+@pytest.mark.parametrize("args, said", [
+    (["simulate", "--signal", "sine", "--frequency", "0", "--out", "z.csv", "--no-report"],
+     "error: --frequency must be > 0 Hz, got 0"),
+    (["simulate", "--signal", "step", "--levels", "1,,2", "--out", "z.csv", "--no-report"],
+     "error: --levels has an empty item in '1,,2'"),
+    (["chirp-test", "--f1", "500", "--out", "z.csv", "--no-report"],
+     "error: --f1 = 500 Hz is not below the Nyquist frequency 500 Hz"),
+    (["tune-feedforward", "STEPS", "--rig", "RIG", "--no-report"],
+     "error: --rig: it applies to the simulated steps (--simulate) only"),
+    (["tune-feedforward", "STEPS", "--targets", "1e-4", "--no-report"],
+     "error: --targets: it applies to the simulated steps (--simulate) only"),
+], ids=["sine-0-Hz", "levels-empty-item", "chirp-at-nyquist", "ff-records-with-rig", "ff-records-with-targets"])
+def test_what_a_run_would_silently_ignore_or_make_of_nothing_is_refused(tmp_path, args, said):
+    """Accepted silently before: an all-zero sine at 0 Hz, `--levels 1,,2` read as 1,2, a chirp up to the Nyquist
+    frequency, and tune-feedforward's --rig and --targets, which a run on record files ignores."""
+    steps = sorted(str(p) for p in (RESOURCES.parents[1] / "data" / "example-rig" / "steps").glob("*.csv"))
+    argv = []
+    for a in args:
+        argv += steps if a == "STEPS" else [str(RESOURCES / "virtual_rig.toml")] if a == "RIG" else [a]
+    p = run_cli(argv, tmp_path)
+    assert p.returncode == 2 and p.stderr.strip().startswith(said), p.stderr
+    assert not (tmp_path / "z.csv").exists()

@@ -80,11 +80,12 @@ def chirp_sweep(f0_Hz: float, f1_Hz: float, rate_Hz_per_s: float, direction: str
 
 
 def check_nyquist(fs: float, frequencies_Hz: dict[str, float]) -> None:
-    """InputError naming the first parameter whose frequency is above fs/2."""
+    """InputError naming the first parameter whose frequency is not below fs/2 (a sine at the Nyquist
+    frequency is sampled at its zeros, or as a square wave: no response can be estimated there)."""
     nyq = fs / 2.0
     for name, f in frequencies_Hz.items():
-        if f > nyq:
-            raise InputError(f"{name} = {f:g} Hz is above the Nyquist frequency {nyq:g} Hz (sampling at {fs:g} Hz)",
+        if f >= nyq:
+            raise InputError(f"{name} = {f:g} Hz is not below the Nyquist frequency {nyq:g} Hz (sampling at {fs:g} Hz)",
                              parameter=name)
 
 
