@@ -608,8 +608,9 @@ def test_property_chirp(f0, f1, rate, amplitude, fs, direction):
 
 
 @settings(max_examples=60, deadline=None)
-@given(f=st.floats(0.0, 499.0), amplitude=st.floats(1e-9, 10.0), n=st.integers(1, 3000), phase=st.floats(-7.0, 7.0))
+@given(f=st.floats(1e-6, 499.0), amplitude=st.floats(1e-9, 10.0), n=st.integers(1, 3000), phase=st.floats(-7.0, 7.0))
 def test_property_sine(f, amplitude, n, phase):
+    """(0 Hz is refused: an all-zero or constant command, issue 26 item 12; see tests/cli/test_limits.py)"""
     s = sg.sine(f, amplitude, n / FS, FS, phase_rad=phase)
     assert s.signal.size == n == s.time_s.size
     assert np.max(np.abs(s.signal)) <= amplitude * (1 + 1e-12)
