@@ -92,7 +92,7 @@ def _file_system_error(exc: OSError) -> str | None:
     for names, _, what in _FILE_SYSTEM_ERRORS:
         if exc.errno in {getattr(errno, n) for n in names if hasattr(errno, n)}:
             where = f" ({exc.filename})" if exc.filename else ""
-            return f"{what}{where}: the run stopped and published nothing (no --out file, no report)"
+            return f"{what}{where}: the run stopped, and its report was not finished"
     return None
 
 

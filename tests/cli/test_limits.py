@@ -263,7 +263,7 @@ def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp
     rc = main(["simulate", "--duration", "1", "--out", "o.csv", "--report-dir", "rep"])
     err = capsys.readouterr().err.strip()
     assert rc == 1, err
-    assert err.startswith("error: no space left on the device (") and "published nothing" in err and "\n" not in err
+    assert err.startswith("error: no space left on the device (") and "the run stopped" in err and "\n" not in err
     assert "internal error" not in err
     assert not (tmp_path / "o.csv").exists() and not (tmp_path / "rep").exists()
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.csv")]  # no staged record left
