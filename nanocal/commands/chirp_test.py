@@ -98,7 +98,7 @@ def run(
                                   amplitude=amp, generic=generic)
         notify(progress, "chirp-test: writing the report", 0.8)
         results = report_sections(report, result)
-        results.update(seed=seed, data_file=str(out if measured is None else Path(measured)),
+        results.update(seed=seed if measured is None else None, data_file=str(out if measured is None else Path(measured)),
                        simulated=measured is None,
                        observer_force=model.controller.observer_force if simulated_loop else None)
         results["reading"] = reading_report(report, [rec]) if measured is not None else []

@@ -81,8 +81,10 @@ def run(
         result = fq.analyse_prbs(rec, model, order=order, bit_period_s=bit_period, amplitude_V=amp, generic=generic)
         notify(progress, "prbs-test: writing the report", 0.8)
         results = report_sections(report, result)
-        results.update(periods=int(periods), seed=seed, data_file=str(out if measured is None else Path(measured)),
-                       simulated=measured is None)
+        # a measured record: its own whole periods, and no seed (nothing random was drawn)
+        results.update(periods=int(periods) if measured is None else int(result.n_whole_periods),
+                       seed=seed if measured is None else None,
+                       data_file=str(out if measured is None else Path(measured)), simulated=measured is None)
         results["reading"] = reading_report(report, [rec]) if measured is not None else []
         results = ex.finish(report, results)
     notify(progress, "prbs-test: done", 1.0)

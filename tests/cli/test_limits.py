@@ -291,3 +291,15 @@ def test_what_a_run_would_silently_ignore_or_make_of_nothing_is_refused(tmp_path
     p = run_cli(argv, tmp_path)
     assert p.returncode == 2 and p.stderr.strip().startswith(said), p.stderr
     assert not (tmp_path / "z.csv").exists()
+
+
+def test_a_measured_prbs_test_reports_the_record_s_own_values_not_option_defaults(tmp_path):
+    """`prbs-test --measured --json` reported the options' defaults (periods 4, seed 0) for a record of its own."""
+    import json
+
+    assert run_cli(["prbs-test", "--order", "8", "--periods", "3", "--out", "p8.csv", "--no-report"],
+                   tmp_path).returncode == 0
+    p = run_cli(["prbs-test", "--measured", "p8.csv", "--order", "8", "--no-report", "--json"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["periods"] == 3 and out["seed"] is None and out["simulated"] is False
