@@ -68,6 +68,13 @@ def _motion_warnings(model: StageModel, x: np.ndarray) -> list[str]:
     """A motion beyond ±10 mm is a Failure; beyond the flexure's stress limit (eq. 3.14), a warning."""
     from nanocal import flexure
 
+    bad = ~np.isfinite(x)
+    if bad.any():  # the integration ran away: say so and why, not "a file has NaN"
+        i = int(np.argmax(bad))
+        raise Failure(
+            f"the simulation diverged at t = {i / model.rig.sample_rate_Hz:.4g} s: the stage's position grew without "
+            "bound (a spring that softens with the deflection, a negative cubic term, loses its restoring force "
+            "beyond some travel; or the model is unstable); check the model's effects and the amplitude")
     peak = float(np.max(np.abs(x)))
     if peak > MAX_MOTION_M:
         raise Failure(

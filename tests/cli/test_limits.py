@@ -303,3 +303,18 @@ def test_a_measured_prbs_test_reports_the_record_s_own_values_not_option_default
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["periods"] == 3 and out["seed"] is None and out["simulated"] is False
+
+
+def test_a_diverging_simulation_says_so_and_not_that_a_file_it_never_wrote_has_nan(tmp_path):
+    """A softening cubic model in `simulate` said "o.csv: column 'position_m' has NaN at row 17" about a file it
+    never wrote."""
+    import nanocal
+
+    nanocal.default_model().with_effects([nanocal.Effect("cubic_stiffness", {"cubic_coefficient": -1e14})]).save(
+        tmp_path / "soft.toml")
+    p = run_cli(["simulate", "--duration", "2", "--amplitude", "2", "--out", "o.csv", "--model", "soft.toml",
+                 "--no-report"], tmp_path)
+    assert p.returncode == 1, p.stderr
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: the simulation diverged at t = ") and "softens" in line and "NaN" not in line, line
+    assert not (tmp_path / "o.csv").exists()
