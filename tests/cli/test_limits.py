@@ -318,3 +318,23 @@ def test_a_diverging_simulation_says_so_and_not_that_a_file_it_never_wrote_has_n
     line = p.stderr.strip().splitlines()[-1]
     assert line.startswith("error: the simulation diverged at t = ") and "softens" in line and "NaN" not in line, line
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_a_time_column_in_ms_is_told_apart_from_a_voltage_in_mv_by_the_record_s_own_dynamics(tmp_path):
+    """A 1 Hz-stamped record (time in ms) with a very soft model (k = 1e-3 N/m: the rate check against the
+    model's natural frequency passes) gave m = 2.48e6 kg, exit 0. A time slip makes m grow as c squared (k
+    stays); a column's unit scales m, c and k alike."""
+    import csv
+
+    _rig_with(tmp_path, "stiffness_N_per_m = 129460.0", "stiffness_N_per_m = 1e-3", "soft.toml")
+    rows = list(csv.reader(open(RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv")))
+    with open(tmp_path / "ms.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(rows[0])
+        for r in rows[1:]:
+            w.writerow([f"{float(r[0]) * 1e3:.6g}", *r[1:]])
+    p = run_cli(["identify", "ms.csv", "--model", "soft.toml", "--no-report"], tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert "time column is not in seconds" in p.stderr and "--time-unit ms" in p.stderr, p.stderr
+    p = run_cli(["identify", "ms.csv", "--model", "soft.toml", "--time-unit", "ms", "--no-report", "--json"], tmp_path)
+    assert p.returncode == 2 and "time column is not in seconds" not in p.stderr  # now the model's k is the slip

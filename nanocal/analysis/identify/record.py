@@ -3,6 +3,7 @@ the initial state, the validation fit and the model with the identified linear p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -155,10 +156,17 @@ def _check_unit_slip(phys: "PhysicalFit", model, source: str) -> None:
     likely = ("voltage_V holds numbers too large for volts (millivolts?) or position_m too small for metres"
               if ratio > 1 else "position_m holds numbers too large for metres (millimetres, micrometres?) or "
               "voltage_V too small for volts")
+    # a time column in ms read as s slows every rate 1000 times: m grows 10^6 times and c 10^3 times (k stays),
+    # where a column's unit scales m, c and k alike; the record's own dynamics tell the two apart
+    c_ratio = phys.damping_Ns_per_m / lin.damping_Ns_per_m if lin.damping_Ns_per_m > 0 else float("nan")
+    m_ratio = phys.mass_kg / lin.mass_kg
+    if m_ratio >= 1e4 and c_ratio > 1 and abs(math.log10(m_ratio) - 2 * math.log10(c_ratio)) < 1.5:
+        likely = ("m grew about as c squared, as when the time column is not in seconds (ms or us read as s: every "
+                  f"rate of the record is slower); pass time_unit ms or us — or else {likely}")
     raise InputError(
         f"{source}: the identified stage is {ratio:.3g} times the model's ({values}): a unit slip until shown "
         f"otherwise: {likely}; convert the column, or if the stage really is that different, say so with "
-        "unusual_stage", parameter="unusual_stage")
+        "unusual_stage", parameter=("time_unit", "unusual_stage"))
 
 
 def _refuse_unfitted(failed: Exception, offset: bool, u, y) -> None:
