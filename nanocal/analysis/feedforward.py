@@ -62,6 +62,12 @@ def settled_point(record, model: StageModel, *, min_hold_s: float = 0.2) -> Sett
     v = record.voltage_V
     fs = record.sample_rate_Hz
     check_closed_loop(ref, x, name)  # the position follows the reference (not noise, not another column)
+    from nanocal.analysis.response import follows
+
+    _, gain, _ = follows(ref, x)
+    if gain < 0:  # an inverted response "responds" too, but it is no step test of this loop
+        raise InputError(f"{name}: position_m moves opposite to reference_m (gain {gain:.3g}; a following stage: "
+                         "about 1): the encoder's or the reference's sign is flipped (check the columns)")
     target = float(ref[-1])
     if abs(target) < 1e-9:
         raise InputError(f"{name}: the reference ends at {target:g} m; a step test must end away from zero")
@@ -89,6 +95,12 @@ def settled_point(record, model: StageModel, *, min_hold_s: float = 0.2) -> Sett
 
     T = 1.0 / fs
     xs = x[start:]
+    v_hold = float(np.mean(np.abs(v[start:])))
+    if v_hold >= 0.99 * model.rig.dac_range_V:  # held by the DAC's limit, not by the law's force
+        raise InputError(f"{name}: the command voltage_V is at the DAC's ±{model.rig.dac_range_V:g} V over the settled "
+                         f"part (mean |voltage_V| {v_hold:.4g} V): the stage is held by the saturated command, not by "
+                         "the force the law needs there, so the step says nothing of errorL and errorN; use a "
+                         "smaller target")
     f = model.linear.gain_N_per_V * v[start:]
     vel = np.gradient(xs, T)
     acc = np.gradient(vel, T)

@@ -338,3 +338,29 @@ def test_a_time_column_in_ms_is_told_apart_from_a_voltage_in_mv_by_the_record_s_
     assert "time column is not in seconds" in p.stderr and "--time-unit ms" in p.stderr, p.stderr
     p = run_cli(["identify", "ms.csv", "--model", "soft.toml", "--time-unit", "ms", "--no-report", "--json"], tmp_path)
     assert p.returncode == 2 and "time column is not in seconds" not in p.stderr  # now the model's k is the slip
+
+
+@pytest.mark.parametrize("change, said", [
+    ("position", "position_m moves opposite to reference_m"),
+    ("voltage", "the command voltage_V is at the DAC's ±10 V over the settled part"),
+], ids=["opposite-motion", "saturated-command"])
+def test_tune_feedforward_refuses_steps_that_say_nothing_of_the_law(tmp_path, change, said):
+    """`tune-feedforward` accepted a step record whose position moves opposite to its reference (errorL 25 043,
+    "before" error -201 %) and a 10 V saturated command (errorL 212 615 N/m, no warning)."""
+    import csv
+
+    steps = RESOURCES.parents[1] / "data" / "example-rig" / "steps"
+    rows = list(csv.reader(open(steps / "step_+1mm.csv")))
+    head = rows[0]
+    ip, iv, it = head.index("position_m"), head.index("voltage_V"), head.index("time_s")
+    with open(tmp_path / "bad.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        for r in rows[1:]:
+            if change == "position":
+                r[ip] = repr(-float(r[ip]))
+            elif float(r[it]) > 0.5:
+                r[iv] = "10"
+            w.writerow(r)
+    p = run_cli(["tune-feedforward", "bad.csv", str(steps / "step_-1mm.csv"), "--no-report"], tmp_path)
+    assert p.returncode == 2 and said in p.stderr and "bad.csv" in p.stderr, p.stderr
