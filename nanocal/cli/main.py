@@ -55,8 +55,8 @@ def main(argv: list[str] | None = None) -> int:
         said = _file_system_error(exc)
         if said is None:
             return _internal_error(exc, argv)
-        print(f"error: {said}", file=sys.stderr)
-        code = said_code(exc)
+        print(f"error: {said[0]}", file=sys.stderr)
+        code = said[1]
     except Exception as exc:  # a bug: say so in one line, never a traceback
         return _internal_error(exc, argv)
     return _exit(code, argv)
@@ -85,25 +85,15 @@ _FILE_SYSTEM_ERRORS = (
 )
 
 
-def _file_system_error(exc: OSError) -> str | None:
-    """The one line for a write the file system refused (full, read-only, not permitted), or None."""
+def _file_system_error(exc: OSError) -> tuple[str, int] | None:
+    """(the one line, the exit code) for a write the file system refused (full, read-only, not permitted), or None."""
     import errno
 
-    for names, _, what in _FILE_SYSTEM_ERRORS:
+    for names, code, what in _FILE_SYSTEM_ERRORS:
         if exc.errno in {getattr(errno, n) for n in names if hasattr(errno, n)}:
             where = f" ({exc.filename})" if exc.filename else ""
-            return f"{what}{where}: the run stopped, and its report was not finished"
+            return f"{what}{where}: the run stopped, and its report was not finished", code
     return None
-
-
-def said_code(exc: OSError) -> int:
-    """The exit code of a file-system error: 1 for a full disk (the run failed), 2 for a place it may not write."""
-    import errno
-
-    for names, code, _ in _FILE_SYSTEM_ERRORS:
-        if exc.errno in {getattr(errno, n) for n in names if hasattr(errno, n)}:
-            return code
-    return 1
 
 
 #: what the first run after an install says when it builds the compiled kernels (measured: benchmarks and README)
@@ -178,4 +168,4 @@ def _exit(code: int, argv) -> int:
     return code
 
 
-__all__ = ["main", "COMPILE_NOTICE", "said_code"]
+__all__ = ["main", "COMPILE_NOTICE"]
