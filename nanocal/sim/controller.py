@@ -45,6 +45,7 @@ from nanocal.sim.kernels import (
     C_L1, C_L2, C_LDEN, C_OBSF, C_LOOKAHEAD, C_LX2, C_M, C_C, C_NEWTON, C_NSTIFF, C_VEL, C_VMAX, N_C,
     _closed_loop_kernel, _observe,
 )
+from nanocal.sim import plant as _plant  # (its CHUNK_STEPS read at run time)
 from nanocal.sim.plant import Plant, amplifier_noise, compile_plant, integration_setup, split_delay
 
 __all__ = ["OBSERVER_GAINS", "VELOCITY_MODES", "OBSERVER_FORCES", "FEEDFORWARD_MODES", "NEWTON_STIFFNESS",
@@ -236,14 +237,31 @@ def simulate_closed_loop(
     # amplifier's current limit cannot be reached
     u_max = plant_model.rig.dac_range_V + 6 * plant_model.rig.amplifier_noise_V_rms
     ig = integration_setup(plant, Ts, frac, u_max)
-    y, xt, vt, vh, u, f, unstable = _closed_loop_kernel(
-        np.ascontiguousarray(refs.position_m), np.ascontiguousarray(refs.velocity_mps),
-        np.ascontiguousarray(refs.acceleration_mps2), noise, c, Ts, plant.p, ig.stage_modes, ig.exact, ig.mats,
-        ig.substeps, nd, frac, ig.mode_mats,
-    )
+    y, xt, vt, vh, u, f, unstable = _run_closed_loop(refs, noise, c, Ts, plant, ig, nd, frac)
     d = ctrl.computation_delay_samples
     at_amp = np.concatenate([np.zeros(d), u[: u.size - d]]) if d else u.copy()
     return ClosedLoopResult(refs.time_s, refs.position_m, y, at_amp, u, xt, vt, vh, f, int(unstable))
+
+
+def _run_closed_loop(refs: References, noise: np.ndarray, c: np.ndarray, Ts: float, plant: Plant, ig, nd: int,
+                     frac: float):
+    """The closed-loop kernel over the whole run, in pieces of at most CHUNK_STEPS sub-steps (the loop's
+    state is carried from piece to piece in its arrays): a signal is answered between pieces."""
+    X, V, A = (np.ascontiguousarray(a, dtype=float) for a in (refs.position_m, refs.velocity_mps,
+                                                             refs.acceleration_mps2))
+    N = X.size
+    nm = max(ig.stage_modes.shape[0], ig.mode_mats.shape[1])
+    s, obs, carry = np.zeros(3 + 2 * nm), np.zeros(3), np.zeros(2)
+    outs = [np.empty(N) for _ in range(6)]  # y, x true, v true, v estimate, command, force
+    u_amp, u_cmd = np.zeros(N), np.zeros(N)
+    per = max(1, _plant.CHUNK_STEPS // max(int(ig.substeps), 1))
+    unstable, a = -1, 0
+    while a < N and unstable < 0:
+        b = min(N, a + per)
+        unstable = _closed_loop_kernel(X, V, A, noise, c, Ts, plant.p, ig.stage_modes, ig.exact, ig.mats,
+                                       ig.substeps, nd, frac, ig.mode_mats, a, b, s, obs, carry, *outs, u_amp, u_cmd)
+        a = b
+    return (*outs, unstable)
 
 
 def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None:

@@ -566,18 +566,22 @@ def _advance_modes(s, wa1, wb1, wa2, wb2, frac, mm):
 
 
 @njit(cache=True, nogil=True)  # nogil: the diagnosis evaluates Jacobian columns in threads
-def _open_loop_kernel(u, s0, Ts, frac, foh, nsub, p, modes, exact, mats, mm):
+def _open_loop_kernel(u, s0, k0, Ts, frac, foh, nsub, p, modes, exact, mats, mm):
+    """States at samples k0..N-1 of input u (N samples) from state s0 at sample k0, and the force there.
+
+    k0 > 0 lets a piece of a long run read the input sample before its first interval (a fractional
+    delay's part 1, u[k0 - 1]) as the whole run does."""
     N = u.shape[0]
     n = s0.shape[0]
-    out = np.empty((N, n))
-    force = np.empty(N)
+    out = np.empty((N - k0, n))
+    force = np.empty(N - k0)
     s = s0.copy()
     work = np.empty((6, n))
-    for k in range(N):
+    for k in range(k0, N):
         for i in range(n):
-            out[k, i] = s[i]
+            out[k - k0, i] = s[i]
         ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
-        force[k] = _force(s, ua1 if frac > 0.0 else ua2, p)
+        force[k - k0] = _force(s, ua1 if frac > 0.0 else ua2, p)
         if exact:
             _advance_exact(s, u, k, frac, foh, mats, work)
         else:
@@ -644,32 +648,29 @@ def _observe(y, a, L1, L2, Ts):
 
 
 @njit(cache=True)
-def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac, mm):
+def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, frac, mm, k_start, k_stop,
+                        s, obs, carry, y_out, xtrue, vtrue, vhat_out, u_out, force, u_amp, u_cmd):
+    """Samples k_start..k_stop-1 of the closed loop (Fig. 4.5), writing into the run's output arrays.
+
+    The loop's state lives in the arguments (plant s, observer obs, carry = [y_prev, integral]) and the
+    command histories u_amp/u_cmd, so a long run is called in pieces (a signal is answered between them)
+    with the one call's result. Returns the first sample at which the stage left ±10 mm (-1: none); the
+    outputs from there on are NaN."""
     N = X.shape[0]
     nm = max(modes.shape[0], mm.shape[1])  # mm: modes advanced apart from the stage
     n = 3 + 2 * nm
-    s = np.zeros(n)
     work = np.empty((6, n))
     d = int(c[C_DELAY])
     look = int(c[C_LOOKAHEAD])
-    y_out = np.empty(N)
-    xtrue = np.empty(N)
-    vtrue = np.empty(N)
-    vhat_out = np.empty(N)
-    u_out = np.empty(N)
-    force = np.empty(N)
-    u_amp = np.zeros(N)  # amplifier input for each interval (command after delay + noise)
-    u_cmd = np.zeros(N)
-    obs = np.zeros(3)  # observer state: x^_k, S_k, e_{k-1}
-    y_prev = 0.0
-    integ = 0.0
+    y_prev = carry[0]
+    integ = carry[1]
     unstable = -1
     vmax = c[C_VMAX]  # the DAC's range [V]
     res = c[C_ENC]
     dstep = c[C_DACSTEP]
     gain = c[C_GAIN]
     fast = frac == 0.0 and _fast_plant(p, modes)
-    for k in range(N):
+    for k in range(k_start, k_stop):
         # measured point and encoder
         ym = s[0]
         vm = s[1]
@@ -760,7 +761,9 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
             _rk4_fast(s, ua, ua, Ts, nsub, p)
         else:
             _advance_rk4(s, u_amp, jj, frac, False, Ts, nsub, p, modes, work)
-    return y_out, xtrue, vtrue, vhat_out, u_out, force, unstable
+    carry[0] = y_prev
+    carry[1] = integ
+    return unstable
 
 
 

@@ -200,7 +200,7 @@ ACCURACY_OMEGA_H = 0.1
 MAX_SUBSTEPS_PER_SAMPLE = 4096
 #: RK4 sub-steps per call of the open-loop kernel: a long simulation is run in pieces this size, so that it
 #: returns to Python (where Ctrl-C and SIGTERM are answered) well within a second
-CHUNK_STEPS = 1_000_000
+CHUNK_STEPS = 200_000
 
 
 def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V: float = 0.0) -> int:
@@ -365,29 +365,26 @@ def propagate(
 
 
 def _chunked(plant: Plant, u: np.ndarray, s0: np.ndarray, Ts: float, frac: float, foh: bool, ig: Integration):
-    """The open-loop kernel over u from s0, in pieces of at most CHUNK_STEPS sub-steps: each piece but the last
-    takes one more input sample (a ramped input's next value) and hands its last state to the next piece, so
-    the result is the one call's, sample for sample. A fractional delay (frac > 0) reads the sample before
-    each interval too, which a piece's start does not have: such a plant is run in one call (bounded by
-    MAX_SUBSTEPS_PER_SAMPLE and the record's length)."""
+    """The open-loop kernel over u from s0, in pieces of at most CHUNK_STEPS sub-steps, so that a signal is
+    answered between them. A piece starts one input sample early (a fractional delay's part 1 and a ramp's
+    previous value read it) and ends one late (a ramped input's next value), and hands its last state to the
+    next piece: the result is the one call's, sample for sample."""
     n = u.size
     per = max(1, CHUNK_STEPS // max(int(ig.substeps), 1))
     args = (Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
-    if n <= per or frac > 0.0:
-        return _open_loop_kernel(u, s0, *args)
+    if n <= per:
+        return _open_loop_kernel(u, s0, 0, *args)
     states, forces = [], []
     s, a = s0, 0
     while a < n:
         b = min(n, a + per)
-        if b < n:
-            st, f = _open_loop_kernel(u[a: b + 1], s, *args)
-            states.append(st[:-1])
-            forces.append(f[:-1])
+        lo = max(a - 1, 0)
+        st, f = _open_loop_kernel(u[lo: min(n, b + 1)], s, a - lo, *args)
+        if b < n:  # the row at b is the next piece's start
             s = st[-1].copy()
-        else:
-            st, f = _open_loop_kernel(u[a:b], s, *args)
-            states.append(st)
-            forces.append(f)
+            st, f = st[:-1], f[:-1]
+        states.append(st)
+        forces.append(f)
         a = b
     return np.vstack(states), np.concatenate(forces)
 
@@ -414,9 +411,7 @@ def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts
         u = np.ascontiguousarray(u, dtype=float)
         if nd:
             u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
-        states, _ = _open_loop_kernel(u, np.array(s0, dtype=float), Ts, frac, foh, ig.substeps, plant.p,
-                                      ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
-        out.append(states)
+        out.append(_chunked(plant, u, np.array(s0, dtype=float), Ts, frac, foh, ig)[0])
     return out
 
 

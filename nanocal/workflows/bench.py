@@ -12,6 +12,9 @@ Five cases (CONTRACT: the names contain linear, closed_loop, identify, diagnose,
   with the record length as an exponent (log time ratio / log length ratio).
 - startup: a command line (the CLI's help, given by the command layer) against `python -c pass`
   (subprocesses, best of a few).
+- interrupt: the longest a signal (Ctrl-C, SIGTERM) waits for a simulation kernel to return, that is one piece
+  of CHUNK_STEPS RK4 sub-steps, open and closed loop, on the slowest plant kind (friction, an actuator lag
+  and a base-frame mode), against the whole run that one call would have been (goal: under a second).
 - cold_start: `nanocal simulate` (1 s of the default model) with numba's kernel cache empty, as on the
   first run after an install, against the same command once the kernels are cached (subprocesses with
   their own NUMBA_CACHE_DIR; the full run only, it takes about a minute).
@@ -51,7 +54,7 @@ __all__ = ["FULL", "QUICK", "FS_HZ", "REPEATS", "REPEAT_BUDGET_S", "GOAL_LINEAR_
            "GOAL_REAL_TIME_FACTOR", "GOAL_IDENTIFY_RATIO", "GOAL_STARTUP_OVERHEAD_S", "CLOSED_LOOP_TOL_M", "timed",
            "linear_case", "closed_loop_case", "IDENTIFY_PEER_START", "lsim_output_error_fit", "identify_case",
            "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case", "nanocal_executable", "startup_case",
-           "GOAL_COLD_START_S", "cold_start_case", "SIZED_GOALS",
+           "GOAL_COLD_START_S", "cold_start_case", "GOAL_INTERRUPT_S", "interrupt_case", "SIZED_GOALS",
            "run_cases", "format_seconds", "case_notes", "ratio_figure", "BenchResult", "run_bench"]
 
 # sizes of the full run and of the quick one (about a tenth)
@@ -63,6 +66,7 @@ FULL = {
     "diagnose_samples": 60_000,
     "diagnose_growth": (30_000, 120_000),
     "startup_runs": 5,
+    "interrupt_pieces": 8,
     # the peers of nanocal.workflows.bench_peers (installed with .[peers])
     "identify_peer_samples": 90_000,
     "duffing_samples": 40_000,
@@ -78,6 +82,7 @@ QUICK = {
     "diagnose_samples": 6_000,
     "diagnose_growth": (3_000, 12_000),
     "startup_runs": 3,
+    "interrupt_pieces": 2,
     "identify_peer_samples": 9_000,
     "duffing_samples": 8_000,
     "narx_train_samples": 1_600,
@@ -97,6 +102,7 @@ GOAL_IDENTIFY_RATIO = 10.0
 GOAL_STARTUP_OVERHEAD_S = 0.5
 GOAL_COLD_START_S = 90.0  # a first simulation after an install (the kernels built from an empty cache) [s]
 CLOSED_LOOP_TOL_M = 1e-9
+GOAL_INTERRUPT_S = 1.0  # the longest a run may leave Ctrl-C or SIGTERM unanswered [s]
 
 
 # ---- timing ------------------------------------------------------------------------------------
@@ -496,6 +502,50 @@ def cold_start_case(command: Callable[[Path], list[str]]) -> dict:
     }
 
 
+def interrupt_case(pieces: int, repeats: int = 3) -> dict:
+    """One kernel piece (CHUNK_STEPS sub-steps: the longest stretch in which a signal waits for compiled code)
+    of an open-loop and a closed-loop run of the slowest plant kind, against the run of ``pieces`` pieces
+    that one kernel call would have been."""
+    from nanocal.model import Effect, default_model
+    from nanocal.sim import plant as P
+    from nanocal.sim.controller import simulate_closed_loop, step_references
+
+    model = default_model().with_effects([
+        Effect("coulomb_friction", {"force_N": 0.3}), Effect("actuator_lag", {"time_constant_s": 1e-3}),
+        Effect("resonance", {"frequency_hz": 172.0, "damping_ratio": 0.03, "weight": 0.05})])
+    fs = model.rig.sample_rate_Hz
+    plant = P.compile_plant(model)
+    nsub = P.required_substeps(plant, 1.0 / fs, model.rig.dac_range_V)
+    per = max(1, P.CHUNK_STEPS // nsub)  # samples in one piece
+    u = _prbs_input(pieces * per, 1.0, seed=2)
+    P.propagate(plant, u[:100], 1.0 / fs)  # warm-up (numba cache)
+    t_open, _, r_open = timed(lambda: P.propagate(plant, u[:per], 1.0 / fs), repeats)
+    t_open_all, _, _ = timed(lambda: P.propagate(plant, u, 1.0 / fs), 1)
+    one = step_references(1e-4, 0.05, per / fs, fs)
+    all_ = step_references(1e-4, 0.05, pieces * per / fs, fs)
+    simulate_closed_loop(model, step_references(1e-4, 0.05, 0.2, fs), seed=1)  # warm-up
+    t_closed, _, r_closed = timed(lambda: simulate_closed_loop(model, one, seed=1), repeats)
+    t_closed_all, _, _ = timed(lambda: simulate_closed_loop(model, all_, seed=1), 1)
+    worst = max(t_open, t_closed)
+    return {
+        "name": "interrupt",
+        "description": (f"the longest wait of a signal: one kernel piece of {P.CHUNK_STEPS} RK4 sub-steps ({per} samples "
+                        f"at {nsub} sub-steps each), friction + actuator lag + a 172 Hz mode"),
+        "nanocal": "one piece, open loop (propagate) and closed loop (simulate_closed_loop); the longer",
+        "nanocal_s": worst,
+        "open_loop_piece_s": t_open,
+        "closed_loop_piece_s": t_closed,
+        "peer": f"the same runs of {pieces} pieces in one kernel call (as before the pieces)",
+        "peer_s": max(t_open_all, t_closed_all),
+        "ratio": _ratio(max(t_open_all, t_closed_all), worst),
+        "max_abs_difference": None,
+        "samples_per_piece": per,
+        "repeats": {"nanocal": min(r_open, r_closed), "peer": 1},
+        "goal": f"a signal answered within {GOAL_INTERRUPT_S:g} s (one piece)",
+        "met": bool(worst < GOAL_INTERRUPT_S),
+    }
+
+
 #: the cases whose goal is set for the full sizes: a quick run times them but does not test the goal
 SIZED_GOALS = ("linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "identify_accuracy_nfoursid",
                "identify_accuracy_sysidentpy_arx", "diagnose_duffing_sysidentpy_narx",
@@ -524,6 +574,7 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
         ("identify", lambda: identify_case(s["identify_samples"])),
         ("diagnose", lambda: diagnose_case(s["diagnose_samples"], tuple(s["diagnose_growth"]))),
         ("startup", lambda: startup_case(startup_command, s["startup_runs"])),
+        ("interrupt", lambda: interrupt_case(s["interrupt_pieces"])),
     ]
     if not quick and cold_command is not None:
         steps.append(("cold start", lambda: cold_start_case(cold_command)))
@@ -592,6 +643,10 @@ def case_notes(cases: list[dict]) -> list[str]:
             notes.append(f"{c['name']}: {format_seconds(c['nanocal_s'])} with an empty kernel cache, "
                          f"{format_seconds(c['peer_s'])} once cached"
                          + ("" if c.get("compile_notice_shown") else "; the compile notice was NOT shown"))
+        if c.get("name") == "interrupt" and c.get("nanocal_s") is not None:
+            notes.append(f"{c['name']}: a signal waits at most {format_seconds(c['nanocal_s'])} for a kernel piece "
+                         f"(open loop {format_seconds(c['open_loop_piece_s'])}, closed loop "
+                         f"{format_seconds(c['closed_loop_piece_s'])}); {c['samples_per_piece']} samples per piece")
         if "overhead_s" in c:
             notes.append(f"{c['name']}: start-up overhead {c['overhead_s']:.3f} s over a bare interpreter")
     return notes

@@ -339,7 +339,7 @@ def _general_path(model, u, intersample="zoh", substeps=None):
     uu = np.concatenate([np.zeros(nd), u[:-nd]]) if nd else np.ascontiguousarray(u, float)
     n = plant.n_state
     nsub = substeps or 4 * _substeps(plant, Ts)
-    states, _ = _open_loop_kernel(uu, np.zeros(n), Ts, frac, intersample == "foh", nsub, plant.p, plant.modes,
+    states, _ = _open_loop_kernel(uu, np.zeros(n), 0, Ts, frac, intersample == "foh", nsub, plant.p, plant.modes,
                                   False, np.zeros((2, n, n + 2)), np.zeros((2, 0, 3, 5)))
     return measured_point(plant, states)[0]
 

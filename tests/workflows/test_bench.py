@@ -82,6 +82,19 @@ def test_startup_case_runs_both_commands():
     assert c["overhead_s"] == pytest.approx(c["nanocal_s"] - c["peer_s"])
 
 
+def test_interrupt_case_times_one_kernel_piece_against_the_run_it_splits():
+    from nanocal.sim.plant import CHUNK_STEPS
+
+    c = bench.interrupt_case(2, repeats=1)
+    assert CASE_KEYS <= set(c) and c["name"] == "interrupt"
+    assert _positive(c["open_loop_piece_s"]) and _positive(c["closed_loop_piece_s"]) and _positive(c["peer_s"])
+    assert c["nanocal_s"] == max(c["open_loop_piece_s"], c["closed_loop_piece_s"])
+    nsub = int(c["description"].split(" samples at ")[1].split()[0])
+    assert c["samples_per_piece"] * nsub <= CHUNK_STEPS < (c["samples_per_piece"] + 1) * nsub
+    assert c["met"] is (c["nanocal_s"] < bench.GOAL_INTERRUPT_S)
+    assert any(n.startswith("interrupt: a signal waits at most") for n in bench.case_notes([c]))
+
+
 @pytest.mark.slow
 def test_cold_start_case_builds_the_kernels_from_an_empty_cache_and_says_so():
     """`nanocal simulate` with an empty NUMBA_CACHE_DIR (every kernel it needs compiled, about a minute)
@@ -96,7 +109,7 @@ def test_cold_start_case_builds_the_kernels_from_an_empty_cache_and_says_so():
 def tiny(monkeypatch):
     sizes = {
         "linear_samples": 2000, "closed_loop_s": 0.2, "closed_loop_peer_max_s": 60.0,
-        "identify_samples": 5000, "diagnose_samples": 1000, "diagnose_growth": (500, 2000), "startup_runs": 1,
+        "identify_samples": 5000, "diagnose_samples": 1000, "diagnose_growth": (500, 2000), "startup_runs": 1, "interrupt_pieces": 2,
         "identify_peer_samples": 3000, "duffing_samples": 4000, "narx_train_samples": 800,
         "silverbox_samples": 6000, "silverbox_narx_train_samples": 1000,
     }
@@ -117,8 +130,8 @@ def test_bench_command_json_and_report(tmp_path, tiny):
     back = json.loads(text)
     names = [c["name"] for c in back["cases"]]
     # the five cases of the performance issue (CONTRACT), then the peers of .[peers]
-    assert names == ["linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "startup", *PEER_CASES,
-                     "cold_start"]
+    assert names == ["linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "startup", "interrupt",
+                     *PEER_CASES, "cold_start"]
     # a quick run says which goals it does not test (issue 25 item 8): those set for the full sizes
     by_name = {c["name"]: c for c in back["cases"]}
     for name in ("linear_open_loop", "closed_loop", "identify_second_order"):
