@@ -46,7 +46,10 @@ def test_a_long_simulation_returns_to_python_between_pieces_with_the_same_result
               base.with_effects([Effect("actuator_lag", {"time_constant_s": 1e-3})]),
               base.with_effects([Effect("resonance", {"frequency_hz": 150.0, "damping_ratio": 0.02, "weight": 0.05})]),
               base.with_effects([Effect("saturation", {"limit_A": 0.3})]),
-              base.with_effects([Effect("time_delay", {"delay_s": 2e-3})])]
+              base.with_effects([Effect("time_delay", {"delay_s": 2e-3})]),
+              base.with_effects([Effect("time_delay", {"delay_s": 2.4e-3})]),  # a fractional delay
+              base.with_effects([Effect("time_delay", {"delay_s": 0.3e-3}),
+                                 Effect("resonance", {"frequency_hz": 150.0, "damping_ratio": 0.02, "weight": 0.05})])]
     u = 0.4 * np.sign(np.sin(np.arange(3000) * 0.013)) + 0.1 * np.random.default_rng(0).standard_normal(3000)
     calls = []
     kernel = P._open_loop_kernel
@@ -69,6 +72,77 @@ def test_a_long_simulation_returns_to_python_between_pieces_with_the_same_result
             assert len(calls) > 5, (m.effects, calls)
             for a, b in zip(whole, pieces):
                 np.testing.assert_array_equal(a, b)
+
+
+def _closed_loop_cases():
+    import dataclasses
+
+    base = default_model()
+    res = Effect("resonance", {"frequency_hz": 150.0, "damping_ratio": 0.02, "weight": 0.05})
+    return {"thesis": base, "linear": base.replace(spring="linear"),
+            "friction": base.with_effects([Effect("coulomb_friction", {"force_N": 0.3})]),
+            "lag": base.with_effects([Effect("actuator_lag", {"time_constant_s": 1e-3})]),
+            "mode": base.with_effects([res]),
+            "fractional delay": base.with_effects([Effect("time_delay", {"delay_s": 1.4e-3})]),
+            "delay and mode": base.with_effects([Effect("time_delay", {"delay_s": 0.3e-3}), res]),
+            "unstable": base.replace(controller=dataclasses.replace(base.controller, kp=base.controller.kp * 400))}
+
+
+def test_a_long_closed_loop_run_returns_to_python_between_pieces_with_the_same_result(monkeypatch):
+    """The closed-loop kernel (step, tune-feedforward, tune-pid, calibrate) runs in pieces too, its state (plant,
+    observer, integral, command histories) carried from one to the next: bit for bit the one call's result,
+    a diverging loop included (its NaN tail and the sample it left ±10 mm)."""
+    import dataclasses
+
+    import nanocal.sim.controller as C
+    import nanocal.sim.plant as P
+
+    refs = C.step_references(3e-4, 0.1, 1.2, 1000.0)
+    calls = []
+    kernel = C._closed_loop_kernel
+
+    def counted(*args):
+        calls.append((args[14], args[15]))
+        return kernel(*args)
+
+    monkeypatch.setattr(C, "_closed_loop_kernel", counted)
+    for name, m in _closed_loop_cases().items():
+        monkeypatch.setattr(P, "CHUNK_STEPS", 10**12)
+        calls.clear()
+        whole = C.simulate_closed_loop(m, refs, seed=4)
+        assert calls == [(0, refs.position_m.size)]
+        monkeypatch.setattr(P, "CHUNK_STEPS", 500)
+        calls.clear()
+        pieces = C.simulate_closed_loop(m, refs, seed=4)
+        if name == "unstable":  # no piece after the one in which it left ±10 mm
+            assert 0 < whole.unstable_at and calls[-1][0] <= whole.unstable_at < calls[-1][1], calls
+        else:
+            assert len(calls) > 5, (name, calls)
+        assert all(b == c for (_, b), (c, _) in zip(calls, calls[1:]))  # piece after piece, none skipped
+        for f in dataclasses.fields(whole):
+            np.testing.assert_array_equal(getattr(whole, f.name), getattr(pieces, f.name), err_msg=f"{name}: {f.name}")
+
+
+def test_no_kernel_call_of_a_long_run_exceeds_chunk_steps_sub_steps(monkeypatch):
+    """What bounds the wait of Ctrl-C/SIGTERM: with the shipped CHUNK_STEPS, each open-loop and closed-loop
+    kernel call of a 100 s run covers at most CHUNK_STEPS sub-steps (the bench's ``interrupt`` case times one
+    such piece; a signal is answered when it returns)."""
+    import nanocal.sim.controller as C
+    import nanocal.sim.plant as P
+
+    m = _closed_loop_cases()["delay and mode"]
+    plant = P.compile_plant(m)
+    nsub = P.required_substeps(plant, 1e-3, m.rig.dac_range_V)
+    sizes: list[int] = []
+    open_kernel, closed_kernel = P._open_loop_kernel, C._closed_loop_kernel
+    monkeypatch.setattr(P, "_open_loop_kernel", lambda *a: (sizes.append(a[0].size - a[2] - 1), open_kernel(*a))[1])
+    monkeypatch.setattr(C, "_closed_loop_kernel", lambda *a: (sizes.append(a[15] - a[14]), closed_kernel(*a))[1])
+    u = 0.5 * np.sign(np.sin(np.arange(100_000) * 0.01))
+    P.propagate(plant, u, 1e-3)
+    opened = len(sizes)
+    C.simulate_closed_loop(m, C.step_references(1e-4, 0.1, 100.0, 1000.0), seed=1)
+    assert opened >= 3 and len(sizes) - opened >= 3, sizes
+    assert max(sizes) * nsub <= P.CHUNK_STEPS, (max(sizes), nsub)
 
 
 def test_the_sub_step_limit_is_the_simulator_s_and_names_the_model():
@@ -364,3 +438,42 @@ def test_tune_feedforward_refuses_steps_that_say_nothing_of_the_law(tmp_path, ch
             w.writerow(r)
     p = run_cli(["tune-feedforward", "bad.csv", str(steps / "step_-1mm.csv"), "--no-report"], tmp_path)
     assert p.returncode == 2 and said in p.stderr and "bad.csv" in p.stderr, p.stderr
+
+
+# ---- item 11: identify --generic of values near the reader's limit ---------------------------------------------
+
+
+def _scaled(src, dest, position_scale: float, voltage_scale: float):
+    import pandas as pd
+
+    d = pd.read_csv(src)
+    d["position_m"] *= position_scale
+    d["voltage_V"] *= voltage_scale
+    d.to_csv(dest, index=False)
+    return dest
+
+
+@pytest.mark.parametrize("sx, su", [(1e90, 1e90), (1e-90, 1e-90), (1e90, 1.0), (1.0, 1e90), (1e-90, 1.0), (1e6, 1.0)],
+                         ids=["both 1e90", "both 1e-90", "position 1e90", "voltage 1e90", "position 1e-90",
+                              "position in um"])
+def test_identify_generic_is_the_same_fit_in_any_units_up_to_the_reader_s_limit(tmp_path, sx, su):
+    """`nanocal identify rec.csv --generic --json` of the independent rig's PRBS with its position column times sx
+    and its voltage times su (the reader accepts up to 1e100): no RuntimeWarning on stderr (it was `overflow
+    encountered in square`), and the fit of the unscaled record, its units moved: m and c and k times su/sx
+    (G = g/(m s^2 + c s + k) scales by sx/su), the same fit %. A position in µm (1e6) with --generic was
+    refused: the model's checks saw the new m with the old k."""
+    import json
+
+    from tests.helpers import TEST_DATA
+
+    src = TEST_DATA / "independent_rig" / "prbs.csv"
+    base = json.loads(run_cli(["identify", src, "--generic", "--no-report", "--json"], tmp_path, check_rc=0).stdout)
+    rec = _scaled(src, tmp_path / "scaled.csv", sx, su)
+    p = run_cli(["identify", rec, "--generic", "--no-report", "--json"], tmp_path, check_rc=0)
+    assert "RuntimeWarning" not in p.stderr and "overflow" not in p.stderr, p.stderr
+    got = json.loads(p.stdout)
+    for key in ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m"):
+        assert got["physical"][key] == pytest.approx(base["physical"][key] * su / sx, rel=1e-6), key
+    assert got["fit_percent"]["working"] == pytest.approx(base["fit_percent"]["working"], abs=1e-6)
+    assert got["residual_test"]["passed"] == base["residual_test"]["passed"]
+    assert got["residual_test"]["cross_p"] == pytest.approx(base["residual_test"]["cross_p"], rel=1e-6, abs=1e-300)

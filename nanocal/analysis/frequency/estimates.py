@@ -60,6 +60,10 @@ def h1_estimate(u: np.ndarray, y: np.ndarray, fs_Hz: float, *, segment_s: float 
 
     u = np.asarray(u, dtype=float) - np.mean(u)
     y = np.asarray(y, dtype=float) - np.mean(y)
+    # each signal scaled to unit RMS first: a record in any units (up to the reader's 1e100) keeps its
+    # spectra and their products within double precision; H is scaled back, the coherence has no unit
+    su, sy = (float(np.std(a)) or 1.0 for a in (u, y))
+    u, y = u / su, y / sy
     n = u.size
     nper = int(round(segment_s * fs_Hz)) if segment_s else max(256, n // 8)
     nper = min(nper, n)
@@ -67,7 +71,7 @@ def h1_estimate(u: np.ndarray, y: np.ndarray, fs_Hz: float, *, segment_s: float 
     _, puy = signal.csd(u, y, fs_Hz, nperseg=nper)
     _, pyy = signal.welch(y, fs_Hz, nperseg=nper)
     with np.errstate(divide="ignore", invalid="ignore"):
-        h = puy / puu  # scipy's csd(u, y) = E[conj(U) Y]: H1 = S_uy / S_uu
+        h = puy / puu * (sy / su)  # scipy's csd(u, y) = E[conj(U) Y]: H1 = S_uy / S_uu
         coh = np.abs(puy) ** 2 / (puu * pyy)
     keep = f > 0
     return FRF(f[keep], h[keep], np.nan_to_num(coh[keep]))

@@ -205,7 +205,10 @@ def _updated_model(model, phys: PhysicalFit, *, generic: bool, keep_stiffness: b
     k identified and the law kept, errorL of both directions moves so that the law's small-signal
     stiffness is k. A linear_mismatch effect is dropped: the identified linear part replaces it.
     """
-    new = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m)
+    # m, c and k together: a record in other units (--generic) scales all three, and the model's checks
+    # (the natural frequency against the sample rate) must see the identified triple, not a new m with the old k
+    both = {} if keep_stiffness else {"stiffness_N_per_m": phys.stiffness_N_per_m}
+    new = model.with_linear(mass_kg=phys.mass_kg, damping_Ns_per_m=phys.damping_Ns_per_m, **both)
     linearised = new.spring == "law" and (generic or not keep_law)
     if linearised:
         new = new.replace(spring="linear")

@@ -16,6 +16,15 @@ __all__ = ["residual_analysis"]
 # ============================================================================================
 
 
+def _unit_rms(a: np.ndarray) -> np.ndarray:
+    """a over its RMS (a itself when it is all zero), without squaring a value first."""
+    peak = float(np.max(np.abs(a))) if a.size else 0.0
+    if not peak > 0:
+        return a
+    a = a / peak
+    return a / math.sqrt(float(a @ a) / a.size)
+
+
 def residual_analysis(u, e, max_lag: int = 25) -> dict[str, Any]:
     """Whiteness of the residuals e and their independence of the input u, as MATLAB's resid.
 
@@ -32,19 +41,17 @@ def residual_analysis(u, e, max_lag: int = 25) -> dict[str, Any]:
     e = np.asarray(e, dtype=float)
     n = e.size
     max_lag = int(max(1, min(max_lag, n // 4)))
-    ec = e - e.mean()
-    uc = u - u.mean()
-    ree0 = float(ec @ ec) / n
-    ruu0 = float(uc @ uc) / n
+    # each scaled to unit RMS first (the correlations have no unit): a record in any units, up to the
+    # reader's 1e100 either way, keeps r_ee(0) r_uu(0) within double precision
+    ec, uc = (_unit_rms(a - a.mean()) for a in (e, u))
     lags = np.arange(0, max_lag + 1)
-    auto = np.array([float(ec[t:] @ ec[: n - t]) / n for t in lags]) / (ree0 if ree0 > 0 else 1.0)
+    auto = np.array([float(ec[t:] @ ec[: n - t]) / n for t in lags])
     xlags = np.arange(-max_lag, max_lag + 1)
     cross = []
     for t in xlags:
         v = float(ec[t:] @ uc[: n - t]) if t >= 0 else float(ec[: n + t] @ uc[-t:])
         cross.append(v / n)
-    den = math.sqrt(ree0 * ruu0) if ree0 > 0 and ruu0 > 0 else 1.0
-    cross = np.array(cross) / den
+    cross = np.array(cross)
     bound = 2.58 / math.sqrt(n)
     bad_auto = [int(t) for t in lags[1:] if abs(auto[t]) > bound]
     bad_cross = [int(t) for t, v in zip(xlags, cross) if abs(v) > bound]
