@@ -318,6 +318,12 @@ class StageModel:
             ))
         return new
 
+    def for_other_system(self) -> "StageModel":
+        """The model as it simulates a record of another system (``generic``): the rig's amplifier current
+        limit is the rig's hardware, not that system's, and clips nothing (a saturation effect still clips).
+        A record in other units (an input in mV, a drive's own scale) would otherwise be cut at it."""
+        return self.with_rig(amplifier_current_limit_A=MAGNITUDE_RANGE[1])
+
     def with_rig(self, **changes: Any) -> "StageModel":
         return self.replace(rig=dataclasses.replace(self.rig, **changes))
 
@@ -400,7 +406,9 @@ class StageModel:
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
         from nanocal.fileio import atomic_write_text
 
-        return atomic_write_text(Path(path), self.to_toml(), overwrite=overwrite)
+        text = self.to_toml()
+        loads(text, str(path))  # never write a model file that nanocal refuses to read (an InputError naming it)
+        return atomic_write_text(Path(path), text, overwrite=overwrite)
 
 
 # ---- parsing and validation ---------------------------------------------------------------
@@ -599,7 +607,16 @@ def _check_rates(model: StageModel, where: str) -> None:
 
 
 def validate(model: StageModel, where: str) -> None:
-    """Cross-field checks that the per-field ones cannot make. Raises ValueError."""
+    """Cross-field checks that the per-field ones cannot make, and the numbers' magnitudes (a model built
+    in code, e.g. identified from a record in other units, is held to what its file would be). Raises ValueError."""
+    for section in ("linear", "flexure", "rig", "controller"):
+        for f in dataclasses.fields(getattr(model, section)):
+            value = getattr(getattr(model, section), f.name)
+            if isinstance(value, float):
+                _number(value, section, f.name)
+    for side in ("positive", "negative"):
+        for f in dataclasses.fields(LawSide):
+            _number(getattr(getattr(model.force_law, side), f.name), f"force_law.{side}", f.name)
     _check_rates(model, where)
     if model.flexure.safety_factor >= 1:
         raise ValueError(f"{where}: flexure.safety_factor must be below 1, got {model.flexure.safety_factor!r}")

@@ -236,6 +236,8 @@ def compare(model, records, *, intersample: str = "zoh", generic: bool = False, 
         rec.voltage_V  # noqa: B018  (InputError naming the file when the column is missing)
         if rec.n_samples < 2:
             raise InputError(f"{rec.source}: has {rec.n_samples} sample(s); a comparison needs at least 2")
+    if generic:  # another system: the rig's current limit is not its own
+        pairs = [(m.for_other_system(), n) for m, n in pairs]
     comparisons = [_one_model(m, n, recs, intersample, initial_state) for m, n in pairs]
     return CompareResult(comparisons, intersample, bool(generic), initial_state)
 

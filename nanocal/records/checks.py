@@ -72,8 +72,8 @@ def _check_finite(source: str, name: str, a: np.ndarray, line_offset: int | None
 
 
 def _check_magnitude(source: str, name: str, a: np.ndarray, line_offset: int | None) -> None:
-    """Refuse values beyond MAX_ABS_VALUE, also with the `generic` option: no unit makes them meaningful and
-    the sums of their squares (fits, norms, spectra) overflow double precision."""
+    """Refuse values beyond MAX_ABS_VALUE, also with the `generic` option: a model's numbers go no further,
+    and the diagnosis's force terms (cubes, squared in its fits) of larger values overflow double precision."""
     over = np.abs(a) > MAX_ABS_VALUE
     if not over.any():
         return
@@ -81,7 +81,7 @@ def _check_magnitude(source: str, name: str, a: np.ndarray, line_offset: int | N
     raise _fail(
         source,
         f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)}; values beyond ±{MAX_ABS_VALUE:g} are "
-        "refused, whatever the units (their squares overflow double precision): rescale the column",
+        "refused, whatever the units (nanocal computes with magnitudes up to that): rescale the column",
     )
 
 

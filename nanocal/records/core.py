@@ -27,8 +27,10 @@ MIN_ROWS = 10
 POSITION_LIMIT_M = 0.01
 #: |voltage| above this is refused: the rig's DAC spans -10 V .. +10 V
 VOLTAGE_LIMIT_V = 10.5
-#: |value| above this is refused in every column, even with the `generic` option (squares would overflow)
-MAX_ABS_VALUE = 1e100
+#: |value| above this is refused in every column, even with the `generic` option: the largest magnitude
+#: of a model's numbers (nanocal.model.MAGNITUDE_RANGE), and the diagnosis's force terms (cubes of
+#: position and velocity, squared in its fits) of such a record stay within double precision
+MAX_ABS_VALUE = 1e30
 #: uniform-sampling tolerance on each time step: TIME_RTOL * period + TIME_ATOL (+ rounding)
 TIME_RTOL = 1e-6
 TIME_ATOL = 1e-9

@@ -23,10 +23,20 @@ INTERSAMPLE = ("zoh", "foh")
 
 
 def expm(M: np.ndarray) -> np.ndarray:
-    """exp(M) of a small matrix (compiled Taylor series with scaling and squaring, no BLAS)."""
+    """exp(M) of a small matrix (compiled Taylor series with scaling and squaring, no BLAS).
+
+    M is balanced first by a diagonal similarity of powers of two (scipy's matrix_balance; exact in
+    floating point), exp(M) = D exp(D^-1 M D) D^-1: a system in other units (a mass of 1e-23, an input
+    gain of 1e24 per second) has entries far apart, and the squarings that the largest one asks for
+    would swamp the rest (a record in units of 1e19 was simulated 9.5 times too large)."""
+    from scipy.linalg import matrix_balance
+
     from nanocal.sim.kernels import expm_small
 
-    return expm_small(np.ascontiguousarray(M, dtype=float))
+    M = np.ascontiguousarray(M, dtype=float)
+    with np.errstate(invalid="ignore", over="ignore"):  # scipy casts the (unused) permutation's floats to int
+        bal, (scale, _perm) = matrix_balance(M, permute=False, separate=True)
+    return expm_small(np.ascontiguousarray(bal)) / scale[None, :] * scale[:, None]
 
 
 def input_generator(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:

@@ -453,27 +453,91 @@ def _scaled(src, dest, position_scale: float, voltage_scale: float):
     return dest
 
 
-@pytest.mark.parametrize("sx, su", [(1e90, 1e90), (1e-90, 1e-90), (1e90, 1.0), (1.0, 1e90), (1e-90, 1.0), (1e6, 1.0)],
-                         ids=["both 1e90", "both 1e-90", "position 1e90", "voltage 1e90", "position 1e-90",
-                              "position in um"])
-def test_identify_generic_is_the_same_fit_in_any_units_up_to_the_reader_s_limit(tmp_path, sx, su):
-    """`nanocal identify rec.csv --generic --json` of the independent rig's PRBS with its position column times sx
-    and its voltage times su (the reader accepts up to 1e100): no RuntimeWarning on stderr (it was `overflow
-    encountered in square`), and the fit of the unscaled record, its units moved: m and c and k times su/sx
-    (G = g/(m s^2 + c s + k) scales by sx/su), the same fit %. A position in µm (1e6) with --generic was
-    refused: the model's checks saw the new m with the old k."""
+def _json(p):
     import json
 
+    assert "RuntimeWarning" not in p.stderr and "overflow" not in p.stderr, p.stderr
+    return json.loads(p.stdout)
+
+
+PRBS = "independent_rig/prbs.csv"  # an independent simulator's record (tests/data/independent_rig/README.md)
+
+
+@pytest.mark.parametrize("sx, su", [(1e25, 1e25), (1e-25, 1e-25), (1e20, 1.0), (1.0, 1e20), (1e-20, 1.0),
+                                    (1e6, 1.0), (1.0, 1e3)],
+                         ids=["both 1e25", "both 1e-25", "position 1e20", "voltage 1e20", "position 1e-20",
+                              "position in um", "voltage in mV"])
+def test_identify_generic_is_the_same_fit_in_any_units_within_the_stated_range(tmp_path, sx, su):
+    """`nanocal identify rec.csv --generic --json` of the independent rig's PRBS with its position column times sx
+    and its voltage times su: no RuntimeWarning on stderr (there was `overflow encountered in square` near
+    1e90), and the fit of the unscaled record, its units moved: m, c and k times su/sx (G = g/(m s^2 + c s + k)
+    scales by sx/su), the same fit % and residual test. A position in µm was refused: the model's checks saw
+    the new m with the old k."""
     from tests.helpers import TEST_DATA
 
-    src = TEST_DATA / "independent_rig" / "prbs.csv"
-    base = json.loads(run_cli(["identify", src, "--generic", "--no-report", "--json"], tmp_path, check_rc=0).stdout)
+    src = TEST_DATA / PRBS
+    base = _json(run_cli(["identify", src, "--generic", "--no-report", "--json"], tmp_path, check_rc=0))
     rec = _scaled(src, tmp_path / "scaled.csv", sx, su)
-    p = run_cli(["identify", rec, "--generic", "--no-report", "--json"], tmp_path, check_rc=0)
-    assert "RuntimeWarning" not in p.stderr and "overflow" not in p.stderr, p.stderr
-    got = json.loads(p.stdout)
+    got = _json(run_cli(["identify", rec, "--generic", "--no-report", "--json"], tmp_path, check_rc=0))
     for key in ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m"):
         assert got["physical"][key] == pytest.approx(base["physical"][key] * su / sx, rel=1e-6), key
     assert got["fit_percent"]["working"] == pytest.approx(base["fit_percent"]["working"], abs=1e-6)
     assert got["residual_test"]["passed"] == base["residual_test"]["passed"]
     assert got["residual_test"]["cross_p"] == pytest.approx(base["residual_test"]["cross_p"], rel=1e-6, abs=1e-300)
+
+
+@pytest.mark.parametrize("sx, su, said", [
+    (1e90, 1e90, "column 'voltage_V' reaches"),
+    (1e40, 1.0, "column 'position_m' reaches"),
+    (1e-40, 1.0, "identified model is out of range (linear.mass_kg = "),
+    (1.0, 1e-40, "identified model is out of range (linear.mass_kg = "),
+], ids=["1e90 (the issue's)", "position 1e40", "position 1e-40", "voltage 1e-40"])
+def test_a_generic_record_beyond_the_stated_range_is_refused_in_one_line(tmp_path, sx, su, said):
+    """`nanocal identify rec.csv --generic --out m.toml`: a column beyond ±1e30 is refused by the reader (nanocal
+    computes with magnitudes up to 1e30), and units that give m, c or k outside 1e-30..1e30 are refused by identify
+    (it wrote `m.toml` with mass_kg = 2.5e-90, which `diagnose --model m.toml` then refused to read)."""
+    from tests.helpers import TEST_DATA
+
+    rec = _scaled(TEST_DATA / PRBS, tmp_path / "scaled.csv", sx, su)
+    p = run_cli(["identify", rec, "--generic", "--no-report", "--out", "m.toml"], tmp_path, check_rc=2)
+    lines = p.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: ") and said in lines[-1] and "Traceback" not in p.stderr, p.stderr
+    assert "RuntimeWarning" not in p.stderr and not (tmp_path / "m.toml").exists()
+
+
+def test_a_model_nanocal_would_refuse_to_read_is_never_saved(tmp_path):
+    """The model's magnitude checks hold for a model built in code as for a file (replace() checks them), and
+    save() reads its own text back before writing."""
+    import dataclasses
+
+    import nanocal
+
+    m = default_model()
+    with pytest.raises(ValueError, match="outside the magnitudes"):
+        m.with_linear(mass_kg=1e-40)
+    forged = dataclasses.replace(m, linear=dataclasses.replace(m.linear, mass_kg=1e-40))  # around the checks
+    with pytest.raises(nanocal.InputError, match="outside the magnitudes"):
+        forged.save(tmp_path / "m.toml")
+    assert not (tmp_path / "m.toml").exists()
+
+
+def test_compare_and_diagnose_of_a_generic_record_in_other_units_are_not_cut_at_the_rig_s_current_limit(tmp_path):
+    """`identify v.csv --generic --out m.toml; compare v.csv --generic --model m.toml` of a record whose input is in
+    mV (up to 100 units): compare said 9.9 % (the rig's 10 A current limit clipped the simulation) where identify
+    said 95.3 %; now compare gives identify's fit, and diagnose, at 1e25 units too, names what it names on the
+    unscaled record with the same fit after."""
+    from tests.helpers import TEST_DATA
+
+    fits, named = {}, {}
+    for name, sx, su in (("base", 1.0, 1.0), ("mV", 1.0, 1e3), ("1e25", 1e25, 1e25)):
+        rec = _scaled(TEST_DATA / PRBS, tmp_path / f"{name}.csv", sx, su)
+        ident = _json(run_cli(["identify", rec, "--generic", "--no-report", "--out", f"{name}.toml", "--json"],
+                              tmp_path, check_rc=0))
+        cmp_ = _json(run_cli(["compare", rec, "--generic", "--model", f"{name}.toml", "--no-report", "--json"],
+                             tmp_path, check_rc=0))
+        assert cmp_["models"][0]["fit_percent"] == pytest.approx(ident["fit_percent"]["working"], abs=1e-3), name
+        dg = _json(run_cli(["diagnose", rec, "--generic", "--model", f"{name}.toml", "--no-report", "--json"],
+                           tmp_path, check_rc=0))
+        fits[name], named[name] = dg["fit_percent"]["after"], [e["effect"] for e in dg["effects"]]
+    assert named["mV"] == named["1e25"] == named["base"] and named["base"], named
+    assert fits["mV"] == pytest.approx(fits["base"], abs=1e-3) and fits["1e25"] == pytest.approx(fits["base"], abs=1e-3)

@@ -421,7 +421,13 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     check_options(intersample=intersample, max_effects=max_effects)
     records = as_records(records, generic=generic)
     model = as_model(model)
-    segs, model = _prepare(records, model, generic)
+    segs, given = _prepare(records, model, generic)
+    # another system: the rig's current limit is not its own (the result keeps the given rig)
+    model = given.for_other_system() if generic else given
+
+    def as_given(m: StageModel) -> StageModel:
+        return m.with_rig(amplifier_current_limit_A=given.rig.amplifier_current_limit_A) if generic else m
+
     # a position that does not respond to its input holds nothing to diagnose
     for rec in (records if isinstance(records, (list, tuple)) else [records]):
         check_responds(rec)
@@ -449,8 +455,8 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     # the figures show the whole records' simulations (an integrating plant was judged on tiles)
     yhat0, yhat1 = (search.whole.simulate(model), search.whole.simulate(search.current)) if search.tiled else \
         (search.yhat0, search.yhat)
-    return DiagnoseResult(effects=search.effects(), model=search.current, remaining=rem,
-                          fit_percent={"before": fit0, "after": search.fit_whole()}, model_before=model,
+    return DiagnoseResult(effects=search.effects(), model=as_given(search.current), remaining=rem,
+                          fit_percent={"before": fit0, "after": search.fit_whole()}, model_before=given,
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,

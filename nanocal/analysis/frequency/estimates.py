@@ -60,7 +60,7 @@ def h1_estimate(u: np.ndarray, y: np.ndarray, fs_Hz: float, *, segment_s: float 
 
     u = np.asarray(u, dtype=float) - np.mean(u)
     y = np.asarray(y, dtype=float) - np.mean(y)
-    # each signal scaled to unit RMS first: a record in any units (up to the reader's 1e100) keeps its
+    # each signal scaled to unit RMS first: a record in any units (up to the reader's limit) keeps its
     # spectra and their products within double precision; H is scaled back, the coherence has no unit
     su, sy = (float(np.std(a)) or 1.0 for a in (u, y))
     u, y = u / su, y / sy

@@ -11,6 +11,7 @@ import numpy as np
 
 from nanocal.analysis.metrics import InitialStateTest, fit_percent, hac_covariance, rest_test
 from nanocal.errors import Failure, InputError
+from nanocal.model import MAGNITUDE_RANGE
 from nanocal.analysis.identify.discrete import MAX_RELATIVE_STD, check_intersample, free_response, simulate_tf
 from nanocal.analysis.identify.figures import _figures
 from nanocal.analysis.identify.fit import (Undetermined, Fit, PhysicalFit, _correlation_lags, _tf_to_physical,
@@ -435,6 +436,11 @@ def identify(
         new, linearised, shift, mismatch = _updated_model(model, phys, generic=generic,
                                                           keep_stiffness=keep_stiffness, keep_law=keep_law)
     except ValueError as exc:  # e.g. a natural frequency beyond what the model's sample rate can simulate
+        if "outside the magnitudes" in str(exc):  # a record in units that make m, c or k a number no model holds
+            raise InputError(
+                f"{record.source}: in this record's units the identified model is out of range ({exc}): rescale the position or "
+                "the voltage column (with generic a record may be in any units that give m, c and k within "
+                f"{MAGNITUDE_RANGE[0]:g} to {MAGNITUDE_RANGE[1]:g})") from None
         raise InputError(
             f"{record.source}: the identified model does not fit the model's rig: {exc}; the record is sampled at "
             f"{fs:.6g} Hz: if its time column is not in seconds, give its time_unit", parameter="time_unit") from None

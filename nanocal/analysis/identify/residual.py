@@ -42,7 +42,7 @@ def residual_analysis(u, e, max_lag: int = 25) -> dict[str, Any]:
     n = e.size
     max_lag = int(max(1, min(max_lag, n // 4)))
     # each scaled to unit RMS first (the correlations have no unit): a record in any units, up to the
-    # reader's 1e100 either way, keeps r_ee(0) r_uu(0) within double precision
+    # reader's limit either way, keeps r_ee(0) r_uu(0) within double precision
     ec, uc = (_unit_rms(a - a.mean()) for a in (e, u))
     lags = np.arange(0, max_lag + 1)
     auto = np.array([float(ec[t:] @ ec[: n - t]) / n for t in lags])
