@@ -53,7 +53,7 @@ import numpy as np
 
 from nanocal.errors import InputError
 
-__all__ = ["ResponseTest", "check_response", "check_closed_loop", "check_record", "check_signals", "follows",
+__all__ = ["ResponseTest", "check_response", "low_snr_warning", "check_closed_loop", "check_record", "check_signals", "follows",
            "offset_drift_hint", "response_test"]
 
 #: FIR lags of the statistic (at most; a sixteenth of the record for short ones)
@@ -237,14 +237,27 @@ def _refusal(source: str, test: ResponseTest, u, y, input_name: str, output_name
             f"{100 * test.noise_max:.3g} %: what noise alone gives); check the columns and that the stage moved")
     if hint:
         return InputError(f"{text}; {hint}", parameter="detrend")
-    return InputError(text)
+    return InputError(f"{text} (if the record is that noisy, pass accept_low_snr to analyse it anyway, with a "
+                      "warning)", parameter="accept_low_snr")
+
+
+def low_snr_warning(source: str, test: ResponseTest, input_name: str = "voltage_V",
+                    output_name: str = "position_m") -> str:
+    """The warning of a record accepted (accept_low_snr) although its output fails the response test."""
+    return (f"{source}: accepted at a low signal-to-noise ratio, as asked: the best linear model of "
+            f"{input_name} explains {100 * test.explained:.3g} % of {output_name}'s (prewhitened) variance, not "
+            f"{MARGIN:g} times the {100 * test.noise_max:.3g} % that the input shifted in time explains (noise alone), "
+            "so the results may be noise: read their uncertainties, and drive the stage harder or record longer")
 
 
 def check_response(u, y, fs_Hz: float, source: str = "record", *, input_name: str = "voltage_V",
-                   output_name: str = "position_m") -> ResponseTest | None:
+                   output_name: str = "position_m", accept_low_snr: bool = False) -> ResponseTest | None:
     """Refuse (InputError naming ``source``) an open-loop record whose output does not respond to
     its input: constant or non-finite signals, or an output that the input explains no better than
-    noise (the test of the module docstring). Returns the test (None: too short to test)."""
+    noise (the test of the module docstring). Returns the test (None: too short to test).
+
+    ``accept_low_snr``: an output that fails the test only (its signals are not constant) is not refused;
+    the test is returned (``responds`` False) and the caller warns (:func:`low_snr_warning`)."""
     check_signals(u, y, source, input_name=input_name, output_name=output_name)
     if not (math.isfinite(fs_Hz) and fs_Hz > 0):
         raise InputError(f"{source}: the sample rate must be > 0 Hz, got {fs_Hz!r}")
@@ -255,6 +268,8 @@ def check_response(u, y, fs_Hz: float, source: str = "record", *, input_name: st
         rate = response_test(u[1:], np.diff(y))
         if rate is not None and rate.decided and rate.responds:
             return rate
+        if accept_low_snr:
+            return test
         raise _refusal(source, test, u, y, input_name, output_name, "")
     return test
 
@@ -273,15 +288,20 @@ def follows(r, y) -> tuple[bool, float, float]:
     return bool(FOLLOW_GAIN[0] <= gain <= FOLLOW_GAIN[1] and r2 >= FOLLOW_R2), gain, r2
 
 
-def check_closed_loop(r, y, source: str = "record") -> None:
-    """Refuse a closed-loop record whose position does not follow its reference (module docstring)."""
+def check_closed_loop(r, y, source: str = "record", accept_low_snr: bool = False) -> str | None:
+    """Refuse a closed-loop record whose position does not follow its reference (module docstring);
+    ``accept_low_snr``: not refused, the warning returned."""
     check_signals(r, y, source, input_name="reference_m", output_name="position_m")
     ok, gain, r2 = follows(r, y)
     if ok:
-        return
+        return None
     test = response_test(r, y)
     if test is not None and test.decided and test.responds:
-        return
+        return None
+    if accept_low_snr:
+        return (f"{source}: accepted at a low signal-to-noise ratio, as asked: position_m does not follow "
+                f"reference_m (gain {gain:.3g}, explaining {100 * max(r2, 0.0):.3g} % of its variance), so the "
+                "results may be noise")
     detail = (f"the gain from reference_m to position_m is {gain:.3g} (a following stage: about 1) and explains "
               f"{100 * max(r2, 0.0):.3g} % of position_m's variance")
     if test is not None and test.decided:
@@ -290,14 +310,17 @@ def check_closed_loop(r, y, source: str = "record") -> None:
     # no detrend hint: detrend is for open-loop records (in a closed loop the encoder's offset is the controller's)
     raise InputError(f"{source}: position_m does not follow reference_m (a closed-loop record whose position responds "
                      f"neither to the reference nor to noise-level chance): {detail}; check the columns and that the "
-                     "loop ran")
+                     "loop ran (if the record is that noisy, pass accept_low_snr to analyse it anyway, with a warning)",
+                     parameter="accept_low_snr")
 
 
-def check_record(record) -> None:
+def check_record(record, accept_low_snr: bool = False) -> str | None:
     """Refuse a nanocal.records.Record whose output does not respond: an open-loop record's
-    position to its voltage, a closed-loop record's position to its reference."""
+    position to its voltage, a closed-loop record's position to its reference. ``accept_low_snr``:
+    such a record is not refused; the warning to give is returned (None: it responds)."""
     source = str(record.source)
     if record.kind == "closed" or record.has_column("reference_m"):
-        check_closed_loop(record.reference_m, record.position_m, source)
-    else:
-        check_response(record.voltage_V, record.position_m, record.sample_rate_Hz, source)
+        return check_closed_loop(record.reference_m, record.position_m, source, accept_low_snr)
+    test = check_response(record.voltage_V, record.position_m, record.sample_rate_Hz, source,
+                          accept_low_snr=accept_low_snr)
+    return low_snr_warning(source, test) if test is not None and not test.responds else None

@@ -14,7 +14,7 @@ from typing import Optional
 
 import typer
 
-from nanocal.cli.options import (GenericOpt, Intersample, IntersampleOpt, JsonOpt, MatColumnsOpt, ModelOpt,
+from nanocal.cli.options import (AcceptLowSnrOpt, GenericOpt, Intersample, IntersampleOpt, JsonOpt, MatColumnsOpt, ModelOpt,
                                  NoReportOpt, ObserverForce, ObserverForceOpt, ReportDirOpt, SeedOpt, _argv, _emit,
                                  _finite, _floats, reading_options)
 from nanocal.errors import NanocalError
@@ -341,6 +341,7 @@ def chirp_test_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write the simulated record (default ./chirp-<time>-<seed>-<id>.csv in the working directory; never overwritten).", dir_okay=False),
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
+    accept_low_snr: bool = AcceptLowSnrOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
     reading: dict = None,
     model: Optional[Path] = ModelOpt,
@@ -359,6 +360,7 @@ def chirp_test_cmd(
             measured=measured, closed_loop=closed_loop, observer_force=_val(observer_force), f0=f0, f1=f1, rate=rate, direction=direction.value, amplitude=amplitude,
             out=out, export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
             report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=reading,
+            accept_low_snr=accept_low_snr,
         )
     _emit(results, as_json, "chirp_test")
 
@@ -374,6 +376,7 @@ def prbs_test_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write the simulated record (default ./prbs-<time>-<seed>-<id>.csv in the working directory; never overwritten).", dir_okay=False),
     export_only: Optional[Path] = ExportOpt,
     generic: bool = GenericOpt,
+    accept_low_snr: bool = AcceptLowSnrOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
     reading: dict = None,
     model: Optional[Path] = ModelOpt,
@@ -392,6 +395,7 @@ def prbs_test_cmd(
             measured=measured, order=order, bit_period=bit_period, amplitude=amplitude, periods=periods, out=out,
             export_only=export_only, generic=generic, mat_columns=mat_columns, model_file=model, seed=seed,
             report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress, reading=reading,
+            accept_low_snr=accept_low_snr,
         )
     _emit(results, as_json, "prbs_test")
 
@@ -406,6 +410,7 @@ def identify_cmd(
     offset: bool = typer.Option(False, "--offset", help="Also estimate a constant output offset [m]."),
     keep_law: bool = typer.Option(False, "--keep-law", help="Keep the model's force law (eq. 5.3, errorL [N/m], errorN) as the identified plant's spring, for a model whose law was tuned. Default: the identified plant's spring is linear, k x [N/m]."),
     unusual_stage: bool = typer.Option(False, "--unusual-stage", help="The stage really differs from the model by 100 times or more in mass [kg] or stiffness [N/m]; without it such a result is refused as a unit slip (a voltage in mV, a position in mm)."),
+    accept_low_snr: bool = AcceptLowSnrOpt,
     out: Optional[Path] = typer.Option(None, "--out", help="Write the updated model here (TOML; never overwritten). Default: in the report folder.", dir_okay=False),
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
@@ -426,7 +431,7 @@ def identify_cmd(
             working=working, validation=validation, keep_stiffness=keep_stiffness, out=out,
             intersample=intersample.value, generic=generic, mat_columns=mat_columns, model_file=model,
             report_dir=report_dir, no_report=no_report, argv=_argv(), offset=offset, keep_law=keep_law,
-            unusual_stage=unusual_stage, progress=progress,
+            unusual_stage=unusual_stage, accept_low_snr=accept_low_snr, progress=progress,
             reading=reading,
         )
     _emit(results, as_json, "identify")
@@ -441,6 +446,7 @@ def diagnose_cmd(
     max_effects: int = typer.Option(4, "--max-effects", help="Stop after adding this many effects (1 to 8)."),
     intersample: Intersample = IntersampleOpt,
     generic: bool = GenericOpt,
+    accept_low_snr: bool = AcceptLowSnrOpt,
     mat_columns: Optional[str] = MatColumnsOpt,
     reading: dict = None,
     model: Optional[Path] = ModelOpt,
@@ -457,7 +463,7 @@ def diagnose_cmd(
         results = cmd.run(
             files=measured, out=out, generic=generic, intersample=intersample.value, mat_columns=mat_columns,
             model_file=model, max_effects=max_effects, report_dir=report_dir, no_report=no_report, argv=_argv(), progress=progress,
-            reading=reading,
+            reading=reading, accept_low_snr=accept_low_snr,
         )
     _emit(results, as_json, "diagnose")
 

@@ -36,6 +36,9 @@ MatColumnsOpt = typer.Option(
     help="For .mat files: which variable holds each column, e.g. time_s=t,voltage_V=u,position_m=y "
     "(default: variables named like the columns).",
 )
+AcceptLowSnrOpt = typer.Option(
+    False, "--accept-low-snr", help="Analyse a measured record whose position the response test cannot tell from noise "
+    "(a low signal-to-noise ratio), with a warning; by default it is refused as not responding to its input.")
 GenericOpt = typer.Option(
     False, "--generic", help="The record is not from the rig: accept any units and scale of the columns."
 )

@@ -74,6 +74,7 @@ PARAMETER_FLAGS: dict[str, str] = {
     "window": "--window",
     "detrend": "--detrend",
     "unusual_stage": "--unusual-stage",
+    "accept_low_snr": "--accept-low-snr",
     "resample": "--resample",
     "comment": "--comment",
     "skip_rows": "--skip-rows",

@@ -94,8 +94,9 @@ def outputs(out: Path | None, export_only: Path | None) -> list[tuple[str, Path 
     return outs
 
 
-def write_excitation(mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarray, column: str) -> None:
-    """The excitation as Appendix B's ``X`` (``X.time``, ``X.signals.values``) and as a CSV."""
+def write_excitation(run, mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarray, column: str) -> None:
+    """The excitation as Appendix B's ``X`` (``X.time``, ``X.signals.values``) and as a CSV, written under
+    hidden temporary names that the run publishes when it completes (Run.stage_output)."""
     import scipy.io
 
     from nanocal import records, signals
@@ -106,15 +107,16 @@ def write_excitation(mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarra
         p.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     scipy.io.savemat(buf, {"X": signals.export_matlab_struct(time_s, values)}, do_compression=True)
-    atomic_write_bytes(mat, buf.getvalue())
-    records.write_record(csv, {"time_s": np.asarray(time_s, float), column: np.asarray(values, float)})
+    atomic_write_bytes(run.stage_output(mat, "excitation as the Simulink structure with time X (Appendix B)"),
+                       buf.getvalue())
+    data = records.record_bytes({"time_s": np.asarray(time_s, float), column: np.asarray(values, float)}, ".csv",
+                                source=str(csv))
+    atomic_write_bytes(run.stage_output(csv, "excitation as CSV"), data)
 
 
 def export(run, mat: Path, csv: Path, time_s: np.ndarray, values: np.ndarray, column: str) -> None:
-    """write_excitation, with both files listed as the run's outputs."""
-    write_excitation(mat, csv, time_s, values, column)
-    run.add_output(mat, "excitation as the Simulink structure with time X (Appendix B)")
-    run.add_output(csv, "excitation as CSV")
+    """write_excitation: both files are the run's outputs, published when it completes."""
+    write_excitation(run, mat, csv, time_s, values, column)
 
 
 def write_sim_record(run, out: Path, rec, description: str) -> None:

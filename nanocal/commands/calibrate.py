@@ -236,8 +236,7 @@ def run(*, data_dir: Path | None, rig_file: Path | None, rig_mass: float | None,
         results["reading"] = reading_report(r, read)
         wrote_out = False
         if out is not None and not Path(out).exists():
-            model.save(out)
-            r.add_output(out, "calibrated stage model (copy)")
+            model.save(r.stage_output(out, "calibrated stage model (copy)"))  # published when the run completes
             wrote_out = True
         elif out is not None:  # it appeared during the run: keep the work, say where the model is
             r.add_warning(f"--out {out}: appeared during the run and was not overwritten; the calibrated "

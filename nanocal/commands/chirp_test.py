@@ -31,6 +31,7 @@ def run(
     amplitude: float | None, out: Path | None, export_only: Path | None, generic: bool, mat_columns: str | None,
     model_file: Path | None, seed: int, report_dir: Path | None, argv: list[str], progress: Progress | None = None,
     no_report: bool = False, reading: dict | None = None, observer_force: str | None = None,
+    accept_low_snr: bool = False,
 ) -> dict:
     """Swept-sine test (chapter 6): simulate, analyse a measured record, or export the excitation.
 
@@ -51,6 +52,9 @@ def run(
                          "without --measured or --export-only); for the model's loop beside a measured record, set "
                          "controller.observer_force in the --model file")
     model, observer_note = with_observer_force(model, observer_force)
+    if accept_low_snr and measured is None:
+        raise InputError("accept_low_snr applies to a measured record (pass measured): a simulated one always "
+                         "responds", parameter=("accept_low_snr", "measured"))
     rec = None
     if measured is None:
         refuse_reading_options(reading, mat_columns, "without --measured the record is simulated or exported")
@@ -75,7 +79,8 @@ def run(
     amp_unit = "m" if loop == "closed" else "V"
     options = dict(loop=loop, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=sweep.rate_Hz_per_s, direction=direction,
                    amplitude=amp, amplitude_unit=amp_unit, measured=None if measured is None else str(measured),
-                   export_only=None if export_only is None else str(export_only), generic=generic)
+                   export_only=None if export_only is None else str(export_only), generic=generic,
+                   accept_low_snr=accept_low_snr)
     simulated_loop = measured is None and export_only is None and loop == "closed"
     if simulated_loop:
         options["observer_force"] = model.controller.observer_force
@@ -95,7 +100,7 @@ def run(
             rec = _simulate(report, model, sweep, loop, amp, fs, seed, out)
         notify(progress, "chirp-test: estimating the frequency response", 0.5)
         result = fq.analyse_chirp(rec, model, f0_Hz=f0, f1_Hz=f1, rate_Hz_per_s=rate, direction=direction,
-                                  amplitude=amp, generic=generic)
+                                  amplitude=amp, generic=generic, accept_low_snr=accept_low_snr)
         notify(progress, "chirp-test: writing the report", 0.8)
         results = report_sections(report, result)
         results.update(seed=seed if measured is None else None, data_file=str(out if measured is None else Path(measured)),
@@ -161,6 +166,8 @@ def report_sections(report, result: fq.ChirpResult) -> dict:
             f"{s.rate_Hz_per_s:g} Hz/s lasts {s.duration_s:.4g} s: the equivalent-frequency axis and the analysed "
             "band assume the sweep starts at t = 0 (give the --f0/--f1/--rate/--direction of the test)"
         )
+    if result.low_snr:
+        report.add_warning(result.low_snr)
     ex.record_warnings(report, result.checks)
     figures = {item.name: item for item in result.figures()}
     ex.add_figure(report, figures["time_response"])

@@ -18,7 +18,7 @@ __all__ = ["run", "save_model", "report_sections"]
 @command()
 def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_columns: str | None,
         model_file: Path | None, max_effects: int, report_dir: Path | None, argv: list[str], progress=None,
-        no_report: bool = False, reading: dict | None = None) -> dict:
+        no_report: bool = False, reading: dict | None = None, accept_low_snr: bool = False) -> dict:
     """Diagnose the model of ``model_file`` (default: the thesis rig) on the records ``files``, read
     with the reading options ``reading`` (commands._common.READING_DEFAULTS).
 
@@ -41,11 +41,12 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
     run_ = Run("diagnose", argv, report_dir=report_dir, model=model, model_file=model_file,
                inputs=[Path(f) for f in files] + inputs,
                options=dict(files=[str(f) for f in files], generic=generic, intersample=intersample,
-                            max_effects=max_effects, out=None if out is None else str(out)),
+                            max_effects=max_effects, out=None if out is None else str(out),
+                            accept_low_snr=accept_low_snr),
                outputs=[("--out", out)], no_report=no_report)
     with run_:
         result = dg.diagnose(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
-                             progress=progress)
+                             progress=progress, accept_low_snr=accept_low_snr)
         results = result.to_dict()
         saved = save_model(run_, result.model.with_provenance(**run_.provenance()), out)
         results["model_file"] = None if saved is None else str(saved)
@@ -60,8 +61,7 @@ def save_model(run, model, out: Path | None) -> Path | None:
     """Write the diagnosed model to ``out`` (or into the report folder) and return where it will be
     (None: no ``out`` and no report)."""
     if out is not None and not Path(out).exists():
-        model.save(out)
-        run.add_output(out, "diagnosed stage model")
+        model.save(run.stage_output(out, "diagnosed stage model"))  # published when the run completes
         return Path(out)
     if out is not None and not run.writes_report:
         raise InputError(f"--out {out}: appeared during the run; nanocal never overwrites files (the diagnosed "

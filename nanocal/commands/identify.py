@@ -37,6 +37,7 @@ def run(
     offset: bool = False,
     keep_law: bool = False,
     unusual_stage: bool = False,
+    accept_low_snr: bool = False,
     progress: Progress | None = None,
     no_report: bool = False,
     reading: dict | None = None,
@@ -60,14 +61,15 @@ def run(
     recs = read_records(files, "open", generic=generic, mat_columns=mat_columns, reading=reading, model=model)
     options = dict(working=str(working), validation=None if validation is None else str(validation),
                    keep_stiffness=keep_stiffness, intersample=intersample, generic=generic, offset=offset,
-                   keep_law=keep_law, unusual_stage=unusual_stage, out=None if out is None else str(out))
+                   keep_law=keep_law, unusual_stage=unusual_stage, out=None if out is None else str(out),
+                   accept_low_snr=accept_low_snr)
     report = Run("identify", argv, report_dir=report_dir, model=model, model_file=model_file,
                  inputs=files + model_inputs, options=options, outputs=[("--out", out)], no_report=no_report)
     with report:
         notify(progress, "identify: fitting the model", 0.1)
         result = identify(recs[0], model, recs[1] if validation is not None else None, intersample=intersample,
                           generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law,
-                          unusual_stage=unusual_stage)
+                          unusual_stage=unusual_stage, accept_low_snr=accept_low_snr)
         notify(progress, "identify: writing the report", 0.7)
         results = result.to_dict()
         saved = _save_model(report, result.model.with_provenance(**report.provenance()), out)
@@ -84,8 +86,7 @@ def _save_model(run, model, out: Path | None) -> Path | None:
     """Write the identified model to ``out`` or into the report; the path it will have (None: no
     ``out`` and no report)."""
     if out is not None:
-        model.save(out)
-        run.add_output(out, "identified stage model")
+        model.save(run.stage_output(out, "identified stage model"))  # published when the run completes
         return Path(out)
     if not run.writes_report:
         return None
@@ -98,6 +99,9 @@ def report_sections(run, result) -> None:
     """An identification (nanocal.analysis.identify.IdentifyResult) in a report: notes on the
     model update and the physical values, the warnings, the tables and the figures."""
     warnings = result.warnings_by_topic
+    for topic in ("low_snr", "validation_low_snr"):  # accept_low_snr: the record fails the response test
+        if topic in warnings:
+            run.add_warning(warnings[topic])
     if "start" in warnings:
         run.add_warning(warnings["start"])
     for topic in ("initial_state", "validation_state"):

@@ -29,6 +29,7 @@ def run(
     export_only: Path | None, generic: bool, mat_columns: str | None, model_file: Path | None, seed: int,
     report_dir: Path | None, argv: list[str], progress: Progress | None = None, no_report: bool = False,
     reading: dict | None = None,
+    accept_low_snr: bool = False,
 ) -> dict:
     """Open-loop maximum-length PRBS test (section 6.3): simulate, analyse a record, or export it.
 
@@ -41,6 +42,9 @@ def run(
     ex.check_exclusive(measured, out, export_only)
     fq.check_prbs_options(order, bit_period, periods)
     model, inputs = model_input(model_file)
+    if accept_low_snr and measured is None:
+        raise InputError("accept_low_snr applies to a measured record (pass measured): a simulated one always "
+                         "responds", parameter=("accept_low_snr", "measured"))
     rec = None
     if measured is None:
         refuse_reading_options(reading, mat_columns, "without --measured the record is simulated or exported")
@@ -61,7 +65,8 @@ def run(
 
     options = dict(order=order, bit_period_s=bit_period, periods=periods, amplitude_V=amp,
                    measured=None if measured is None else str(measured),
-                   export_only=None if export_only is None else str(export_only), generic=generic)
+                   export_only=None if export_only is None else str(export_only), generic=generic,
+                   accept_low_snr=accept_low_snr)
     report = Run("prbs-test", argv, report_dir=report_dir, seed=seed, model=model, model_file=model_file,
                  inputs=inputs, options=options, outputs=ex.outputs(out, export_only), no_report=no_report)
     with report:
@@ -78,7 +83,8 @@ def run(
             rec = records.record_from_arrays(sim.to_columns(), kind="open", source=str(out))
             ex.write_sim_record(report, out, rec, "simulated open-loop PRBS record")
         notify(progress, "prbs-test: estimating the frequency response", 0.5)
-        result = fq.analyse_prbs(rec, model, order=order, bit_period_s=bit_period, amplitude_V=amp, generic=generic)
+        result = fq.analyse_prbs(rec, model, order=order, bit_period_s=bit_period, amplitude_V=amp, generic=generic,
+                                  accept_low_snr=accept_low_snr)
         notify(progress, "prbs-test: writing the report", 0.8)
         results = report_sections(report, result)
         # a measured record: its own whole periods, and no seed (nothing random was drawn)
@@ -119,6 +125,8 @@ def report_sections(report, result: fq.PrbsResult) -> dict:
         report.add_warning(f"--bit-period {result.bit_period_s:g} s is not a whole number of samples at {fs:g} Hz: "
                            "the periodic estimate is not possible, Welch is used")
     _band_note(report, result.bit_period_s, fs)
+    if result.low_snr:
+        report.add_warning(result.low_snr)
     ex.record_warnings(report, result.checks)
     n_period = result.n_period
     if not result.periodic:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nanocal.commands import _excitation as ex
 from nanocal.commands._common import check_out_path, command, model_input, with_observer_force
 from nanocal.errors import InputError
 from nanocal.model import StageModel
@@ -72,9 +73,8 @@ def run(*, target: float, rise: float, duration: float, start: float, law: str, 
         if r.writes_report:
             records.write_record(r.path_for("step.csv"), rec)
             data_file = r.final_path_for("step.csv")
-        if out is not None:
-            records.write_record(out, rec)
-            r.add_output(out, "closed-loop step record")
+        if out is not None:  # published when the run completes
+            ex.write_sim_record(r, out, rec, "closed-loop step record")
         for item in st.figures():
             r.add_figure(item.figure, item.name, item.title, item.caption)
         r.add_table("Step response", ["quantity", "value"], [[k, v] for k, v in st.metrics.items()],

@@ -121,12 +121,12 @@ def run(*, files: list[Path], simulate: bool, rig_file: Path | None, law: str, t
         results["reading"] = [] if simulate else reading_report(r, recs)
         report_sections(r, result)
         model = result.model.with_provenance(**r.provenance())
-        if out is not None or r.writes_report:
-            model.save(Path(out) if out is not None else r.path_for("tuned_model.toml"))
+        if out is not None:  # published when the run completes
+            model.save(r.stage_output(out, "model with the tuned force law"))
+        elif r.writes_report:
+            model.save(r.path_for("tuned_model.toml"))
         model_path = out if out is not None else r.final_path_for("tuned_model.toml")
         results = with_model_file(results, model_path)
-        if out is not None:
-            r.add_output(out, "model with the tuned force law")
         r.results = results
         r.finish()
     return dict(results, report=r.report, warnings=list(r.warnings))

@@ -45,8 +45,7 @@ def run(*, rule: str, ultimate_gain_V_per_m: float | None, ultimate_period: floa
         report_sections(r, result)
         results = result.to_dict()
         if out is not None:
-            result.model.with_provenance(**r.provenance()).save(out)
-            r.add_output(out, "model with the tuned PID gains")
+            result.model.with_provenance(**r.provenance()).save(r.stage_output(out, "model with the tuned PID gains"))
             results["model_file"] = str(out)
         r.results = results
         r.finish()

@@ -343,6 +343,47 @@ def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.csv")]  # no staged record left
 
 
+@pytest.mark.parametrize("args, outs", [
+    (["identify", "prbs.csv", "--out", "m.toml"], ["m.toml"]),
+    (["tune-pid", "--out", "m.toml"], ["m.toml"]),
+    (["step", "--target", "1e-4", "--duration", "0.5", "--out", "s.csv"], ["s.csv"]),
+    (["prbs-test", "--order", "6", "--periods", "2", "--out", "p.csv"], ["p.csv"]),
+    (["prbs-test", "--order", "6", "--export-only", "x.mat"], ["x.mat", "x.csv"]),
+    (["tune-feedforward", "--simulate", "--duration", "0.5", "--targets", "1e-4,-1e-4", "--out", "m.toml"],
+     ["m.toml"]),
+], ids=["identify", "tune-pid", "step", "prbs-test", "export-only", "tune-feedforward"])
+def test_no_out_file_of_a_run_whose_report_fails_is_published(tmp_path, monkeypatch, capsys, args, outs):
+    """Every command's --out (a model, a record, an exported excitation) is written under a hidden name and
+    published only when the run completes: the disk fills while report.html is written (ENOSPC), exit 1, and
+    no --out file and no hidden staged one is left (identify, tune-pid, step and the others wrote theirs first)."""
+    import errno
+
+    import nanocal.report.run as run_mod
+    from nanocal.cli import main
+
+    (tmp_path / "prbs.csv").write_bytes((RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv").read_bytes())
+    real = run_mod.atomic_write_text
+
+    def full(path, *a, **k):
+        if str(path).endswith("report.html"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(run_mod, "atomic_write_text", full)
+    monkeypatch.chdir(tmp_path)
+    rc = main([*args, "--report-dir", "rep"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and err.splitlines()[-1].startswith("error: no space left on the device ("), err
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name not in ("prbs.csv", ".rep.partial"))
+    assert left == [], left  # (the unfinished report stays hidden, marked INCOMPLETE)
+    for name in outs:  # the same run with room on the disk publishes them
+        assert not (tmp_path / name).exists()
+    monkeypatch.setattr(run_mod, "atomic_write_text", real)
+    assert main([*args, "--no-report"]) == 0, capsys.readouterr().err
+    assert all((tmp_path / name).is_file() for name in outs)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
 @pytest.mark.parametrize("args, said", [
     (["simulate", "--signal", "sine", "--frequency", "0", "--out", "z.csv", "--no-report"],
      "error: --frequency must be > 0 Hz, got 0"),
@@ -541,3 +582,78 @@ def test_compare_and_diagnose_of_a_generic_record_in_other_units_are_not_cut_at_
         fits[name], named[name] = dg["fit_percent"]["after"], [e["effect"] for e in dg["effects"]]
     assert named["mV"] == named["1e25"] == named["base"] and named["base"], named
     assert fits["mV"] == pytest.approx(fits["base"], abs=1e-3) and fits["1e25"] == pytest.approx(fits["base"], abs=1e-3)
+
+
+# ---- item 13: a record at a low signal-to-noise ratio ------------------------------------------------------------
+
+
+def _noisy(tmp_path, noise_m: float, seed: int = 1, name: str = "noisy.csv", signal: bool = True):
+    """The independent rig's PRBS (order 10, 2 ms bits, ±0.1 V; its truth in truth.json) with white noise of
+    noise_m rms added to its position (200 µm on its 40 µm rms: about -14 dB)."""
+    import pandas as pd
+
+    from tests.helpers import TEST_DATA
+
+    d = pd.read_csv(TEST_DATA / PRBS)
+    noise = np.random.default_rng(seed).normal(0.0, noise_m, len(d))
+    d["position_m"] = (d["position_m"] if signal else 0.0) + noise
+    d.to_csv(tmp_path / name, index=False)
+    return name
+
+
+@pytest.mark.parametrize("args", [["identify", "noisy.csv", "--no-report"],
+                                  ["prbs-test", "--measured", "noisy.csv", "--no-report"]], ids=["identify", "prbs-test"])
+def test_a_low_snr_record_is_refused_by_default_and_the_refusal_names_the_option(tmp_path, args):
+    """`nanocal identify noisy.csv` (200 µm white noise on the PRBS, about -14 dB): refused as not responding, exit
+    2, in one line that now names --accept-low-snr."""
+    _noisy(tmp_path, 200e-6)
+    p = run_cli(args, tmp_path, check_rc=2)
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: noisy.csv: position_m does not respond to voltage_V") and "--accept-low-snr" in line
+
+
+def test_identify_accept_low_snr_fits_it_with_a_warning_and_uncertainties_that_cover_the_truth(tmp_path):
+    """`nanocal identify noisy.csv --accept-low-snr --json`: exit 0, a warning that says so, and m, c within three
+    of the reported standard deviations of the independent simulator's truth (m 2.1 kg, c 60 N s/m); the fit % is
+    what that noise leaves (under 10 %)."""
+    import json
+
+    from tests.helpers import TEST_DATA
+
+    truth = json.loads((TEST_DATA / "independent_rig" / "truth.json").read_text())
+    _noisy(tmp_path, 200e-6)
+    p = run_cli(["identify", "noisy.csv", "--accept-low-snr", "--no-report", "--json"], tmp_path, check_rc=0)
+    got = json.loads(p.stdout)
+    assert any("accepted at a low signal-to-noise ratio, as asked" in w for w in got["warnings"]), got["warnings"]
+    assert "low signal-to-noise" in p.stderr
+    for key, true in (("mass_kg", truth["m_kg"]), ("damping_Ns_per_m", truth["c_Ns_per_m"])):
+        assert abs(got["physical"][key] - true) < 3 * got["uncertainty"][key], (key, got["physical"][key], true)
+    assert 0 < got["fit_percent"]["working"] < 10
+
+
+def test_accept_low_snr_still_finds_nothing_in_noise(tmp_path):
+    """`nanocal identify pure.csv --accept-low-snr` of white noise against the PRBS: the option waives the response
+    test only; the fit's own determinacy test still refuses it (exit 1, "did not find a model"): no model from noise."""
+    _noisy(tmp_path, 200e-6, name="pure.csv", signal=False)
+    p = run_cli(["identify", "pure.csv", "--accept-low-snr", "--no-report", "--out", "m.toml"], tmp_path, check_rc=1)
+    assert "did not find a model" in p.stderr.strip().splitlines()[-1] and not (tmp_path / "m.toml").exists()
+
+
+def test_prbs_test_and_diagnose_accept_a_low_snr_record_with_a_warning(tmp_path):
+    """`nanocal prbs-test --measured noisy.csv --accept-low-snr --json` and `nanocal diagnose noisy.csv --model m.toml
+    --accept-low-snr --json`: exit 0, the warning in the JSON; without a measured record the option is refused
+    (a simulated record always responds)."""
+    import json
+
+    _noisy(tmp_path, 200e-6)
+    pr = json.loads(run_cli(["prbs-test", "--measured", "noisy.csv", "--accept-low-snr", "--no-report", "--json"],
+                            tmp_path, check_rc=0).stdout)
+    assert any("low signal-to-noise" in w for w in pr["warnings"]), pr["warnings"]
+    run_cli(["identify", "noisy.csv", "--accept-low-snr", "--no-report", "--out", "m.toml"], tmp_path, check_rc=0)
+    p = run_cli(["diagnose", "noisy.csv", "--model", "m.toml", "--no-report", "--json"], tmp_path, check_rc=2)
+    assert "--accept-low-snr" in p.stderr.strip().splitlines()[-1]
+    dg = json.loads(run_cli(["diagnose", "noisy.csv", "--model", "m.toml", "--accept-low-snr", "--no-report", "--json"],
+                            tmp_path, check_rc=0).stdout)
+    assert any("low signal-to-noise" in w for w in dg["warnings"]), dg["warnings"]
+    p = run_cli(["prbs-test", "--accept-low-snr", "--no-report"], tmp_path, check_rc=2)
+    assert "--accept-low-snr applies to a measured record" in p.stderr

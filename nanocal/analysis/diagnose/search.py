@@ -407,12 +407,13 @@ def _prepare(records, model: StageModel, generic: bool) -> tuple[list[Segment], 
 
 
 def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: bool = False, max_effects: int = 4,
-             progress: Progress | None = None) -> "DiagnoseResult":
+             progress: Progress | None = None, accept_low_snr: bool = False) -> "DiagnoseResult":
     """Find the effects the model misses in the records (see the module docstring).
 
     records: nanocal.records.Record objects or record files' paths (open or closed loop: the model is
     driven with their voltage_V); model: a StageModel or a model file's path; generic: the records are not from the rig (any units; the cubic candidate is a
-    Duffing term); progress: ``progress(text, fraction)`` as the work goes on.
+    Duffing term); progress: ``progress(text, fraction)`` as the work goes on; accept_low_snr: a record
+    whose position the response test cannot tell from noise is diagnosed, with a warning, not refused.
     """
     from nanocal.analysis.response import check_record as check_responds
     from nanocal.model import as_model
@@ -429,8 +430,8 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
         return m.with_rig(amplifier_current_limit_A=given.rig.amplifier_current_limit_A) if generic else m
 
     # a position that does not respond to its input holds nothing to diagnose
-    for rec in (records if isinstance(records, (list, tuple)) else [records]):
-        check_responds(rec)
+    low_snr = [w for w in (check_responds(rec, accept_low_snr)
+                           for rec in (records if isinstance(records, (list, tuple)) else [records])) if w]
     notify(progress, "simulating the model as given", 0.0)
     search = _Search(model, segs, generic, intersample)
     _check_start(search, model, segs)
@@ -460,7 +461,7 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,
-                          initial_states=states, warnings=_state_warnings(segs, states))
+                          initial_states=states, warnings=low_snr + _state_warnings(segs, states))
 
 
 MIN_START_FIT = -100.0  # a model with a spring that explains less than this [fit %] of a record is not its model

@@ -52,6 +52,7 @@ class ChirpResult:
     reference_m: np.ndarray | None = field(repr=False)
     overlays: list = field(repr=False, default_factory=list)  # the model's plant responses
     closed_loop_overlays: list = field(repr=False, default_factory=list)  # the model's own loop
+    low_snr: str | None = None  # the warning of a record accepted although it fails the response test
 
     @property
     def amplitude_unit(self) -> str:
@@ -125,19 +126,20 @@ def _chirp_encoder(checks: RecordChecks, main: Estimate, sweep: Sweep, loop: str
 
 
 def analyse_chirp(record, model, *, f0_Hz: float, f1_Hz: float, rate_Hz_per_s: float, direction: str = "up",
-                  amplitude: float | None = None, generic: bool = False) -> ChirpResult:
+                  amplitude: float | None = None, generic: bool = False, accept_low_snr: bool = False) -> ChirpResult:
     """FRF and resonances of a chirp record (chapter 6); its loop is the record's kind.
 
     record: an open-loop (time_s, voltage_V, position_m) or closed-loop (with reference_m)
     nanocal.records.Record of the sweep f0_Hz -> f1_Hz at rate_Hz_per_s (``direction``), which
     starts at t = 0. amplitude: the sweep's amplitude (reference [m] or command [V]); None reads
     it from the record. generic: the record is not from the rig (no model overlays, no encoder
-    or linear-range checks).
+    or linear-range checks). accept_low_snr: a position the response test cannot tell from noise is
+    analysed, with a warning (``low_snr``), not refused.
     """
     from nanocal.analysis.response import check_record
 
     sweep = chirp_sweep(f0_Hz, f1_Hz, rate_Hz_per_s, direction)
-    check_record(record)  # a constant input, or a position that does not respond: no FRF to show
+    low_snr = check_record(record, accept_low_snr)  # a position that does not respond: no FRF to show
     loop, fs = record.kind, record.sample_rate_Hz
     x, u = record.position_m, record.voltage_V
     r = record.reference_m if loop == "closed" else None
@@ -166,7 +168,7 @@ def analyse_chirp(record, model, *, f0_Hz: float, f1_Hz: float, rate_Hz_per_s: f
         resonances=resonances, closed_loop_resonances=cl_res, checks=checks, encoder=enc, speed_checks=speeds,
         coherence_gap=low_coherence(plant), harmonics=harmonic_pairs(resonances), generic=generic,
         time_s=t - t[0], voltage_V=u, position_m=x, reference_m=r, overlays=overlays,
-        closed_loop_overlays=overlays_cl,
+        closed_loop_overlays=overlays_cl, low_snr=low_snr,
     )
 
 
@@ -191,7 +193,8 @@ def _record_and_model(record, model, generic: bool = False):
 
 
 def chirp_test(record, model=None, *, f0_Hz: float = 0.0, f1_Hz: float = 300.0, rate_Hz_per_s: float = 1.0,
-               direction: str = "up", amplitude: float | None = None, generic: bool = False) -> ChirpResult:
+               direction: str = "up", amplitude: float | None = None, generic: bool = False,
+               accept_low_snr: bool = False) -> ChirpResult:
     """The swept-sine test of chapter 6 on a measured record (``nanocal chirp-test`` of a measured record).
 
     record: a nanocal.records.Record of the sweep f0_Hz -> f1_Hz [Hz] at rate_Hz_per_s [Hz/s]
@@ -206,4 +209,4 @@ def chirp_test(record, model=None, *, f0_Hz: float = 0.0, f1_Hz: float = 300.0, 
     record, model = _record_and_model(record, model, generic)
     check_nyquist(record.sample_rate_Hz, {"f0_Hz": float(f0_Hz), "f1_Hz": float(f1_Hz)})
     return analyse_chirp(record, model, f0_Hz=f0_Hz, f1_Hz=f1_Hz, rate_Hz_per_s=rate_Hz_per_s, direction=direction,
-                         amplitude=amplitude, generic=generic)
+                         amplitude=amplitude, generic=generic, accept_low_snr=accept_low_snr)

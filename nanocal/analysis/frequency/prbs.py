@@ -45,6 +45,7 @@ class PrbsResult:
     voltage_V: np.ndarray = field(repr=False)
     position_m: np.ndarray = field(repr=False)
     overlays: list = field(repr=False, default_factory=list)
+    low_snr: str | None = None  # the warning of a record accepted although it fails the response test
 
     @property
     def leftover_samples(self) -> int:
@@ -101,18 +102,20 @@ def _check_period(source: str, u, n_bit: int, order: int, bit_period_s: float) -
 
 
 def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V: float | None = None,
-                 generic: bool = False) -> PrbsResult:
+                 generic: bool = False, accept_low_snr: bool = False) -> PrbsResult:
     """FRF and resonances of an open-loop PRBS record (section 6.3) of the given order and bit period.
 
     The periodic estimate needs a bit period of a whole number of samples and two or more whole
     periods (the first is dropped as the transient); otherwise Welch with one-period segments.
     The search is limited to the PRBS's main lobe (below 1/bit period). amplitude_V: the level
     [V]; None reads it from the record. generic: not from the rig (no overlays, no encoder floor).
+    accept_low_snr: a position the response test cannot tell from noise is analysed, with a warning
+    (``low_snr``), not refused.
     """
     from nanocal.analysis.response import check_record
 
     check_prbs_options(order, bit_period_s, 1)
-    check_record(record)  # a position that does not respond to the PRBS: its "resonances" would be noise
+    low_snr = check_record(record, accept_low_snr)  # a position that does not respond: its "resonances" are noise
     fs = record.sample_rate_Hz
     u, x = record.voltage_V, record.position_m
     amp = float(amplitude_V) if amplitude_V is not None else half_range(u)
@@ -139,12 +142,12 @@ def analyse_prbs(record, model, *, order: int, bit_period_s: float, amplitude_V:
         n_whole_periods=u.size // n_period if n_period else 0, periodic=periodic, estimate=est,
         resonances=resonances, checks=checks, coherence_gap=low_coherence(est), harmonics=harmonic_pairs(resonances),
         generic=generic, time_s=t - t[0], voltage_V=u, position_m=x,
-        overlays=[] if generic else _model_overlays(model, est.frf.frequency_Hz, fs),
+        overlays=[] if generic else _model_overlays(model, est.frf.frequency_Hz, fs), low_snr=low_snr,
     )
 
 
 def prbs_test(record, model=None, *, order: int = 10, bit_period_s: float = 0.002, amplitude_V: float | None = None,
-              generic: bool = False) -> PrbsResult:
+              generic: bool = False, accept_low_snr: bool = False) -> PrbsResult:
     """The open-loop PRBS test of section 6.3 on a measured record (``nanocal prbs-test`` of a measured record).
 
     record: an open-loop nanocal.records.Record (time_s, voltage_V, position_m) of a
@@ -161,4 +164,4 @@ def prbs_test(record, model=None, *, order: int = 10, bit_period_s: float = 0.00
     check_prbs_options(order, bit_period_s, 1)
     prbs_samples_per_bit(bit_period_s, record.sample_rate_Hz)
     return analyse_prbs(record, model, order=order, bit_period_s=bit_period_s, amplitude_V=amplitude_V,
-                        generic=generic)
+                        generic=generic, accept_low_snr=accept_low_snr)

@@ -122,9 +122,10 @@ class PhysicalFit:
 # ============================================================================================
 
 
-def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
+def check_excitation(u, y, fs_Hz: float, source: str = "record", accept_low_snr: bool = False) -> str | None:
     """Refuse (InputError naming ``source``) a record that cannot identify anything: too short, or
-    an output that does not respond to its input (nanocal.analysis.response.check_response)."""
+    an output that does not respond to its input (nanocal.analysis.response.check_response; with
+    ``accept_low_snr`` not refused for that, and the warning to give returned)."""
     from nanocal.analysis.response import check_arrays, check_response
 
     u, y = check_arrays(u, y, source)
@@ -133,7 +134,12 @@ def check_excitation(u, y, fs_Hz: float, source: str = "record") -> None:
     if u.size < MIN_SAMPLES:
         raise InputError(f"{source}: {u.size} samples are too few to identify a second-order model "
                          f"(at least {MIN_SAMPLES})")
-    check_response(u, y, fs_Hz, source)
+    test = check_response(u, y, fs_Hz, source, accept_low_snr=accept_low_snr)
+    if test is not None and not test.responds:
+        from nanocal.analysis.response import low_snr_warning
+
+        return low_snr_warning(source, test)
+    return None
 
 
 def _check_length(omega_n: float, n: int, fs_Hz: float, source: str) -> None:
@@ -489,17 +495,20 @@ def _optimise_integrating(prob: _Problem, vp: "_VarPro", mapping):
     return sol.x, sol, vp, mapping
 
 
-def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=(), fit=100.0):
-    """Failure for a fit that did not converge or is not physical; InputError for too short a record."""
+def _validate_tf(b0, a1, a0, cov, fs_Hz, n, source, converged, message, fixed=(), fit=100.0,
+                 min_fit=MIN_FIT_PERCENT):
+    """Failure for a fit that did not converge or is not physical; InputError for too short a record.
+    ``min_fit``: the least fit % (0 for a record accepted at a low signal-to-noise ratio, where even the
+    true model explains little: its parameters' determinacy is then the test)."""
     vals = {"b0": b0, "a1": a1, "a0": a0}
     if not converged:
         raise Failure(f"{source}: the output-error fit did not converge ({message})")
     if not all(math.isfinite(v) for v in vals.values()):
         raise Failure(f"{source}: the fit gave non-finite parameters ({', '.join(f'{k}={v}' for k, v in vals.items())})")
-    if not fit >= MIN_FIT_PERCENT:
+    if not (fit >= min_fit and fit > 0):
         raise Failure(
             f"{source}: the fit did not find a model: it explains {fit:.3g} % of the output (fit below "
-            f"{MIN_FIT_PERCENT:g} %); the output does not respond to the input measurably (noise only?)"
+            f"{min_fit:g} %); the output does not respond to the input measurably (noise only?)"
         )
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     rel = {k: (std[i] / abs(v) if v != 0 else math.inf) for i, (k, v) in enumerate(vals.items()) if k not in fixed}
@@ -540,12 +549,14 @@ def fit_second_order(
     offset: bool = False,
     source: str = "record",
     initial_state: bool = False,
+    accept_low_snr: bool = False,
 ) -> Fit:
     """Output-error fit of b0/(s^2 + a1 s + a0) to input u and output y sampled at fs_Hz.
 
     The model starts from rest at the first sample (y[0] = 0, plus ``offset`` if estimated) and is
     simulated exactly for ``intersample`` ("zoh" or "foh"). ``keep_stiffness_a0`` fixes a0 (then
     b0 and a1 are estimated). ``offset=True`` also estimates a constant output offset.
+    ``accept_low_snr``: an output that the response test cannot tell from noise is fitted anyway.
     ``initial_state=True`` also estimates the state (y, y') at the first sample (a record that does
     not start at rest): two more linear parameters of the variable projection, started from the fit
     from rest.
@@ -558,13 +569,14 @@ def fit_second_order(
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     fs_Hz = float(fs_Hz)
-    check_excitation(u, y, fs_Hz, source)
+    check_excitation(u, y, fs_Hz, source, accept_low_snr)
+    min_fit = 0.0 if accept_low_snr else MIN_FIT_PERCENT
     if keep_stiffness_a0 is not None and not (math.isfinite(keep_stiffness_a0) and keep_stiffness_a0 >= 0):
         raise InputError(f"keep_stiffness_a0 must be >= 0, got {keep_stiffness_a0!r}", parameter="keep_stiffness_a0")
     prob = _Problem(u, y, fs_Hz, intersample, offset)
     theta, sol, vp, mapping = _optimise_free(prob, source, keep_stiffness_a0)
     if initial_state:
-        return _fit_with_state(u, y, fs_Hz, intersample, offset, keep_stiffness_a0, theta, mapping, source)
+        return _fit_with_state(u, y, fs_Hz, intersample, offset, keep_stiffness_a0, theta, mapping, source, min_fit)
     e = vp._eval(theta)
     coef, a1, a0, X, r, XtX, sx = e["coef"], e["a1"], e["a0"], e["X"], e["r"], e["XtX"], e["sx"]
     b0n = float(coef[0])
@@ -600,7 +612,7 @@ def fit_second_order(
     converged = bool(sol.status > 0)
     fixed = ("a0",) if keep_stiffness_a0 is not None else ()
     fp = fit_percent(y, yhat)
-    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp)
+    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp, min_fit)
     return Fit(
         b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_all[:3, :3],
         offset=float(off), offset_std=float(math.sqrt(max(cov_all[3, 3], 0.0))) if offset else 0.0,
@@ -610,7 +622,8 @@ def fit_second_order(
     )
 
 
-def _fit_with_state(u, y, fs_Hz, intersample, offset, keep_a0, theta0, mapping, source) -> Fit:
+def _fit_with_state(u, y, fs_Hz, intersample, offset, keep_a0, theta0, mapping, source,
+                    min_fit=MIN_FIT_PERCENT) -> Fit:
     """fit_second_order with the initial state estimated too, from theta0 (the fit from rest).
 
     The covariance of (b0, a1, a0[, offset]) allows for the two state parameters (nuisance columns
@@ -643,7 +656,7 @@ def _fit_with_state(u, y, fs_Hz, intersample, offset, keep_a0, theta0, mapping, 
     fp = fit_percent(y, yhat)
     converged = bool(sol.status > 0)
     fixed = ("a0",) if keep_a0 is not None else ()
-    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp)
+    _validate_tf(b0, a1, a0, cov_all[:3, :3], fs_Hz, y.size, source, converged, sol.message, fixed, fp, min_fit)
     x0 = _impulse_states(a1, a0, fs_Hz, intersample) @ gam * prob.sy  # (y, y') at the first sample
     return Fit(
         b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_all[:3, :3],
@@ -678,6 +691,7 @@ def fit_physical(
     offset: bool = False,
     source: str = "record",
     initial_state: bool = False,
+    accept_low_snr: bool = False,
 ) -> PhysicalFit:
     """The OE fit in the stage's terms: m x'' + c x' + k x = gain * v (gain = kf kd [N/V]).
 
@@ -693,15 +707,16 @@ def fit_physical(
         if initial_state:  # k kept: b0 = gain/m is tied to a0 = k/m, not a linear parameter
             raise InputError("initial_state: the fit with the stiffness kept starts from rest",
                              parameter="initial_state")
-        return _fit_keep_stiffness(u, y, fs_Hz, gain_N_per_V, float(stiffness_N_per_m), intersample, offset, source)
+        return _fit_keep_stiffness(u, y, fs_Hz, gain_N_per_V, float(stiffness_N_per_m), intersample, offset, source,
+                                   accept_low_snr)
     free = fit_second_order(u, y, fs_Hz, intersample=intersample, offset=offset, source=source,
-                            initial_state=initial_state)
+                            initial_state=initial_state, accept_low_snr=accept_low_snr)
     m, c, k, cov = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance, gain_N_per_V)
     cov_col = _tf_to_physical(free.b0, free.a1, free.a0, free.covariance_coloured, gain_N_per_V)[3]
     return PhysicalFit(m, c, k, cov, gain_N_per_V, False, free, cov_col)
 
 
-def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source) -> PhysicalFit:
+def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source, accept_low_snr=False) -> PhysicalFit:
     if not (math.isfinite(k) and k > 0):
         raise InputError(f"stiffness_N_per_m, the kept stiffness, must be > 0 N/m, got {k!r}",
                          parameter="stiffness_N_per_m")
@@ -709,7 +724,7 @@ def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source) -> Ph
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     fs_Hz = float(fs_Hz)
-    check_excitation(u, y, fs_Hz, source)
+    check_excitation(u, y, fs_Hz, source, accept_low_snr)
     prob = _Problem(u, y, fs_Hz, intersample, offset)
     n = prob.n
     G = gain * prob.su / prob.sy  # the gain in normalised units: b0n = G / m, m in kg
@@ -773,7 +788,8 @@ def _fit_keep_stiffness(u, y, fs_Hz, gain, k, intersample, offset, source) -> Ph
     converged = bool(sol.status > 0)
     yhat = y - r * prob.sy
     fp = fit_percent(y, yhat)
-    _validate_tf(b0, a1, a0, cov_tf, fs_Hz, y.size, source, converged, sol.message, ("a0",), fp)
+    _validate_tf(b0, a1, a0, cov_tf, fs_Hz, y.size, source, converged, sol.message, ("a0",), fp,
+                 0.0 if accept_low_snr else MIN_FIT_PERCENT)
     tf = Fit(
         b0=float(b0), a1=float(a1), a0=float(a0), covariance=cov_tf, offset=float(off), offset_std=off_std,
         fit_percent=fp, yhat=yhat, residuals=y - yhat, converged=converged,

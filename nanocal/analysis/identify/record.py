@@ -224,6 +224,45 @@ def _updated_model(model, phys: PhysicalFit, *, generic: bool, keep_stiffness: b
     return new, linearised, shift, mismatch
 
 
+def _record_warnings(record, offset: bool, low_snr: str | None) -> dict[str, str]:
+    """The working record's warnings before any fit: accepted at a low signal-to-noise ratio, not at rest."""
+    y = record.position_m
+    warnings = {"low_snr": low_snr} if low_snr else {}
+    if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):
+        warnings["start"] = (
+            f"{record.source}: position_m starts at {y[0]:.4g}, not at rest at 0; the model starts from rest, "
+            "so a constant offset of the encoder biases the fit (estimate an offset)"
+        )
+    return warnings
+
+
+def _checked_update(model, phys: PhysicalFit, record, **how):
+    """_updated_model, its refusals said of the record: units that make m, c or k a number no model holds,
+    or a natural frequency beyond what the model's sample rate can simulate."""
+    try:
+        return _updated_model(model, phys, **how)
+    except ValueError as exc:
+        if "outside the magnitudes" in str(exc):
+            raise InputError(
+                f"{record.source}: in this record's units the identified model is out of range ({exc}): rescale the "
+                "position or the voltage column (with generic a record may be in any units that give m, c and k "
+                f"within {MAGNITUDE_RANGE[0]:g} to {MAGNITUDE_RANGE[1]:g})") from None
+        raise InputError(
+            f"{record.source}: the identified model does not fit the model's rig: {exc}; the record is sampled at "
+            f"{record.sample_rate_Hz:.6g} Hz: if its time column is not in seconds, give its time_unit",
+            parameter="time_unit") from None
+
+
+def _checked_validation(fit: Fit, validation, intersample: str, accept_low_snr: bool, warnings: dict):
+    """_validation_fit (simulated output, fit %, initial-state entry), its warnings added to ``warnings``."""
+    yv_hat, fit_v, state, low = _validation_fit(fit, validation, intersample, accept_low_snr)
+    if low:
+        warnings["validation_low_snr"] = low
+    if state["state"] == "estimated":
+        warnings["validation_state"] = _state_warning(validation.source, state, "the validation fit is simulated")
+    return yv_hat, fit_v, state
+
+
 def initial_state_entry(test: InitialStateTest, state=None) -> dict:
     """The JSON of a record's initial state: "rest" or "estimated", the state the model was simulated
     from (position [m], velocity [m/s]; 0 at rest) and the test that decided."""
@@ -238,16 +277,16 @@ def _state_warning(source: str, entry: dict, how: str) -> str:
             f"{entry['velocity_mps']:.4g} m/s (as MATLAB's compare)")
 
 
-def _validation_fit(fit: Fit, validation, intersample: str):
-    """(simulated output, fit %, initial-state entry) of the fit on the validation record: from rest,
-    or from its estimated initial state when the record does not start at rest."""
+def _validation_fit(fit: Fit, validation, intersample: str, accept_low_snr: bool = False):
+    """(simulated output, fit %, initial-state entry, low-SNR warning or None) of the fit on the validation
+    record: from rest, or from its estimated initial state when the record does not start at rest."""
     uv, yv, fsv = validation.voltage_V, validation.position_m, validation.sample_rate_Hz
-    check_excitation(uv, yv, fsv, validation.source)
+    low = check_excitation(uv, yv, fsv, validation.source, accept_low_snr)
     yv_rest = simulate_tf(fit.b0, fit.a1, fit.a0, uv, fsv, intersample) + fit.offset
     test = rest_test(yv - yv_rest, free_response(fit.a1, fit.a0, fsv, yv.size, intersample),
                      max_lag=_correlation_lags(fit.a1, fit.a0, fsv, yv.size))
     yv_hat = yv_rest + test.free_response if test.estimated else yv_rest
-    return yv_hat, fit_percent(yv, yv_hat), initial_state_entry(test, test.coefficients if test.estimated else None)
+    return yv_hat, fit_percent(yv, yv_hat), initial_state_entry(test, test.coefficients if test.estimated else None), low
 
 
 def _working_state(phys: PhysicalFit, record, fit_again, keep_stiffness: bool):
@@ -275,7 +314,8 @@ def _working_state(phys: PhysicalFit, record, fit_again, keep_stiffness: bool):
     return phys, entry, _state_warning(record.source, entry, "the model was fitted")
 
 
-def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: str) -> PhysicalFit:
+def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: str,
+                     accept_low_snr: bool = False) -> PhysicalFit:
     """b0 / (s^2 + a1 s): an integrating plant (no spring, k = 0). The output-error fit from rest when it
     explains the record and determines b0 and a1 (_determined_integrator); otherwise, since an integrator's simulation from rest
     drifts with every force the linear model lacks (friction, a constant force), the equation-error
@@ -283,7 +323,8 @@ def _integrating_fit(u, y, fs_Hz: float, gain: float, intersample: str, source: 
     over the sample and the velocity (central difference), b0 u - a1 v. Its fit % is still the
     simulation's from rest, as for every model."""
     try:
-        free = fit_second_order(u, y, fs_Hz, intersample=intersample, keep_stiffness_a0=0.0, source=source)
+        free = fit_second_order(u, y, fs_Hz, intersample=intersample, keep_stiffness_a0=0.0, source=source,
+                                accept_low_snr=accept_low_snr)
     except Failure:
         free = None
     if free is None or not _determined_integrator(free):
@@ -335,11 +376,11 @@ def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
                fixed=("a0",), covariance_coloured=cov_col)
 
 
-def _integrating_choice(u, y, fs_Hz, gain, intersample, source):
+def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=False):
     """(the integrating fit (k = 0), a note) for a record the fit with a spring failed on (a free fit that
     succeeds has a determined a0 > 0, and nests the integrator), or (None, None) when it fails too."""
     try:
-        integ = _integrating_fit(u, y, fs_Hz, gain, intersample, source)
+        integ = _integrating_fit(u, y, fs_Hz, gain, intersample, source, accept_low_snr)
     except (Failure, InputError):  # not an integrator either: the free fit's error stands
         return None, None
     how = ("the equation-error estimate on the measured motion (the simulation from rest of a linear integrator "
@@ -361,6 +402,7 @@ def identify(
     offset: bool = False,
     keep_law: bool = False,
     unusual_stage: bool = False,
+    accept_low_snr: bool = False,
 ) -> IdentifyResult:
     """Identify the linear model from an open-loop working record (a nanocal.records.Record, or a record
     file's path) and check it on a ``validation`` record (fit % only).
@@ -377,6 +419,9 @@ def identify(
     model's either way is refused as a unit slip (a voltage in mV, a position in mm) unless
     ``unusual_stage`` says that the stage really is that different.
 
+    A record whose position the response test cannot tell from noise (nanocal.analysis.response) is
+    refused unless ``accept_low_snr``: then it is fitted and the result warns (topic "low_snr").
+
     Raises InputError (naming the record) for a record that cannot identify the model and
     Failure for a fit that does not converge or gives no physical model.
     """
@@ -388,17 +433,14 @@ def identify(
     record = as_record(record, kind="open", generic=generic)
     if validation is not None:
         validation = as_record(validation, "validation", kind="open", generic=generic)
-    warnings: dict[str, str] = {}
     u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
-    if not offset and np.ptp(y) > 0 and abs(y[0]) > 0.05 * np.ptp(y):
-        warnings["start"] = (
-            f"{record.source}: position_m starts at {y[0]:.4g}, not at rest at 0; the model starts from rest, "
-            "so a constant offset of the encoder biases the fit (estimate an offset)"
-        )
+    warnings = _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
+
     def fit_once(initial_state=False):
         return fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
-                            offset=offset, source=record.source, initial_state=initial_state)
+                            offset=offset, source=record.source, initial_state=initial_state,
+                            accept_low_snr=accept_low_snr)
 
     states: dict = {}
     try:
@@ -407,7 +449,8 @@ def identify(
         phys, failed = None, exc
     if phys is None and generic and not keep_stiffness and not offset:
         # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
-        phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source)
+        phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source,
+                                                accept_low_snr)
         if spring_note:
             warnings["spring"] = spring_note
     if phys is None:
@@ -428,22 +471,10 @@ def identify(
     resid = residual_analysis(u, fit.residuals)
     yv_hat = fit_v = states["validation"] = None
     if validation is not None:
-        yv_hat, fit_v, states["validation"] = _validation_fit(fit, validation, intersample)
-        if states["validation"]["state"] == "estimated":
-            warnings["validation_state"] = _state_warning(validation.source, states["validation"],
-                                                          "the validation fit is simulated")
-    try:
-        new, linearised, shift, mismatch = _updated_model(model, phys, generic=generic,
-                                                          keep_stiffness=keep_stiffness, keep_law=keep_law)
-    except ValueError as exc:  # e.g. a natural frequency beyond what the model's sample rate can simulate
-        if "outside the magnitudes" in str(exc):  # a record in units that make m, c or k a number no model holds
-            raise InputError(
-                f"{record.source}: in this record's units the identified model is out of range ({exc}): rescale the position or "
-                "the voltage column (with generic a record may be in any units that give m, c and k within "
-                f"{MAGNITUDE_RANGE[0]:g} to {MAGNITUDE_RANGE[1]:g})") from None
-        raise InputError(
-            f"{record.source}: the identified model does not fit the model's rig: {exc}; the record is sampled at "
-            f"{fs:.6g} Hz: if its time column is not in seconds, give its time_unit", parameter="time_unit") from None
+        yv_hat, fit_v, states["validation"] = _checked_validation(fit, validation, intersample, accept_low_snr,
+                                                                  warnings)
+    new, linearised, shift, mismatch = _checked_update(model, phys, record, generic=generic,
+                                                       keep_stiffness=keep_stiffness, keep_law=keep_law)
     if mismatch:
         warnings["model"] = _MISMATCH_WARNING
     if not resid["passed"] and _residual_warning(resid) is not None:
