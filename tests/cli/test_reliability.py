@@ -907,6 +907,7 @@ def test_install_signal_handlers_is_idempotent_and_respects_existing_handlers():
         signal.signal(signal.SIGHUP, old_hup)
 
 
+@pytest.mark.slow  # two whole calibrations at once, about a minute (tests/cli/test_robustness.py starts three short runs together)
 def test_two_calibrate_runs_started_together_both_finish_with_their_own_reports(tmp_path):
     """Two `nanocal calibrate` runs (the main job, with nested stage reports) started at the same moment."""
     procs = [_start(tmp_path, ["calibrate", "--json"], handlers=False) for _ in range(2)]

@@ -123,6 +123,7 @@ def test_calibrate_recovers_an_independent_simulator_s_truth(tmp_path):
     assert min(abs(f / f_true - 1) for f in rec["resonance_frequencies_hz"]) < 1e-3
 
 
+@pytest.mark.slow  # a third whole calibration, about 50 s (the virtual rig, its data folder and the independent folder run by default)
 def test_another_truth_from_a_rig_file_and_the_command_line(tmp_path):
     shipped = load(RESOURCES / "virtual_rig.toml")
     other = shipped.replace(force_law=type(shipped.force_law)(LawSide(31000.0, 2.1), LawSide(17500.0, 0.9)))
