@@ -257,6 +257,8 @@ def _run_closed_loop(refs: References, noise: np.ndarray, c: np.ndarray, Ts: flo
     per = max(1, _plant.CHUNK_STEPS // max(int(ig.substeps), 1))
     unstable, a = -1, 0
     while a < N and unstable < 0:
+        if _plant.STOP.is_set():
+            raise _plant.Stopped("the simulation was stopped")
         b = min(N, a + per)
         unstable = _closed_loop_kernel(X, V, A, noise, c, Ts, plant.p, ig.stage_modes, ig.exact, ig.mats,
                                        ig.substeps, nd, frac, ig.mode_mats, a, b, s, obs, carry, *outs, u_amp, u_cmd)

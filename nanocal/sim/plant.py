@@ -16,6 +16,7 @@ with numba and share one treatment of the input (hold, ramp and fractional delay
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -201,6 +202,13 @@ MAX_SUBSTEPS_PER_SAMPLE = 4096
 #: RK4 sub-steps per call of the open-loop kernel: a long simulation is run in pieces this size, so that it
 #: returns to Python (where Ctrl-C and SIGTERM are answered) well within a second
 CHUNK_STEPS = 200_000
+#: set while a caller winds down simulations it runs in other threads (the diagnosis's Jacobian columns on
+#: Ctrl-C): each stops at its next piece with Stopped, so none outlives the interrupt by more than a piece
+STOP = threading.Event()
+
+
+class Stopped(Exception):
+    """A simulation stopped between two pieces because STOP was set."""
 
 
 def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V: float = 0.0) -> int:
@@ -377,6 +385,8 @@ def _chunked(plant: Plant, u: np.ndarray, s0: np.ndarray, Ts: float, frac: float
     states, forces = [], []
     s, a = s0, 0
     while a < n:
+        if STOP.is_set():
+            raise Stopped("the simulation was stopped")
         b = min(n, a + per)
         lo = max(a - 1, 0)
         st, f = _open_loop_kernel(u[lo: min(n, b + 1)], s, a - lo, *args)

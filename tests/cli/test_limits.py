@@ -659,3 +659,46 @@ def test_prbs_test_and_diagnose_accept_a_low_snr_record_with_a_warning(tmp_path)
     assert any("low signal-to-noise" in w for w in dg["warnings"]), dg["warnings"]
     p = run_cli(["prbs-test", "--accept-low-snr", "--no-report"], tmp_path, check_rc=2)
     assert "--accept-low-snr applies to a measured record" in p.stderr
+
+
+def test_an_interrupt_during_the_diagnosis_s_jacobian_stops_its_threads_at_their_next_piece(monkeypatch):
+    """The diagnosis simulates its Jacobian's columns in threads; Ctrl-C reaches the main thread only. A column
+    that raises KeyboardInterrupt (as the main thread's wait would) now cancels the columns not started and stops
+    the running one at its simulation's next piece (sim.plant.STOP), not after the whole record; STOP is clear
+    again afterwards and the next simulation runs to its end. No timing: the running column's second piece
+    waits until STOP is set (a generous timeout only bounds a failing run)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import nanocal.sim.plant as P
+    from nanocal.analysis.diagnose import fit as F
+
+    monkeypatch.setattr(P, "CHUNK_STEPS", 2000)
+    monkeypatch.setattr(F, "_POOL", ThreadPoolExecutor(max_workers=2))
+    plant = P.compile_plant(default_model())
+    u = 0.1 * np.sign(np.sin(np.arange(20_000) * 0.01))
+    kernel, calls, started = P._open_loop_kernel, [], threading.Event()
+
+    def counted(*a):
+        calls.append(a[0].size)
+        if len(calls) > 1:
+            P.STOP.wait(timeout=60)
+        started.set()
+        return kernel(*a)
+
+    monkeypatch.setattr(P, "_open_loop_kernel", counted)
+
+    def column(i):
+        if i == 0:
+            started.wait(timeout=60)
+            raise KeyboardInterrupt
+        return P.propagate(plant, u, 1e-3)[0][:, 0]
+
+    with pytest.raises(KeyboardInterrupt):
+        F._columns(column, 4)
+    assert 1 <= len(calls) <= 2, len(calls)  # of the run's many pieces (the whole record had it run on)
+    assert not P.STOP.is_set()
+    after: list[int] = []
+    monkeypatch.setattr(P, "_open_loop_kernel", lambda *a: (after.append(a[0].size), kernel(*a))[1])
+    P.propagate(plant, u, 1e-3)
+    assert len(after) > 10

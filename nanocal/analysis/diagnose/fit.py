@@ -301,6 +301,28 @@ def _pool():
     return _POOL
 
 
+def _columns(column, n: int) -> list:
+    """column(0..n-1) in the pool's threads. On an interrupt (or any error) the columns not started are
+    cancelled and the running ones stop at their simulation's next piece (sim.plant.STOP), so no thread
+    outlives the interrupt by more than a piece; STOP is cleared again before the exception goes on."""
+    from concurrent.futures import wait
+
+    from nanocal.sim.plant import STOP
+
+    futures = [_pool().submit(column, i) for i in range(n)]
+    try:
+        return [f.result() for f in futures]
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        STOP.set()
+        try:
+            wait(futures)
+        finally:
+            STOP.clear()
+        raise
+
+
 class _Problem:
     """The residual and its forward-difference Jacobian (scipy's '2-point' steps), the Jacobian's columns
     simulated in parallel; the residual at the point is the one least_squares evaluated just before."""
@@ -327,7 +349,7 @@ class _Problem:
             zi[i] += steps[i]
             return (self.resid(zi) - f0) / (zi[i] - z[i])
 
-        return np.column_stack(list(_pool().map(column, range(z.size))))
+        return np.column_stack(_columns(column, z.size))
 
 
 def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int, diff_step: float,
