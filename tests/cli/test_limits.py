@@ -664,7 +664,7 @@ def test_prbs_test_and_diagnose_accept_a_low_snr_record_with_a_warning(tmp_path)
 def test_an_interrupt_during_the_diagnosis_s_jacobian_stops_its_threads_at_their_next_piece(monkeypatch):
     """The diagnosis simulates its Jacobian's columns in threads; Ctrl-C reaches the main thread only. A column
     that raises KeyboardInterrupt (as the main thread's wait would) now cancels the columns not started and stops
-    the running one at its simulation's next piece (sim.plant.STOP), not after the whole record; STOP is clear
+    the running ones at their simulation's next piece (sim.plant.STOP), not after the whole record; STOP is clear
     again afterwards and the next simulation runs to its end. No timing: the running column's second piece
     waits until STOP is set (a generous timeout only bounds a failing run)."""
     import threading
@@ -696,7 +696,9 @@ def test_an_interrupt_during_the_diagnosis_s_jacobian_stops_its_threads_at_their
 
     with pytest.raises(KeyboardInterrupt):
         F._columns(column, 4)
-    assert 1 <= len(calls) <= 2, len(calls)  # of the run's many pieces (the whole record had it run on)
+    # of the run's many pieces: the running column's two, and one of the column that the first thread may
+    # have taken up before the cancel (column 3 is cancelled: both threads are busy then)
+    assert 1 <= len(calls) <= 3, len(calls)
     assert not P.STOP.is_set()
     after: list[int] = []
     monkeypatch.setattr(P, "_open_loop_kernel", lambda *a: (after.append(a[0].size), kernel(*a))[1])
