@@ -317,22 +317,29 @@ def test_out_names_the_file_system_can_hold_are_written_and_longer_ones_refused(
     assert "internal error" not in p.stderr
 
 
-def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp_path, monkeypatch, capsys):
-    """`simulate --out o.csv --report-dir <full disk>/rep` gave `internal error (OSError: [Errno 28])`, exit 1,
-    and still published o.csv. The disk fills while the report is written (report.html)."""
+def _fill_the_disk_at_report_html(monkeypatch):
+    """The report's writer fails with ENOSPC at report.html (the disk is full by then); returns the real writer."""
     import errno
 
     import nanocal.report.run as run_mod
-    from nanocal.cli import main
 
     real = run_mod.atomic_write_text
 
-    def full(path, *args, **kwargs):
+    def full(path, *a, **k):
         if str(path).endswith("report.html"):
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        return real(path, *args, **kwargs)
+        return real(path, *a, **k)
 
     monkeypatch.setattr(run_mod, "atomic_write_text", full)
+    return real
+
+
+def test_a_full_disk_is_said_in_one_line_and_nothing_of_the_run_is_published(tmp_path, monkeypatch, capsys):
+    """`simulate --out o.csv --report-dir <full disk>/rep` gave `internal error (OSError: [Errno 28])`, exit 1,
+    and still published o.csv. The disk fills while the report is written (report.html)."""
+    from nanocal.cli import main
+
+    _fill_the_disk_at_report_html(monkeypatch)
     monkeypatch.chdir(tmp_path)
     rc = main(["simulate", "--duration", "1", "--out", "o.csv", "--report-dir", "rep"])
     err = capsys.readouterr().err.strip()
@@ -356,20 +363,10 @@ def test_no_out_file_of_a_run_whose_report_fails_is_published(tmp_path, monkeypa
     """Every command's --out (a model, a record, an exported excitation) is written under a hidden name and
     published only when the run completes: the disk fills while report.html is written (ENOSPC), exit 1, and
     no --out file and no hidden staged one is left (identify, tune-pid, step and the others wrote theirs first)."""
-    import errno
-
-    import nanocal.report.run as run_mod
     from nanocal.cli import main
 
     (tmp_path / "prbs.csv").write_bytes((RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv").read_bytes())
-    real = run_mod.atomic_write_text
-
-    def full(path, *a, **k):
-        if str(path).endswith("report.html"):
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        return real(path, *a, **k)
-
-    monkeypatch.setattr(run_mod, "atomic_write_text", full)
+    real = _fill_the_disk_at_report_html(monkeypatch)
     monkeypatch.chdir(tmp_path)
     rc = main([*args, "--report-dir", "rep"])
     err = capsys.readouterr().err.strip()
@@ -378,7 +375,7 @@ def test_no_out_file_of_a_run_whose_report_fails_is_published(tmp_path, monkeypa
     assert left == [], left  # (the unfinished report stays hidden, marked INCOMPLETE)
     for name in outs:  # the same run with room on the disk publishes them
         assert not (tmp_path / name).exists()
-    monkeypatch.setattr(run_mod, "atomic_write_text", real)
+    monkeypatch.setattr("nanocal.report.run.atomic_write_text", real)
     assert main([*args, "--no-report"]) == 0, capsys.readouterr().err
     assert all((tmp_path / name).is_file() for name in outs)
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
