@@ -393,10 +393,11 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 
 @njit(cache=True, inline="always")
-def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2, k3):
+def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2, k3, p, im):
     """dv/dt of the bare stage for a constant force: everything pre-divided by the mass.
 
-    g = F/m, cm = c/m, kp/kn = k/m by side, np_/nn = errorN EI/m by side (eq. 5.3), k3 = Duffing k3/m.
+    g = F/m, cm = c/m, kp/kn = k/m by side, np_/nn = errorN EI/m by side (eq. 5.3), k3 = Duffing k3/m;
+    the force terms (p, im = 1/m) where the model has any.
     """
     if x >= 0.0:
         k, ne = kp, np_
@@ -407,26 +408,28 @@ def _acc_fast(x, v, g, cm, kp, kn, np_, nn, lden, lx2, k3):
         a -= _cubic(x, ne, lden, lx2)
     if k3 != 0.0:
         a -= k3 * x * x * x
+    if p[P_NFT] != 0.0:
+        a -= _terms(x, v, p) * im
     return a - cm * v
 
 
 @njit(cache=True, inline="always", fastmath=_FAST)
-def _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3):
+def _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3, p, im):
     """One RK4 substep of the bare stage, force/m g0, gm, g1 at its start, middle and end. The stages
     are rewritten to shorten the dependency chain: x3 = x2 + h^2/4 a1, x4 = x + h v + h^2/2 a2,
     x' = x + h v + h^2/6 (a1 + a2 + a3), which is the classic RK4 update for x' = v."""
     hh = 0.5 * h
-    a1 = _acc_fast(x, v, g0, cm, kp, kn, np_, nn, lden, lx2, k3)
+    a1 = _acc_fast(x, v, g0, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     x2 = x + hh * v
     v2 = v + hh * a1
-    a2 = _acc_fast(x2, v2, gm, cm, kp, kn, np_, nn, lden, lx2, k3)
+    a2 = _acc_fast(x2, v2, gm, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     x3 = x2 + hh * hh * a1
     v3 = v + hh * a2
-    a3 = _acc_fast(x3, v3, gm, cm, kp, kn, np_, nn, lden, lx2, k3)
+    a3 = _acc_fast(x3, v3, gm, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     xh = x + h * v
     x4 = xh + h * hh * a2
     v4 = v + h * a3
-    a4 = _acc_fast(x4, v4, g1, cm, kp, kn, np_, nn, lden, lx2, k3)
+    a4 = _acc_fast(x4, v4, g1, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     return xh + h * h / 6.0 * (a1 + a2 + a3), v + h / 6.0 * (a1 + 2.0 * (a2 + a3) + a4)
 
 
@@ -437,7 +440,8 @@ def _force_per_mass(u, p):
 
 @njit(cache=True, fastmath=_FAST)
 def _rk4_fast(s, ua, ub, T, nsub, p):
-    """_rk4_part_scalar for the common plant: no modes, no friction, no lag, no cross-coupling. Same
+    """_rk4_part_scalar for the common plant: no modes, no friction, no lag, no cross-coupling (force terms
+    allowed). Same
     RK4 (same substeps) on local scalars, everything pre-divided by the mass; a held input (ua == ub)
     evaluates the force once."""
     im = 1.0 / p[P_M]
@@ -451,21 +455,21 @@ def _rk4_fast(s, ua, ub, T, nsub, p):
     if ua == ub:
         g = _force_per_mass(ua, p)
         for _ in range(nsub):
-            x, v = _fast_substep(x, v, g, g, g, h, cm, kp, kn, np_, nn, lden, lx2, k3)
+            x, v = _fast_substep(x, v, g, g, g, h, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     else:
         g1 = _force_per_mass(ua, p)
         for j in range(nsub):
             g0 = g1
             gm = _force_per_mass(_ramp(ua, ub, T, (j + 0.5) * h), p)
             g1 = _force_per_mass(_ramp(ua, ub, T, (j + 1.0) * h), p)
-            x, v = _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3)
+            x, v = _fast_substep(x, v, g0, gm, g1, h, cm, kp, kn, np_, nn, lden, lx2, k3, p, im)
     s[0], s[1] = x, v
 
 
 @njit(cache=True, inline="always")
 def _fast_plant(p, modes):
     """True when _rk4_fast applies to this plant."""
-    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0 and p[P_NFT] == 0.0
+    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0
 
 
 @njit(cache=True, inline="always")

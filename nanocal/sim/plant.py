@@ -54,6 +54,15 @@ class Plant:
         return bool(self.p[P_TAU] > 0.0)
 
     @property
+    def position_free(self) -> bool:
+        """True when no force depends on the position (no spring, no position in a force term): a start
+        moved by dx then moves the whole trajectory by dx (the modes feel the actuator force alone)."""
+        p = self.p
+        terms = p[P_FT: P_FT + FT_WIDTH * int(p[P_NFT])].reshape(-1, FT_WIDTH)
+        return bool(p[P_KPOS] == 0.0 and p[P_KNEG] == 0.0 and p[P_NPOS] == 0.0 and p[P_NNEG] == 0.0
+                    and p[P_K3] == 0.0 and p[P_XCS] == 0.0 and not np.any(terms[:, :2]))
+
+    @property
     def amplifier_gain_A_per_V(self) -> float:
         """kd: the coil current per volt at the amplifier's input [A/V]."""
         return float(self.p[P_KD])
@@ -209,6 +218,23 @@ STOP = threading.Event()
 
 class Stopped(Exception):
     """A simulation stopped between two pieces because STOP was set."""
+
+
+class SampleMeter:
+    """The samples the open-loop kernel has simulated in this process, from every thread: what a diagnosis
+    reports as its cost (in simulations of its records, a count no machine's speed changes)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.samples = 0
+
+    def add(self, n: int) -> None:
+        with self._lock:
+            self.samples += int(n)
+
+
+#: every open-loop simulation's samples (propagate, propagate_many)
+SIMULATED = SampleMeter()
 
 
 def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V: float = 0.0) -> int:
@@ -380,6 +406,7 @@ def _chunked(plant: Plant, u: np.ndarray, s0: np.ndarray, Ts: float, frac: float
     n = u.size
     per = max(1, CHUNK_STEPS // max(int(ig.substeps), 1))
     args = (Ts, frac, foh, ig.substeps, plant.p, ig.stage_modes, ig.exact, ig.mats, ig.mode_mats)
+    SIMULATED.add(n)
     if n <= per:
         return _open_loop_kernel(u, s0, 0, *args)
     states, forces = [], []

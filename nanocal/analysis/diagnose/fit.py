@@ -18,7 +18,7 @@ from nanocal.errors import InputError
 from nanocal.model import StageModel
 
 __all__ = ["CLEAR_SCREEN_MARGIN", "CandidateFit", "MAX_SUBSTEPS", "MAX_SUBSTEP_GROWTH", "MIN_SAMPLES",
-           "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "SCREEN_NFEV", "SCREEN_SAMPLES", "WINDOW_PRE",
+           "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "REFIT_FTOL", "FROZEN_REFIT", "ABANDON_NFEV", "STALL_RTOL", "STALL_TRIALS", "SCREEN_NFEV", "SCREEN_SAMPLES", "WINDOW_PRE",
            "model_fit_percent"]
 
 
@@ -89,6 +89,8 @@ class _WindowData:
     simulating perturbed starts, a nonlinear spring included; the extra modes' exactly, since they are
     linear and the stage does not feed back into them)."""
 
+    projects = True  # its residual projects out each window's initial-state response (_Objective.frozen)
+
     def __init__(self, segs: list[Segment], intersample: str, windows: list[tuple[int, int, int]]):
         self.segs = segs
         self.intersample = intersample
@@ -145,14 +147,23 @@ class _WindowData:
             cols.append(out)
         return np.hstack(cols) if cols else np.zeros((w, 0))
 
-    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
+    def residual(self, model: StageModel, substeps: int | None = None, *, bases: list | None = None,
+                 keep: list | None = None) -> np.ndarray:
+        """The windows' residuals with each window's initial-state response projected out.
+
+        ``bases``: the projections of an earlier evaluation (``keep`` collects them), held fixed: only the
+        model's own trajectory is simulated (one piece per window instead of three). Kaufman's form of the
+        variable-projection Jacobian: the derivative of the projection itself is left out, which costs the
+        Jacobian its second-order part only (a ranking's Jacobian, see ``_Objective.frozen``)."""
         from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
 
         plant = compile_plant(model)
         n = plant.n_state
         dv = self.dx * model.linear.characteristic_rate_rad_s
-        # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it)
-        perturb = [(0, self.dx), (1, dv)]
+        # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it); where
+        # no force depends on the position, a start moved by dx moves the trajectory by dx: its column is 1
+        free_x = plant.position_free
+        perturb = [] if bases is not None else ([(1, dv)] if free_x else [(0, self.dx), (1, dv)])
         pieces = []
         for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
             s0 = np.zeros(n)
@@ -166,20 +177,28 @@ class _WindowData:
         Ts = 1.0 / self.segs[0].fs
         states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps)
         C = measurement_row(plant)
-        w_max = max(w for _, _, w in self.windows)
-        modes = self._mode_responses(plant, w_max)
+        modes = self._mode_responses(plant, max(w for _, _, w in self.windows)) if bases is None else None
         out = []
         k = 1 + len(perturb)
         for j, (i, a, w) in enumerate(self.windows):
             with np.errstate(invalid="ignore", over="ignore"):  # a candidate that diverged gives nan (below)
                 ys = [st[WINDOW_PRE:] @ C for st in states[k * j: k * (j + 1)]]
             r = self.segs[i].y[a: a + w] - ys[0]
-            cols = [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
+            if bases is not None:
+                U = bases[j]
+                out.append(r - U @ (U.T @ r) if U is not None and np.all(np.isfinite(r)) else np.full(w, np.nan))
+                continue
+            cols = ([np.ones(w)] if free_x else []) + [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
             Phi = np.column_stack(cols + [modes[:w]]) if modes.shape[1] else np.column_stack(cols)
             if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(r))):  # a candidate that diverged
                 out.append(np.full(w, np.nan))
+                if keep is not None:
+                    keep.append(None)
                 continue
-            out.append(r - _projection(Phi, r))
+            U = _projection_basis(Phi)
+            if keep is not None:
+                keep.append(U)
+            out.append(r - U @ (U.T @ r))
         return np.concatenate(out)
 
 
@@ -216,8 +235,25 @@ class _TiledData(_FullData):
                     train += got if is_train else []
         self.tiles = _WindowData(segs, intersample, windows)
         # screening ranks the candidates on the training tiles (all of them: a few windows cannot tell a
-        # constant force from one that grows with the position over a drive's travel)
+        # constant force from one that grows with the position over a drive's travel); the fits' residual is
+        # theirs too (the held-out tiles are simulated only to judge a fit)
         self.screen = _WindowData(segs, intersample, train)
+        self.screen.dx = self.tiles.dx
+        rows = []  # where each training tile's samples stand in the training residual vector
+        pos = np.cumsum([0] + [seg.n_train for seg in segs])
+        for i, a, w in train:
+            before = int(np.count_nonzero(segs[i].train[:a]))
+            rows.append(np.arange(pos[i] + before, pos[i] + before + w))
+        self._train_rows = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
+
+    projects = True  # its residual projects out each tile's initial-state response (see _Objective.frozen)
+
+    def residual(self, model: StageModel, substeps: int | None = None, *, bases: list | None = None,
+                 keep: list | None = None) -> np.ndarray:
+        """The training blocks' residual: the training tiles' (zero on the few samples no tile covers)."""
+        out = np.zeros(self.n)
+        out[self._train_rows] = self.screen.residual(model, substeps, bases=bases, keep=keep)
+        return out
 
     def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
         """Each record's output as the tiles simulate it (the measured output where no tile lies: the first
@@ -265,17 +301,16 @@ def judge_data(segs: list[Segment], intersample: str, model: StageModel) -> _Ful
 PROJECTION_RCOND = 1e-3  # directions of the initial-state response weaker than this (relative) are not fitted
 
 
-def _projection(Phi: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """The part of r in the span of Phi's columns, over the well-determined directions only: columns of
-    nearly the same shape (a mode near the main one) would make the projection, and so the residual,
-    jump with tiny changes of the parameters."""
+def _projection_basis(Phi: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of the span of Phi's columns, over the well-determined directions only:
+    columns of nearly the same shape (a mode near the main one) would make the projection, and so the
+    residual, jump with tiny changes of the parameters."""
     norms = np.linalg.norm(Phi, axis=0)
     keep = norms > 0
     if not keep.any():
-        return np.zeros_like(r)
+        return np.zeros((Phi.shape[0], 0))
     U, sv, _ = np.linalg.svd(Phi[:, keep] / norms[keep], full_matrices=False)
-    U = U[:, sv > PROJECTION_RCOND * sv[0]]
-    return U @ (U.T @ r)
+    return U[:, sv > PROJECTION_RCOND * sv[0]]
 
 
 @dataclass
@@ -284,6 +319,7 @@ class _Solution:
     cost: float  # 0.5 * sum of the scaled residual's squares
     jac: np.ndarray  # of the scaled residual
     scale: float
+    abandoned: bool = False  # stopped early: no better than the model it extends (ABANDON_NFEV)
 
 
 _POOL = None
@@ -323,18 +359,46 @@ def _columns(column, n: int) -> list:
         raise
 
 
+class _Abandoned(Exception):
+    """A refit stopped early (see ABANDON_NFEV)."""
+
+
+class _Converged(Exception):
+    """A fit ended at its best point: its trial steps stalled (STALL_TRIALS)."""
+
+
 class _Problem:
     """The residual and its forward-difference Jacobian (scipy's '2-point' steps), the Jacobian's columns
-    simulated in parallel; the residual at the point is the one least_squares evaluated just before."""
+    simulated in parallel; the residual at the point is the one least_squares evaluated just before.
 
-    def __init__(self, resid, diff_step: float):
+    ``abandon`` (n, cost): after n evaluations of the residual, a fit whose best cost is still no lower
+    than ``cost`` (the model it extends) is stopped (_Abandoned) where its Jacobian was last evaluated."""
+
+    def __init__(self, resid, diff_step: float, frozen: bool = False, abandon: tuple[int, float] | None = None):
         self.resid = resid
         self.diff_step = diff_step
+        self.frozen = frozen
+        self.abandon = abandon
+        self.nfev = 0
+        self.stalled = 0
+        self.best_cost = np.inf
         self._last = (None, None)
+        self.last_jac: tuple | None = None  # (z, cost at z, Jacobian at z)
 
     def fun(self, z):
-        r = self.resid(z)
+        r = self.resid.evaluate(z) if hasattr(self.resid, "evaluate") else self.resid(z)
         self._last = (np.array(z, dtype=float), r)
+        self.nfev += 1
+        cost = 0.5 * float(r @ r)
+        # a trial that does not lower the cost and stays within STALL_RTOL of it: the step is below what the
+        # simulation's rounding lets the cost resolve (scipy would shrink the region down to xtol)
+        self.stalled = self.stalled + 1 if self.best_cost <= cost <= self.best_cost * (1 + STALL_RTOL) else 0
+        self.best_cost = min(self.best_cost, cost)
+        if self.last_jac is not None and self.stalled >= STALL_TRIALS and self.last_jac[1] <= self.best_cost:
+            raise _Converged
+        if self.abandon is not None and self.nfev > self.abandon[0] and self.best_cost >= self.abandon[1] \
+                and self.last_jac is not None:
+            raise _Abandoned
         return r
 
     def jac(self, z):
@@ -343,71 +407,149 @@ class _Problem:
         if zl is None or not np.array_equal(zl, z):
             f0 = self.resid(z)
         steps = self.diff_step * np.where(z >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(z))
+        # the columns with the initial-state projections held at z's (when the objective offers it)
+        resid = self.resid.frozen(z) if self.frozen and getattr(self.resid, "frozen", None) else self.resid
 
         def column(i):
             zi = z.copy()
             zi[i] += steps[i]
-            return (self.resid(zi) - f0) / (zi[i] - z[i])
+            return (resid(zi) - f0) / (zi[i] - z[i])
 
-        return np.column_stack(_columns(column, z.size))
+        J = np.column_stack(_columns(column, z.size))
+        self.last_jac = (z.copy(), 0.5 * float(f0 @ f0), J)
+        return J
 
 
 def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int, diff_step: float,
-                   tol: float) -> _Solution | None:
+                   tol: float, frozen: bool = False, ftol: float | None = None,
+                   abandon_rss: float | None = None) -> _Solution | None:
+    """scipy's trf from each start, the best kept; ``frozen``: the Jacobian's columns with the windows'
+    initial-state projections held (Kaufman's variable-projection Jacobian: a third of the simulations);
+    ``ftol``: the relative change of the cost that ends the fit (default ``tol``); ``abandon_rss``: the
+    raw residual sum of squares of the model the fit extends (see ABANDON_NFEV)."""
     from scipy.optimize import least_squares
 
     best = None
+    abandon = None if abandon_rss is None else (ABANDON_NFEV, 0.5 * abandon_rss / scale**2)
     for z0 in starts:
-        prob = _Problem(resid, diff_step)
+        prob = _Problem(resid, diff_step, frozen, abandon)
         try:
             sol = least_squares(prob.fun, z0, jac=prob.jac, method="trf", x_scale="jac", max_nfev=max_nfev,
-                                ftol=tol, xtol=tol, gtol=tol)
+                                ftol=tol if ftol is None else ftol, xtol=tol, gtol=tol)
+            got = _Solution(sol.x, float(sol.cost), sol.jac, scale)
+        except (_Abandoned, _Converged) as stop:
+            z, cost, J = prob.last_jac
+            got = _Solution(z, cost, J, scale, abandoned=isinstance(stop, _Abandoned))
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             continue
-        if best is None or sol.cost < best.cost:
-            best = sol
-    if best is None:
-        return None
-    return _Solution(best.x, float(best.cost), best.jac, scale)
+        if best is None or got.cost < best.cost:
+            best = got
+    return best
 
 
-def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float):
+class _Objective:
     """The scaled residual as a function of a candidate's internal parameters. The RK4 substeps are held
     at what the first model evaluated needs (more only when a model needs more than twice that): a count
     that followed every parameter would make the residual jump where it changes, and a finite-difference
     Jacobian across such a jump is wrong (the fit then stalls short of its optimum). A model that needs
-    MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation."""
-    from nanocal.sim.plant import compile_plant, required_substeps
+    MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation.
 
-    held: dict[str, int] = {}
-    Ts = 1.0 / data.segs[0].fs
-    u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
+    On data that project out each window's initial-state response (``projects``), the fit's own
+    evaluations keep the projections they found (the last few, by point), for the Jacobian (``frozen``);
+    ``hold``: every evaluation after the first reuses the projections of the fit's start instead of
+    simulating the perturbed starts anew (a ranking's objective: screening)."""
 
-    def resid(z):
+    def __init__(self, build: Callable[[np.ndarray], StageModel], data, scale: float, hold: bool = False):
+        self.build, self.data, self.scale, self.hold = build, data, scale, hold
+        self.held: dict[str, int] = {}
+        self.Ts = 1.0 / data.segs[0].fs
+        self.u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
+        self._bases: tuple | None = None  # (z, the windows' projections at z) of the last evaluation
+        self._seen: dict[bytes, tuple] = {}  # point -> (residual, projections) of the last evaluations
+
+    def _model(self, z):
+        """(the model, its substeps), or None for the penalty."""
+        from nanocal.sim.plant import compile_plant, required_substeps
+
+        held = self.held
         try:
-            m = build(z)
-            need = required_substeps(compile_plant(m), Ts, u_max, data.intersample)
+            m = self.build(z)
+            need = required_substeps(compile_plant(m), self.Ts, self.u_max, self.data.intersample)
         except (ValueError, InputError, OverflowError):
-            return np.full(data.n, 1e3)
+            return None
         if need > MAX_SUBSTEPS:  # a stiffness or rate far beyond what the sample rate resolves
-            return np.full(data.n, 1e3)
+            return None
         if "n" not in held:
             held["n"] = held["start"] = need
         if need > MAX_SUBSTEP_GROWTH * held["start"]:  # far from any plausible correction, and slow to simulate
-            return np.full(data.n, 1e3)
+            return None
         if need > 2 * held["n"]:
             held["n"] = need
-        r = data.residual(m, max(need, held["n"])) / scale
-        return np.where(np.isfinite(r), r, 1e3)
+        return m, max(need, held["n"])
 
-    return resid
+    def __call__(self, z):
+        return self.evaluate(z, store=False)
+
+    def evaluate(self, z, store: bool = True):
+        """The residual at z; ``store``: one of the fit's own evaluations, not of its Jacobian's columns
+        (which run in other threads): its projections are kept, and a point evaluated again is not
+        simulated again."""
+        z = np.asarray(z, dtype=float)
+        if store and z.tobytes() in self._seen:
+            r, bases = self._seen[z.tobytes()]
+            self._bases = (z.copy(), bases)
+            return r.copy()
+        got = self._model(z)
+        if got is None:
+            return np.full(self.data.n, 1e3)
+        m, n_sub = got
+        bases = None
+        if not store or not getattr(self.data, "projects", False):
+            r = self.data.residual(m, n_sub) / self.scale
+        elif self.hold and self._bases is not None and all(U is not None for U in self._bases[1]):
+            bases = self._bases[1]
+            r = self.data.residual(m, n_sub, bases=bases) / self.scale
+        else:
+            bases = []
+            r = self.data.residual(m, n_sub, keep=bases) / self.scale
+        r = np.where(np.isfinite(r), r, 1e3)
+        if store:
+            self._bases = (z.copy(), bases) if bases is not None else None
+            if len(self._seen) >= 4:
+                self._seen.pop(next(iter(self._seen)))
+            self._seen[z.tobytes()] = (r, bases)
+        return r.copy()
+
+    def frozen(self, z):
+        """The residual near z with the windows' initial-state projections held at z's (one simulated
+        piece per window); the residual itself where the data have no projections or z was not the last
+        point evaluated."""
+        if not getattr(self.data, "projects", False) or self._bases is None or \
+                (not self.hold and not np.array_equal(self._bases[0], z)) or any(U is None for U in self._bases[1]):
+            return self
+        bases = self._bases[1]
+
+        def resid(zz):
+            got = self._model(zz)
+            if got is None:
+                return np.full(self.data.n, 1e3)
+            r = self.data.residual(got[0], got[1], bases=bases) / self.scale
+            return np.where(np.isfinite(r), r, 1e3)
+
+        return resid
+
+
+def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float, hold: bool = False) -> _Objective:
+    """The scaled residual of the models build(z) on the data (see _Objective)."""
+    return _Objective(build, data, scale, hold)
 
 
 def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_nfev: int,
-         tol: float) -> _Solution | None:
+         tol: float, frozen: bool = False, ftol: float | None = None,
+         abandon_rss: float | None = None) -> _Solution | None:
     scale = float(np.std(data.target)) or 1.0
     return _least_squares(_objective(lambda z: cand.build(base, z), data, scale), starts, scale, max_nfev,
-                          cand.diff_step, tol)
+                          cand.diff_step, tol, frozen, ftol, abandon_rss)
 
 
 @dataclass
@@ -452,8 +594,10 @@ def _linear_change(base: StageModel, model: StageModel) -> float:
 
 
 def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n_params: int,
-           max_nfev: int = 50) -> CandidateFit | None:
-    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10)
+           max_nfev: int = 50, abandon_rss: float | None = None) -> CandidateFit | None:
+    """The candidate fitted on all the training samples from z0 (to REFIT_FTOL); ``abandon_rss``: the
+    training residual's sum of squares of the model it extends (a fit that stays above it is stopped)."""
+    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL, abandon_rss=abandon_rss)
     if sol is None:
         return None
     model = cand.build(base, sol.z)
@@ -467,4 +611,21 @@ def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n
 N_REFINE = 2  # the best screened candidates refitted on all the training samples
 CLEAR_SCREEN_MARGIN = 200.0  # screening BIC lead beyond which the runner-up is not refitted
 MIN_SAMPLES = 2000
-SCREEN_NFEV = 15  # function evaluations per starting point when screening (a ranking, not the answer)
+#: function evaluations per starting point when screening (a ranking, not the answer): the start, one
+#: Gauss-Newton step and one more, with the Jacobian's projections held (see _Objective.frozen)
+SCREEN_NFEV = 3
+#: a refit ends when an iteration lowers its cost by less than this fraction: the BIC then moves by under
+#: n 1e-7 (0.01 for 10^5 samples), and a parameter by a small fraction of its standard deviation
+REFIT_FTOL = 1e-7
+#: a fit whose last STALL_TRIALS trial steps neither lowered its cost nor moved it by more than STALL_RTOL
+#: (relative) has converged as far as its simulation resolves: it ends at its best point (a BIC moves by
+#: n 1e-6 at most, 0.1 for 10^5 samples, against the criterion's 10)
+STALL_TRIALS = 2
+STALL_RTOL = 1e-6
+#: the refits' Jacobians on projected data (an integrating plant's tiles) with the projections held too: the
+#: term left out is proportional to the tiles' fitted initial-state corrections, which are at noise level
+FROZEN_REFIT = True
+#: a refit whose residual after this many evaluations is still no smaller than that of the model it extends
+#: is stopped there: it cannot lower the BIC (nor pass), and a candidate that nests the model (a second mode
+#: of vanishing weight) would walk its log-size towards zero for the rest of its evaluations
+ABANDON_NFEV = 8

@@ -43,6 +43,9 @@ class DiagnoseResult:
     #: after the last effect: does the held-out residual still carry structure beyond the noise model, and where
     remaining: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    #: what the diagnosis cost: {"simulations": the samples it simulated over the records' samples (int),
+    #: "simulation_s": one simulation of the records with the diagnosed model [s], "wall_s": its time [s]}
+    cost: dict = field(default_factory=dict)
 
     def held_out(self) -> dict:
         """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
@@ -88,6 +91,7 @@ class DiagnoseResult:
                 "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
             },
             "remaining": dict(self.remaining),
+            "cost": dict(self.cost),
         }
 
     def figures(self) -> list[FigureItem]:

@@ -5,6 +5,7 @@ winner, refit everything together, until no candidate passes; then what remains.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, _choose, _judge, _
 from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_from_records
 from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
 from nanocal.analysis.diagnose.fit import (
-    CLEAR_SCREEN_MARGIN, CandidateFit, MIN_SAMPLES, N_REFINE, SCREEN_NFEV, _FullData, _WindowData, _evaluate,
+    CLEAR_SCREEN_MARGIN, CandidateFit, MIN_SAMPLES, N_REFINE, REFIT_FTOL, FROZEN_REFIT, SCREEN_NFEV, _FullData, _WindowData, _evaluate,
     judge_data, _fit, _least_squares, _linear_change, _objective, _refit,
 )
 from nanocal.analysis.diagnose.noise import NoiseModel, _delta_std, sandwich_covariance
@@ -28,6 +29,7 @@ from nanocal.errors import InputError
 from nanocal.model import StageModel
 from nanocal.progress import Progress, notify, part
 from nanocal.sim.discretise import INTERSAMPLE
+from nanocal.sim.plant import SIMULATED
 
 __all__ = ["MIN_COHERENCE", "N_COHERENCE_SEGMENTS", "WEAK_COUNTS", "check_options", "check_record", "diagnose",
            "responds"]
@@ -111,7 +113,7 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
     resid = _objective(comp.build, full, scale)
     w0 = comp.start(current)
     sol = _least_squares(resid, [w0], scale, max_nfev, min(a.cand.diff_step for a in accepted) if accepted else 1e-6,
-                         1e-10)
+                         1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL)
     r_cur = resid(w0)
     if sol is not None and sol.cost <= 0.5 * float(r_cur @ r_cur):
         w = sol.z
@@ -176,10 +178,11 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
                 undecidable.append(why)
             continue
         starts = cand.starts(ev, current)
+        scale = float(np.std(screen_data.target)) or 1.0
+        obj = _objective(lambda z, cand=cand: cand.build(current, z), screen_data, scale, hold=True)
         if len(starts) > 1:  # several starting points: screening goes on from the one that already fits best
-            obj = _objective(lambda z: cand.build(current, z), screen_data, 1.0)
-            starts = [min(starts, key=lambda z: float(np.sum(obj(z) ** 2)))]
-        sol = _fit(cand, current, screen_data, starts, SCREEN_NFEV, 1e-8)
+            starts = [min(starts, key=lambda z: float(np.sum(obj.evaluate(z) ** 2)))]
+        sol = _least_squares(obj, starts, scale, SCREEN_NFEV, cand.diff_step, 1e-8, frozen=True)
         notify(progress, f"screened {cand.name}", (j + 1) / len(cands))
         if sol is not None:
             rss = 2 * sol.cost * sol.scale**2
@@ -195,7 +198,8 @@ def _candidate_record(c: CandidateFit) -> dict:
             "fit_train_percent": c.fit_train, "fit_validation_percent": c.fit_val,
             "fit_gain_points": c.fit_gain, "linear_change": c.linear_change,
             "significance_sigma": c.significance, "significance_of": c.cand.contrast_text or None,
-            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty}
+            "passes": _passes(c), "params": c.params, "uncertainty": c.uncertainty,
+            **({"abandoned": "no better than the current model after its first evaluations"} if c.sol.abandoned else {})}
 
 
 class _Search:
@@ -252,7 +256,8 @@ class _Search:
             refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
         fits: list[CandidateFit] = []
         for j, (_, cand, z) in enumerate(refit):
-            got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur))
+            got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur),
+                         abandon_rss=float(self.cur_train @ self.cur_train))
             notify(progress, f"refitted {cand.name}", (j + 1) / len(refit))
             if got is not None:
                 fits.append(got)
@@ -305,7 +310,8 @@ class _Search:
             base, value = got
             z0 = np.zeros(cand.n_params)
             z0[cand.own_from] = cand.from_value(base, value)
-            fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur))
+            fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur),
+                         abandon_rss=float(self.cur_train @ self.cur_train))
             if fit is None:
                 continue
             fit.base = base
@@ -419,6 +425,7 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     from nanocal.model import as_model
     from nanocal.records import as_records
 
+    started, simulated = time.perf_counter(), SIMULATED.samples
     check_options(intersample=intersample, max_effects=max_effects)
     records = as_records(records, generic=generic)
     model = as_model(model)
@@ -456,12 +463,31 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     # the figures show the whole records' simulations (an integrating plant was judged on tiles)
     yhat0, yhat1 = (search.whole.simulate(model), search.whole.simulate(search.current)) if search.tiled else \
         (search.yhat0, search.yhat)
-    return DiagnoseResult(effects=search.effects(), model=as_given(search.current), remaining=rem,
+    cost = _cost(search, started, simulated)
+    return DiagnoseResult(effects=search.effects(), model=as_given(search.current), remaining=rem, cost=cost,
                           fit_percent={"before": fit0, "after": search.fit_whole()}, model_before=given,
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,
                           initial_states=states, warnings=low_snr + _state_warnings(segs, states))
+
+
+def _cost(search: "_Search", started: float, simulated: int) -> dict:
+    """The diagnosis's cost: the samples it simulated in simulations of its records (machine-independent),
+    one such simulation's time with the diagnosed model (the median of three, from rest, after the
+    diagnosis, counted in neither) and the diagnosis's wall time."""
+    from nanocal.analysis.diagnose.data import simulate
+
+    wall = time.perf_counter() - started
+    n = sum(s.y.size for s in search.segs)
+    sims = (SIMULATED.samples - simulated) / max(n, 1)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for s in search.segs:
+            simulate(search.current, s, None, search.full.intersample)
+        times.append(time.perf_counter() - t0)
+    return {"simulations": int(round(sims)), "simulation_s": float(sorted(times)[1]), "wall_s": float(wall)}
 
 
 MIN_START_FIT = -100.0  # a model with a spring that explains less than this [fit %] of a record is not its model
