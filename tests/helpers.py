@@ -16,18 +16,51 @@ RESOURCES = REPO / "nanocal" / "resources"
 CLI_TIMEOUT_S = 1800
 
 
-def run_cli(args, cwd=None, *, check_rc: int | None = None, **kw) -> subprocess.CompletedProcess:
-    """`nanocal ARGS...` as a user runs it (a fresh process), output captured as text.
+def run_cli(args, cwd=None, *, check_rc: int | None = None, fresh: bool = False, **kw) -> subprocess.CompletedProcess:
+    """`nanocal ARGS...` as a user runs it, output captured as text.
 
-    ``check_rc``: assert this exit code (the output is shown if it differs).
+    By default the command runs in this process (nanocal.cli.main.main with ARGS, stdout and stderr
+    captured, the working directory and sys.argv set as a fresh process has them): the CLI's own code
+    from argument parsing to exit code, without the 2-3 s of imports a new interpreter pays. A fresh
+    process instead where that is what the test is about: ``fresh=True``, any subprocess option
+    (``env``, ``input``, ...), or NANOCAL_TESTS_FRESH=1 in the environment (every CLI test then as
+    before). ``check_rc``: assert this exit code (the output is shown if it differs).
     """
-    kw.setdefault("timeout", CLI_TIMEOUT_S)
-    kw.setdefault("env", dict(os.environ))
-    p = subprocess.run([sys.executable, "-m", "nanocal", *map(str, args)], cwd=cwd, capture_output=True,
-                       text=True, **kw)
+    if fresh or set(kw) - {"timeout"} or os.environ.get("NANOCAL_TESTS_FRESH"):
+        kw.setdefault("timeout", CLI_TIMEOUT_S)
+        kw.setdefault("env", dict(os.environ))
+        p = subprocess.run([sys.executable, "-m", "nanocal", *map(str, args)], cwd=cwd, capture_output=True,
+                           text=True, **kw)
+    else:
+        p = _run_in_process([str(a) for a in args], cwd)
     if check_rc is not None:
         assert p.returncode == check_rc, (p.returncode, p.stdout, p.stderr)
     return p
+
+
+def _run_in_process(args: list[str], cwd) -> subprocess.CompletedProcess:
+    import contextlib
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from nanocal.cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    here, argv = os.getcwd(), sys.argv
+    try:
+        os.chdir(cwd or here)
+        sys.argv = ["nanocal", *args]
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main(args)
+            except SystemExit as exc:  # --help, --version: click exits
+                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        os.chdir(here)
+        sys.argv = argv
+        plt.close("all")
+    return subprocess.CompletedProcess([sys.executable, "-m", "nanocal", *args], rc, out.getvalue(), err.getvalue())
 
 
 def snapshot(folder: Path) -> list[tuple[str, bool, int]]:

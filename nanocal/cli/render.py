@@ -130,6 +130,10 @@ def render_diagnose(console, r: dict) -> None:
         console.print(f"cannot decide: {u}")
     if r.get("remaining"):
         console.print(f"remaining: {r['remaining']['statement']}", markup=False)
+    if r.get("cost"):
+        c = r["cost"]
+        console.print(f"cost: {c['simulations']} simulations of the records ({c['wall_s']:.3g} s; one simulation "
+                      f"{c['simulation_s'] * 1e3:.3g} ms)")
     _paths(console, r)
 
 

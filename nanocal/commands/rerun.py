@@ -38,7 +38,7 @@ __all__ = ["rerun_command", "compare_results", "REL_TOL"]
 #: numbers agree when |a - b| <= REL_TOL * max(|a|, |b|)
 REL_TOL = 1e-12
 #: result keys that are measurements of the machine, not results (wall-clock time): not compared
-UNCOMPARED_KEYS = frozenset({"wall_time_s"})
+UNCOMPARED_KEYS = frozenset({"wall_time_s", "wall_s", "simulation_s"})  # (diagnose's cost: its times)
 
 # Options whose value is a file or folder the command writes (replaced by fresh names) ...
 _OUTPUT_OPTIONS = ("--out", "--export-only")

@@ -53,7 +53,8 @@ if TYPE_CHECKING:
 __all__ = ["FULL", "QUICK", "FS_HZ", "REPEATS", "REPEAT_BUDGET_S", "GOAL_LINEAR_RATIO", "GOAL_CLOSED_LOOP_RATIO",
            "GOAL_REAL_TIME_FACTOR", "GOAL_IDENTIFY_RATIO", "GOAL_STARTUP_OVERHEAD_S", "CLOSED_LOOP_TOL_M", "timed",
            "linear_case", "closed_loop_case", "IDENTIFY_PEER_START", "lsim_output_error_fit", "identify_case",
-           "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case", "nanocal_executable", "startup_case",
+           "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case",
+           "GOAL_DIAGNOSE_COST", "COST_RECORDS", "COST_RECORDS_FULL", "devset_folder", "diagnose_cost_case", "nanocal_executable", "startup_case",
            "GOAL_COLD_START_S", "cold_start_case", "GOAL_INTERRUPT_S", "interrupt_case", "SIZED_GOALS",
            "run_cases", "format_seconds", "case_notes", "ratio_figure", "BenchResult", "run_bench"]
 
@@ -73,6 +74,9 @@ FULL = {
     "narx_train_samples": 32_000,  # all that nanocal sees too (the first four fifths)
     "silverbox_samples": None,  # the whole record, 131 072 samples
     "silverbox_narx_train_samples": 26_214,  # a fifth of the record: its fit takes 3.9 GB
+    # diagnose_cost: issue 32's four records and every other development-set case, each diagnosis timed thrice
+    "cost_full": True,
+    "cost_repeats": 3,
 }
 QUICK = {
     "linear_samples": 30_000,
@@ -88,6 +92,8 @@ QUICK = {
     "narx_train_samples": 1_600,
     "silverbox_samples": 20_000,
     "silverbox_narx_train_samples": 4_000,
+    "cost_full": False,
+    "cost_repeats": 1,
 }
 
 FS_HZ = 1000.0
@@ -419,6 +425,87 @@ def diagnose_case(n_samples: int, growth: tuple[int, int], repeats: int = 2) -> 
     return out
 
 
+GOAL_DIAGNOSE_COST = 400  # simulations of the record per diagnosis (issue 32)
+#: the records of issue 32's table: (name, the development-set case or None for the Silverbox record)
+COST_RECORDS = [("silverbox_estimate", None), ("cubic_stiffness", "cubic_stiffness"), ("resonance", "resonance"),
+                ("drive_friction_offset", "drive_friction_offset")]
+COST_RECORDS_FULL = ["none", "asymmetric_stiffness", "time_delay", "actuator_lag", "coulomb_friction", "saturation",
+                     "time_delay+cubic_stiffness", "cubic_damping"]
+
+
+def devset_folder() -> Path | None:
+    """The development set's records beside a source checkout (tests/data/devset), or None."""
+    p = Path(__file__).resolve().parents[2] / "tests" / "data" / "devset"
+    return p if p.is_dir() else None
+
+
+def _cost_inputs(case: str | None):
+    """(records, model, options) of one record of the cost case, as a user runs it: identify, then diagnose
+    (the Silverbox record: its first 150 s, generic, first-order hold; a drive: generic)."""
+    from nanocal.analysis.identify import identify
+    from nanocal.model import default_model
+    from nanocal.records import read
+
+    if case is None:
+        from nanocal.workflows.bench_peers import silverbox_path
+
+        rec = read(silverbox_path(), window=(None, 150.0), generic=True)
+        kw = {"intersample": "foh", "generic": True}
+        return [rec], identify(rec, default_model(), **kw).model, kw
+    folder = devset_folder() / case
+    generic = case.endswith("drive") or case.startswith("drive")
+    kw = {"generic": generic}
+    model = identify(read(folder / "identify.csv.gz", generic=generic), default_model(), generic=generic).model
+    return [read(folder / "measured.csv.gz", generic=generic)], model, kw
+
+
+def diagnose_cost_case(full: bool, repeats: int = 3) -> dict:
+    """What a diagnosis costs in simulations of its record (issue 32): ``cost.simulations`` as diagnose
+    reports it, and its time over one ``nanocal.simulate`` of the record with the diagnosed model
+    (warm, medians), for the records of issue 32 (and, ``full``, every other development-set case)."""
+    import statistics
+
+    from nanocal.analysis.diagnose import diagnose
+    from nanocal.workflows.rig import simulate
+
+    out: dict[str, Any] = {
+        "name": "diagnose_cost",
+        "description": "diagnose's cost in simulations of its record: the count it reports and its time over one "
+                       "nanocal.simulate of the record with the diagnosed model (warm, medians)",
+        "nanocal": "nanocal.diagnose", "nanocal_s": None,
+        "peer": "one nanocal.simulate of the same record with the diagnosed model", "peer_s": None, "ratio": None,
+        "max_abs_difference": None,
+        "goal": f"at most {GOAL_DIAGNOSE_COST} simulations of the record per diagnosis, counted and timed",
+        "met": None,
+    }
+    if devset_folder() is None:
+        out["skipped"] = "the development set is not beside this install (a source checkout has tests/data/devset)"
+        return out
+    rows = []
+    for name, case in COST_RECORDS + ([(c, c) for c in COST_RECORDS_FULL] if full else []):
+        recs, model, kw = _cost_inputs(case)
+        diagnose(recs, model, **kw)  # warm
+        t_d, res, _ = timed(lambda: diagnose(recs, model, **kw), repeats, budget_s=120.0)
+        rec = recs[0]
+        sims = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            simulate(res.model, rec.voltage_V, sample_rate_Hz=rec.sample_rate_Hz,
+                     intersample=kw.get("intersample", "zoh"), generic=kw["generic"])
+            sims.append(time.perf_counter() - t0)
+        t_s = statistics.median(sims)
+        rows.append({"record": name, "samples": int(rec.n_samples), "diagnose_s": t_d, "simulate_s": t_s,
+                     "time_in_simulations": t_d / t_s, "cost": dict(res.cost),
+                     "effects": [e.name for e in res.effects], "fit_after_percent": res.fit_percent["after"]})
+    out["records"] = rows
+    out["nanocal_s"] = sum(r["diagnose_s"] for r in rows)
+    out["worst_simulations"] = max(r["cost"]["simulations"] for r in rows)
+    out["worst_time_in_simulations"] = max(r["time_in_simulations"] for r in rows)
+    out["met"] = bool(out["worst_simulations"] <= GOAL_DIAGNOSE_COST
+                      and out["worst_time_in_simulations"] <= GOAL_DIAGNOSE_COST)
+    return out
+
+
 def nanocal_executable() -> list[str]:
     """How to start nanocal from this interpreter: the ``nanocal`` script beside it, else ``python -m nanocal``."""
     exe = Path(sys.executable).with_name("nanocal")
@@ -573,6 +660,7 @@ def run_cases(quick: bool, startup_command: list[str], progress: Progress | None
         ("closed loop", lambda: closed_loop_case(s["closed_loop_s"], s["closed_loop_peer_max_s"])),
         ("identify", lambda: identify_case(s["identify_samples"])),
         ("diagnose", lambda: diagnose_case(s["diagnose_samples"], tuple(s["diagnose_growth"]))),
+        ("diagnose cost", lambda: diagnose_cost_case(s["cost_full"], s["cost_repeats"])),
         ("startup", lambda: startup_case(startup_command, s["startup_runs"])),
         ("interrupt", lambda: interrupt_case(s["interrupt_pieces"])),
     ]
@@ -649,6 +737,11 @@ def case_notes(cases: list[dict]) -> list[str]:
                          f"{format_seconds(c['closed_loop_piece_s'])}); {c['samples_per_piece']} samples per piece")
         if "overhead_s" in c:
             notes.append(f"{c['name']}: start-up overhead {c['overhead_s']:.3f} s over a bare interpreter")
+        for r in c.get("records", []) if c.get("name") == "diagnose_cost" else []:
+            notes.append(f"{c['name']}: {r['record']}: {r['cost']['simulations']} simulations counted, "
+                         f"{r['time_in_simulations']:.0f} timed ({format_seconds(r['diagnose_s'])} / "
+                         f"{format_seconds(r['simulate_s'])}); {', '.join(r['effects']) or 'no effect'}, "
+                         f"fit {r['fit_after_percent']:.3f} %")
     return notes
 
 

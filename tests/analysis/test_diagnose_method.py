@@ -251,3 +251,33 @@ def test_a_record_with_an_encoder_offset_is_refused_not_diagnosed(tmp_path):
     c = json.loads(run_cli(["check", tmp_path / "off.csv", "--model", tmp_path / "m.toml", "--json"],
                            check_rc=0).stdout)
     assert any("--detrend offset" in w for w in c["warnings"]) and any("diagnose refuses" in w for w in c["warnings"])
+
+
+def test_the_cost_a_diagnosis_reports_is_the_samples_its_kernel_simulated(monkeypatch):
+    """cost.simulations is every sample the open-loop kernel simulated during the diagnosis (counted here
+    at the kernel itself, in every thread) over the record's samples; the times are the run's own."""
+    import threading
+
+    import nanocal.sim.plant as plant
+    from tests.helpers import TEST_DATA
+    from nanocal.analysis.identify import identify
+    from nanocal.records import read
+
+    folder = TEST_DATA / "devset" / "resonance"
+    model = identify(read(folder / "identify.csv.gz"), default_model()).model
+    rec = read(folder / "measured.csv.gz")
+    counted, lock, kernel = [0], threading.Lock(), plant._open_loop_kernel
+
+    def counting(u, s0, k0, *args):
+        with lock:
+            counted[0] += u.size - k0
+        return kernel(u, s0, k0, *args)
+
+    monkeypatch.setattr(plant, "_open_loop_kernel", counting)
+    res = D.diagnose([rec], model, max_effects=1)
+    cost = res.cost
+    # the timing of cost.simulation_s (three simulations after the diagnosis) is counted by the kernel, not by cost
+    assert cost["simulations"] == round((counted[0] - 3 * rec.n_samples) / rec.n_samples)
+    assert 10 < cost["simulations"] < 2000
+    assert 0 < cost["simulation_s"] < cost["wall_s"]
+    assert res.to_dict()["cost"] == cost

@@ -75,6 +75,21 @@ def test_diagnose_case_measures_time_and_growth():
     assert math.isfinite(c["growth_exponent"]) and isinstance(c["met"], bool)
 
 
+def test_diagnose_cost_case_reports_the_counted_and_the_timed_cost(monkeypatch):
+    """On one development-set record (the end mass: the cheapest of issue 32's four): the count is the
+    diagnosis's own cost.simulations, the timed ratio is its time over one nanocal.simulate."""
+    monkeypatch.setattr(bench, "COST_RECORDS", [("resonance", "resonance")])
+    c = bench.diagnose_cost_case(False, repeats=1)
+    assert CASE_KEYS <= set(c) and "skipped" not in c
+    (r,) = c["records"]
+    assert r["record"] == "resonance" and r["effects"] == ["resonance"] and r["samples"] == 45_000
+    assert set(r["cost"]) == {"simulations", "simulation_s", "wall_s"} and r["cost"]["simulations"] > 10
+    assert r["time_in_simulations"] == pytest.approx(r["diagnose_s"] / r["simulate_s"])
+    assert c["worst_simulations"] == r["cost"]["simulations"]
+    assert c["met"] is (max(c["worst_simulations"], c["worst_time_in_simulations"]) <= bench.GOAL_DIAGNOSE_COST)
+    assert any(n.startswith("diagnose_cost: resonance: ") for n in bench.case_notes([c]))
+
+
 def test_startup_case_runs_both_commands():
     c = bench.startup_case(bench_command.startup_command(), runs=1)
     assert CASE_KEYS <= set(c) and "startup" in c["name"]
@@ -111,7 +126,7 @@ def tiny(monkeypatch):
         "linear_samples": 2000, "closed_loop_s": 0.2, "closed_loop_peer_max_s": 60.0,
         "identify_samples": 5000, "diagnose_samples": 1000, "diagnose_growth": (500, 2000), "startup_runs": 1, "interrupt_pieces": 2,
         "identify_peer_samples": 3000, "duffing_samples": 4000, "narx_train_samples": 800,
-        "silverbox_samples": 6000, "silverbox_narx_train_samples": 1000,
+        "silverbox_samples": 6000, "silverbox_narx_train_samples": 1000, "cost_full": False, "cost_repeats": 1,
     }
     monkeypatch.setattr(bench, "QUICK", sizes)
     monkeypatch.setattr(bench, "REPEATS", 1)
@@ -119,6 +134,9 @@ def tiny(monkeypatch):
     monkeypatch.setattr(bench, "diagnose_case", lambda n, growth, repeats=3: {
         "name": "diagnose", "nanocal_s": None, "peer": "none", "peer_s": None, "ratio": None,
         "max_abs_difference": None, "skipped": "diagnose not available", "met": None})
+    monkeypatch.setattr(bench, "diagnose_cost_case", lambda full, repeats=3: {
+        "name": "diagnose_cost", "nanocal_s": None, "peer": "none", "peer_s": None, "ratio": None,
+        "max_abs_difference": None, "skipped": "stand-in of the test (test_diagnose_cost_case below)", "met": None})
     # the peers of .[peers] are tested below; here they are skipped as without the extra
     monkeypatch.setattr(bench_peers, "_missing", lambda *modules: "install .[peers] (stand-in of the test)")
     return sizes
@@ -130,8 +148,8 @@ def test_bench_command_json_and_report(tmp_path, tiny):
     back = json.loads(text)
     names = [c["name"] for c in back["cases"]]
     # the five cases of the performance issue (CONTRACT), then the peers of .[peers]
-    assert names == ["linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "startup", "interrupt",
-                     *PEER_CASES, "cold_start"]
+    assert names == ["linear_open_loop", "closed_loop", "identify_second_order", "diagnose", "diagnose_cost", "startup",
+                     "interrupt", *PEER_CASES, "cold_start"]
     # a quick run says which goals it does not test (issue 25 item 8): those set for the full sizes
     by_name = {c["name"]: c for c in back["cases"]}
     for name in ("linear_open_loop", "closed_loop", "identify_second_order"):

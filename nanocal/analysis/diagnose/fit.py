@@ -410,9 +410,13 @@ class _Problem:
         # the columns with the initial-state projections held at z's (when the objective offers it)
         resid = self.resid.frozen(z) if self.frozen and getattr(self.resid, "frozen", None) else self.resid
 
+        same = getattr(self.resid, "same_model", None)
+
         def column(i):
             zi = z.copy()
             zi[i] += steps[i]
+            if same is not None and same(z, zi):  # a parameter the model does not hold (k of a drive)
+                return np.zeros_like(f0)
             return (resid(zi) - f0) / (zi[i] - z[i])
 
         J = np.column_stack(_columns(column, z.size))
@@ -519,6 +523,13 @@ class _Objective:
                 self._seen.pop(next(iter(self._seen)))
             self._seen[z.tobytes()] = (r, bases)
         return r.copy()
+
+    def same_model(self, z, zi) -> bool:
+        """Do the two points build the same model (a parameter it does not hold: its column is zero)?"""
+        try:
+            return self.build(z) == self.build(zi)
+        except (ValueError, InputError, OverflowError):
+            return False
 
     def frozen(self, z):
         """The residual near z with the windows' initial-state projections held at z's (one simulated
