@@ -179,7 +179,7 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
             continue
         starts = cand.starts(ev, current)
         scale = float(np.std(screen_data.target)) or 1.0
-        obj = _objective(lambda z, cand=cand: cand.build(current, z), screen_data, scale, hold=True)
+        obj = _objective(lambda z, cand=cand: cand.build(current, z), screen_data, scale)
         if len(starts) > 1:  # several starting points: screening goes on from the one that already fits best
             starts = [min(starts, key=lambda z: float(np.sum(obj.evaluate(z) ** 2)))]
         sol = _least_squares(obj, starts, scale, SCREEN_NFEV, cand.diff_step, 1e-8, frozen=True)
