@@ -13,7 +13,7 @@ import numpy as np
 from nanocal.analysis.diagnose.candidates import (
     Candidate, LINEAR, _lin_build, _make_candidates, _shape_of, equation_error_base, term_candidates,
 )
-from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, _choose, _judge, _passes, _prefer_catalogue
+from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, MIN_FIT_GAIN, _choose, _judge, _passes, _prefer_catalogue
 from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_from_records
 from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
 from nanocal.analysis.diagnose.fit import (
@@ -158,14 +158,25 @@ def _extra_params(cand: Candidate, p_cur: int) -> int:
     return own + (0 if p_cur else 3)
 
 
+#: a candidate whose screening predicts less than this fraction of the held-out fit gain the criterion asks
+#: (MIN_FIT_GAIN) is not refitted: its error on the windows, ||e1|| / ||e0||, times the current model's error
+#: (100 - fit %) is the fit it would add, and a refit adds what screening found (Silverbox's second effects:
+#: 0.015 predicted, 0.011-0.014 refitted)
+SCREEN_GAIN_FRACTION = 1.0 / 3.0
+
+
 def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence, screen_data,
-            undecidable: list[str], p_cur: int, progress: Progress | None) -> list[tuple[float, Candidate, np.ndarray]]:
+            undecidable: list[str], p_cur: int, progress: Progress | None, error_points: float = math.inf,
+            too_small: list | None = None) -> list[tuple[float, Candidate, np.ndarray]]:
     """Fit every admissible candidate on the screening data. Returns (score, candidate, z), best first,
     of those whose score (N ln(RSS/N) + p ln N of the extra parameters) beats the current model's by
-    more than MIN_BIC_GAIN: the others cannot pass the criterion on all the data either."""
+    more than MIN_BIC_GAIN: the others cannot pass the criterion on all the data either; nor can one whose
+    predicted fit gain, (1 - ||e1|| / ||e0||) ``error_points`` (the current model's 100 - held-out fit %),
+    stays below SCREEN_GAIN_FRACTION of MIN_FIT_GAIN (those go to ``too_small``: (key, predicted gain))."""
     r0 = screen_data.residual(current)
     n = screen_data.n
-    score0 = n * math.log(max(float(r0 @ r0), 1e-300) / n)
+    rss0 = max(float(r0 @ r0), 1e-300)
+    score0 = n * math.log(rss0 / n)
     screened = []
     for j, cand in enumerate(cands):
         if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
@@ -187,7 +198,11 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
         if sol is not None:
             rss = 2 * sol.cost * sol.scale**2
             score = n * math.log(max(rss, 1e-300) / n) + _extra_params(cand, p_cur) * math.log(n)
-            if score < score0 - MIN_BIC_GAIN:
+            gain = (1.0 - math.sqrt(max(rss, 0.0) / rss0)) * error_points
+            if score < score0 - MIN_BIC_GAIN and gain < SCREEN_GAIN_FRACTION * MIN_FIT_GAIN:
+                if too_small is not None:
+                    too_small.append({"effect": cand.key, "predicted_fit_gain_points": float(gain)})
+            elif score < score0 - MIN_BIC_GAIN:
                 screened.append((score - score0, cand, sol.z))
     screened.sort(key=lambda t: t[0])
     return screened
@@ -222,6 +237,7 @@ class _Search:
         self.unc: list[dict] = []
         self.iterations: list[dict] = []
         self.undecidable: list[str] = []
+        self.too_small: list[dict] = []  # screened candidates not refitted this iteration (too small to matter)
 
     def fit_now(self) -> float:
         return fit_percent(self.y_all, np.concatenate(self.yhat))
@@ -274,8 +290,9 @@ class _Search:
     def _stage(self, cands: list[Candidate], noise: "NoiseModel | None", progress: Progress | None):
         """(screened, refitted and judged fits, the noise model) of one stage of candidates; the noise
         model is the one given, or (None) made from the best refitted candidate's residual."""
+        fit_held = fit_percent(self.full.y_held, self.full.y_held - self.cur_held)
         screened = _screen(cands, self.accepted, self.current, self.ev, self.screen_data, self.undecidable,
-                           self.p_cur, part(progress, 0.0, 0.7))
+                           self.p_cur, part(progress, 0.0, 0.7), 100.0 - fit_held, self.too_small)
         fits = self._refits(screened, part(progress, 0.7, 0.9))
         if fits and noise is None:  # the noise model of this iteration, then held fixed for every candidate
             best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
@@ -324,6 +341,7 @@ class _Search:
         """Screen, refit and judge the catalogue's candidates and, when none but m, c, k alone passes while
         the held-out residual is still structured, the force-term library's; add the winner. False when
         none passes."""
+        self.too_small = []
         screened, fits, noise = self._stage(_make_candidates(self.generic, self.ev), None, part(progress, 0.0, 0.55))
         fits.sort(key=lambda f: f.delta_bic)
         best = _choose(fits)
@@ -342,6 +360,7 @@ class _Search:
                 best = _prefer_catalogue(best, _choose(fits))
         self.iterations.append({
             **record,
+            "not_refitted": self.too_small,
             "screened": [{"effect": cd.name, **({"term": cd.variant} if cd.variant else {}), "delta_score_screen": b,
                           "params": cd.report(self.current, z)} for b, cd, z in screened],
             "candidates": [_candidate_record(c) for c in fits],
