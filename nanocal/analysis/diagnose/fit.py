@@ -17,9 +17,9 @@ from nanocal.analysis.metrics import fit_percent
 from nanocal.errors import InputError
 from nanocal.model import StageModel
 
-__all__ = ["CLEAR_SCREEN_MARGIN", "CandidateFit", "MAX_SUBSTEPS", "MAX_SUBSTEP_GROWTH", "MIN_SAMPLES",
-           "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "REFIT_FTOL", "FROZEN_REFIT", "ABANDON_NFEV", "STALL_RTOL", "STALL_TRIALS", "SCREEN_NFEV", "SCREEN_SAMPLES", "WINDOW_PRE",
-           "model_fit_percent"]
+__all__ = ["ABANDON_NFEV", "CLEAR_SCREEN_MARGIN", "CandidateFit", "FROZEN_REFIT", "MAX_SUBSTEPS", "MAX_SUBSTEP_GROWTH",
+           "MIN_SAMPLES", "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "REFIT_FTOL", "SCREEN_NFEV", "SCREEN_SAMPLES",
+           "STALL_RTOL", "STALL_TRIALS", "WINDOW_PRE", "model_fit_percent"]
 
 
 MAX_SUBSTEP_GROWTH = 16  # a candidate needing this many times the substeps of a fit's start is not simulated
@@ -152,9 +152,9 @@ class _WindowData:
         """The windows' residuals with each window's initial-state response projected out.
 
         ``bases``: the projections of an earlier evaluation (``keep`` collects them), held fixed: only the
-        model's own trajectory is simulated (one piece per window instead of three). Kaufman's form of the
-        variable-projection Jacobian: the derivative of the projection itself is left out, which costs the
-        Jacobian its second-order part only (a ranking's Jacobian, see ``_Objective.frozen``)."""
+        model's own trajectory is simulated (one piece per window instead of three). A Jacobian taken so
+        leaves out the derivative of the projection itself, a term proportional to the windows' fitted
+        initial-state corrections (see ``_Objective.frozen``)."""
         from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
 
         plant = compile_plant(model)
@@ -428,7 +428,7 @@ def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int,
                    tol: float, frozen: bool = False, ftol: float | None = None,
                    abandon_rss: float | None = None) -> _Solution | None:
     """scipy's trf from each start, the best kept; ``frozen``: the Jacobian's columns with the windows'
-    initial-state projections held (Kaufman's variable-projection Jacobian: a third of the simulations);
+    initial-state projections held at the point's (one simulated piece per window instead of three);
     ``ftol``: the relative change of the cost that ends the fit (default ``tol``); ``abandon_rss``: the
     raw residual sum of squares of the model the fit extends (see ABANDON_NFEV)."""
     from scipy.optimize import least_squares
@@ -459,12 +459,10 @@ class _Objective:
     MAX_SUBSTEP_GROWTH times the start's substeps gets the penalty residual instead of a slow simulation.
 
     On data that project out each window's initial-state response (``projects``), the fit's own
-    evaluations keep the projections they found (the last few, by point), for the Jacobian (``frozen``);
-    ``hold``: every evaluation after the first reuses the projections of the fit's start instead of
-    simulating the perturbed starts anew (a ranking's objective: screening)."""
+    evaluations keep the projections they found (the last few, by point), for the Jacobian (``frozen``)."""
 
-    def __init__(self, build: Callable[[np.ndarray], StageModel], data, scale: float, hold: bool = False):
-        self.build, self.data, self.scale, self.hold = build, data, scale, hold
+    def __init__(self, build: Callable[[np.ndarray], StageModel], data, scale: float):
+        self.build, self.data, self.scale = build, data, scale
         self.held: dict[str, int] = {}
         self.Ts = 1.0 / data.segs[0].fs
         self.u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
@@ -510,9 +508,6 @@ class _Objective:
         bases = None
         if not store or not getattr(self.data, "projects", False):
             r = self.data.residual(m, n_sub) / self.scale
-        elif self.hold and self._bases is not None and all(U is not None for U in self._bases[1]):
-            bases = self._bases[1]
-            r = self.data.residual(m, n_sub, bases=bases) / self.scale
         else:
             bases = []
             r = self.data.residual(m, n_sub, keep=bases) / self.scale
@@ -535,8 +530,8 @@ class _Objective:
         """The residual near z with the windows' initial-state projections held at z's (one simulated
         piece per window); the residual itself where the data have no projections or z was not the last
         point evaluated."""
-        if not getattr(self.data, "projects", False) or self._bases is None or \
-                (not self.hold and not np.array_equal(self._bases[0], z)) or any(U is None for U in self._bases[1]):
+        if not getattr(self.data, "projects", False) or self._bases is None or not np.array_equal(self._bases[0], z) \
+                or any(U is None for U in self._bases[1]):
             return self
         bases = self._bases[1]
 
@@ -550,9 +545,9 @@ class _Objective:
         return resid
 
 
-def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float, hold: bool = False) -> _Objective:
+def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float) -> _Objective:
     """The scaled residual of the models build(z) on the data (see _Objective)."""
-    return _Objective(build, data, scale, hold)
+    return _Objective(build, data, scale)
 
 
 def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_nfev: int,
@@ -608,7 +603,8 @@ def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n
            max_nfev: int = 50, abandon_rss: float | None = None) -> CandidateFit | None:
     """The candidate fitted on all the training samples from z0 (to REFIT_FTOL); ``abandon_rss``: the
     training residual's sum of squares of the model it extends (a fit that stays above it is stopped)."""
-    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL, abandon_rss=abandon_rss)
+    sol = _fit(cand, base, full, [z0], max_nfev, 1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL,
+               abandon_rss=abandon_rss)
     if sol is None:
         return None
     model = cand.build(base, sol.z)
