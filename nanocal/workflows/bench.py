@@ -53,8 +53,8 @@ if TYPE_CHECKING:
 __all__ = ["FULL", "QUICK", "FS_HZ", "REPEATS", "REPEAT_BUDGET_S", "GOAL_LINEAR_RATIO", "GOAL_CLOSED_LOOP_RATIO",
            "GOAL_REAL_TIME_FACTOR", "GOAL_IDENTIFY_RATIO", "GOAL_STARTUP_OVERHEAD_S", "CLOSED_LOOP_TOL_M", "timed",
            "linear_case", "closed_loop_case", "IDENTIFY_PEER_START", "lsim_output_error_fit", "identify_case",
-           "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case",
-           "GOAL_DIAGNOSE_COST", "COST_RECORDS", "COST_RECORDS_FULL", "devset_folder", "diagnose_cost_case", "nanocal_executable", "startup_case",
+           "GOAL_DIAGNOSE_EXPONENT", "GOAL_DIAGNOSE_S", "diagnose_case", "GOAL_DIAGNOSE_COST", "COST_RECORDS",
+           "COST_RECORDS_FULL", "devset_folder", "diagnose_cost_case", "nanocal_executable", "startup_case",
            "GOAL_COLD_START_S", "cold_start_case", "GOAL_INTERRUPT_S", "interrupt_case", "SIZED_GOALS",
            "run_cases", "format_seconds", "case_notes", "ratio_figure", "BenchResult", "run_bench"]
 
@@ -453,7 +453,7 @@ def _cost_inputs(case: str | None):
         kw = {"intersample": "foh", "generic": True}
         return [rec], identify(rec, default_model(), **kw).model, kw
     folder = devset_folder() / case
-    generic = case.endswith("drive") or case.startswith("drive")
+    generic = case.startswith("drive")  # a drive without a spring is not the rig: --generic
     kw = {"generic": generic}
     model = identify(read(folder / "identify.csv.gz", generic=generic), default_model(), generic=generic).model
     return [read(folder / "measured.csv.gz", generic=generic)], model, kw

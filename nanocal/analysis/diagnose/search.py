@@ -18,8 +18,7 @@ from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_f
 from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
 from nanocal.analysis.diagnose.fit import (
     CLEAR_SCREEN_MARGIN, FROZEN_REFIT, CandidateFit, MIN_SAMPLES, N_REFINE, REFIT_FTOL, SCREEN_NFEV, _FullData,
-    _WindowData, _evaluate,
-    judge_data, _least_squares, _linear_change, _objective, _refit,
+    _WindowData, _evaluate, judge_data, _least_squares, _linear_change, _objective, _refit,
 )
 from nanocal.analysis.diagnose.noise import NoiseModel, _delta_std, sandwich_covariance
 from nanocal.analysis.diagnose.remains import remaining
