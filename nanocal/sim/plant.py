@@ -24,7 +24,7 @@ import numpy as np
 
 from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
-    FT_WIDTH, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel,
+    FT_WIDTH, KICK_KNOWN_SLOTS, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel, _velocity_kick,
 )
 from nanocal.effects import CATALOGUE, MODULES
 from nanocal.effects.base import SLOT_NAMES
@@ -33,7 +33,8 @@ from nanocal.model import StageModel
 
 __all__ = ["Plant", "PlantBuilder", "SLOTS", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
            "encoder", "amplifier_noise", "split_delay", "Integration", "integration_setup", "propagate",
-           "required_substeps", "propagate_many", "measurement_row", "measured_point", "simulate_open_loop"]
+           "required_substeps", "propagate_many", "kick_linearisable", "velocity_kick", "measurement_row", "measured_point",
+           "simulate_open_loop"]
 
 @dataclass(frozen=True)
 class Plant:
@@ -433,8 +434,9 @@ def required_substeps(plant: Plant, Ts: float, max_abs_input_V: float, intersamp
 
 
 def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts: float, *,
-                   intersample: str = "zoh", substeps: int | None = None) -> list[np.ndarray]:
-    """Several pieces of input, each from its own initial state: [(u [V], s0), ...] -> the states of each.
+                   intersample: str = "zoh", substeps: int | None = None, with_force: bool = False) -> list:
+    """Several pieces of input, each from its own initial state: [(u [V], s0), ...] -> the states of each
+    (``with_force``: (states, the actuator force [N] at the samples) of each).
 
     One integration setup serves all pieces (the diagnosis simulates windows of a record this way).
     The plant's delay shifts each piece's own input (rest before the piece's start).
@@ -448,8 +450,25 @@ def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts
         u = np.ascontiguousarray(u, dtype=float)
         if nd:
             u = np.concatenate([np.zeros(nd), u[:-nd]]) if nd < u.size else np.zeros_like(u)
-        out.append(_chunked(plant, u, np.array(s0, dtype=float), Ts, frac, foh, ig)[0])
+        got = _chunked(plant, u, np.array(s0, dtype=float), Ts, frac, foh, ig)
+        out.append(got if with_force else got[0])
     return out
+
+
+def kick_linearisable(plant: Plant) -> bool:
+    """Can velocity_kick give this plant's response to a change of its starting velocity? When no force
+    depends on the position and every element of the plant is one the linearisation knows."""
+    return plant.position_free and plant.p.shape[0] == KICK_KNOWN_SLOTS
+
+
+def velocity_kick(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float) -> np.ndarray:
+    """The measured position's response to a unit change [m/s] of the starting velocity of a trajectory
+    (states and actuator force at its samples, as propagate_many gives them with_force), from the
+    trajectory's variational equation (kernels._velocity_kick) instead of a second simulation: [m per m/s]
+    at each sample. Only for a plant that kick_linearisable accepts (the modes feel the actuator force alone,
+    so a velocity change moves the stage's own position only)."""
+    return _velocity_kick(np.ascontiguousarray(states[:, 1]), np.ascontiguousarray(force, dtype=float), float(Ts),
+                          plant.p)
 
 
 def measurement_row(plant: Plant) -> np.ndarray:
