@@ -16,8 +16,8 @@ from nanocal.analysis.diagnose.evidence import Evidence, _regression
 from nanocal.effects import CATALOGUE, EFFECT_NAMES, MODULES
 from nanocal.model import Effect, StageModel
 
-__all__ = ["CANDIDATES", "Candidate", "KIT", "LINEAR", "Z_MAX", "equation_error_base", "missing_candidates",
-           "term_candidates"]
+__all__ = ["CANDIDATES", "Candidate", "KIT", "LINEAR", "Z_MAX", "equation_error_base", "equation_error_scores",
+           "missing_candidates", "term_candidates"]
 
 
 @dataclass
@@ -182,6 +182,63 @@ def _rest_speed(y: np.ndarray, v: np.ndarray, T: float) -> float:
     return max(REST_SPEED_NOISE * sigma_y * math.sqrt(2.0) / (2 * T), REST_SPEED_FRACTION * float(np.quantile(np.abs(v), 0.99)))
 
 
+def _equation_rows(current: StageModel, segs: list[Segment], shapes: list) -> tuple[np.ndarray, np.ndarray]:
+    """The equation error's regression, kf kd u = m x'' + c x' + k x + sum theta_j f_j(x, v), over the moving
+    samples of the records: (rows [x'', x', (x,) each effect's force shape, each of ``shapes``], kf kd u)."""
+    lin = current.linear
+    spring = _plant_stiffness(current) > 0
+    rows, target = [], []
+    for seg in segs:
+        y, u, T = seg.y, seg.u, 1.0 / seg.fs
+        x, v = y[1:-1], (y[2:] - y[:-2]) / (2 * T)
+        a = (y[2:] - 2 * y[1:-1] + y[:-2]) / T**2
+        cols = [a, v] + ([x] if spring else []) + [_shape_of(e)[1](x, v) for e in current.effects] + \
+            [shape(x, v) for shape in shapes]
+        moving = np.abs(v) >= _rest_speed(y, v, T)  # at rest, a stuck drive's friction is any force up to Fc
+        rows.append(np.column_stack(cols)[moving])
+        target.append(lin.gain_N_per_V * 0.5 * (u[1:-1] + u[:-2])[moving])
+    return np.vstack(rows), np.concatenate(target)
+
+
+def equation_error_scores(current: StageModel, cands: list[Candidate],
+                          segs: list[Segment]) -> tuple[int, list[tuple[float, float]]] | None:
+    """Force-shaped candidates ranked without a simulation: (n, the moving samples the equation error is
+    taken on; for each candidate (its score n ln(RSS/n) with its shape added to the current model's forces,
+    all re-estimated by least squares as in equation_error_base, less that of the current forces alone;
+    its coefficient added to the current model as it stands: the current model's equation error regressed
+    on the shape alone)). None when an effect of the model is not a force shape."""
+    if any(_shape_of(e) is None for e in current.effects) or any(c.shape is None for c in cands):
+        return None
+    X, b = _equation_rows(current, segs, [c.shape for c in cands])
+    n0 = X.shape[1] - len(cands)
+    n = b.size
+    if n <= n0 + 1:
+        return None
+    scale = np.sqrt(np.mean(X**2, axis=0))
+    scale[scale == 0] = 1.0
+    Xs = X / scale
+
+    def rss(cols):
+        A = Xs[:, cols]
+        r = b - A @ np.linalg.lstsq(A, b, rcond=None)[0]
+        return max(float(r @ r), 1e-300)
+
+    base_cols = list(range(n0))
+    score0 = n * math.log(rss(base_cols) / n)
+    # the current model's own equation error: m x'' + c x' + k x + its forces as they stand
+    lin = current.linear
+    spring = _plant_stiffness(current) > 0
+    theta = [lin.mass_kg, lin.damping_Ns_per_m] + ([_plant_stiffness(current)] if spring else []) + \
+        [e.params[_shape_of(e)[0]] for e in current.effects]
+    r_cur = b - X[:, :n0] @ np.array(theta, dtype=float)
+    out = []
+    for j in range(len(cands)):
+        f = X[:, n0 + j]
+        ff = float(f @ f)
+        out.append((n * math.log(rss(base_cols + [n0 + j]) / n) - score0, float(f @ r_cur) / ff if ff > 0 else 0.0))
+    return n, out
+
+
 def equation_error_base(current: StageModel, cand: Candidate, segs: list[Segment]) -> tuple[StageModel, float] | None:
     """(the current model with m, c, k and its force-shaped effects re-estimated by equation error, the
     candidate's own coefficient) from the measured motion: kf kd u = m x'' + c x' + k x + sum theta_j f_j(x, v),
@@ -193,18 +250,8 @@ def equation_error_base(current: StageModel, cand: Candidate, segs: list[Segment
     estimate is not physical."""
     if cand.shape is None or any(_shape_of(e) is None for e in current.effects):
         return None
-    lin = current.linear
     spring = _plant_stiffness(current) > 0
-    rows, target = [], []
-    for seg in segs:
-        y, u, T = seg.y, seg.u, 1.0 / seg.fs
-        x, v = y[1:-1], (y[2:] - y[:-2]) / (2 * T)
-        a = (y[2:] - 2 * y[1:-1] + y[:-2]) / T**2
-        cols = [a, v] + ([x] if spring else []) + [_shape_of(e)[1](x, v) for e in current.effects] + [cand.shape(x, v)]
-        moving = np.abs(v) >= _rest_speed(y, v, T)  # at rest, a stuck drive's friction is any force up to Fc
-        rows.append(np.column_stack(cols)[moving])
-        target.append(lin.gain_N_per_V * 0.5 * (u[1:-1] + u[:-2])[moving])
-    X, b = np.vstack(rows), np.concatenate(target)
+    X, b = _equation_rows(current, segs, [cand.shape])
     scale = np.sqrt(np.mean(X**2, axis=0))
     if not np.all(scale > 0):
         return None

@@ -19,6 +19,7 @@ from nanocal.model import StageModel
 
 __all__ = ["ABANDON_NFEV", "CLEAR_SCREEN_MARGIN", "CandidateFit", "FROZEN_REFIT", "MAX_SUBSTEPS", "MAX_SUBSTEP_GROWTH",
            "MIN_SAMPLES", "N_REFINE", "N_WINDOWS", "PROJECTION_RCOND", "REFIT_FTOL", "SCREEN_NFEV", "SCREEN_SAMPLES",
+           "start_objective",
            "STALL_RTOL", "STALL_TRIALS", "WINDOW_PRE", "model_fit_percent"]
 
 
@@ -139,12 +140,7 @@ class _WindowData:
         cols = []
         for om, z, _ in plant.modes:
             F, _, _ = hold_ramp(np.array([[0.0, 1.0], [-om * om, -2.0 * z * om]]), np.zeros(2), Ts)  # the free response
-            out = np.empty((w, 2))
-            row = np.array([1.0, 0.0])
-            for k in range(w):
-                out[k] = row
-                row = row @ F
-            cols.append(out)
+            cols.append(_first_row_powers(F, w))
         return np.hstack(cols) if cols else np.zeros((w, 0))
 
     def residual(self, model: StageModel, substeps: int | None = None, *, bases: list | None = None,
@@ -155,15 +151,17 @@ class _WindowData:
         model's own trajectory is simulated (one piece per window instead of three). A Jacobian taken so
         leaves out the derivative of the projection itself, a term proportional to the windows' fitted
         initial-state corrections (see ``_Objective.frozen``)."""
-        from nanocal.sim.plant import compile_plant, measurement_row, propagate_many
+        from nanocal.sim.plant import compile_plant, kick_linearisable, measurement_row, propagate_many, velocity_kick
 
         plant = compile_plant(model)
         n = plant.n_state
         dv = self.dx * model.linear.characteristic_rate_rad_s
         # x and v (an error of the coil current's start acts as a velocity kick: the v column holds it); where
-        # no force depends on the position, a start moved by dx moves the trajectory by dx: its column is 1
+        # no force depends on the position, a start moved by dx moves the trajectory by dx: its column is 1,
+        # and the velocity's column comes from the trajectory's variational equation (no second simulation)
         free_x = plant.position_free
-        perturb = [] if bases is not None else ([(1, dv)] if free_x else [(0, self.dx), (1, dv)])
+        kick = bases is None and free_x and kick_linearisable(plant)
+        perturb = [] if bases is not None or kick else ([(1, dv)] if free_x else [(0, self.dx), (1, dv)])
         pieces = []
         for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
             s0 = np.zeros(n)
@@ -175,31 +173,113 @@ class _WindowData:
                 sp[j] += d
                 pieces.append((u, sp))
         Ts = 1.0 / self.segs[0].fs
-        states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps)
+        states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps, with_force=kick)
+        if kick:
+            kicks = [velocity_kick(plant, st, f, Ts)[WINDOW_PRE:] for st, f in states]
+            states = [st for st, _ in states]
         C = measurement_row(plant)
         modes = self._mode_responses(plant, max(w for _, _, w in self.windows)) if bases is None else None
-        out = []
+        out, rs, phis = [], [], []
         k = 1 + len(perturb)
+        batch = isinstance(bases, _Bases) and bases.batch is not None and all(U is not None for U in bases)
         for j, (i, a, w) in enumerate(self.windows):
             with np.errstate(invalid="ignore", over="ignore"):  # a candidate that diverged gives nan (below)
                 ys = [st[WINDOW_PRE:] @ C for st in states[k * j: k * (j + 1)]]
             r = self.segs[i].y[a: a + w] - ys[0]
+            if batch:
+                rs.append(r)
+                continue
             if bases is not None:
                 U = bases[j]
                 out.append(r - U @ (U.T @ r) if U is not None and np.all(np.isfinite(r)) else np.full(w, np.nan))
                 continue
-            cols = ([np.ones(w)] if free_x else []) + [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
+            cols = ([np.ones(w)] if free_x else []) + ([kicks[j]] if kick else []) + \
+                [(yp - ys[0]) / d for yp, (_, d) in zip(ys[1:], perturb)]
             Phi = np.column_stack(cols + [modes[:w]]) if modes.shape[1] else np.column_stack(cols)
-            if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(r))):  # a candidate that diverged
-                out.append(np.full(w, np.nan))
-                if keep is not None:
-                    keep.append(None)
-                continue
-            U = _projection_basis(Phi)
-            if keep is not None:
-                keep.append(U)
-            out.append(r - U @ (U.T @ r))
+            rs.append(r)
+            # a candidate that diverged: nan
+            phis.append(Phi if np.all(np.isfinite(Phi)) and np.all(np.isfinite(r)) else None)
+        if batch:
+            return _project_held(rs, bases.batch)
+        if bases is not None:
+            return np.concatenate(out)
+        out, got = _project_out(rs, phis)
+        if keep is not None:
+            keep.extend(got)
+            if isinstance(keep, _Bases):
+                keep.batch = got.batch
         return np.concatenate(out)
+
+
+def _first_row_powers(F: np.ndarray, w: int) -> np.ndarray:
+    """(w, 2): the first row of F^k, k = 0..w-1, for a 2x2 F (a mode's free response): from F's eigenvalues,
+    or step by step where they (nearly) coincide."""
+    lam, V = np.linalg.eig(F)
+    if abs(lam[0] - lam[1]) > 1e-6 * max(abs(lam[0]), 1e-300) and np.linalg.cond(V) < 1e8:
+        Vi = np.linalg.inv(V)
+        powers = lam[None, :] ** np.arange(w)[:, None]  # (w, 2)
+        return np.real((powers * V[0][None, :]) @ Vi)
+    out = np.empty((w, 2))
+    row = np.array([1.0, 0.0])
+    for k in range(w):
+        out[k] = row
+        row = row @ F
+    return out
+
+
+def _project_out(rs: list[np.ndarray], phis: list[np.ndarray | None]) -> tuple[list[np.ndarray], list]:
+    """Each window's residual with the span of its initial-state responses (the columns of its Phi; None: the
+    window diverged, its residual is nan) projected out, over the well-determined directions only
+    (PROJECTION_RCOND); all windows at once, from the eigenvectors of their normalised columns' Gram matrices
+    (the right singular vectors). Returns (the projected residuals, the windows' bases: _Bases)."""
+    T = len(rs)
+    ok = [ph is not None for ph in phis]
+    if not any(ok):
+        return [np.full(r.size, np.nan) for r in rs], _Bases([None] * T, np.zeros((T, 0, 0)))
+    k = next(ph.shape[1] for ph in phis if ph is not None)
+    w_max = max(r.size for r in rs)
+    P = np.zeros((T, w_max, k))
+    R = np.zeros((T, w_max))
+    for t, (r, ph) in enumerate(zip(rs, phis)):
+        if ph is not None:
+            P[t, : r.size] = ph
+            R[t, : r.size] = r
+    Pt = P.transpose(0, 2, 1)
+    G = Pt @ P  # (T, k, k): the columns' Gram matrices
+    norms = np.sqrt(np.maximum(np.diagonal(G, axis1=1, axis2=2), 0.0))
+    inv = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
+    G *= inv[:, :, None] * inv[:, None, :]  # of the normalised columns
+    lam, V = np.linalg.eigh(G)  # ascending; the singular values of the normalised Phi are their roots
+    sv = np.sqrt(np.maximum(lam, 0.0))
+    top = sv[:, -1:]
+    keep = (sv > PROJECTION_RCOND * top) & (top > 0)
+    # U = Phi_n V / sv over the kept directions (the others zero)
+    Wt = (V * inv[:, :, None]) * np.where(keep, 1.0 / np.where(keep, sv, 1.0), 0.0)[:, None, :]
+    U = P @ Wt
+    R -= (U @ (U.transpose(0, 2, 1) @ R[:, :, None]))[:, :, 0]
+    out = [R[t, : r.size].copy() if ok[t] else np.full(r.size, np.nan) for t, r in enumerate(rs)]
+    return out, _Bases([U[t, : r.size] if ok[t] else None for t, r in enumerate(rs)], U)
+
+
+def _project_held(rs: list[np.ndarray], U: np.ndarray) -> np.ndarray:
+    """The windows' residuals concatenated, each with its held basis (the batch of _Bases) projected out; a
+    window whose residual is not finite gives nan."""
+    R = np.zeros(U.shape[:2])
+    for t, r in enumerate(rs):
+        R[t, : r.size] = r
+    with np.errstate(invalid="ignore"):
+        R -= (U @ (U.transpose(0, 2, 1) @ R[:, :, None]))[:, :, 0]
+    out = [R[t, : r.size] if np.all(np.isfinite(r)) else np.full(r.size, np.nan) for t, r in enumerate(rs)]
+    return np.concatenate(out)
+
+
+class _Bases(list):
+    """Each window's orthonormal basis of its initial-state response (None: it diverged), and all of them
+    as one zero-padded array (windows, samples, directions), for projecting a residual with them held."""
+
+    def __init__(self, per_window: list, batch: np.ndarray | None):
+        super().__init__(per_window)
+        self.batch = batch
 
 
 TILE_TIME_CONSTANTS = 4.0  # a tile of an integrating plant spans this many of its time constants m/c ...
@@ -239,6 +319,15 @@ class _TiledData(_FullData):
         # theirs too (the held-out tiles are simulated only to judge a fit)
         self.screen = _WindowData(segs, intersample, train)
         self.screen.dx = self.tiles.dx
+        in_train = set(train)
+        held = [t for t in windows if t not in in_train]
+        self.held_tiles = _WindowData(segs, intersample, held) if held else None
+        if self.held_tiles is not None:
+            self.held_tiles.dx = self.tiles.dx
+            pos = np.cumsum([0] + [int(np.count_nonzero(seg.held_out)) for seg in segs])
+            self._held_rows = np.concatenate([np.arange(pos[i] + int(np.count_nonzero(~segs[i].train[:a])),
+                                                        pos[i] + int(np.count_nonzero(~segs[i].train[:a])) + w)
+                                              for i, a, w in held])
         rows = []  # where each training tile's samples stand in the training residual vector
         pos = np.cumsum([0] + [seg.n_train for seg in segs])
         for i, a, w in train:
@@ -253,6 +342,14 @@ class _TiledData(_FullData):
         """The training blocks' residual: the training tiles' (zero on the few samples no tile covers)."""
         out = np.zeros(self.n)
         out[self._train_rows] = self.screen.residual(model, substeps, bases=bases, keep=keep)
+        return out
+
+    def held_residual(self, model: StageModel) -> np.ndarray:
+        """The held-out blocks' residual as the tiles give it (the held-out tiles alone simulated; zero on the
+        few samples no tile covers, as in simulate)."""
+        out = np.zeros(self.held.n)
+        if self.held_tiles is not None:
+            out[self._held_rows] = self.held_tiles.residual(model)
         return out
 
     def simulate(self, model: StageModel, substeps: int | None = None) -> list[np.ndarray]:
@@ -278,13 +375,14 @@ class _TiledData(_FullData):
         F = expm(np.array([[0.0, 1.0], [-k / m, -c / m]]) / self.segs[0].fs)
         offsets = np.cumsum([0] + [seg.y.size for seg in self.segs])
         out = X.copy()
+        longest = WINDOW_PRE + max(w for _, _, w in self.tiles.windows)
+        free = np.empty((longest, 2))  # x of the free response from a unit x and a unit v, the same in every tile
+        row = np.eye(2)
+        for j in range(longest):
+            free[j] = row[0]
+            row = F @ row
         for i, a, w in self.tiles.windows:
-            free = np.empty((WINDOW_PRE + w, 2))
-            row = np.eye(2)
-            for j in range(WINDOW_PRE + w):  # x and v of the free response from a unit x and a unit v
-                free[j] = row[0]
-                row = F @ row
-            Phi = free[WINDOW_PRE:]
+            Phi = free[WINDOW_PRE: WINDOW_PRE + w]
             rows = slice(offsets[i] + a, offsets[i] + a + w)
             coef, *_ = np.linalg.lstsq(Phi, X[rows], rcond=None)
             out[rows] = X[rows] - Phi @ coef
@@ -298,19 +396,10 @@ def judge_data(segs: list[Segment], intersample: str, model: StageModel) -> _Ful
     return _FullData(segs, intersample, model)
 
 
-PROJECTION_RCOND = 1e-3  # directions of the initial-state response weaker than this (relative) are not fitted
-
-
-def _projection_basis(Phi: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of the span of Phi's columns, over the well-determined directions only:
-    columns of nearly the same shape (a mode near the main one) would make the projection, and so the
-    residual, jump with tiny changes of the parameters."""
-    norms = np.linalg.norm(Phi, axis=0)
-    keep = norms > 0
-    if not keep.any():
-        return np.zeros((Phi.shape[0], 0))
-    U, sv, _ = np.linalg.svd(Phi[:, keep] / norms[keep], full_matrices=False)
-    return U[:, sv > PROJECTION_RCOND * sv[0]]
+#: directions of the initial-state response weaker than this (relative singular value of its normalised
+#: columns) are not fitted: columns of nearly the same shape (a mode near the main one) would make the
+#: projection, and so the residual, jump with tiny changes of the parameters
+PROJECTION_RCOND = 1e-3
 
 
 @dataclass
@@ -320,6 +409,7 @@ class _Solution:
     jac: np.ndarray  # of the scaled residual
     scale: float
     abandoned: bool = False  # stopped early: no better than the model it extends (ABANDON_NFEV)
+    objective: object = None  # the _Objective it was fitted with (its evaluations' cache)
 
 
 _POOL = None
@@ -374,11 +464,16 @@ class _Problem:
     ``abandon`` (n, cost): after n evaluations of the residual, a fit whose best cost is still no lower
     than ``cost`` (the model it extends) is stopped (_Abandoned) where its Jacobian was last evaluated."""
 
-    def __init__(self, resid, diff_step: float, frozen: bool = False, abandon: tuple[int, float] | None = None):
+    def __init__(self, resid, diff_step: float, frozen: bool = False, abandon: tuple[int, float] | None = None,
+                 final_jacobian: bool = True, max_nfev: int | None = None, ftol: float | None = None):
         self.resid = resid
         self.diff_step = diff_step
         self.frozen = frozen
         self.abandon = abandon
+        self.final_jacobian = final_jacobian
+        self.ftol = ftol
+        self._held = False  # the last Jacobian was taken with the projections held
+        self.max_nfev = max_nfev
         self.nfev = 0
         self.stalled = 0
         self.best_cost = np.inf
@@ -393,7 +488,14 @@ class _Problem:
         # a trial that does not lower the cost and stays within STALL_RTOL of it: the step is below what the
         # simulation's rounding lets the cost resolve (scipy would shrink the region down to xtol)
         self.stalled = self.stalled + 1 if self.best_cost <= cost <= self.best_cost * (1 + STALL_RTOL) else 0
+        # a step that gained less than ftol (relative) from a Jacobian with the projections held: scipy ends a fit
+        # there only when the gain was near the one predicted, which such a Jacobian rarely gives (it leaves a
+        # term out), and the fit then creeps on by ever smaller gains, each smaller than the one before
+        small = self.ftol is not None and self._held and cost < self.best_cost and \
+            self.best_cost - cost < self.ftol * self.best_cost
         self.best_cost = min(self.best_cost, cost)
+        if small:
+            raise _Converged
         if self.last_jac is not None and self.stalled >= STALL_TRIALS and self.last_jac[1] <= self.best_cost:
             raise _Converged
         if self.abandon is not None and self.nfev > self.abandon[0] and self.best_cost >= self.abandon[1] \
@@ -406,9 +508,13 @@ class _Problem:
         zl, f0 = self._last
         if zl is None or not np.array_equal(zl, z):
             f0 = self.resid(z)
+        if not self.final_jacobian and self.max_nfev is not None and self.nfev >= self.max_nfev:
+            # scipy asks for the Jacobian after its last step, then stops: a fit that returns none needs none
+            return np.zeros((f0.size, z.size))
         steps = self.diff_step * np.where(z >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(z))
         # the columns with the initial-state projections held at z's (when the objective offers it)
         resid = self.resid.frozen(z) if self.frozen and getattr(self.resid, "frozen", None) else self.resid
+        self._held = resid is not self.resid
 
         same = getattr(self.resid, "same_model", None)
 
@@ -426,29 +532,94 @@ class _Problem:
 
 def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int, diff_step: float,
                    tol: float, frozen: bool = False, ftol: float | None = None,
-                   abandon_rss: float | None = None) -> _Solution | None:
+                   abandon_rss: float | None = None, final_jacobian: bool = True) -> _Solution | None:
     """scipy's trf from each start, the best kept; ``frozen``: the Jacobian's columns with the windows'
     initial-state projections held at the point's (one simulated piece per window instead of three);
     ``ftol``: the relative change of the cost that ends the fit (default ``tol``); ``abandon_rss``: the
-    raw residual sum of squares of the model the fit extends (see ABANDON_NFEV)."""
+    raw residual sum of squares of the model the fit extends (see ABANDON_NFEV); ``final_jacobian``: False
+    when only the point and its cost are wanted (screening): the Jacobian scipy takes after its last
+    evaluation is not computed."""
     from scipy.optimize import least_squares
 
     best = None
     abandon = None if abandon_rss is None else (ABANDON_NFEV, 0.5 * abandon_rss / scale**2)
     for z0 in starts:
-        prob = _Problem(resid, diff_step, frozen, abandon)
+        z0 = np.asarray(z0, dtype=float)
+        free = _moving_parameters(resid, z0, diff_step)
+        fun = resid if free is None else _Reduced(resid, z0, free)
+        prob = _Problem(fun, diff_step, frozen, abandon, final_jacobian=final_jacobian, max_nfev=max_nfev,
+                        ftol=ftol)
+        z = None
         try:
-            sol = least_squares(prob.fun, z0, jac=prob.jac, method="trf", x_scale="jac", max_nfev=max_nfev,
-                                ftol=tol if ftol is None else ftol, xtol=tol, gtol=tol)
-            got = _Solution(sol.x, float(sol.cost), sol.jac, scale)
+            sol = least_squares(prob.fun, z0 if free is None else z0[free], jac=prob.jac, method="trf",
+                                x_scale="jac", max_nfev=max_nfev, ftol=tol if ftol is None else ftol, xtol=tol,
+                                gtol=tol)
+            z, cost, J, stopped = sol.x, float(sol.cost), sol.jac, None
         except (_Abandoned, _Converged) as stop:
-            z, cost, J = prob.last_jac
-            got = _Solution(z, cost, J, scale, abandoned=isinstance(stop, _Abandoned))
+            (z, cost, J), stopped = prob.last_jac, stop
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            pass
+        if z is None:
             continue
+        if free is not None:  # back to every parameter: those the model does not hold have zero columns
+            z, J = fun.full(z), fun.full_jacobian(J)
+        got = _Solution(z, cost, J, scale, abandoned=isinstance(stopped, _Abandoned))
         if best is None or got.cost < best.cost:
             best = got
     return best
+
+
+def _moving_parameters(resid, z0: np.ndarray, diff_step: float) -> np.ndarray | None:
+    """The indices of the parameters that change the model at z0 (None when all do, or the objective cannot
+    tell): a parameter the model does not hold (the k-scale of a drive, which has no spring) is left out of
+    the fit, not given a zero Jacobian column. With a zero column the Jacobian is rank-deficient, and scipy's
+    trf then never takes the Gauss-Newton step: every step goes to the trust region's edge, and from a start
+    near the optimum each costs an evaluation more until the region has shrunk (ten on a drive's refits)."""
+    same = getattr(resid, "same_model", None)
+    if same is None:
+        return None
+    steps = diff_step * np.where(z0 >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(z0))
+    moves = []
+    for i in range(z0.size):
+        zi = z0.copy()
+        zi[i] += steps[i]
+        moves.append(not same(z0, zi))
+    if all(moves) or not any(moves):
+        return None
+    return np.flatnonzero(moves)
+
+
+class _Reduced:
+    """An objective over a subset of its parameters (``free``), the others held at z0's values."""
+
+    def __init__(self, resid, z0: np.ndarray, free: np.ndarray):
+        self.resid, self.z0, self.free = resid, np.array(z0, dtype=float), free
+        self.data = resid.data
+
+    def full(self, zr) -> np.ndarray:
+        z = self.z0.copy()
+        z[self.free] = zr
+        return z
+
+    def full_jacobian(self, J: np.ndarray) -> np.ndarray:
+        out = np.zeros((J.shape[0], self.z0.size))
+        out[:, self.free] = J
+        return out
+
+    def __call__(self, zr):
+        return self.resid(self.full(zr))
+
+    def evaluate(self, zr, store: bool = True):
+        return self.resid.evaluate(self.full(zr), store)
+
+    def same_model(self, zr, zri) -> bool:
+        return self.resid.same_model(self.full(zr), self.full(zri))
+
+    def frozen(self, zr):
+        f = self.resid.frozen(self.full(zr))
+        if f is self.resid:  # nothing held (the data have no projections)
+            return self
+        return lambda zz: f(self.full(zz))
 
 
 class _Objective:
@@ -464,10 +635,12 @@ class _Objective:
     def __init__(self, build: Callable[[np.ndarray], StageModel], data, scale: float):
         self.build, self.data, self.scale = build, data, scale
         self.held: dict[str, int] = {}
+        self._own = True
         self.Ts = 1.0 / data.segs[0].fs
         self.u_max = max(float(np.max(np.abs(s.u))) for s in data.segs)
         self._bases: tuple | None = None  # (z, the windows' projections at z) of the last evaluation
-        self._seen: dict[bytes, tuple] = {}  # point -> (residual, projections) of the last evaluations
+        self._seen: dict[bytes, tuple] = {}  # point -> (residual, projections, own substeps) of the last evaluations
+        self._best: tuple | None = None  # (cost, point, its entry): the best evaluation, kept beyond the last few
 
     def _model(self, z):
         """(the model, its substeps), or None for the penalty."""
@@ -487,6 +660,7 @@ class _Objective:
             return None
         if need > 2 * held["n"]:
             held["n"] = need
+        self._own = need >= held["n"]  # simulated with the substeps the model itself needs
         return m, max(need, held["n"])
 
     def __call__(self, z):
@@ -497,27 +671,48 @@ class _Objective:
         (which run in other threads): its projections are kept, and a point evaluated again is not
         simulated again."""
         z = np.asarray(z, dtype=float)
-        if store and z.tobytes() in self._seen:
-            r, bases = self._seen[z.tobytes()]
+        entry = self._entry(z) if store else None
+        if entry is not None:
+            r, bases, _ = entry
             self._bases = (z.copy(), bases)
             return r.copy()
         got = self._model(z)
         if got is None:
             return np.full(self.data.n, 1e3)
+        own = self._own
         m, n_sub = got
         bases = None
         if not store or not getattr(self.data, "projects", False):
             r = self.data.residual(m, n_sub) / self.scale
         else:
-            bases = []
+            bases = _Bases([], None)
             r = self.data.residual(m, n_sub, keep=bases) / self.scale
         r = np.where(np.isfinite(r), r, 1e3)
         if store:
             self._bases = (z.copy(), bases) if bases is not None else None
             if len(self._seen) >= 4:
                 self._seen.pop(next(iter(self._seen)))
-            self._seen[z.tobytes()] = (r, bases)
+            self._seen[z.tobytes()] = (r, bases, own)
+            cost = float(r @ r)
+            if self._best is None or cost < self._best[0]:
+                self._best = (cost, z.tobytes(), (r, bases, own))
         return r.copy()
+
+    def _entry(self, z: np.ndarray):
+        key = z.tobytes()
+        if key in self._seen:
+            return self._seen[key]
+        if self._best is not None and self._best[1] == key:
+            return self._best[2]
+        return None
+
+    def cached(self, z) -> np.ndarray | None:
+        """The unscaled residual at z when the fit evaluated it with the substeps the model itself needs (what a
+        simulation of the model gives), else None."""
+        entry = self._entry(np.asarray(z, dtype=float))
+        if entry is None or not entry[2] or not np.all(entry[0] < 1e3):
+            return None
+        return entry[0] * self.scale
 
     def same_model(self, z, zi) -> bool:
         """Do the two points build the same model (a parameter it does not hold: its column is zero)?"""
@@ -550,12 +745,21 @@ def _objective(build: Callable[[np.ndarray], StageModel], data, scale: float) ->
     return _Objective(build, data, scale)
 
 
+def start_objective(cand: Candidate, base: StageModel, data) -> _Objective:
+    """The objective a fit of the candidate added to ``base`` minimises (its evaluations are kept: a start
+    evaluated on it to choose it is not simulated again by the fit)."""
+    return _objective(lambda z: cand.build(base, z), data, float(np.std(data.target)) or 1.0)
+
+
 def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_nfev: int,
          tol: float, frozen: bool = False, ftol: float | None = None,
-         abandon_rss: float | None = None) -> _Solution | None:
-    scale = float(np.std(data.target)) or 1.0
-    return _least_squares(_objective(lambda z: cand.build(base, z), data, scale), starts, scale, max_nfev,
-                          cand.diff_step, tol, frozen, ftol, abandon_rss)
+         abandon_rss: float | None = None, objective: _Objective | None = None) -> _Solution | None:
+    obj = objective if objective is not None else start_objective(cand, base, data)
+    scale = obj.scale
+    sol = _least_squares(obj, starts, scale, max_nfev, cand.diff_step, tol, frozen, ftol, abandon_rss)
+    if sol is not None:
+        sol.objective = obj
+    return sol
 
 
 @dataclass
@@ -591,6 +795,15 @@ def _evaluate(model: StageModel, full: _FullData) -> tuple[np.ndarray, np.ndarra
     return full.train.take(e), full.held.take(e), sims
 
 
+def _train_held(model: StageModel, full: _FullData, e_train: np.ndarray | None = None):
+    """(training residual, held-out residual) of a model; ``e_train``: its training residual as a fit just
+    evaluated it (tiles: only the held-out ones are simulated then; whole records are simulated whole)."""
+    if e_train is not None and hasattr(full, "held_residual"):
+        return e_train, full.held_residual(model)
+    e_t, e_h, _ = _evaluate(model, full)
+    return e_t, e_h
+
+
 def _linear_change(base: StageModel, model: StageModel) -> float:
     """The largest relative change of m, c and the plant's stiffness from base to model."""
     lin0, lin1 = base.linear, model.linear
@@ -600,15 +813,17 @@ def _linear_change(base: StageModel, model: StageModel) -> float:
 
 
 def _refit(cand: Candidate, base: StageModel, full: _FullData, z0: np.ndarray, n_params: int,
-           max_nfev: int = 50, abandon_rss: float | None = None) -> CandidateFit | None:
+           max_nfev: int = 50, abandon_rss: float | None = None,
+           objective: _Objective | None = None) -> CandidateFit | None:
     """The candidate fitted on all the training samples from z0 (to REFIT_FTOL); ``abandon_rss``: the
-    training residual's sum of squares of the model it extends (a fit that stays above it is stopped)."""
+    training residual's sum of squares of the model it extends (a fit that stays above it is stopped);
+    ``objective``: start_objective(cand, base, full), when the start was evaluated on it already."""
     sol = _fit(cand, base, full, [z0], max_nfev, 1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL,
-               abandon_rss=abandon_rss)
+               abandon_rss=abandon_rss, objective=objective)
     if sol is None:
         return None
     model = cand.build(base, sol.z)
-    e_t, e_h, _ = _evaluate(model, full)
+    e_t, e_h = _train_held(model, full, sol.objective.cached(sol.z))
     change = _linear_change(base, model)
     return CandidateFit(cand.name, cand, sol.z, cand.report(base, sol.z), model, n_params, e_t, e_h,
                         fit_percent(full.y_train, full.y_train - e_t), fit_percent(full.y_held, full.y_held - e_h), sol,
@@ -625,10 +840,12 @@ SCREEN_NFEV = 3
 #: n 1e-7 (0.01 for 10^5 samples), and a parameter by a small fraction of its standard deviation
 REFIT_FTOL = 1e-7
 #: a fit whose last STALL_TRIALS trial steps neither lowered its cost nor moved it by more than STALL_RTOL
-#: (relative) has converged as far as its simulation resolves: it ends at its best point (a BIC moves by
-#: n 1e-6 at most, 0.1 for 10^5 samples, against the criterion's 10)
+#: (relative) has converged as far as its simulation resolves: it ends at its best point. Its trials then lie
+#: between that point and a step its Jacobian got wrong (a friction's kink, a held projection), each a
+#: quarter of the last: what they could still gain is below STALL_RTOL, a BIC's n 1e-5 (1 for 10^5
+#: samples, against the criterion's 10)
 STALL_TRIALS = 2
-STALL_RTOL = 1e-6
+STALL_RTOL = 1e-5
 #: the refits' Jacobians on projected data (an integrating plant's tiles) with the projections held too: the
 #: term left out is proportional to the tiles' fitted initial-state corrections, which are at noise level
 FROZEN_REFIT = True

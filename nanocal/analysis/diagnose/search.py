@@ -11,14 +11,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from nanocal.analysis.diagnose.candidates import (
-    Candidate, LINEAR, _lin_build, _make_candidates, _shape_of, equation_error_base, term_candidates,
+    Candidate, LINEAR, _lin_build, _make_candidates, _shape_of, equation_error_base, equation_error_scores,
+    term_candidates,
 )
 from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, MIN_FIT_GAIN, _choose, _judge, _passes, _prefer_catalogue
 from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_from_records
 from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
 from nanocal.analysis.diagnose.fit import (
     CLEAR_SCREEN_MARGIN, FROZEN_REFIT, CandidateFit, MIN_SAMPLES, N_REFINE, REFIT_FTOL, SCREEN_NFEV, _FullData,
-    _WindowData, _evaluate, judge_data, _least_squares, _linear_change, _objective, _refit,
+    _WindowData, _evaluate, judge_data, _least_squares, _linear_change, _objective, _refit, start_objective,
 )
 from nanocal.analysis.diagnose.noise import NoiseModel, _delta_std, sandwich_covariance
 from nanocal.analysis.diagnose.remains import remaining
@@ -112,9 +113,9 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
     scale = float(np.std(full.y_train)) or 1.0
     resid = _objective(comp.build, full, scale)
     w0 = comp.start(current)
+    r_cur = resid.evaluate(w0)  # (kept: the fit's first evaluation is this one)
     sol = _least_squares(resid, [w0], scale, max_nfev, min(a.cand.diff_step for a in accepted) if accepted else 1e-6,
                          1e-10, frozen=FROZEN_REFIT, ftol=REFIT_FTOL)
-    r_cur = resid(w0)
     if sol is not None and sol.cost <= 0.5 * float(r_cur @ r_cur):
         w = sol.z
         model = comp.build(w)
@@ -130,7 +131,8 @@ def _joint_refit(orig: StageModel, accepted: list[_Accepted], current: StageMode
     params = comp.reported(model)
     unc = [{} for _ in params]
     if sol is not None:
-        e_t = full.residual(model) / scale
+        e_t = resid.cached(w)
+        e_t = (full.residual(model) if e_t is None else e_t) / scale
         try:
             cov = sandwich_covariance(sol.jac, e_t, noise, full.train.slices)
             unc = _uncertainty(cov, lambda ww: comp.reported(comp.build(ww)), w)
@@ -193,7 +195,8 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
         obj = _objective(lambda z, cand=cand: cand.build(current, z), screen_data, scale)
         if len(starts) > 1:  # several starting points: screening goes on from the one that already fits best
             starts = [min(starts, key=lambda z: float(np.sum(obj.evaluate(z) ** 2)))]
-        sol = _least_squares(obj, starts, scale, SCREEN_NFEV, cand.diff_step, 1e-8, frozen=True)
+        sol = _least_squares(obj, starts, scale, SCREEN_NFEV, cand.diff_step, 1e-8, frozen=True,
+                             final_jacobian=False)
         notify(progress, f"screened {cand.name}", (j + 1) / len(cands))
         if sol is not None:
             rss = 2 * sol.cost * sol.scale**2
@@ -201,9 +204,50 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
             gain = (1.0 - math.sqrt(max(rss, 0.0) / rss0)) * error_points
             if score < score0 - MIN_BIC_GAIN and gain < SCREEN_GAIN_FRACTION * MIN_FIT_GAIN:
                 if too_small is not None:
-                    too_small.append({"effect": cand.key, "predicted_fit_gain_points": float(gain)})
+                    too_small.append({"effect": cand.key, "predicted_fit_gain_points": float(gain),
+                                      "_screened": (score - score0, cand, sol.z)})
             elif score < score0 - MIN_BIC_GAIN:
                 screened.append((score - score0, cand, sol.z))
+    screened.sort(key=lambda t: t[0])
+    return screened
+
+
+def _screen_equation_error(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence,
+                           segs: list[Segment], undecidable: list[str]) -> list[tuple[float, Candidate, np.ndarray]] | None:
+    """An integrating plant's force-shaped candidates screened by equation error, no simulation
+    (equation_error_scores): (score, candidate, z at the current model with the coefficient the current
+    model's equation error gives), best first, of those whose score beats the current forces' re-estimate
+    by MIN_BIC_GAIN. The simulation from the current model is a poor guide there (a missing force moves a
+    drive quadratically in time, and the tiles show what the current model's drift lets them show: screened
+    so, the constant force of tests/data/independent_drive was predicted to add 0.015 points of fit, and
+    its refit added 3.1), and the refits start from the equation-error model too. None when a candidate or
+    an effect of the model is not a force shape."""
+    admissible = []
+    for cand in cands:
+        if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
+            continue
+        why = cand.precondition(ev, current)
+        if why is not None:
+            if why not in undecidable:
+                undecidable.append(why)
+            continue
+        admissible.append(cand)
+    if not admissible:
+        return []
+    got = equation_error_scores(current, admissible, segs)
+    if got is None:
+        return None
+    n, scores = got
+    screened = []
+    for cand, (d_score, value) in zip(admissible, scores):
+        score = d_score + math.log(max(n, 2))  # one parameter more: the coefficient
+        if score < -MIN_BIC_GAIN:
+            z = np.zeros(cand.n_params)
+            try:
+                z[cand.own_from] = cand.from_value(current, value)
+            except (ValueError, OverflowError, ZeroDivisionError):
+                continue
+            screened.append((score, cand, z))
     screened.sort(key=lambda t: t[0])
     return screened
 
@@ -261,15 +305,17 @@ class _Search:
             self.ev = gather_evidence(self.current, self.segs, self.yhat)
             self.accepted[-1].fit_after = self.fit_whole()
 
-    def _refits(self, screened, progress: Progress | None, skip: int = 0) -> list[CandidateFit]:
+    def _refits(self, screened, progress: Progress | None, skip: int = 0, leave=()) -> list[CandidateFit]:
         """The best screened candidates refitted on all the training samples: the runner-up too unless
         screening left no doubt; re-fitting m, c, k alone is the simplest explanation: always a contender
-        while it is one. ``skip``: the first ``skip`` screened were refitted already; the next N_REFINE are."""
+        while it is one. ``skip``: the first ``skip`` screened were refitted already; the next N_REFINE are.
+        ``leave``: candidates refitted elsewhere (an integrating plant's force shapes, _start_refits)."""
         if skip:
             refit = [t for t in screened[skip:] if t[1].name != LINEAR][:N_REFINE]
         else:
             n_ref = N_REFINE if len(screened) < 2 or screened[1][0] - screened[0][0] < CLEAR_SCREEN_MARGIN else 1
             refit = screened[:n_ref] + [t for t in screened[n_ref:] if t[1].name == LINEAR]
+        refit = [t for t in refit if not any(t[1] is c for c in leave)]
         fits: list[CandidateFit] = []
         for j, (_, cand, z) in enumerate(refit):
             got = _refit(cand, self.current, self.full, z, self.p_cur + _extra_params(cand, self.p_cur),
@@ -291,14 +337,33 @@ class _Search:
         """(screened, refitted and judged fits, the noise model) of one stage of candidates; the noise
         model is the one given, or (None) made from the best refitted candidate's residual."""
         fit_held = fit_percent(self.full.y_held, self.full.y_held - self.cur_held)
-        screened = _screen(cands, self.accepted, self.current, self.ev, self.screen_data, self.undecidable,
-                           self.p_cur, part(progress, 0.0, 0.7), 100.0 - fit_held, self.too_small)
-        fits = self._refits(screened, part(progress, 0.7, 0.9))
+        n_small = len(self.too_small)
+        screened = None
+        if self.tiled and cands and all(c.shape is not None for c in cands):  # the force-term library's stage
+            screened = _screen_equation_error(cands, self.accepted, self.current, self.ev, self.segs,
+                                              self.undecidable)
+        if screened is None:
+            screened = _screen(cands, self.accepted, self.current, self.ev, self.screen_data, self.undecidable,
+                               self.p_cur, part(progress, 0.0, 0.7), 100.0 - fit_held, self.too_small)
+        # an integrating plant: its forces trade off in the drift (a constant force against the friction and the
+        # damping), so a candidate fitted with the earlier effects held where they were may take another's
+        # place: its best force-shaped candidates are refitted once each from the better of two starts, the
+        # current model's and the equation-error one (_start_refits); the others from the current model
+        # (screening from the current model cannot tell how much such a force adds there: a candidate it
+        # predicts too small is one of them too)
+        shaped = sorted([t for t in screened + [d["_screened"] for d in self.too_small[n_small:]]
+                         if t[1].shape is not None], key=lambda t: t[0])[:N_REFINE] if self.tiled else []
+        if len(shaped) > 1 and shaped[1][0] - shaped[0][0] >= CLEAR_SCREEN_MARGIN:  # screening left no doubt
+            shaped = shaped[:1]
+        self.too_small = [d for d in self.too_small if not any(d["_screened"] is t for t in shaped)]
+        fits = self._refits(screened, part(progress, 0.7, 0.9), leave=[t[1] for t in shaped])
+        fits += self._start_refits(shaped)
         if fits and noise is None:  # the noise model of this iteration, then held fixed for every candidate
             best_raw = min(fits, key=lambda f: float(f.e_train @ f.e_train))
             noise = NoiseModel.fit(best_raw.e_train, self.full.train.slices)
         for f in fits:
-            _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
+            _judge(f, self.current if f.base is None else f.base, self.cur_train, self.cur_held, self.p_cur, noise,
+                   self.full, self.ev)
         if noise is not None and not any(_passes(f) and f.name != LINEAR for f in fits) \
                 and self.remaining_now()["structured"]:
             # screening ranks on short windows; what led there may not hold over whole records: the next ones
@@ -308,13 +373,39 @@ class _Search:
             for f in more:
                 _judge(f, self.current, self.cur_train, self.cur_held, self.p_cur, noise, self.full, self.ev)
             fits += more
-        # the equation-error start when nothing passed from the current model, and always for an integrating
-        # plant: its forces trade off in the drift (a constant force against the friction and the damping), so
-        # a candidate fitted with the earlier effects held where they were may take another's place
-        if noise is not None and (self.tiled or (not any(_passes(f) and f.name != LINEAR for f in fits)
-                                                 and self.remaining_now()["structured"])):
-            fits += self._equation_error_refits(screened, noise)
+            # the equation-error start when nothing passed from the current model either
+            if not self.tiled and not any(_passes(f) and f.name != LINEAR for f in more):
+                fits += self._equation_error_refits(screened, noise)
         return screened, fits, noise
+
+    def _start_refits(self, shaped) -> list[CandidateFit]:
+        """Each of these screened force-shaped candidates refitted once, not yet judged: from the current
+        model with screening's parameters or added to the model re-estimated by equation error with it
+        (equation_error_base), whichever start fits the training tiles better."""
+        out = []
+        for _, cand, z in shaped:
+            starts = [(self.current, np.asarray(z, dtype=float))]
+            got = equation_error_base(self.current, cand, self.segs)
+            if got is not None:
+                base, value = got
+                z0 = np.zeros(cand.n_params)
+                z0[cand.own_from] = cand.from_value(base, value)
+                starts.append((base, z0))
+            objs = [start_objective(cand, b, self.full) for b, _ in starts]
+            k = 0
+            if len(starts) > 1:
+                rss = [float(np.sum(o.evaluate(zz) ** 2)) for o, (_, zz) in zip(objs, starts)]
+                k = int(np.argmin(rss))
+            base, z0 = starts[k]
+            fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur),
+                         abandon_rss=float(self.cur_train @ self.cur_train), objective=objs[k])
+            if fit is None:
+                continue
+            if base is not self.current:
+                fit.base = base
+                fit.linear_change = _linear_change(self.current, fit.model)
+            out.append(fit)
+        return out
 
     def _equation_error_refits(self, screened, noise: "NoiseModel") -> list[CandidateFit]:
         """The best screened force-shaped candidates refitted once more, each added to the model re-estimated
@@ -360,7 +451,7 @@ class _Search:
                 best = _prefer_catalogue(best, _choose(fits))
         self.iterations.append({
             **record,
-            "not_refitted": self.too_small,
+            "not_refitted": [{k: v for k, v in d.items() if k != "_screened"} for d in self.too_small],
             "screened": [{"effect": cd.name, **({"term": cd.variant} if cd.variant else {}), "delta_score_screen": b,
                           "params": cd.report(self.current, z)} for b, cd, z in screened],
             "candidates": [_candidate_record(c) for c in fits],

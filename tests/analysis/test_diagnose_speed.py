@@ -1,0 +1,216 @@
+"""The pieces that make a drive's diagnosis cheap (issue 32), each against an independent number: the
+linearised velocity kick against its closed form and a perturbed simulation, the batched projection
+against numpy's least squares, the equation-error screen on a drive simulated by scipy, the fits that
+leave out a parameter the model does not hold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from nanocal.model import Effect, default_model
+from nanocal.sim.plant import (
+    KICK_KNOWN_SLOTS, N_P, compile_plant, kick_linearisable, propagate_many, velocity_kick,
+)
+
+TS = 1e-3
+
+
+def _drive(effects=()):
+    """The thesis stage without its spring (a drive), the rig's current limit out of the way."""
+    return default_model().replace(spring="linear", effects=()).for_other_system().with_linear(
+        stiffness_N_per_m=0.0).with_effects(list(effects))
+
+
+def _kicks(model, u, v0, dv):
+    """(the linearised kick, the one of a simulation from a start moved by dv, the nominal states)."""
+    plant = compile_plant(model)
+    s0 = np.zeros(plant.n_state)
+    s0[1] = v0
+    sp = s0.copy()
+    sp[1] += dv
+    (st, force), (st2, _) = propagate_many(plant, [(u, s0), (u, sp)], TS, with_force=True)
+    return velocity_kick(plant, st, force, TS), (st2[:, 0] - st[:, 0]) / dv, st
+
+
+def test_every_parameter_slot_is_known_to_the_linearised_kick():
+    """A slot added to the kernels' parameters must be added to the kick's variational equation (or the
+    kick must fall back to a simulation for it): this fails until someone decides which."""
+    assert KICK_KNOWN_SLOTS == N_P
+
+
+def test_the_kick_of_a_linear_drive_is_the_closed_form():
+    """m v' = F - c v: a unit change of the starting velocity moves x by tau (1 - exp(-t/tau)), tau = m/c,
+    whatever the input."""
+    model = _drive()
+    plant = compile_plant(model)
+    assert kick_linearisable(plant)
+    u = 0.3 * np.sin(2 * np.pi * 3.0 * np.arange(2000) * TS)
+    kick, _, _ = _kicks(model, u, 0.01, 1e-6)
+    tau = model.linear.mass_kg / model.linear.damping_Ns_per_m
+    t = np.arange(u.size) * TS
+    np.testing.assert_allclose(kick, tau * (1 - np.exp(-t / tau)), rtol=1e-5, atol=1e-12)
+
+
+def test_the_kick_with_a_velocity_force_matches_a_perturbed_simulation():
+    """With cubic damping the kick decays faster where the stage moves fast: the variational equation
+    against a simulation from a start moved by a small velocity."""
+    model = _drive([Effect("force_term", {"term": "v^3", "coefficient": 2.0e4})])
+    u = 2.0 * np.sin(2 * np.pi * 2.0 * np.arange(3000) * TS)
+    kick, fd, _ = _kicks(model, u, 0.02, 1e-7)
+    tau = model.linear.mass_kg / model.linear.damping_Ns_per_m
+    linear = tau * (1 - np.exp(-np.arange(u.size) * TS / tau))
+    assert np.max(np.abs(kick - linear)) > 0.05 * np.max(linear)  # the term matters here
+    np.testing.assert_allclose(kick, fd, rtol=0, atol=2e-3 * np.max(np.abs(fd)))
+
+
+def test_the_kick_through_coulomb_friction_slips_and_sticks_as_a_simulation_does():
+    """Where the velocity crosses zero and the stage slips on, the change of the crossing time changes the
+    kick by the ratio of the accelerations (a switched system's saltation); where it sticks, the change is
+    absorbed: the position's response stays constant from there."""
+    fc = 2.0
+    model = _drive([Effect("coulomb_friction", {"force_N": fc})])
+    n = 3000
+    t = np.arange(n) * TS
+    u = 1.5 * np.sin(2 * np.pi * 1.5 * t)  # kf kd u well above F_c: it slips through its reversals
+    kick, fd, st = _kicks(model, u, 0.05, 1e-7)
+    crossings = np.count_nonzero(st[:-1, 1] * st[1:, 1] < 0)
+    assert crossings >= 3 and np.count_nonzero(st[:, 1] == 0.0) < 5
+    np.testing.assert_allclose(kick, fd, rtol=0, atol=1e-2 * np.max(np.abs(fd)))
+    # a weak input: the stage sticks at its reversals, and a velocity change at the start is forgotten there
+    u_weak = 0.08 * np.sin(2 * np.pi * 1.5 * t) + 0.02
+    kick, fd, st = _kicks(model, u_weak, 0.01, 1e-8)
+    stuck = np.flatnonzero(st[:, 1] == 0.0)
+    assert stuck.size > 100
+    first = stuck[0]
+    assert np.all(kick[first:] == kick[first])
+    np.testing.assert_allclose(kick, fd, rtol=0, atol=2e-2 * np.max(np.abs(fd)))
+
+
+def test_a_plant_whose_forces_depend_on_the_position_is_not_linearised():
+    model = _drive([Effect("force_term", {"term": "x^2", "coefficient": 1.0e3})])
+    assert not kick_linearisable(compile_plant(model))
+    assert not kick_linearisable(compile_plant(default_model()))
+
+
+def test_the_batched_projection_is_numpys_least_squares_residual():
+    """Each window's residual minus its least-squares fit by its columns (numpy's lstsq), windows of
+    different lengths, a zero column and two nearly parallel ones (whose weak direction is not fitted)."""
+    from nanocal.analysis.diagnose.fit import PROJECTION_RCOND, _project_out
+
+    rng = np.random.default_rng(3)
+    rs, phis = [], []
+    for w in (400, 397, 401):
+        rs.append(rng.standard_normal(w))
+        phis.append(rng.standard_normal((w, 3)))
+    phis[1][:, 2] = 0.0
+    out, bases = _project_out(rs + [rng.standard_normal(50)], phis + [None])  # the last one diverged
+    for r, ph, got in zip(rs, phis, out):
+        cols = ph[:, np.linalg.norm(ph, axis=0) > 0]
+        expected = r - cols @ np.linalg.lstsq(cols, r, rcond=None)[0]
+        np.testing.assert_allclose(got, expected, atol=1e-10)
+    assert np.all(np.isnan(out[3])) and bases[3] is None
+    # nearly the same shape: the weak direction (relative size 1e-5 < PROJECTION_RCOND) is left in the residual
+    w = 500
+    a = rng.standard_normal(w)
+    b = a + 1e-5 * rng.standard_normal(w)
+    r = rng.standard_normal(w)
+    (got,), _ = _project_out([r], [np.column_stack([a, b])])
+    expected = r - a * (a @ r) / (a @ a)
+    assert 1e-5 < PROJECTION_RCOND
+    np.testing.assert_allclose(got, expected, atol=1e-4 * np.linalg.norm(r))
+
+
+def test_a_modes_free_response_from_its_eigenvalues_is_the_matrix_power():
+    from scipy.linalg import expm
+
+    from nanocal.analysis.diagnose.fit import _first_row_powers
+
+    for om, z in ((2 * np.pi * 172.0, 0.02), (2 * np.pi * 40.0, 1.0), (2 * np.pi * 5.0, 3.0)):
+        F = expm(np.array([[0.0, 1.0], [-om * om, -2 * z * om]]) * TS)
+        expected = np.array([np.linalg.matrix_power(F, k)[0] for k in range(300)])
+        np.testing.assert_allclose(_first_row_powers(F, 300), expected, atol=1e-10 * np.max(np.abs(expected)))
+
+
+def test_a_parameter_the_model_does_not_hold_is_left_out_of_the_fit():
+    """A linear least-squares problem whose third parameter changes nothing (as a drive's k-scale): the fit
+    keeps it where it started, gives it a zero Jacobian column, and finds the others' exact solution."""
+    from nanocal.analysis.diagnose.fit import _moving_parameters, _least_squares
+
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((200, 2))
+    y = A @ np.array([0.7, -1.3]) + 0.01 * rng.standard_normal(200)
+
+    class Linear:
+        data = None
+
+        def __call__(self, z):
+            return self.evaluate(z)
+
+        def evaluate(self, z, store=True):
+            return y - A @ np.asarray(z)[:2]
+
+        def same_model(self, z, zi):
+            return np.array_equal(np.asarray(z)[:2], np.asarray(zi)[:2])
+
+        def frozen(self, z):
+            return self
+
+    z0 = np.array([0.0, 0.0, 0.4])
+    assert list(_moving_parameters(Linear(), z0, 1e-6)) == [0, 1]
+    sol = _least_squares(Linear(), [z0], 1.0, 50, 1e-6, 1e-12)
+    np.testing.assert_allclose(sol.z[:2], np.linalg.lstsq(A, y, rcond=None)[0], rtol=1e-6)
+    assert sol.z[2] == 0.4
+    assert np.all(sol.jac[:, 2] == 0.0) and sol.jac.shape == (200, 3)
+
+
+def test_the_equation_error_screen_ranks_a_constant_force_first_on_a_drive_scipy_simulated():
+    """A drive with a constant force F0 (m x'' + c x' + F0 = kf kd u), integrated by scipy's solve_ivp
+    (not nanocal's simulator) and sampled at 1 kHz: screened by equation error, the force-term library's
+    constant term wins, with about F0 as its coefficient added to the model as it stands."""
+    from nanocal.analysis.diagnose.candidates import equation_error_scores, term_candidates
+    from nanocal.analysis.diagnose.data import Segment
+
+    model = _drive()
+    m, c, g = model.linear.mass_kg, model.linear.damping_Ns_per_m, model.linear.gain_N_per_V
+    F0 = 0.4
+    rng = np.random.default_rng(7)
+    n = 8000
+    levels = np.repeat(rng.uniform(-1.0, 1.0, n // 200), 200)
+
+    def rhs(t, s):
+        k = min(int(t / TS), n - 1)
+        return [s[1], (g * levels[k] - c * s[1] - F0) / m]
+
+    sol = solve_ivp(rhs, (0, n * TS), [0.0, 0.0], t_eval=np.arange(n) * TS, max_step=TS / 4, rtol=1e-10, atol=1e-13)
+    y = sol.y[0] + 5e-9 * rng.standard_normal(n)
+    seg = Segment("scipy drive", levels, y, 1.0 / TS, np.zeros(n, dtype=bool))
+    cands = term_candidates(True, None)
+    n_moving, scores = equation_error_scores(model, cands, [seg])
+    assert 0.5 * n < n_moving <= n
+    best = min(range(len(cands)), key=lambda j: scores[j][0])
+    assert cands[best].variant == "1"
+    assert scores[best][1] == pytest.approx(F0, rel=0.05)
+    assert scores[best][0] < -1000  # far beyond the criterion's 10
+
+
+def test_the_held_out_tiles_alone_give_the_tiles_held_out_residual():
+    """A drive's held-out residual from its held-out tiles alone equals the one of all the tiles."""
+    from nanocal.analysis.diagnose.data import Segment, held_out_mask
+    from nanocal.analysis.diagnose.fit import _evaluate, judge_data
+
+    model = _drive([Effect("coulomb_friction", {"force_N": 1.0})])
+    rng = np.random.default_rng(5)
+    n = 6000
+    u = np.repeat(rng.uniform(-1.0, 1.0, n // 100), 100)
+    plant = compile_plant(model)
+    (st,) = propagate_many(plant, [(u, np.zeros(plant.n_state))], TS)
+    seg = Segment("drive", u, st[:, 0] + 1e-8 * rng.standard_normal(n), 1.0 / TS, held_out_mask(n))
+    wrong = model.with_linear(damping_Ns_per_m=1.3 * model.linear.damping_Ns_per_m)
+    full = judge_data([seg], "zoh", wrong)
+    e_t, e_h, _ = _evaluate(wrong, full)
+    np.testing.assert_allclose(full.held_residual(wrong), e_h, atol=1e-15)
+    np.testing.assert_allclose(full.residual(wrong), e_t, atol=1e-15)
+    assert np.linalg.norm(e_h) > 0
