@@ -160,6 +160,7 @@ def test_a_parameter_the_model_does_not_hold_is_left_out_of_the_fit():
 
     z0 = np.array([0.0, 0.0, 0.4])
     assert list(_moving_parameters(Linear(), z0, 1e-6)) == [0, 1]
+    assert list(_moving_parameters(Linear(), z0[:2], 1e-6)) == [0, 1]
     sol = _least_squares(Linear(), [z0], 1.0, 50, 1e-6, 1e-12)
     np.testing.assert_allclose(sol.z[:2], np.linalg.lstsq(A, y, rcond=None)[0], rtol=1e-6)
     assert sol.z[2] == 0.4

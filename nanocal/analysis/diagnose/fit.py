@@ -471,6 +471,7 @@ class _Problem:
         self.frozen = frozen
         self.abandon = abandon
         self.final_jacobian = final_jacobian
+        self.moving_checked = False  # every parameter was found to change the model at the start
         self.ftol = ftol
         self._held = False  # the last Jacobian was taken with the projections held
         self.max_nfev = max_nfev
@@ -516,7 +517,9 @@ class _Problem:
         resid = self.resid.frozen(z) if self.frozen and getattr(self.resid, "frozen", None) else self.resid
         self._held = resid is not self.resid
 
-        same = getattr(self.resid, "same_model", None)
+        # a parameter the model does not hold (k of a drive) gets a zero column; the fit has left out those at its
+        # start already (_moving_parameters), so only a fit that could not tell checks each column
+        same = None if self.moving_checked else getattr(self.resid, "same_model", None)
 
         def column(i):
             zi = z.copy()
@@ -546,9 +549,12 @@ def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int,
     for z0 in starts:
         z0 = np.asarray(z0, dtype=float)
         free = _moving_parameters(resid, z0, diff_step)
-        fun = resid if free is None else _Reduced(resid, z0, free)
+        fun = resid if free is None or free.size == z0.size else _Reduced(resid, z0, free)
         prob = _Problem(fun, diff_step, frozen, abandon, final_jacobian=final_jacobian, max_nfev=max_nfev,
                         ftol=ftol)
+        prob.moving_checked = free is not None
+        if free is not None and free.size == z0.size:
+            free = None
         z = None
         try:
             sol = least_squares(prob.fun, z0 if free is None else z0[free], jac=prob.jac, method="trf",
@@ -570,8 +576,8 @@ def _least_squares(resid, starts: list[np.ndarray], scale: float, max_nfev: int,
 
 
 def _moving_parameters(resid, z0: np.ndarray, diff_step: float) -> np.ndarray | None:
-    """The indices of the parameters that change the model at z0 (None when all do, or the objective cannot
-    tell): a parameter the model does not hold (the k-scale of a drive, which has no spring) is left out of
+    """The indices of the parameters that change the model at z0 (all of them, or a subset; None when the
+    objective cannot tell, or none does): a parameter the model does not hold (the k-scale of a drive, which has no spring) is left out of
     the fit, not given a zero Jacobian column. With a zero column the Jacobian is rank-deficient, and scipy's
     trf then never takes the Gauss-Newton step: every step goes to the trust region's edge, and from a start
     near the optimum each costs an evaluation more until the region has shrunk (ten on a drive's refits)."""
@@ -584,7 +590,7 @@ def _moving_parameters(resid, z0: np.ndarray, diff_step: float) -> np.ndarray | 
         zi = z0.copy()
         zi[i] += steps[i]
         moves.append(not same(z0, zi))
-    if all(moves) or not any(moves):
+    if not any(moves):
         return None
     return np.flatnonzero(moves)
 
