@@ -944,7 +944,8 @@ def _velocity_kick(v, force, Ts, p):
     Coulomb friction flips, and the change of the crossing's time changes dv by the ratio of the accelerations
     after and before it (the saltation of a switched system); where the stage sticks, the change is absorbed:
     dv = 0 from there (Karnopp), and it stays 0 through the stuck spell and after the breakaway (which the
-    other forces decide). v, force: the nominal trajectory's velocity and actuator force at the samples."""
+    other forces decide). A stick that begins and ends within one sample interval is taken for a slip. v,
+    force: the nominal trajectory's velocity and actuator force at the samples."""
     N = v.shape[0]
     out = np.empty(N)
     m, c, fc = p[P_M], p[P_C], p[P_FRIC]
