@@ -988,6 +988,115 @@ def _velocity_kick(v, force, Ts, p):
     return out
 
 
+#: the parameter slots whose changes _param_kicks follows: the mass, the damping, the Coulomb friction, the
+#: current limit and the force terms' coefficients (not their exponents)
+PARAM_KICK_SLOTS = np.array([P_M, P_C, P_FRIC, P_ILIM] + [P_FT + FT_WIDTH * j + 4 for j in range(MAX_FT)])
+
+
+@njit(cache=True, inline="always")
+def _slip_accel(v, f, sgn, p):
+    """A position-free stage's acceleration [m/s^2] at velocity v under actuator force f, the Coulomb friction
+    at the sign sgn (the side the stage slides on)."""
+    return (f - p[P_C] * v - _terms(0.0, v, p) - p[P_FRIC] * sgn) / p[P_M]
+
+
+@njit(cache=True, inline="always")
+def _dslip_accel(v, f, sgn, p, d):
+    """The change of _slip_accel for the change d of the parameter vector (in PARAM_KICK_SLOTS); a force at the
+    amplifier's current limit moves with the limit."""
+    dt = 0.0
+    for j in range(int(p[P_NFT])):
+        o = P_FT + FT_WIDTH * j
+        if d[o + 4] != 0.0:
+            dt += d[o + 4] * _ipow(v, p[o + 2]) * _ipow(abs(v), p[o + 3])
+    df = 0.0
+    if d[P_ILIM] != 0.0 and abs(f) >= abs(p[P_KF]) * p[P_ILIM] * (1.0 - 1e-12):
+        df = p[P_KF] * d[P_ILIM] * (1.0 if f * p[P_KF] > 0.0 else -1.0)
+    return (df - (d[P_C] * v + dt + d[P_FRIC] * sgn) - _slip_accel(v, f, sgn, p) * d[P_M]) / p[P_M]
+
+
+@njit(cache=True, inline="always")
+def _sgn(v):
+    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+
+
+@njit(cache=True, inline="always")
+def _forced(dv, dx, lam, t, hs, he):
+    """(dv, dx) after time t of dv' = -lam dv + h, h moving linearly from hs to he, exactly: the forced
+    velocity hs (A0 - A1) + he A1 and position hs (B0 - B1) + he B1, A0 = (1 - e^(-lam t))/lam,
+    A1 = (t - A0)/(lam t), B0 = (t - A0)/lam, B1 = (t^2/2 - B0)/(lam t) (their series for a small lam t)."""
+    dv1, step = _decay(dv, lam, t)
+    x = lam * t
+    if abs(x) < 1e-2:
+        a0 = t * (1.0 - x / 2.0 + x * x / 6.0)
+        a1 = t * (0.5 - x / 6.0 + x * x / 24.0)
+        b0 = t * t * (0.5 - x / 6.0 + x * x / 24.0)
+        b1 = t * t * (1.0 / 6.0 - x / 24.0 + x * x / 120.0)
+    else:
+        a0 = (1.0 - math.exp(-x)) / lam
+        a1 = (t - a0) / x
+        b0 = (t - a0) / lam
+        b1 = (0.5 * t * t - b0) / x
+    return dv1 + hs * (a0 - a1) + he * a1, dx + step + hs * (b0 - b1) + he * b1
+
+
+@njit(cache=True, nogil=True)
+def _param_kicks(v, force, Ts, p, dp, held):
+    """dx_k/dtheta_i: the position's response at the samples k = 0..N-1 of a position-free stage's trajectory
+    (velocity v and actuator force at the samples) to each change dp[i] of its parameter vector (the mass,
+    damping, Coulomb friction, current limit and force terms' coefficients: PARAM_KICK_SLOTS), from the trajectory's
+    variational equation dv' = -(c + T'(v))/m dv + h_i(t), h_i the acceleration's change along the trajectory,
+    from rest at the first sample. As _velocity_kick at the velocity's zeros: the saltation at a slip, the
+    change absorbed where the stage sticks; after a breakaway it starts from zero (the breakaway's later or
+    earlier time changes nothing to first order, the acceleration being zero there). ``held``: the actuator force
+    is held over each sample interval (a zero-order hold with no coil lag), else it moves linearly."""
+    N = v.shape[0]
+    n = dp.shape[0]
+    out = np.zeros((N, n))
+    m, c, fc = p[P_M], p[P_C], p[P_FRIC]
+    for i in range(n):
+        d = dp[i]
+        dv, dx = 0.0, 0.0
+        lam0 = (c + _terms_dv(v[0], p)) / m
+        for k in range(N - 1):
+            v0, v1 = v[k], v[k + 1]
+            f0 = force[k]
+            f1 = f0 if held else force[k + 1]
+            lam1 = (c + _terms_dv(v1, p)) / m
+            s0, s1 = _sgn(v0), _sgn(v1)
+            if fc != 0.0 and (v1 == 0.0 or v0 * v1 < 0.0 or v0 == 0.0):
+                if v0 == 0.0:  # at rest at the sample: held, or breaking away within the interval
+                    if v1 == 0.0:
+                        dv = 0.0
+                    else:
+                        he = _dslip_accel(v1, f1, s1, p, d)
+                        dv, dx = 0.5 * Ts * he, dx + Ts * Ts * he / 8.0
+                else:
+                    if v1 == 0.0:  # it sticks, where its deceleration has taken v0
+                        a0 = _slip_accel(v0, f0, s0, p)
+                        tc = min(Ts, abs(v0 / a0)) if a0 * v0 < 0.0 else Ts
+                    else:
+                        tc = Ts * v0 / (v0 - v1)
+                    fcr = f0 + (f1 - f0) * (tc / Ts)
+                    dv, dx = _forced(dv, dx, lam0, tc, _dslip_accel(v0, f0, s0, p, d), _dslip_accel(0.0, fcr, s0, p, d))
+                    if v1 == 0.0:
+                        dv = 0.0
+                    else:
+                        a_before = _slip_accel(0.0, fcr, s0, p)
+                        a_after = _slip_accel(0.0, fcr, s1, p)
+                        if abs(a_before) <= 1e-12 * (abs(a_after) + fc / m):
+                            dv = 0.0
+                        else:
+                            dv, dx = _forced(dv * a_after / a_before, dx, lam1, Ts - tc,
+                                             _dslip_accel(0.0, fcr, s1, p, d), _dslip_accel(v1, f1, s1, p, d))
+            else:
+                dv, dx = _forced(dv, dx, 0.5 * (lam0 + lam1), Ts, _dslip_accel(v0, f0, s0, p, d),
+                                 _dslip_accel(v1, f1, s1, p, d))
+            out[k + 1, i] = dx
+            lam0 = lam1
+    return out
+
+
 # ============================================================================================
 # A kernel built rather than loaded from the cache (the first run after an install): the user
 # interface may say so (nanocal.progress.on_kernel_compile); numba fires the event on a cache miss only

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import threading
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -24,7 +25,8 @@ import numpy as np
 
 from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
-    FT_WIDTH, KICK_KNOWN_SLOTS, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, _open_loop_kernel, _velocity_kick,
+    FT_WIDTH, KICK_KNOWN_SLOTS, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, PARAM_KICK_SLOTS, _open_loop_kernel,
+    _param_kicks, _velocity_kick,
 )
 from nanocal.effects import CATALOGUE, MODULES
 from nanocal.effects.base import SLOT_NAMES
@@ -33,7 +35,8 @@ from nanocal.model import StageModel
 
 __all__ = ["Plant", "PlantBuilder", "SLOTS", "COMPILE_STEPS", "compile_plant", "linear_state_space", "ACCURACY_OMEGA_H", "SimResult", "dac",
            "encoder", "amplifier_noise", "split_delay", "Integration", "integration_setup", "propagate",
-           "required_substeps", "propagate_many", "kick_linearisable", "velocity_kick", "measurement_row", "measured_point",
+           "required_substeps", "propagate_many", "kick_linearisable", "velocity_kick", "ParamChange",
+           "param_kick_change", "param_kicks", "measurement_row", "measured_point",
            "simulate_open_loop"]
 
 @dataclass(frozen=True)
@@ -469,6 +472,91 @@ def velocity_kick(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float
     so a velocity change moves the stage's own position only)."""
     return _velocity_kick(np.ascontiguousarray(states[:, 1]), np.ascontiguousarray(force, dtype=float), float(Ts),
                           plant.p)
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """A parameter's change of a plant as param_kicks follows it: the parameter vector's change per unit (dp)
+    and, where the parameter moves the extra modes, the modes it moves them to by ``step``."""
+
+    dp: np.ndarray
+    modes: np.ndarray | None = None
+    step: float = 0.0
+
+
+def param_kick_change(plant: Plant, other: Plant, step: float, Ts: float) -> ParamChange | None:
+    """How a parameter that moves ``plant`` to ``other`` by ``step`` changes it, when param_kicks can follow
+    it: both position-free and kick-linearisable with the same delay, the change only in the mass, damping,
+    Coulomb friction, the current limit or the force terms' coefficients (kernels.PARAM_KICK_SLOTS), or in
+    the extra modes (as many, no coil lag, no fraction of a sample's delay); else None."""
+    if not (kick_linearisable(plant) and kick_linearisable(other)) or plant.delay_s != other.delay_s \
+            or plant.modes.shape != other.modes.shape or not step:
+        return None
+    with np.errstate(invalid="ignore"):
+        d = np.where(other.p == plant.p, 0.0, other.p - plant.p)  # an unlimited current on both: no change
+    rest = np.ones(d.size, dtype=bool)
+    rest[PARAM_KICK_SLOTS] = False
+    if np.any(d[rest] != 0.0) or not np.all(np.isfinite(d)):
+        return None
+    if np.array_equal(plant.modes, other.modes):
+        return ParamChange(d / step)
+    if plant.current_is_state or split_delay(plant, Ts)[1] != 0.0 or np.any(d != 0.0):
+        return None
+    return ParamChange(d / step, np.array(other.modes, dtype=float), float(step))
+
+
+@functools.lru_cache(maxsize=64)
+def _mode_filters(w: float, z: float, wt: float, m: float, Ts: float) -> tuple:
+    """A mode's displacement as filters of the force held over an interval and of its ramp to the next
+    sample: (numerator held, numerator ramp, denominator) of its exact discretisation."""
+    from scipy.signal import ss2tf
+
+    M = _part_matrices(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]), np.array([0.0, wt / m]), Ts)
+    C, D = np.array([[1.0, 0.0]]), np.zeros((1, 1))
+    num1, den = ss2tf(M[:, :2], M[:, 2:3], C, D)
+    num2, _ = ss2tf(M[:, :2], M[:, 3:4], C, D)
+    return num1[0], num2[0], den
+
+
+def _modes_displacement(modes: np.ndarray, m: float, force: np.ndarray, Ts: float, foh: bool) -> np.ndarray:
+    """The extra modes' summed displacement from rest under the actuator force at the samples (held over each
+    interval, or ramping to the next sample's with ``foh``), by each mode's exact discretisation (as the
+    kernels advance them without a coil lag)."""
+    from scipy.signal import lfilter
+
+    out = np.zeros(force.size)
+    ramp = np.append(np.diff(force), 0.0) if foh else None
+    for w, z, wt in modes:
+        num1, num2, den = _mode_filters(float(w), float(z), float(wt), float(m), float(Ts))
+        out += lfilter(num1, den, force)
+        if foh:
+            out += lfilter(num2, den, ramp)
+    return out
+
+
+def param_kicks(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float, changes: list[ParamChange],
+                intersample: str = "zoh") -> np.ndarray:
+    """The measured position's response [m per unit] at each sample of a trajectory (states and actuator force
+    at its samples, from propagate_many with_force, from rest) to each change (param_kick_change), from the
+    trajectory's variational equation (kernels._param_kicks): (samples, changes), instead of a simulation per
+    change. The modes feel the actuator force over the mass alone: their displacement changes as 1/m, and
+    a change of the modes themselves by the difference of their responses to the trajectory's force."""
+    held = intersample != "foh" and not plant.current_is_state and split_delay(plant, Ts)[1] == 0.0
+    dp = np.array([c.dp for c in changes], dtype=float).reshape(len(changes), -1)
+    out = _param_kicks(np.ascontiguousarray(states[:, 1]), np.ascontiguousarray(force, dtype=float), float(Ts),
+                       plant.p, dp, held)
+    if plant.modes.shape[0]:
+        q = states[:, 3::2].sum(axis=1)
+        out -= np.outer(q / plant.p[P_M], dp[:, P_M])
+        moved = [j for j, c in enumerate(changes) if c.modes is not None]
+        if moved:
+            foh = intersample == "foh"
+            f = np.asarray(force, dtype=float)
+            q0 = _modes_displacement(plant.modes, plant.p[P_M], f, Ts, foh)
+            for j in moved:
+                c = changes[j]
+                out[:, j] += (_modes_displacement(c.modes, plant.p[P_M], f, Ts, foh) - q0) / c.step
+    return out
 
 
 def measurement_row(plant: Plant) -> np.ndarray:

@@ -12,7 +12,8 @@ from scipy.integrate import solve_ivp
 
 from nanocal.model import Effect, default_model
 from nanocal.sim.plant import (
-    KICK_KNOWN_SLOTS, N_P, compile_plant, kick_linearisable, propagate_many, velocity_kick,
+    KICK_KNOWN_SLOTS, N_P, compile_plant, kick_linearisable, param_kick_change, param_kicks, propagate_many,
+    velocity_kick,
 )
 
 TS = 1e-3
@@ -87,6 +88,132 @@ def test_the_kick_through_coulomb_friction_slips_and_sticks_as_a_simulation_does
     first = stuck[0]
     assert np.all(kick[first:] == kick[first])
     np.testing.assert_allclose(kick, fd, rtol=0, atol=2e-2 * np.max(np.abs(fd)))
+
+
+def _encoder(states):
+    """The encoder's point: the stage's position and the extra modes' displacements."""
+    return states[:, 0] + states[:, 3::2].sum(axis=1)
+
+
+def _sensitivities(model, changes, u, intersample="zoh"):
+    """(param_kicks' dx/dtheta for each (name, changed model, step), central differences of simulations)."""
+    plant = compile_plant(model)
+    (st, force), = propagate_many(plant, [(u, np.zeros(plant.n_state))], TS, intersample=intersample,
+                                  with_force=True)
+    rows, fds = [], []
+    for plus, minus, step in changes:
+        dp = param_kick_change(plant, compile_plant(plus), step, TS)
+        assert dp is not None
+        rows.append(dp)
+        xp, = propagate_many(compile_plant(plus), [(u, np.zeros(plant.n_state))], TS, intersample=intersample)
+        xm, = propagate_many(compile_plant(minus), [(u, np.zeros(plant.n_state))], TS, intersample=intersample)
+        fds.append((_encoder(xp) - _encoder(xm)) / (2 * step))
+    return param_kicks(plant, st, force, TS, rows, intersample), np.column_stack(fds), st
+
+
+def test_a_linear_drives_parameter_sensitivities_are_the_closed_forms():
+    """m v' = F - c v from rest under a constant force: x = (F/c)(t - tau (1 - exp(-t/tau))), tau = m/c;
+    its derivatives in m and c (by central differences of the closed form) against the variational equation
+    along nanocal's trajectory, held and ramped inputs alike (a constant input ramps nowhere)."""
+    model = _drive()
+    m, c, g = model.linear.mass_kg, model.linear.damping_Ns_per_m, model.linear.gain_N_per_V
+    n, U = 1500, 0.4
+    t = np.arange(n) * TS
+
+    def x(mm, cc):
+        tau = mm / cc
+        return g * U / cc * (t - tau * (1 - np.exp(-t / tau)))
+
+    u = np.full(n, U)
+    plant = compile_plant(model)
+    for intersample in ("zoh", "foh"):
+        (st, force), = propagate_many(plant, [(u, np.zeros(plant.n_state))], TS, intersample=intersample,
+                                      with_force=True)
+        np.testing.assert_allclose(st[:, 0], x(m, c), rtol=1e-9, atol=1e-15)
+        dm, dc = 1e-6 * m, 1e-6 * c
+        dp = [param_kick_change(plant, compile_plant(model.with_linear(mass_kg=m + dm)), dm, TS),
+              param_kick_change(plant, compile_plant(model.with_linear(damping_Ns_per_m=c + dc)), dc, TS)]
+        S = param_kicks(plant, st, force, TS, dp, intersample)
+        want = np.column_stack([(x(m + dm, c) - x(m - dm, c)) / (2 * dm), (x(m, c + dc) - x(m, c - dc)) / (2 * dc)])
+        for j in range(2):
+            np.testing.assert_allclose(S[:, j], want[:, j], rtol=0, atol=1e-4 * np.max(np.abs(want[:, j])))
+
+
+def test_the_sensitivities_through_friction_a_force_term_and_the_current_limit_match_simulations():
+    """A drive with Coulomb friction, cubic damping and its amplifier at its current limit part of the time:
+    dx/dm, dx/dc, dx/dF_c, dx/d(coefficient), dx/d(limit) from the variational equation (saltation where it
+    slips through zero, the change absorbed where it sticks) against central differences of simulations."""
+    effects = [Effect("coulomb_friction", {"force_N": 2.0}), Effect("force_term", {"term": "v^3", "coefficient": 2.0e3})]
+    model = _drive(effects)
+    n = 3000
+    t = np.arange(n) * TS
+    kd = compile_plant(model).amplifier_gain_A_per_V
+    for amp, offset in ((1.5, 0.0), (0.08, 0.02)):  # slips through its reversals; sticks at them
+        u = amp * np.sin(2 * np.pi * 1.5 * t) + offset
+        lim = 0.8 * kd * amp  # the current limit cuts the peaks
+        base = model.with_rig(amplifier_current_limit_A=lim)
+        m, c = base.linear.mass_kg, base.linear.damping_Ns_per_m
+        h = 1e-5
+
+        def eff(fc, k3):
+            return base.with_effects([Effect("coulomb_friction", {"force_N": fc}),
+                                      Effect("force_term", {"term": "v^3", "coefficient": k3})])
+
+        changes = [(base.with_linear(mass_kg=m * (1 + h)), base.with_linear(mass_kg=m * (1 - h)), m * h),
+                   (base.with_linear(damping_Ns_per_m=c * (1 + h)), base.with_linear(damping_Ns_per_m=c * (1 - h)), c * h),
+                   (eff(2.0 * (1 + h), 2.0e3), eff(2.0 * (1 - h), 2.0e3), 2.0 * h),
+                   (eff(2.0, 2.0e3 * (1 + h)), eff(2.0, 2.0e3 * (1 - h)), 2.0e3 * h),
+                   (base.with_rig(amplifier_current_limit_A=lim * (1 + h)),
+                    base.with_rig(amplifier_current_limit_A=lim * (1 - h)), lim * h)]
+        S, fd, st = _sensitivities(base, changes, u)
+        if offset:
+            assert np.count_nonzero(st[:, 1] == 0.0) > 100  # it sticks
+        else:
+            assert np.count_nonzero(st[:-1, 1] * st[1:, 1] < 0) >= 3
+        for j in range(S.shape[1]):
+            scale = np.max(np.abs(fd[:, j]))
+            assert scale > 0
+            np.testing.assert_allclose(S[:, j], fd[:, j], rtol=0, atol=2e-2 * scale, err_msg=f"column {j}")
+
+
+def test_the_sensitivities_to_a_modes_frequency_damping_and_weight_match_simulations():
+    """A drive with Coulomb friction and a resonance of the base frame: the derivatives of the encoder's
+    position in the mode's frequency, damping and weight (the mode's exact response to the trajectory's force)
+    and in the mass (which the mode feels too) against central differences of simulations, held and ramped."""
+    fc, f_hz, zeta, wt = 1.0, 40.0, 0.05, 0.3
+
+    def drive(m_scale=1.0, f=f_hz, z=zeta, w=wt):
+        d = _drive([Effect("coulomb_friction", {"force_N": fc}),
+                    Effect("resonance", {"frequency_hz": f, "damping_ratio": z, "weight": w})])
+        return d.with_linear(mass_kg=d.linear.mass_kg * m_scale)
+
+    model = drive()
+    rng = np.random.default_rng(3)
+    u = np.repeat(rng.uniform(-1.0, 1.0, 40), 50)
+    h = 1e-5
+    m = model.linear.mass_kg
+    changes = [(drive(f=f_hz * (1 + h)), drive(f=f_hz * (1 - h)), f_hz * h),
+               (drive(z=zeta * (1 + h)), drive(z=zeta * (1 - h)), zeta * h),
+               (drive(w=wt * (1 + h)), drive(w=wt * (1 - h)), wt * h),
+               (drive(m_scale=1 + h), drive(m_scale=1 - h), m * h)]
+    for intersample in ("zoh", "foh"):
+        S, fd, st = _sensitivities(model, changes, u, intersample)
+        q = st[:, 3]
+        assert np.max(np.abs(q)) > 1e-5  # the mode moves the encoder by tens of micrometres
+        for j in range(S.shape[1]):
+            scale = np.max(np.abs(fd[:, j]))
+            assert scale > 0
+            np.testing.assert_allclose(S[:, j], fd[:, j], rtol=0, atol=2e-2 * scale, err_msg=f"{intersample} {j}")
+
+
+def test_a_change_the_variational_equation_does_not_follow_is_left_to_simulation():
+    """A spring, a delay that changes, a mode's frequency: param_kick_change gives None (the column is simulated)."""
+    model = _drive([Effect("coulomb_friction", {"force_N": 1.0})])
+    plant = compile_plant(model)
+    assert param_kick_change(plant, compile_plant(model.with_linear(stiffness_N_per_m=10.0)), 10.0, TS) is None
+    lagged = model.with_effects([Effect("coulomb_friction", {"force_N": 1.0}), Effect("actuator_lag", {"time_constant_s": 1e-3})])
+    assert param_kick_change(plant, compile_plant(lagged), 1e-3, TS) is None
+    assert param_kick_change(plant, compile_plant(model.with_linear(mass_kg=2 * model.linear.mass_kg)), 1.0, TS) is not None
 
 
 def test_a_plant_whose_forces_depend_on_the_position_is_not_linearised():

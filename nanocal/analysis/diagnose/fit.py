@@ -68,8 +68,34 @@ class _FullData:
         return [st.entry(st.simulate(model, s, self.intersample, None)[1] if st.start is not None else None, lag)
                 for st, s in zip(self.starts, self.segs)]
 
-    def residual(self, model: StageModel, substeps: int | None = None) -> np.ndarray:
-        return self.y_train - self.train.take(self.simulate(model, substeps))
+    def residual(self, model: StageModel, substeps: int | None = None, *, keep: list | None = None) -> np.ndarray:
+        """The training blocks' residual; ``keep`` (a _Bases): the records' trajectories are kept on it (its
+        traj) for param_jacobian, when every record starts at rest."""
+        if keep is None or any(st.start is not None for st in self.starts):
+            return self.y_train - self.train.take(self.simulate(model, substeps))
+        from nanocal.sim.plant import compile_plant, measured_point, propagate
+
+        plant = compile_plant(model)
+        traj, ys = [], []
+        for s in self.segs:
+            states, force = propagate(plant, s.u, 1.0 / s.fs, intersample=self.intersample, substeps=substeps)
+            traj.append((states, force))
+            ys.append(measured_point(plant, states)[0])
+        keep.traj = traj
+        return self.y_train - self.train.take(ys)
+
+    def param_jacobian(self, plant, dp: list, bases: list) -> np.ndarray | None:
+        """The training residual's derivatives (a column per change of dp, sim.plant.param_kick_change) from the
+        variational equation along the trajectories the evaluation that made ``bases`` kept (sim.plant.param_kicks):
+        no simulation. None when it kept none."""
+        from nanocal.sim.plant import param_kicks
+
+        traj = getattr(bases, "traj", None)
+        if traj is None:
+            return None
+        S = [param_kicks(plant, st, f, 1.0 / s.fs, dp, self.intersample) for (st, f), s in zip(traj, self.segs)]
+        J = -self.train.take(S)  # r = y - x: dr = -dx
+        return J if np.all(np.isfinite(J)) else None
 
     def localise(self, model: StageModel, X: np.ndarray) -> np.ndarray:
         """Responses (rows: the samples of all records) as this judge sees them: whole records, unchanged."""
@@ -174,9 +200,10 @@ class _WindowData:
                 pieces.append((u, sp))
         Ts = 1.0 / self.segs[0].fs
         states = propagate_many(plant, pieces, Ts, intersample=self.intersample, substeps=substeps, with_force=kick)
+        traj = None
         if kick:
             kicks = [velocity_kick(plant, st, f, Ts)[WINDOW_PRE:] for st, f in states]
-            states = [st for st, _ in states]
+            traj, states = states, [st for st, _ in states]
         C = measurement_row(plant)
         modes = self._mode_responses(plant, max(w for _, _, w in self.windows)) if bases is None else None
         out, rs, phis = [], [], []
@@ -208,7 +235,28 @@ class _WindowData:
             keep.extend(got)
             if isinstance(keep, _Bases):
                 keep.batch = got.batch
+                keep.traj = traj  # the windows' trajectories (with the kick), for param_jacobian
         return np.concatenate(out)
+
+    def param_jacobian(self, plant, dp: list, bases: list) -> np.ndarray | None:
+        """The windows' residual's derivatives (rows as residual gives them, a column per change of dp: how a
+        parameter changes the plant, sim.plant.param_kick_change) with the
+        projections held at ``bases``, from the variational equation along the trajectories that the evaluation
+        which made ``bases`` simulated (sim.plant.param_kicks): no simulation. None when it kept none."""
+        from nanocal.sim.plant import param_kicks
+
+        traj = getattr(bases, "traj", None)
+        if traj is None or bases.batch is None or any(U is None for U in bases):
+            return None
+        Ts = 1.0 / self.segs[0].fs
+        U = bases.batch
+        R = np.zeros(U.shape[:2] + (len(dp),))
+        for t, ((st, f), (_, _, w)) in enumerate(zip(traj, self.windows)):
+            R[t, :w] = -param_kicks(plant, st, f, Ts, dp, self.intersample)[WINDOW_PRE:]  # r = y - x: dr = -dx
+        if not np.all(np.isfinite(R)):
+            return None
+        R -= U @ (U.transpose(0, 2, 1) @ R)
+        return np.concatenate([R[t, :w] for t, (_, _, w) in enumerate(self.windows)])
 
 
 def _first_row_powers(F: np.ndarray, w: int) -> np.ndarray:
@@ -280,6 +328,7 @@ class _Bases(list):
     def __init__(self, per_window: list, batch: np.ndarray | None):
         super().__init__(per_window)
         self.batch = batch
+        self.traj: list | None = None  # the windows' (states, force) where the evaluation kept them
 
 
 TILE_TIME_CONSTANTS = 4.0  # a tile of an integrating plant spans this many of its time constants m/c ...
@@ -342,6 +391,15 @@ class _TiledData(_FullData):
         """The training blocks' residual: the training tiles' (zero on the few samples no tile covers)."""
         out = np.zeros(self.n)
         out[self._train_rows] = self.screen.residual(model, substeps, bases=bases, keep=keep)
+        return out
+
+    def param_jacobian(self, plant, dp: list, bases: list) -> np.ndarray | None:
+        """The training residual's derivatives from the training tiles' (_WindowData.param_jacobian)."""
+        J = self.screen.param_jacobian(plant, dp, bases)
+        if J is None:
+            return None
+        out = np.zeros((self.n, len(dp)))
+        out[self._train_rows] = J
         return out
 
     def held_residual(self, model: StageModel) -> np.ndarray:
@@ -521,14 +579,26 @@ class _Problem:
         # start already (_moving_parameters), so only a fit that could not tell checks each column
         same = None if self.moving_checked else getattr(self.resid, "same_model", None)
 
-        def column(i):
+        points = []
+        for i in range(z.size):
             zi = z.copy()
             zi[i] += steps[i]
+            points.append((i, zi))
+        # the columns the variational equation gives along the trajectories the point's evaluation simulated
+        # (a position-free stage's mass, damping, friction, force terms: _WindowData.param_jacobian), with the
+        # projections held as the simulated columns hold them; the others simulated
+        known = getattr(self.resid, "param_columns", None)
+        given = known(z, points, self._held) if known is not None and PARAM_COLUMNS else {}
+
+        def column(i):
+            zi = points[i][1]
             if same is not None and same(z, zi):  # a parameter the model does not hold (k of a drive)
                 return np.zeros_like(f0)
             return (resid(zi) - f0) / (zi[i] - z[i])
 
-        J = np.column_stack(_columns(column, z.size))
+        rest = [i for i in range(z.size) if i not in given]
+        got = dict(zip(rest, _columns(lambda j: column(rest[j]), len(rest)))) if rest else {}
+        J = np.column_stack([given[i] if i in given else got[i] for i in range(z.size)])
         self.last_jac = (z.copy(), 0.5 * float(f0 @ f0), J)
         return J
 
@@ -621,6 +691,13 @@ class _Reduced:
     def same_model(self, zr, zri) -> bool:
         return self.resid.same_model(self.full(zr), self.full(zri))
 
+    def param_columns(self, zr, points: list, held: bool) -> dict:
+        known = getattr(self.resid, "param_columns", None)
+        if known is None:
+            return {}
+        got = known(self.full(zr), [(int(self.free[i]), self.full(zi)) for i, zi in points], held)
+        return {i: got[int(self.free[i])] for i, _ in points if int(self.free[i]) in got}
+
     def frozen(self, zr):
         f = self.resid.frozen(self.full(zr))
         if f is self.resid:  # nothing held (the data have no projections)
@@ -688,13 +765,15 @@ class _Objective:
         own = self._own
         m, n_sub = got
         bases = None
-        if not store or not getattr(self.data, "projects", False):
+        if not store or not (getattr(self.data, "projects", False) or hasattr(self.data, "param_jacobian")):
             r = self.data.residual(m, n_sub) / self.scale
-        else:
+        else:  # its projections and trajectories kept (frozen, param_columns)
             bases = _Bases([], None)
             r = self.data.residual(m, n_sub, keep=bases) / self.scale
         r = np.where(np.isfinite(r), r, 1e3)
         if store:
+            if self._bases is not None and self._bases[1] is not None and self.data.n > 2 * SCREEN_SAMPLES:
+                self._bases[1].traj = None  # of a record's length: only the last evaluation's trajectories are kept
             self._bases = (z.copy(), bases) if bases is not None else None
             if len(self._seen) >= 4:
                 self._seen.pop(next(iter(self._seen)))
@@ -726,6 +805,46 @@ class _Objective:
             return self.build(z) == self.build(zi)
         except (ValueError, InputError, OverflowError):
             return False
+
+    def param_columns(self, z, points: list, held: bool) -> dict:
+        """{i: the scaled residual's derivative along parameter i} for the points (i, z + step_i e_i) whose
+        change the variational equation follows (sim.plant.param_kick_change: a position-free stage's mass,
+        damping, friction and force terms), with the projections held at z's (``held``: as the other columns
+        hold them; data that project need it), from the trajectories z's own evaluation simulated (no
+        simulation); {} where z was not the last point evaluated or kept none."""
+        from nanocal.sim.plant import compile_plant, kick_linearisable, param_kick_change
+
+        param_jacobian = getattr(self.data, "param_jacobian", None)
+        if param_jacobian is None or self._bases is None or not np.array_equal(self._bases[0], z) \
+                or self._bases[1] is None or (getattr(self.data, "projects", False) and not held):
+            return {}
+        got = self._model(z)
+        if got is None:
+            return {}
+        plant = compile_plant(got[0])
+        if self._bases[1].traj is None:  # a point evaluated again: its trajectories were let go (one simulation)
+            if not kick_linearisable(plant) or len(points) < 2:
+                return {}
+            again = _Bases([], None)
+            self.data.residual(got[0], got[1], keep=again)  # (the same point: the same projections)
+            self._bases[1].traj = again.traj
+            if again.traj is None:
+                return {}
+        rows, idx = [], []
+        for i, zi in points:
+            gi = self._model(zi)
+            if gi is None:
+                continue
+            dp = param_kick_change(plant, compile_plant(gi[0]), float(zi[i] - z[i]), self.Ts)
+            if dp is not None:
+                rows.append(dp)
+                idx.append(i)
+        if not rows:
+            return {}
+        J = param_jacobian(plant, rows, self._bases[1])
+        if J is None:
+            return {}
+        return {i: J[:, j] / self.scale for j, i in enumerate(idx)}
 
     def frozen(self, z):
         """The residual near z with the windows' initial-state projections held at z's (one simulated
@@ -855,6 +974,8 @@ STALL_RTOL = 1e-5
 #: the refits' Jacobians on projected data (an integrating plant's tiles) with the projections held too: the
 #: term left out is proportional to the tiles' fitted initial-state corrections, which are at noise level
 FROZEN_REFIT = True
+#: the Jacobian's columns that the variational equation follows are not simulated (_Problem.jac)
+PARAM_COLUMNS = True
 #: a refit whose residual after this many evaluations is still no smaller than that of the model it extends
 #: is stopped there: it cannot lower the BIC (nor pass), and a candidate that nests the model (a second mode
 #: of vanishing weight) would walk its log-size towards zero for the rest of its evaluations

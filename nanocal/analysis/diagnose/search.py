@@ -282,6 +282,7 @@ class _Search:
         self.iterations: list[dict] = []
         self.undecidable: list[str] = []
         self.too_small: list[dict] = []  # screened candidates not refitted this iteration (too small to matter)
+        self._whole_fits: list[tuple] = []  # (model, its fit_whole) of the last few asked
 
     def fit_now(self) -> float:
         return fit_percent(self.y_all, np.concatenate(self.yhat))
@@ -291,7 +292,12 @@ class _Search:
         model = self.current if model is None else model
         if not self.tiled and model is self.current:
             return self.fit_now()
-        return fit_percent(self.y_all, np.concatenate(self.whole.simulate(model)))
+        for m, fit in self._whole_fits:  # the same model asked again (before and after a step, the report)
+            if m is model:
+                return fit
+        fit = fit_percent(self.y_all, np.concatenate(self.whole.simulate(model)))
+        self._whole_fits = self._whole_fits[-3:] + [(model, fit)]
+        return fit
 
     def finish(self) -> None:
         """An integrating plant's effects were chosen on tiles: all of them and m, c refitted together once
