@@ -70,12 +70,12 @@ class _FullData:
 
     def residual(self, model: StageModel, substeps: int | None = None, *, keep: list | None = None) -> np.ndarray:
         """The training blocks' residual; ``keep`` (a _Bases): the records' trajectories are kept on it (its
-        traj) for param_jacobian, when every record starts at rest."""
-        if keep is None or any(st.start is not None for st in self.starts):
-            return self.y_train - self.train.take(self.simulate(model, substeps))
-        from nanocal.sim.plant import compile_plant, measured_point, propagate
+        traj) for param_jacobian, when every record starts at rest and the plant is position-free."""
+        from nanocal.sim.plant import compile_plant, kick_linearisable, measured_point, propagate
 
-        plant = compile_plant(model)
+        plant = compile_plant(model) if keep is not None else None
+        if plant is None or any(st.start is not None for st in self.starts) or not kick_linearisable(plant):
+            return self.y_train - self.train.take(self.simulate(model, substeps))
         traj, ys = [], []
         for s in self.segs:
             states, force = propagate(plant, s.u, 1.0 / s.fs, intersample=self.intersample, substeps=substeps)
