@@ -1041,7 +1041,7 @@ def _forced(dv, dx, lam, t, hs, he):
 
 
 @njit(cache=True, nogil=True)
-def _param_kicks(v, force, Ts, p, dp, held):
+def _param_kicks(v, force, Ts, p, dp, held, state):
     """dx_k/dtheta_i: the position's response at the samples k = 0..N-1 of a position-free stage's trajectory
     (velocity v and actuator force at the samples) to each change dp[i] of its parameter vector (the mass,
     damping, Coulomb friction, current limit and force terms' coefficients: PARAM_KICK_SLOTS), from the trajectory's
@@ -1049,14 +1049,17 @@ def _param_kicks(v, force, Ts, p, dp, held):
     from rest at the first sample. As _velocity_kick at the velocity's zeros: the saltation at a slip, the
     change absorbed where the stage sticks; after a breakaway it starts from zero (the breakaway's later or
     earlier time changes nothing to first order, the acceleration being zero there). ``held``: the actuator force
-    is held over each sample interval (a zero-order hold with no coil lag), else it moves linearly."""
+    is held over each sample interval (a zero-order hold with no coil lag), else it moves linearly. ``state``
+    (n, 2): each change's (dv, dx) at the first sample, updated in place to the last one's (a long trajectory
+    goes in pieces that share their end samples)."""
     N = v.shape[0]
     n = dp.shape[0]
     out = np.zeros((N, n))
     m, c, fc = p[P_M], p[P_C], p[P_FRIC]
     for i in range(n):
         d = dp[i]
-        dv, dx = 0.0, 0.0
+        dv, dx = state[i, 0], state[i, 1]
+        out[0, i] = dx
         lam0 = (c + _terms_dv(v[0], p)) / m
         for k in range(N - 1):
             v0, v1 = v[k], v[k + 1]
@@ -1094,6 +1097,7 @@ def _param_kicks(v, force, Ts, p, dp, held):
                                  _dslip_accel(v1, f1, s1, p, d))
             out[k + 1, i] = dx
             lam0 = lam1
+        state[i, 0], state[i, 1] = dv, dx
     return out
 
 

@@ -543,15 +543,29 @@ def param_kicks(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float, 
     a change of the modes themselves by the difference of their responses to the trajectory's force."""
     held = intersample != "foh" and not plant.current_is_state and split_delay(plant, Ts)[1] == 0.0
     dp = np.array([c.dp for c in changes], dtype=float).reshape(len(changes), -1)
-    out = _param_kicks(np.ascontiguousarray(states[:, 1]), np.ascontiguousarray(force, dtype=float), float(Ts),
-                       plant.p, dp, held)
+    v = np.ascontiguousarray(states[:, 1])
+    f = np.ascontiguousarray(force, dtype=float)
+    n = v.size
+    out = np.zeros((n, dp.shape[0]))
+    state = np.zeros((dp.shape[0], 2))
+    if n == 0:
+        return out
+    per = max(2, CHUNK_STEPS // max(dp.shape[0], 1))  # samples a piece: a signal is answered between pieces
+    a = 0
+    while True:
+        if STOP.is_set():
+            raise Stopped("the simulation was stopped")
+        b = min(n, a + per)
+        out[a:b] = _param_kicks(v[a:b], f[a:b], float(Ts), plant.p, dp, held, state)
+        if b >= n:
+            break
+        a = b - 1  # the next piece starts at this one's last sample
     if plant.modes.shape[0]:
         q = states[:, 3::2].sum(axis=1)
         out -= np.outer(q / plant.p[P_M], dp[:, P_M])
         moved = [j for j, c in enumerate(changes) if c.modes is not None]
         if moved:
             foh = intersample == "foh"
-            f = np.asarray(force, dtype=float)
             q0 = _modes_displacement(plant.modes, plant.p[P_M], f, Ts, foh)
             for j in moved:
                 c = changes[j]

@@ -206,6 +206,23 @@ def test_the_sensitivities_to_a_modes_frequency_damping_and_weight_match_simulat
             np.testing.assert_allclose(S[:, j], fd[:, j], rtol=0, atol=2e-2 * scale, err_msg=f"{intersample} {j}")
 
 
+def test_the_sensitivities_in_pieces_are_the_ones_of_one_pass(monkeypatch):
+    """A long trajectory goes through the kernel in pieces (so that a signal is answered between them): the
+    result is the one pass's, sample for sample."""
+    import nanocal.sim.plant as plant_mod
+
+    model = _drive([Effect("coulomb_friction", {"force_N": 2.0}), Effect("force_term", {"term": "v|v|", "coefficient": 50.0})])
+    t = np.arange(4000) * TS
+    u = 0.1 * np.sin(2 * np.pi * 1.5 * t) + 0.03
+    m = model.linear.mass_kg
+    changes = [(model.with_linear(mass_kg=m * 1.00001), model.with_linear(mass_kg=m * 0.99999), m * 1e-5)]
+    whole, _, st = _sensitivities(model, changes, u)
+    assert np.count_nonzero(st[:, 1] == 0.0) > 100  # sticks and slips across the pieces' ends
+    monkeypatch.setattr(plant_mod, "CHUNK_STEPS", 333)
+    pieces, _, _ = _sensitivities(model, changes, u)
+    np.testing.assert_array_equal(pieces, whole)
+
+
 def test_a_change_the_variational_equation_does_not_follow_is_left_to_simulation():
     """A spring, a delay that changes, a mode's frequency: param_kick_change gives None (the column is simulated)."""
     model = _drive([Effect("coulomb_friction", {"force_N": 1.0})])
