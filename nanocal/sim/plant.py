@@ -499,6 +499,8 @@ def param_kick_change(plant: Plant, other: Plant, step: float, Ts: float) -> Par
     if np.any(d[rest] != 0.0) or not np.all(np.isfinite(d)):
         return None
     if np.array_equal(plant.modes, other.modes):
+        if plant.modes.shape[0] and d[P_ILIM] != 0.0:  # the modes would feel the clipped force's change too
+            return None
         return ParamChange(d / step)
     if plant.current_is_state or split_delay(plant, Ts)[1] != 0.0 or np.any(d != 0.0):
         return None
@@ -513,9 +515,14 @@ def _mode_filters(w: float, z: float, wt: float, m: float, Ts: float) -> tuple:
 
     M = _part_matrices(np.array([[0.0, 1.0], [-w * w, -2.0 * z * w]]), np.array([0.0, wt / m]), Ts)
     C, D = np.array([[1.0, 0.0]]), np.zeros((1, 1))
-    num1, den = ss2tf(M[:, :2], M[:, 2:3], C, D)
-    num2, _ = ss2tf(M[:, :2], M[:, 3:4], C, D)
-    return num1[0], num2[0], den
+    out = []
+    for g in (M[:, 2:3], M[:, 3:4]):
+        # ss2tf's numerator is poly(A - B C) - poly(A): with B of order wt Ts^2 / m it would keep only the
+        # digits of B's size; a unit B, then scaled, keeps them all
+        scale = float(np.max(np.abs(g))) or 1.0
+        num, den = ss2tf(M[:, :2], g / scale, C, D)
+        out.append(num[0] * scale)
+    return out[0], out[1], den
 
 
 def _modes_displacement(modes: np.ndarray, m: float, force: np.ndarray, Ts: float, foh: bool) -> np.ndarray:
@@ -537,7 +544,8 @@ def _modes_displacement(modes: np.ndarray, m: float, force: np.ndarray, Ts: floa
 def param_kicks(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float, changes: list[ParamChange],
                 intersample: str = "zoh") -> np.ndarray:
     """The measured position's response [m per unit] at each sample of a trajectory (states and actuator force
-    at its samples, from propagate_many with_force, from rest) to each change (param_kick_change), from the
+    at its samples, from propagate_many with_force; the changes' effect zero at its first sample, the extra
+    modes at rest there) to each change (param_kick_change), from the
     trajectory's variational equation (kernels._param_kicks): (samples, changes), instead of a simulation per
     change. The modes feel the actuator force over the mass alone: their displacement changes as 1/m, and
     a change of the modes themselves by the difference of their responses to the trajectory's force."""

@@ -224,13 +224,66 @@ def test_the_sensitivities_in_pieces_are_the_ones_of_one_pass(monkeypatch):
 
 
 def test_a_change_the_variational_equation_does_not_follow_is_left_to_simulation():
-    """A spring, a delay that changes, a mode's frequency: param_kick_change gives None (the column is simulated)."""
-    model = _drive([Effect("coulomb_friction", {"force_N": 1.0})])
+    """A spring, a coil lag added, a delay that changes, the current limit of a stage with a mode (which the
+    mode would feel): param_kick_change gives None (the column is simulated)."""
+    fc = Effect("coulomb_friction", {"force_N": 1.0})
+    model = _drive([fc])
     plant = compile_plant(model)
     assert param_kick_change(plant, compile_plant(model.with_linear(stiffness_N_per_m=10.0)), 10.0, TS) is None
-    lagged = model.with_effects([Effect("coulomb_friction", {"force_N": 1.0}), Effect("actuator_lag", {"time_constant_s": 1e-3})])
+    lagged = model.with_effects([fc, Effect("actuator_lag", {"time_constant_s": 1e-3})])
     assert param_kick_change(plant, compile_plant(lagged), 1e-3, TS) is None
-    assert param_kick_change(plant, compile_plant(model.with_linear(mass_kg=2 * model.linear.mass_kg)), 1.0, TS) is not None
+    delayed = model.with_effects([fc, Effect("time_delay", {"delay_s": 2e-3})])
+    assert param_kick_change(compile_plant(delayed), compile_plant(
+        model.with_effects([fc, Effect("time_delay", {"delay_s": 2.5e-3})])), 5e-4, TS) is None
+    moded = model.with_effects([fc, Effect("resonance", {"frequency_hz": 40.0, "damping_ratio": 0.05, "weight": 0.3})])
+    limited = moded.with_rig(amplifier_current_limit_A=1.0)
+    assert param_kick_change(compile_plant(limited), compile_plant(
+        moded.with_rig(amplifier_current_limit_A=1.001)), 1e-3, TS) is None
+
+
+def test_the_fits_jacobian_from_the_variational_equation_is_the_simulated_one():
+    """The diagnosis's own Jacobian of a drive on tiles (Coulomb friction, a constant force, a mode): with the
+    columns from the variational equation and all simulated, with the tiles' projections held as the fit
+    holds them, in every parameter and through a subset of them (_Reduced)."""
+    import nanocal.analysis.diagnose.fit as F
+    from nanocal.analysis.diagnose.data import Segment, held_out_mask
+
+    def build(z):
+        m = _drive([Effect("coulomb_friction", {"force_N": z[2]}), Effect("force_term", {"term": "1", "coefficient": z[3]}),
+                    Effect("resonance", {"frequency_hz": z[4], "damping_ratio": 0.05, "weight": 0.2})])
+        return m.with_linear(mass_kg=z[0], damping_Ns_per_m=z[1])
+
+    truth = np.array([2.5, 75.0, 1.5, 0.3, 45.0])
+    rng = np.random.default_rng(11)
+    n = 8000
+    u = np.repeat(rng.uniform(-1.0, 1.0, n // 100), 100)
+    plant = compile_plant(build(truth))
+    (st,) = propagate_many(plant, [(u, np.zeros(plant.n_state))], TS)
+    seg = Segment("drive", u, st[:, 0] + st[:, 3] + 1e-8 * rng.standard_normal(n), 1.0 / TS, held_out_mask(n))
+    z = truth * np.array([1.1, 0.9, 1.2, 0.8, 1.05])
+    data = F.judge_data([seg], "zoh", build(z))
+    assert isinstance(data, F._TiledData)
+    for free in (None, np.array([0, 2, 4])):
+        jacobians = []
+        for given in (True, False):
+            obj = F._objective(build, data, float(np.std(data.target)))
+            fun = obj if free is None else F._Reduced(obj, z, free)
+            zz = z if free is None else z[free]
+            prob = F._Problem(fun, 1e-6, frozen=True)
+            prob.moving_checked = True
+            old = F.PARAM_COLUMNS
+            F.PARAM_COLUMNS = given
+            try:
+                prob.fun(zz)
+                jacobians.append(prob.jac(zz))
+            finally:
+                F.PARAM_COLUMNS = old
+        J, Jfd = jacobians
+        assert J.shape == Jfd.shape and not np.array_equal(J, Jfd)  # the columns were not simulated
+        for j in range(J.shape[1]):
+            scale = np.linalg.norm(Jfd[:, j])
+            assert scale > 0
+            assert np.linalg.norm(J[:, j] - Jfd[:, j]) < 1e-2 * scale, (free, j)
 
 
 def test_a_plant_whose_forces_depend_on_the_position_is_not_linearised():

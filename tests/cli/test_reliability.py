@@ -714,9 +714,12 @@ def _holding_code(hold: str, fifo: Path, handlers: bool) -> str:
     # The wait is a loop of short selects, not one blocking read: a signal that arrives between the
     # open and a read would be noted by Python's C handler but run only when the read returned (never);
     # between selects Python runs it. The loop ends only on data or EOF, which the test never gives.
+    # SIGINT as a terminal's Ctrl-C finds it: a shell starts a background job with SIGINT ignored, and a child
+    # inherits that (the run would never see the test's signal)
     module, function = hold.split(":")
     return "\n".join([
-        "import importlib, os, select, sys",
+        "import importlib, os, select, signal, sys",
+        "signal.signal(signal.SIGINT, signal.default_int_handler)",
         *(["from nanocal.report.run import install_signal_handlers", "install_signal_handlers()"] if handlers else []),
         f"m = importlib.import_module({module!r}); f = getattr(m, {function!r})",
         "def held(*a, **k):",

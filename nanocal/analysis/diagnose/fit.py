@@ -328,7 +328,7 @@ class _Bases(list):
     def __init__(self, per_window: list, batch: np.ndarray | None):
         super().__init__(per_window)
         self.batch = batch
-        self.traj: list | None = None  # the windows' (states, force) where the evaluation kept them
+        self.traj: list | None = None  # the windows' or records' (states, force) where the evaluation kept them
 
 
 TILE_TIME_CONSTANTS = 4.0  # a tile of an integrating plant spans this many of its time constants m/c ...
@@ -757,6 +757,9 @@ class _Objective:
         entry = self._entry(z) if store else None
         if entry is not None:
             r, bases, _ = entry
+            if self._bases is not None and self._bases[1] is not None and self._bases[1] is not bases \
+                    and self.data.n > 2 * SCREEN_SAMPLES:
+                self._bases[1].traj = None  # of a record's length: only the last evaluation's trajectories are kept
             self._bases = (z.copy(), bases)
             return r.copy()
         got = self._model(z)
@@ -811,7 +814,8 @@ class _Objective:
         change the variational equation follows (sim.plant.param_kick_change: a position-free stage's mass,
         damping, friction and force terms), with the projections held at z's (``held``: as the other columns
         hold them; data that project need it), from the trajectories z's own evaluation simulated (no
-        simulation); {} where z was not the last point evaluated or kept none."""
+        simulation; one when they were let go since); {} where z was not the last point evaluated, or the
+        data keep no trajectories (records that do not start at rest)."""
         from nanocal.sim.plant import compile_plant, kick_linearisable, param_kick_change
 
         param_jacobian = getattr(self.data, "param_jacobian", None)
@@ -823,7 +827,7 @@ class _Objective:
             return {}
         plant = compile_plant(got[0])
         if self._bases[1].traj is None:  # a point evaluated again: its trajectories were let go (one simulation)
-            if not kick_linearisable(plant) or len(points) < 2:
+            if not kick_linearisable(plant) or len(points) < 2 or not self._keeps_trajectories():
                 return {}
             again = _Bases([], None)
             self.data.residual(got[0], got[1], keep=again)  # (the same point: the same projections)
@@ -845,6 +849,20 @@ class _Objective:
         if J is None:
             return {}
         return {i: J[:, j] / self.scale for j, i in enumerate(idx)}
+
+    def _keeps_trajectories(self) -> bool:
+        """Does the data's residual keep trajectories (windows, tiles; whole records only from rest)?"""
+        return getattr(self.data, "projects", False) or all(st.start is None for st in self.data.starts)
+
+    def release(self) -> None:
+        """Let go of the kept trajectories of data of a record's size (a finished fit's objective lives on
+        in its solution); a point evaluated again simulates them again when its Jacobian needs them."""
+        if self.data.n <= 2 * SCREEN_SAMPLES:
+            return
+        entries = list(self._seen.values()) + ([self._best[2]] if self._best is not None else [])
+        for _, bases, _ in entries:
+            if bases is not None:
+                bases.traj = None
 
     def frozen(self, z):
         """The residual near z with the windows' initial-state projections held at z's (one simulated
@@ -882,6 +900,7 @@ def _fit(cand: Candidate, base: StageModel, data, starts: list[np.ndarray], max_
     obj = objective if objective is not None else start_objective(cand, base, data)
     scale = obj.scale
     sol = _least_squares(obj, starts, scale, max_nfev, cand.diff_step, tol, frozen, ftol, abandon_rss)
+    obj.release()
     if sol is not None:
         sol.objective = obj
     return sol
