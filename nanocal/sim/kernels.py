@@ -902,9 +902,10 @@ def expm_small(A):
 
 
 # ============================================================================================
-# The response of a position-free stage's trajectory to a change of its starting velocity, along the
-# trajectory (its variational equation), for the diagnosis's tiles of a drive: the tile's initial-state
-# projection needs it at every evaluation, and a second simulation from a perturbed start doubled its cost
+# The response of a position-free stage's trajectory to a change of its starting velocity or of its
+# parameters, along the trajectory (its variational equation), for the diagnosis of a drive: the tiles'
+# initial-state projection needs the first at every evaluation, its Jacobian the others, and a simulation
+# each from a perturbed start or parameter multiplied its cost
 # ============================================================================================
 
 #: the parameter slots this linearisation knows (all of them at this revision): a slot added after it is not
@@ -934,58 +935,6 @@ def _decay(dv, lam, t):
     x = lam * t
     gain = t * (1.0 - 0.5 * x + x * x / 6.0) if abs(x) < 1e-4 else (1.0 - e) / lam
     return dv * e, dv * gain
-
-
-@njit(cache=True, nogil=True)
-def _velocity_kick(v, force, Ts, p):
-    """dx_k/dv_0: the position's response at samples k = 0..N-1 to a unit velocity change at sample 0, for a
-    stage on which no force depends on the position (x = v, m v' = F - c v - T(v) - friction). Between samples
-    dv' = -(c + T'(v))/m dv (the rate by the trapezoid, dv and dx exact for it); where the velocity crosses zero the
-    Coulomb friction flips, and the change of the crossing's time changes dv by the ratio of the accelerations
-    after and before it (the saltation of a switched system); where the stage sticks, the change is absorbed:
-    dv = 0 from there (Karnopp), and it stays 0 through the stuck spell and after the breakaway (which the
-    other forces decide). A stick that begins and ends within one sample interval is taken for a slip. v,
-    force: the nominal trajectory's velocity and actuator force at the samples."""
-    N = v.shape[0]
-    out = np.empty(N)
-    m, c, fc = p[P_M], p[P_C], p[P_FRIC]
-    dv, dx = 1.0, 0.0
-    out[0] = 0.0
-    lam0 = (c + _terms_dv(v[0], p)) / m
-    for k in range(N - 1):
-        v0, v1 = v[k], v[k + 1]
-        lam1 = (c + _terms_dv(v1, p)) / m
-        if dv != 0.0:
-            if fc != 0.0 and (v1 == 0.0 or v0 * v1 < 0.0 or v0 == 0.0):
-                if v0 == 0.0:  # at rest at the sample: held, or breaking away; a held stage forgets dv
-                    dv = 0.0
-                else:
-                    sgn = 1.0 if v0 > 0.0 else -1.0
-                    t0 = _terms(0.0, 0.0, p)
-                    if v1 == 0.0:  # it sticks, where its deceleration has taken v0 (a later start stops later)
-                        a0 = (force[k] - c * v0 - _terms(0.0, v0, p) - fc * sgn) / m
-                        tc = min(Ts, abs(v0 / a0)) if a0 * v0 < 0.0 else Ts
-                    else:
-                        tc = Ts * v0 / (v0 - v1)  # the crossing, by the linear interpolation of v
-                    dv_c, step = _decay(dv, lam0, tc)
-                    dx += step
-                    if v1 == 0.0:
-                        dv = 0.0
-                    else:
-                        f = force[k] + (force[k + 1] - force[k]) * (tc / Ts)
-                        a_before = (f - t0 - fc * sgn) / m
-                        a_after = (f - t0 + fc * sgn) / m
-                        if abs(a_before) <= 1e-12 * (abs(a_after) + fc / m):
-                            dv = 0.0  # a tangential crossing: the stage comes to rest there
-                        else:
-                            dv, step = _decay(dv_c * a_after / a_before, lam1, Ts - tc)
-                            dx += step
-            else:
-                dv, step = _decay(dv, 0.5 * (lam0 + lam1), Ts)
-                dx += step
-        out[k + 1] = dx
-        lam0 = lam1
-    return out
 
 
 #: the parameter slots whose changes _param_kicks follows: the mass, the damping, the Coulomb friction, the
@@ -1046,12 +995,16 @@ def _param_kicks(v, force, Ts, p, dp, held, state):
     (velocity v and actuator force at the samples) to each change dp[i] of its parameter vector (the mass,
     damping, Coulomb friction, current limit and force terms' coefficients: PARAM_KICK_SLOTS), from the trajectory's
     variational equation dv' = -(c + T'(v))/m dv + h_i(t), h_i the acceleration's change along the trajectory,
-    from rest at the first sample. As _velocity_kick at the velocity's zeros: the saltation at a slip, the
-    change absorbed where the stage sticks; after a breakaway it starts from zero (the breakaway's later or
+    from rest at the first sample. Where the velocity crosses zero the Coulomb friction flips, and the change
+    of the crossing's time changes dv by the ratio of the accelerations after and before it (the saltation of
+    a switched system); where the stage sticks, the change is absorbed (Karnopp); after a breakaway it starts
+    from zero (the breakaway's later or
     earlier time changes nothing to first order, the acceleration being zero there). ``held``: the actuator force
     is held over each sample interval (a zero-order hold with no coil lag), else it moves linearly. ``state``
     (n, 2): each change's (dv, dx) at the first sample, updated in place to the last one's (a long trajectory
-    goes in pieces that share their end samples)."""
+    goes in pieces that share their end samples); a zero change from (1, 0) is the response to a unit change
+    of the starting velocity (the stage's velocity change decays at the rate -(c + T'(v))/m, a stick within one
+    sample interval taken for a slip)."""
     N = v.shape[0]
     n = dp.shape[0]
     out = np.zeros((N, n))

@@ -15,9 +15,9 @@ with numba and share one treatment of the input (hold, ramp and fractional delay
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
-import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -26,7 +26,7 @@ import numpy as np
 from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
     FT_WIDTH, KICK_KNOWN_SLOTS, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, PARAM_KICK_SLOTS, _open_loop_kernel,
-    _param_kicks, _velocity_kick,
+    _param_kicks,
 )
 from nanocal.effects import CATALOGUE, MODULES
 from nanocal.effects.base import SLOT_NAMES
@@ -467,11 +467,35 @@ def kick_linearisable(plant: Plant) -> bool:
 def velocity_kick(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float) -> np.ndarray:
     """The measured position's response to a unit change [m/s] of the starting velocity of a trajectory
     (states and actuator force at its samples, as propagate_many gives them with_force), from the
-    trajectory's variational equation (kernels._velocity_kick) instead of a second simulation: [m per m/s]
+    trajectory's variational equation (kernels._param_kicks from a unit velocity change, no parameter
+    changed) instead of a second simulation: [m per m/s]
     at each sample. Only for a plant that kick_linearisable accepts (the modes feel the actuator force alone,
-    so a velocity change moves the stage's own position only)."""
-    return _velocity_kick(np.ascontiguousarray(states[:, 1]), np.ascontiguousarray(force, dtype=float), float(Ts),
-                          plant.p)
+    so a velocity change moves the stage's own position only). The force is taken to move linearly between
+    the samples (as the kick was measured against simulations)."""
+    start = np.array([[1.0, 0.0]])
+    return _kicks(plant, states, force, Ts, np.zeros((1, plant.p.shape[0])), False, start)[:, 0]
+
+
+def _kicks(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float, dp: np.ndarray, held: bool,
+           state: np.ndarray) -> np.ndarray:
+    """kernels._param_kicks over a trajectory in pieces of at most CHUNK_STEPS samples x changes, the state
+    carried from piece to piece (the result the one pass's), so that a signal is answered between them."""
+    v = np.ascontiguousarray(states[:, 1])
+    f = np.ascontiguousarray(force, dtype=float)
+    n = v.size
+    out = np.zeros((n, dp.shape[0]))
+    if n == 0:
+        return out
+    per = max(2, CHUNK_STEPS // max(dp.shape[0], 1))
+    a = 0
+    while True:
+        if STOP.is_set():
+            raise Stopped("the simulation was stopped")
+        b = min(n, a + per)
+        out[a:b] = _param_kicks(v[a:b], f[a:b], float(Ts), plant.p, dp, held, state)
+        if b >= n:
+            return out
+        a = b - 1  # the next piece starts at this one's last sample
 
 
 @dataclass(frozen=True)
@@ -551,24 +575,9 @@ def param_kicks(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float, 
     a change of the modes themselves by the difference of their responses to the trajectory's force."""
     held = intersample != "foh" and not plant.current_is_state and split_delay(plant, Ts)[1] == 0.0
     dp = np.array([c.dp for c in changes], dtype=float).reshape(len(changes), -1)
-    v = np.ascontiguousarray(states[:, 1])
-    f = np.ascontiguousarray(force, dtype=float)
-    n = v.size
-    out = np.zeros((n, dp.shape[0]))
-    state = np.zeros((dp.shape[0], 2))
-    if n == 0:
-        return out
-    per = max(2, CHUNK_STEPS // max(dp.shape[0], 1))  # samples a piece: a signal is answered between pieces
-    a = 0
-    while True:
-        if STOP.is_set():
-            raise Stopped("the simulation was stopped")
-        b = min(n, a + per)
-        out[a:b] = _param_kicks(v[a:b], f[a:b], float(Ts), plant.p, dp, held, state)
-        if b >= n:
-            break
-        a = b - 1  # the next piece starts at this one's last sample
-    if plant.modes.shape[0]:
+    out = _kicks(plant, states, force, Ts, dp, held, np.zeros((dp.shape[0], 2)))
+    if out.shape[0] and plant.modes.shape[0]:
+        f = np.ascontiguousarray(force, dtype=float)
         q = states[:, 3::2].sum(axis=1)
         out -= np.outer(q / plant.p[P_M], dp[:, P_M])
         moved = [j for j, c in enumerate(changes) if c.modes is not None]

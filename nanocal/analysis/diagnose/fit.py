@@ -727,12 +727,18 @@ class _Objective:
 
     def _model(self, z):
         """(the model, its substeps), or None for the penalty."""
+        got = self._model_plant(z)
+        return None if got is None else got[:2]
+
+    def _model_plant(self, z):
+        """(the model, its substeps, its compiled plant), or None for the penalty."""
         from nanocal.sim.plant import compile_plant, required_substeps
 
         held = self.held
         try:
             m = self.build(z)
-            need = required_substeps(compile_plant(m), self.Ts, self.u_max, self.data.intersample)
+            plant = compile_plant(m)
+            need = required_substeps(plant, self.Ts, self.u_max, self.data.intersample)
         except (ValueError, InputError, OverflowError):
             return None
         if need > MAX_SUBSTEPS:  # a stiffness or rate far beyond what the sample rate resolves
@@ -744,7 +750,7 @@ class _Objective:
         if need > 2 * held["n"]:
             held["n"] = need
         self._own = need >= held["n"]  # simulated with the substeps the model itself needs
-        return m, max(need, held["n"])
+        return m, max(need, held["n"]), plant
 
     def __call__(self, z):
         return self.evaluate(z, store=False)
@@ -757,9 +763,8 @@ class _Objective:
         entry = self._entry(z) if store else None
         if entry is not None:
             r, bases, _ = entry
-            if self._bases is not None and self._bases[1] is not None and self._bases[1] is not bases \
-                    and self.data.n > 2 * SCREEN_SAMPLES:
-                self._bases[1].traj = None  # of a record's length: only the last evaluation's trajectories are kept
+            if self._bases is not None and self._bases[1] is not bases:
+                self._let_go(self._bases[1])
             self._bases = (z.copy(), bases)
             return r.copy()
         got = self._model(z)
@@ -775,8 +780,8 @@ class _Objective:
             r = self.data.residual(m, n_sub, keep=bases) / self.scale
         r = np.where(np.isfinite(r), r, 1e3)
         if store:
-            if self._bases is not None and self._bases[1] is not None and self.data.n > 2 * SCREEN_SAMPLES:
-                self._bases[1].traj = None  # of a record's length: only the last evaluation's trajectories are kept
+            if self._bases is not None:
+                self._let_go(self._bases[1])
             self._bases = (z.copy(), bases) if bases is not None else None
             if len(self._seen) >= 4:
                 self._seen.pop(next(iter(self._seen)))
@@ -816,16 +821,16 @@ class _Objective:
         hold them; data that project need it), from the trajectories z's own evaluation simulated (no
         simulation; one when they were let go since); {} where z was not the last point evaluated, or the
         data keep no trajectories (records that do not start at rest)."""
-        from nanocal.sim.plant import compile_plant, kick_linearisable, param_kick_change
+        from nanocal.sim.plant import kick_linearisable, param_kick_change
 
         param_jacobian = getattr(self.data, "param_jacobian", None)
         if param_jacobian is None or self._bases is None or not np.array_equal(self._bases[0], z) \
                 or self._bases[1] is None or (getattr(self.data, "projects", False) and not held):
             return {}
-        got = self._model(z)
+        got = self._model_plant(z)
         if got is None:
             return {}
-        plant = compile_plant(got[0])
+        plant = got[2]
         if self._bases[1].traj is None:  # a point evaluated again: its trajectories were let go (one simulation)
             if not kick_linearisable(plant) or len(points) < 2 or not self._keeps_trajectories():
                 return {}
@@ -836,10 +841,10 @@ class _Objective:
                 return {}
         rows, idx = [], []
         for i, zi in points:
-            gi = self._model(zi)
+            gi = self._model_plant(zi)
             if gi is None:
                 continue
-            dp = param_kick_change(plant, compile_plant(gi[0]), float(zi[i] - z[i]), self.Ts)
+            dp = param_kick_change(plant, gi[2], float(zi[i] - z[i]), self.Ts)
             if dp is not None:
                 rows.append(dp)
                 idx.append(i)
@@ -854,15 +859,18 @@ class _Objective:
         """Does the data's residual keep trajectories (windows, tiles; whole records only from rest)?"""
         return getattr(self.data, "projects", False) or all(st.start is None for st in self.data.starts)
 
+    def _let_go(self, bases) -> None:
+        """Drop the trajectories ``bases`` keeps where they are of a record's length (windows' are short and
+        kept with every cached point); a point evaluated again simulates them again when its Jacobian needs them."""
+        if bases is not None and self.data.n > 2 * SCREEN_SAMPLES:
+            bases.traj = None
+
     def release(self) -> None:
         """Let go of the kept trajectories of data of a record's size (a finished fit's objective lives on
-        in its solution); a point evaluated again simulates them again when its Jacobian needs them."""
-        if self.data.n <= 2 * SCREEN_SAMPLES:
-            return
+        in its solution)."""
         entries = list(self._seen.values()) + ([self._best[2]] if self._best is not None else [])
         for _, bases, _ in entries:
-            if bases is not None:
-                bases.traj = None
+            self._let_go(bases)
 
     def frozen(self, z):
         """The residual near z with the windows' initial-state projections held at z's (one simulated

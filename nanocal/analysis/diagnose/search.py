@@ -167,6 +167,20 @@ def _extra_params(cand: Candidate, p_cur: int) -> int:
 SCREEN_GAIN_FRACTION = 1.0 / 3.0
 
 
+def _admissible(cand: Candidate, accepted: list[_Accepted], current: StageModel, ev: Evidence,
+                undecidable: list[str]) -> bool:
+    """May the candidate be tested now: not accepted already (unless it repeats), and the records can decide
+    on it (else why not goes to ``undecidable``, once)?"""
+    if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
+        return False
+    why = cand.precondition(ev, current)
+    if why is not None:
+        if why not in undecidable:
+            undecidable.append(why)
+        return False
+    return True
+
+
 def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageModel, ev: Evidence, screen_data,
             undecidable: list[str], p_cur: int, progress: Progress | None, error_points: float = math.inf,
             too_small: list | None = None) -> list[tuple[float, Candidate, np.ndarray]]:
@@ -181,14 +195,9 @@ def _screen(cands: list[Candidate], accepted: list[_Accepted], current: StageMod
     score0 = n * math.log(rss0 / n)
     screened = []
     for j, cand in enumerate(cands):
-        if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
-            continue
         if cand.name == LINEAR and accepted:
             continue  # the joint refit has re-fitted m, c and k already
-        why = cand.precondition(ev, current)
-        if why is not None:
-            if why not in undecidable:
-                undecidable.append(why)
+        if not _admissible(cand, accepted, current, ev, undecidable):
             continue
         starts = cand.starts(ev, current)
         scale = float(np.std(screen_data.target)) or 1.0
@@ -222,16 +231,7 @@ def _screen_equation_error(cands: list[Candidate], accepted: list[_Accepted], cu
     so, the constant force of tests/data/independent_drive was predicted to add 0.015 points of fit, and
     its refit added 3.1), and the refits start from the equation-error model too. None when a candidate or
     an effect of the model is not a force shape."""
-    admissible = []
-    for cand in cands:
-        if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
-            continue
-        why = cand.precondition(ev, current)
-        if why is not None:
-            if why not in undecidable:
-                undecidable.append(why)
-            continue
-        admissible.append(cand)
+    admissible = [cand for cand in cands if _admissible(cand, accepted, current, ev, undecidable)]
     if not admissible:
         return []
     got = equation_error_scores(current, admissible, segs)
@@ -391,12 +391,9 @@ class _Search:
         out = []
         for _, cand, z in shaped:
             starts = [(self.current, np.asarray(z, dtype=float))]
-            got = equation_error_base(self.current, cand, self.segs)
+            got = self._equation_error_start(cand)
             if got is not None:
-                base, value = got
-                z0 = np.zeros(cand.n_params)
-                z0[cand.own_from] = cand.from_value(base, value)
-                starts.append((base, z0))
+                starts.append(got)
             objs = [start_objective(cand, b, self.full) for b, _ in starts]
             k = 0
             if len(starts) > 1:
@@ -413,17 +410,26 @@ class _Search:
             out.append(fit)
         return out
 
+    def _equation_error_start(self, cand: Candidate) -> tuple[StageModel, np.ndarray] | None:
+        """(the current model re-estimated by equation error with the candidate, the candidate's start on it:
+        equation_error_base), or None."""
+        got = equation_error_base(self.current, cand, self.segs)
+        if got is None:
+            return None
+        base, value = got
+        z0 = np.zeros(cand.n_params)
+        z0[cand.own_from] = cand.from_value(base, value)
+        return base, z0
+
     def _equation_error_refits(self, screened, noise: "NoiseModel") -> list[CandidateFit]:
         """The best screened force-shaped candidates refitted once more, each added to the model re-estimated
         by equation error with it (equation_error_base): a start the simulation from rest cannot mislead."""
         out = []
         for _, cand, _z in [t for t in screened if t[1].shape is not None][:N_REFINE]:
-            got = equation_error_base(self.current, cand, self.segs)
+            got = self._equation_error_start(cand)
             if got is None:
                 continue
-            base, value = got
-            z0 = np.zeros(cand.n_params)
-            z0[cand.own_from] = cand.from_value(base, value)
+            base, z0 = got
             fit = _refit(cand, base, self.full, z0, self.p_cur + _extra_params(cand, self.p_cur),
                          abandon_rss=float(self.cur_train @ self.cur_train))
             if fit is None:
