@@ -39,7 +39,13 @@ __all__ = ["ParamSpec", "EffectSpec", "SLOT_NAMES", "check_module", "validate_pa
 #: to the kernels' parameter vector)
 SLOT_NAMES = ("mass_kg", "damping_Ns_per_m", "stiffness_positive_N_per_m", "stiffness_negative_N_per_m",
               "errorN_positive", "errorN_negative", "cubic_coefficient", "friction_N", "lag_time_constant_s",
-              "current_limit_A")
+              "current_limit_A",
+              # revision 4: the force constant's variation kf (1 + a1 x + a2 x^2), Stribeck friction's static excess
+              # Fs - Fc [N] and velocity [m/s], a Bouc-Wen hysteresis (a state z: alpha [N/m], beta [1/m], gamma,
+              # delta) and a coupled body (states r = x_e - x and r': m_e [kg], k_e [N/m], c_e [N s/m])
+              "force_constant_slope_per_m", "force_constant_curvature_per_m2", "static_friction_excess_N",
+              "stribeck_velocity_m_per_s", "hysteresis_alpha_N_per_m", "hysteresis_beta_per_m", "hysteresis_gamma",
+              "hysteresis_delta", "body_mass_kg", "body_stiffness_N_per_m", "body_damping_Ns_per_m")
 
 
 @dataclass(frozen=True)

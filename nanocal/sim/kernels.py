@@ -25,7 +25,16 @@ P_NFT = 19  # force terms (nanocal.effects.force_term): their count, then per te
 P_FT = 20
 FT_WIDTH = 5
 MAX_FT = 8
-N_P = P_FT + FT_WIDTH * MAX_FT
+N_P_STATIC = P_FT + FT_WIDTH * MAX_FT  # the slots of revision 3 (the variational kernel knows these)
+# revision 4: the force constant's variation with position (kf (1 + a1 x + a2 x^2)), Stribeck friction's static
+# excess Fs - Fc [N] and its velocity [m/s], a Bouc-Wen hysteresis (alpha [N/m], beta [1/m], gamma, delta) and a
+# coupled second body (m_e [kg], k_e [N/m], c_e [N s/m]); P_IZ and P_IXE: the state index of z and of x_e
+# (0: no such state), set by compile_plant after the modes
+P_KFA1, P_KFA2 = N_P_STATIC, N_P_STATIC + 1
+P_FSX, P_VS = N_P_STATIC + 2, N_P_STATIC + 3
+P_BWA, P_BWB, P_BWG, P_BWD, P_IZ = N_P_STATIC + 4, N_P_STATIC + 5, N_P_STATIC + 6, N_P_STATIC + 7, N_P_STATIC + 8
+P_CMM, P_CMK, P_CMC, P_IXE = N_P_STATIC + 9, N_P_STATIC + 10, N_P_STATIC + 11, N_P_STATIC + 12
+N_P = N_P_STATIC + 13
 
 
 
@@ -101,9 +110,62 @@ def _clip_current(i, p):
 
 
 @njit(cache=True, inline="always")
+def _kf_at(x, p):
+    """The force constant at position x [N/A]: kf (1 + a1 x + a2 x^2) (force_constant_variation)."""
+    return p[P_KF] * (1.0 + x * (p[P_KFA1] + p[P_KFA2] * x))
+
+
+@njit(cache=True, inline="always")
 def _force(s, u, p):
     """Actuator force [N] for state s and amplifier input u [V] (eq. 2.2, with lag and limit)."""
-    return p[P_KF] * _clip_current(s[2] if p[P_TAU] > 0.0 else p[P_KD] * u, p)
+    return _kf_at(s[0], p) * _clip_current(s[2] if p[P_TAU] > 0.0 else p[P_KD] * u, p)
+
+
+@njit(cache=True, inline="always")
+def _stribeck(v, fr, p):
+    """Stribeck friction's excess over the Coulomb level [N]: (Fs - Fc) exp(-(v/vs)^2) along the sliding
+    direction (the velocity's sign; at v = 0 that of the friction held, fr)."""
+    e = p[P_FSX]
+    if e == 0.0:
+        return 0.0
+    sg = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else (1.0 if fr > 0.0 else (-1.0 if fr < 0.0 else 0.0)))
+    r = v / p[P_VS]
+    return e * math.exp(-r * r) * sg
+
+
+@njit(cache=True, inline="always")
+def _extra_force(s, p):
+    """The force the states with memory put on the stage [N], on the spring's side: the coupled body's
+    spring and damper k_e (x - x_e) + c_e (v - v_e), the hysteretic force z. The body's state is its
+    displacement from the stage, r = x_e - x, and its rate (zero: at rest on the stage, wherever it is)."""
+    f = 0.0
+    ie = int(p[P_IXE])
+    if ie > 0:  # (r = x_e - x: the body's spring pulls the stage by k_e r + c_e r')
+        f -= p[P_CMK] * s[ie] + p[P_CMC] * s[ie + 1]
+    iz = int(p[P_IZ])
+    if iz > 0:
+        f += s[iz]
+    return f
+
+
+@njit(cache=True, inline="always")
+def _extra_deriv(s, vx, ax, p, out):
+    """d/dt of the states with memory, the stage moving at vx with acceleration ax: the coupled body,
+    m_e x_e'' = k_e (x - x_e) + c_e (x' - x_e'), as r = x_e - x: r'' = -(k_e r + c_e r') / m_e - x'', and the
+    Bouc-Wen force (n = 1), z' = alpha x' - beta (gamma |x'| z + delta x' |z|)."""
+    ie = int(p[P_IXE])
+    if ie > 0:
+        out[ie] = s[ie + 1]
+        out[ie + 1] = -(p[P_CMK] * s[ie] + p[P_CMC] * s[ie + 1]) / p[P_CMM] - ax
+    iz = int(p[P_IZ])
+    if iz > 0:
+        z = s[iz]
+        out[iz] = p[P_BWA] * vx - p[P_BWB] * (p[P_BWG] * abs(vx) * z + p[P_BWD] * vx * abs(z))
+
+
+@njit(cache=True, inline="always")
+def _has_memory(p):
+    return p[P_IZ] > 0.0 or p[P_IXE] > 0.0
 
 
 @njit(cache=True, inline="always")
@@ -118,7 +180,10 @@ def _deriv(s, u, p, modes, out, fric, stuck):
         out[1] = 0.0
     else:
         out[0] = v
-        out[1] = (f - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric) / p[P_M]
+        out[1] = (f - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric - _stribeck(v, fric, p)
+                  - _extra_force(s, p)) / p[P_M]
+    if _has_memory(p):
+        _extra_deriv(s, out[0], out[1], p, out)
     if p[P_TAU] > 0.0:
         out[2] = (p[P_KD] * u - s[2]) / p[P_TAU]
     else:
@@ -135,8 +200,8 @@ def _deriv(s, u, p, modes, out, fric, stuck):
 def _friction_at_rest(s, u, p):
     """Friction for a stage whose velocity has just passed through zero (Karnopp): stuck while the other
     forces stay within F_c, else F_c opposing their resultant."""
-    net = _force(s, u, p) - _spring(s[0], p) - _terms(s[0], 0.0, p)
-    if abs(net) <= p[P_FRIC]:
+    net = _force(s, u, p) - _spring(s[0], p) - _terms(s[0], 0.0, p) - _extra_force(s, p)
+    if abs(net) <= p[P_FRIC] + p[P_FSX]:  # (Stribeck: the static level Fs holds it)
         return net, True
     return (p[P_FRIC] if net > 0.0 else -p[P_FRIC]), False
 
@@ -149,7 +214,7 @@ def _friction_state(s, u, p):
     within F_c, else it breaks away opposing their resultant.
     """
     fc = p[P_FRIC]
-    if fc == 0.0:
+    if fc == 0.0 and p[P_FSX] == 0.0:
         return 0.0, False
     v = s[1]
     if v != 0.0:
@@ -205,30 +270,31 @@ def _ramp(ua, ub, T, t):
 
 
 @njit(cache=True)
-def _held_net_force(x, i0, u0, u1, h, t, p):
+def _held_net_force(x, i0, u0, u1, h, t, p, fe):
     """The force other than friction on a stage held at x, at time t of a step of length h whose input
-    ramps from u0 to u1 (the coil current from i0, exactly)."""
+    ramps from u0 to u1 (the coil current from i0, exactly); fe: the force of the states with memory, held."""
     cur = _lag_current(i0, u0, u1, h, t, p) if p[P_TAU] > 0.0 else p[P_KD] * (u0 + (u1 - u0) * (t / h))
-    return p[P_KF] * _clip_current(cur, p) - _spring(x, p) - _terms(x, 0.0, p)
+    return _kf_at(x, p) * _clip_current(cur, p) - _spring(x, p) - _terms(x, 0.0, p) - fe
 
 
 @njit(cache=True)
-def _breakaway(x, i0, u0, u1, h, p):
+def _breakaway(x, i0, u0, u1, h, p, fe):
     """When a stage held by static friction breaks away within a step of length h: (t, the other forces
-    at t), t = h when it stays held. Located by regula falsi on |force| - F_c (the current is exact)."""
-    fc = p[P_FRIC]
-    g_hi = abs(_held_net_force(x, i0, u0, u1, h, h, p)) - fc
+    at t), t = h when it stays held. Located by regula falsi on |force| - F_s (the current is exact; F_s
+    the Coulomb level, or Stribeck's static level)."""
+    fc = p[P_FRIC] + p[P_FSX]
+    g_hi = abs(_held_net_force(x, i0, u0, u1, h, h, p, fe)) - fc
     if g_hi <= 0.0:
         return h, 0.0
-    lo, g_lo, hi = 0.0, abs(_held_net_force(x, i0, u0, u1, h, 0.0, p)) - fc, h
+    lo, g_lo, hi = 0.0, abs(_held_net_force(x, i0, u0, u1, h, 0.0, p, fe)) - fc, h
     for _ in range(_CROSSING_ITERATIONS):
         t = lo + (hi - lo) * (-g_lo) / (g_hi - g_lo)
-        g = abs(_held_net_force(x, i0, u0, u1, h, t, p)) - fc
+        g = abs(_held_net_force(x, i0, u0, u1, h, t, p, fe)) - fc
         if g > 0.0:
             hi, g_hi = t, g
         else:
             lo, g_lo = t, g
-    return hi, _held_net_force(x, i0, u0, u1, h, hi, p)
+    return hi, _held_net_force(x, i0, u0, u1, h, hi, p, fe)
 
 
 @njit(cache=True)
@@ -242,7 +308,7 @@ def _rk4_step_rare(s, u0, um, u1, h, p, modes, work, fr, stuck):
 def _held_step(s, u0, u1, h, p, modes, work):
     """A step of length h (input ramping u0 -> u1) that starts with the stage held by static friction:
     held until the other forces exceed F_c, then sliding against them for the rest of the step."""
-    tb, net = _breakaway(s[0], s[2], u0, u1, h, p)
+    tb, net = _breakaway(s[0], s[2], u0, u1, h, p, _extra_force(s, p))
     s[1] = 0.0
     ub = u0 + (u1 - u0) * (tb / h)
     _rk4_step_rare(s, u0, 0.5 * (u0 + ub), ub, tb, p, modes, work, 0.0, True)
@@ -274,7 +340,7 @@ def _rk4_part(s, ua, ub, T, nsub, p, modes, work):
         for i in range(n):
             save[i] = s[i]
         _rk4_step(s, u0, _ramp(ua, ub, T, t0 + 0.5 * h), u1, h, p, modes, work, fr, False)
-        if p[P_FRIC] != 0.0 and v_before * s[1] < 0.0:
+        if (p[P_FRIC] != 0.0 or p[P_FSX] != 0.0) and v_before * s[1] < 0.0:
             lo, vlo, hi, vhi = 0.0, v_before, h, s[1]
             h1 = h * v_before / (v_before - s[1])
             for it in range(_CROSSING_ITERATIONS):
@@ -306,7 +372,7 @@ def _acc_lag(x, v, i, u, p, fric, stuck):
     cur = _clip_current(i if p[P_TAU] > 0.0 else p[P_KD] * u, p)
     if stuck:
         return 0.0
-    return (p[P_KF] * cur - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric) / p[P_M]
+    return (_kf_at(x, p) * cur - p[P_C] * v - _spring(x, p) - _terms(x, v, p) - fric - _stribeck(v, fric, p)) / p[P_M]
 
 
 @njit(cache=True, inline="always")
@@ -336,7 +402,7 @@ def _rk4_step_scalar_rare(x, v, i, u0, um, u1, h, p, fr, stuck):
 @njit(cache=True)
 def _held_step_scalar(x, i, u0, u1, h, p):
     """_held_step for the state (x, v, i) without modes: (x, v, i) after the step."""
-    tb, net = _breakaway(x, i, u0, u1, h, p)
+    tb, net = _breakaway(x, i, u0, u1, h, p, 0.0)
     ib = _lag_current(i, u0, u1, h, tb, p)
     if tb >= h:
         return x, 0.0, ib
@@ -359,7 +425,7 @@ def _rk4_part_scalar(s, ua, ub, T, nsub, p):
             x, v, i = _held_step_scalar(x, i, u0, u1, h, p)
             continue
         xn, vn, i_n = _rk4_step_scalar(x, v, i, u0, _ramp(ua, ub, T, t0 + 0.5 * h), u1, h, p, fr, False)
-        if p[P_FRIC] != 0.0 and v * vn < 0.0:
+        if (p[P_FRIC] != 0.0 or p[P_FSX] != 0.0) and v * vn < 0.0:
             # the velocity crosses zero within the substep: up to the crossing (regula falsi) with this
             # friction, then from rest: held, or sliding the other way
             lo, vlo, hi, vhi = 0.0, v, h, vn
@@ -469,7 +535,8 @@ def _rk4_fast(s, ua, ub, T, nsub, p):
 @njit(cache=True, inline="always")
 def _fast_plant(p, modes):
     """True when _rk4_fast applies to this plant."""
-    return modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0
+    return (modes.shape[0] == 0 and p[P_FRIC] == 0.0 and p[P_TAU] == 0.0 and p[P_XCS] == 0.0 and p[P_FSX] == 0.0
+            and p[P_KFA1] == 0.0 and p[P_KFA2] == 0.0 and not _has_memory(p))
 
 
 @njit(cache=True, inline="always")
@@ -503,7 +570,7 @@ def _part_inputs(u, k, frac, foh):
 def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     # (no row views of `work` here: each view costs atomic reference counting, per sample)
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
-    scalar = modes.shape[0] == 0
+    scalar = modes.shape[0] == 0 and not _has_memory(p)  # (the scalar path holds x, v and i alone)
     fast = _fast_plant(p, modes)
     if frac > 0.0:
         n1 = max(1, int(math.ceil(nsub * frac)))
@@ -662,7 +729,7 @@ def _closed_loop_kernel(X, V, A, noise, c, Ts, p, modes, exact, mats, nsub, nd, 
     outputs from there on are NaN."""
     N = X.shape[0]
     nm = max(modes.shape[0], mm.shape[1])  # mm: modes advanced apart from the stage
-    n = 3 + 2 * nm
+    n = s.shape[0]  # (x, v, i, the modes, the states with memory)
     work = np.empty((6, n))
     d = int(c[C_DELAY])
     look = int(c[C_LOOKAHEAD])
@@ -910,7 +977,7 @@ def expm_small(A):
 
 #: the parameter slots this linearisation knows (all of them at this revision): a slot added after it is not
 #: in the variational equation, so a plant that sets one is simulated from a perturbed start instead
-KICK_KNOWN_SLOTS = N_P
+KICK_KNOWN_SLOTS = N_P_STATIC
 
 
 @njit(cache=True, inline="always")
@@ -1051,6 +1118,26 @@ def _param_kicks(v, force, Ts, p, dp, held, state):
             out[k + 1, i] = dx
             lam0 = lam1
         state[i, 0], state[i, 1] = dv, dx
+    return out
+
+
+@njit(cache=True)
+def bouc_wen_path(x, g, h):
+    """zeta along a path x: the Bouc-Wen force per alpha (n = 1), d zeta = dx - (g |dx| zeta + h dx |zeta|),
+    g = beta gamma, h = beta delta [1/m], from zero at x[0]. Rate independent, so a function of the path alone;
+    each sample's increment in sub-steps of at most 2 % of 1/(|g| + |h|) (midpoint rule)."""
+    n = x.shape[0]
+    out = np.zeros(n)
+    z = 0.0
+    rate = abs(g) + abs(h)
+    for k in range(1, n):
+        dx = x[k] - x[k - 1]
+        m = 1 if rate == 0.0 else int(min(1000.0, math.ceil(abs(dx) * rate / 0.02))) or 1
+        d = dx / m
+        for _ in range(m):
+            zm = z + 0.5 * (d - (g * abs(d) * z + h * d * abs(z)))
+            z += d - (g * abs(d) * zm + h * d * abs(zm))
+        out[k] = z
     return out
 
 

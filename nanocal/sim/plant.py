@@ -25,6 +25,7 @@ import numpy as np
 
 from nanocal.sim.kernels import (  # noqa: F401  (re-exported for tests and tools)
     N_P, P_C, P_EI, P_FRIC, P_ILIM, P_K3, P_KD, P_KF, P_KNEG, P_KPOS, P_LDEN, P_LX2, P_M, P_NNEG, P_NPOS, P_TAU,
+    P_BWA, P_BWB, P_BWD, P_BWG, P_CMC, P_CMK, P_CMM, P_FSX, P_IXE, P_IZ, P_KFA1, P_KFA2, P_VS,
     FT_WIDTH, KICK_KNOWN_SLOTS, MAX_FT, P_FT, P_NFT, P_XCK, P_XCS, P_XCT2, P_XCY, PARAM_KICK_SLOTS, _open_loop_kernel,
     _param_kicks,
 )
@@ -50,7 +51,19 @@ class Plant:
 
     @property
     def n_state(self) -> int:
-        return 3 + 2 * self.modes.shape[0]
+        """x, v, the coil current, (q, q') per extra mode, then the states with memory: a coupled body's
+        (r, r') = (x_e - x, its rate) and the hysteretic force z."""
+        return 3 + 2 * self.modes.shape[0] + len(self.memory_states)
+
+    @property
+    def memory_states(self) -> tuple[tuple[int, str], ...]:
+        """(index, kind) of the states with memory: "body_offset_m", "body_rate_mps", "hysteresis_N"."""
+        p, out = self.p, []
+        if p[P_IXE] > 0:
+            out += [(int(p[P_IXE]), "body_offset_m"), (int(p[P_IXE]) + 1, "body_rate_mps")]
+        if p[P_IZ] > 0:
+            out.append((int(p[P_IZ]), "hysteresis_N"))
+        return tuple(out)
 
     @property
     def current_is_state(self) -> bool:
@@ -64,7 +77,8 @@ class Plant:
         p = self.p
         terms = p[P_FT: P_FT + FT_WIDTH * int(p[P_NFT])].reshape(-1, FT_WIDTH)
         return bool(p[P_KPOS] == 0.0 and p[P_KNEG] == 0.0 and p[P_NPOS] == 0.0 and p[P_NNEG] == 0.0
-                    and p[P_K3] == 0.0 and p[P_XCS] == 0.0 and not np.any(terms[:, :2]))
+                    and p[P_K3] == 0.0 and p[P_XCS] == 0.0 and not np.any(terms[:, :2])
+                    and p[P_KFA1] == 0.0 and p[P_KFA2] == 0.0)
 
     @property
     def amplifier_gain_A_per_V(self) -> float:
@@ -75,7 +89,12 @@ class Plant:
 #: the named slots of nanocal.effects.base.SLOT_NAMES -> the kernels' parameter vector
 SLOTS = {"mass_kg": P_M, "damping_Ns_per_m": P_C, "stiffness_positive_N_per_m": P_KPOS,
          "stiffness_negative_N_per_m": P_KNEG, "errorN_positive": P_NPOS, "errorN_negative": P_NNEG,
-         "cubic_coefficient": P_K3, "friction_N": P_FRIC, "lag_time_constant_s": P_TAU, "current_limit_A": P_ILIM}
+         "cubic_coefficient": P_K3, "friction_N": P_FRIC, "lag_time_constant_s": P_TAU, "current_limit_A": P_ILIM,
+         "force_constant_slope_per_m": P_KFA1, "force_constant_curvature_per_m2": P_KFA2,
+         "static_friction_excess_N": P_FSX, "stribeck_velocity_m_per_s": P_VS,
+         "hysteresis_alpha_N_per_m": P_BWA, "hysteresis_beta_per_m": P_BWB, "hysteresis_gamma": P_BWG,
+         "hysteresis_delta": P_BWD, "body_mass_kg": P_CMM, "body_stiffness_N_per_m": P_CMK,
+         "body_damping_Ns_per_m": P_CMC}
 assert set(SLOTS) == set(SLOT_NAMES), "every named slot of nanocal.effects.base maps to the kernels' vector"
 
 
@@ -160,8 +179,17 @@ def compile_plant(model: StageModel, *, cross_coupling: tuple[float, float] | No
         p[P_XCK] = fx.youngs_modulus_Pa * fx.xyz_second_moment_m4 / fx.xyz_beam_length_m**3
         p[P_XCT2] = fx.xyz_beam_thickness_m**2
     modes = np.array(c.modes, dtype=float).reshape(-1, 3)
+    # the states with memory after the modes: a coupled body's (r, r'), then the hysteretic force
+    p[P_IXE] = p[P_IZ] = 0.0
+    at = 3 + 2 * modes.shape[0]
+    if p[P_CMM] > 0.0:
+        p[P_IXE] = at
+        at += 2
+    if p[P_BWA] > 0.0:
+        p[P_IZ] = at
     linear = (p[P_NPOS] == 0 and p[P_NNEG] == 0 and p[P_K3] == 0 and p[P_KPOS] == p[P_KNEG] and p[P_FRIC] == 0
-              and p[P_XCS] == 0 and p[P_NFT] == 0)
+              and p[P_XCS] == 0 and p[P_NFT] == 0 and p[P_KFA1] == 0 and p[P_KFA2] == 0 and p[P_FSX] == 0
+              and p[P_IZ] == 0)  # (a coupled body is linear)
     return Plant(p, modes, float(c.delay_s), bool(linear))
 
 
@@ -196,6 +224,16 @@ def linear_state_space(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
         A[iq + 1, iq] -= w * w
         A[iq + 1, iq + 1] -= 2 * z * w
         B[iq + 1] = wt * fb / m
+    if p[P_IXE] > 0:  # a coupled body, r = x_e - x: r'' = -(k_e r + c_e r') / m_e - x''
+        ir = int(p[P_IXE])
+        me, ke, ce = p[P_CMM], p[P_CMK], p[P_CMC]
+        A[1, ir] += ke / m
+        A[1, ir + 1] += ce / m
+        A[ir, ir + 1] = 1.0
+        A[ir + 1] = -A[1]
+        A[ir + 1, ir] -= ke / me
+        A[ir + 1, ir + 1] -= ce / me
+        B[ir + 1] = -B[1]
     return A, B
 
 
@@ -257,6 +295,15 @@ def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V:
         k = max(min(p[P_KPOS], p[P_KNEG]), 1e-30)
         x = 3.0 * p[P_KF] * min(p[P_KD] * max_abs_input_V, p[P_ILIM]) / k
         rates.append(math.sqrt(max(k + 3.0 * abs(p[P_K3]) * x * x, 0.0) / p[P_M]))
+    if p[P_CMM] > 0:  # a coupled body: its relative mode's frequency and damping rate
+        rates += [math.sqrt(p[P_CMK] * (1.0 / p[P_CMM] + 1.0 / p[P_M])), p[P_CMC] * (1.0 / p[P_CMM] + 1.0 / p[P_M])]
+    if p[P_BWA] > 0:  # hysteresis: its initial stiffness alpha, and z's relaxation rate beta (|gamma| + |delta|) |v|
+        rates.append(math.sqrt((max(p[P_KPOS], p[P_KNEG]) + p[P_BWA]) / p[P_M]))
+        force = p[P_KF] * min(p[P_KD] * max_abs_input_V, p[P_ILIM])
+        speed = force / max(p[P_C], math.sqrt(max(p[P_KPOS], p[P_KNEG], 0.0) * p[P_M]), 1e-300)
+        rates.append(p[P_BWB] * (abs(p[P_BWG]) + abs(p[P_BWD])) * speed)
+    if p[P_FSX] > 0:  # Stribeck: the friction's slope over the velocity, (Fs - Fc) / vs, over the mass
+        rates.append(p[P_FSX] / p[P_VS] / p[P_M])
     n = max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))
     if n > MAX_SUBSTEPS_PER_SAMPLE:  # checked before any kernel runs (a kernel cannot be interrupted)
         raise InputError(
@@ -461,7 +508,7 @@ def propagate_many(plant: Plant, pieces: list[tuple[np.ndarray, np.ndarray]], Ts
 def kick_linearisable(plant: Plant) -> bool:
     """Can velocity_kick give this plant's response to a change of its starting velocity? When no force
     depends on the position and every element of the plant is one the linearisation knows."""
-    return plant.position_free and plant.p.shape[0] == KICK_KNOWN_SLOTS
+    return plant.position_free and not np.any(plant.p[KICK_KNOWN_SLOTS:])  # (no slot of revision 4 set)
 
 
 def velocity_kick(plant: Plant, states: np.ndarray, force: np.ndarray, Ts: float) -> np.ndarray:
@@ -594,7 +641,7 @@ def measurement_row(plant: Plant) -> np.ndarray:
     """C of the encoder's point: x + the modal displacements, over the state [x, v, i, q1, q1', ...]."""
     c = np.zeros(plant.n_state)
     c[0] = 1.0
-    c[3::2] = 1.0
+    c[3: 3 + 2 * plant.modes.shape[0]: 2] = 1.0  # (the encoder is on the stage: a coupled body is not seen)
     return c
 
 

@@ -36,10 +36,19 @@ def _kicks(model, u, v0, dv):
     return velocity_kick(plant, st, force, TS), (st2[:, 0] - st[:, 0]) / dv, st
 
 
-def test_every_parameter_slot_is_known_to_the_linearised_kick():
-    """A slot added to the kernels' parameters must be added to the kick's variational equation (or the
-    kick must fall back to a simulation for it): this fails until someone decides which."""
-    assert KICK_KNOWN_SLOTS == N_P
+def test_a_plant_with_a_slot_the_kick_does_not_know_is_simulated():
+    """The slots of revision 4 (kf(x), Stribeck, hysteresis, a coupled body) are not in the kick's variational
+    equation: a drive that sets one is not kick-linearisable (its columns are simulated), one that sets none is."""
+    from nanocal.model import Effect
+
+    assert KICK_KNOWN_SLOTS < N_P
+    base = _drive()
+    assert kick_linearisable(compile_plant(base))
+    for eff in (Effect("stribeck_friction", {"coulomb_force_N": 1.0, "static_force_N": 1.5,
+                                             "stribeck_velocity_m_per_s": 0.01}),
+                Effect("hysteresis", {"alpha_N_per_m": 1e3, "beta_per_m": 1e3, "gamma": 0.5, "delta": 0.5}),
+                Effect("coupled_mass", {"mass_kg": 0.1, "stiffness_N_per_m": 1e4, "damping_Ns_per_m": 1.0})):
+        assert not kick_linearisable(compile_plant(base.with_effects([eff]))), eff.name
 
 
 def test_the_kick_of_a_linear_drive_is_the_closed_form():

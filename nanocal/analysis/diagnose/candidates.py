@@ -59,6 +59,8 @@ class Candidate:
     from_value: Callable[[StageModel, float], float] | None = None
     # a force of the position and velocity alone, which a term of the force-term library could be instead
     state_force: bool = False
+    # the effects this one replaces when it is accepted (stribeck_friction: coulomb_friction)
+    replaces: tuple[str, ...] = ()
 
     @property
     def key(self) -> str:
@@ -127,9 +129,17 @@ def _simple(name: str, key: str, to_value: Callable[[StageModel, float], float],
 
 #: what an effect module's candidates(generic, evidence, kit) is handed (nanocal.effects.base): the
 #: diagnosis's candidate type and the helpers its candidates are built with
+def _bouc_wen_path(x: np.ndarray, g: float, h: float) -> np.ndarray:
+    """The Bouc-Wen force per alpha along a measured path (nanocal.sim.kernels.bouc_wen_path)."""
+    from nanocal.sim.kernels import bouc_wen_path
+
+    return bouc_wen_path(np.ascontiguousarray(x, dtype=float), float(g), float(h))
+
+
 KIT = SimpleNamespace(Candidate=Candidate, simple=_simple, lin_build=_lin_build, lin_report=_lin_report,
                       with_effect=_with_effect, regression=_regression, plant_stiffness=_plant_stiffness,
-                      clamp=_clamp, clamp_exp=_clamp_exp, no_precondition=_no_precondition, Effect=Effect)
+                      clamp=_clamp, clamp_exp=_clamp_exp, no_precondition=_no_precondition, Effect=Effect,
+                      bouc_wen_path=_bouc_wen_path)
 
 
 def _maker(module):

@@ -38,6 +38,9 @@ class Evidence:
     by_position: dict = field(default_factory=dict)
     by_velocity: dict = field(default_factory=dict)
     by_time: dict = field(default_factory=dict)
+    u: np.ndarray | None = None  # the input of every record [V], concatenated as x
+    lengths: tuple[int, ...] = ()  # the records' lengths in x, v and u
+    model_effects: tuple = ()  # the effects of the model the evidence was computed with
 
 
 MIN_PEAK_BINS = 4  # a residual peak lies at least this many Welch bins above 0 Hz
@@ -127,7 +130,8 @@ def gather_evidence(model: StageModel, segs: list[Segment], yhat: list[np.ndarra
         by_position=_by_position(x, rf),
         by_velocity={"mean_residual_force_positive_v_N": float(np.mean(rf[v > 0])) if (v > 0).any() else 0.0,
                      "mean_residual_force_negative_v_N": float(np.mean(rf[v < 0])) if (v < 0).any() else 0.0},
-        by_time={"segment_rms_m": e_rms_t},
+        by_time={"segment_rms_m": e_rms_t}, u=u_all, lengths=tuple(int(s.y.size) for s in segs),
+        model_effects=tuple(model.effects),
     )
 
 

@@ -188,6 +188,8 @@ class _WindowData:
         free_x = plant.position_free
         kick = bases is None and free_x and kick_linearisable(plant)
         perturb = [] if bases is not None or kick else ([(1, dv)] if free_x else [(0, self.dx), (1, dv)])
+        if bases is None:  # the states with memory start unknown too (a hysteretic force, a coupled body)
+            perturb += [(j, _memory_step(kind, self.dx, dv, model)) for j, kind in plant.memory_states]
         pieces = []
         for (i, a, w), (x0, v0, u0) in zip(self.windows, self.x0):
             s0 = np.zeros(n)
@@ -257,6 +259,14 @@ class _WindowData:
             return None
         R -= U @ (U.transpose(0, 2, 1) @ R)
         return np.concatenate([R[t, :w] for t, (_, _, w) in enumerate(self.windows)])
+
+
+def _memory_step(kind: str, dx: float, dv: float, model: StageModel) -> float:
+    """The perturbation of a state with memory for its linearised response at a window's start: a body's offset
+    and rate as the stage's position and velocity, a hysteretic force as the stiffness's force over dx."""
+    if kind == "hysteresis_N":
+        return dx * max(_plant_stiffness(model), 1e-300)
+    return dx if kind == "body_offset_m" else dv
 
 
 def _first_row_powers(F: np.ndarray, w: int) -> np.ndarray:

@@ -46,6 +46,8 @@ class DiagnoseResult:
     #: what the diagnosis cost: {"simulations": the samples it simulated over the records' samples (int),
     #: "simulation_s": one simulation of the records with the diagnosed model [s], "wall_s": its time [s]}
     cost: dict = field(default_factory=dict)
+    #: what is in the records but not in the stage (nanocal.analysis.diagnose.disturbance.Drift), fitted per record
+    disturbances: list = field(default_factory=list)
 
     def held_out(self) -> dict:
         """The held-out blocks and how well the model as given and the diagnosed one simulate them."""
@@ -91,6 +93,8 @@ class DiagnoseResult:
                 "linear_tolerance": LINEAR_TOLERANCE, "train_fraction": TRAIN_FRACTION,
             },
             "remaining": dict(self.remaining),
+            "disturbances": [d.entry([s.name for s in self.segments], "record units" if self.generic else "m")
+                             for d in self.disturbances],
             "cost": dict(self.cost),
         }
 

@@ -14,6 +14,7 @@ from nanocal.analysis.diagnose.candidates import (
     Candidate, LINEAR, _lin_build, _make_candidates, _shape_of, equation_error_base, equation_error_scores,
     term_candidates,
 )
+from nanocal.analysis.diagnose.disturbance import fit_drift
 from nanocal.analysis.diagnose.criterion import MIN_BIC_GAIN, MIN_FIT_GAIN, _choose, _judge, _passes, _prefer_catalogue
 from nanocal.analysis.diagnose.data import Segment, _plant_stiffness, segments_from_records
 from nanocal.analysis.diagnose.evidence import Evidence, gather_evidence
@@ -172,6 +173,8 @@ def _admissible(cand: Candidate, accepted: list[_Accepted], current: StageModel,
     """May the candidate be tested now: not accepted already (unless it repeats), and the records can decide
     on it (else why not goes to ``undecidable``, once)?"""
     if any(a.cand.key == cand.key for a in accepted) and (not cand.repeatable or cand.variant):
+        return False
+    if any(cand.name in a.cand.replaces for a in accepted):  # (Coulomb friction once Stribeck's replaced it)
         return False
     why = cand.precondition(ev, current)
     if why is not None:
@@ -483,6 +486,8 @@ class _Search:
             for a, e in zip(self.accepted, best.base.effects[n0:]):
                 a.z_own = np.array([a.cand.from_value(best.base, e.params[_shape_of(e)[0]])], dtype=float)
         self.noise = noise
+        if best.cand.replaces:  # (Stribeck friction replaces the Coulomb friction accepted before it)
+            self.accepted = [a for a in self.accepted if a.cand.name not in best.cand.replaces]
         self.accepted.append(_Accepted(best.cand, np.asarray(best.z[best.cand.own_from:], dtype=float),
                                        best.cand.signature(self.ev, best.params), self.fit_whole(), float("nan")))
         self.current, self.params, self.unc, self.p_cur = _joint_refit(self.orig, self.accepted, best.model, self.full,
@@ -564,6 +569,16 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     notify(progress, "simulating the model as given", 0.0)
     search = _Search(model, segs, generic, intersample)
     _check_start(search, model, segs)
+    given_segs, given_yhat0 = segs, search.yhat0
+    drift = None
+    if not search.tiled and max_effects > 0 and all(responds(s) for s in segs):
+        # a drift of the measured position (a disturbance, not the plant): taken out of the records the plant's
+        # effects are searched on (an integrating plant's tiles cannot tell one from the plant's own wander)
+        notify(progress, "testing for a drift of the measured position", 0.0)
+        drift = fit_drift(segs, search.yhat0)
+        if drift is not None:
+            segs = drift.corrected(segs)
+            search = _Search(model, segs, generic, intersample)
     silent = [s.name for s in segs if not responds(s)]
     if silent:
         search.undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence "
@@ -576,7 +591,20 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
             break
     search.finish()
     notify(progress, "done", 1.0)
-    fit0 = search.fit_whole(model)
+    fit0 = search.fit_whole(model) if drift is None else float("nan")
+    disturbances = []
+    if drift is not None:  # the drift refitted with the plant as diagnosed, on the records as measured
+        final = fit_drift(given_segs, search.yhat, search.noise)
+        y_all = np.concatenate([s.y for s in given_segs])
+        fit0 = fit_percent(y_all, np.concatenate(given_yhat0))
+        if final is not None:
+            disturbances = [final]
+            search.yhat = [yh + d for yh, d in zip(search.yhat, final.values)]
+        else:
+            search.undecidable.append("a drift of the measured position was taken out before the plant's effects "
+                                      "were searched, but does not pass the criterion with the diagnosed plant")
+        search.segs = segs = given_segs
+        search.y_all = y_all
     states = search.full.initial_states(search.current)
     notify(progress, "what remains", 1.0)
     rem = search.remaining_now()
@@ -584,10 +612,12 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
         rem["statement"] = "no effect named, but " + rem["statement"]
     # the figures show the whole records' simulations (an integrating plant was judged on tiles)
     yhat0, yhat1 = (search.whole.simulate(model), search.whole.simulate(search.current)) if search.tiled else \
-        (search.yhat0, search.yhat)
+        (given_yhat0, search.yhat)
     cost = _cost(search, started, simulated)
+    fit1 = search.fit_now() if drift is not None else search.fit_whole()
     return DiagnoseResult(effects=search.effects(), model=as_given(search.current), remaining=rem, cost=cost,
-                          fit_percent={"before": fit0, "after": search.fit_whole()}, model_before=given,
+                          disturbances=disturbances,
+                          fit_percent={"before": fit0, "after": fit1}, model_before=given,
                           iterations=search.iterations, undecidable=search.undecidable,
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,
