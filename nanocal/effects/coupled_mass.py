@@ -44,32 +44,40 @@ def mode_frequency_hz(params: dict, stage_mass_kg: float) -> float:
 
 
 def candidates(generic: bool, ev, kit) -> list:
-    """The mass ratio m_e / m, the relative mode's frequency and its damping ratio, each by its logarithm;
-    seeded by the residual's spectral peaks (as resonance is)."""
+    """The mass ratio m_e / m, the frequency of the two bodies' mode (with the stage's spring) and the damping
+    ratio of their relative motion, each by its logarithm; seeded by the residual's spectral peaks (as
+    resonance is)."""
     peaks = list(ev.residual_peaks_Hz) if ev is not None else []
 
     def params_of(base, z):
         m = base.linear.mass_kg * math.exp(kit.clamp(z[0]))
-        mu = math.exp(min(float(z[3]), 5.0))
-        f = math.exp(min(float(z[4]), 30.0))
-        zeta = min(math.exp(min(float(z[5]), 30.0)), 5.0)
+        mu = math.exp(min(max(float(z[3]), -30.0), 5.0))
+        f = math.exp(min(max(float(z[4]), -30.0), 30.0))
+        zeta = min(math.exp(min(max(float(z[5]), -30.0), 30.0)), 5.0)
         me = mu * m
         w2 = (2 * math.pi * f) ** 2
-        ke = w2 / (1.0 / me + 1.0 / m)
+        k = max(kit.plant_stiffness(base), 0.0) * math.exp(kit.clamp(z[2]))
+        # f is a mode of the two bodies with the stage's spring (the peak the residual shows): the k_e for which
+        # det([k + k_e - m w^2, -k_e], [-k_e, k_e - m_e w^2]) = 0 at w (without a spring: w^2 m_e m / (m_e + m))
+        den = (m + me) * w2 - k
+        ke = me * w2 * (m * w2 - k) / den if den != 0.0 else 0.0
+        if not ke > 0.0:  # (no two-body mode there: the bodies' relative frequency instead)
+            ke = w2 / (1.0 / me + 1.0 / m)
         mred = 1.0 / (1.0 / me + 1.0 / m)
         return {"mass_kg": me, "stiffness_N_per_m": ke, "damping_Ns_per_m": 2.0 * zeta * math.sqrt(ke * mred)}
 
     def build(base, z):
         zz = np.array(z, dtype=float)
         if peaks:  # the mode stays by the residual peak that pointed to it (within a factor 1.4)
-            f = math.exp(min(zz[4], 30.0))
+            f = math.exp(min(max(zz[4], -30.0), 30.0))
             near = min(peaks, key=lambda pk: abs(math.log(f / pk)))
             zz[4] = math.log(min(max(f, near / 1.4), near * 1.4))
         return kit.with_effect(kit.lin_build(base, z[:3]), kit.Effect(SPEC.name, params_of(base, zz)))
 
-    def starts(ev, m):
-        return [np.array([0.0, 0.0, 0.0, math.log(mu), math.log(f), math.log(0.03)])
-                for f in ev.residual_peaks_Hz[:2] for mu in (0.03, 0.15)]
+    def _starts(ev, model):
+        """The model's mass shared between the bodies (identify saw both at low frequency), and the stage's spring
+        chosen so that the two bodies' modes are the model's main mode and the residual's peak."""
+        return [_start(model, mu, f, 0.03, kit) for f in ev.residual_peaks_Hz[:2] for mu in (0.03, 0.15)]
 
     def precondition(ev, m):
         if not ev.residual_peaks_Hz:
@@ -81,5 +89,54 @@ def candidates(generic: bool, ev, kit) -> list:
     def signature(ev, params):
         return "a peak in the residual spectrum: a second body's mode against the stage"
 
-    return [kit.Candidate(SPEC.name, 6, build, starts, params_of, precondition, 3,
-                          lambda p, ev: p["mass_kg"], "the second body's mass", 1e-6, signature)]
+    # a second body is tested as what a resonance found before may be (the modal sum's refinement): a body of
+    # its own where none was found would stand for any mode, and a modal sum's mode is the simpler reading
+    if ev is None:
+        return [kit.Candidate(SPEC.name, 6, build, _starts, params_of, precondition, 3,
+                              lambda p, ev: p["mass_kg"], "the second body's mass", 1e-6, signature)]
+    modes = [e for e in ev.model_effects if e.name == "resonance"]
+    return [_in_place_of(modes[0], params_of, kit)] if len(modes) == 1 else []
+
+
+def _start(model, mu: float, f: float, zeta: float, kit) -> np.ndarray:
+    """A start: the model's mass shared between the bodies (mu = m_e / m), and the stage's spring chosen so that
+    the two bodies' modes are the model's main mode and f [Hz]."""
+    lk = 0.0
+    k0, m0 = kit.plant_stiffness(model), model.linear.mass_kg
+    if k0 > 0:
+        m, me = m0 / (1.0 + mu), m0 * mu / (1.0 + mu)
+        w1, w2 = k0 / m0, (2 * math.pi * f) ** 2
+        S, P = w1 + w2, w1 * w2
+        disc = S * S - 4.0 * P * (m + me) / m
+        if disc >= 0.0:  # k^2/m - S k + P (m + m_e) = 0: the root nearer the model's k
+            k = min(((S + sg * math.sqrt(disc)) * m / 2.0 for sg in (1.0, -1.0)),
+                    key=lambda kk: abs(math.log(max(kk, 1e-300) / k0)))
+            lk = kit.clamp(math.log(k / k0)) if k > 0 else 0.0
+    return np.array([-math.log1p(mu), 0.0, lk, math.log(mu), math.log(f), math.log(zeta)])
+
+
+def _in_place_of(mode, params_of, kit):
+    """A coupled body in place of the model's one resonance (a modal sum cannot follow a damper between two
+    bodies: the end mass of chapter 6), its mode at the resonance's frequency, started from the resonance's
+    damping and weight (the body's share of the mass about the modal weight)."""
+    f0 = mode.params["frequency_hz"]
+
+    def build(base, z):
+        zz = np.array(z, dtype=float)
+        f = math.exp(min(max(zz[4], -30.0), 30.0))
+        zz[4] = math.log(min(max(f, f0 / 1.4), f0 * 1.4))
+        m = base.with_effects([e for e in base.effects if e.name != "resonance"])
+        return kit.with_effect(kit.lin_build(m, z[:3]), kit.Effect(SPEC.name, params_of(m, zz)))
+
+    def starts(ev, model):
+        w, zeta = mode.params["weight"], max(mode.params["damping_ratio"], 1e-4)
+        m = model.with_effects([e for e in model.effects if e.name != "resonance"])
+        return [_start(m, mu, f0, zeta, kit) for mu in (w, 0.5 * w, 0.03, 0.15)]
+
+    def signature(ev, params):
+        return (f"the resonance near {f0:.4g} Hz is a second body on a spring and a damper: the modal sum cannot "
+                "follow a damper between the bodies")
+
+    return kit.Candidate(SPEC.name, 6, build, starts, lambda b, z: params_of(b, z), kit.no_precondition, 3,
+                         lambda p, ev: p["mass_kg"], "the second body's mass", 1e-6, signature,
+                         replaces=("resonance",), variant="in place of the resonance")

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from nanocal.effects.base import EffectSpec, ParamSpec
@@ -22,6 +24,10 @@ SPEC = EffectSpec(
             "(the flux through the coil falls towards the ends), or a coil off the magnet's centre (a slope)",
 )
 ORDER = 65
+#: the share of the equation error's RSS that the static forces leave (a constant, x, x^2, x|x|, x^3, v, sign(v),
+#: v|v|, v^3, x^2 v, the input's rate) and the input times x and x^2 must remove for a simulation fit: half (the
+#: development set: 65 % for its kf(x), at most 40 % for every other case, the saturation's)
+GATE = math.log(0.5)
 
 
 def compile(plant, params: dict) -> None:
@@ -65,6 +71,12 @@ def candidates(generic: bool, ev, kit) -> list:
     def precondition(ev, m):
         if ev.u is None or not np.any(ev.u):
             return "cannot decide on a force constant that varies with position: the record has no input"
+        r = kit.measured_rows(ev, m)
+        x, f = r["x"], m.linear.gain_N_per_V * r["u"]
+        gain = math.log(kit.rss(kit.static_columns(ev, m) + [f * x, f * x * x], r["target"]) / kit.memoryless_rss(ev, m))
+        if not gain < GATE:
+            return ("force_constant_variation not tested: the input times x and x^2 add too little to the equation "
+                    "error beyond the static forces (stiffness, x^2, x|x|, x^3, damping, friction) to be worth a fit")
         return None
 
     def contrast(p, ev):  # the force constant's largest relative change over the record's stroke
@@ -78,4 +90,4 @@ def candidates(generic: bool, ev, kit) -> list:
                 f"{lo:.4g} and {hi:.4g} times its value at x = 0 at x = -{xs:.3g} and +{xs:.3g}")
 
     return [kit.Candidate(SPEC.name, 5, build, starts, lambda b, z: params_of(z), precondition, 3, contrast,
-                          "the force constant's relative change over the stroke", 1e-6, signature)]
+                          "the force constant's relative change over the stroke", 1e-6, signature, state_force=True)]

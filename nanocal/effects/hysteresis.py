@@ -56,38 +56,28 @@ def saturation_force(params: dict) -> float | None:
 _DISTANCES = np.geomspace(0.003, 3.0, 13)
 _ANGLES = np.linspace(-math.pi, math.pi, 24, endpoint=False)
 N_STARTS = 2
+#: beta gamma and beta delta at most this over the record's largest excursion (z bends over within a
+#: thousandth of it: a faster one is a friction, and its rate beyond what the sample rate resolves)
+BEND_MAX = 1e3
 
 
 def _equation_error_starts(ev, m, kit, xs: float) -> list[tuple[float, float, float, float]]:
     """(k, alpha, beta gamma, beta delta) of the best grid points of the equation error kf kd u = m x'' + c x'
     + k x + alpha zeta(x), zeta the Bouc-Wen path per alpha of the measured position (rate independent, so
-    a function of the path alone), m and c the model's: a least-squares problem in k and alpha per point."""
-    fs = ev.sample_rate_Hz
-    T = 1.0 / fs
-    lin = m.linear
-    rows_a, rows_x, target, bounds = [], [], [], []
-    x_all, u_all = ev.x, ev.u
-    lengths = ev.lengths or (x_all.size,)
-    start = 0
-    for n in lengths:
-        x, u = x_all[start: start + n], u_all[start: start + n]
-        bounds.append((start, n))
-        start += n
-        if n < 5:
-            continue
-        a = (x[2:] - 2 * x[1:-1] + x[:-2]) / T**2
-        v = (x[2:] - x[:-2]) / (2 * T)
-        target.append(lin.gain_N_per_V * 0.5 * (u[1:-1] + u[:-2]) - lin.mass_kg * a - lin.damping_Ns_per_m * v)
-        rows_x.append(x[1:-1])
-    if not target:
-        return []
-    b = np.concatenate(target)
-    xr = np.concatenate(rows_x)
+    a function of the path alone), m and c the model's: a least-squares problem in k and alpha per point.
+    Cached on the evidence with the memory test (_memory_gain)."""
+    cache = getattr(ev, "_hysteresis", None)
+    if cache is not None and cache[0] is m:
+        return cache[1]
+    r = kit.measured_rows(ev, m)
+    b, xr = r["target"], r["x"]
+    lengths = ev.lengths or (ev.x.size,)
+    bounds = [(int(s0), int(n)) for s0, n in zip(np.cumsum((0,) + tuple(lengths[:-1])), lengths) if n >= 5]
     found = []
     for d in _DISTANCES:
         for th in _ANGLES:
             g, h = math.cos(th) / (d * xs), math.sin(th) / (d * xs)
-            zeta = np.concatenate([kit.bouc_wen_path(x_all[s0: s0 + n], g, h)[1:-1] for s0, n in bounds if n >= 5])
+            zeta = np.concatenate([kit.bouc_wen_path(ev.x[s0: s0 + n], g, h)[1:-1] for s0, n in bounds])
             if not np.all(np.isfinite(zeta)) or np.max(np.abs(zeta)) > 100.0 * xs:
                 continue  # (gamma + delta < 0: a force that grows without bound over this path)
             A = np.column_stack([xr, zeta])
@@ -95,10 +85,26 @@ def _equation_error_starts(ev, m, kit, xs: float) -> list[tuple[float, float, fl
             k, alpha = float(coef[0]), float(coef[1])
             if not (alpha > 0 and k >= 0 and np.all(np.isfinite(coef))):
                 continue
-            r = b - A @ coef
-            found.append((float(r @ r), k, alpha, g, h))
-    found.sort()
-    return [(k, alpha, g, h) for _, k, alpha, g, h in found[:N_STARTS]]
+            res = b - A @ coef
+            found.append((float(res @ res), k, alpha, g, h, zeta))
+    found.sort(key=lambda t: t[0])
+    got = [(k, alpha, g, h) for _, k, alpha, g, h, _ in found[:N_STARTS]]
+    gain = -math.inf
+    if found:  # the best path beside every static force the stage may have: what memory adds
+        gain = math.log(kit.rss(kit.static_columns(ev, m) + [found[0][5]], b) / kit.memoryless_rss(ev, m))
+    ev._hysteresis = (m, got, gain)
+    return got
+
+
+#: the share of the equation error's RSS that the static forces leave (a constant, x, x^2, x|x|, x^3, v, sign(v),
+#: v|v|, v^3, x^2 v, the input's rate) and the best Bouc-Wen path must remove for a simulation fit: half (the
+#: development set: 99 % for its hysteresis, at most 22 % for every other case, a delay's)
+MEMORY_GATE = math.log(0.5)
+
+
+def _memory_gain(ev, m, kit, xs: float) -> float:
+    _equation_error_starts(ev, m, kit, xs)
+    return ev._hysteresis[2]
 
 
 def candidates(generic: bool, ev, kit) -> list:
@@ -113,15 +119,13 @@ def candidates(generic: bool, ev, kit) -> list:
     k_ref = max(k_ref, 1e-300)
 
     def params_of(base, z):
-        g, h = float(z[4]) / xs, float(z[5]) / xs
+        g, h = (min(max(float(w), -BEND_MAX), BEND_MAX) / xs for w in z[4:6])
         beta = abs(g) + abs(h)
         return {"alpha_N_per_m": k_ref * math.exp(kit.clamp_exp(z[3])), "beta_per_m": beta,
                 "gamma": g / beta if beta > 0 else 0.5, "delta": h / beta if beta > 0 else 0.5}
 
     def build(base, z):
-        zz = np.array(z, dtype=float)
-        zz[4:6] = np.clip(zz[4:6], -1e4, 1e4)
-        return kit.with_effect(kit.lin_build(base, z[:3]), kit.Effect(SPEC.name, params_of(base, zz)))
+        return kit.with_effect(kit.lin_build(base, z[:3]), kit.Effect(SPEC.name, params_of(base, z)))
 
     def starts(ev, m):
         k0 = kit.plant_stiffness(m)
@@ -138,6 +142,10 @@ def candidates(generic: bool, ev, kit) -> list:
             return "cannot decide on hysteresis: the evidence has no input"
         if not np.any(np.diff(np.sign(ev.v[np.abs(ev.v) > 0])) != 0):
             return "cannot decide on hysteresis: the stage never reverses its motion"
+        if not _memory_gain(ev, m, kit, xs) < MEMORY_GATE:
+            return ("hysteresis not tested: a force with memory (a Bouc-Wen path of the measured position) adds too "
+                    "little to the equation error beyond the static forces (stiffness, x^2, x|x|, x^3, damping, "
+                    "friction) to be worth a fit")
         return None
 
     def signature(ev, params):
@@ -147,4 +155,5 @@ def candidates(generic: bool, ev, kit) -> list:
                 f"last reversal (an initial stiffness {params['alpha_N_per_m']:.4g}{tail})")
 
     return [kit.Candidate(SPEC.name, 6, build, starts, params_of, precondition, 3,
-                          lambda p, ev: p["alpha_N_per_m"], "the hysteretic stiffness alpha", 1e-6, signature)]
+                          lambda p, ev: p["alpha_N_per_m"], "the hysteretic stiffness alpha", 1e-6, signature,
+                          state_force=True)]

@@ -26,6 +26,9 @@ SPEC = EffectSpec(
             "the stage sticks and breaks away, then slides on a lower friction",
 )
 ORDER = 41
+#: vs within these log-factors of the record's large speeds (a slower one is a Coulomb friction, a faster one
+#: a viscous damping)
+VS_LOG_RANGE = (math.log(1e-3), math.log(10.0))
 #: the effects this one replaces in a model where both would be named
 REPLACES = ("coulomb_friction",)
 
@@ -75,7 +78,7 @@ def candidates(generic: bool, ev, kit) -> list:
     def params_of(base, z):
         fc = float(z[3]) ** 2
         return {"coulomb_force_N": fc, "static_force_N": fc * (1.0 + math.exp(kit.clamp_exp(z[4]))),
-                "stribeck_velocity_m_per_s": vref * math.exp(kit.clamp_exp(z[5]))}
+                "stribeck_velocity_m_per_s": vref * math.exp(min(max(float(z[5]), VS_LOG_RANGE[0]), VS_LOG_RANGE[1]))}
 
     def build(base, z):
         m = kit.lin_build(base, z[:3])

@@ -572,6 +572,16 @@ def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     ua1, ub1, ua2, ub2 = _part_inputs(u, k, frac, foh)
     scalar = modes.shape[0] == 0 and not _has_memory(p)  # (the scalar path holds x, v and i alone)
     fast = _fast_plant(p, modes)
+    if p[P_IZ] > 0.0:
+        # a hysteresis's z relaxes at beta (|gamma| + |delta|) |v|: the sub-steps follow that rate at this sample's
+        # speed (twice it, for the speed's change within the sample) instead of the record's largest speed
+        # the speed it may reach within the sample: its speed and its acceleration's change over the sample
+        _deriv(s, ua2, p, modes, work[0], 0.0, False)
+        speed = abs(s[1]) + Ts * abs(work[0, 1])
+        rate = p[P_BWB] * (abs(p[P_BWG]) + abs(p[P_BWD])) * speed
+        need = int(math.ceil(Ts * rate / 0.03))
+        if need > nsub:
+            nsub = min(need, 4096)
     if frac > 0.0:
         n1 = max(1, int(math.ceil(nsub * frac)))
         if fast:
@@ -1121,22 +1131,47 @@ def _param_kicks(v, force, Ts, p, dp, held, state):
     return out
 
 
+@njit(cache=True, inline="always")
+def _bw_exact(z, dx, lam):
+    """z after a move dx of dz/dx = 1 - lam z (lam constant): 1/lam + (z - 1/lam) exp(-lam dx)."""
+    if not abs(lam * dx) >= 1e-9 or lam == 0.0:  # (a move too short for the exponential's digits)
+        return z + dx * (1.0 - lam * z)
+    e = -lam * dx
+    if e > 700.0:
+        return math.inf if z - 1.0 / lam > 0.0 else -math.inf
+    return 1.0 / lam + (z - 1.0 / lam) * math.exp(e)
+
+
 @njit(cache=True)
 def bouc_wen_path(x, g, h):
     """zeta along a path x: the Bouc-Wen force per alpha (n = 1), d zeta = dx - (g |dx| zeta + h dx |zeta|),
     g = beta gamma, h = beta delta [1/m], from zero at x[0]. Rate independent, so a function of the path alone;
-    each sample's increment in sub-steps of at most 2 % of 1/(|g| + |h|) (midpoint rule)."""
+    each sample's increment exactly (dz/dx = 1 - (g sign(dx) + h sign(z)) z is linear while z keeps its sign;
+    where z passes zero, on from there with the other sign)."""
     n = x.shape[0]
     out = np.zeros(n)
     z = 0.0
-    rate = abs(g) + abs(h)
     for k in range(1, n):
         dx = x[k] - x[k - 1]
-        m = 1 if rate == 0.0 else int(min(1000.0, math.ceil(abs(dx) * rate / 0.02))) or 1
-        d = dx / m
-        for _ in range(m):
-            zm = z + 0.5 * (d - (g * abs(d) * z + h * d * abs(z)))
-            z += d - (g * abs(d) * zm + h * d * abs(zm))
+        if dx == 0.0:
+            out[k] = z
+            continue
+        sd = 1.0 if dx > 0.0 else -1.0
+        for _ in range(2):
+            sz = 1.0 if z > 0.0 else (-1.0 if z < 0.0 else sd)  # (at z = 0 it moves the way x does)
+            lam = g * sd + h * sz
+            zn = _bw_exact(z, dx, lam)
+            if zn * sz >= 0.0:
+                z = zn
+                break
+            # z reaches zero after the move d: 1/lam + (z - 1/lam) exp(-lam d) = 0
+            arg = 1.0 - lam * z
+            d = -z if abs(lam) < 1e-300 or arg <= 0.0 else math.log(arg) / lam
+            dx -= d
+            z = 0.0
+        if not abs(z) < 1e300:  # (gamma + delta < 0: a force that grows without bound along this path)
+            out[k:] = np.inf
+            return out
         out[k] = z
     return out
 

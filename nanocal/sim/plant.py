@@ -66,6 +66,22 @@ class Plant:
         return tuple(out)
 
     @property
+    def extra_mode_frequencies_hz(self) -> list[float]:
+        """The frequencies of the modes beyond the stage's own [Hz]: the modal sum's, and a coupled body's (of
+        the two bodies' undamped modes with the stage's spring, the one farther from the stage's own)."""
+        out = [float(w) / (2 * math.pi) for w in self.modes[:, 0]]
+        p = self.p
+        if p[P_IXE] > 0:
+            m, me, k, ke = p[P_M], p[P_CMM], 0.5 * (p[P_KPOS] + p[P_KNEG]), p[P_CMK]
+            # m me w^4 - (m ke + me (k + ke)) w^2 + k ke = 0
+            b = m * ke + me * (k + ke)
+            disc = math.sqrt(max(b * b - 4.0 * m * me * k * ke, 0.0))
+            roots = [(b + disc) / (2 * m * me), (b - disc) / (2 * m * me)]
+            own = k / (m + me)
+            out.append(math.sqrt(max(max(roots, key=lambda r: abs(r - own)), 0.0)) / (2 * math.pi))
+        return out
+
+    @property
     def current_is_state(self) -> bool:
         """True when the coil current is a state of its own (an actuator lag), not the amplifier's input x kd."""
         return bool(self.p[P_TAU] > 0.0)
@@ -297,11 +313,9 @@ def _substeps(plant: Plant, Ts: float, with_modes: bool = True, max_abs_input_V:
         rates.append(math.sqrt(max(k + 3.0 * abs(p[P_K3]) * x * x, 0.0) / p[P_M]))
     if p[P_CMM] > 0:  # a coupled body: its relative mode's frequency and damping rate
         rates += [math.sqrt(p[P_CMK] * (1.0 / p[P_CMM] + 1.0 / p[P_M])), p[P_CMC] * (1.0 / p[P_CMM] + 1.0 / p[P_M])]
-    if p[P_BWA] > 0:  # hysteresis: its initial stiffness alpha, and z's relaxation rate beta (|gamma| + |delta|) |v|
+    if p[P_BWA] > 0:  # hysteresis: its initial stiffness alpha (z's relaxation rate, beta (|gamma| + |delta|) |v|,
+        # sets the sub-steps of each sample at its own speed: kernels._advance_rk4)
         rates.append(math.sqrt((max(p[P_KPOS], p[P_KNEG]) + p[P_BWA]) / p[P_M]))
-        force = p[P_KF] * min(p[P_KD] * max_abs_input_V, p[P_ILIM])
-        speed = force / max(p[P_C], math.sqrt(max(p[P_KPOS], p[P_KNEG], 0.0) * p[P_M]), 1e-300)
-        rates.append(p[P_BWB] * (abs(p[P_BWG]) + abs(p[P_BWD])) * speed)
     if p[P_FSX] > 0:  # Stribeck: the friction's slope over the velocity, (Fs - Fc) / vs, over the mass
         rates.append(p[P_FSX] / p[P_VS] / p[P_M])
     n = max(2, int(math.ceil(Ts * max(rates) / ACCURACY_OMEGA_H)))

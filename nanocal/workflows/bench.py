@@ -430,7 +430,8 @@ GOAL_DIAGNOSE_COST = 400  # simulations of the record per diagnosis (issue 32)
 COST_RECORDS = [("silverbox_estimate", None), ("cubic_stiffness", "cubic_stiffness"), ("resonance", "resonance"),
                 ("drive_friction_offset", "drive_friction_offset")]
 COST_RECORDS_FULL = ["none", "asymmetric_stiffness", "time_delay", "actuator_lag", "coulomb_friction", "saturation",
-                     "time_delay+cubic_stiffness", "cubic_damping"]
+                     "time_delay+cubic_stiffness", "cubic_damping", "hysteresis", "force_constant_variation",
+                     "sensor_drift", "stribeck_drive"]
 
 
 def devset_folder() -> Path | None:
@@ -453,7 +454,7 @@ def _cost_inputs(case: str | None):
         kw = {"intersample": "foh", "generic": True}
         return [rec], identify(rec, default_model(), **kw).model, kw
     folder = devset_folder() / case
-    generic = case.startswith("drive")  # a drive without a spring is not the rig: --generic
+    generic = "drive" in case  # a drive without a spring is not the rig: --generic
     kw = {"generic": generic}
     model = identify(read(folder / "identify.csv.gz", generic=generic), default_model(), generic=generic).model
     return [read(folder / "measured.csv.gz", generic=generic)], model, kw

@@ -121,7 +121,7 @@ def effective_parameters(model: StageModel) -> dict:
         "errorN_positive": float(p.p[P_NPOS]),
         "errorL_negative_N_per_m": kn - k0,
         "errorN_negative": float(p.p[P_NNEG]),
-        "resonance_frequencies_hz": sorted(float(w) / (2 * math.pi) for w in p.modes[:, 0]),
+        "resonance_frequencies_hz": sorted(p.extra_mode_frequencies_hz),  # (a coupled body's mode counts)
     }
 
 

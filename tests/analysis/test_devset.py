@@ -7,8 +7,9 @@ simulator and a real measured system, through the CLI in the normal workflow
 Each case must be named exactly (no extra effect), its parameters recovered within 5 % and the final
 fit within 0.5 point of the floor: the fit of the true model of truth.json itself on the same record.
 The true model is built here from truth.json alone (not by the code under test) and simulated by
-nanocal's simulator, except the end-mass resonance, which nanocal's modal sum does not hold exactly:
-its floor is the exact two-mass system, discretised by scipy. The records are in tests/data/devset
+nanocal's simulator, except the end mass (the case "resonance"), whose floor is the exact two-mass system,
+discretised by scipy; it is named ``coupled_mass`` (CONTRACT revision 4), which the modal sum
+``resonance`` could not follow (issue 24). The records are in tests/data/devset
 (see its README for their origin).
 """
 
@@ -136,12 +137,17 @@ def expected(case: str) -> dict[str, dict[str, float]]:
         out[e["effect"]] = {
             "cubic_stiffness": lambda: {"errorN": p["errorN"]},
             "asymmetric_stiffness": lambda: {"stiffness_positive_N_per_m": p["k_pos"], "stiffness_negative_N_per_m": p["k_neg"]},
-            "resonance": lambda: {"frequency_hz": truth["plant"]["small_signal_modes_hz"][1]},
+            # the end mass on a spring and a damper: coupled_mass (CONTRACT revision 4), exactly
+            "resonance": lambda: ({"coupled_mass": {"mass_kg": truth["plant"]["m_e_kg"],
+                                                    "stiffness_N_per_m": truth["plant"]["k_e_N_per_m"],
+                                                    "damping_Ns_per_m": truth["plant"]["c_e_Ns_per_m"]}}),
             "time_delay": lambda: {"delay_s": p["delay_s"]},
             "actuator_lag": lambda: {"time_constant_s": p["tau_s"]},
             "coulomb_friction": lambda: {"force_N": p["Fc_N"]},
             "saturation": lambda: {"limit_A": p["I_max_A"]},
         }[e["effect"]]()
+    if "resonance" in out:
+        out = out.pop("resonance")
     return out
 
 
@@ -163,11 +169,11 @@ def test_devset_case_named_exactly_at_the_floor(case, tmp_path):
             assert found[name][key] == pytest.approx(value, rel=TOL), (name, key)
     fl = floor(case, meas)
     assert out["fit_percent"]["after"] >= fl - FLOOR_MARGIN, (out["fit_percent"], fl)
-    if case == "resonance":  # the end mass: as close as the vocabulary's modal sum can come (issue 24)
+    if case == "resonance":  # the end mass: exactly, above the best the modal sum can do (issue 24's 99.815 %)
         truth = json.loads((DEVSET / case / "truth.json").read_text())
         rec = pd.read_csv(meas)
         best = best_modal_sum_fit(truth, rec["voltage_V"].to_numpy(), rec["position_m"].to_numpy(), 1000.0)
-        assert out["fit_percent"]["after"] >= best - 0.02, (out["fit_percent"], best, fl)
+        assert out["fit_percent"]["after"] >= fl - 0.05 > best, (out["fit_percent"], best, fl)
     if not want:  # nothing missing: the model is left as it was
         assert out["fit_percent"]["after"] == out["fit_percent"]["before"]
 

@@ -57,7 +57,19 @@ HIDDEN = {
                                                              "stiffness_negative_N_per_m": 112000.0})],
                              {"stiffness_positive_N_per_m": 0.10, "stiffness_negative_N_per_m": 0.10}),
     "linear_mismatch": ("linear", {k: 0.10 for k in LINEAR_TRUTH}),
+    # revision 4: a force with memory, a force constant that varies with position, a second body, Stribeck
+    "hysteresis": ([Effect("hysteresis", {"alpha_N_per_m": 30000.0, "beta_per_m": 15000.0, "gamma": 0.6,
+                                          "delta": 0.4})],
+                   {"alpha_N_per_m": 0.10, "beta_per_m": 0.10, "gamma": 0.10, "delta": 0.10}),
+    "force_constant_variation": ([Effect("force_constant_variation", {"slope_per_m": 40.0, "curvature_per_m2": -6.0e4})],
+                                 {"slope_per_m": 0.10, "curvature_per_m2": 0.10}),
 }
+#: effects whose round trip is a case of their own elsewhere, on an independent simulator's records: Stribeck
+#: friction is a drive's (a carriage on a rail, --generic, closed loop: tests/analysis/test_devset_revision4.py's
+#: stribeck_drive); a coupled body is tested as what a resonance found first may be (the end mass of
+#: tests/analysis/test_devset.py: a body of 0.22 kg named exactly at its floor; a small, lightly damped body here,
+#: 0.05 kg, stayed the modal sum's resonance, which follows it within the noise)
+ROUND_TRIP_ELSEWHERE = {"stribeck_friction", "coupled_mass"}
 
 
 def _check_params(found: dict, truth: dict, tol: dict):
@@ -73,7 +85,7 @@ def test_every_effect_module_has_its_round_trip_case():
     diagnose names it (force_term: one case per term of its library, below)."""
     from nanocal.effects import EFFECT_NAMES, module_names
 
-    assert set(HIDDEN) | {"force_term"} == set(EFFECT_NAMES) == set(module_names())
+    assert set(HIDDEN) | {"force_term"} | ROUND_TRIP_ELSEWHERE == set(EFFECT_NAMES) == set(module_names())
 
 
 @pytest.mark.parametrize("name", list(HIDDEN))

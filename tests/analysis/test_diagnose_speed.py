@@ -38,9 +38,9 @@ def _kicks(model, u, v0, dv):
 
 def test_a_plant_with_a_slot_the_kick_does_not_know_is_simulated():
     """The slots of revision 4 (kf(x), Stribeck, hysteresis, a coupled body) are not in the kick's variational
-    equation: a drive that sets one is not kick-linearisable (its columns are simulated), one that sets none is."""
-    from nanocal.model import Effect
-
+    equation: a drive that sets one is not kick-linearisable (its columns are simulated), one that sets none is.
+    (Stribeck's was tried: through a reversal inside its low-speed region, where the friction's negative slope
+    changes within a sample, its linearisation per sample missed the simulation's sensitivity by most of it.)"""
     assert KICK_KNOWN_SLOTS < N_P
     base = _drive()
     assert kick_linearisable(compile_plant(base))

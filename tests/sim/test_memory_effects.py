@@ -127,3 +127,32 @@ def test_stribeck_friction_holds_up_to_the_static_level(force, moves):
     u = np.full(300, force / model.linear.gain_N_per_V)
     x = simulate_open_loop(model, u, ideal=True).position_m
     assert bool(np.max(np.abs(x)) > 1e-6) is moves
+
+
+def test_a_coupled_bodys_mode_counts_as_an_extra_mode():
+    """The coupled body's mode is an extra mode where resonance frequencies are reported: the two-body system's
+    undamped mode beyond the stage's own, against scipy's generalised eigenvalues of (K, M)."""
+    from scipy.linalg import eigh
+
+    m, me, k, ke = 1.83, 0.22, 141000.0, 131244.87
+    model = stage(k, m).with_effects([Effect("coupled_mass", {"mass_kg": me, "stiffness_N_per_m": ke,
+                                                               "damping_Ns_per_m": 6.68})])
+    w2 = eigh(np.array([[k + ke, -ke], [-ke, ke]]), np.diag([m, me]), eigvals_only=True)
+    assert compile_plant(model).extra_mode_frequencies_hz == pytest.approx([math.sqrt(w2[1]) / (2 * math.pi)], rel=1e-9)
+
+
+@pytest.mark.parametrize("g,h", [(600.0, 400.0), (800.0, -1100.0), (900.0, -200.0)])
+def test_the_bouc_wen_path_is_the_ode_along_the_path(g, h):
+    """The diagnosis's equation-error path (kernels.bouc_wen_path, exact per sample) against scipy integrating
+    z' = x' - (g |x'| z + h x' |z|) in time along a smooth path through the samples."""
+    from scipy.interpolate import CubicSpline
+
+    from nanocal.sim.kernels import bouc_wen_path
+
+    t = np.linspace(0.0, 4.0, 4001)
+    x = 1e-3 * np.sin(2 * np.pi * t) * (1 + 0.5 * np.sin(3.1 * t))
+    cs = CubicSpline(t, x)
+    sol = solve_ivp(lambda tt, z: [cs(tt, 1) - (g * abs(cs(tt, 1)) * z[0] + h * cs(tt, 1) * abs(z[0]))], (0.0, 4.0),
+                    [0.0], t_eval=t, rtol=1e-10, atol=1e-14, max_step=1e-3)
+    z = bouc_wen_path(x, g, h)
+    assert np.max(np.abs(z - sol.y[0])) < 1e-5 * np.max(np.abs(sol.y[0]))

@@ -82,7 +82,7 @@ def test_diagnose_cost_case_reports_the_counted_and_the_timed_cost(monkeypatch):
     c = bench.diagnose_cost_case(False, repeats=1)
     assert CASE_KEYS <= set(c) and "skipped" not in c
     (r,) = c["records"]
-    assert r["record"] == "resonance" and r["effects"] == ["resonance"] and r["samples"] == 45_000
+    assert r["record"] == "resonance" and r["effects"] == ["coupled_mass"] and r["samples"] == 45_000  # (the end mass)
     assert set(r["cost"]) == {"simulations", "simulation_s", "wall_s"} and r["cost"]["simulations"] > 10
     assert r["time_in_simulations"] == pytest.approx(r["diagnose_s"] / r["simulate_s"])
     assert c["worst_simulations"] == r["cost"]["simulations"]

@@ -136,10 +136,65 @@ def _bouc_wen_path(x: np.ndarray, g: float, h: float) -> np.ndarray:
     return bouc_wen_path(np.ascontiguousarray(x, dtype=float), float(g), float(h))
 
 
+def _measured_rows(ev: Evidence, model: StageModel) -> dict:
+    """The records' equation-error rows (the measured position's central differences, per record): x, v, u, and
+    the force the model's linear part leaves, kf kd u - m x'' - c x' (the input held over the two intervals);
+    cached on the evidence for the model."""
+    cache = getattr(ev, "_rows", None)
+    if cache is not None and cache[0] is model:
+        return cache[1]
+    T = 1.0 / ev.sample_rate_Hz
+    lin = model.linear
+    xs, vs, us, bs, starts = [], [], [], [], []
+    at = 0
+    for n in ev.lengths or (ev.x.size,):
+        x, u = ev.x[at: at + n], ev.u[at: at + n]
+        starts.append(at)
+        at += n
+        if n < 5:
+            continue
+        a = (x[2:] - 2 * x[1:-1] + x[:-2]) / T**2
+        v = (x[2:] - x[:-2]) / (2 * T)
+        xs.append(x[1:-1])
+        vs.append(v)
+        us.append(0.5 * (u[1:-1] + u[:-2]))
+        bs.append(lin.gain_N_per_V * us[-1] - lin.mass_kg * a - lin.damping_Ns_per_m * v)
+    rows = {"x": np.concatenate(xs), "v": np.concatenate(vs), "u": np.concatenate(us), "target": np.concatenate(bs)}
+    ev._rows = (model, rows)
+    return rows
+
+
+def _rss(columns: list[np.ndarray], b: np.ndarray) -> float:
+    """The least-squares residual sum of squares of b on the columns (each scaled to unit rms)."""
+    A = np.column_stack(columns)
+    sc = np.sqrt(np.mean(A**2, axis=0))
+    sc[sc == 0] = 1.0
+    coef, *_ = np.linalg.lstsq(A / sc, b, rcond=None)
+    r = b - (A / sc) @ coef
+    return max(float(r @ r), 1e-300)
+
+
+def _memoryless_rss(ev: Evidence, model: StageModel) -> float:
+    """The equation error's RSS with the static forces a flexure stage or drive may have (the stiffness, x^2, x|x|,
+    x^3, the damping's error, Coulomb friction): what an effect with memory or through the actuator must beat."""
+    return _rss(_static_columns(ev, model), _measured_rows(ev, model)["target"])
+
+
+def _static_columns(ev: Evidence, model: StageModel) -> list[np.ndarray]:
+    """The equation error's columns of what the catalogue and the force-term library hold without memory and
+    in the stage: a constant, x, x^2, x|x|, x^3, v, sign(v), v|v|, v^3, x^2 v, and the input's rate (a lag or a
+    delay of the force)."""
+    r = _measured_rows(ev, model)
+    x, v, u = r["x"], r["v"], r["u"]
+    du = np.gradient(u) * ev.sample_rate_Hz
+    return [np.ones_like(x), x, x * x, x * np.abs(x), x**3, v, np.sign(v), v * np.abs(v), v**3, x * x * v, du]
+
+
 KIT = SimpleNamespace(Candidate=Candidate, simple=_simple, lin_build=_lin_build, lin_report=_lin_report,
                       with_effect=_with_effect, regression=_regression, plant_stiffness=_plant_stiffness,
                       clamp=_clamp, clamp_exp=_clamp_exp, no_precondition=_no_precondition, Effect=Effect,
-                      bouc_wen_path=_bouc_wen_path)
+                      bouc_wen_path=_bouc_wen_path, measured_rows=_measured_rows, rss=_rss,
+                      memoryless_rss=_memoryless_rss, static_columns=_static_columns)
 
 
 def _maker(module):

@@ -52,7 +52,7 @@ class Drift:
         return [dataclasses.replace(s, y=s.y - d) for s, d in zip(segs, self.values)]
 
     def entry(self, names: list[str], unit: str = "m") -> dict:
-        """The disturbance as diagnose --json gives it."""
+        """The disturbance as the diagnosis's JSON gives it (CONTRACT revision 4: disturbances)."""
         rate = [p["rate_m_per_s"] for p in self.params]
         ends = [float(d[-1]) for d in self.values]
         per = "; ".join(f"{n}: {r:+.3g} {unit}/s and {p['settling_amplitude_m']:+.3g} {unit} settling with "
@@ -66,14 +66,17 @@ class Drift:
                 "criterion": self.judged}
 
 
-def _one(t: np.ndarray, e: np.ndarray, train: np.ndarray) -> tuple[float, float, float]:
-    """(rate, A, tau) of one record's residual e on its training samples."""
+def _one(t: np.ndarray, e: np.ndarray, train: np.ndarray, step: np.ndarray | None = None) -> tuple[float, float, float]:
+    """(rate, A, tau) of one record's residual e on its training samples (fitted together with the plant's
+    response to a constant force, ``step``, which is not part of the drift)."""
     from scipy.optimize import minimize_scalar
 
     T = float(t[-1]) if t.size else 1.0
+    sc = float(np.sqrt(np.mean(step**2))) if step is not None else 0.0
 
     def solve(tau):
-        B = np.column_stack([t, -np.expm1(-t / tau)])[train]
+        cols = [t, -np.expm1(-t / tau)] + ([step / sc] if sc > 0 else [])
+        B = np.column_stack(cols)[train]
         coef, *_ = np.linalg.lstsq(B, e[train], rcond=None)
         r = e[train] - B @ coef
         return float(r @ r), float(coef[0]), float(coef[1])
@@ -88,17 +91,19 @@ def _one(t: np.ndarray, e: np.ndarray, train: np.ndarray) -> tuple[float, float,
     return rate, amp, tau
 
 
-def fit_drift(segs: list[Segment], yhat: list[np.ndarray], noise: NoiseModel | None = None) -> Drift | None:
-    """The drift of every record in the residual y - yhat (the current model's), judged against no drift; None
-    when it does not pass the criterion (module docstring)."""
+def fit_drift(segs: list[Segment], yhat: list[np.ndarray], noise: NoiseModel | None = None,
+              step: list[np.ndarray] | None = None) -> Drift | None:
+    """The drift of every record in the residual y - yhat (the current model's), judged against no drift and,
+    with ``step`` (each record's response to a constant force), against the plant's constant force: a drift must
+    be better than that by the BIC's margin; None when it does not pass the criterion (module docstring)."""
     train, held = _Parts(segs, held_out=False), _Parts(segs, held_out=True)
     e = [s.y - yh for s, yh in zip(segs, yhat)]
     ts = [np.arange(s.y.size) / s.fs for s in segs]
     params, values, cols = [], [], []
-    for s, t, ei in zip(segs, ts, e):
+    for j, (s, t, ei) in enumerate(zip(segs, ts, e)):
         if not np.all(np.isfinite(ei)):
             return None
-        rate, amp, tau = _one(t, ei, s.train)
+        rate, amp, tau = _one(t, ei, s.train, None if step is None else step[j])
         params.append({"rate_m_per_s": rate, "settling_amplitude_m": amp, "settling_time_constant_s": tau})
         d = drift_shape(t, rate, amp, tau)
         values.append(d)
@@ -141,10 +146,26 @@ def fit_drift(segs: list[Segment], yhat: list[np.ndarray], noise: NoiseModel | N
         sig.append(abs(end) / sd if sd > 0 else 0.0)
         unc.append({"rate_m_per_s": math.sqrt(max(C[0, 0], 0.0)), "settling_amplitude_m": math.sqrt(max(C[1, 1], 0.0)),
                     "settling_time_constant_s": tau * math.sqrt(max(C[2, 2], 0.0))})
+    vs_force = None
+    if step is not None:
+        # against the plant's constant force: the drift with a constant force beside it (each by least squares)
+        # against the constant force alone, so that a force the plant lacks is not taken for a drift
+        def with_step(res):
+            out = []
+            for s, ei, r in zip(segs, res, step):
+                rr = r[s.train]
+                a = float(rr @ ei[s.train]) / float(rr @ rr) if float(rr @ rr) > 0 else 0.0
+                out.append(ei - a * r)
+            return train.take(out)
+        lrf, _ = noise.log_rss(with_step(e), train.slices)
+        lrb, _ = noise.log_rss(with_step([ei - d for ei, d in zip(e, values)]), train.slices)
+        vs_force = n_w * (lrb - lrf) + n_par * math.log(max(n_w, 2))
     judged = {"delta_bic": float(delta_bic), "held_out_log_likelihood_gain": float(held_gain),
               "fit_gain_points": float(fit_gain), "significance_sigma": float(max(sig)),
               "significance_of": "the drift at the record's end"}
+    if vs_force is not None:
+        judged["delta_bic_against_a_constant_force"] = float(vs_force)
     passes = (delta_bic < -MIN_BIC_GAIN and held_gain > MIN_HELD_OUT_GAIN and fit_gain > MIN_FIT_GAIN
-              and max(sig) > SIGNIFICANCE)
+              and max(sig) > SIGNIFICANCE and (vs_force is None or vs_force < -MIN_BIC_GAIN))
     judged["passes"] = bool(passes)
     return Drift(params, values, unc, judged) if passes else None

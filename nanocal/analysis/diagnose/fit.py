@@ -749,7 +749,7 @@ class _Objective:
             m = self.build(z)
             plant = compile_plant(m)
             need = required_substeps(plant, self.Ts, self.u_max, self.data.intersample)
-        except (ValueError, InputError, OverflowError):
+        except (ValueError, InputError, OverflowError, ZeroDivisionError):
             return None
         if need > MAX_SUBSTEPS:  # a stiffness or rate far beyond what the sample rate resolves
             return None

@@ -19,8 +19,15 @@ __all__ = ["REMAINING_LEVEL", "remaining"]
 
 
 REMAINING_LEVEL = 1e-6  # the held-out residual's structure must be this unlikely under the noise model
-#: force shapes the test for remaining structure looks for (beyond the library: x, v, x^3, sign(v), the input)
-_REMAINING_FEATURES = ("1", "x", "v", "x^2", "x|x|", "x^3", "v|v|", "v^3", "x^2*v", "sign(v)", "input", "input rate")
+#: force shapes the test for remaining structure looks for (beyond the library: x, v, x^3, sign(v), the input;
+#: the input times powers of x, a force constant that varies with position; forces with memory, the Bouc-Wen
+#: path of the measured position (the direction and distance moved since the last reversal) bending over within
+#: a twentieth and a half of the largest excursion)
+_REMAINING_FEATURES = ("1", "x", "v", "x^2", "x|x|", "x^3", "v|v|", "v^3", "x^2*v", "sign(v)", "input", "input rate",
+                       "input*x", "input*x^2", "memory 0.05", "memory 0.5")
+#: slow components of the output the input does not explain (a drift of the sensor): a ramp and a settling over
+#: a tenth and the whole of each record, taken as they are (not through the plant)
+_SLOW_FEATURES = ("ramp", "settling 0.1", "settling 1")
 
 
 def _feature(name: str, x: np.ndarray, v: np.ndarray, u: np.ndarray, gain: float, fs: float) -> np.ndarray:
@@ -38,7 +45,21 @@ def _feature(name: str, x: np.ndarray, v: np.ndarray, u: np.ndarray, gain: float
         return np.sign(v)
     if name == "input":
         return gain * u
+    if name.startswith("input*x"):
+        return gain * u * (x if name == "input*x" else x * x)
+    if name.startswith("memory"):
+        from nanocal.sim.kernels import bouc_wen_path
+
+        d = float(name.split()[1]) * max(float(np.max(np.abs(x))), 1e-300)
+        return bouc_wen_path(np.ascontiguousarray(x, dtype=float), 0.5 / d, 0.5 / d)
     return gain * np.diff(u, prepend=u[:1]) * fs  # input rate: a lag or delay of the force
+
+
+def _slow(name: str, n: int) -> np.ndarray:
+    t = np.arange(n) / max(n - 1, 1)
+    if name == "ramp":
+        return t
+    return -np.expm1(-t / float(name.split()[1]))
 
 
 def _force_responses(model: StageModel, segs: list[Segment], x_all: np.ndarray, v_all: np.ndarray,
@@ -57,7 +78,19 @@ def _force_responses(model: StageModel, segs: list[Segment], x_all: np.ndarray, 
         rows = [simulate_tf(1.0 / m, c / m, k / m, _feature(f, x, v, seg.u, lin.gain_N_per_V, seg.fs), seg.fs,
                             intersample) for f in _REMAINING_FEATURES]
         cols.append(np.column_stack(rows))
-    return np.vstack(cols)
+    X = np.vstack(cols)
+    # the slow components, per record (zero on the others' samples)
+    slow, i = np.zeros((X.shape[0], len(_SLOW_FEATURES) * len(segs))), 0
+    for j, seg in enumerate(segs):
+        n = seg.y.size
+        for k, name in enumerate(_SLOW_FEATURES):
+            slow[i: i + n, j * len(_SLOW_FEATURES) + k] = _slow(name, n)
+        i += n
+    return np.hstack([X, slow])
+
+
+def _names(n_records: int) -> list[str]:
+    return list(_REMAINING_FEATURES) + [f"slow: {s}" for _ in range(n_records) for s in _SLOW_FEATURES]
 
 
 def _region(values: np.ndarray, s: np.ndarray) -> tuple[float, float]:
@@ -78,8 +111,10 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
     """Does the held-out residual of ``model`` still carry structure beyond the noise model, and where?
 
     The residual is regressed, on the held-out blocks and through the noise model (an AR model of the
-    training residual, as the criterion), on the model's response to force shapes of x and v (the
-    force-term library, x, v, x^3, sign(v)) and of the input and its rate. It is structured when that
+    training residual less what the same shapes explain there, so that a missing slow effect cannot hide in
+    it), on the model's response to force shapes of x and v (the force-term library, x, v, x^3, sign(v)), of
+    the input, its rate and the input times x and x^2, and of forces with memory (Bouc-Wen paths of the
+    measured position), and on slow components of each record (a ramp, settlings). It is structured when that
     regression is significant (F-test, p < REMAINING_LEVEL) and worth a size that matters (MIN_FIT_GAIN
     points of held-out fit). Where: the band of the structured part's spectrum, the fifths of position
     and velocity where it is largest, and the force shape that carries most of it. ``localise(model, X)``: the
@@ -88,17 +123,26 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
 
     parts_t, parts_h = _Parts(segs, held_out=False), _Parts(segs, held_out=True)
     e = [s.y - yh for s, yh in zip(segs, yhat)]
-    noise = NoiseModel.fit(parts_t.take(e), parts_t.slices)
     X = _force_responses(model, segs, ev.x, ev.v, intersample)
     if localise is not None:
         X = localise(model, X)
     held = np.concatenate([s.held_out for s in segs])
+    # the noise model from the training residual less what these families explain there: a missing slow effect
+    # (a drift, a force with memory) fitted into the noise model's low-frequency power would hide itself
+    et = parts_t.take(e)
+    Xt = X[~held]
+    st = np.sqrt(np.mean(Xt**2, axis=0))
+    ok = st > 0
+    if ok.any() and np.all(np.isfinite(Xt[:, ok])):
+        bt, *_ = np.linalg.lstsq(Xt[:, ok] / st[ok], et, rcond=None)
+        et = et - (Xt[:, ok] / st[ok]) @ bt
+    noise = NoiseModel.fit(et, parts_t.slices)
     Xh, eh = X[held], parts_h.take(e)
     yh_meas = parts_h.take([s.y for s in segs])
     scale = np.sqrt(np.mean(Xh**2, axis=0))
-    use = scale > 0
+    use = (scale > 0) & np.all(np.isfinite(Xh), axis=0)
     Xh = Xh[:, use] / scale[use]
-    names = [f for f, u_ in zip(_REMAINING_FEATURES, use) if u_]
+    names = [f for f, u_ in zip(_names(len(segs)), use) if u_]
     we = noise.innovations(eh, parts_h.slices)
     WX = np.column_stack([noise.innovations(Xh[:, j], parts_h.slices) for j in range(Xh.shape[1])])
     beta, *_ = np.linalg.lstsq(WX, we, rcond=None)
@@ -112,9 +156,12 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
     gain = max(missing, 0.0) * (1.0 - math.sqrt(max(rss1, 0.0) / max(rss0, 1e-300)))
     structured = bool(p < REMAINING_LEVEL and gain > MIN_FIT_GAIN)
     out = {"structured": structured, "p_value": p, "fit_gain_points": float(gain), "test":
-           f"F-test of the held-out residual on {q} force shapes through the noise model (AR({noise.order}))"}
+           f"F-test of the held-out residual on {q} shapes (forces of x and v, the input times powers of x, forces "
+           f"with memory, slow components) through the noise model (AR({noise.order}) of the training residual less "
+           "what they explain there)"}
     if not structured:
-        out["statement"] = ("nothing missing that these records can show: what force shapes of x, v and the input "
+        out["statement"] = ("nothing missing that these records can show: what force shapes of x, v and the input, "
+                            "forces with memory and slow components "
                             f"could still explain of the held-out residual beyond the noise model is {gain:.3g} points "
                             f"of fit, under the {MIN_FIT_GAIN:g} that count" + (f" (p = {p:.3g})" if p < REMAINING_LEVEL
                                                                                  else f" and no more than chance (p = {p:.3g})"))
@@ -126,8 +173,9 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
     xr, vr = _region(ev.x[held], struct), _region(np.abs(ev.v[held]), struct)
     out.update(band_Hz=[float(band.min()), float(band.max())], position_region=list(xr),
                speed_region=list(vr), dominant_shape=dominant)
-    out["statement"] = (f"structure remains that nothing named explains: the held-out residual follows force shapes "
-                        f"of x and v beyond the noise model (p = {p:.3g}; worth {gain:.3g} points of fit), mostly like "
+    out["statement"] = (f"structure remains that nothing named explains: the held-out residual follows shapes the "
+                        f"diagnosis knows (forces of x and v, the input times x, memory, slow components) beyond the "
+                        f"noise model (p = {p:.3g}; worth {gain:.3g} points of fit), mostly like "
                         f"{dominant}, in {band.min():.3g}-{band.max():.3g} Hz, largest for x in "
                         f"[{xr[0]:.3g}, {xr[1]:.3g}] and |v| in [{vr[0]:.3g}, {vr[1]:.3g}] (the record's units)")
     return out

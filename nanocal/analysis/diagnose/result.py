@@ -102,7 +102,8 @@ class DiagnoseResult:
         """Measured against simulated, the FRFs (when the record is coherent enough), the residual
         spectrum, and the residual force against position and velocity, before and after."""
         items = [_fig_measured_vs_simulated(self), _fig_frf(self), _fig_residual_spectrum(self),
-                 _fig_residual_vs_position_velocity(self), _fig_force_terms(self)]
+                 _fig_residual_vs_position_velocity(self), _fig_force_terms(self), _fig_hysteresis(self),
+                 _fig_force_constant(self), _fig_drift(self)]
         return [it for it in items if it is not None]
 
 
@@ -279,3 +280,100 @@ def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:
                       "order. Mean in ten position bins and by the velocity's sign: a slope means a stiffness error, "
                       "a cubic shape hardening, different slopes either side asymmetry, a step between v < 0 and "
                       "v > 0 friction; flat and zero when the model explains the data.", fig)
+
+
+def _found(r: DiagnoseResult, name: str):
+    return next((e for e in r.effects if e.name == name), None)
+
+
+def _fig_hysteresis(r: DiagnoseResult) -> FigureItem | None:
+    """A hysteresis found: the residual force against position over the record's largest cycles, beside the
+    loops the diagnosed model draws along the same measured path (its hysteretic force z, and the change of
+    the elastic stiffness it came with)."""
+    from nanocal.sim.kernels import bouc_wen_path
+
+    e = _found(r, "hysteresis")
+    if e is None:
+        return None
+    ev = r.evidence_before
+    p = e.params
+    beta = p["beta_per_m"]
+    n0 = ev.lengths[0] if ev.lengths else ev.x.size
+    x = ev.x[:n0]
+    z = p["alpha_N_per_m"] * bouc_wen_path(np.ascontiguousarray(x), beta * p["gamma"], beta * p["delta"])
+    from nanocal.analysis.diagnose.data import _plant_stiffness
+
+    dk = _plant_stiffness(r.model) - _plant_stiffness(r.model_before)
+    drawn = dk * x + z  # what the diagnosed model adds on the spring's side, against the model as given
+    w = min(x.size, max(200, x.size // 10))
+    k0 = int(np.argmax(np.convolve(np.abs(x), np.ones(w), "valid"))) if x.size > w else 0
+    sel = slice(k0, k0 + w)
+    fig, ax = new_figure(1, 1, figsize=(6.5, 4.5))
+    fx, unit = _units(r, x)
+    ax.plot(x[sel] * fx, ev.residual_force_N[:n0][sel], ".", color="C3", ms=1.5, alpha=0.5,
+            label="residual force (the model as given)")
+    ax.plot(x[sel] * fx, drawn[sel], "-", color="C2", lw=1.0, label="the loops the diagnosed model draws")
+    ax.set_xlabel(f"position [{unit}]")
+    ax.set_ylabel("force [N]" if not r.generic else "force [model's force unit]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return FigureItem("hysteresis_loops", "Hysteresis: residual force against position, with the model's loops",
+                      "Over the tenth of the first record with the largest motion: the force the model as given "
+                      "misses, −(m e'' + c e' + k e), against the measured position, and what the diagnosed model "
+                      "adds along the same path (its Bouc-Wen force z and the change of its elastic stiffness). A loop "
+                      "(two forces at one position, by the direction of motion) is a force with memory.", fig)
+
+
+def _fig_force_constant(r: DiagnoseResult) -> FigureItem | None:
+    """A force constant that varies with position: kf(x)/kf against position, the diagnosed law and the data's
+    own estimate (1 - residual force / actuator force, binned by position where the force is large)."""
+    e = _found(r, "force_constant_variation")
+    if e is None:
+        return None
+    ev = r.evidence_before
+    a1, a2 = e.params["slope_per_m"], e.params["curvature_per_m2"]
+    xs = np.linspace(float(np.min(ev.x)), float(np.max(ev.x)), 200)
+    f_act = r.model_before.linear.gain_N_per_V * ev.u
+    big = np.abs(f_act) > 0.3 * np.max(np.abs(f_act)) if np.any(f_act) else np.zeros(ev.x.size, bool)
+    fig, ax = new_figure(1, 1, figsize=(6.5, 4.5))
+    fx, unit = _units(r, ev.x)
+    if big.sum() > 40:
+        c, m = _binned(ev.x[big], 1.0 - ev.residual_force_N[big] / f_act[big])
+        ax.plot(c * fx, m, "o", color="C3", ms=3, label="from the data: 1 − residual force / kf kd u")
+    ax.plot(xs * fx, 1.0 + a1 * xs + a2 * xs * xs, "-", color="C2", lw=1.2,
+            label=f"diagnosed: 1 + {a1:.4g} x + {a2:.4g} x²")
+    ax.axhline(1.0, color="0.5", lw=0.6)
+    ax.set_xlabel(f"position [{unit}]")
+    ax.set_ylabel("force constant / its value at x = 0 [-]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return FigureItem("force_constant", "The force constant against position",
+                      "kf(x)/kf of the diagnosed model over the records' range, and the data's estimate of it in "
+                      "equal-count position bins where the actuator's force is large (the residual force is the "
+                      "force the model as given misses, −(m e'' + c e' + k e)).", fig)
+
+
+def _fig_drift(r: DiagnoseResult) -> FigureItem | None:
+    """A drift of the measured position: the fitted drift of each record over time, beside the residual it was
+    fitted to (one second's moving average)."""
+    if not r.disturbances:
+        return None
+    d = r.disturbances[0]
+    fig, ax = new_figure(1, 1, figsize=(8, 4))
+    allv = np.concatenate(d.values)
+    fx, unit = _units(r, allv if np.any(allv) else None)
+    for j, (s, yh, dv) in enumerate(zip(r.segments, r.yhat_after, d.values)):
+        t = np.arange(s.y.size) / s.fs
+        e = s.y - (yh - dv)  # the residual of the plant alone
+        w = max(1, int(round(s.fs)))
+        smooth = np.convolve(e, np.ones(w) / w, "same") if e.size > w else e
+        ax.plot(t, smooth * fx, color=f"C{j}", lw=0.6, alpha=0.5, label=f"residual, 1 s mean ({s.name.split('/')[-1]})")
+        ax.plot(t, dv * fx, "--", color=f"C{j}", lw=1.4, label="drift fitted")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"measured position − plant [{unit}]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return FigureItem("sensor_drift", "Drift of the measured position over time",
+                      "The measured position less the diagnosed plant's simulation (one second's moving average) and "
+                      "the drift fitted to it, rate t + A (1 − exp(−t/τ)): in the record, not in the stage (it is not "
+                      "stored in the model).", fig)

@@ -570,26 +570,23 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
     search = _Search(model, segs, generic, intersample)
     _check_start(search, model, segs)
     given_segs, given_yhat0 = segs, search.yhat0
-    drift = None
-    if not search.tiled and max_effects > 0 and all(responds(s) for s in segs):
-        # a drift of the measured position (a disturbance, not the plant): taken out of the records the plant's
-        # effects are searched on (an integrating plant's tiles cannot tell one from the plant's own wander)
-        notify(progress, "testing for a drift of the measured position", 0.0)
-        drift = fit_drift(segs, search.yhat0)
-        if drift is not None:
-            segs = drift.corrected(segs)
-            search = _Search(model, segs, generic, intersample)
     silent = [s.name for s in segs if not responds(s)]
     if silent:
         search.undecidable.append(f"{', '.join(silent)}: position_m does not respond to voltage_V (their coherence "
                                   f"stays below {MIN_COHERENCE:g} at every frequency): the record holds noise, nothing "
                                   "to diagnose")
         max_effects = 0
-    for it in range(max_effects):
-        step = part(progress, it / max_effects, (it + 1) / max_effects, f"effect {it + 1}: ")
-        if not search.iteration(it, step):
-            break
-    search.finish()
+    drift = None
+    if not search.tiled and max_effects > 0:
+        # a drift of the measured position (a disturbance, not the plant; better than the plant's response to a
+        # constant force): taken out of the records the plant's effects are searched on (an integrating plant's
+        # tiles cannot tell a drift from the plant's own wander: not tested there)
+        notify(progress, "testing for a drift of the measured position", 0.0)
+        drift = fit_drift(segs, search.yhat0, step=_step_responses(model, segs, intersample))
+        if drift is not None:
+            segs = drift.corrected(segs)
+            search = _Search(model, segs, generic, intersample)
+    _iterate(search, max_effects, progress)
     notify(progress, "done", 1.0)
     fit0 = search.fit_whole(model) if drift is None else float("nan")
     disturbances = []
@@ -622,6 +619,25 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
                           evidence_before=search.ev0, evidence_after=search.ev, segments=segs,
                           yhat_before=yhat0, yhat_after=yhat1, generic=generic,
                           initial_states=states, warnings=low_snr + _state_warnings(segs, states))
+
+
+def _step_responses(model: StageModel, segs: list[Segment], intersample: str) -> list[np.ndarray]:
+    """Each record's response of the model's linear part to a constant unit force from its start [m/N]: what a
+    constant force (a force term "1") would add, the plant's alternative to a drift."""
+    from nanocal.analysis.identify import simulate_tf
+
+    lin = model.linear
+    m, c, k = lin.mass_kg, lin.damping_Ns_per_m, _plant_stiffness(model)
+    return [simulate_tf(1.0 / m, c / m, k / m, np.ones(s.y.size), s.fs, intersample) for s in segs]
+
+
+def _iterate(search: "_Search", max_effects: int, progress: Progress | None) -> None:
+    """The search's iterations until no candidate passes (at most max_effects), then its finish."""
+    for it in range(max_effects):
+        step = part(progress, it / max_effects, (it + 1) / max_effects, f"effect {it + 1}: ")
+        if not search.iteration(it, step):
+            break
+    search.finish()
 
 
 def _cost(search: "_Search", started: float, simulated: int) -> dict:
