@@ -81,3 +81,18 @@ def test_stribeck_drive_is_named_stribeck_friction(tmp_path):
     assert p["static_force_N"] / p["coulomb_force_N"] == pytest.approx(t["static_force_N"] / t["coulomb_force_N"],
                                                                       rel=PARAM_TOL)
     assert p["stribeck_velocity_m_per_s"] == pytest.approx(t["stribeck_velocity_m_per_s"], rel=PARAM_TOL)
+
+
+def test_the_drift_is_drawn_and_left_out_of_the_diagnosed_model(tmp_path):
+    """In-process on the same records: the report's drift figure is there, and the diagnosed model simulates the
+    plant alone (the fit after holds the drift, the model without it falls back to the drift-free fit)."""
+    import nanocal
+    from nanocal.analysis.diagnose.fit import model_fit_percent
+    from nanocal.records import read
+
+    ident, meas = unpack("sensor_drift/identify.csv.gz", tmp_path), unpack("sensor_drift/measured.csv.gz", tmp_path)
+    model = nanocal.identify(read(ident)).model
+    d = nanocal.diagnose([read(meas)], model)
+    assert "sensor_drift" in [f.name for f in d.figures()]
+    truth = json.loads((DEVSET / "sensor_drift" / "truth.json").read_text())
+    assert model_fit_percent(d.model, [read(meas)]) < truth["fit_without_drift_percent"] + 0.5 < d.fit_percent["after"]

@@ -110,6 +110,10 @@ def test_hidden_effect_is_named_first_and_recovered(name, tmp_path):
     _check_params(d.effects[0].params, truth_params, tol)
     assert d.fit_percent["after"] > d.fit_percent["before"] + 0.05
     assert d.fit_percent["after"] > 99.9
+    # the report's figure of it (hysteresis: the loops; kf(x): the force constant against position)
+    figure = {"hysteresis": "hysteresis_loops", "force_constant_variation": "force_constant"}.get(name)
+    if figure is not None:
+        assert figure in [f.name for f in d.figures()]
     # the model file holds it (the linear part, for a mismatch)
     if name == "linear_mismatch":
         assert d.model.linear.mass_kg == pytest.approx(LINEAR_TRUTH["mass_kg"], rel=0.1)
