@@ -34,7 +34,8 @@ model's linear part (it is not stored as an effect, since the model then is righ
 The package follows those steps: ``data`` (segments, held-out blocks, initial states), ``noise`` (the AR
 model, the sandwich covariance), ``evidence`` (residual spectrum, force maps), ``candidates`` (built from
 the effect modules of ``nanocal.effects``, one module per effect, with the toolkit ``KIT``), ``criterion``
-(BIC, held-out gain, sigma, materiality), ``fit`` (windows, refits), ``remains`` (what remains),
+(BIC, held-out gain, sigma, materiality), ``fit`` (windows, refits), ``disturbance`` (a drift of the measured
+position, fitted per record: in the records, not the stage), ``remains`` (what remains),
 ``search`` (the loop) and ``result``. An effect is defined once, in its module of ``nanocal.effects``;
 nothing here names one except ``linear_mismatch``, the diagnosis's simplest explanation.
 """
