@@ -14,7 +14,7 @@ import numpy as np
 
 from nanocal.effects.base import EffectSpec, ParamSpec
 
-__all__ = ["SPEC", "ORDER", "compile", "candidates", "mode_frequency_hz"]
+__all__ = ["SPEC", "ORDER", "compile", "candidates"]
 
 SPEC = EffectSpec(
     "coupled_mass",
@@ -38,16 +38,11 @@ def compile(plant, params: dict) -> None:
     plant.set("body_damping_Ns_per_m", params["damping_Ns_per_m"])
 
 
-def mode_frequency_hz(params: dict, stage_mass_kg: float) -> float:
-    """The frequency of the bodies' relative mode with the stage free, sqrt(k_e (1/m_e + 1/m)) / 2 pi [Hz]."""
-    return math.sqrt(params["stiffness_N_per_m"] * (1.0 / params["mass_kg"] + 1.0 / stage_mass_kg)) / (2 * math.pi)
-
-
 def candidates(generic: bool, ev, kit) -> list:
-    """The mass ratio m_e / m, the frequency of the two bodies' mode (with the stage's spring) and the damping
-    ratio of their relative motion, each by its logarithm; seeded by the residual's spectral peaks (as
-    resonance is)."""
-    peaks = list(ev.residual_peaks_Hz) if ev is not None else []
+    """A second body in place of the model's one resonance (the modal sum's refinement: a body of its own where
+    no mode was found would stand for any mode, and a modal sum's mode is the simpler reading): the mass ratio
+    m_e / m, the frequency of the two bodies' mode (with the stage's spring) and the damping ratio of their
+    relative motion, each by its logarithm."""
 
     def params_of(base, z):
         m = base.linear.mass_kg * math.exp(kit.clamp(z[0]))
@@ -57,7 +52,7 @@ def candidates(generic: bool, ev, kit) -> list:
         me = mu * m
         w2 = (2 * math.pi * f) ** 2
         k = max(kit.plant_stiffness(base), 0.0) * math.exp(kit.clamp(z[2]))
-        # f is a mode of the two bodies with the stage's spring (the peak the residual shows): the k_e for which
+        # f is a mode of the two bodies with the stage's spring (the peak the residual showed): the k_e for which
         # det([k + k_e - m w^2, -k_e], [-k_e, k_e - m_e w^2]) = 0 at w (without a spring: w^2 m_e m / (m_e + m))
         den = (m + me) * w2 - k
         ke = me * w2 * (m * w2 - k) / den if den != 0.0 else 0.0
@@ -66,34 +61,9 @@ def candidates(generic: bool, ev, kit) -> list:
         mred = 1.0 / (1.0 / me + 1.0 / m)
         return {"mass_kg": me, "stiffness_N_per_m": ke, "damping_Ns_per_m": 2.0 * zeta * math.sqrt(ke * mred)}
 
-    def build(base, z):
-        zz = np.array(z, dtype=float)
-        if peaks:  # the mode stays by the residual peak that pointed to it (within a factor 1.4)
-            f = math.exp(min(max(zz[4], -30.0), 30.0))
-            near = min(peaks, key=lambda pk: abs(math.log(f / pk)))
-            zz[4] = math.log(min(max(f, near / 1.4), near * 1.4))
-        return kit.with_effect(kit.lin_build(base, z[:3]), kit.Effect(SPEC.name, params_of(base, zz)))
-
-    def _starts(ev, model):
-        """The model's mass shared between the bodies (identify saw both at low frequency), and the stage's spring
-        chosen so that the two bodies' modes are the model's main mode and the residual's peak."""
-        return [_start(model, mu, f, 0.03, kit) for f in ev.residual_peaks_Hz[:2] for mu in (0.03, 0.15)]
-
-    def precondition(ev, m):
-        if not ev.residual_peaks_Hz:
-            return "no peak stands out in the residual spectrum within the excited band"
-        if any(e.name == SPEC.name for e in m.effects):
-            return "the model holds a coupled body already"
-        return None
-
-    def signature(ev, params):
-        return "a peak in the residual spectrum: a second body's mode against the stage"
-
-    # a second body is tested as what a resonance found before may be (the modal sum's refinement): a body of
-    # its own where none was found would stand for any mode, and a modal sum's mode is the simpler reading
-    if ev is None:
-        return [kit.Candidate(SPEC.name, 6, build, _starts, params_of, precondition, 3,
-                              lambda p, ev: p["mass_kg"], "the second body's mass", 1e-6, signature)]
+    if ev is None:  # the candidate's structure only: in place of a nominal mode
+        return [_in_place_of(kit.Effect("resonance", {"frequency_hz": 100.0, "damping_ratio": 0.02, "weight": 0.05}),
+                             params_of, kit)]
     modes = [e for e in ev.model_effects if e.name == "resonance"]
     return [_in_place_of(modes[0], params_of, kit)] if len(modes) == 1 else []
 

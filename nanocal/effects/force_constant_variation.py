@@ -75,8 +75,8 @@ def candidates(generic: bool, ev, kit) -> list:
         x, f = r["x"], m.linear.gain_N_per_V * r["u"]
         gain = math.log(kit.rss(kit.static_columns(ev, m) + [f * x, f * x * x], r["target"]) / kit.memoryless_rss(ev, m))
         if not gain < GATE:
-            return ("force_constant_variation not tested: the input times x and x^2 add too little to the equation "
-                    "error beyond the static forces (stiffness, x^2, x|x|, x^3, damping, friction) to be worth a fit")
+            return ("force_constant_variation not tested: the input times x and x^2 remove less than half of the "
+                    "equation error the static forces (of x, v and the input's rate) leave")
         return None
 
     def contrast(p, ev):  # the force constant's largest relative change over the record's stroke

@@ -143,9 +143,8 @@ def candidates(generic: bool, ev, kit) -> list:
         if not np.any(np.diff(np.sign(ev.v[np.abs(ev.v) > 0])) != 0):
             return "cannot decide on hysteresis: the stage never reverses its motion"
         if not _memory_gain(ev, m, kit, xs) < MEMORY_GATE:
-            return ("hysteresis not tested: a force with memory (a Bouc-Wen path of the measured position) adds too "
-                    "little to the equation error beyond the static forces (stiffness, x^2, x|x|, x^3, damping, "
-                    "friction) to be worth a fit")
+            return ("hysteresis not tested: a force with memory (a Bouc-Wen path of the measured position) removes "
+                    "less than half of the equation error the static forces (of x, v and the input's rate) leave")
         return None
 
     def signature(ev, params):

@@ -573,9 +573,9 @@ def _advance_rk4(s, u, k, frac, foh, Ts, nsub, p, modes, work):
     scalar = modes.shape[0] == 0 and not _has_memory(p)  # (the scalar path holds x, v and i alone)
     fast = _fast_plant(p, modes)
     if p[P_IZ] > 0.0:
-        # a hysteresis's z relaxes at beta (|gamma| + |delta|) |v|: the sub-steps follow that rate at this sample's
-        # speed (twice it, for the speed's change within the sample) instead of the record's largest speed
-        # the speed it may reach within the sample: its speed and its acceleration's change over the sample
+        # a hysteresis's z relaxes at beta (|gamma| + |delta|) |v|: the sub-steps follow that rate at the speed this
+        # sample may reach (its speed and its acceleration over the sample) instead of the record's largest speed;
+        # at most plant.MAX_SUBSTEPS_PER_SAMPLE
         _deriv(s, ua2, p, modes, work[0], 0.0, False)
         speed = abs(s[1]) + Ts * abs(work[0, 1])
         rate = p[P_BWB] * (abs(p[P_BWG]) + abs(p[P_BWD])) * speed
@@ -985,8 +985,8 @@ def expm_small(A):
 # each from a perturbed start or parameter multiplied its cost
 # ============================================================================================
 
-#: the parameter slots this linearisation knows (all of them at this revision): a slot added after it is not
-#: in the variational equation, so a plant that sets one is simulated from a perturbed start instead
+#: the parameter slots this linearisation knows (those of revision 3): a plant that sets a later one (kf(x),
+#: Stribeck, a hysteresis, a coupled body) is not in the variational equation and is simulated instead
 KICK_KNOWN_SLOTS = N_P_STATIC
 
 

@@ -145,11 +145,10 @@ def _measured_rows(ev: Evidence, model: StageModel) -> dict:
         return cache[1]
     T = 1.0 / ev.sample_rate_Hz
     lin = model.linear
-    xs, vs, us, bs, starts = [], [], [], [], []
+    xs, vs, us, bs = [], [], [], []
     at = 0
     for n in ev.lengths or (ev.x.size,):
         x, u = ev.x[at: at + n], ev.u[at: at + n]
-        starts.append(at)
         at += n
         if n < 5:
             continue
@@ -175,8 +174,8 @@ def _rss(columns: list[np.ndarray], b: np.ndarray) -> float:
 
 
 def _memoryless_rss(ev: Evidence, model: StageModel) -> float:
-    """The equation error's RSS with the static forces a flexure stage or drive may have (the stiffness, x^2, x|x|,
-    x^3, the damping's error, Coulomb friction): what an effect with memory or through the actuator must beat."""
+    """The equation error's RSS with the static forces (_static_columns): what an effect with memory or through
+    the actuator must beat."""
     return _rss(_static_columns(ev, model), _measured_rows(ev, model)["target"])
 
 

@@ -139,8 +139,8 @@ def fit_drift(segs: list[Segment], yhat: list[np.ndarray], noise: NoiseModel | N
         return None
     for j, (s, t, p) in enumerate(zip(segs, ts, params)):
         C = cov[3 * j: 3 * j + 3, 3 * j: 3 * j + 3]
-        T, tau, amp = float(t[-1]), p["settling_time_constant_s"], p["settling_amplitude_m"]
-        g = np.array([T, 1.0 - math.exp(-T / tau), -amp * math.exp(-T / tau) * T / tau])
+        tau = p["settling_time_constant_s"]
+        g = cols[j][-1]  # the drift at the record's end, by its parameters
         end = float(values[j][-1])
         sd = math.sqrt(max(float(g @ C @ g), 0.0))
         sig.append(abs(end) / sd if sd > 0 else 0.0)

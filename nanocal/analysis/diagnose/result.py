@@ -10,7 +10,7 @@ import numpy as np
 from nanocal.analysis.diagnose.criterion import (
     LINEAR_TOLERANCE, MIN_BIC_GAIN, MIN_FIT_GAIN, MIN_HELD_OUT_GAIN, SIGNIFICANCE,
 )
-from nanocal.analysis.diagnose.data import HELD_OUT_BLOCKS, Segment, TRAIN_FRACTION, runs_of
+from nanocal.analysis.diagnose.data import HELD_OUT_BLOCKS, Segment, TRAIN_FRACTION, _plant_stiffness, runs_of
 from nanocal.analysis.diagnose.evidence import Evidence, _welch_size
 from nanocal.analysis.diagnose.noise import AR_ORDER
 from nanocal.analysis.metrics import fit_percent
@@ -301,8 +301,6 @@ def _fig_hysteresis(r: DiagnoseResult) -> FigureItem | None:
     n0 = ev.lengths[0] if ev.lengths else ev.x.size
     x = ev.x[:n0]
     z = p["alpha_N_per_m"] * bouc_wen_path(np.ascontiguousarray(x), beta * p["gamma"], beta * p["delta"])
-    from nanocal.analysis.diagnose.data import _plant_stiffness
-
     dk = _plant_stiffness(r.model) - _plant_stiffness(r.model_before)
     drawn = dk * x + z  # what the diagnosed model adds on the spring's side, against the model as given
     w = min(x.size, max(200, x.size // 10))
