@@ -4,10 +4,12 @@ The Python API (CONTRACT.md, "Python API"): everything the commands do, without 
 
     import nanocal
     rec = nanocal.read_record("working.csv")             # columns=, time_unit=, window=, detrend=, resample=
-    model = nanocal.default_model()                      # nanocal.load_model(path); model.save(path)
+    model = nanocal.default_model()                      # nanocal.load_model(path); model.save(path, overwrite=True)
+    own = nanocal.new_model(force_constant_N_per_V=20.0, mass_kg=0.8)   # a linear model of another stage
     fit = nanocal.identify(rec, model=model)              # .model, .fit_percent, .uncertainty, .to_dict()
     sim = nanocal.simulate(model, voltage_V, sample_rate_Hz=1000.0, seed=0)   # a Record
     dg = nanocal.diagnose([rec2], fit.model)              # .effects, .model, .fit_percent, .to_dict()
+    cmp = nanocal.compare([rec2], fit.model)              # .fit_percent; compare(recs, [m1, m2]).models[i]
     pid = nanocal.tune_pid(model, rule="no-overshoot")    # .model, .to_dict()
     ff = nanocal.tune_feedforward(step_records, model)    # .model, .to_dict()
     cal = nanocal.calibrate()                             # the virtual rig, or calibrate(data="DIR")
@@ -19,7 +21,8 @@ The Python API (CONTRACT.md, "Python API"): everything the commands do, without 
 
 Every result has ``.to_dict()`` (the command's ``--json`` keys, but for the files the command
 writes and its report) and ``.figures()``: matplotlib Figures (never pyplot; the global backend is
-left alone). Nothing here prints or writes a file. The names are imported on first use, so that
+left alone). The functions that take records and a model take the records first (identify, diagnose,
+compare, tune_feedforward). Nothing here prints or writes a file. The names are imported on first use, so that
 ``import nanocal`` (and ``nanocal --help``) stays fast.
 """
 
@@ -32,6 +35,7 @@ _API = {
     "write_record": ("nanocal.records", "write_record"),
     "Record": ("nanocal.records", "Record"),
     "default_model": ("nanocal.model", "default_model"),
+    "new_model": ("nanocal.model", "new_model"),
     "load_model": ("nanocal.model", "load"),
     "StageModel": ("nanocal.model", "StageModel"),
     "Effect": ("nanocal.model", "Effect"),

@@ -15,8 +15,10 @@ least squares on the model's linearised free response (``"estimate"``, MATLAB's 
 start at rest (nanocal.analysis.diagnose's start state), so that both report the same fit.
 
 The figures over all records together ("together") use the concatenation of the records.
-``compare(model, records)`` returns a :class:`CompareResult`; several models (a sequence) are
-compared side by side, as MATLAB's ``compare(data, m1, m2)``.
+``compare(records, model)`` (records first, as MATLAB's ``compare(data, sys)``) returns a
+:class:`CompareResult`; several models (a sequence) are compared side by side, as MATLAB's
+``compare(data, m1, m2)``: one :class:`ModelComparison` per model in ``.models``. A call in the older
+order, ``compare(model, records)``, still works with a DeprecationWarning.
 """
 
 from __future__ import annotations
@@ -91,8 +93,10 @@ class ModelComparison:
 
 @dataclass(frozen=True)
 class CompareResult:
-    """What ``compare`` found. ``fit_percent``, ``rms_error`` and ``records`` are the first model's
-    (the one model of a plain call); ``models`` holds every model's comparison, in the order given.
+    """What ``compare`` found: ``models`` holds every model's comparison (a ModelComparison: its
+    ``fit_percent``, ``rms_error`` and ``records``), in the order given. With one model,
+    ``fit_percent``, ``rms_error`` and ``records`` are that model's; with several they are not
+    defined (AttributeError: one model's fit is not the comparison's), read ``models[i]``.
     ``to_dict()`` is the JSON of ``nanocal compare``; ``figures()`` the report's figures."""
 
     models: list[ModelComparison]
@@ -100,20 +104,26 @@ class CompareResult:
     generic: bool
     initial_state: str
 
+    def _single(self, what: str) -> ModelComparison:
+        if len(self.models) != 1:
+            raise AttributeError(f"this comparison holds {len(self.models)} models: each model's {what} is "
+                                 f".models[i].{what} ({', '.join(m.name for m in self.models)})")
+        return self.models[0]
+
     @property
     def fit_percent(self) -> float:
-        """The first model's fit over all records together [%]."""
-        return self.models[0].fit_percent
+        """The model's fit over all records together [%] (one model only; else ``models[i].fit_percent``)."""
+        return self._single("fit_percent").fit_percent
 
     @property
     def rms_error(self) -> float:
-        """The first model's RMS error over all records together (the records' position unit)."""
-        return self.models[0].rms_error
+        """The model's RMS error over all records together (the records' position unit; one model only)."""
+        return self._single("rms_error").rms_error
 
     @property
     def records(self) -> list[RecordComparison]:
-        """The first model's comparison on each record."""
-        return self.models[0].records
+        """The model's comparison on each record (one model only; else ``models[i].records``)."""
+        return self._single("records").records
 
     def to_dict(self) -> dict:
         first = self.models[0].to_dict()
@@ -199,13 +209,14 @@ def _one_model(model: StageModel, name: str, recs, intersample: str, initial_sta
     return ModelComparison(name, model, rows, fp, rms, mx)
 
 
-def compare(model, records, *, intersample: str = "zoh", generic: bool = False, initial_state: str = "zero",
+def compare(records, model, *, intersample: str = "zoh", generic: bool = False, initial_state: str = "zero",
             names: Sequence[str] | None = None) -> CompareResult:
     """Simulate ``model`` driven by each record's ``voltage_V`` and compare with its ``position_m``.
 
-    ``model``: a StageModel or a model file's path, or a sequence of them (compared side by side);
     ``records``: a Record or a record file's path, or a sequence of them (paths are read with
-    ``generic``). ``intersample``: "zoh" (held input, the rig's DAC) or "foh" (ramped);
+    ``generic``); ``model``: a StageModel or a model file's path, or a sequence of them (compared side
+    by side: one result per model in ``.models``). The older order ``compare(model, records)`` is
+    swapped back with a DeprecationWarning. ``intersample``: "zoh" (held input, the rig's DAC) or "foh" (ramped);
     ``initial_state``: "zero" (from rest) or "estimate" (MATLAB compare's estimated initial state);
     ``generic``: the records are not from the rig (any units; the scores are in their unit).
     ``names`` names the models in the result (default: a model file's path, else the model's name).
@@ -214,7 +225,9 @@ def compare(model, records, *, intersample: str = "zoh", generic: bool = False, 
     cannot be simulated at, a simulation that diverges or is far out of the record's scale).
     """
     from nanocal.analysis.identify import check_intersample
+    from nanocal.model import records_first
 
+    records, model = records_first(records, model, "compare")
     intersample = check_intersample(str(getattr(intersample, "value", intersample)))
     initial_state = str(getattr(initial_state, "value", initial_state))
     if initial_state not in INITIAL_STATES:

@@ -361,13 +361,15 @@ def tune_feedforward(step_records, model: StageModel, *, rise_s: float = 0.1, du
                      seed: int = 0) -> FeedforwardResult:
     """errorL [N/m] and errorN of eq. 5.3 per direction from settled closed-loop step records.
 
+    ``step_records`` come first, then ``model`` (the older order is swapped back with a DeprecationWarning).
     ``before`` is each record's max transient error; ``after`` is predicted by simulating the same
     steps with the tuned law as plant and in the controller (there is no rig to re-run them on).
     """
     from nanocal.errors import InputError
-    from nanocal.model import as_model
+    from nanocal.model import as_model, records_first
     from nanocal.records import as_records
 
+    step_records, model = records_first(step_records, model, "tune_feedforward", "step_records")
     records = as_records(step_records, "step_records", kind="closed")
     model = as_model(model)
     for rec in records:

@@ -23,7 +23,7 @@ __all__ = ["app", "LawChoice", "range_cmd", "Direction",
            "SignalChoice", "simulate_cmd", "KindChoice", "check_cmd", "FeedforwardChoice", "VelocityChoice",
            "StiffnessChoice", "step_cmd", "RuleChoice", "tune_pid_cmd", "tune_feedforward_cmd", "cross_coupling_cmd",
            "chirp_test_cmd", "prbs_test_cmd", "identify_cmd", "diagnose_cmd", "InitialState", "compare_cmd",
-           "calibrate_cmd", "bench_cmd", "rerun_cmd"]
+           "calibrate_cmd", "bench_cmd", "rerun_cmd", "new_model_cmd"]
 
 app = typer.Typer(
     add_completion=False,
@@ -502,6 +502,29 @@ def compare_cmd(
         argv=_argv(), reading=reading,
     )
     _emit(results, as_json, "compare")
+
+
+# ---- new-model -----------------------------------------------------------------------------
+@app.command("new-model", short_help="Write a linear start model for your own stage or drive (kf kd, m, c, k).")
+def new_model_cmd(
+    force_constant: float = typer.Option(..., "--force-constant", metavar="N_PER_V", help="Force per volt at the amplifier input kf kd [N/V] (kf [N/A] times the amplifier's gain [A/V]); the physical m, c, k that identify reports scale with it."),
+    mass: Optional[float] = typer.Option(None, "--mass", metavar="KG", help="Mass m [kg], a start value that identify estimates. Default: 1.824 kg, the thesis rig's."),
+    damping: Optional[float] = typer.Option(None, "--damping", metavar="NS_PER_M", help="Damping c [N s/m], a start value. Default: 22.353 N s/m, the thesis rig's."),
+    stiffness: Optional[float] = typer.Option(None, "--stiffness", metavar="N_PER_M", help="Stiffness k [N/m], a start value (and the k that identify --keep-stiffness keeps). Default: 129460 N/m, the thesis rig's."),
+    no_spring: bool = typer.Option(False, "--no-spring", help="A drive without a spring: k = 0 N/m (not with --stiffness)."),
+    sample_rate: Optional[float] = typer.Option(None, "--sample-rate", metavar="HZ", help="Sampling rate of the controller and records [Hz]. Default: 1000 Hz, the thesis rig's."),
+    range_m: Optional[float] = typer.Option(None, "--range", metavar="M", help="Travel ±M [m]: the model's safe range (range, step). Default: the thesis flexure's 1.3247 mm (eq. 3.14 less 30 %)."),
+    out: Path = typer.Option(..., "--out", help="Model file to write (TOML; never overwritten).", dir_okay=False),
+    as_json: bool = JsonOpt,
+) -> None:
+    """Write a linear model (spring k x, no thesis force law, errorN = 0) of your own stage or drive, so that
+    identify --model FILE reports its physical m [kg], c [N s/m], k [N/m]; the output says which defaults it took."""
+    _finite(locals())
+    from nanocal.commands import new_model as cmd
+
+    results = cmd.run(out=out, force_constant=force_constant, mass=mass, damping=damping, stiffness=stiffness,
+                      no_spring=no_spring, sample_rate=sample_rate, range_m=range_m, argv=_argv())
+    _emit(results, as_json, "new_model")
 
 
 # ---- calibrate -----------------------------------------------------------------------------

@@ -16,7 +16,7 @@ from nanocal.workflows.calibrate import PARAM_ROWS
 __all__ = ["render_warnings", "render_calibrate", "render_bench", "render_identify", "render_diagnose",
            "render_compare", "render_rerun", "render_chirp_test", "render_prbs_test", "render_range",
            "render_simulate", "render_check", "render_step", "render_tune_pid", "render_tune_feedforward",
-           "render_cross_coupling"]
+           "render_cross_coupling", "render_new_model"]
 
 def render_warnings(console, warnings: list) -> None:
     """Each warning as one line ``warning: ...`` (on stderr in the CLI)."""
@@ -304,3 +304,20 @@ def render_cross_coupling(console, r: dict) -> None:
     if r["coupling_scale"]:
         console.print(f"coupling scale against eq. 7.5: {r['coupling_scale']['scale']:.4g} ± {r['coupling_scale']['scale_sd']:.2g}")
     _paths(console, r)
+
+
+def render_new_model(console, r: dict) -> None:
+    """The model written, its values (each default said as such) and how to use it."""
+    v = r["linear"]
+    console.print(f"model file: {r['model_file']} (linear: spring {'k x' if r['spring'] == 'linear' else 'none, k = 0'}, "
+                  "no thesis force law)", markup=False)
+    rows = [("kf kd", "force_constant_N_per_V", "N/V", "--force-constant"), ("m", "mass_kg", "kg", "--mass"),
+            ("c", "damping_Ns_per_m", "N s/m", "--damping"), ("k", "stiffness_N_per_m", "N/m", "--stiffness"),
+            ("sample rate", "sample_rate_Hz", "Hz", "--sample-rate"), ("safe range ±", "range_m", "m", "--range")]
+    for label, key, unit, flag in rows:
+        why = r["defaults"].get(flag)
+        note = f"default: {why.split(': ', 1)[1]}" if why else "given"
+        if key == "stiffness_N_per_m" and r["spring"] == "none":
+            note = "--no-spring: a drive"
+        console.print(f"  {label} = {v[key]:.6g} {unit}  ({note})", markup=False)
+    console.print(f"next: {r['next']}", markup=False)

@@ -47,7 +47,7 @@ def run(*, files: list, model_files: list, generic: bool, intersample: str, init
                             intersample=intersample, initial_state=initial_state),
                no_report=no_report)
     with run_:
-        result = compare(models, records, intersample=intersample, generic=generic, initial_state=initial_state,
+        result = compare(records, models, intersample=intersample, generic=generic, initial_state=initial_state,
                          names=[str(p) for p in paths])
         results = result.to_dict()
         report_sections(run_, result)

@@ -13,7 +13,11 @@ from pathlib import Path
 from nanocal.commands._common import command, model_input, place, place_before, read_records, reading_report
 from nanocal.progress import Progress, notify
 
-__all__ = ["report_sections", "run", "with_model_file"]
+__all__ = ["THESIS_GAIN_WARNING", "report_sections", "run", "with_model_file"]
+
+#: identify without --model (nanocal.analysis.identify's warning "thesis_gain", with the options to give another)
+THESIS_GAIN_WARNING = ("no --model: m, c and k use the thesis rig's force constant kf kd = {gain:g} N/V; for your own "
+                       "stage or drive: nanocal new-model --force-constant N_PER_V --out m.toml, then --model m.toml")
 
 
 def with_model_file(results: dict, path: Path | None) -> dict:
@@ -67,7 +71,9 @@ def run(
                  inputs=files + model_inputs, options=options, outputs=[("--out", out)], no_report=no_report)
     with report:
         notify(progress, "identify: fitting the model", 0.1)
-        result = identify(recs[0], model, recs[1] if validation is not None else None, intersample=intersample,
+        # no --model: the library's default (the thesis rig), and its note that the thesis's kf kd was used
+        result = identify(recs[0], model if model_file is not None else None,
+                          recs[1] if validation is not None else None, intersample=intersample,
                           generic=generic, keep_stiffness=keep_stiffness, offset=offset, keep_law=keep_law,
                           unusual_stage=unusual_stage, accept_low_snr=accept_low_snr)
         notify(progress, "identify: writing the report", 0.7)
@@ -99,6 +105,8 @@ def report_sections(run, result) -> None:
     """An identification (nanocal.analysis.identify.IdentifyResult) in a report: notes on the
     model update and the physical values, the warnings, the tables and the figures."""
     warnings = result.warnings_by_topic
+    if "thesis_gain" in warnings:  # said with the command's options
+        run.add_warning(THESIS_GAIN_WARNING.format(gain=result.input_model.linear.gain_N_per_V))
     for topic in ("low_snr", "validation_low_snr"):  # accept_low_snr: the record fails the response test
         if topic in warnings:
             run.add_warning(warnings[topic])

@@ -44,7 +44,7 @@ def test_linear_model_against_python_control_zoh_and_foh():
         d = control.sample_system(sys, 1 / fs, method=method)
         y_ref = control.forced_response(d, U=u).outputs
         noise = rng.normal(0, 1e-4, u.size)
-        res = nanocal.compare(model, _record(u, y_ref + noise, fs), generic=True, intersample=method)
+        res = nanocal.compare(_record(u, y_ref + noise, fs), model, generic=True, intersample=method)
         sim = res.records[0].simulated
         assert np.max(np.abs(sim - y_ref)) < 1e-9 * np.max(np.abs(y_ref)), method
         assert res.fit_percent == pytest.approx(fit_percent(y_ref + noise, y_ref), abs=1e-6)
@@ -70,11 +70,11 @@ def test_duffing_model_against_solve_ivp_with_a_ramped_input():
     sol = solve_ivp(rhs, (0, t[-1]), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-13, max_step=0.25 / fs)
     y_ref = sol.y[0]
     assert np.max(np.abs(y_ref)) > 0.05  # the cubic term matters: k3 x^2 / k above 1 %
-    res = nanocal.compare(model, _record(u, y_ref, fs), generic=True, intersample="foh")
+    res = nanocal.compare(_record(u, y_ref, fs), model, generic=True, intersample="foh")
     assert np.max(np.abs(res.records[0].simulated - y_ref)) < 1e-5 * np.max(np.abs(y_ref))
     assert res.fit_percent > 99.99
     # the same model without the cubic term is visibly worse on the same record
-    lin_only = nanocal.compare(model.with_effects([]), _record(u, y_ref, fs), generic=True, intersample="foh")
+    lin_only = nanocal.compare(_record(u, y_ref, fs), model.with_effects([]), generic=True, intersample="foh")
     assert lin_only.fit_percent < res.fit_percent - 1.0
 
 
@@ -88,7 +88,7 @@ def test_together_is_the_concatenation_and_several_models_keep_their_order():
         y = nanocal.simulate(m1, u, sample_rate_Hz=fs, generic=True).position_m + rng.normal(0, 2e-4, n)
         recs.append(_record(u, y, fs))
         ys.append(y)
-    res = nanocal.compare([m1, m2], recs, generic=True, names=["one", "two"])
+    res = nanocal.compare(recs, [m1, m2], generic=True, names=["one", "two"])
     assert [m.name for m in res.models] == ["one", "two"]
     first = res.models[0]
     y_all = np.concatenate(ys)
@@ -96,6 +96,9 @@ def test_together_is_the_concatenation_and_several_models_keep_their_order():
     assert first.fit_percent == pytest.approx(fit_percent(y_all, yhat_all), abs=1e-9)
     assert first.rms_error == pytest.approx(math.sqrt(np.mean((y_all - yhat_all) ** 2)), rel=1e-12)
     assert res.models[1].fit_percent < first.fit_percent  # the wrong stiffness follows worse
+    for name in ("fit_percent", "rms_error", "records"):  # one model's scores are not the comparison's
+        with pytest.raises(AttributeError, match=rf"holds 2 models: each model's {name} is \.models\[i\]"):
+            getattr(res, name)
     d = res.to_dict()
     assert set(d) >= {"fit_percent", "rms_error", "records", "model"}
     assert d["model"] == "one" and [r["samples"] for r in d["records"]] == [1500, 2500]
@@ -110,7 +113,7 @@ def test_closed_loop_record_is_driven_by_its_measured_voltage():
 
     res = step_test(model, 1e-4, duration_s=0.8, seed=3)
     rec = nanocal.record_from_arrays(res.result.to_columns(), kind="closed")
-    cmp = nanocal.compare(model, rec)
+    cmp = nanocal.compare(rec, model)
     assert cmp.fit_percent > 99.0
     assert cmp.rms_error < 1e-7  # of the order of the amplifier noise's effect (tens of nm)
 
@@ -121,15 +124,15 @@ def test_a_record_the_model_cannot_follow_is_refused_not_scored():
     u = np.random.default_rng(6).normal(0, 0.05, 3000)
     y = nanocal.simulate(model, u, sample_rate_Hz=fs, generic=True).position_m
     with pytest.raises(nanocal.InputError, match="does not match the record"):
-        nanocal.compare(model, _record(u, y * 1e6, fs), generic=True)  # positions in µV read as V
+        nanocal.compare(_record(u, y * 1e6, fs), model, generic=True)  # positions in µV read as V
     with pytest.raises(nanocal.InputError, match="initial_state must be one of"):
-        nanocal.compare(model, _record(u, y, fs), generic=True, initial_state="guess")
+        nanocal.compare(_record(u, y, fs), model, generic=True, initial_state="guess")
     with pytest.raises(TypeError, match=r"StageModel \(nanocal.load_model\(path\), nanocal.default_model\(\)\) or the path"):
-        nanocal.compare(42, _record(u, y, fs))
+        nanocal.compare(_record(u, y, fs), 42)
     # a 42 Hz stage cannot be simulated at 1 Hz (a record whose time column was in ms)
     rig = nanocal.default_model()
     with pytest.raises(nanocal.InputError, match="cannot be simulated at the record's 1 Hz"):
-        nanocal.compare(rig, _record(u[:100] * 0.01, y[:100] * 1e-3, 1.0))
+        nanocal.compare(_record(u[:100] * 0.01, y[:100] * 1e-3, 1.0), rig)
 
 
 def test_fit_equals_identify_on_its_working_record_and_diagnose_from_an_estimated_state(tmp_path):
@@ -137,18 +140,18 @@ def test_fit_equals_identify_on_its_working_record_and_diagnose_from_an_estimate
     and, on a record cut mid-motion, the fit diagnose reports from its estimated initial state."""
     rec = nanocal.read_record(unpack("cubic_stiffness/identify.csv.gz", tmp_path))
     fit = nanocal.identify(rec)
-    assert nanocal.compare(fit.model, rec).fit_percent == pytest.approx(fit.fit_percent["working"], abs=1e-6)
+    assert nanocal.compare(rec, fit.model).fit_percent == pytest.approx(fit.fit_percent["working"], abs=1e-6)
     none = unpack("none/identify.csv.gz", tmp_path)
     cut = nanocal.read_record(none, window=(3.0123, None))
     fit_cut = nanocal.identify(cut)
     assert fit_cut.initial_state["working"]["state"] == "estimated"
-    est = nanocal.compare(fit_cut.model, cut, initial_state="estimate")
+    est = nanocal.compare(cut, fit_cut.model, initial_state="estimate")
     assert est.fit_percent == pytest.approx(fit_cut.fit_percent["working"], abs=1e-6)
     assert est.records[0].initial_state["state"] == "estimated"
-    zero = nanocal.compare(fit_cut.model, cut)
+    zero = nanocal.compare(cut, fit_cut.model)
     assert zero.fit_percent < est.fit_percent and zero.records[0].initial_state is None
     meas = nanocal.read_record(unpack("none/measured.csv.gz", tmp_path), window=(10.0005, 25.0))
     dg = nanocal.diagnose([meas], nanocal.identify(nanocal.read_record(none)).model)
     assert dg.to_dict()["records"][0]["initial_state"]["state"] == "estimated"
-    dcmp = nanocal.compare(dg.model, meas, initial_state="estimate")
+    dcmp = nanocal.compare(meas, dg.model, initial_state="estimate")
     assert dcmp.fit_percent == pytest.approx(dg.fit_percent["after"], abs=1e-6)

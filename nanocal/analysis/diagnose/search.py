@@ -543,15 +543,17 @@ def diagnose(records, model: StageModel, *, intersample: str = "zoh", generic: b
              progress: Progress | None = None, accept_low_snr: bool = False) -> "DiagnoseResult":
     """Find the effects the model misses in the records (see the module docstring).
 
-    records: nanocal.records.Record objects or record files' paths (open or closed loop: the model is
+    records (first; the older order, the model first, is swapped back with a DeprecationWarning):
+    nanocal.records.Record objects or record files' paths (open or closed loop: the model is
     driven with their voltage_V); model: a StageModel or a model file's path; generic: the records are not from the rig (any units; the cubic candidate is a
     Duffing term); progress: ``progress(text, fraction)`` as the work goes on; accept_low_snr: a record
     whose position the response test cannot tell from noise is diagnosed, with a warning, not refused.
     """
     from nanocal.analysis.response import check_record as check_responds
-    from nanocal.model import as_model
+    from nanocal.model import as_model, records_first
     from nanocal.records import as_records
 
+    records, model = records_first(records, model, "diagnose")
     started, simulated = time.perf_counter(), SIMULATED.samples
     check_options(intersample=intersample, max_effects=max_effects)
     records = as_records(records, generic=generic)

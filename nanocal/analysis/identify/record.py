@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from nanocal.plotting import FigureItem
     from nanocal.records import Record
 
-__all__ = ["IdentifyResult", "RESIDUAL_WARN_P", "UNIT_SLIP_FACTOR", "initial_state_entry",
+__all__ = ["IdentifyResult", "RESIDUAL_WARN_P", "UNIT_SLIP_FACTOR", "initial_state_entry", "thesis_gain_note",
            "INTEGRATOR_MIN_FIT_PERCENT", "identify"]
 
 
@@ -168,6 +168,13 @@ def _check_unit_slip(phys: "PhysicalFit", model, source: str) -> None:
         f"{source}: the identified stage is {ratio:.3g} times the model's ({values}): a unit slip until shown "
         f"otherwise: {likely}; convert the column, or if the stage really is that different, say so with "
         "unusual_stage", parameter=("time_unit", "unusual_stage"))
+
+
+def thesis_gain_note(model) -> str:
+    """The note of an identification without a model: the physical values use the thesis rig's kf kd."""
+    return (f"no model given: m, c and k use the thesis rig's force constant kf kd = {model.linear.gain_N_per_V:g} "
+            "N/V; for another stage or drive make a model with its own, "
+            "nanocal.new_model(force_constant_N_per_V=...), and pass it as model")
 
 
 def _refuse_unfitted(failed: Exception, offset: bool, u, y) -> None:
@@ -407,7 +414,10 @@ def identify(
     """Identify the linear model from an open-loop working record (a nanocal.records.Record, or a record
     file's path) and check it on a ``validation`` record (fit % only).
 
-    ``model`` (default: nanocal.model.default_model()) gives kf kd for the physical values and,
+    ``record`` comes first, then ``model`` (a call in the older order, the model first, is swapped back with a
+    DeprecationWarning). ``model`` (default: nanocal.model.default_model(), the thesis rig, and then the result
+    warns, topic "thesis_gain", that its kf kd = 35.14 N/V was used: nanocal.new_model makes a model for
+    another stage) gives kf kd for the physical values and,
     with ``keep_stiffness``, the stiffness k that is kept (m and c estimated, section 6.3).
     ``offset`` also estimates a constant output offset. The result's ``model`` is the input model
     with the identified m, c (and k): its plant spring is linear (k x), since a second-order fit
@@ -425,16 +435,20 @@ def identify(
     Raises InputError (naming the record) for a record that cannot identify the model and
     Failure for a fit that does not converge or gives no physical model.
     """
-    from nanocal.model import as_model
+    from nanocal.model import as_model, records_first
     from nanocal.records import as_record
 
+    record, model = records_first(record, model, "identify", "record")
     intersample = check_intersample(str(getattr(intersample, "value", intersample)))
+    thesis_gain = model is None  # the thesis rig's kf kd, which the physical values then use
     model = as_model(model, default=True)
     record = as_record(record, kind="open", generic=generic)
     if validation is not None:
         validation = as_record(validation, "validation", kind="open", generic=generic)
     u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
     warnings = _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
+    if thesis_gain and not generic:
+        warnings["thesis_gain"] = thesis_gain_note(model)
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
 
     def fit_once(initial_state=False):
