@@ -35,7 +35,7 @@ _API = {
     "write_record": ("nanocal.records", "write_record"),
     "Record": ("nanocal.records", "Record"),
     "default_model": ("nanocal.model", "default_model"),
-    "new_model": ("nanocal.model", "new_model"),
+    "new_model": ("nanocal.analysis.start_model", "new_model"),
     "load_model": ("nanocal.model", "load"),
     "StageModel": ("nanocal.model", "StageModel"),
     "Effect": ("nanocal.model", "Effect"),

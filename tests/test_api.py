@@ -286,7 +286,7 @@ def test_dir_of_nanocal_lists_the_api_only():
     public = eval(out[1])
     assert out[0] == "True"  # names imported on first use, and submodules, do not show up
     assert public == sorted(nanocal.__all__[1:]) and "annotations" not in public
-    assert set(public) == {"read_record", "record_from_arrays", "write_record", "Record", "default_model",
+    assert set(public) == {"read_record", "record_from_arrays", "write_record", "Record", "default_model", "new_model",
                            "load_model", "StageModel", "Effect", "identify", "simulate", "diagnose", "compare",
                            "tune_pid", "tune_feedforward", "calibrate", "fit_percent", "chirp_test", "prbs_test",
                            "step", "motion_range", "cross_coupling", "InputError", "Failure", "NanocalError"}
@@ -384,3 +384,79 @@ def test_diagnosed_effects_are_effects_of_one_type():
     assert isinstance(found, nanocal.Effect) and found == dg.model.effects[-1]
     assert found.params["delay_s"] == pytest.approx(2.5e-3, rel=0.02)
     assert found.to_dict() == dg.to_dict()["effects"][0] and found.meaning and found.uncertainty["delay_s"] > 0
+
+
+def _deprecated(call):
+    """(the result of ``call()``, the DeprecationWarnings it raised)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = call()
+    return result, [w for w in caught if issubclass(w.category, DeprecationWarning)]
+
+
+def test_one_argument_order_records_then_model_and_the_old_orders_warn_with_the_new_call(tmp_path):
+    """CONTRACT rev. 4: identify, diagnose, compare and tune_feedforward take the records first; a call with
+    the model first still gives the same result, with a DeprecationWarning that shows the new call and points
+    at the caller's line."""
+    import warnings
+
+    import numpy as np
+
+    import nanocal
+
+    truth = nanocal.default_model().replace(spring="linear").with_effects(
+        [nanocal.Effect("time_delay", {"delay_s": 2.5e-3})])
+    u = 0.05 * np.sign(np.sin(np.arange(4000) * 0.05)) + 0.02 * np.random.default_rng(3).standard_normal(4000)
+    rec = nanocal.simulate(truth, u, seed=1)
+    start = truth.with_effects([])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the new order warns of nothing
+        new = {"identify": nanocal.identify(rec, start).to_dict()["physical"],
+               "compare": nanocal.compare(rec, start).fit_percent,
+               "diagnose": nanocal.diagnose([rec], start).to_dict()["effects"]}
+    old_calls = {"identify": lambda: nanocal.identify(start, rec).to_dict()["physical"],
+                 "compare": lambda: nanocal.compare(start, rec).fit_percent,
+                 "diagnose": lambda: nanocal.diagnose(start, [rec]).to_dict()["effects"]}
+    for name, call in old_calls.items():
+        result, caught = _deprecated(call)
+        assert result == new[name], name
+        assert len(caught) == 1 and caught[0].filename == __file__, (name, caught)
+        records = "record" if name == "identify" else "records"
+        assert f"give {records} first, then the model: nanocal.{name}({records}, model, ...)" in \
+            str(caught[0].message), caught[0].message
+    # tune_feedforward: the settled steps of the simulated rig, in both orders
+    model = nanocal.default_model()
+    steps = [nanocal.step(model, target_m=t, duration_s=1.2, seed=4).record for t in (2e-4, -2e-4)]
+    ff_new = nanocal.tune_feedforward(steps, model).to_dict()
+    ff_old, caught = _deprecated(lambda: nanocal.tune_feedforward(model, steps).to_dict())
+    assert len(caught) == 1 and "nanocal.tune_feedforward(step_records, model, ...)" in str(caught[0].message)
+    assert ff_old["positive"] == ff_new["positive"] and ff_old["negative"] == ff_new["negative"]
+    # a model file's path (.toml) where the records belong is the old order too
+    start.save(tmp_path / "start.toml")
+    by_path, caught = _deprecated(lambda: nanocal.compare(str(tmp_path / "start.toml"), rec).fit_percent)
+    assert by_path == new["compare"] and len(caught) == 1
+
+
+def test_compare_with_two_models_gives_one_result_per_model():
+    import numpy as np
+
+    import nanocal
+    from nanocal.analysis.metrics import fit_percent
+
+    m1 = nanocal.default_model().replace(spring="linear")
+    m2 = m1.with_linear(mass_kg=1.3 * m1.linear.mass_kg)
+    u = 0.05 * np.sign(np.sin(np.arange(3000) * 0.07))
+    rec = nanocal.simulate(m1, u, seed=5)
+    res = nanocal.compare(rec, [m1, m2], names=["right", "heavy"])
+    assert [m.name for m in res.models] == ["right", "heavy"]
+    fits = [m.fit_percent for m in res.models]
+    # each the fit of that model alone, from its own simulation (MATLAB's NRMSE fit, computed here)
+    for m, model in zip(res.models, (m1, m2)):
+        alone = nanocal.compare(rec, model)
+        assert m.fit_percent == alone.fit_percent
+        assert m.fit_percent == pytest.approx(fit_percent(rec.position_m, alone.records[0].simulated), abs=1e-12)
+    assert fits[0] > 99.0 and fits[1] < fits[0] - 1.0
+    with pytest.raises(AttributeError, match=r"holds 2 models: each model's fit_percent is \.models\[i\]"):
+        res.fit_percent  # noqa: B018

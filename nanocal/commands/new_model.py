@@ -1,4 +1,4 @@
-"""`nanocal new-model`: a linear start model for another stage or drive (nanocal.model.new_model), written to
+"""`nanocal new-model`: a linear start model for another stage or drive (nanocal.analysis.start_model.new_model), written to
 ``--out`` (never overwritten); no report folder (nothing is computed)."""
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ FLAGS = {"force_constant_N_per_V": "--force-constant", "mass_kg": "--mass", "dam
 @command(FLAGS)
 def run(*, out: Path, force_constant: float, mass: float | None, damping: float | None, stiffness: float | None,
         no_spring: bool, sample_rate: float | None, range_m: float | None, argv: list[str]) -> dict:
-    """Write the model of nanocal.model.new_model to ``out``; the ``--json`` dict: the file, the values and,
+    """Write the model of nanocal.analysis.start_model.new_model to ``out``; the ``--json`` dict: the file, the values and,
     for each value not given, the default it took and what that is."""
     from datetime import datetime, timezone
 
     from nanocal import __version__
     from nanocal.flexure import mechanical_range
-    from nanocal.model import NEW_MODEL_DEFAULTS, new_model
+    from nanocal.analysis.start_model import NEW_MODEL_DEFAULTS, new_model
 
     if no_spring and stiffness is not None:
         raise InputError("--stiffness and --no-spring exclude each other: give --stiffness N_PER_M for a stage "

@@ -414,10 +414,8 @@ def identify(
     """Identify the linear model from an open-loop working record (a nanocal.records.Record, or a record
     file's path) and check it on a ``validation`` record (fit % only).
 
-    ``record`` comes first, then ``model`` (a call in the older order, the model first, is swapped back with a
-    DeprecationWarning). ``model`` (default: nanocal.model.default_model(), the thesis rig, and then the result
-    warns, topic "thesis_gain", that its kf kd = 35.14 N/V was used: nanocal.new_model makes a model for
-    another stage) gives kf kd for the physical values and,
+    ``model`` (after the record: the older order is swapped back with a DeprecationWarning; default: the thesis
+    rig, and the result warns, topic "thesis_gain", that its kf kd was used) gives kf kd for the physical values and,
     with ``keep_stiffness``, the stiffness k that is kept (m and c estimated, section 6.3).
     ``offset`` also estimates a constant output offset. The result's ``model`` is the input model
     with the identified m, c (and k): its plant spring is linear (k x), since a second-order fit
@@ -446,9 +444,8 @@ def identify(
     if validation is not None:
         validation = as_record(validation, "validation", kind="open", generic=generic)
     u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
-    warnings = _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
-    if thesis_gain and not generic:
-        warnings["thesis_gain"] = thesis_gain_note(model)
+    warnings = {"thesis_gain": thesis_gain_note(model)} if thesis_gain and not generic else {}
+    warnings |= _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
 
     def fit_once(initial_state=False):
