@@ -337,7 +337,7 @@ def test_help_summaries_are_whole_and_metavars_plain(tmp_path):
         assert not text.endswith("...") and not text.endswith("(eq."), text
     assert "eq. 3.14" in body and "eq. 5.3" in body  # the citations stay readable
     for cmd in ("range", "simulate", "check", "step", "tune-pid", "tune-feedforward", "cross-coupling", "chirp-test",
-                "prbs-test", "identify", "diagnose", "calibrate", "bench", "rerun"):
+                "prbs-test", "identify", "diagnose", "compare", "calibrate", "bench", "rerun", "new-model"):
         h = nanocal([cmd, "--help"], tmp_path, rc=0).stdout
         assert not re.search(r"<(list\[|\w+ range>|int>|float>|str>|path>|file>)", h), (cmd, h)
     assert "FILE..." in nanocal(["diagnose", "--help"], tmp_path).stdout
