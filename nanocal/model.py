@@ -29,7 +29,7 @@ from nanocal.errors import InputError
 __all__ = ["FORMAT_VERSION", "SPRINGS", "Linear", "Flexure", "LawSide", "ForceLaw", "THEORETICAL_LAW", "Rig",
            "Controller", "CONTROLLER_CHOICES", "Effect", "ProvenanceStep", "StageModel", "MAGNITUDE_RANGE",
            "MAX_RAD_PER_SAMPLE", "from_dict", "without_provenance_times", "validate", "loads", "load",
-           "default_model", "load_or_default"]
+           "default_model", "load_or_default", "records_first"]
 
 FORMAT_VERSION = 1
 SPRINGS = ("law", "linear")
@@ -264,7 +264,7 @@ class ProvenanceStep:
 
 #: the past participle of each command that writes a model, for the model's name
 _MADE_BY = {"identify": "identified", "tune-feedforward": "tuned", "diagnose": "diagnosed",
-            "tune-pid": "PID-tuned", "calibrate": "calibrated"}
+            "tune-pid": "PID-tuned", "calibrate": "calibrated", "new-model": "made"}
 
 
 @dataclass(frozen=True)
@@ -622,10 +622,13 @@ def validate(model: StageModel, where: str) -> None:
         raise ValueError(f"{where}: flexure.safety_factor must be below 1, got {model.flexure.safety_factor!r}")
     k0 = model.flexure.k_cbpm_N_per_m + model.flexure.k_xyz_N_per_m
     for name, side in (("positive", model.force_law.positive), ("negative", model.force_law.negative)):
-        if k0 + side.errorL_N_per_m <= 0:
+        # a linear law (errorN = 0) may have no stiffness at all: a drive's model (new_model with k = 0)
+        no_spring = side.errorN == 0 and k0 + side.errorL_N_per_m >= -1e-12 * k0
+        if k0 + side.errorL_N_per_m <= 0 and not no_spring:
             raise ValueError(
                 f"{where}: force_law.{name}.errorL_N_per_m = {side.errorL_N_per_m:g} leaves the law no positive "
-                f"stiffness (48 E I / L^3 + k_XYZ = {k0:.6g} N/m, eq. 5.3)"
+                f"stiffness (48 E I / L^3 + k_XYZ = {k0:.6g} N/m, eq. 5.3; only a linear law, errorN = 0, may "
+                "have none)"
             )
         if side.errorN < 0:
             raise ValueError(f"{where}: force_law.{name}.errorN must be >= 0 (a hardening flexure), got {side.errorN!r}")
@@ -712,3 +715,32 @@ def default_model() -> StageModel:
 
 def load_or_default(path: str | Path | None) -> StageModel:
     return default_model() if path is None else load(path)
+
+
+# ---- one argument order: records first, then the model ----------------------------------------
+
+
+def _is_model_like(value: Any) -> bool:
+    """A StageModel, a model file's path (.toml), or a non-empty sequence of them: what a model argument holds."""
+    if isinstance(value, StageModel):
+        return True
+    if isinstance(value, (str, Path)):
+        return str(value).lower().endswith(".toml")
+    if isinstance(value, (list, tuple)) and value:
+        return all(isinstance(v, StageModel) or (isinstance(v, (str, Path)) and str(v).lower().endswith(".toml"))
+                   for v in value)
+    return False
+
+
+def records_first(records: Any, model: Any, function: str, records_name: str = "records") -> tuple[Any, Any]:
+    """(records, model) of a call in the one argument order (records first, then the model, as MATLAB's
+    compare(data, sys)). A call in the older order (a model where the records are expected, records where
+    the model is) is swapped back with a DeprecationWarning that shows the new call."""
+    import warnings
+
+    if _is_model_like(records) and model is not None and not _is_model_like(model):
+        warnings.warn(f"nanocal.{function}(model, {records_name}) is deprecated (it stops working in the next minor "
+                      f"version): give {records_name} first, then the model: nanocal.{function}({records_name}, "
+                      "model, ...)", DeprecationWarning, stacklevel=3)
+        return model, records
+    return records, model
