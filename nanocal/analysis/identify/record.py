@@ -376,6 +376,32 @@ def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
                fixed=("a0",), covariance_coloured=cov_col)
 
 
+#: a spring whose force k x explains less than this share of the equation error that the input, the velocity
+#: and the static forces (a constant, a Coulomb friction) leave is not in the data: an integrating plant whose
+#: fit with a spring bends the drift of the forces the linear model lacks (measured: drives 0.00004-0.03,
+#: stages with a spring 0.93-0.9994)
+SPRING_MIN_SHARE = 0.2
+
+
+def spring_share(u, y, fs_Hz: float) -> float:
+    """The share of the equation error (second difference of the position) that k x explains beyond the
+    input held over the sample, the velocity, a constant force and a Coulomb friction -sign(v): 1 - RSS
+    with x / RSS without. Near 0 for a drive on a rail (closed loop or not), near 1 for a stage with a spring."""
+    T = 1.0 / fs_Hz
+    acc = (y[2:] - 2.0 * y[1:-1] + y[:-2]) / T**2
+    vel = (y[2:] - y[:-2]) / (2.0 * T)
+    base = np.column_stack([0.5 * (u[1:-1] + u[:-2]), -vel, np.ones(vel.size), -np.sign(vel)])
+
+    def rss(X):
+        r = acc - X @ np.linalg.lstsq(X, acc, rcond=None)[0]
+        return float(r @ r)
+
+    without = rss(base)
+    if not without > 0.0 or not np.isfinite(without):
+        return 1.0
+    return 1.0 - rss(np.column_stack([base, -y[1:-1]])) / without
+
+
 def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=False):
     """(the integrating fit (k = 0), a note) for a record the fit with a spring failed on (a free fit that
     succeeds has a determined a0 > 0, and nests the integrator), or (None, None) when it fails too."""
@@ -447,11 +473,18 @@ def identify(
         phys, failed = fit_once(), None
     except (Failure, InputError) as exc:
         phys, failed = None, exc
-    if phys is None and generic and not keep_stiffness and not offset:
+    share = spring_share(u, y, fs) if generic and not keep_stiffness and not offset else None
+    if share is not None and (phys is None or share < SPRING_MIN_SHARE):
         # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
-        phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source,
-                                                accept_low_snr)
-        if spring_note:
+        integ, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source,
+                                                 accept_low_snr)
+        if integ is not None:
+            if phys is not None:  # the fit with a spring succeeded, but its k is not in the data
+                spring_note = spring_note.replace("(the fit with a spring failed)", (
+                    f"(a spring k x explains {100 * share:.2g} % of the motion's equation error that the input, "
+                    f"the velocity and the static forces leave, under {100 * SPRING_MIN_SHARE:g} %; the fit with a "
+                    f"spring gave k = {phys.stiffness_N_per_m:.4g} N/m, bending the drift of the missing forces)"))
+            phys, failed = integ, None
             warnings["spring"] = spring_note
     if phys is None:
         _refuse_unfitted(failed, offset, u, y)
