@@ -161,11 +161,7 @@ def _simulate(model: StageModel, rec, name: str, intersample: str, initial_state
         if initial_state == "zero":
             yhat, entry = simulate(m, seg, None, intersample), None
         else:
-            start = _StartState(m, seg, intersample, estimate=True)
-            yhat, state = start.simulate(m, seg, intersample, None)
-            from nanocal.sim.plant import compile_plant
-
-            entry = start.entry(state, current=compile_plant(m).current_is_state)
+            yhat, entry = _estimated(m, seg, intersample)
     peak = float(np.max(np.abs(y))) if y.size else 0.0
     ok = np.all(np.isfinite(yhat))
     top = float(np.max(np.abs(yhat))) if ok and yhat.size else math.inf
@@ -176,6 +172,36 @@ def _simulate(model: StageModel, rec, name: str, intersample: str, initial_state
             f"{rec.source}: the model {name} driven with this record's voltage_V {what}: the model does not match "
             "the record (another system, other units or another sample time: check generic, time_unit and "
             "the model file)", parameter=("generic", "time_unit"))
+    return yhat, entry
+
+
+def _estimated(m: StageModel, seg, intersample: str):
+    """(simulated position, initial-state entry) from the estimated initial state, or from rest when the
+    estimate fits the record no better than rest does: the least-squares state is linearised about rest,
+    and on an integrating plant with friction (a drive at rest at its start) the data may not determine
+    it, so a start of its own could make the fit worse than rest on the very record it was fitted to."""
+    from nanocal.analysis.diagnose.data import _StartState, simulate
+    from nanocal.sim.plant import compile_plant
+
+    start = _StartState(m, seg, intersample, estimate=True)
+    yhat, state = start.simulate(m, seg, intersample, None)
+    entry = start.entry(state, current=compile_plant(m).current_is_state)
+    y_rest = simulate(m, seg, None, intersample)
+    sse = float(np.sum((seg.y - yhat) ** 2)) if np.all(np.isfinite(yhat)) else math.inf
+    sse_rest = float(np.sum((seg.y - y_rest) ** 2))
+    x = (entry["position_m"], entry["velocity_mps"])
+    why = None
+    if not start.test.estimated:
+        why = (f"the record's start is not told from rest (p = {entry.get('p_value', float('nan')):.3g}, at level "
+               f"{entry.get('level', float('nan')):g})")
+    elif sse_rest <= sse:
+        why = (f"the estimate fits the record no better than rest (fit {fit_percent(seg.y, yhat):.4g} % against "
+               f"{fit_percent(seg.y, y_rest):.4g} % from rest)")
+    if why is not None:
+        entry = {**entry, "state": "rest", "position_m": 0.0, "velocity_mps": 0.0,
+                 "rest_kept": f"started from rest, not from the estimated ({x[0]:.4g} m, {x[1]:.4g} m/s): {why}"}
+        entry.pop("coil_current_A", None)
+        return y_rest, entry
     return yhat, entry
 
 
