@@ -117,7 +117,9 @@ def _initial_states(console, states: dict) -> None:
 
 def render_diagnose(console, r: dict) -> None:
     if not r["effects"]:
-        console.print("effects: [] (no candidate explains the gap better than noise)")
+        console.print("effects: none named, and structure remains that nanocal cannot name (see remaining)"
+                      if (r.get("remaining") or {}).get("structured") else
+                      "effects: [] (no candidate explains the gap better than noise)")
     for e in r["effects"]:
         ps = ", ".join(f"{k} = {v}" if isinstance(v, str) else f"{k} = {v:.6g} ± {e['uncertainty'].get(k, float('nan')):.2g}"
                        for k, v in e["params"].items())

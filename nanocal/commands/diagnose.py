@@ -54,7 +54,29 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
         results["reading"] = reading_report(run_, records)
         run_.results = results
         run_.finish()
+    _refuse_unnamed_structure(results, run_.report)
     return dict(results, report=run_.report, warnings=list(run_.warnings))
+
+
+#: no effect named while this many points of held-out fit remain in structure the diagnosis knows is a
+#: failed diagnosis (exit 1), not "effects: []"
+UNNAMED_FAILURE_POINTS = 10.0
+
+
+def _refuse_unnamed_structure(results: dict, report) -> None:
+    """Exit 1 when no effect is named but the remaining structure is worth tens of points: the diagnosis
+    failed (e.g. a start model too far from the data to name what is missing), it did not find the model right."""
+    from nanocal.errors import Failure
+
+    rem = results.get("remaining") or {}
+    gain = float(rem.get("fit_gain_points", 0.0))
+    if results.get("effects") or not rem.get("structured") or not gain >= UNNAMED_FAILURE_POINTS:
+        return
+    where = f"; the report is in {report}" if report else ""
+    raise Failure(f"the diagnosis named no effect, yet structure worth {gain:.3g} points of fit remains in the "
+                  f"held-out residual (fit {results['fit_percent']['after']:.3g} %): the diagnosis failed, it did not "
+                  "find the model right; check that the start model fits the records (nanocal identify, and for a "
+                  f"drive without a spring a model with k = 0){where}")
 
 
 def save_model(run, model, out: Path | None) -> Path | None:

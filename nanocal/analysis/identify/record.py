@@ -463,7 +463,14 @@ def identify(
     warnings = _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
 
+    if kept_k == 0.0 and offset:
+        raise InputError("cannot be estimated with the stiffness kept at k = 0 (a drive without a spring): a "
+                         "constant output offset is then the initial position, which never decays; leave it out",
+                         parameter="offset")
+
     def fit_once(initial_state=False):
+        if kept_k == 0.0:  # a drive model kept without a spring: the integrating plant b0 / (s^2 + a1 s)
+            return _integrating_fit(u, y, fs, model.linear.gain_N_per_V, intersample, record.source, accept_low_snr)
         return fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
                             offset=offset, source=record.source, initial_state=initial_state,
                             accept_low_snr=accept_low_snr)
