@@ -417,6 +417,26 @@ def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=F
                    f"m and c are {how}")
 
 
+def _spring_choice(phys, failed, record, gain: float, intersample: str, accept_low_snr: bool, warnings: dict):
+    """(physical fit, failure) of a generic record that may have no spring (a drive on a rail): the integrating
+    fit b0 / (s^2 + a1 s) when the fit with a spring failed or the data show no spring (spring_share), with a
+    note under warnings["spring"]; else the fit with a spring as it was."""
+    u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
+    share = spring_share(u, y, fs)
+    if phys is not None and share >= SPRING_MIN_SHARE:
+        return phys, failed
+    integ, spring_note = _integrating_choice(u, y, fs, gain, intersample, record.source, accept_low_snr)
+    if integ is None:
+        return phys, failed
+    if phys is not None:  # the fit with a spring succeeded, but its k is not in the data
+        spring_note = spring_note.replace("(the fit with a spring failed)", (
+            f"(a spring k x explains {100 * share:.2g} % of the motion's equation error that the input, "
+            f"the velocity and the static forces leave, under {100 * SPRING_MIN_SHARE:g} %; the fit with a "
+            f"spring gave k = {phys.stiffness_N_per_m:.4g} N/m, bending the drift of the missing forces)"))
+    warnings["spring"] = spring_note
+    return integ, None
+
+
 def identify(
     record,
     model=None,
@@ -480,19 +500,9 @@ def identify(
         phys, failed = fit_once(), None
     except (Failure, InputError) as exc:
         phys, failed = None, exc
-    share = spring_share(u, y, fs) if generic and not keep_stiffness and not offset else None
-    if share is not None and (phys is None or share < SPRING_MIN_SHARE):
-        # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
-        integ, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source,
-                                                 accept_low_snr)
-        if integ is not None:
-            if phys is not None:  # the fit with a spring succeeded, but its k is not in the data
-                spring_note = spring_note.replace("(the fit with a spring failed)", (
-                    f"(a spring k x explains {100 * share:.2g} % of the motion's equation error that the input, "
-                    f"the velocity and the static forces leave, under {100 * SPRING_MIN_SHARE:g} %; the fit with a "
-                    f"spring gave k = {phys.stiffness_N_per_m:.4g} N/m, bending the drift of the missing forces)"))
-            phys, failed = integ, None
-            warnings["spring"] = spring_note
+    if generic and not keep_stiffness and not offset:
+        phys, failed = _spring_choice(phys, failed, record, model.linear.gain_N_per_V, intersample, accept_low_snr,
+                                      warnings)
     if phys is None:
         _refuse_unfitted(failed, offset, u, y)
     if not generic and not unusual_stage:
