@@ -383,6 +383,32 @@ def _equation_error_integrating(u, y, fs_Hz: float, intersample: str) -> Fit:
                fixed=("a0",), covariance_coloured=cov_col)
 
 
+#: a spring whose force k x explains less than this share of the equation error that the input, the velocity
+#: and the static forces (a constant, a Coulomb friction) leave is not in the data: an integrating plant whose
+#: fit with a spring bends the drift of the forces the linear model lacks (measured: drives 0.00004-0.03,
+#: stages with a spring 0.93-0.9994)
+SPRING_MIN_SHARE = 0.2
+
+
+def spring_share(u, y, fs_Hz: float) -> float:
+    """The share of the equation error (second difference of the position) that k x explains beyond the
+    input held over the sample, the velocity, a constant force and a Coulomb friction -sign(v): 1 - RSS
+    with x / RSS without. Near 0 for a drive on a rail (closed loop or not), near 1 for a stage with a spring."""
+    T = 1.0 / fs_Hz
+    acc = (y[2:] - 2.0 * y[1:-1] + y[:-2]) / T**2
+    vel = (y[2:] - y[:-2]) / (2.0 * T)
+    base = np.column_stack([0.5 * (u[1:-1] + u[:-2]), -vel, np.ones(vel.size), -np.sign(vel)])
+
+    def rss(X):
+        r = acc - X @ np.linalg.lstsq(X, acc, rcond=None)[0]
+        return float(r @ r)
+
+    without = rss(base)
+    if not without > 0.0 or not np.isfinite(without):
+        return 1.0
+    return 1.0 - rss(np.column_stack([base, -y[1:-1]])) / without
+
+
 def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=False):
     """(the integrating fit (k = 0), a note) for a record the fit with a spring failed on (a free fit that
     succeeds has a determined a0 > 0, and nests the integrator), or (None, None) when it fails too."""
@@ -396,6 +422,26 @@ def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=F
     return integ, (f"{source}: no spring (k = 0): the data are those of an integrating plant, b0 / (s^2 + a1 s) "
                    "(the fit with a spring failed); "
                    f"m and c are {how}")
+
+
+def _spring_choice(phys, failed, record, gain: float, intersample: str, accept_low_snr: bool, warnings: dict):
+    """(physical fit, failure) of a generic record that may have no spring (a drive on a rail): the integrating
+    fit b0 / (s^2 + a1 s) when the fit with a spring failed or the data show no spring (spring_share), with a
+    note under warnings["spring"]; else the fit with a spring as it was."""
+    u, y, fs = record.voltage_V, record.position_m, record.sample_rate_Hz
+    share = spring_share(u, y, fs)
+    if phys is not None and share >= SPRING_MIN_SHARE:
+        return phys, failed
+    integ, spring_note = _integrating_choice(u, y, fs, gain, intersample, record.source, accept_low_snr)
+    if integ is None:
+        return phys, failed
+    if phys is not None:  # the fit with a spring succeeded, but its k is not in the data
+        spring_note = spring_note.replace("(the fit with a spring failed)", (
+            f"(a spring k x explains {100 * share:.2g} % of the motion's equation error that the input, "
+            f"the velocity and the static forces leave, under {100 * SPRING_MIN_SHARE:g} %; the fit with a "
+            f"spring gave k = {phys.stiffness_N_per_m:.4g} N/m, bending the drift of the missing forces)"))
+    warnings["spring"] = spring_note
+    return integ, None
 
 
 def identify(
@@ -448,7 +494,14 @@ def identify(
     warnings |= _record_warnings(record, offset, check_excitation(u, y, fs, record.source, accept_low_snr))
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
 
+    if kept_k == 0.0 and offset:
+        raise InputError("cannot be estimated with the stiffness kept at k = 0 (a drive without a spring): a "
+                         "constant output offset is then the initial position, which never decays; leave it out",
+                         parameter="offset")
+
     def fit_once(initial_state=False):
+        if kept_k == 0.0:  # a drive model kept without a spring: the integrating plant b0 / (s^2 + a1 s)
+            return _integrating_fit(u, y, fs, model.linear.gain_N_per_V, intersample, record.source, accept_low_snr)
         return fit_physical(u, y, fs, model.linear.gain_N_per_V, stiffness_N_per_m=kept_k, intersample=intersample,
                             offset=offset, source=record.source, initial_state=initial_state,
                             accept_low_snr=accept_low_snr)
@@ -458,12 +511,9 @@ def identify(
         phys, failed = fit_once(), None
     except (Failure, InputError) as exc:
         phys, failed = None, exc
-    if phys is None and generic and not keep_stiffness and not offset:
-        # a system that may have no spring (a drive on a rail): b0 / (s^2 + a1 s) when the data say k = 0
-        phys, spring_note = _integrating_choice(u, y, fs, model.linear.gain_N_per_V, intersample, record.source,
-                                                accept_low_snr)
-        if spring_note:
-            warnings["spring"] = spring_note
+    if generic and not keep_stiffness and not offset:
+        phys, failed = _spring_choice(phys, failed, record, model.linear.gain_N_per_V, intersample, accept_low_snr,
+                                      warnings)
     if phys is None:
         _refuse_unfitted(failed, offset, u, y)
     if not generic and not unusual_stage:
