@@ -123,12 +123,18 @@ def _tables(run, r: dict, cal) -> None:
     run.add_links("Each stage's own report", [(f"{s['name']}", s["report"]) for s in r["stages"] if s["report"]])
     joint = next((s for s in r["stages"] if s["name"] == "joint-fit"), None)
     if joint is not None:
+        moves = joint["checks"]["moves"]
+        kept = "kept" if joint["kept"] else f"NOT KEPT (the calibrated model is the diagnosed one): {joint['rejected_because']}"
         run.add_table("Joint fit: m, c, the law and the effects' parameters together on every record",
-                      ["parameter", "value", "standard deviation"],
-                      [[k, v, joint["uncertainty"][k]] for k, v in joint["params"].items()],
-                      note=f"output error on all {joint['n_samples']} samples of the open-loop and closed-loop records, "
-                           f"each simulated with its measured voltage; fit {joint['fit_percent_before']:.3f} % -> "
-                           f"{joint['fit_percent']:.3f} % (SI units, as in the model file)")
+                      ["parameter", "start", "value", "standard deviation", "move [sd of its stage]",
+                       "move [sd of the joint fit]"],
+                      [[k, joint["start_params"][k], v, joint["uncertainty"][k], moves[k]["sigmas_stage"],
+                        moves[k]["sigmas_joint"]] for k, v in joint["params"].items()],
+                      note=f"output error on the {joint['n_samples']} training samples of the open-loop and closed-loop "
+                           "records (each simulated with its measured voltage; the 3rd, 6th and 9th tenth of each "
+                           f"held out); fit {joint['fit_percent_before']:.3f} % -> {joint['fit_percent']:.3f} %, held out "
+                           f"{joint['checks']['held_out_fit']['before']:.3f} % -> {joint['checks']['held_out_fit']['after']:.3f} %"
+                           f" (SI units, as in the model file); {kept}")
     mt = r["max_transient_error_percent"]
     run.add_table("Table 5.1 analogue: max transient error [% of target]",
                   ["target [mm]", "before (theoretical law)", "after (calibrated model)"],

@@ -189,8 +189,9 @@ class Calibration:
     records they used (all in memory).
 
     ``model`` is the calibrated StageModel; ``models`` the model after each stage ("theory",
-    "identified", "PID tuned", "feedforward tuned", "diagnosed", "jointly fitted"); ``joint`` the joint
-    fit (None when it was refused: ``warnings`` says why, and the model is the diagnosed one); ``truth`` the virtual rig's model
+    "identified", "PID tuned", "feedforward tuned", "diagnosed", "jointly fitted" when the joint fit was kept); ``joint``
+    the joint fit (None when it failed; ``joint.kept`` False when it failed its checks: ``joint.reasons``
+    and ``warnings`` say why, and the model is then the diagnosed one); ``truth`` the virtual rig's model
     (None on measured records); ``before``/``after`` the max transient error [% of target] of the
     steps by target [mm]. ``to_dict()`` holds the keys of the JSON of ``nanocal calibrate`` but for
     those the command adds (model_file, each stage's report, report, wall_time_s).
@@ -236,11 +237,13 @@ class Calibration:
         out.append({"name": "diagnose", "fit_percent": dg["fit_percent"]["after"],
                     "fit_percent_before": dg["fit_percent"]["before"],
                     "effects": [{"effect": e["effect"], "params": e["params"]} for e in dg["effects"]]})
-        if self.joint is not None:
+        if self.joint is not None:  # kept or not (then rejected_because says why, checks by how much)
             jd = self.joint.to_dict()
             out.append({"name": "joint-fit", "fit_percent": jd["fit_percent"]["after"],
                         "fit_percent_before": jd["fit_percent"]["before"], "params": jd["params"],
-                        "uncertainty": jd["uncertainty"], "n_samples": jd["n_samples"]})
+                        "uncertainty": jd["uncertainty"], "start_params": jd["start_params"],
+                        "n_samples": jd["n_samples"], "records": jd["records"], "kept": jd["kept"],
+                        "rejected_because": jd["rejected_because"], "checks": jd["checks"]})
         return out
 
     def to_dict(self) -> dict:
@@ -325,22 +328,52 @@ def _diagnosis_stage(recs: dict, tuned: StageModel, warnings: list, progress):
     return dg, diag_recs
 
 
-def _joint_stage(recs: dict, diagnosed: StageModel, warnings: list, progress):
+def _stage_sd(idr, ffr, diagnosed: StageModel) -> dict:
+    """The standard deviations of the stages' estimates of the parameters the joint fit starts from (m, c
+    and k from identify, errorL/errorN from the feedforward tuning), for those the diagnosis left as they were."""
+    from nanocal.analysis.joint import _values
+
+    start = _values(diagnosed)
+    out = {}
+    unc = idr.uncertainty or {}
+    for key, model in (("mass_kg", idr.model), ("damping_Ns_per_m", idr.model), ("stiffness_N_per_m", idr.model)):
+        if key in unc and start[key] == _values(model)[key]:
+            out[key] = float(unc[key])
+    tuned = _values(ffr.model)
+    for side in ("positive", "negative"):
+        d = ffr.to_dict().get(side) or {}
+        for key, name in (("errorL", f"errorL_{side}_N_per_m"), ("errorN", f"errorN_{side}")):
+            sd = (d.get("uncertainty") or {}).get(key)
+            if sd is not None and start[name] == tuned[name]:
+                out[name] = float(sd)
+    return out
+
+
+def _joint_stage(recs: dict, diagnosed: StageModel, prior_sd: dict, warnings: list, progress):
     """Stage 7: m, c, the law and the effects' parameters fitted together on every record with a voltage
-    (open loop and closed loop) at the first record's rate; None (and a warning) when it is refused."""
-    from nanocal.analysis.joint import fit_plant_jointly
+    (open loop and closed loop) at the first record's rate (records at another rate left out, with a
+    warning); None (and a warning) when the fit fails, a JointFit whose ``kept`` is False (and a warning
+    that says why) when it fails its checks."""
+    from nanocal.analysis.joint import fit_plant_jointly, same_rate_records
 
     notify(progress, STAGE_NAMES[7], 7 / len(STAGE_NAMES))
     every = [recs["prbs"], recs["chirp"], *recs["wide"], *(recs.get("steps") or [])]
     if recs.get("closed_chirp") is not None:
         every.append(recs["closed_chirp"])
-    every = [r for r in every if r.sample_rate_Hz == every[0].sample_rate_Hz]
+    every, other = same_rate_records(every)
+    if other:
+        warnings.append(f"the joint fit left out {len(other)} record(s) sampled at another rate than "
+                        f"{every[0].sample_rate_Hz:.6g} Hz: {', '.join(str(r.path or r.source) for r in other)}")
     try:
-        return fit_plant_jointly(diagnosed, every)
+        joint = fit_plant_jointly(diagnosed, every, prior_sd=prior_sd)
     except InputError as exc:
         warnings.append(f"the joint fit of m, c and the law was not kept: {exc}; the calibrated model is the "
                         "diagnosed one")
         return None
+    if not joint.kept:
+        warnings.append(f"the joint fit of m, c and the law was not kept: {'; '.join(joint.reasons)}; the calibrated "
+                        "model is the diagnosed one")
+    return joint
 
 
 def _final_steps(rig, recs: dict, final: StageModel, before: dict, seed: int, progress) -> dict:
@@ -397,12 +430,13 @@ def calibrate_on(rig, recs: dict, *, seed: int = 0, progress=None, start: StageM
     chirp = _chirp_stage(rig, recs, ffr.model, seed, warnings, progress)
     dg, diag_recs = _diagnosis_stage(recs, ffr.model, warnings, progress)
     diagnosed = fold_into_law(dg.model)
-    joint = _joint_stage(recs, diagnosed, warnings, progress)
-    final = diagnosed if joint is None else joint.model
+    joint = _joint_stage(recs, diagnosed, _stage_sd(idr, ffr, diagnosed), warnings, progress)
+    kept = joint is not None and joint.kept
+    final = joint.model if kept else diagnosed
     after = _final_steps(rig, recs, final, before, seed, progress)
     models = {"theory": start, "identified": idr.model, "PID tuned": pid.model, "feedforward tuned": ffr.model,
               "diagnosed": diagnosed}
-    if joint is not None:
+    if kept:
         models["jointly fitted"] = joint.model
     recs["diagnosis"] = diag_recs
     fits = fits_on(models, diag_recs)

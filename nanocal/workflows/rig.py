@@ -34,7 +34,12 @@ __all__ = ["OpenLoopRun", "simulate", "open_loop", "simulated_chirp", "check_com
            "check_duration", "cross_coupling_records", "wide_range_input", "VirtualRig", "RecordFolder",
            "scan_record_folder", "RECORD_EXTENSIONS", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
 
-RECORD_EXTENSIONS = (".csv", ".parquet", ".mat")
+RECORD_EXTENSIONS = (".csv", ".csv.gz", ".parquet", ".mat")
+
+
+def is_record_file(path: Path) -> bool:
+    """A file a calibration folder's scan takes as a record (by its name's ending, as RECORD_EXTENSIONS)."""
+    return path.is_file() and path.name.lower().endswith(RECORD_EXTENSIONS)
 
 # the calibration's experiments (chosen for the thesis rig; all in SI units)
 PRBS = dict(order=10, bit_period_s=0.002, amplitude_V=0.1, periods=4)  # section 6.3, linear range
@@ -519,8 +524,7 @@ class RecordFolder:
 
 
 def _matches(folder: Path, prefix: str) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.name.lower().startswith(prefix)
-                  and p.suffix.lower() in RECORD_EXTENSIONS)
+    return sorted(p for p in folder.iterdir() if p.name.lower().startswith(prefix) and is_record_file(p))
 
 
 def _one(folder: Path, prefix: str, what: str) -> Path:
@@ -535,7 +539,7 @@ def _one(folder: Path, prefix: str, what: str) -> Path:
 
 def scan_record_folder(folder) -> RecordFolder:
     """The naming convention of a calibration's folder of records: prbs*, chirp*, steps/*, wide*
-    (optional), closed_chirp* (optional); .csv, .parquet or .mat."""
+    (optional), closed_chirp* (optional); .csv, .csv.gz, .parquet or .mat."""
     folder = Path(folder)
     if not folder.exists():
         raise InputError(f"data {folder}: folder not found", parameter="data")
@@ -548,9 +552,9 @@ def scan_record_folder(folder) -> RecordFolder:
     if not steps_dir.is_dir():
         raise InputError(f"data {folder}: no steps/ folder (closed-loop step records for tune-feedforward) found",
                          parameter="data")
-    steps = sorted(p for p in steps_dir.iterdir() if p.is_file() and p.suffix.lower() in RECORD_EXTENSIONS)
+    steps = sorted(p for p in steps_dir.iterdir() if is_record_file(p))
     if not steps:
-        raise InputError(f"data {steps_dir}: no step records (.csv, .parquet or .mat) in it", parameter="data")
+        raise InputError(f"data {steps_dir}: no step records (.csv, .csv.gz, .parquet or .mat) in it", parameter="data")
     closed = _matches(folder, "closed_chirp")
     if len(closed) > 1:
         raise InputError(f"data {folder}: {len(closed)} closed_chirp* records; give at most one", parameter="data")
