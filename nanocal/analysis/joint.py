@@ -21,8 +21,8 @@ import numpy as np
 from nanocal.errors import InputError
 from nanocal.model import ForceLaw, LawSide, StageModel
 
-__all__ = ["JointFit", "fit_plant_jointly", "same_rate_records", "MAX_RELATIVE_CHANGE", "MOVE_SIGMAS",
-           "MAX_RECORD_DROP_POINTS", "SAME_RATE_TOLERANCE"]
+__all__ = ["JointFit", "fit_plant_jointly", "same_rate_records", "plant_parameters", "MAX_RELATIVE_CHANGE",
+           "MOVE_SIGMAS", "MAX_RECORD_DROP_POINTS", "SAME_RATE_TOLERANCE"]
 
 #: a joint fit that moves m, c or the small-signal stiffness by more than this (relative) from the stages'
 #: values is not a refinement of them: the records and the model disagree elsewhere, and the fit is refused
@@ -144,6 +144,11 @@ def _values(model: StageModel) -> dict:
             "stiffness_N_per_m": lin.stiffness_N_per_m,
             "errorL_positive_N_per_m": fl.positive.errorL_N_per_m, "errorN_positive": fl.positive.errorN,
             "errorL_negative_N_per_m": fl.negative.errorL_N_per_m, "errorN_negative": fl.negative.errorN}
+
+
+def plant_parameters(model: StageModel) -> dict:
+    """The values the joint fit can move, keyed as JointFit.params (m, c, k and the law's corrections)."""
+    return _values(model)
 
 
 def _scales(model: StageModel) -> dict:

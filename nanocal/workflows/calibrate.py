@@ -331,13 +331,14 @@ def _diagnosis_stage(recs: dict, tuned: StageModel, warnings: list, progress):
 def _stage_sd(idr, ffr, diagnosed: StageModel) -> dict:
     """The standard deviations of the stages' estimates of the parameters the joint fit starts from (m, c
     and k from identify, errorL/errorN from the feedforward tuning), for those the diagnosis left as they were."""
-    from nanocal.analysis.joint import _values
+    from nanocal.analysis.joint import plant_parameters as _values
 
     start = _values(diagnosed)
     out = {}
-    unc = idr.uncertainty or {}
-    for key, model in (("mass_kg", idr.model), ("damping_Ns_per_m", idr.model), ("stiffness_N_per_m", idr.model)):
-        if key in unc and start[key] == _values(model)[key]:
+    unc = idr.physical.std_coloured or {}  # (None when identify has no coloured covariance)
+    identified = _values(idr.model)
+    for key in ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m"):
+        if key in unc and start[key] == identified[key]:
             out[key] = float(unc[key])
     tuned = _values(ffr.model)
     for side in ("positive", "negative"):

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 __all__ = ["OpenLoopRun", "simulate", "open_loop", "simulated_chirp", "check_command_range", "StepTest", "step", "step_test", "controller_dict", "step_figure",
            "check_duration", "cross_coupling_records", "wide_range_input", "VirtualRig", "RecordFolder",
-           "scan_record_folder", "RECORD_EXTENSIONS", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
+           "scan_record_folder", "RECORD_EXTENSIONS", "is_record_file", "PRBS", "OPEN_CHIRP", "CLOSED_CHIRP", "STEP", "WIDE"]
 
 RECORD_EXTENSIONS = (".csv", ".csv.gz", ".parquet", ".mat")
 

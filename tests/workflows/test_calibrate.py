@@ -22,6 +22,7 @@ TIMEOUT = 600
 TOL = {key: 1e-3 for key in ("mass_kg", "damping_Ns_per_m", "errorL_positive_N_per_m", "errorL_negative_N_per_m",
                              "errorN_positive", "errorN_negative", "stiffness_N_per_m")}
 INDEPENDENT_RIG = Path(__file__).resolve().parents[1] / "data" / "independent_rig"
+INDEPENDENT_RIG2 = Path(__file__).resolve().parents[1] / "data" / "independent_rig2"
 
 
 def run(args, cwd):
@@ -70,6 +71,7 @@ def test_virtual_rig_calibration_recovers_the_truth(default_run):
     names = [s["name"] for s in out["stages"]]
     assert names == ["identify", "tune-pid", "tune-feedforward", "chirp-test", "diagnose", "joint-fit"]
     assert all("fit_percent" in s for s in out["stages"])
+    assert out["stages"][-1]["kept"] is True, out["stages"][-1]["rejected_because"]
     # before calibration (theoretical law) the large steps were off by more than the 2 % after
     assert max(abs(v) for v in out["max_transient_error_percent"]["before"].values()) > 5.0
     # the report: every figure embedded, links to every stage's own report, the model file
@@ -103,15 +105,16 @@ def test_calibrate_from_the_data_folder(default_run, tmp_path):
     assert "predicted" in out["max_transient_error_percent"]["after_is"]
 
 
-def test_calibrate_recovers_an_independent_simulator_s_truth(tmp_path):
-    """A --data folder made by a simulator that shares no code with nanocal (tests/data/independent_rig:
-    its own plant, loop and instruments, truth beside it), every value within 0.1 %."""
-    t = json.loads((INDEPENDENT_RIG / "truth.json").read_text())
+def calibrate_independent(folder: Path, tmp_path) -> tuple[dict, dict]:
+    """calibrate --data on a copy of an independent simulator's folder (its generator, truth and README
+    left behind); every recovered value within 0.1 % of its truth.json. (The JSON output, the truth.)"""
+    t = json.loads((folder / "truth.json").read_text())
     data = tmp_path / "measured"
-    shutil.copytree(INDEPENDENT_RIG, data, ignore=shutil.ignore_patterns("*.py", "*.json", "*.md"))
+    shutil.copytree(folder, data, ignore=shutil.ignore_patterns("*.py", "*.json", "*.md"))
     p = run(["calibrate", "--data", str(data), "--json", "--no-report"], tmp_path)
     assert p.returncode == 0, p.stderr
-    rec = json.loads(p.stdout)["recovered"]
+    out = json.loads(p.stdout)
+    rec = out["recovered"]
     truth = {"mass_kg": t["m_kg"], "damping_Ns_per_m": t["c_Ns_per_m"]}
     for side in ("positive", "negative"):
         truth[f"errorL_{side}_N_per_m"] = t[f"errorL_{side}_N_per_m"]
@@ -119,11 +122,31 @@ def test_calibrate_recovers_an_independent_simulator_s_truth(tmp_path):
     truth["stiffness_N_per_m"] = t["k0_N_per_m"] + 0.5 * (t["errorL_positive_N_per_m"] + t["errorL_negative_N_per_m"])
     for key, tol in TOL.items():
         assert rec[key] == pytest.approx(truth[key], rel=tol), key
+    return out, t
+
+
+def test_calibrate_recovers_an_independent_simulator_s_truth(tmp_path):
+    """A --data folder made by a simulator that shares no code with nanocal (tests/data/independent_rig:
+    its own plant, loop and instruments, truth beside it), every value within 0.1 %."""
+    out, t = calibrate_independent(INDEPENDENT_RIG, tmp_path)
     f_true = t["resonance"]["frequency_hz"]
-    assert min(abs(f / f_true - 1) for f in rec["resonance_frequencies_hz"]) < 1e-3
+    assert min(abs(f / f_true - 1) for f in out["recovered"]["resonance_frequencies_hz"]) < 1e-3
 
 
-@pytest.mark.slow  # a third whole calibration, about 50 s (the virtual rig, its data folder and the independent folder run by default)
+def test_calibrate_recovers_a_second_independent_simulator_s_truth(tmp_path):
+    """Issue 34: a second independent folder (tests/data/independent_rig2: 5 um PRBS and chirp, a wide
+    record ramped to 0.9 mm, steps from another loop, no mode, gzipped CSV) on which the joint fit used to
+    run on the PRBS alone and move errorN to 2.5 / 0.29: every value within 0.1 %, the joint fit kept on
+    every record and its checks in the JSON."""
+    out, _ = calibrate_independent(INDEPENDENT_RIG2, tmp_path)
+    assert out["recovered"]["resonance_frequencies_hz"] == []
+    joint = next(s for s in out["stages"] if s["name"] == "joint-fit")
+    assert joint["kept"] is True and joint["rejected_because"] is None
+    assert len(joint["records"]) == 11  # prbs, chirp, wide and the eight steps
+    assert joint["checks"]["held_out_fit"]["after"] > joint["checks"]["held_out_fit"]["before"]
+
+
+@pytest.mark.slow  # a third whole calibration, about 50 s (the virtual rig, its data folder and the two independent folders run by default)
 def test_another_truth_from_a_rig_file_and_the_command_line(tmp_path):
     shipped = load(RESOURCES / "virtual_rig.toml")
     other = shipped.replace(force_law=type(shipped.force_law)(LawSide(31000.0, 2.1), LawSide(17500.0, 0.9)))
