@@ -259,7 +259,7 @@ def _time_figure(result: CompareResult, residual: bool) -> FigureItem:
     from nanocal.plotting import legend, new_figure
 
     recs = result.models[0].records
-    fig, axes = new_figure(len(recs), 1, figsize=(9, 2.6 * len(recs) + 0.6), squeeze=False)
+    fig, axes = new_figure(len(recs), 1, figsize=(11, 2.6 * len(recs) + 0.6), squeeze=False)
     traces = [r.residual if residual else r.measured for m in result.models for r in m.records]
     k, unit = _unit(result, np.concatenate(traces))
     for i, ax in enumerate(axes[:, 0]):
@@ -268,12 +268,14 @@ def _time_figure(result: CompareResult, residual: bool) -> FigureItem:
             ax.plot(*_envelope(rec.time_s, rec.measured * k), color="black", lw=0.8, label="measured")
         for m in result.models:
             r = m.records[i]
-            label = f"{m.name}: fit {r.fit_percent:.2f} %, RMS {r.rms_error:.4g}"
+            label = f"{m.name}: fit {r.fit_percent:.2f} %, RMS {r.rms_error * k:.4g} {unit}"
             ax.plot(*_envelope(r.time_s, (r.residual if residual else r.simulated) * k), lw=0.7, label=label)
         ax.set_title(Path(rec.name).name, fontsize=9)
         ax.set_ylabel(("residual " if residual else "position ") + f"[{unit}]")
         ax.grid(True, alpha=0.3)
-        legend(ax, fontsize=7, loc="upper right")
+        # outside the axes, right of the trace: inside, it hides the trace wherever it is put (a drive's moves
+        # fill the whole time axis)
+        legend(ax, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     axes[-1, 0].set_xlabel("time from the record's start [s]")
     if residual:
         return FigureItem("compare_residual", "Residual in time",

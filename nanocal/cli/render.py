@@ -34,6 +34,22 @@ def _paths(console, r: dict) -> None:
         console.print(f"report: {r['report']}", markup=False)
 
 
+def _length(v_m: float | None, sign: bool = False, digits: int = 4) -> str:
+    """A length given in metres, in the one of nm, µm, mm that keeps it below a thousand, with ``digits``
+    significant digits and its unit ("+3.795 µm", not "+3795.45 nm" beside a µm figure)."""
+    from nanocal.plotting import length_unit
+
+    if v_m is None or not math.isfinite(v_m):
+        return "—" if v_m is None else f"{v_m} m"
+    factor, unit = length_unit(v_m)
+    return f"{v_m * factor:{'+' if sign else ''}.{digits}g} {unit}"
+
+
+def _error(v: float, generic: bool) -> str:
+    """An error of position: a length (the rig's records, in metres) or a number in the record's own unit."""
+    return f"{v:.4g} (record's unit)" if generic else _length(v)
+
+
 def render_calibrate(console, r: dict) -> None:
     t, rec = r.get("truth"), r["recovered"]
     console.print(f"calibrated in {r['wall_time_s']:.1f} s ({'virtual rig' if r['virtual_rig'] else 'measured records'})")
@@ -123,11 +139,13 @@ def render_diagnose(console, r: dict) -> None:
                        for k, v in e["params"].items())
         console.print(f"{e['effect']}: {ps}   (fit {e['fit_percent']['before']:.3f} % -> {e['fit_percent']['after']:.3f} %)")
     fp, h = r["fit_percent"], r["held_out"]
+    g = h.get("rms_error_unit", "m") != "m"
     console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
-                  f"-> {h['fit_percent_after']:.3f} % (RMS error {h['rms_error_before']:.4g} -> {h['rms_error_after']:.4g})")
+                  f"-> {h['fit_percent_after']:.3f} % (RMS error {_error(h['rms_error_before'], g)} -> "
+                  f"{_error(h['rms_error_after'], g)})", markup=False)
     _initial_states(console, {s["name"]: s.get("initial_state") for s in r.get("records", [])})
     for u in r.get("undecidable", []):
-        console.print(f"cannot decide: {u}")
+        console.print(u if u.startswith("cannot decide") else f"cannot decide: {u}", markup=False)
     if r.get("remaining"):
         console.print(f"remaining: {r['remaining']['statement']}", markup=False)
     if r.get("cost"):
@@ -138,14 +156,14 @@ def render_diagnose(console, r: dict) -> None:
 
 
 def render_compare(console, r: dict) -> None:
-    unit = "" if r.get("generic") else " m"
+    g = r.get("generic")
     for m in r["models"]:
-        console.print(f"{m['model']}: fit {m['fit_percent']:.3f} %, RMS error {m['rms_error']:.4g}{unit}, "
-                      f"largest {m['max_abs_error']:.4g}{unit}", markup=False)
+        console.print(f"{m['model']}: fit {m['fit_percent']:.3f} %, RMS error {_error(m['rms_error'], g)}, "
+                      f"largest {_error(m['max_abs_error'], g)}", markup=False)
         if len(m["records"]) > 1:
             for rec in m["records"]:
-                console.print(f"  {rec['name']}: fit {rec['fit_percent']:.3f} %, RMS error {rec['rms_error']:.4g}{unit}, "
-                              f"largest {rec['max_abs_error']:.4g}{unit} ({rec['samples']} samples)", markup=False)
+                console.print(f"  {rec['name']}: fit {rec['fit_percent']:.3f} %, RMS error {_error(rec['rms_error'], g)}, "
+                              f"largest {_error(rec['max_abs_error'], g)} ({rec['samples']} samples)", markup=False)
     _initial_states(console, {f"{rec['name']} ({m['model']})": rec.get("initial_state")
                               for m in r["models"] for rec in m["records"]})
     _paths(console, r)
@@ -236,10 +254,10 @@ def render_check(console, r: dict) -> None:
 
 def render_step(console, r: dict) -> None:
     console.print(
-        f"step to {r['target_m'] * 1e3:g} mm: max transient error {r['max_transient_error_m'] * 1e6:+.3f} µm "
-        f"({r['max_transient_error_percent']:+.2f} %), steady-state error {r['steady_state_error_m'] * 1e9:+.2f} nm, "
-        f"noise {r['noise_std_m'] * 1e9:.2f} nm rms, overshoot {r['overshoot_percent']:.2f} %, "
-        f"settling {r['settling_time_s']:.3f} s"
+        f"step to {r['target_m'] * 1e3:g} mm: max transient error {_length(r['max_transient_error_m'], True)} "
+        f"({r['max_transient_error_percent']:+.2f} %), steady-state error {_length(r['steady_state_error_m'], True)}, "
+        f"noise {_length(r['noise_std_m'], digits=3)} rms, overshoot {r['overshoot_percent']:.2f} %, "
+        + _settling(r), markup=False
     )
     c = r.get("controller") or {}
     if "kp_V_per_m" in c:
@@ -248,6 +266,19 @@ def render_step(console, r: dict) -> None:
     if r.get("data_file"):
         console.print(f"record: {r['data_file']}", markup=False)
     _paths(console, r)
+
+
+def _settling(r: dict) -> str:
+    """The settling time (from the end of the reference's rise until the error stays within the band), or that
+    the error never left the band after the rise, or that it never settled."""
+    t, band = r["settling_time_s"], r.get("settling_band_m")
+    within = "" if band is None else f" ±{_length(band, digits=3)}"
+    if t is None or not math.isfinite(t):
+        return f"did not settle within{within} in the record"
+    if t == 0.0:
+        return f"within{within} from the end of the rise (settling time 0)"
+    when = f"{t * 1e3:.3g} ms" if t < 1.0 else f"{t:.3g} s"
+    return f"settling {when} after the rise (to within{within})"
 
 
 def render_tune_pid(console, r: dict) -> None:

@@ -21,21 +21,25 @@ def bode_figure(cal) -> FigureItem:
     f, H = frf.frequency_Hz, frf.response
     band = (f >= 2.0) & (frf.coherence > 0.9)  # where the chirp excited the stage
     fig, axes = new_figure(2, 1, figsize=(8, 6.5), sharex=True)
-    axes[0].plot(f[band], magnitude_db(H[band]), "k-", lw=1.2, label="measured (H1, validation chirp)")
-    axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(H[band]))), "k-", lw=1.2)
-    for (name, m), style in zip(cal.models.items(), ["c:", "b--", "m-.", "y--", "r-"]):
-        if name == "PID tuned":
-            continue
+    # the measured FRF wide and grey underneath, so that the models drawn on it (the final one on top) stay visible
+    axes[0].plot(f[band], magnitude_db(H[band]), "-", color="0.55", lw=3.5, label="measured (H1, validation chirp)")
+    axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(H[band]))), "-", color="0.55", lw=3.5)
+    # every stage's model but the PID's (its plant is the identified one), the final model last and solid
+    shown = [(name, m) for name, m in cal.models.items() if name != "PID tuned"]
+    styles = ["c:", "b--", "m-.", "y--", "g-.", "r-"]
+    for i, (name, m) in enumerate(shown):
+        style = styles[-1] if i == len(shown) - 1 else styles[i % (len(styles) - 1)]
         ysim = simulate_open_loop(m.with_rig(sample_rate_Hz=fs), rec.voltage_V, ideal=True).position_m
         Hm = h1_estimate(rec.voltage_V, ysim, fs).response
-        axes[0].plot(f[band], magnitude_db(Hm[band]), style, lw=0.9, label=name)
-        axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(Hm[band]))), style, lw=0.9)
+        final = i == len(shown) - 1
+        lw = 1.3 if final else 0.9
+        axes[0].plot(f[band], magnitude_db(Hm[band]), style, lw=lw, label=name + (" (final)" if final else ""))
+        axes[1].plot(f[band], np.degrees(np.unwrap(np.angle(Hm[band]))), style, lw=lw)
     bode_axes(axes[0], axes[1], "m/V")
     axes[0].legend(fontsize=8)
     return FigureItem("bode", "Bode: measured FRF and each stage's model",
                       "The validation chirp's H1 estimate and the same estimate of each model's simulated response to "
-                      "the same input: the theory is off in mass and damping; the diagnosed model has the base-frame "
-                      "mode.", fig)
+                      "the same input (solid red: the final, calibrated model).", fig)
 
 
 def step_error_figure(cal) -> FigureItem:

@@ -15,7 +15,7 @@ from nanocal.analysis.diagnose.noise import NoiseModel
 from nanocal.analysis.metrics import fit_percent
 from nanocal.model import StageModel
 
-__all__ = ["REMAINING_LEVEL", "remaining"]
+__all__ = ["REMAINING_LEVEL", "remaining", "unstructured_statement", "region_text"]
 
 
 REMAINING_LEVEL = 1e-6  # the held-out residual's structure must be this unlikely under the noise model
@@ -107,7 +107,7 @@ def _region(values: np.ndarray, s: np.ndarray) -> tuple[float, float]:
 
 
 def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev: Evidence,
-              intersample: str, localise=None) -> dict:
+              intersample: str, localise=None, generic: bool = False) -> dict:
     """Does the held-out residual of ``model`` still carry structure beyond the noise model, and where?
 
     The residual is regressed, on the held-out blocks and through the noise model (an AR model of the
@@ -118,7 +118,8 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
     regression is significant (F-test, p < REMAINING_LEVEL) and worth a size that matters (MIN_FIT_GAIN
     points of held-out fit). Where: the band of the structured part's spectrum, the fifths of position
     and velocity where it is largest, and the force shape that carries most of it. ``localise(model, X)``: the
-    responses as the judge of the residual sees them (tiles for an integrating plant; None: whole records)."""
+    responses as the judge of the residual sees them (tiles for an integrating plant; None: whole records).
+    ``generic``: the records are in their own units (the statement's positions are not converted to mm)."""
     from scipy import signal, stats
 
     parts_t, parts_h = _Parts(segs, held_out=False), _Parts(segs, held_out=True)
@@ -160,11 +161,7 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
            f"with memory, slow components) through the noise model (AR({noise.order}) of the training residual less "
            "what they explain there)"}
     if not structured:
-        out["statement"] = ("nothing missing that these records can show: what force shapes of x, v and the input, "
-                            "forces with memory and slow components "
-                            f"could still explain of the held-out residual beyond the noise model is {gain:.3g} points "
-                            f"of fit, under the {MIN_FIT_GAIN:g} that count" + (f" (p = {p:.3g})" if p < REMAINING_LEVEL
-                                                                                 else f" and no more than chance (p = {p:.3g})"))
+        out["statement"] = unstructured_statement(p, gain)
         return out
     f, P = signal.welch(struct, segs[0].fs, nperseg=min(_welch_size(struct.size), struct.size))
     band = f[P >= 0.1 * P.max()]
@@ -176,6 +173,56 @@ def remaining(model: StageModel, segs: list[Segment], yhat: list[np.ndarray], ev
     out["statement"] = (f"structure remains that nothing named explains: the held-out residual follows shapes the "
                         f"diagnosis knows (forces of x and v, the input times x, memory, slow components) beyond the "
                         f"noise model (p = {p:.3g}; worth {gain:.3g} points of fit), mostly like "
-                        f"{dominant}, in {band.min():.3g}-{band.max():.3g} Hz, largest for x in "
-                        f"[{xr[0]:.3g}, {xr[1]:.3g}] and |v| in [{vr[0]:.3g}, {vr[1]:.3g}] (the record's units)")
+                        f"{dominant}, in {band.min():.3g}-{band.max():.3g} Hz, largest "
+                        f"{region_text(xr, vr, generic)}")
     return out
+
+
+def unstructured_statement(p: float, gain: float) -> str:
+    """What remains when it is not structure that counts: no more than chance (p at or above REMAINING_LEVEL),
+    or significant but worth less than MIN_FIT_GAIN points of fit; the words follow the p-value (a p of 1e-75
+    is not "nothing")."""
+    shapes = "force shapes of x, v and the input, forces with memory and slow components"
+    if p < REMAINING_LEVEL:
+        return (f"a small structure remains beyond the noise model (p = {p:.3g} < {REMAINING_LEVEL:g}): what {shapes} "
+                f"explain of the held-out residual is worth {gain:.3g} points of fit, under the {MIN_FIT_GAIN:g} that "
+                "count, so no effect is missing that would change the fit")
+    return (f"nothing missing that these records can show: what {shapes} could still explain of the held-out "
+            f"residual beyond the noise model is no more than chance (p = {p:.3g} ≥ {REMAINING_LEVEL:g}; {gain:.3g} "
+            "points of fit)")
+
+
+def _interval(lo: float, hi: float) -> tuple[str, str]:
+    """lo and hi with the decimals that give their difference two significant digits (very small or large
+    numbers: the significant digits that tell them apart)."""
+    decimals = 1 - math.floor(math.log10(hi - lo))
+    if 0 <= decimals <= 6 and max(abs(lo), abs(hi)) < 1e6:
+        return f"{lo:.{decimals}f}", f"{hi:.{decimals}f}"
+    for d in range(3, 10):
+        a, b = f"{lo:.{d}g}", f"{hi:.{d}g}"
+        if a != b:
+            break
+    return a, b
+
+
+def region_text(xr: tuple[float, float], vr: tuple[float, float], generic: bool) -> str:
+    """Where the structure is largest, as a reader takes it: positions in mm and speeds in mm/s (the record's
+    own units if generic) with the digits that tell the fifth's ends apart, a fifth of a single value (the stage
+    parked there) as that value, and a fifth of zero speed as at rest."""
+    k, xu, vu = (1.0, "", "") if generic else (1e3, " mm", " mm/s")
+    units = " (the record's units)" if generic else ""
+    x0, x1 = xr[0] * k, xr[1] * k
+    if x0 == x1:
+        where_x = f"at x = {x0:.6g}{xu}"
+    else:
+        a, b = _interval(x0, x1)
+        where_x = f"for x in [{a}, {b}]{xu}"
+    v0, v1 = vr[0] * k, vr[1] * k
+    if v1 == 0.0:
+        where_v = "at rest (v = 0)"
+    elif v0 == v1:
+        where_v = f"at |v| = {v0:.6g}{vu}"
+    else:
+        a, b = _interval(v0, v1)
+        where_v = f"|v| in [{a}, {b}]{vu}"
+    return f"{where_x} and {where_v}{units}"

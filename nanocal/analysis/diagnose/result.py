@@ -63,6 +63,7 @@ class DiagnoseResult:
         return {"blocks": f"the tenths {', '.join(str(b + 1) for b in HELD_OUT_BLOCKS)} of each record",
                 "records": [{"name": s.name, "samples": [list(r) for r in runs_of(s.held_out)]} for s in segs],
                 "rms_error_before": rms(self.yhat_before), "rms_error_after": rms(self.yhat_after),
+                "rms_error_unit": "record units" if self.generic else "m",
                 "fit_percent_before": fit_percent(y, yb), "fit_percent_after": fit_percent(y, ya)}
 
     def to_dict(self) -> dict:
@@ -216,10 +217,26 @@ def _binned(values: np.ndarray, force: np.ndarray, bins: int = 20) -> tuple[np.n
     return np.array(centres), np.array(means)
 
 
+def _linear_gain(r: DiagnoseResult, ev: Evidence) -> np.ndarray:
+    """What the diagnosed model's refitted m, c and small-signal k add to the model as given along the measured
+    path, as a force on the spring's side: (m1 - m0) x'' + (c1 - c0) x' + (k1 - k0) x (numerical derivatives,
+    as the residual force's). The residual force of the model as given holds this part too: friction taken
+    into the damping by the linear fit is given back when the friction is named."""
+    before, after = r.model_before.linear, r.model.linear
+    dm, dc = after.mass_kg - before.mass_kg, after.damping_Ns_per_m - before.damping_Ns_per_m
+    dk = _plant_stiffness(r.model) - _plant_stiffness(r.model_before)
+    fs = r.segments[0].fs
+    lengths = ev.lengths or (ev.x.size,)
+    a = np.concatenate([np.gradient(v, 1.0 / fs) for v in np.split(ev.v, np.cumsum(lengths)[:-1])])
+    return dm * a + dc * ev.v + dk * ev.x
+
+
 def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
     """Where forces of the position and velocity were found (force terms, friction, a Duffing spring: every
     effect whose module gives its force shape): the residual force against position and against velocity,
-    before and after, with each found force."""
+    before and after, with what the diagnosed model adds to the model as given (the forces found and the changes
+    of its m, c, k, refitted with them: the part that explains the residual before) and, when several forces
+    were found, each of them."""
     from nanocal.effects import MODULES
 
     found = []
@@ -233,28 +250,36 @@ def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
             found.append((label, e.params[key], f))
     if not found:
         return None
-    fig, axes = new_figure(1, 2, figsize=(9, 4))
-    for ev, colour, label in ((r.evidence_before, "C3", "before"), (r.evidence_after, "C2", "after")):
-        for ax, values in zip(axes, (ev.x, ev.v)):
-            c, f = _binned(values, ev.residual_force_N)
-            ax.plot(c, f, "o-", color=colour, ms=3, lw=0.8, label=f"residual force, {label}")
     ev = r.evidence_before
-    for j, (label, coef, shape) in enumerate(found):
-        for ax, values in zip(axes, (ev.x, ev.v)):
-            c, f = _binned(values, coef * shape(ev.x, ev.v))
-            ax.plot(c, f, "--", color=f"C{j + 4}", lw=1.2, label=f"found: {label}")
-    unit = "record units" if r.generic else "m"
+    fx, unit = (1.0, "record units") if r.generic else (1e3, "mm")  # as the residual force's other figure
+    fig, axes = new_figure(1, 2, figsize=(11, 4.2))
+    for evi, colour, label in ((r.evidence_before, "C3", "before"), (r.evidence_after, "C2", "after")):
+        for ax, values in zip(axes, (evi.x, evi.v)):
+            c, f = _binned(values, evi.residual_force_N)
+            ax.plot(c * fx, f, "o-", color=colour, ms=3, lw=0.8, label=f"residual force, {label}")
+    forces = [coef * shape(ev.x, ev.v) for _, coef, shape in found]
+    total = np.sum(forces, axis=0) + _linear_gain(r, ev)
+    names = "; ".join(label for label, _, _ in found)
+    for ax, values in zip(axes, (ev.x, ev.v)):
+        c, f = _binned(values, total)
+        ax.plot(c * fx, f, "-", color="k", lw=1.4, label=f"found: {names}, with the refitted m, c, k")
+        if len(found) > 1:
+            for j, ((label, _, _), force) in enumerate(zip(found, forces)):
+                c, f = _binned(values, force)
+                ax.plot(c * fx, f, "--", color=f"C{j + 4}", lw=1.0, label=f"found: {label} alone")
     axes[0].set_xlabel(f"position [{unit}]")
     axes[1].set_xlabel(f"velocity [{unit}/s]")
     for ax in axes:
         ax.set_ylabel("mean residual force [N]" if not r.generic else "mean residual force [model's force unit]")
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     return FigureItem("force_terms", "Forces found: residual force against position and velocity",
                       "The force the model misses, −(m e'' + c e' + k e), in twenty equal-count bins of the measured "
-                      "position and velocity, before and after the diagnosis, beside each force found (force terms, "
-                      "friction, a Duffing spring; on the spring's side: what the model gained). Flat and zero "
-                      "after: the forces found explain it.", fig)
+                      "position and velocity, before and after the diagnosis, beside what the diagnosed model adds to "
+                      "the model as given along the same path (black: the forces found, friction, force terms, a "
+                      "Duffing spring, on the spring's side, and the change of m, c and k refitted with them). The "
+                      "black curve on the residual before, and the residual after flat and zero: the forces found "
+                      "explain it.", fig)
 
 
 def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:

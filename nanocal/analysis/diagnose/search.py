@@ -178,7 +178,9 @@ def _admissible(cand: Candidate, accepted: list[_Accepted], current: StageModel,
         return False
     why = cand.precondition(ev, current)
     if why is not None:
-        if why not in undecidable:
+        # once the effect is named, its evidence is gone from the residual (a mode found leaves no peak): the
+        # records decided on it, and "cannot decide" after naming it would contradict the result
+        if why not in undecidable and not any(a.cand.key == cand.key for a in accepted):
             undecidable.append(why)
         return False
     return True
@@ -338,7 +340,7 @@ class _Search:
         """What remains in the current model's held-out residual (see ``remaining``; once per model)."""
         if getattr(self, "_remaining_of", None) is not self.current:
             self._remaining = remaining(self.current, self.segs, self.yhat, self.ev, self.full.intersample,
-                                        self.full.localise)
+                                        self.full.localise, self.generic)
             self._remaining_of = self.current
         return self._remaining
 

@@ -28,6 +28,7 @@ LOW_COHERENCE_WARN_FRACTION = 0.1
 LINEAR_RANGE_M = 0.2e-3  # chapter 6 assumes displacements << 0.2 mm (linear flexure)
 MAX_CLOSED_AMPLITUDE_M = 0.01  # a closed-loop chirp's amplitude is a reference in metres
 
+EXCITED_FRACTION = 0.01  # an FRF bin is excited when the input's PSD there is at least this fraction of its median
 DEFAULT_CLOSED_AMPLITUDE_M = 3e-6  # Fig. 6.3
 DEFAULT_OPEN_AMPLITUDE_V = 0.02  # keeps the 42 Hz peak within ~0.1 mm, the linear range
 
@@ -35,11 +36,22 @@ DEFAULT_OPEN_AMPLITUDE_V = 0.02  # keeps the 42 Hz peak within ~0.1 mm, the line
 @dataclass(frozen=True)
 class FRF:
     """A frequency response: frequencies [Hz], the complex response (output per input unit, e.g.
-    m/V) and the coherence [0, 1] at each."""
+    m/V), the coherence [0, 1] at each and, from an H1 estimate, the input's power spectral density
+    [input unit²/Hz] (None when not known)."""
 
     frequency_Hz: np.ndarray  # (F,)
     response: np.ndarray  # (F,) complex, output unit per input unit (e.g. m/V)
     coherence: np.ndarray  # (F,) in [0, 1]
+    input_psd: np.ndarray | None = None  # (F,) [input unit²/Hz]
+
+    def excited(self, fraction: float = EXCITED_FRACTION) -> np.ndarray:
+        """The bins where the input has power: its PSD at least ``fraction`` of its median over the bins (a
+        PRBS's spectral nulls, a multisine's gaps and the band a chirp never swept are left out: the response
+        there is noise over a vanishing input). All bins when the input's spectrum is not known."""
+        if self.input_psd is None:
+            return np.ones(self.frequency_Hz.shape, dtype=bool)
+        med = float(np.median(self.input_psd)) if self.input_psd.size else 0.0
+        return self.input_psd >= fraction * med
 
     @property
     def magnitude(self) -> np.ndarray:
@@ -74,7 +86,7 @@ def h1_estimate(u: np.ndarray, y: np.ndarray, fs_Hz: float, *, segment_s: float 
         h = puy / puu * (sy / su)  # scipy's csd(u, y) = E[conj(U) Y]: H1 = S_uy / S_uu
         coh = np.abs(puy) ** 2 / (puu * pyy)
     keep = f > 0
-    return FRF(f[keep], h[keep], np.nan_to_num(coh[keep]))
+    return FRF(f[keep], h[keep], np.nan_to_num(coh[keep]), puu[keep] * su**2)
 
 
 @dataclass(frozen=True)

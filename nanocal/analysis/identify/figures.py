@@ -115,11 +115,13 @@ def _bode_figure(result):
     h_dis = discrete_frequency_response(fit.b0, fit.a1, fit.a0, fs, f, intersample)
     frf = h1_estimate(rec.voltage_V, rec.position_m, fs)
     fig, (am, ap) = new_figure(2, 1, figsize=(8, 7), sharex=True)
-    good = (frf.coherence > 0.5) & (frf.frequency_Hz > 0)
+    # the measured FRF only where the input has power (not at a PRBS's spectral nulls), the phase where coherent
+    shown = frf.excited() & (frf.frequency_Hz > 0)
+    good = shown & (frf.coherence > 0.5)
     ef, eh = frf.frequency_Hz, frf.response
     new_label = "new model" + (" (kept stiffness)" if result.keep_stiffness else "")
     band_label = f"{new_label} ±2σ (parameter covariance, delta method)"
-    am.plot(ef[ef > 0], magnitude_db(eh)[ef > 0], ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
+    am.plot(ef[shown], magnitude_db(eh)[shown], ".", color="0.6", ms=2, label="empirical FRF (H1, measured)")
     am.plot(f, magnitude_db(h_old), "b-", lw=1.2, label="old model (input model file)")
     am.fill_between(f, m_new - 2 * sm, m_new + 2 * sm, color="r", alpha=0.25, lw=0, label=band_label)
     am.plot(f, m_new, "r-", lw=1.2, label=new_label)
@@ -135,7 +137,8 @@ def _bode_figure(result):
     i = int(np.argmax(sm))
     return FigureItem("bode", "Bode plot",
                       f"Magnitude (dB re 1 {mag_unit}) and phase of the old model (eq. 6.2 form, the input model) and "
-                      "the identified one, with the measured frequency response (H1 estimate; phase where coherence "
+                      "the identified one, with the measured frequency response (H1 estimate, where the input's "
+                      "power is at least 1 % of its median: not at the input's spectral nulls; phase where coherence "
                       "> 0.5). The shaded band is ±2 standard deviations of the identified model, propagated from "
                       "the covariance of b0, a1, a0 (the one of the reported uncertainties) by the delta method: at "
                       f"most ±{2 * sm[i]:.3g} dB (at {f[i]:.4g} Hz) and ±{2 * sp.max():.3g}°. The dotted line is the "
