@@ -219,6 +219,13 @@ def test_calibrate_figures_follow_the_conventions():
 
     cal = nanocal.calibrate(data=EXAMPLE)
     assert _check_conventions(cal.figures(), "calibrate") >= 1
+    # the Bode plot draws every stage's model but the PID's (the same plant as identified), the final one last
+    # (a sixth model was dropped once: the styles ran out)
+    bode = next(it for it in cal.figures() if it.name == "bode")
+    labels = [ln.get_label() for ln in bode.figure.axes[0].get_lines()]
+    shown = [name for name in cal.models if name != "PID tuned"]
+    assert labels[1:] == shown[:-1] + [f"{shown[-1]} (final)"], labels
+    assert shown[-1] == "jointly fitted" and cal.model is cal.models["jointly fitted"]
 
 
 # ---- report.html --------------------------------------------------------------------------------
@@ -248,3 +255,91 @@ def test_report_html_results_first_four_digits_raw_json_folded_last(tmp_path):
     assert len(decimals) >= 10, cells
     assert all(_significant_digits(c) <= 4 for c in decimals), [c for c in decimals if _significant_digits(c) > 4]
     assert any(_significant_digits(c) == 4 for c in decimals)
+
+
+# ---- issue 34 item 9: legends off the traces, the forces found on the residual they explain, no FRF at the
+# input's spectral nulls ------------------------------------------------------------------------------------
+
+
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+def test_compare_legend_does_not_cover_the_trace(example_records):
+    """The legend of compare's time figures lies outside every axes (inside, it covered a drive's moves)."""
+    import nanocal
+
+    prbs, chirp = example_records
+    res = nanocal.compare(nanocal.identify(prbs).model, [prbs, chirp])
+    for it in res.figures():
+        if it.name not in ("compare_time", "compare_residual"):
+            continue
+        fig = it.figure
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        renderer = FigureCanvasAgg(fig).get_renderer()
+        fig.draw(renderer)
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            assert leg is not None, it.name
+            assert not _overlaps(leg.get_window_extent(renderer), ax.get_window_extent(renderer)), it.name
+        rms = [t.get_text() for t in fig.axes[0].get_legend().get_texts() if "RMS" in t.get_text()]
+        assert rms and all(re.search(r"RMS [-+0-9.e]+ (nm|µm|mm)$", t) for t in rms), rms  # with its unit
+
+
+def test_force_terms_figure_is_in_mm_and_overlays_the_residual_it_explains():
+    """A friction hidden from a model whose damping is too high (as a linear fit that took some of the friction
+    into c): the residual force before is the friction less that extra damping. What the figure draws as found
+    (what the diagnosed model explains of it: the friction with the damping given back) lies on it; the friction
+    alone (what was drawn before) does not. Axes in mm and mm/s as the other residual-force figure."""
+    from nanocal.analysis import diagnose as D
+    from nanocal.model import Effect
+    from tests.analysis.test_diagnose import measured, stage
+
+    base = stage()
+    fc = 0.7
+    truth = base.with_effects([Effect("coulomb_friction", {"force_N": fc})])
+    given = base.with_linear(damping_Ns_per_m=base.linear.damping_Ns_per_m + 8.0)
+    d = D.diagnose([measured(truth, n=12000)], given)
+    assert "coulomb_friction" in [e.name for e in d.effects], d.effects
+    item = next(f for f in d.figures() if f.name == "force_terms")
+    ax_x, ax_v = item.figure.axes[:2]
+    assert ax_x.get_xlabel() == "position [mm]" and ax_v.get_xlabel() == "velocity [mm/s]"
+    lines = {ln.get_label(): ln for ln in ax_v.get_lines()}
+    before = lines["residual force, before"]
+    found = next(ln for k, ln in lines.items() if k.startswith("explained by the diagnosed model"))
+    red, black = before.get_ydata(), found.get_ydata()
+    v_bins = before.get_xdata()
+    assert np.allclose(found.get_xdata(), v_bins)
+    # the bins' velocities in mm/s: the drawn axis agrees with the evidence's m/s
+    assert np.max(np.abs(v_bins)) == pytest.approx(1e3 * np.max(np.abs(d.evidence_before.v)), rel=0.5)
+
+    def rel(a):
+        return float(np.sqrt(np.mean((a - red) ** 2)) / np.sqrt(np.mean(red**2)))
+
+    assert rel(black) < 0.05, (red, black)
+    assert rel(fc * np.sign(v_bins)) > 0.3  # the friction alone: not the residual before (the test can fail)
+
+
+def test_identify_bode_leaves_out_the_input_spectral_nulls():
+    """A PRBS clocked at 4 ms has nulls at 250 Hz (and its multiples): no measured-FRF point where the input's
+    PSD (scipy's Welch here, as H1 takes it) is under 1 % of its median; there are points on both sides."""
+    from scipy import signal
+
+    import nanocal
+    from nanocal.signals import prbs
+
+    model = nanocal.default_model()
+    fs = model.rig.sample_rate_Hz
+    u = prbs(9, 0.004, 0.05, fs, periods=4, seed=3).signal
+    rec = nanocal.simulate(model, u, sample_rate_Hz=fs, seed=1)
+    bode = next(it for it in nanocal.identify(rec).figures() if it.name == "bode")
+    pts = next(ln for ln in bode.figure.axes[0].get_lines() if ln.get_label().startswith("empirical FRF"))
+    f_shown = np.asarray(pts.get_xdata())
+    nper = max(256, u.size // 8)
+    f, puu = signal.welch(u - u.mean(), fs, nperseg=nper)
+    f, puu = f[1:], puu[1:]
+    null = f[puu < 0.01 * np.median(puu)]
+    assert null.size and np.any(np.abs(null - 250.0) < 5.0)  # the null is there to be left out
+    assert not np.isin(np.round(f_shown, 6), np.round(null, 6)).any(), f_shown[np.isin(np.round(f_shown, 6), np.round(null, 6))]
+    assert np.any(f_shown < 240) and np.any(f_shown > 260)

@@ -125,8 +125,8 @@ def _effect_tables(run, result) -> None:
     rem = getattr(result, "remaining", None) or {}
     if rem:
         run.add_text("What remains", rem["statement"][0].upper() + rem["statement"][1:] + ".")
-        if rem["structured"]:
-            run.add_warning("diagnose: " + rem["statement"])
+        if rem["structured"]:  # in the summary of warnings; stated once in the report, in its section above
+            run.add_warning("diagnose: " + rem["statement"], inline=False)
     h, fp = result.held_out(), result.fit_percent
     run.add_table("Fit (MATLAB compare)", ["", "all samples: fit [%]", "held-out blocks: fit [%]",
                                            "held-out blocks: RMS error [position_m's unit]"],

@@ -447,11 +447,16 @@ class Run:
             self._relative(href)  # plain relative names only
         self.items.append({"kind": "links", "title": title, "links": [[str(a), str(b)] for a, b in links]})
 
-    def add_warning(self, message: str) -> None:
-        """A warning: listed in run.json and highlighted in the report."""
+    def add_warning(self, message: str, *, inline: bool = True) -> None:
+        """A warning: listed in run.json and in the report's summary of warnings, and highlighted where it was
+        added (``inline``; False when the report states it in a section of its own already). A warning given
+        again is not repeated."""
         message = str(message)
+        if message in self.warnings:
+            return
         self.warnings.append(message)
-        self.items.append({"kind": "warning", "message": message})
+        if inline:
+            self.items.append({"kind": "warning", "message": message})
 
     def add_output(self, path: str | Path, description: str) -> None:
         """Record a data or model file that the run wrote (its SHA-256 is taken at finish)."""

@@ -113,3 +113,26 @@ def test_where_structure_remains_is_in_mm_with_the_digits_that_tell_the_ends_apa
     assert s == "for x in [-20.0120, -20.0030] mm and |v| in [1.2, 4.5] mm/s", s
     assert region_text((0.5, 1.5), (0.0, 2.0), True) == "for x in [0.5, 1.5] and |v| in [0.0, 2.0] (the record's units)"
     assert region_text((1e-7, 3e-7), (0.0, 2.0), True).startswith("for x in [1e-07, 3e-07] and")
+
+
+def test_diagnose_report_states_a_warning_once(tmp_path):
+    """A structure that remains: in the report's section "What remains" and in its summary of warnings, not a
+    third time as a warning box beside the section; a warning added twice is listed once."""
+    from types import SimpleNamespace
+
+    from nanocal.commands.diagnose import _effect_tables
+    from nanocal.report.html import render_html
+    from nanocal.report.run import Run
+
+    statement = "structure remains that nothing named explains: worth 59.6 points of fit"
+    held = {"fit_percent_before": 40.0, "fit_percent_after": 40.0, "rms_error_before": 1e-6, "rms_error_after": 1e-6,
+            "blocks": "the tenths 3, 7 of each record"}
+    result = SimpleNamespace(effects=[], remaining={"structured": True, "statement": statement},
+                             fit_percent={"before": 40.0, "after": 40.0}, held_out=lambda: held)
+    run = Run("diagnose", ["nanocal", "diagnose"], report_dir=tmp_path / "rep")
+    _effect_tables(run, result)
+    run.add_warning("diagnose: " + statement)  # the same warning again (a second stage, a second record)
+    assert run.warnings == ["diagnose: " + statement]
+    page = render_html({"command": "diagnose", "warnings": run.warnings, "results": None}, run.items)
+    results_part = page.split("<details")[0]  # the raw JSON folded last holds the results again
+    assert results_part.count("nothing named explains") == 2, results_part.count("nothing named explains")

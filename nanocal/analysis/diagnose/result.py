@@ -217,18 +217,31 @@ def _binned(values: np.ndarray, force: np.ndarray, bins: int = 20) -> tuple[np.n
     return np.array(centres), np.array(means)
 
 
-def _linear_gain(r: DiagnoseResult, ev: Evidence) -> np.ndarray:
-    """What the diagnosed model's refitted m, c and small-signal k add to the model as given along the measured
-    path, as a force on the spring's side: (m1 - m0) x'' + (c1 - c0) x' + (k1 - k0) x (numerical derivatives,
-    as the residual force's). The residual force of the model as given holds this part too: friction taken
-    into the damping by the linear fit is given back when the friction is named."""
+def _explained(r: DiagnoseResult, ev: Evidence, forces: list[np.ndarray]) -> np.ndarray:
+    """The part of the residual force before that the diagnosed model explains, along the measured path.
+
+    A plant with a spring: -(m0 D² + c0 D + k0)(ŷ1 - ŷ0), the residual force's own operator (the model as
+    given's m, c, k, numerical derivatives D) applied to the diagnosed model's simulation less the given one's;
+    the residual before is this plus the same of the diagnosed model's own error, so it lies on the residual
+    where the diagnosed model explains the records. Not the forces found alone: the model as given may have
+    taken part of them into its m, c, k (friction into the damping of a linear fit), which the diagnosis gives
+    back, and the derivatives weigh the fast part of a force less. An integrating plant (judged on tiles, its
+    simulation from rest drifts): the forces found with the change of m, c, k along the measured motion,
+    (m1 - m0) x'' + (c1 - c0) x' + (k1 - k0) x + the forces."""
+    from nanocal.analysis.diagnose.evidence import _residual_force
+
     before, after = r.model_before.linear, r.model.linear
+    if _plant_stiffness(r.model_before) > 0:
+        rf0 = _residual_force(r.model_before, r.segments, r.yhat_before)[2]
+        rf1 = _residual_force(r.model_before, r.segments, r.yhat_after)[2]
+        if rf0.size == ev.x.size:
+            return rf0 - rf1
     dm, dc = after.mass_kg - before.mass_kg, after.damping_Ns_per_m - before.damping_Ns_per_m
     dk = _plant_stiffness(r.model) - _plant_stiffness(r.model_before)
     fs = r.segments[0].fs
     lengths = ev.lengths or (ev.x.size,)
     a = np.concatenate([np.gradient(v, 1.0 / fs) for v in np.split(ev.v, np.cumsum(lengths)[:-1])])
-    return dm * a + dc * ev.v + dk * ev.x
+    return dm * a + dc * ev.v + dk * ev.x + np.sum(forces, axis=0)
 
 
 def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
@@ -258,15 +271,14 @@ def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
             c, f = _binned(values, evi.residual_force_N)
             ax.plot(c * fx, f, "o-", color=colour, ms=3, lw=0.8, label=f"residual force, {label}")
     forces = [coef * shape(ev.x, ev.v) for _, coef, shape in found]
-    total = np.sum(forces, axis=0) + _linear_gain(r, ev)
+    total = _explained(r, ev, forces)
     names = "; ".join(label for label, _, _ in found)
     for ax, values in zip(axes, (ev.x, ev.v)):
         c, f = _binned(values, total)
-        ax.plot(c * fx, f, "-", color="k", lw=1.4, label=f"found: {names}, with the refitted m, c, k")
-        if len(found) > 1:
-            for j, ((label, _, _), force) in enumerate(zip(found, forces)):
-                c, f = _binned(values, force)
-                ax.plot(c * fx, f, "--", color=f"C{j + 4}", lw=1.0, label=f"found: {label} alone")
+        ax.plot(c * fx, f, "-", color="k", lw=1.4, label=f"explained by the diagnosed model ({names}, refitted m, c, k)")
+        for j, ((label, _, _), force) in enumerate(zip(found, forces)):
+            c, f = _binned(values, force)
+            ax.plot(c * fx, f, ":", color=f"C{j + 4}", lw=1.0, label=f"force law found: {label}")
     axes[0].set_xlabel(f"position [{unit}]")
     axes[1].set_xlabel(f"velocity [{unit}/s]")
     for ax in axes:
@@ -275,11 +287,12 @@ def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     return FigureItem("force_terms", "Forces found: residual force against position and velocity",
                       "The force the model misses, −(m e'' + c e' + k e), in twenty equal-count bins of the measured "
-                      "position and velocity, before and after the diagnosis, beside what the diagnosed model adds to "
-                      "the model as given along the same path (black: the forces found, friction, force terms, a "
-                      "Duffing spring, on the spring's side, and the change of m, c and k refitted with them). The "
-                      "black curve on the residual before, and the residual after flat and zero: the forces found "
-                      "explain it.", fig)
+                      "position and velocity, before and after the diagnosis. Black: the part of the residual before "
+                      "that the diagnosed model explains (its simulation against the model as given, through the same "
+                      "derivatives; the forces found and the m, c and k refitted with them: a linear fit that took a "
+                      "friction into its damping gets it back). Dotted: each force law found (friction, force terms, "
+                      "a Duffing spring), on the spring's side. The black curve on the residual before, and the "
+                      "residual after flat and zero: the forces found explain it.", fig)
 
 
 def _fig_residual_vs_position_velocity(r: DiagnoseResult) -> FigureItem:
