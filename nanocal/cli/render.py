@@ -115,7 +115,7 @@ def render_identify(console, r: dict) -> None:
     console.print(f"natural frequency {r['natural_frequency_Hz']:.4g} Hz, damping ratio {r['damping_ratio']:.4g}")
     val = "-" if fp["validation"] is None else f"{fp['validation']:.2f} %"
     console.print(f"fit: working {fp['working']:.2f} %, validation {val}")
-    _initial_states(console, r.get("initial_state") or {})
+    _initial_states(console, r.get("initial_state") or {}, bool(r.get("generic")))
     rt = r["residual_test"]
     console.print(f"residual test (99 %): {'passed' if rt['passed'] else 'failed'}")
     if r.get("generic"):
@@ -123,12 +123,15 @@ def render_identify(console, r: dict) -> None:
     _paths(console, r)
 
 
-def _initial_states(console, states: dict) -> None:
-    """A line per record simulated from an estimated initial state (not at rest at its start)."""
+def _initial_states(console, states: dict, generic: bool = False) -> None:
+    """A line per record simulated from an estimated initial state (not at rest at its start); a generic
+    record's position in its own unit."""
+    x_unit, v_unit = ("(record's unit)", "(record's unit)/s") if generic else ("m", "m/s")
     for name, st in states.items():
         if st is not None and st.get("state") == "estimated":
             console.print(f"initial state of {name}: estimated (not at rest at its start, p = {st['p_value']:.3g}): "
-                          f"position {st['position_m']:.4g} m, velocity {st['velocity_mps']:.4g} m/s", markup=False)
+                          f"position {st['position_m']:.4g} {x_unit}, velocity {st['velocity_mps']:.4g} {v_unit}",
+                          markup=False)
 
 
 def render_diagnose(console, r: dict) -> None:
@@ -143,7 +146,7 @@ def render_diagnose(console, r: dict) -> None:
     console.print(f"fit: {fp['before']:.3f} % -> {fp['after']:.3f} %; on the held-out blocks {h['fit_percent_before']:.3f} % "
                   f"-> {h['fit_percent_after']:.3f} % (RMS error {_error(h['rms_error_before'], g)} -> "
                   f"{_error(h['rms_error_after'], g)})", markup=False)
-    _initial_states(console, {s["name"]: s.get("initial_state") for s in r.get("records", [])})
+    _initial_states(console, {s["name"]: s.get("initial_state") for s in r.get("records", [])}, g)
     for u in r.get("undecidable", []):
         console.print(u if u.startswith("cannot decide") else f"cannot decide: {u}", markup=False)
     if r.get("remaining"):
@@ -165,7 +168,7 @@ def render_compare(console, r: dict) -> None:
                 console.print(f"  {rec['name']}: fit {rec['fit_percent']:.3f} %, RMS error {_error(rec['rms_error'], g)}, "
                               f"largest {_error(rec['max_abs_error'], g)} ({rec['samples']} samples)", markup=False)
     _initial_states(console, {f"{rec['name']} ({m['model']})": rec.get("initial_state")
-                              for m in r["models"] for rec in m["records"]})
+                              for m in r["models"] for rec in m["records"]}, bool(g))
     _paths(console, r)
 
 

@@ -91,6 +91,10 @@ def test_compare_rms_errors_have_units():
     assert "RMS error 2.5 µm, largest 12 µm" in text, text
     text = _text(render_compare, dict(r, generic=True))
     assert "RMS error 2.5e-06 (record's unit), largest 1.2e-05 (record's unit)" in text, text
+    st = {"state": "estimated", "p_value": 1e-5, "position_m": 0.02, "velocity_mps": 0.1}
+    r["models"][0]["records"][0]["initial_state"] = st
+    assert "position 0.02 m, velocity 0.1 m/s" in _text(render_compare, r)
+    assert "position 0.02 (record's unit), velocity 0.1 (record's unit)/s" in _text(render_compare, dict(r, generic=True))
 
 
 @pytest.mark.parametrize("p, starts", [(2.35e-75, "a small structure remains"), (0.44, "nothing missing")])
