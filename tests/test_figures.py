@@ -191,12 +191,17 @@ def example_records():
 
 def test_identify_and_diagnose_figures_follow_the_conventions(example_records):
     import nanocal
+    from nanocal.analysis.diagnose.remains import REMAINING_LEVEL
 
     prbs, chirp = example_records
     fit = nanocal.identify(prbs, validation=chirp)
     assert _check_conventions(fit.figures(), "identify") == 1
     dg = nanocal.diagnose([prbs, chirp], fit.model)
     assert "resonance" in [e.name for e in dg.effects]  # the 172 Hz base-frame mode
+    # named, so not undecided: the peak that pointed to it is gone from the residual once it is fitted
+    assert not any("no peak stands out" in u for u in dg.undecidable), dg.undecidable
+    rem = dg.remaining
+    assert rem["statement"].startswith("nothing missing") == (rem["p_value"] >= REMAINING_LEVEL), rem
     assert dg.evidence_before.residual_peaks_Hz  # dotted lines to check in the residual spectrum
     assert _check_conventions(dg.figures(), "diagnose") == 1
 
