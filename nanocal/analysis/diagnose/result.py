@@ -247,9 +247,8 @@ def _explained(r: DiagnoseResult, ev: Evidence, forces: list[np.ndarray]) -> np.
 def _fig_force_terms(r: DiagnoseResult) -> FigureItem | None:
     """Where forces of the position and velocity were found (force terms, friction, a Duffing spring: every
     effect whose module gives its force shape): the residual force against position and against velocity,
-    before and after, with what the diagnosed model adds to the model as given (the forces found and the changes
-    of its m, c, k, refitted with them: the part that explains the residual before) and, when several forces
-    were found, each of them."""
+    before and after (position in mm, velocity in mm/s), with the part of the residual before that the diagnosed
+    model explains (``_explained``) and each force law found."""
     from nanocal.effects import MODULES
 
     found = []
