@@ -17,10 +17,25 @@ from tests.helpers import REPO, run_cli
 
 
 def readme_api_example() -> str:
-    text = (REPO / "README.md").read_text("utf-8")
-    m = re.search(r"## Python API.*?```python\n(.*?)```", text, re.S)
-    assert m, "README has no Python API example"
+    """The example of the manual's Python API page (docs/python.md)."""
+    text = (REPO / "docs" / "python.md").read_text("utf-8")
+    m = re.search(r"^# Python API.*?```python\n(.*?)```", text, re.S | re.M)
+    assert m, "docs/python.md has no Python API example"
     return m.group(1)
+
+
+def test_the_readme_own_stage_example_writes_a_model_file(tmp_path):
+    """The README's "Your own stage" Python block runs as written and saves the stage it describes."""
+    text = (REPO / "README.md").read_text("utf-8")
+    m = re.search(r"^## Your own stage\n.*?```python\n(.*?)```", text, re.S | re.M)
+    assert m, "README's 'Your own stage' has no Python example"
+    run = subprocess.run([sys.executable, "-c", m.group(1)], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr
+    import nanocal
+
+    stage = nanocal.load_model(tmp_path / "my_stage.toml")
+    assert stage.linear.mass_kg == 0.8 and stage.linear.force_constant_N_per_A == 20.0
 
 
 def _numbers(obj, path=""):
