@@ -469,12 +469,9 @@ def identify(
     feedforward; ``keep_law`` keeps the input model's law as the plant's spring (a model whose law
     was tuned), except for a ``generic`` record (not from the rig).
 
-    On the rig's records (not ``generic``), a mass or stiffness more than UNIT_SLIP_FACTOR times the
-    model's either way is refused as a unit slip (a voltage in mV, a position in mm) unless
-    ``unusual_stage`` says that the stage really is that different.
-
-    A record whose position the response test cannot tell from noise (nanocal.analysis.response) is
-    refused unless ``accept_low_snr``: then it is fitted and the result warns (topic "low_snr").
+    On the rig's records (not ``generic``), a mass or stiffness more than UNIT_SLIP_FACTOR times the model's
+    is refused as a unit slip (mV, mm) unless ``unusual_stage``. A record whose position the response test
+    cannot tell from noise is refused unless ``accept_low_snr`` (then fitted, with a "low_snr" warning).
 
     Raises InputError (naming the record) for a record that cannot identify the model and
     Failure for a fit that does not converge or gives no physical model.
