@@ -68,21 +68,21 @@ def candidates(generic: bool, ev, kit) -> list:
     return [_in_place_of(modes[0], params_of, kit)] if len(modes) == 1 else []
 
 
-def _start(model, mu: float, f: float, zeta: float, kit) -> np.ndarray:
-    """A start: the model's mass shared between the bodies (mu = m_e / m), and the stage's spring chosen so that
-    the two bodies' modes are the model's main mode and f [Hz]."""
-    lk = 0.0
-    k0, m0 = kit.plant_stiffness(model), model.linear.mass_kg
-    if k0 > 0:
-        m, me = m0 / (1.0 + mu), m0 * mu / (1.0 + mu)
-        w1, w2 = k0 / m0, (2 * math.pi * f) ** 2
-        S, P = w1 + w2, w1 * w2
-        disc = S * S - 4.0 * P * (m + me) / m
-        if disc >= 0.0:  # k^2/m - S k + P (m + m_e) = 0: the root nearer the model's k
-            k = min(((S + sg * math.sqrt(disc)) * m / 2.0 for sg in (1.0, -1.0)),
-                    key=lambda kk: abs(math.log(max(kk, 1e-300) / k0)))
-            lk = kit.clamp(math.log(k / k0)) if k > 0 else 0.0
-    return np.array([-math.log1p(mu), 0.0, lk, math.log(mu), math.log(f), math.log(zeta)])
+def _start(model, w: float, f: float, zeta: float, kit) -> np.ndarray:
+    """The two bodies whose stage receptance is the model's modal sum: its rigid mode w1^2 = k0/m0, a mode at
+    f [Hz] of weight w (residues 1/m0 and w/m0). The residues sum to 1/m (so m = m0/(1 + w)); the second mode's
+    residue (m_e w2^2 - k_e) / (m m_e (w2^2 - w1^2)) = w / (m (1 + w)) gives k_e/m_e = W^2 = w2^2 - (w2^2 - w1^2)
+    w/(1 + w); the modes' product w1^2 w2^2 = k k_e/(m m_e) gives k = m w1^2 w2^2 / W^2, their sum
+    (k + k_e)/m + k_e/m_e gives k_e = m (w1^2 + w2^2 - W^2) - k (without a spring: k = 0 and m_e = w m)."""
+    k0, m0 = max(kit.plant_stiffness(model), 0.0), model.linear.mass_kg
+    m = m0 / (1.0 + w)
+    w1, w2 = k0 / m0, (2 * math.pi * f) ** 2
+    big = w2 - (w2 - w1) * w / (1.0 + w)
+    k = m * w1 * w2 / big if big > 0 else k0
+    ke = m * (w1 + w2 - big) - k
+    mu = ke / big / m if big > 0 and ke > 0 else w
+    lk = kit.clamp(math.log(k / k0)) if k0 > 0 and k > 0 else 0.0
+    return np.array([-math.log1p(w), 0.0, lk, math.log(mu), math.log(f), math.log(zeta)])
 
 
 def _in_place_of(mode, params_of, kit):
@@ -101,7 +101,7 @@ def _in_place_of(mode, params_of, kit):
     def starts(ev, model):
         w, zeta = mode.params["weight"], max(mode.params["damping_ratio"], 1e-4)
         m = model.with_effects([e for e in model.effects if e.name != "resonance"])
-        return [_start(m, mu, f0, zeta, kit) for mu in (w, 0.5 * w, 0.03, 0.15)]
+        return [_start(m, ww, f0, zeta, kit) for ww in (w, 0.5 * w, 2.0 * w)]
 
     def signature(ev, params):
         return (f"the resonance near {f0:.4g} Hz is a second body on a spring and a damper: the modal sum cannot "
