@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 
 __all__ = ["JsonOpt", "ModelOpt", "SeedOpt", "ReportDirOpt", "NoReportOpt", "MatColumnsOpt", "GenericOpt", "ObserverForce",
-           "ObserverForceOpt", "TimeUnit", "Detrend", "ColumnsOpt", "TimeUnitOpt", "WindowOpt", "DetrendOpt",
+           "ObserverForceOpt", "TimeUnit", "PositionUnit", "VoltageUnit", "Detrend", "ColumnsOpt", "TimeUnitOpt", "WindowOpt", "DetrendOpt",
            "ResampleOpt", "CommentOpt", "SkipRowsOpt", "SepOpt", "DecimalOpt", "reading_options", "Intersample",
            "IntersampleOpt"]
 
@@ -68,6 +68,22 @@ class TimeUnit(str, Enum):
     us = "us"
 
 
+class PositionUnit(str, Enum):
+    """The values the CLI accepts for an option (PositionUnit); .value is the library's string."""
+
+    m = "m"
+    mm = "mm"
+    um = "um"
+    nm = "nm"
+
+
+class VoltageUnit(str, Enum):
+    """The values the CLI accepts for an option (VoltageUnit); .value is the library's string."""
+
+    V = "V"
+    mV = "mV"
+
+
 class Detrend(str, Enum):
     """The values the CLI accepts for an option (Detrend); .value is the library's string."""
 
@@ -80,12 +96,22 @@ ColumnsOpt = typer.Option(
     None, "--columns", metavar="COLUMN=NAME,...",
     help="Which file column (CSV, Parquet) or .mat variable holds each signal, e.g. "
     "time_s=t,voltage_V=u,position_m=y[,reference_m=r]; the data keep the columns' units (s, V, m; "
-    "see --time-unit). Default: columns named like the signals. Applies to every record the command reads.",
+    "see --time-unit, --position-unit, --voltage-unit). Default: columns named like the signals. Applies to every record the command reads.",
 )
 TimeUnitOpt = typer.Option(
     TimeUnit.s, "--time-unit",
     help="Unit of the file's time column: s, ms or us (converted to seconds). A rate below 5 times the "
     "model's lowest natural frequency [Hz] is refused as a likely unit slip (not with --generic).",
+)
+PositionUnitOpt = typer.Option(
+    None, "--position-unit", case_sensitive=True,
+    help="Unit of the file's position columns (position_m, reference_m, position_y_m, ...): m, mm, um or nm; "
+    "converted to metres on reading (the report says so). Default: the unit a CSV's units row gives, else m.",
+)
+VoltageUnitOpt = typer.Option(
+    None, "--voltage-unit", case_sensitive=True,
+    help="Unit of the file's voltage columns (voltage_V, ...): V or mV; converted to volts on reading (the report "
+    "says so). Default: the unit a CSV's units row gives, else V.",
 )
 WindowOpt = typer.Option(
     None, "--window", metavar="START:STOP",
@@ -128,6 +154,7 @@ _READING_PARAMETERS = (
     ("columns", Optional[str], ColumnsOpt), ("time_unit", TimeUnit, TimeUnitOpt), ("window", Optional[str], WindowOpt),
     ("detrend", Detrend, DetrendOpt), ("resample", bool, ResampleOpt), ("comment", Optional[str], CommentOpt),
     ("skip_rows", int, SkipRowsOpt), ("sep", str, SepOpt), ("decimal", str, DecimalOpt),
+    ("position_unit", Optional[PositionUnit], PositionUnitOpt), ("voltage_unit", Optional[VoltageUnit], VoltageUnitOpt),
 )
 
 
@@ -152,7 +179,9 @@ def reading_options(fn):
         kwargs["reading"] = {"columns": got["columns"], "time_unit": got["time_unit"].value, "window": got["window"],
                              "detrend": got["detrend"].value, "resample": bool(got["resample"]),
                              "comment": got["comment"], "skip_rows": int(got["skip_rows"]),
-                             "sep": "tab" if got["sep"] == "\t" else got["sep"], "decimal": got["decimal"]}
+                             "sep": "tab" if got["sep"] == "\t" else got["sep"], "decimal": got["decimal"],
+                             "position_unit": None if got["position_unit"] is None else got["position_unit"].value,
+                             "voltage_unit": None if got["voltage_unit"] is None else got["voltage_unit"].value}
         return fn(**kwargs)
 
     del wrapper.__wrapped__  # typer reads the signature below, not the function's own

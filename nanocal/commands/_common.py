@@ -71,6 +71,8 @@ PARAMETER_FLAGS: dict[str, str] = {
     "mat_columns": "--mat-columns",
     "columns": "--columns",
     "time_unit": "--time-unit",
+    "position_unit": "--position-unit",
+    "voltage_unit": "--voltage-unit",
     "window": "--window",
     "detrend": "--detrend",
     "unusual_stage": "--unusual-stage",
@@ -95,17 +97,24 @@ def reword(exc: InputError, flags: dict[str, str]) -> InputError:
     for name in names:
         # the name as a word of its own, never inside a path or file name ("generic_dir/generic.csv")
         if f"{name}=True" in text:  # "pass generic=True" -> "pass --generic"
-            text = text.replace(f"{name}=True", flags[name], 1)
+            text = text.replace(f"{name}=True", flags[name])
             continue
         pattern = rf"(?<![\w.\\-])(?<![A-Za-z_]/){re.escape(name)}(?![\w-]|\.\w|/)"
-        hint = re.search(rf"(?<=\bpass ){pattern}|(?<=\bwith ){pattern}", text)  # "pass generic", "map with columns"
-        if hint:
-            text = text[:hint.start()] + flags[name] + text[hint.end():]
+        # every hint, wherever a message of several problems names it: "pass generic", "map with columns",
+        # and a second option with its value after a first ("pass sep ';' and decimal ','")
+        hints = (rf"(?<=\bpass ){pattern}|(?<=\bwith ){pattern}"
+                 rf"|(?<=\band ){pattern}(?= '[^']*'| N\b| {_VALUE_WORDS}\b)")  # "pass sep ';' and decimal ','"
+        if re.search(hints, text):
+            text = re.sub(hints, flags[name], text)
         elif re.search(pattern, text):
             text = re.sub(pattern, flags[name], text, count=1)
         else:
             text = f"{flags[name]}: {text}"
     return InputError(text)
+
+
+#: the values of the reading options a hint may give after the option's name (what makes the name a hint)
+_VALUE_WORDS = "(?:s|ms|us|m|mm|um|nm|V|mV)"
 
 
 #: arguments of a command's run that are not part of what it computes (not recorded for a re-run)
@@ -206,9 +215,11 @@ def parse_window(text: str | None) -> tuple[float | None, float | None] | None:
 
 #: the reading options of every command that reads records (CONTRACT "Reading options") and their
 #: defaults, as the CLI passes them in one JSON-serialisable bundle (``reading``): the texts of
-#: --columns and --window, the choices of --time-unit and --detrend, the flag --resample
+#: --columns and --window, the choices of --time-unit, --position-unit, --voltage-unit (None: the units row's,
+#: else m and V) and --detrend, the flag --resample
 READING_DEFAULTS: dict = {"columns": None, "time_unit": "s", "window": None, "detrend": "none", "resample": False,
-                          "comment": None, "skip_rows": 0, "sep": ",", "decimal": "."}
+                          "comment": None, "skip_rows": 0, "sep": ",", "decimal": ".", "position_unit": None,
+                          "voltage_unit": None}
 
 
 def reading_options(reading: dict | None) -> dict:
@@ -226,7 +237,8 @@ def reading_options(reading: dict | None) -> dict:
         raise InputError(f"--resample must be true or false, got {opts['resample']!r}")
     return {"columns": parse_mat_columns(opts["columns"], "--columns"), "time_unit": opts["time_unit"],
             "window": parse_window(opts["window"]), "detrend": opts["detrend"], "resample": opts["resample"],
-            "comment": opts["comment"], "skip_rows": opts["skip_rows"], "sep": opts["sep"], "decimal": opts["decimal"]}
+            "comment": opts["comment"], "skip_rows": opts["skip_rows"], "sep": opts["sep"], "decimal": opts["decimal"],
+            "position_unit": opts["position_unit"], "voltage_unit": opts["voltage_unit"]}
 
 
 def refuse_reading_options(reading: dict | None, mat_columns: str | None, why: str) -> None:

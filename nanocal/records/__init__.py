@@ -26,7 +26,7 @@ what is wrong and, where it helps, what to do:
 Where a message's hint names an option of :func:`read_record` (``generic``, ``mat_columns``,
 ``columns``, ``window``, ``resample``, ``time_unit``), the InputError carries it in ``parameter`` so
 that the command layer can reword it with the CLI's option. :func:`read_record`'s reading options
-(``columns``, ``time_unit``, ``resample``, ``window``, ``detrend``) are applied around these checks
+(``columns``, ``time_unit``, ``position_unit``, ``voltage_unit``, ``resample``, ``window``, ``detrend``) are applied around these checks
 as its docstring says, and listed in ``Record.processing``. :func:`check_sample_rate` refuses a
 rate implausible for the model the record goes with (the caller knows the model).
 
@@ -42,6 +42,7 @@ options and ``read_record``), ``frames`` (records from arrays and frames, and wr
 
 from nanocal.records.core import (CLOSED_COLUMNS, DETRENDS, KINDS, MAX_ABS_VALUE, MIN_ROWS, OPEN_COLUMNS,
                                   POSITION_LIMIT_M, RATE_FACTOR, READ_EXTENSIONS, RESAMPLE_MAX_JITTER, TIME_UNITS,
+                                  POSITION_UNITS, VOLTAGE_UNITS,
                                   VOLTAGE_LIMIT_V, WRITE_EXTENSIONS, Record, required_columns)
 from nanocal.records.frames import record_bytes, record_from_arrays, sha256_file, write_record
 from nanocal.records.loading import as_record, as_records, check_sample_rate, lowest_natural_frequency_Hz, read
@@ -51,5 +52,5 @@ from nanocal.records.readers import DECIMALS, SEPARATORS, SIGNAL_COLUMNS, CsvDia
 __all__ = ["OPEN_COLUMNS", "CLOSED_COLUMNS", "MIN_ROWS", "POSITION_LIMIT_M", "VOLTAGE_LIMIT_V", "MAX_ABS_VALUE",
            "READ_EXTENSIONS", "WRITE_EXTENSIONS", "Record", "read_record", "record_from_arrays", "write_record",
            "sha256_file", "required_columns", "check_sample_rate", "lowest_natural_frequency_Hz", "read", "as_record",
-           "as_records", "CsvDialect", "RATE_FACTOR", "TIME_UNITS", "DETRENDS", "KINDS", "RESAMPLE_MAX_JITTER",
+           "as_records", "CsvDialect", "RATE_FACTOR", "TIME_UNITS", "POSITION_UNITS", "VOLTAGE_UNITS", "DETRENDS", "KINDS", "RESAMPLE_MAX_JITTER",
            "SIGNAL_COLUMNS", "SEPARATORS", "DECIMALS", "record_bytes"]

@@ -216,9 +216,9 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                 raise _fail(
                     source,
                     f"column 'voltage_V' reaches {_fmt(a[i])} V at {_where(i, line_offset)}; the rig's "
-                    f"DAC spans -10 V to +10 V (limit {VOLTAGE_LIMIT_V} V): check the column's units, "
-                    "or pass generic for a non-rig record",
-                    parameter="generic",
+                    f"DAC spans -10 V to +10 V (limit {VOLTAGE_LIMIT_V} V): check the column's units "
+                    "(a column in millivolts: pass voltage_unit mV), or pass generic for a non-rig record",
+                    parameter=("voltage_unit", "generic"),
                 )
         elif _POSITION_NAME.match(name):
             over = np.abs(a) > POSITION_LIMIT_M
@@ -228,8 +228,9 @@ def _check_units(source: str, names: list[str], arrays: list[np.ndarray], line_o
                     source,
                     f"column '{name}' reaches {_fmt(a[i])} at {_where(i, line_offset)} (limit "
                     f"{POSITION_LIMIT_M} m); positions must be in metres; this looks like micrometres "
-                    "or millimetres; convert, or pass generic for a non-rig record",
-                    parameter="generic",
+                    "or millimetres: pass position_unit um (or mm, nm) to convert on reading, or pass generic "
+                    "for a non-rig record",
+                    parameter=("position_unit", "generic"),
                 )
 
 

@@ -13,7 +13,8 @@ from nanocal.errors import InputError
 
 __all__ = ["OPEN_COLUMNS", "CLOSED_COLUMNS", "KINDS", "MIN_ROWS", "POSITION_LIMIT_M", "VOLTAGE_LIMIT_V",
            "MAX_ABS_VALUE", "TIME_RTOL", "TIME_ATOL", "TIME_ROUNDING_CAP", "TIME_REPRESENTATION_ULPS",
-           "RESAMPLE_MAX_JITTER", "RATE_FACTOR", "READ_EXTENSIONS", "TIME_UNITS", "DETRENDS", "WRITE_EXTENSIONS",
+           "RESAMPLE_MAX_JITTER", "RATE_FACTOR", "READ_EXTENSIONS", "TIME_UNITS", "POSITION_UNITS", "VOLTAGE_UNITS",
+           "DETRENDS", "WRITE_EXTENSIONS",
            "required_columns", "Record"]
 
 
@@ -49,6 +50,11 @@ RATE_FACTOR = 5.0
 READ_EXTENSIONS = (".csv", ".parquet", ".mat")
 #: the ``time_unit`` a record's time column may be in, and the divisor that makes it seconds
 TIME_UNITS = {"s": 1.0, "ms": 1e3, "us": 1e6}
+#: the ``position_unit`` a record's position columns (position_m, reference_m, position_y_m, ...) may be in,
+#: and the factor that makes them metres
+POSITION_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "nm": 1e-9}
+#: the ``voltage_unit`` a record's voltage columns (voltage_V, ...) may be in, and the factor that makes them volts
+VOLTAGE_UNITS = {"V": 1.0, "mV": 1e-3}
 #: the ``detrend`` modes: nothing, the mean, or a least-squares straight line against time
 DETRENDS = ("none", "offset", "linear")
 WRITE_EXTENSIONS = (".csv", ".parquet")
@@ -57,6 +63,8 @@ _NAN_TEXT = {"nan", "+nan", "-nan"}
 # Columns that hold positions in metres and so get the unit-slip check (the contract names
 # position_m and reference_m; second-axis variants such as position_y_m are checked as well).
 _POSITION_NAME = re.compile(r"^(position|reference)(_[A-Za-z0-9]+)*_m$")
+# Columns that hold voltages in volts (voltage_V and variants such as voltage_y_V): converted by voltage_unit.
+_VOLTAGE_NAME = re.compile(r"^voltage(_[A-Za-z0-9]+)*_V$")
 _MAT_REFUSED_CLASSES = {"cell", "struct", "object", "opaque", "function_handle"}
 
 
@@ -77,8 +85,20 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def _fail(source: str, message: str, parameter: str | None = None) -> InputError:
-    """An error about ``source`` (the file); ``parameter`` names the option its hint mentions."""
+class _Fixable(InputError):
+    """A reading problem whose remedy is known (``fix``: {parameter: value}): read_record assumes the remedy
+    and reads on, so that one message names every problem of the file (not one per run)."""
+
+    def __init__(self, message: str, *, parameter=None, fix: dict | None = None) -> None:
+        super().__init__(message, parameter=parameter)
+        self.fix = dict(fix or {})
+
+
+def _fail(source: str, message: str, parameter=None, fix: dict | None = None) -> InputError:
+    """An error about ``source`` (the file); ``parameter`` names the option (or options) its hint mentions;
+    ``fix`` ({parameter: value}) is the remedy the hint gives, when it is certain (see _Fixable)."""
+    if fix:
+        return _Fixable(f"{source}: {_one_line(message)}", parameter=parameter, fix=fix)
     return InputError(f"{source}: {_one_line(message)}", parameter=parameter)
 
 

@@ -17,13 +17,15 @@ __all__ = ["read", "as_record", "as_records", "lowest_natural_frequency_Hz", "ch
 def read(path: str | Path, columns: Mapping[str, str] | None = None, time_unit: str = "s",
          window: tuple[float | None, float | None] | None = None, detrend: str = "none", *, kind: str = "auto",
          generic: bool = False, resample: bool = False, comment: str | None = None, skip_rows: int = 0,
-         sep: str = ",", decimal: str = ".") -> Record:
+         sep: str = ",", decimal: str = ".", position_unit: str | None = None,
+         voltage_unit: str | None = None) -> Record:
     """The public API's reader (``nanocal.read_record``): :func:`read_record` with the contract's
     argument order and ``kind="auto"`` (a ``reference_m`` column makes it a closed-loop record); the CSV
-    dialect options as read_record's."""
+    dialect options and the column units (``position_unit`` "m", "mm", "um", "nm"; ``voltage_unit`` "V", "mV";
+    converted to SI on reading) as read_record's."""
     return read_record(path, kind, generic=generic, columns=columns, time_unit=time_unit, window=window,
                        detrend=detrend, resample=resample, comment=comment, skip_rows=skip_rows, sep=sep,
-                       decimal=decimal)
+                       decimal=decimal, position_unit=position_unit, voltage_unit=voltage_unit)
 
 
 def as_record(record: Any, parameter: str = "record", *, kind: str = "auto", generic: bool = False) -> Record:

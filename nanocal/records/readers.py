@@ -47,32 +47,53 @@ def _stat_file(path: Path, source: str) -> None:
         raise _fail(source, "the file is empty")
 
 
-#: the most text a gzipped CSV may unpack to [bytes] (a record of 10^6 samples is about 100 MB)
+#: the most text a CSV (also a gzipped one, unpacked) may hold [bytes]: 5 M samples (nanocal.signals.MAX_SAMPLES)
+#: of lines up to 200 characters long
 MAX_GZIP_TEXT_BYTES = 1 << 30
+#: lines a CSV may hold beyond its samples (a header, a units row, comment lines, a preamble of skip_rows)
+EXTRA_LINES = 100_000
+_CHUNK_BYTES = 1 << 24
 
 
-def _read_bytes(path: Path, source: str) -> bytes:
-    try:
-        if path.name.lower().endswith(".gz"):
-            return _gunzip(path, source)
-        return path.read_bytes()
-    except OSError as exc:
-        raise _fail(source, f"cannot read the file ({exc.strerror or exc})") from None
+def _max_lines(skip_rows: int = 0) -> int:
+    from nanocal.signals import MAX_SAMPLES
+
+    return MAX_SAMPLES + EXTRA_LINES + int(skip_rows)
 
 
-def _gunzip(path: Path, source: str) -> bytes:
-    """The text of a gzipped CSV (.csv.gz), refused beyond MAX_GZIP_TEXT_BYTES or when not gzip."""
+def _read_bytes(path: Path, source: str, skip_rows: int = 0) -> bytes:
+    """The file's bytes (a .gz unpacked), read in pieces and refused as soon as it holds more lines than a
+    record of the sample limit can need, or more than MAX_GZIP_TEXT_BYTES: memory stays bounded."""
     import gzip
     import zlib
 
+    from nanocal.signals import MAX_SAMPLES
+
+    cap = _max_lines(skip_rows)
+    chunks: list[bytes] = []
+    size = lines = 0
     try:
-        with gzip.open(path, "rb") as f:
-            data = f.read(MAX_GZIP_TEXT_BYTES + 1)
+        opener = gzip.open if path.name.lower().endswith(".gz") else open
+        with opener(path, "rb") as f:
+            while True:
+                block = f.read(_CHUNK_BYTES)
+                if not block:
+                    break
+                size += len(block)
+                lines += block.count(b"\n")
+                if lines > cap:
+                    raise _fail(source, f"holds more than {cap} lines: a record may have at most {MAX_SAMPLES} "
+                                        "samples (one a line); cut the file into shorter records")
+                if size > MAX_GZIP_TEXT_BYTES:
+                    what = "unpacks to" if opener is not open else "holds"
+                    raise _fail(source, f"{what} more than {MAX_GZIP_TEXT_BYTES >> 20} MiB of text, more than a "
+                                        f"record of at most {MAX_SAMPLES} samples needs; cut it into shorter records")
+                chunks.append(block)
     except (gzip.BadGzipFile, EOFError, zlib.error) as exc:
         raise _fail(source, f"is not a readable gzip file ({exc})") from None
-    if len(data) > MAX_GZIP_TEXT_BYTES:
-        raise _fail(source, f"unpacks to more than {MAX_GZIP_TEXT_BYTES >> 20} MiB of text; unpack it and read the CSV")
-    return data
+    except OSError as exc:
+        raise _fail(source, f"cannot read the file ({exc.strerror or exc})") from None
+    return b"".join(chunks)
 
 
 def _looks_binary(data: bytes) -> bool:
@@ -91,9 +112,9 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _csv_text(path: Path, source: str) -> str:
+def _csv_text(path: Path, source: str, skip_rows: int = 0) -> str:
     """The file as text: UTF-8 (a BOM is dropped), LF or CRLF line endings; else refused."""
-    data = _read_bytes(path, source)
+    data = _read_bytes(path, source, skip_rows)
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
     elif data[:2] in (b"\xff\xfe", b"\xfe\xff"):
@@ -181,6 +202,8 @@ class CsvDialect:
 def _csv_lines(text: str, source: str, dialect: CsvDialect) -> tuple[str, np.ndarray, list[str]]:
     """(the text from the header on, without comment lines; each remaining line's number in the file;
     notes of what was left out)."""
+    if not dialect.skip_rows and dialect.comment is None:  # nothing left out: no copy of the text
+        return text, np.arange(1, text.count("\n") + 2), []
     lines = text.split("\n")
     numbers_ = np.arange(1, len(lines) + 1)
     notes = []
@@ -212,8 +235,8 @@ def _csv_header(text: str, source: str, dialect: CsvDialect = CsvDialect(), line
     if dialect.comment is None and start[:1] in "#%/" and any(start.startswith(c) for c in _COMMENT_STARTS):
         c = start[0]
         raise _fail(source, f"line {line} starts with {c!r}, a comment; the first line must be the header row "
-                            f"(to leave out comment lines, pass comment {c!r}; a preamble of N lines: skip_rows N)",
-                    parameter="comment")
+                            f"(to leave out comment lines, pass comment {c!r}; for a preamble of N lines, pass "
+                            "skip_rows N)", parameter=("comment", "skip_rows"), fix={"comment": c})
     try:
         names = [n.strip() for n in next(csv.reader([header], delimiter=dialect.sep))]
     except (csv.Error, StopIteration) as exc:
@@ -222,7 +245,8 @@ def _csv_header(text: str, source: str, dialect: CsvDialect = CsvDialect(), line
         for sep in (";", "\t", "|", ","):
             if sep != dialect.sep and sep in header:
                 raise _fail(source, f"columns must be separated by {_SEP_LABEL[dialect.sep]}; this file uses "
-                                    f"{_SEP_LABEL[sep]} (pass sep {_SEP_HINT[sep]})", parameter="sep")
+                                    f"{_SEP_LABEL[sep]} (pass sep {_SEP_HINT[sep]})", parameter="sep",
+                            fix={"sep": "tab" if sep == "\t" else sep})
     if any(names) and all(_is_number(n.replace(dialect.decimal, ".")) for n in names if n):
         raise _fail(
             source,
@@ -263,7 +287,9 @@ def _units_row(body: str, names: list[str], dialect: CsvDialect) -> list[str] | 
         return None
     if any(_is_number(c.strip().replace(dialect.decimal, ".")) for c in first if c.strip()):
         return None
-    if not second or not all(_is_number(c.strip().replace(dialect.decimal, ".")) for c in second if c.strip()):
+    # the next line numeric in this decimal mark or the other (a wrong decimal mark is said by the parse)
+    if not second or not all(_is_number(c.strip().replace(dialect.decimal, ".").replace(",", "."))
+                             for c in second if c.strip()):
         return None
     return [c.strip() for c in first]
 
@@ -278,18 +304,20 @@ def _check_first_row(body: str, names: list[str], source: str, dialect: CsvDiale
     first = (body if nl2 < 0 else body[:nl2]).rstrip("\r")
     first_fields = _fields(first, dialect.sep)
     if len(first_fields) > len(names):
-        hint, param = _sep_hint(first, dialect, len(names))
+        hint, param, fix = _sep_hint(first, dialect, len(names))
         raise _fail(source, f"line {line} has {len(first_fields)} fields but the header has {_columns(len(names))}{hint}",
-                    parameter=param)
+                    parameter=param, fix=fix)
 
 
-def _sep_hint(line: str, dialect: CsvDialect, n_names: int = 0) -> tuple[str, Any]:
-    """(the hint for a row with more fields than the header, the parameters it names)."""
+def _sep_hint(line: str, dialect: CsvDialect, n_names: int = 0) -> tuple[str, Any, dict | None]:
+    """(the hint for a row with more fields than the header, the parameters it names, their values when certain)."""
     if dialect.sep == "," and ";" in line:
-        return "; with ';' between columns and ',' as the decimal mark, pass sep ';' and decimal ','", ("sep", "decimal")
+        return ("; with ';' between columns and ',' as the decimal mark, pass sep ';' and decimal ','", ("sep", "decimal"),
+                {"sep": ";", "decimal": ","})
     if n_names == 1:
-        return "; is the header a logger's preamble line? pass skip_rows N to skip N lines before the header", "skip_rows"
-    return "", None
+        return ("; is the header a logger's preamble line? pass skip_rows N to skip N lines before the header",
+                "skip_rows", None)
+    return "", None, None
 
 
 def _parse_csv(text: str, names: list[str], source: str, dialect: CsvDialect = CsvDialect(),
@@ -318,12 +346,12 @@ def _parse_csv(text: str, names: list[str], source: str, dialect: CsvDialect = C
         if m:
             line = int(m.group(2))
             text_line = text.split("\n", line)[line - 1] if line > 0 else ""
-            hint, param = _sep_hint(text_line, dialect, len(names))
+            hint, param, fix = _sep_hint(text_line, dialect, len(names))
             shown = int(lines[line - 1]) if lines is not None and 0 < line <= lines.size else line
             raise _fail(
                 source,
                 f"line {shown} has {m.group(3)} fields but the header has {_columns(len(names))}{hint}",
-                parameter=param,
+                parameter=param, fix=fix,
             ) from None
         raise _fail(source, f"cannot be parsed as CSV ({msg})") from None
     except (ValueError, UnicodeError) as exc:
@@ -343,7 +371,7 @@ def _read_csv(path: Path, source: str, dialect: CsvDialect = CsvDialect(),
 
     A column that holds text and is not one the record is made of (SIGNAL_COLUMNS, the names in
     ``needed``, a position column) is left out with a note rather than refused."""
-    text = _csv_text(path, source)
+    text = _csv_text(path, source, dialect.skip_rows)
     body_text, lines, notes = _csv_lines(text, source, dialect)
     notes = dialect.notes() + notes
     names, body = _csv_header(body_text, source, dialect, int(lines[0]))
@@ -403,12 +431,14 @@ def _csv_column(source: str, name: str, col: pd.Series, lines: Any = 1,
         if cell.strip().lower() in _NAN_TEXT:
             raise _fail(source, f"column '{name}' has NaN at {where}; every cell must be a finite number")
         shown = cell if len(cell) <= 40 else cell[:37] + "..."
-        hint, param = "", None
+        hint, param, fix = "", None, None
         if dialect.sep == "," and ";" in cell:
-            hint, param = "; columns must be separated by commas; this line uses ';' (pass sep ';')", "sep"
+            hint, param, fix = "; columns must be separated by commas; this line uses ';' (pass sep ';')", "sep", {"sep": ";"}
         elif dialect.decimal == "." and re.fullmatch(r"[+-]?\d+,\d+([eE][+-]?\d+)?", cell.strip()):
             hint, param = "; a decimal comma? pass decimal ','", "decimal"
-        raise _fail(source, f"column '{name}' has text {shown!r} at {where}, not a number{hint}", parameter=param)
+            fix = {"decimal": ","} if dialect.sep != "," else None
+        raise _fail(source, f"column '{name}' has text {shown!r} at {where}, not a number{hint}", parameter=param,
+                    fix=fix)
     return values
 
 

@@ -290,7 +290,8 @@ MALFORMED = [
     ("header_only.csv", "time_s,voltage_V,position_m\n", "has a header but no data rows"),
     ("text.csv", _replace_cell(GOOD, 9, 1, "1.2V"), "column 'voltage_V' has text '1.2V' at row 9 (line 10), not a number"),
     ("micrometres.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},1.0,{25.0 + i}\n" for i in range(20)),
-     "positions must be in metres; this looks like micrometres or millimetres; convert, or pass generic"),
+     "positions must be in metres; this looks like micrometres or millimetres: pass position_unit um (or mm, nm) "
+     "to convert on reading, or pass generic"),
     ("fifty_volts.csv", _replace_cell(GOOD, 4, 1, "50"), "column 'voltage_V' reaches 50 V at row 4"),
     ("garbage.csv", bytes(np.random.default_rng(7).integers(0, 256, 3000, dtype=np.uint8)), "binary data"),
     ("data.xyz", GOOD, "unknown extension '.xyz'; use .csv (also gzipped, .csv.gz), .parquet or .mat"),
@@ -420,14 +421,17 @@ def test_unit_slip_hint_names_generic(tmp_path):
     p = put(tmp_path, "um.csv", "time_s,voltage_V,position_m\n" + "".join(f"{i / 1e3},1.0,{25.0 + i}\n" for i in range(20)))
     with pytest.raises(InputError) as exc:
         read_record(p)
-    assert exc.value.parameter == "generic" and "--" not in str(exc.value)
-    assert str(exc.value).endswith("convert, or pass generic for a non-rig record")
-    assert _cli(exc.value) == str(exc.value).replace("pass generic", "pass --generic")
+    assert exc.value.parameter == ("position_unit", "generic") and "--" not in str(exc.value)
+    assert str(exc.value).endswith("pass position_unit um (or mm, nm) to convert on reading, or pass generic for a "
+                                   "non-rig record")
+    assert _cli(exc.value) == (str(exc.value).replace("pass generic", "pass --generic")
+                               .replace("pass position_unit", "pass --position-unit"))
     v = put(tmp_path, "v.csv", _replace_cell(GOOD, 4, 1, "50"))
     with pytest.raises(InputError) as exc:
         read_record(v)
-    assert exc.value.parameter == "generic"
-    assert _cli(exc.value).endswith("check the column's units, or pass --generic for a non-rig record")
+    assert exc.value.parameter == ("voltage_unit", "generic")
+    assert _cli(exc.value).endswith("check the column's units (a column in millivolts: pass --voltage-unit mV), or "
+                                    "pass --generic for a non-rig record")
 
 
 def test_mat_missing_variables_hint_names_the_mapping(tmp_path):
