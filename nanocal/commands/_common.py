@@ -354,8 +354,31 @@ def check_new_file(out, option: str = "--out") -> None:
     if n > MAX_NAME_BYTES:
         raise InputError(f"{option}: the file name is {n} bytes long, more than the {MAX_NAME_BYTES} a file name may "
                          f"have; choose a shorter one")
-    if out.exists():
+    if out.is_symlink() and not out.exists():
+        raise InputError(f"{option} {out}: is a symbolic link to {os.readlink(out)}, which does not exist; nanocal "
+                         "writes a new file under the name given, never through a link — choose another name")
+    if out.is_dir():
+        raise InputError(f"{option} {out}: is a folder; give the name of the file to write")
+    if os.path.lexists(out):
         raise InputError(f"{option} {out}: already exists; nanocal never overwrites files — choose another name")
+    check_writable_folder(out.parent, f"{option} {out}")
+
+
+def check_writable_folder(folder, what: str) -> None:
+    """Refuse, before any work, a destination whose folder cannot take a new file: the nearest folder that
+    exists (the missing ones are created) must be a folder nanocal may write in (os.access: also a read-only
+    file system for root)."""
+    import os
+
+    folder = Path(folder).absolute()
+    existing = next((p for p in [folder, *folder.parents] if os.path.lexists(p)), None)
+    if existing is None:
+        return
+    if not existing.is_dir():
+        raise InputError(f"{what}: {existing} is not a folder, so nothing can be written under it")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"{what}: the folder {existing} is not writable (permission denied or a read-only file "
+                         "system); choose another place")
 
 
 def check_out_path(out: Path, option: str = "--out") -> None:

@@ -6,6 +6,7 @@ nanocal.analysis.compare.compare and writes the report folder; it returns the ``
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from nanocal.commands._common import command, read_records, reading_report
@@ -34,8 +35,13 @@ def run(*, files: list, model_files: list, generic: bool, intersample: str, init
     if not files:
         raise InputError("give at least one record (time_s, voltage_V, position_m)")
     paths = [Path(m) for m in model_files]
-    if len(set(map(str, paths))) != len(paths):
-        raise InputError("--model: the same model file is given twice")
+    seen: dict[str, Path] = {}
+    for p in paths:  # the same file under two spellings (dir/../m.toml, a link) is the same model
+        key = os.path.realpath(p)
+        if key in seen:
+            same = "" if str(seen[key]) == str(p) else f" ({seen[key]} and {p} are the same file, {key})"
+            raise InputError(f"--model: the same model file is given twice{same}; give each model once")
+        seen[key] = p
     models = [load(p) for p in paths]
     records = read_records([Path(f) for f in files], "auto", generic=generic, mat_columns=mat_columns,
                            reading=reading, model=models[0], model_name=str(paths[0]))

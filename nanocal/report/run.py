@@ -2,8 +2,9 @@
 
 ``Run`` builds a report folder in a hidden ``.<name>.partial`` sibling and renames it to its
 final name only in ``finish()``. A folder under its final name is therefore always complete
-(``run.json`` says ``"complete": true``); an interrupted run leaves only the ``.partial`` folder,
-with a file ``INCOMPLETE`` that says why. SIGTERM/SIGHUP become :class:`Terminated` so that they
+(``run.json`` says ``"complete": true``); an interrupted run (or one stopped by an unexpected error) leaves
+only the ``.partial`` folder, with a file ``INCOMPLETE`` that says why; a refused input, a reported failure or a
+write the file system refused (a full disk) leave nothing. SIGTERM/SIGHUP become :class:`Terminated` so that they
 unwind like Ctrl-C.
 
 matplotlib and numpy are imported lazily: importing this module costs the CLI nothing.
@@ -642,12 +643,25 @@ class Run:
         if not self.writes_report:
             self._remove_scratch()
             return False
-        if not self.finished and isinstance(exc, InputError) and not self._keep:
-            # refused input: nothing was computed, so nothing is left behind
+        if not self.finished and not self._keep and self._discardable(exc):
+            # refused input (nothing was computed), a run that failed and said so in its one line (Failure),
+            # or the file system refused a write (a full disk: an unfinished folder would only take its room):
+            # nothing is left behind
             self._discard()
         elif not self.finished and not (self.work_dir / "INCOMPLETE").exists():
             self._mark_incomplete(exc)
         return False
+
+    @staticmethod
+    def _discardable(exc: BaseException | None) -> bool:
+        """Whether a run that ends with ``exc`` leaves nothing behind: bad input, a reported failure (Failure) or
+        an error of the file system; an interrupt and an unexpected error (a bug) keep the hidden folder with
+        its INCOMPLETE note (what was done, the traceback)."""
+        from nanocal.errors import NanocalError
+
+        if _RECEIVED is not None or not isinstance(exc, (NanocalError, OSError)):
+            return False
+        return True
 
     def _remove_scratch(self) -> None:
         import shutil

@@ -50,7 +50,7 @@ from nanocal.sim.plant import Plant, amplifier_noise, compile_plant, integration
 
 __all__ = ["OBSERVER_GAINS", "VELOCITY_MODES", "OBSERVER_FORCES", "FEEDFORWARD_MODES", "NEWTON_STIFFNESS",
            "ZN_RULES", "zn_gains", "References", "step_references", "references_from_position", "observe",
-           "ClosedLoopResult", "controller_vector", "simulate_closed_loop", "require_stable",
+           "ClosedLoopResult", "controller_vector", "simulate_closed_loop", "require_stable", "require_held_command",
            "ultimate_by_simulation", "ultimate_by_margin"]
 
 # Table 4.3 (L1, L2)
@@ -278,6 +278,30 @@ def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None
     head = res.true_position_m[int(0.6 * n): int(0.8 * n)] - res.reference_m[int(0.6 * n): int(0.8 * n)]
     if tail.size > 20 and np.std(tail) > 2 * np.std(head) + 1e-6:
         raise Failure(f"{what} is unstable: its oscillation grows towards the end of the record")
+
+
+def require_held_command(res: ClosedLoopResult, dac_range_V: float, what: str = "the closed loop") -> None:
+    """Raise Failure when a step's loop ran away instead of holding its target: over the record's last fifth the
+    command sits at the DAC's limit most of the time, or the position is farther from the target, on average,
+    than the step itself (the stage ends farther from it than it started). An integral that winds up or gains
+    far too large do this without leaving ±10 mm (require_stable); a target that needs more than the DAC can
+    give is refused before the run."""
+    v = np.asarray(res.voltage_V, dtype=float)
+    i0 = int(0.8 * v.size)
+    tail = v[i0:]
+    if tail.size < 10:
+        return
+    err = res.true_position_m[i0:] - res.reference_m[i0:]
+    step_m = float(np.max(np.abs(res.reference_m - res.reference_m[0])))
+    off = float(np.mean(np.abs(err)))
+    at_limit = float(np.mean(np.abs(tail) >= 0.999 * dac_range_V)) if dac_range_V > 0 else 0.0
+    if at_limit > 0.5 or (step_m > 0 and off > step_m):
+        where = (f"its command sits at the DAC's ±{dac_range_V:g} V limit over {100 * at_limit:.0f} % of the record's "
+                 "last fifth" if at_limit > 0.5 else
+                 f"over the record's last fifth the position is {off * 1e3:.3g} mm from the target on average, more "
+                 f"than the step of {step_m * 1e3:.3g} mm itself")
+        raise Failure(f"{what} ran away instead of holding its target: {where}; check the PID gains (an integral "
+                      "gain far too large winds up)")
 
 
 # ---- Ziegler-Nichols: the ultimate gain and period ----------------------------------------------

@@ -313,7 +313,7 @@ def step_test(model: StageModel, target_m: float, *, rise_s: float = 0.1, durati
     from nanocal import signals
     from nanocal.analysis.metrics import step_metrics
     from nanocal.model import THEORETICAL_LAW
-    from nanocal.sim.controller import require_stable, simulate_closed_loop, step_references
+    from nanocal.sim.controller import require_held_command, require_stable, simulate_closed_loop, step_references
 
     warnings = _check_step(model, target_m, rise_s, duration_s, start_s)
     fs = model.rig.sample_rate_Hz
@@ -327,6 +327,7 @@ def step_test(model: StageModel, target_m: float, *, rise_s: float = 0.1, durati
     res = simulate_closed_loop(model, refs, law=THEORETICAL_LAW if law == "theoretical" else None,
                                seed=seed, ideal=ideal)
     require_stable(res)
+    require_held_command(res, model.rig.dac_range_V, "the closed-loop step")
     metrics = step_metrics(res.time_s, res.reference_m, res.position_m, target_m, start_s + rise_s)
     if np.isnan(metrics["settling_time_s"]):
         warnings.append("the position did not settle within the record; try a longer duration")
