@@ -10,7 +10,29 @@ name on the command line, so a notebook reads "amplitude_V must be > 0 V" and a 
 option they typed.
 """
 
-__all__ = ["NanocalError", "InputError", "Failure"]
+__all__ = ["NanocalError", "InputError", "Failure", "clipped"]
+
+#: the longest name or value an error message shows whole [characters]
+SHOWN_CHARS = 60
+#: the longest error message shown whole [characters]
+MESSAGE_CHARS = 1000
+
+
+def clipped(message: str, limit: int = SHOWN_CHARS, total: int = MESSAGE_CHARS) -> str:
+    """``message`` with every run of more than ``limit`` characters without a blank (a name, a key, a value
+    taken from a file) shortened to its start, an ellipsis and its length, and the whole cut in its middle
+    beyond ``total`` characters: a 100 000-character key is named, not echoed."""
+    import re
+
+    def short(m: "re.Match[str]") -> str:
+        word = m.group(0)
+        return f"{word[:limit]}… ({len(word)} characters)"
+
+    text = re.sub(rf"[^\s;,'\"]{{{limit + 1},}}", short, str(message))
+    if len(text) > total:
+        half = total // 2
+        text = f"{text[:half]} … ({len(text) - 2 * half} characters left out) … {text[-half:]}"
+    return text
 
 
 class NanocalError(Exception):

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from nanocal.effects import validate_effect
-from nanocal.errors import InputError
+from nanocal.errors import InputError, clipped
 
 __all__ = ["FORMAT_VERSION", "SPRINGS", "Linear", "Flexure", "LawSide", "ForceLaw", "THEORETICAL_LAW", "Rig",
            "Controller", "CONTROLLER_CHOICES", "Effect", "ProvenanceStep", "StageModel", "MAGNITUDE_RANGE",
@@ -653,11 +653,11 @@ def loads(text: str, source: str = "<string>") -> StageModel:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: not a valid TOML model file ({exc})") from None
+        raise InputError(f"{source}: not a valid TOML model file ({clipped(str(exc))})") from None
     try:
         return from_dict(data)
-    except ValueError as exc:
-        raise InputError(f"{source}: {exc}") from None
+    except ValueError as exc:  # the names and values it quotes from the file shortened (a 100 kB key is named)
+        raise InputError(f"{source}: {clipped(str(exc))}") from None
 
 
 #: the largest model file read [bytes] (the shipped ones are about 2 kB): a bigger one is not a model

@@ -8,7 +8,7 @@ import sys
 import typer
 
 from nanocal.cli.app import app
-from nanocal.errors import NanocalError
+from nanocal.errors import NanocalError, clipped
 
 
 # ---- entry point ---------------------------------------------------------------------------
@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         code = rv if isinstance(rv, int) else 0
         if code == 130:  # typer turns a KeyboardInterrupt (Ctrl-C, or SIGTERM's Terminated) into 130, silently
             print(_interrupted(), file=sys.stderr)
-    except NanocalError as exc:
-        print(f"error: {exc}".replace("\n", " "), file=sys.stderr)
+    except NanocalError as exc:  # one line, and never a 100 kB one (a name taken from a file is shortened)
+        print(f"error: {clipped(str(exc), 1000, 4000)}".replace("\n", " "), file=sys.stderr)
         code = exc.exit_code
     except click_exc.UsageError as exc:
         print(f"error: {_usage_message(exc.format_message())}".replace("\n", " "), file=sys.stderr)

@@ -55,6 +55,7 @@ def run(
         if rec.kind != "open":
             raise InputError(f"{measured}: a closed-loop record; prbs-test analyses open-loop records "
                              "(time_s, voltage_V, position_m) — section 6.3 applied the PRBS without control")
+        _check_two_levels(measured, rec.voltage_V)
         fs = rec.sample_rate_Hz
         amp = fq.half_range(rec.voltage_V)
     else:
@@ -95,6 +96,27 @@ def run(
         results = ex.finish(report, results)
     notify(progress, "prbs-test: done", 1.0)
     return results
+
+
+#: the share of a PRBS record's voltage samples that must lie near its two levels (within 5 % of the span)
+PRBS_LEVEL_SHARE = 0.8
+
+
+def _check_two_levels(measured, u) -> None:
+    """Refuse a measured record whose input is not a PRBS: a PRBS switches between two levels, so nearly every
+    sample of voltage_V lies near its lowest or its highest value (a chirp or noise spreads over the span)."""
+    import numpy as np
+
+    lo, hi = float(np.min(u)), float(np.max(u))
+    if not hi > lo:
+        raise InputError(f"{measured}: voltage_V is constant ({lo:g} V); a PRBS record's input switches between two "
+                         "levels")
+    tol = 0.05 * (hi - lo)
+    share = float(np.mean((np.abs(u - lo) <= tol) | (np.abs(u - hi) <= tol)))
+    if share < PRBS_LEVEL_SHARE:
+        raise InputError(f"{measured}: not a PRBS record: only {100 * share:.0f} % of its voltage_V samples lie at its "
+                         f"two extreme levels ({lo:.4g} V and {hi:.4g} V), where a PRBS keeps nearly all of them; a "
+                         "chirp is analysed by nanocal chirp-test --measured, any record by nanocal identify")
 
 
 def _band_note(report, bit_period: float, fs: float) -> None:

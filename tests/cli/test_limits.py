@@ -701,3 +701,240 @@ def test_an_interrupt_during_the_diagnosis_s_jacobian_stops_its_threads_at_their
     monkeypatch.setattr(P, "_open_loop_kernel", lambda *a: (after.append(a[0].size), kernel(*a))[1])
     P.propagate(plant, u, 1e-3)
     assert len(after) > 10
+
+
+# ---- issue 34 item 11: each input answered as a user expects, converted or refused in one line at the start ----
+
+
+def _one_error_line(p, code: int = 2) -> str:
+    assert p.returncode == code, (p.returncode, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in p.stderr, p.stderr
+    assert "internal error" not in lines[0], lines[0]
+    return lines[0]
+
+
+def test_a_gzipped_csv_with_more_lines_than_the_sample_limit_is_refused_while_it_is_read(tmp_path):
+    """A gzipped CSV that unpacked to 0.94 GiB (under the 1 GiB cap) gave `internal error (MemoryError)` after
+    6.8 GB: the cap follows the 5 M-sample limit, counted while the file is unpacked in pieces. 31 MB of text
+    (5.2 M short lines) in a gzip of about 140 kB stands for it."""
+    import gzip
+    import subprocess
+    import sys
+
+    from nanocal.signals import MAX_SAMPLES
+
+    n = MAX_SAMPLES + 200_000
+    (tmp_path / "big.csv.gz").write_bytes(gzip.compress(b"time_s,voltage_V,position_m\n" + b"0,0,0\n" * n, 1))
+    assert (tmp_path / "big.csv.gz").stat().st_size < 1_000_000
+    line = _one_error_line(run_cli(["check", "big.csv.gz"], tmp_path))
+    assert f"big.csv.gz: holds more than {MAX_SAMPLES + 100_000} lines: a record may have at most {MAX_SAMPLES}" in line
+    # memory stays bounded: the child's peak resident memory is far below what the whole file's lines would take
+    code = ("import resource, sys; from nanocal.cli import main; rc = main(sys.argv[1:]); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
+    p = subprocess.run([sys.executable, "-c", code, "check", "big.csv.gz"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 2 and int(p.stderr.strip().splitlines()[-1]) < 1024 * 1024, p.stderr  # < 1 GB
+
+
+def _prbs_rows():
+    import csv
+
+    rows = list(csv.reader(open(RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv")))
+    return rows[0][:3], [r[:3] for r in rows[1:]]
+
+
+def _write_scaled(path, units_row, sx: float = 1.0, su: float = 1.0):
+    import csv
+
+    header, rows = _prbs_rows()
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        if units_row:
+            w.writerow(units_row)
+        for t, u, x in rows:
+            w.writerow([t, repr(float(u) * su), repr(float(x) * sx)])
+
+
+def test_a_units_row_in_mv_or_um_is_converted_and_one_that_contradicts_the_option_is_refused(tmp_path):
+    """An 8 mV PRBS written in mV under a units row `s,mV,m` was identified as a stage 1 000 times heavier (the
+    units row read, then ignored). Now the row's units are converted (the mass is the SI record's) and said in
+    the reading's processing; a row that contradicts --position-unit or --voltage-unit is refused in one line."""
+    import json
+
+    header, rows = _prbs_rows()
+    _write_scaled(tmp_path / "si.csv", None)
+    _write_scaled(tmp_path / "mv.csv", ["s", "mV", "m"], su=1e3)
+    _write_scaled(tmp_path / "um.csv", ["[s]", "[V]", "[µm]"], sx=1e6)
+    masses = {}
+    for name in ("si", "mv", "um"):
+        p = run_cli(["identify", f"{name}.csv", "--no-report", "--json"], tmp_path)
+        assert p.returncode == 0, p.stderr
+        out = json.loads(p.stdout)
+        masses[name] = out["physical"]["mass_kg"]
+        said = " ".join(out["reading"][0]["processing"])
+        if name == "mv":
+            assert "voltage_V was in mV, multiplied by 0.001 to V" in said, said
+        if name == "um":
+            assert "position_m was in um, multiplied by 1e-06 to m" in said, said
+    assert masses["mv"] == pytest.approx(masses["si"], rel=1e-9) and masses["um"] == pytest.approx(masses["si"], rel=1e-9)
+    line = _one_error_line(run_cli(["identify", "mv.csv", "--voltage-unit", "V", "--no-report"], tmp_path))
+    assert "the units row gives column 'voltage_V' in mV, but it is read in V; pass --voltage-unit mV" in line, line
+    line = _one_error_line(run_cli(["check", "um.csv", "--position-unit", "mm"], tmp_path))
+    assert "gives column 'position_m' in µm, but it is read in mm; pass --position-unit um" in line, line
+
+
+def test_a_micrometre_file_is_read_with_position_unit_and_identify_generic_gives_si(tmp_path):
+    """A µm file was refused, and with --generic gave m = 1.4e-6 "kg": with --position-unit um it is read in
+    metres (the same samples as the SI file, to rounding) and identify --generic reports the SI record's mass."""
+    import json
+
+    import nanocal
+
+    _write_scaled(tmp_path / "si.csv", None)
+    _write_scaled(tmp_path / "um.csv", None, sx=1e6)
+    line = _one_error_line(run_cli(["check", "um.csv"], tmp_path))
+    assert "pass --position-unit um (or mm, nm) to convert on reading, or pass --generic" in line, line
+    a, b = nanocal.read_record(tmp_path / "si.csv"), nanocal.read_record(tmp_path / "um.csv", position_unit="um")
+    np.testing.assert_allclose(b.position_m, a.position_m, rtol=1e-12, atol=0)
+    mass = {}
+    for name, extra in (("si", []), ("um", ["--position-unit", "um"])):
+        p = run_cli(["identify", f"{name}.csv", "--generic", *extra, "--no-report", "--json"], tmp_path)
+        assert p.returncode == 0, p.stderr
+        mass[name] = json.loads(p.stdout)["physical"]["mass_kg"]
+    assert mass["um"] == pytest.approx(mass["si"], rel=1e-9) and 0.5 < mass["si"] < 10, mass
+
+
+@pytest.mark.parametrize("where", ["key", "section", "value"])
+def test_a_model_file_with_a_100_000_character_name_is_refused_naming_it_briefly(tmp_path, where):
+    """A model file with a 100 000-character key, section or value echoed the whole name in a 100 kB error line."""
+    long = "k" * 100_000
+    text = (RESOURCES / "thesis_rig.toml").read_text()
+    text = {"key": text.replace("[linear]", f"[linear]\n{long} = 1.0", 1),
+            "section": text + f"\n[{long}]\nx = 1\n",
+            "value": text.replace("mass_kg = 1.824", f'mass_kg = "{long}"', 1)}[where]
+    assert long in text
+    (tmp_path / "m.toml").write_text(text)
+    line = _one_error_line(run_cli(["simulate", "--duration", "1", "--out", "o.csv", "--model", "m.toml",
+                                    "--no-report"], tmp_path))
+    assert len(line) < 400 and "k" * 60 + "…" in line and "characters)" in line, line[:500]
+    assert not (tmp_path / "o.csv").exists()
+
+
+def _no_simulation(monkeypatch):
+    """Any simulation of the run fails the test: what is checked must be refused before any work."""
+    import nanocal.workflows.rig as rig
+
+    def never(*a, **k):
+        raise AssertionError("the run computed before refusing its --out")
+
+    monkeypatch.setattr(rig, "open_loop", never)
+
+
+@pytest.mark.parametrize("make, said", [
+    (lambda d: (d / "o.csv").symlink_to(d / "nowhere.csv"), "is a symbolic link to"),
+    (lambda d: (d / "o.csv").mkdir(), "o.csv"),
+    (lambda d: (d / "sub").write_text("a file"), "is not a folder"),
+], ids=["dangling-symlink", "a-folder", "parent-is-a-file"])
+def test_out_is_checked_before_any_work_and_never_written_under_another_name(tmp_path, monkeypatch, make, said):
+    """A dangling symlink as --out was found only at the end, and a file was written under another name; an
+    unwritable --out was refused only after the computation, naming a hidden temporary file."""
+    make(tmp_path)
+    out = "sub/o.csv" if (tmp_path / "sub").exists() else "o.csv"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    _no_simulation(monkeypatch)
+    p = run_cli(["simulate", "--duration", "1", "--out", out, "--no-report"], tmp_path)
+    line = _one_error_line(p)
+    assert said in line and ".tmp" not in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written, under any name
+    assert not (tmp_path / "nowhere.csv").exists()
+
+
+def test_out_in_a_read_only_folder_is_refused_before_any_work(tmp_path, monkeypatch):
+    """(as a user who is not root: root may write in a folder without write permission, and then does)"""
+    import os
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes in read-only folders; the dangling-link and parent cases cover the check")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _no_simulation(monkeypatch)
+        line = _one_error_line(run_cli(["simulate", "--duration", "1", "--out", "ro/o.csv", "--no-report"], tmp_path))
+        assert "is not writable" in line and ".tmp" not in line, line
+        assert list(ro.iterdir()) == []
+    finally:
+        ro.chmod(0o755)
+
+
+def test_a_step_whose_loop_runs_away_exits_1_in_one_line(tmp_path):
+    """`step --ki 1e12` (the integral winds up: the stage sits a millimetre from a 0.1 mm target) exited 0 with
+    "did not settle"."""
+    line = _one_error_line(run_cli(["step", "--target", "1e-4", "--ki", "1e12", "--no-report"], tmp_path), code=1)
+    assert "ran away instead of holding its target" in line, line
+    p = run_cli(["step", "--target", "1e-4", "--no-report"], tmp_path)  # the thesis's gains hold it
+    assert p.returncode == 0, p.stderr
+
+
+def test_prbs_test_of_a_chirp_record_is_refused_in_one_line(tmp_path):
+    """`prbs-test --measured` of a chirp record was accepted, with "holds 1 whole PRBS period"."""
+    chirp = RESOURCES.parents[1] / "data" / "example-rig" / "chirp.csv"
+    line = _one_error_line(run_cli(["prbs-test", "--measured", str(chirp), "--no-report"], tmp_path))
+    assert "not a PRBS record" in line and "chirp-test --measured" in line, line
+
+
+def test_a_csv_s_problems_are_named_in_one_line_each_with_its_option(tmp_path):
+    """A CSV's problems came one per run (comment, then separator, then the decimal mark, then units: four round
+    trips) and the hints named Python parameters (`skip_rows N`, `sep ';'`) instead of the options."""
+    header, rows = _prbs_rows()
+    text = "# logger v2\n" + ";".join(header) + "\nms;V;m\n" + "".join(
+        f"{float(t) * 1e3:g};{u.replace('.', ',')};{x.replace('.', ',')}\n" for t, u, x in rows)
+    (tmp_path / "lab.csv").write_text(text)
+    line = _one_error_line(run_cli(["check", "lab.csv"], tmp_path))
+    assert "lab.csv: 4 problems:" in line, line
+    for hint in ("pass --comment '#'", "pass --skip-rows N", "pass --sep ';'", "pass --decimal ','",
+                 "pass --time-unit ms"):
+        assert hint in line, (hint, line)
+    for python in ("skip_rows", "sep ';'", "time_unit", "comment '#'"):
+        assert f"pass {python}" not in line, line
+    p = run_cli(["check", "lab.csv", "--comment", "#", "--sep", ";", "--decimal", ",", "--time-unit", "ms"], tmp_path)
+    assert p.returncode == 0, p.stderr
+
+
+def test_compare_refuses_one_model_file_under_two_spellings(tmp_path):
+    """`compare --model m.toml --model dir/../m.toml` compared a file with itself (the same spelling twice was
+    refused)."""
+    (tmp_path / "m.toml").write_bytes((RESOURCES / "thesis_rig.toml").read_bytes())
+    (tmp_path / "dir").mkdir()
+    prbs = str(RESOURCES.parents[1] / "data" / "example-rig" / "prbs.csv")
+    line = _one_error_line(run_cli(["compare", prbs, "--model", "m.toml", "--model", "dir/../m.toml", "--no-report"],
+                                   tmp_path))
+    assert "the same model file is given twice" in line and "dir/../m.toml" in line, line
+
+
+def test_a_report_that_fails_to_be_written_leaves_no_partial_folder(tmp_path, monkeypatch, capsys):
+    """A failed `simulate --report-dir` on a full disk left 168 kB of `.rep.partial`: every write of the report
+    fails with ENOSPC after the first figure (the disk fills), and nothing of the run is left."""
+    import errno
+
+    from pathlib import Path
+
+    import nanocal.report.run as run_mod
+    from nanocal.cli import main
+    from nanocal.fileio import OWNER_FILE
+
+    real = run_mod.atomic_write_text
+
+    def full(path, *a, **k):
+        if Path(path).name != OWNER_FILE:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(run_mod, "atomic_write_text", full)
+    monkeypatch.chdir(tmp_path)
+    rc = main(["simulate", "--duration", "1", "--out", "o.csv", "--report-dir", "rep"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and err.startswith("error: no space left on the device ("), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], sorted(p.name for p in tmp_path.iterdir())
