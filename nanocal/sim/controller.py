@@ -282,8 +282,9 @@ def require_stable(res: ClosedLoopResult, what: str = "the closed loop") -> None
 
 def require_held_command(res: ClosedLoopResult, dac_range_V: float, what: str = "the closed loop") -> None:
     """Raise Failure when a step's loop ran away instead of holding its target: over the record's last fifth the
-    command sits at the DAC's limit most of the time, or the position is farther from the target, on average,
-    than the step itself (the stage ends farther from it than it started). An integral that winds up or gains
+    command sits at the DAC's limit most of the time, or the position stays off the target, on average, by more
+    than the step itself and by more than its scatter (the stage ends farther from the target than
+    it started, not a step smaller than the noise). An integral that winds up or gains
     far too large do this without leaving ±10 mm (require_stable); a target that needs more than the DAC can
     give is refused before the run."""
     v = np.asarray(res.voltage_V, dtype=float)
@@ -294,8 +295,9 @@ def require_held_command(res: ClosedLoopResult, dac_range_V: float, what: str = 
     err = res.true_position_m[i0:] - res.reference_m[i0:]
     step_m = float(np.max(np.abs(res.reference_m - res.reference_m[0])))
     off = float(np.mean(np.abs(err)))
+    bias = abs(float(np.mean(err)))  # an offset that stays, not the noise of a step smaller than the noise
     at_limit = float(np.mean(np.abs(tail) >= 0.999 * dac_range_V)) if dac_range_V > 0 else 0.0
-    if at_limit > 0.5 or (step_m > 0 and off > step_m):
+    if at_limit > 0.5 or (step_m > 0 and off > step_m and bias > float(np.std(err))):
         where = (f"its command sits at the DAC's ±{dac_range_V:g} V limit over {100 * at_limit:.0f} % of the record's "
                  "last fifth" if at_limit > 0.5 else
                  f"over the record's last fifth the position is {off * 1e3:.3g} mm from the target on average, more "
