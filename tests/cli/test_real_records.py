@@ -309,7 +309,8 @@ def test_a_run_with_reading_options_is_rerun_identically(lab):
     run_json = Path(r["report"]) / "run.json"
     assert json.loads(run_json.read_text())["call"]["arguments"]["reading"] == {
         "columns": "time_s=t,voltage_V=u,position_m=y", "time_unit": "ms", "window": "0.5:", "detrend": "offset",
-        "resample": False, "comment": "#", "skip_rows": 0, "sep": ";", "decimal": "."}
+        "resample": False, "comment": "#", "skip_rows": 0, "sep": ";", "decimal": ".", "position_unit": None,
+        "voltage_unit": None}
     again = as_json(["rerun", str(run_json)], d)
     assert again["identical"] is True, again["differences"]
 
