@@ -393,20 +393,39 @@ SPRING_MIN_SHARE = 0.2
 def spring_share(u, y, fs_Hz: float) -> float:
     """The share of the equation error (second difference of the position) that k x explains beyond the
     input held over the sample, the velocity, a constant force and a Coulomb friction -sign(v): 1 - RSS
-    with x / RSS without. Near 0 for a drive on a rail (closed loop or not), near 1 for a stage with a spring."""
+    with x / RSS without. Near 0 for a drive on a rail (closed loop or not), near 1 for a stage with a spring.
+
+    Every column is low-passed alike (a linear filter keeps the equation's linear terms): the position's
+    noise, twice differenced, grows as f^2 and would otherwise bury a spring the output-error fit determines;
+    the columns are scaled to unit norm, so that the share does not depend on the record's units."""
+    from scipy.signal import butter, filtfilt
+
     T = 1.0 / fs_Hz
     acc = (y[2:] - 2.0 * y[1:-1] + y[:-2]) / T**2
     vel = (y[2:] - y[:-2]) / (2.0 * T)
-    base = np.column_stack([0.5 * (u[1:-1] + u[:-2]), -vel, np.ones(vel.size), -np.sign(vel)])
+    X = np.column_stack([0.5 * (u[1:-1] + u[:-2]), -vel, np.ones(vel.size), -np.sign(vel), -y[1:-1]])
+    if acc.size > 30:
+        b, a = butter(2, SHARE_LOWPASS)
+        acc, X = filtfilt(b, a, acc), filtfilt(b, a, X, axis=0)
+    norms = np.linalg.norm(X, axis=0)
+    X = X / np.where(norms > 0, norms, 1.0)
+    an = float(np.linalg.norm(acc))
+    if not an > 0.0 or not np.isfinite(an):
+        return 1.0
+    acc = acc / an
 
-    def rss(X):
-        r = acc - X @ np.linalg.lstsq(X, acc, rcond=None)[0]
+    def rss(M):
+        r = acc - M @ np.linalg.lstsq(M, acc, rcond=None)[0]
         return float(r @ r)
 
-    without = rss(base)
+    without = rss(X[:, :4])
     if not without > 0.0 or not np.isfinite(without):
         return 1.0
-    return 1.0 - rss(np.column_stack([base, -y[1:-1]])) / without
+    return 1.0 - rss(X) / without
+
+
+#: the equation error's low-pass (a fraction of the Nyquist frequency) in spring_share
+SHARE_LOWPASS = 0.05
 
 
 def _integrating_choice(u, y, fs_Hz, gain, intersample, source, accept_low_snr=False):
