@@ -25,17 +25,27 @@ def readme_api_example() -> str:
 
 
 def test_the_readme_own_stage_example_writes_a_model_file(tmp_path):
-    """The README's "Your own stage" Python block runs as written and saves the stage it describes."""
+    """The README's "Your own stage" Python block runs as written, twice (a notebook cell run again), and
+    saves the stage it describes: the model its `nanocal new-model` line writes, value for value."""
     text = (REPO / "README.md").read_text("utf-8")
     m = re.search(r"^## Your own stage\n.*?```python\n(.*?)```", text, re.S | re.M)
     assert m, "README's 'Your own stage' has no Python example"
-    run = subprocess.run([sys.executable, "-c", m.group(1)], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=600)
-    assert run.returncode == 0, run.stderr
+    for _ in range(2):
+        run = subprocess.run([sys.executable, "-c", m.group(1)], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=600)
+        assert run.returncode == 0, run.stderr
     import nanocal
 
     stage = nanocal.load_model(tmp_path / "my_stage.toml")
-    assert stage.linear.mass_kg == 0.8 and stage.linear.force_constant_N_per_A == 20.0
+    assert stage.linear.mass_kg == 0.8 and stage.linear.force_constant_N_per_A * stage.linear.amplifier_gain_A_per_V == 20.0
+    line = re.search(r"^## Your own stage\n.*?```bash\n(nanocal new-model [^\n]*)\n", text, re.S | re.M)
+    assert line, "README's 'Your own stage' has no nanocal new-model line"
+    args = line.group(1).split()[1:]
+    args[args.index("--out") + 1] = "cli.toml"
+    run_cli(args, tmp_path, check_rc=0)
+    cli = nanocal.load_model(tmp_path / "cli.toml")
+    assert cli.linear == stage.linear and cli.rig == stage.rig and cli.force_law == stage.force_law
+    assert cli.controller == stage.controller and cli.spring == stage.spring
 
 
 def _numbers(obj, path=""):
@@ -475,3 +485,19 @@ def test_compare_with_two_models_gives_one_result_per_model():
     assert fits[0] > 99.0 and fits[1] < fits[0] - 1.0
     with pytest.raises(AttributeError, match=r"holds 2 models: each model's fit_percent is \.models\[i\]"):
         res.fit_percent  # noqa: B018
+
+
+def test_the_api_reference_names_every_name_of_the_api():
+    """docs/api.md has a heading `nanocal.NAME` for each name of nanocal's API (dir(nanocal)), and only those,
+    each followed by a mkdocstrings directive for where nanocal._API says the name is defined."""
+    import nanocal
+
+    text = (REPO / "docs" / "api.md").read_text("utf-8")
+    sections = dict(re.findall(r"^### `nanocal\.(\w+)`\n+::: ([\w.]+)", text, re.M))
+    assert set(sections) == set(nanocal._API), (sorted(set(nanocal._API) - set(sections)),
+                                                sorted(set(sections) - set(nanocal._API)))
+    for name, target in sections.items():
+        module, attr = nanocal._API[name]
+        got_module, _, got_attr = target.rpartition(".")
+        obj = getattr(__import__(got_module, fromlist=[got_attr]), got_attr)
+        assert obj is getattr(nanocal, name), f"docs/api.md documents {target} as nanocal.{name}"

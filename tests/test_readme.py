@@ -14,7 +14,8 @@ and in the site) that says what this test does with it:
 or ``<!-- readme-test: skip: why -->`` for a block that is not run at all (installing from the
 network, placeholders for the user's own files). The "run" blocks of a page are run in
 page order, line by line, in one temporary folder of that page's own that holds a copy of ``data/``
-(what a clone has beside the README), each line as a fresh ``nanocal`` process (``# comments`` dropped, globs
+(what a clone has beside the README) and of the two folders of ``tests/data/`` the manual runs
+(``CLONE_FOLDERS``: another lab's drive, a second independent rig), each line as a fresh ``nanocal`` process (``# comments`` dropped, globs
 expanded as a shell would). A ``check N "template" path`` compares the number the page shows
 at ``{}`` — in the block's comments or in the prose after it, up to the next block or heading —
 with the value at ``path`` in the JSON results of the block's N-th command (its ``--json``
@@ -46,6 +47,8 @@ DOCS = REPO / "docs"
 PAGES = [README, *sorted(DOCS.glob("*.md"))]
 MAX_README_LINES = 260  # the front page stays a front page; the rest of the manual is the site
 COMMAND_TIMEOUT_S = 900
+#: the folders of a clone that the pages' examples read, copied into each page's folder at the same place
+CLONE_FOLDERS = ("data", "tests/data/independent_drive2", "tests/data/independent_rig2")
 
 _MARK = re.compile(r"<!--\s*readme-test:\s*(run|skip)\b(.*?)-->\s*\n```(bash|console)\n(.*?)```", re.S)
 _FENCE = re.compile(r"^```(bash|console)\s*$", re.M)
@@ -193,15 +196,21 @@ def _results(proc, cwd: Path, before: set[Path]):
     return json.loads(new[0].read_text("utf-8"))["results"]
 
 
+def _copy_clone_folders(dest: Path) -> None:
+    for rel in CLONE_FOLDERS:
+        shutil.copytree(REPO / rel, dest / rel)
+
+
 @pytest.fixture(scope="module")
 def page_dirs(tmp_path_factory):
-    """One folder per page, laid out as a clone has it beside the README: data/ (the example records)."""
+    """One folder per page, laid out as a clone has it beside the README: data/ (the example records)
+    and the CLONE_FOLDERS of tests/data/ the manual's examples read."""
     made: dict[str, Path] = {}
 
     def folder(page: str) -> Path:
         if page not in made:
             d = tmp_path_factory.mktemp(re.sub(r"\W+", "-", page))
-            shutil.copytree(REPO / "data", d / "data")
+            _copy_clone_folders(d)
             made[page] = d
         return made[page]
 
@@ -278,7 +287,7 @@ def test_readme_block_runs_and_prints_what_the_readme_quotes(block: Block, page_
 @pytest.mark.slow
 @pytest.mark.parametrize("block", SLOW_BLOCKS, ids=lambda b: b.name)
 def test_readme_slow_lines_run_and_print_what_the_readme_quotes(block: Block, tmp_path: Path):
-    shutil.copytree(REPO / "data", tmp_path / "data")
+    _copy_clone_folders(tmp_path)
     _run_block(block, tmp_path, set(block.slow))
 
 
