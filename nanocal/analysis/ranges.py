@@ -73,6 +73,10 @@ def motion_range(model: StageModel | None = None, law: str = "model") -> RangeRe
     model = as_model(model, default=True)
     if law not in flexure.LAW_NAMES:
         raise InputError(f"law must be one of {', '.join(flexure.LAW_NAMES)}, got {law!r}", parameter="law")
+    if law == "model" and model.linear.stiffness_N_per_m == 0.0:
+        raise InputError("the model has no spring (k = 0: a drive on a rail): no flexure's force law or stress limits "
+                         "its travel, which is what the range computes (sec. 3.2.4); for the thesis flexure's range "
+                         "pass law theoretical", parameter="law")
     results = flexure.range_report(model, law)
     used = THEORETICAL_LAW if law == "theoretical" else model.force_law
     return RangeResult(model, law, used, results)

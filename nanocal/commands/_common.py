@@ -18,6 +18,8 @@ from nanocal.errors import InputError
 
 #: library parameter name -> CLI option, for the rewording of library errors
 PARAMETER_FLAGS: dict[str, str] = {
+    "offset": "--offset",
+    "keep_stiffness": "--keep-stiffness",
     "observer_force": "--observer-force",
     "amplitude_V": "--amplitude",
     "amplitude_m": "--amplitude",

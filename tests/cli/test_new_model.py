@@ -84,6 +84,13 @@ def test_no_spring_range_and_refusals(tmp_path):
     assert not (tmp_path / "x.toml").exists() and not (tmp_path / "y.toml").exists()
     with pytest.raises(nanocal.InputError, match="^stiffness_N_per_m must be a finite number >= 0 N/m"):
         nanocal.new_model(5.0, stiffness_N_per_m=-3.0)
+    # a drive's model: range says why it has no flexure range, --keep-stiffness --offset names its option
+    for args, message in [(["range", "--model", "d.toml", "--no-report"], "no spring"),
+                          (["identify", str(_own_stage_record(tmp_path)), "--model", "d.toml", "--keep-stiffness",
+                            "--offset", "--no-report"], "error: --offset cannot be estimated")]:
+        p = run_cli(args, tmp_path)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and message in lines[0], (args, p.stderr)
 
 
 def test_identify_with_a_new_model_recovers_the_mass_and_without_one_says_it_used_the_thesis_kf(tmp_path):

@@ -511,7 +511,7 @@ def identify(
     kept_k = model.linear.stiffness_N_per_m if keep_stiffness else None
 
     if kept_k == 0.0 and offset:
-        raise InputError("cannot be estimated with the stiffness kept at k = 0 (a drive without a spring): a "
+        raise InputError("offset cannot be estimated with the stiffness kept at k = 0 (a drive without a spring): a "
                          "constant output offset is then the initial position, which never decays; leave it out",
                          parameter="offset")
 
