@@ -22,7 +22,7 @@ from nanocal.errors import InputError
 from nanocal.model import ForceLaw, LawSide, StageModel
 
 __all__ = ["JointFit", "fit_plant_jointly", "same_rate_records", "plant_parameters", "MAX_RELATIVE_CHANGE",
-           "MOVE_SIGMAS", "MAX_RECORD_DROP_POINTS", "SAME_RATE_TOLERANCE"]
+           "MOVE_SIGMAS", "MAX_UNDETERMINED_SD", "MAX_RECORD_DROP_POINTS", "SAME_RATE_TOLERANCE"]
 
 #: a joint fit that moves m, c or the small-signal stiffness by more than this (relative) from the stages'
 #: values is not a refinement of them: the records and the model disagree elsewhere, and the fit is refused
@@ -30,6 +30,9 @@ MAX_RELATIVE_CHANGE = 0.2
 #: a parameter may move beyond this many standard deviations of its stage's estimate only to a value the
 #: joint fit determines: at least this many of the joint fit's own standard deviations from where it started
 MOVE_SIGMAS = 3.0
+#: a parameter no stage estimated alone may move only where the joint fit determines it: the move beyond
+#: MOVE_SIGMAS of the joint fit's deviation, or that deviation within this fraction of the value
+MAX_UNDETERMINED_SD = 0.1
 #: the most a record's held-out fit may fall [points of fit %] in a joint fit that is kept
 MAX_RECORD_DROP_POINTS = 0.1
 #: records whose rates differ by less than this (relative) share a rate: a rate computed from printed time
@@ -303,31 +306,45 @@ def _judge(start: StageModel, fitted: StageModel, data: _AllSamples, fits: dict,
     for name in params:
         move = _move(name, params0[name], params[name], prior_sd.get(name), sd.get(name))
         checks["moves"][name] = move
-        if not move["passed"]:
+        if not move["passed"] and move["sd_stage"] is not None:
             reasons.append(f"{name} moved from {move['before']:.6g} to {move['after']:.6g}, "
                            f"{move['sigmas_stage']:.3g} standard deviations of its stage's estimate "
                            f"(± {move['sd_stage']:.3g}) but only {move['sigmas_joint']:.3g} of the joint fit's "
                            f"own (± {move['sd_joint']:.3g}): a move the records do not determine")
+        elif not move["passed"]:
+            reasons.append(f"{name} moved from {move['before']:.6g} to {move['after']:.6g}, "
+                           f"{move['sigmas_joint']:.3g} of the joint fit's own standard deviations (± "
+                           f"{move['sd_joint']:.3g}, over {100 * MAX_UNDETERMINED_SD:g} % of the value): a move the "
+                           "records do not determine")
     return checks, reasons
 
 
 def _move(name: str, before: float, after: float, sd_stage: float | None, sd_joint: float | None) -> dict:
-    """One parameter's move in standard deviations of its stage's estimate and of the joint fit's own; it
-    passes when within MOVE_SIGMAS of the first, or beyond MOVE_SIGMAS of the second (a value the joint fit
-    determines). Without a stage's deviation the joint fit's own stands in for it."""
+    """One parameter's move in standard deviations of its stage's estimate and of the joint fit's own. With a
+    stage's deviation it passes when within MOVE_SIGMAS of it, or beyond MOVE_SIGMAS of the joint fit's own (a
+    value the joint fit determines). Without one (a parameter no earlier stage estimated alone) it passes when
+    the joint fit determines the move (beyond MOVE_SIGMAS of its own deviation) or the value itself (its own
+    deviation within MAX_UNDETERMINED_SD of it): a large move of a value the records leave open fails."""
     d = abs(after - before)
     sj = float(sd_joint) if sd_joint is not None and math.isfinite(sd_joint) else float("nan")
-    ss = float(sd_stage) if sd_stage is not None and math.isfinite(sd_stage) and sd_stage > 0 else sj
+    has_stage = sd_stage is not None and math.isfinite(sd_stage) and sd_stage > 0
+    ss = float(sd_stage) if has_stage else float("nan")
 
     def sig(s):
-        return float("inf") if d > 0 and s == 0 else (0.0 if d == 0 else d / s)
+        if d == 0:
+            return 0.0
+        return float("inf") if s == 0 else d / s  # (nan for an unknown deviation)
 
     z_stage, z_joint = sig(ss), sig(sj)
-    passed = bool(d == 0 or z_stage <= MOVE_SIGMAS or z_joint >= MOVE_SIGMAS)
-    if not math.isfinite(sj):  # the joint fit's covariance is unknown: only its stage's can bound the move
-        passed = bool(math.isfinite(z_stage) and z_stage <= MOVE_SIGMAS) or d == 0
-    return {"before": before, "after": after, "sd_stage": ss, "sd_joint": sj, "sigmas_stage": z_stage,
-            "sigmas_joint": z_joint, "passed": passed}
+    if d == 0:
+        passed = True
+    elif has_stage:
+        passed = bool(z_stage <= MOVE_SIGMAS or (math.isfinite(sj) and z_joint >= MOVE_SIGMAS))
+    else:
+        scale = max(abs(after), abs(before))
+        passed = bool(math.isfinite(sj) and (z_joint >= MOVE_SIGMAS or sj <= MAX_UNDETERMINED_SD * scale))
+    return {"before": before, "after": after, "sd_stage": ss if has_stage else None, "sd_joint": sj,
+            "sigmas_stage": z_stage if has_stage else None, "sigmas_joint": z_joint, "passed": passed}
 
 
 def _stiffness(model: StageModel) -> float:

@@ -48,13 +48,20 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
         result = dg.diagnose(records, model, generic=generic, intersample=intersample, max_effects=max_effects,
                              progress=progress, accept_low_snr=accept_low_snr)
         results = result.to_dict()
-        saved = save_model(run_, result.model.with_provenance(**run_.provenance()), out)
+        failed = _unnamed_structure(results)  # a failed diagnosis writes no model: its report says why
+        saved = None if failed else save_model(run_, result.model.with_provenance(**run_.provenance()), out)
         results["model_file"] = None if saved is None else str(saved)
         report_sections(run_, result)
+        if failed:
+            run_.add_warning(failed)
         results["reading"] = reading_report(run_, records)
         run_.results = results
         run_.finish()
-    _refuse_unnamed_structure(results, run_.report)
+    if failed:
+        from nanocal.errors import Failure
+
+        raise Failure(failed + (f"; the report is in {run_.report}" if run_.report else "")
+                      + ("; the model file was not written" if out is not None else ""))
     return dict(results, report=run_.report, warnings=list(run_.warnings))
 
 
@@ -63,20 +70,26 @@ def run(*, files: list, out: Path | None, generic: bool, intersample: str, mat_c
 UNNAMED_FAILURE_POINTS = 10.0
 
 
-def _refuse_unnamed_structure(results: dict, report) -> None:
-    """Exit 1 when no effect is named but the remaining structure is worth tens of points: the diagnosis
-    failed (e.g. a start model too far from the data to name what is missing), it did not find the model right."""
-    from nanocal.errors import Failure
-
+def _unnamed_structure(results: dict) -> str | None:
+    """Why the diagnosis failed, when no effect is named but the remaining structure is worth tens of points (e.g.
+    a start model too far from the data to name what is missing: it did not find the model right), else None."""
     rem = results.get("remaining") or {}
     gain = float(rem.get("fit_gain_points", 0.0))
     if results.get("effects") or not rem.get("structured") or not gain >= UNNAMED_FAILURE_POINTS:
-        return
-    where = f"; the report is in {report}" if report else ""
-    raise Failure(f"the diagnosis named no effect, yet structure worth {gain:.3g} points of fit remains in the "
-                  f"held-out residual (fit {results['fit_percent']['after']:.3g} %): the diagnosis failed, it did not "
-                  "find the model right; check that the start model fits the records (nanocal identify, and for a "
-                  f"drive without a spring a model with k = 0){where}")
+        return None
+    return (f"the diagnosis named no effect, yet structure worth {gain:.3g} points of fit remains in the held-out "
+            f"residual (fit {results['fit_percent']['after']:.3g} %): the diagnosis failed, it did not find the model "
+            "right; check that the start model fits the records (nanocal identify, and for a drive without a spring a "
+            "model with k = 0)")
+
+
+def _refuse_unnamed_structure(results: dict, report) -> None:
+    """Raise the Failure of _unnamed_structure (naming the report), if any."""
+    from nanocal.errors import Failure
+
+    why = _unnamed_structure(results)
+    if why is not None:
+        raise Failure(why + (f"; the report is in {report}" if report else ""))
 
 
 def save_model(run, model, out: Path | None) -> Path | None:

@@ -330,22 +330,22 @@ def _diagnosis_stage(recs: dict, tuned: StageModel, warnings: list, progress):
 
 def _stage_sd(idr, ffr, diagnosed: StageModel) -> dict:
     """The standard deviations of the stages' estimates of the parameters the joint fit starts from (m, c
-    and k from identify, errorL/errorN from the feedforward tuning), for those the diagnosis left as they were."""
+    and k from identify, errorL/errorN from the feedforward tuning): how well the records each stage used
+    determine them, whether or not the diagnosis moved them since (it refits m, c and folds a stiffness
+    effect into the law)."""
     from nanocal.analysis.joint import plant_parameters as _values
 
     start = _values(diagnosed)
     out = {}
     unc = idr.physical.std_coloured or {}  # (None when identify has no coloured covariance)
-    identified = _values(idr.model)
     for key in ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m"):
-        if key in unc and start[key] == identified[key]:
+        if key in unc and key in start:
             out[key] = float(unc[key])
-    tuned = _values(ffr.model)
     for side in ("positive", "negative"):
         d = ffr.to_dict().get(side) or {}
         for key, name in (("errorL", f"errorL_{side}_N_per_m"), ("errorN", f"errorN_{side}")):
             sd = (d.get("uncertainty") or {}).get(key)
-            if sd is not None and start[name] == tuned[name]:
+            if sd is not None and name in start:
                 out[name] = float(sd)
     return out
 

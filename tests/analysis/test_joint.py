@@ -116,3 +116,19 @@ def test_a_joint_fit_that_worsens_a_record_is_rejected_and_says_which(records):
     assert wide["name"].endswith("wide.csv.gz") and not wide["passed"]
     assert wide["held_out_after"] < wide["held_out_before"] - 0.1
     assert "wide.csv.gz" in d["rejected_because"] and f"{wide['held_out_before']:.3f}" in d["rejected_because"]
+
+
+def test_a_parameter_no_stage_estimated_moves_only_where_the_joint_fit_determines_it():
+    """Without a stage's deviation (a resonance's parameters, a law the diagnosis folded): the issue's errorN
+    1.6 -> 22.66 with the joint fit's own deviation 10 fails; a move of 10 of its own deviations passes, and so
+    does a move within the noise of a value the joint fit determines to 0.07 %."""
+    from nanocal.analysis.joint import _move
+
+    assert not _move("errorN_positive", 1.6, 22.66, None, 10.0)["passed"]
+    assert not _move("errorN_positive", 1.6, 22.66, None, float("nan"))["passed"]
+    assert _move("errorN_positive", 1.6, 1.7, None, 0.01)["passed"]
+    assert _move("frequency_hz", 150.0, 150.05, None, 0.1)["passed"]
+    # with a stage's deviation: within 3 of it passes, beyond it only to a value the joint fit determines
+    assert _move("mass_kg", 1.824, 1.8241, 1e-4, 1e-3)["passed"]
+    assert not _move("mass_kg", 1.824, 1.9, 1e-4, 0.05)["passed"]
+    assert _move("mass_kg", 1.824, 1.9, 1e-4, 1e-3)["passed"]
