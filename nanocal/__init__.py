@@ -46,6 +46,7 @@ _API = {
     "tune_pid": ("nanocal.analysis.pid", "tune_pid"),
     "tune_feedforward": ("nanocal.analysis.feedforward", "tune_feedforward"),
     "calibrate": ("nanocal.workflows.calibrate", "calibrate"),
+    "batch": ("nanocal.commands.batch", "batch"),
     "chirp_test": ("nanocal.analysis.frequency", "chirp_test"),
     "prbs_test": ("nanocal.analysis.frequency", "prbs_test"),
     "step": ("nanocal.workflows.rig", "step"),

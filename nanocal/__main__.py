@@ -1,3 +1,4 @@
 from nanocal.cli import main
 
-main()
+if __name__ == "__main__":  # (a worker process started by spawn imports this module as __mp_main__)
+    main()

@@ -17,7 +17,7 @@ import typer
 from nanocal.cli.options import (AcceptLowSnrOpt, GenericOpt, Intersample, IntersampleOpt, JsonOpt, MatColumnsOpt, ModelOpt,
                                  NoReportOpt, ObserverForce, ObserverForceOpt, ReportDirOpt, SeedOpt, _argv, _emit,
                                  _finite, _floats, reading_options)
-from nanocal.errors import NanocalError
+from nanocal.errors import InputError, NanocalError
 
 __all__ = ["app", "LawChoice", "range_cmd", "Direction",
            "SignalChoice", "simulate_cmd", "KindChoice", "check_cmd", "FeedforwardChoice", "VelocityChoice",
@@ -525,6 +525,44 @@ def new_model_cmd(
     results = cmd.run(out=out, force_constant=force_constant, mass=mass, damping=damping, stiffness=stiffness,
                       no_spring=no_spring, sample_rate=sample_rate, range_m=range_m, argv=_argv())
     _emit(results, as_json, "new_model")
+
+
+# ---- batch ---------------------------------------------------------------------------------
+class BatchTask(str, Enum):
+    """The values the CLI accepts for an option (BatchTask); .value is the library's string."""
+
+    identify_diagnose = "identify-diagnose"
+
+
+@app.command("batch", short_help="Identify and diagnose many stages at once, on Dask, with a store and a fleet view.")
+@reading_options
+def batch_cmd(
+    folder: Path = typer.Argument(..., help="Folder with one sub-folder per stage or record: identify.csv (open loop: identified) and optionally measured.csv (diagnosed with that model).", file_okay=False),
+    task: BatchTask = typer.Option(BatchTask.identify_diagnose, "--task", help="What each item does: identify-diagnose (identify identify.csv, then diagnose measured.csv)."),
+    workers: Optional[int] = typer.Option(None, "--workers", metavar="N", help="Worker processes of the local Dask cluster (default: one per core; not with --scheduler)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", metavar="ADDRESS", help="Run on an existing Dask cluster, e.g. tcp://host:8786 (not with --workers)."),
+    store: Optional[Path] = typer.Option(None, "--store", metavar="FILE", help="SQLite store of finished items (default FOLDER/nanocal-batch.sqlite): a second run takes them from it and computes only the rest.", dir_okay=False),
+    generic: bool = GenericOpt,
+    reading: dict = None,
+    report_dir: Optional[Path] = ReportDirOpt,
+    no_report: bool = NoReportOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Identify and diagnose every sub-folder of FOLDER: physical m [kg], c [N s/m], k [N/m], effects and fits
+    [%] per item, the fleet's medians and outliers; exit 1 when an item failed (the others are kept)."""
+    _finite(locals())
+    from nanocal.cli.progress import progress_bar
+    from nanocal.commands import batch as cmd
+
+    if workers is not None and scheduler is not None:
+        raise InputError("--workers and --scheduler exclude each other: a local cluster of N workers, or an existing cluster")
+    with progress_bar("batch") as progress:
+        results = cmd.run(folder=folder, task=task.value, workers=workers, scheduler=scheduler, store=store,
+                          generic=generic, report_dir=report_dir, no_report=no_report, argv=_argv(), reading=reading,
+                          progress=progress)
+    _emit(results, as_json, "batch")
+    if any(it["status"] == "failed" for it in results["items"]):
+        raise typer.Exit(1)
 
 
 # ---- calibrate -----------------------------------------------------------------------------

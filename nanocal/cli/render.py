@@ -16,7 +16,7 @@ from nanocal.workflows.calibrate import PARAM_ROWS
 __all__ = ["render_warnings", "render_calibrate", "render_bench", "render_identify", "render_diagnose",
            "render_compare", "render_rerun", "render_chirp_test", "render_prbs_test", "render_range",
            "render_simulate", "render_check", "render_step", "render_tune_pid", "render_tune_feedforward",
-           "render_cross_coupling", "render_new_model"]
+           "render_cross_coupling", "render_new_model", "render_batch"]
 
 def render_warnings(console, warnings: list) -> None:
     """Each warning as one line ``warning: ...`` (on stderr in the CLI)."""
@@ -357,3 +357,39 @@ def render_new_model(console, r: dict) -> None:
             note = "--no-spring: a drive"
         console.print(f"  {label} = {v[key]:.6g} {unit}  ({note})", markup=False)
     console.print(f"next: {r['next']}", markup=False)
+
+
+def render_batch(console, r: dict) -> None:
+    """One line per item (its status, physical values, effects and fit, or its error), then the fleet's
+    medians and outliers, the engine and the store."""
+    for it in r["items"]:
+        if it["status"] == "failed":
+            console.print(f"{it['id']}: failed: {it['error']}", markup=False)
+            continue
+        ph, fp = it.get("physical") or {}, it.get("fit_percent") or {}
+        eff = ", ".join(e["effect"] for e in it.get("effects", [])) or "[]"
+        fit = (f"fit {fp['before']:.3f} % -> {fp['after']:.3f} %" if fp.get("before") is not None
+               and fp.get("after") is not None else "no measured.csv: identified only")
+        wall = f"{it['wall_s']:.1f} s" if it.get("wall_s") is not None else "—"
+        console.print(f"{it['id']}: {it['status']}: m {ph.get('mass_kg', float('nan')):.5g} kg, c "
+                      f"{ph.get('damping_Ns_per_m', float('nan')):.4g} N s/m, k {ph.get('stiffness_N_per_m', float('nan')):.5g} "
+                      f"N/m; effects {eff}; {fit} ({wall})", markup=False)
+    fl = r["fleet"]
+    units = {"mass_kg": "kg", "damping_Ns_per_m": "N s/m", "stiffness_N_per_m": "N/m"}
+    if fl.get("median"):
+        console.print("fleet median: " + ", ".join(
+            f"{p.split('_')[0]} {fl['median'][p]:.5g} ± {fl['spread'][p]:.2g} {units[p]}" for p in fl["median"])
+            + f" (robust spread, {fl.get('n_finished', 0)} items)", markup=False)
+    for o in fl.get("outliers", []):
+        if o["parameter"] == "effect":
+            console.print(f"outlier: {o['id']}: {o['value']} (an effect most of its siblings do not have)", markup=False)
+        else:
+            console.print(f"outlier: {o['id']}: {o['parameter']} = {o['value']:.5g} (robust z {o['robust_z']:+.1f})",
+                          markup=False)
+    n = {s: sum(1 for it in r["items"] if it["status"] == s) for s in ("done", "stored", "failed")}
+    eng = r["engine"]
+    where = eng.get("address") or f"a local cluster of {eng.get('workers')} worker(s)"
+    console.print(f"{n['done']} done, {n['stored']} from the store, {n['failed']} failed; on {where}"
+                  + (f"; store: {r['store']}" if r.get("store") else "")
+                  + f"; {r.get('wall_s', 0.0):.1f} s", markup=False)
+    _paths(console, r)

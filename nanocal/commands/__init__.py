@@ -10,7 +10,7 @@ COMMANDS = {
     "range": "range", "simulate": "simulate", "check": "check", "step": "step", "tune-pid": "tune_pid",
     "tune-feedforward": "tune_feedforward", "cross-coupling": "cross_coupling", "chirp-test": "chirp_test",
     "prbs-test": "prbs_test", "identify": "identify", "diagnose": "diagnose", "calibrate": "calibrate",
-    "bench": "bench", "rerun": "rerun", "compare": "compare",
+    "bench": "bench", "rerun": "rerun", "compare": "compare", "batch": "batch",
 }
 
 
