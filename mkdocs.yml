@@ -47,6 +47,7 @@ nav:
   - The main job, calibrate: calibrate.md
   - Identification and compare: identification.md
   - Diagnosis and effects: diagnosis.md
+  - Many stages, batch: batch.md
   - The controller and the thesis rig: controller.md
   - Commands: commands.md
   - Reports, run.json and limits: reports.md

@@ -313,7 +313,7 @@ def test_dir_of_nanocal_lists_the_api_only():
     assert public == sorted(nanocal.__all__[1:]) and "annotations" not in public
     assert set(public) == {"read_record", "record_from_arrays", "write_record", "Record", "default_model", "new_model",
                            "load_model", "StageModel", "Effect", "identify", "simulate", "diagnose", "compare",
-                           "tune_pid", "tune_feedforward", "calibrate", "fit_percent", "chirp_test", "prbs_test",
+                           "tune_pid", "tune_feedforward", "calibrate", "batch", "fit_percent", "chirp_test", "prbs_test",
                            "step", "motion_range", "cross_coupling", "InputError", "Failure", "NanocalError"}
     for name in public:
         assert getattr(nanocal, name) is not None, name
