@@ -7,8 +7,6 @@ validation:
   links:
     anchors: warn
     unrecognized_links: warn
-exclude_docs: |
-  pending/
 theme:
   name: material
   features:

@@ -44,10 +44,10 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 def test_example_files_are_small_and_in_the_contract_layout():
-    files = tracked(DATA / "example-rig", "*.csv") + [DATA / "lab_record.csv"]
-    assert {p.relative_to(DATA / "example-rig").as_posix() for p in files[:-1]} >= {"prbs.csv", "chirp.csv"}
+    files = tracked(DATA / "example-rig", "*.csv")
+    assert {p.relative_to(DATA / "example-rig").as_posix() for p in files} >= {"prbs.csv", "chirp.csv"}
     assert any(p.parent.name == "steps" for p in files)
-    for p in files:
+    for p in files + [DATA / "lab_record.csv", DATA / "own_stage_um.csv"]:
         assert p.stat().st_size <= MAX_FILE_BYTES, (p, p.stat().st_size)
     head = (DATA / "example-rig" / "prbs.csv").read_text("utf-8").splitlines()[0].split(",")
     assert head[:3] == ["time_s", "voltage_V", "position_m"]
@@ -58,7 +58,7 @@ def test_example_files_are_small_and_in_the_contract_layout():
 def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
     """Each nanocal line of data/README.md, run in a fresh folder, gives the shipped file (the same
     samples: equal time and DAC voltages, positions within one encoder count), and the Python
-    snippet gives the shipped lab_record.csv from it."""
+    snippets give the shipped lab_record.csv and own_stage_um.csv (positions in micrometres) from them."""
     block = _regenerate_block()
     env = {"R": str(REPO / "nanocal" / "resources" / "virtual_rig.toml"), "D": "data/example-rig"}
     (tmp_path / "data" / "example-rig" / "steps").mkdir(parents=True)
@@ -67,12 +67,16 @@ def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
         if not line.startswith("nanocal "):
             continue
         words = [re.sub(r"\$(\w+)", lambda m: env[m.group(1)], w) for w in shlex.split(line)]
-        run_cli(words[1:] + ["--no-report"], tmp_path, check_rc=0, timeout=600)
-        outs.append(words[words.index("--out") + 1])
+        run_cli(words[1:] + ([] if words[1] == "new-model" else ["--no-report"]), tmp_path, check_rc=0, timeout=600)
+        out = words[words.index("--out") + 1]
+        if out.startswith("data/"):  # the others are intermediate files of a snippet
+            outs.append(out)
     assert len(outs) == 6
-    snippet = re.search(r"python - <<'EOF'\n(.*?)\nEOF", block, re.S).group(1)
-    subprocess.run([sys.executable, "-c", snippet], cwd=tmp_path, check=True, timeout=120)
-    outs.append("data/lab_record.csv")
+    snippets = re.findall(r"python - <<'EOF'\n(.*?)\nEOF", block, re.S)
+    assert len(snippets) == 2
+    for snippet in snippets:
+        subprocess.run([sys.executable, "-c", snippet], cwd=tmp_path, check=True, timeout=120)
+    outs += ["data/lab_record.csv", "data/own_stage_um.csv"]
     shipped = sorted(str(p.relative_to(REPO)) for p in tracked(DATA, "*.csv") if p.name != "table_7_1.csv")
     assert sorted(outs) == shipped
     for rel in outs:
@@ -81,4 +85,5 @@ def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
         t, u, x = (("t_ms", "command", "encoder") if rel.endswith("lab_record.csv")
                    else ("time_s", "voltage_V", "position_m"))
         assert np.array_equal(new[t], old[t]) and np.array_equal(new[u], old[u]), rel
-        assert np.max(np.abs(new[x] - old[x])) <= 5e-9 * 1.001, rel
+        count = 5e-9 * (1e6 if rel.endswith("_um.csv") else 1.0)  # one encoder count, in the file's unit
+        assert np.max(np.abs(new[x] - old[x])) <= count * 1.001, rel

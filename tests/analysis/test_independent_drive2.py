@@ -102,8 +102,8 @@ def test_compare_estimate_keeps_rest_on_a_record_at_rest(tmp_path):
     scale = 35.14 / p["kf_N_per_V"]
     model = nanocal.load_model(_drive_model(tmp_path, 1.3 * p["m_kg"] * scale, 1.9 * p["c_Ns_per_m"] * scale))
     rec = read(MEAS, generic=True, time_unit="ms", sep=";", skip_rows=1, columns={"time_s": "time_ms"})
-    zero = nanocal.compare(model, [rec], generic=True)
-    est = nanocal.compare(model, [rec], generic=True, initial_state="estimate")
+    zero = nanocal.compare([rec], model, generic=True)
+    est = nanocal.compare([rec], model, generic=True, initial_state="estimate")
     state = est.records[0].initial_state
     assert state["state"] == "rest" and state["position_m"] == 0.0 and state["velocity_mps"] == 0.0, state
     assert "rest_kept" in state
