@@ -335,7 +335,8 @@ def _oscillation(model: StageModel, K: float, seconds: float = 3.0):
     res = simulate_closed_loop(plant, refs, controller=_p_only(model, K), ideal=True)
     lin = model.linear
     g = K * lin.gain_N_per_V
-    x_ss = g * 1e-6 / (lin.stiffness_N_per_m + g)
+    den = lin.stiffness_N_per_m + g  # (a drive without a spring under no gain: no force, no steady state)
+    x_ss = g * 1e-6 / den if den > 0 else 0.0
     dev = res.true_position_m - x_ss
     return res.time_s, dev
 
@@ -357,7 +358,10 @@ def ultimate_by_simulation(model: StageModel) -> tuple[float, float]:
     Ziegler-Nichols experiment of section 4.1.1); Tu is the period of that oscillation.
     """
     lin = model.linear
-    lo, hi = 0.0, lin.stiffness_N_per_m / lin.gain_N_per_V  # start: the static stiffness in V/m
+    # start: the static stiffness in V/m; without a spring (a drive), the gain that puts the loop's natural
+    # frequency at a hundredth of the sample rate (the doubling below finds the rest)
+    w = 2 * np.pi * model.rig.sample_rate_Hz / 100.0
+    lo, hi = 0.0, (lin.stiffness_N_per_m if lin.stiffness_N_per_m > 0 else lin.mass_kg * w * w) / lin.gain_N_per_V
     while _growth(model, hi) < 0:
         lo, hi = hi, 2 * hi
         if hi > 1e9:

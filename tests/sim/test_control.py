@@ -63,6 +63,12 @@ def test_ultimate_gain_by_simulation_agrees_with_gain_margin():
     other = m.with_linear(mass_kg=3.1, damping_Ns_per_m=60.0, stiffness_N_per_m=90000.0)
     a, b = ultimate_by_simulation(other), ultimate_by_margin(other)
     assert a[0] == pytest.approx(b[0], rel=1e-3) and a[1] == pytest.approx(b[1], rel=1e-3)
+    # a drive without a spring (its search starts from the mass, not a static stiffness it lacks)
+    import nanocal
+
+    drive = nanocal.new_model(6.0, mass_kg=5.0, damping_Ns_per_m=30.0, stiffness_N_per_m=0.0)
+    a, b = ultimate_by_simulation(drive), ultimate_by_margin(drive)
+    assert a[0] == pytest.approx(b[0], rel=1e-3) and a[1] == pytest.approx(b[1], rel=1e-3)
 
 
 def test_tune_pid_search_writes_model(tmp_path):
