@@ -388,8 +388,9 @@ def render_batch(console, r: dict) -> None:
                           markup=False)
     n = {s: sum(1 for it in r["items"] if it["status"] == s) for s in ("done", "stored", "failed")}
     eng = r["engine"]
-    where = eng.get("address") or f"a local cluster of {eng.get('workers')} worker(s)"
-    console.print(f"{n['done']} done, {n['stored']} from the store, {n['failed']} failed; on {where}"
+    where = ("; nothing computed (no cluster started)" if not n["done"] and not eng.get("address") and not eng.get("workers")
+             else f"; on {eng.get('address') or 'a local cluster of %s worker(s)' % eng.get('workers')}")
+    console.print(f"{n['done']} done, {n['stored']} from the store, {n['failed']} failed{where}"
                   + (f"; store: {r['store']}" if r.get("store") else "")
                   + f"; {r.get('wall_s', 0.0):.1f} s", markup=False)
     _paths(console, r)
