@@ -58,7 +58,8 @@ def test_example_files_are_small_and_in_the_contract_layout():
 def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
     """Each nanocal line of data/README.md, run in a fresh folder, gives the shipped file (the same
     samples: equal time and DAC voltages, positions within one encoder count), and the Python
-    snippets give the shipped lab_record.csv and own_stage_um.csv (positions in micrometres) from them."""
+    snippets give the shipped lab_record.csv and own_stage_um.csv (positions in micrometres) from them; the
+    fleet's generator gives data/fleet."""
     block = _regenerate_block()
     env = {"R": str(REPO / "nanocal" / "resources" / "virtual_rig.toml"), "D": "data/example-rig"}
     (tmp_path / "data" / "example-rig" / "steps").mkdir(parents=True)
@@ -77,6 +78,12 @@ def test_the_regenerate_commands_write_the_shipped_files(tmp_path):
     for snippet in snippets:
         subprocess.run([sys.executable, "-c", snippet], cwd=tmp_path, check=True, timeout=120)
     outs += ["data/lab_record.csv", "data/own_stage_um.csv"]
+    fleet = [line for line in block.splitlines() if line.startswith("python tests/data/fleet/make_fleet.py ")]
+    assert len(fleet) == 1  # (the fleet's own generator, not nanocal's: data/fleet/*/{identify,measured}.csv)
+    args = shlex.split(fleet[0])[2:]
+    subprocess.run([sys.executable, str(REPO / "tests" / "data" / "fleet" / "make_fleet.py"), *args], cwd=tmp_path,
+                   check=True, timeout=600)
+    outs += [str(p.relative_to(tmp_path)) for p in sorted((tmp_path / "data" / "fleet").glob("*/*.csv"))]
     shipped = sorted(str(p.relative_to(REPO)) for p in tracked(DATA, "*.csv") if p.name != "table_7_1.csv")
     assert sorted(outs) == shipped
     for rel in outs:

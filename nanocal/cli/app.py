@@ -534,7 +534,7 @@ class BatchTask(str, Enum):
     identify_diagnose = "identify-diagnose"
 
 
-@app.command("batch", short_help="Identify and diagnose many stages at once, on Dask, with a store and a fleet view.")
+@app.command("batch", short_help="Identify and diagnose many stages at once, on Dask.")
 @reading_options
 def batch_cmd(
     folder: Path = typer.Argument(..., help="Folder with one sub-folder per stage or record: identify.csv (open loop: identified) and optionally measured.csv (diagnosed with that model).", file_okay=False),

@@ -38,7 +38,8 @@ __all__ = ["rerun_command", "compare_results", "REL_TOL"]
 #: numbers agree when |a - b| <= REL_TOL * max(|a|, |b|)
 REL_TOL = 1e-12
 #: result keys that are measurements of the machine, not results (wall-clock time): not compared
-UNCOMPARED_KEYS = frozenset({"wall_time_s", "wall_s", "simulation_s"})  # (diagnose's cost: its times)
+UNCOMPARED_KEYS = frozenset({"wall_time_s", "wall_s", "simulation_s",  # (diagnose's cost: its times)
+                             "store"})  # (a batch's store: where the re-run kept its own)
 
 # Options whose value is a file or folder the command writes (replaced by fresh names) ...
 _OUTPUT_OPTIONS = ("--out", "--export-only")
@@ -404,7 +405,7 @@ def _remove_if_empty(folder: Path) -> None:
 
 
 #: arguments of a call that name files the command writes (replaced by fresh names in the new folder)
-_OUTPUT_ARGUMENTS = ("out", "export_only")
+_OUTPUT_ARGUMENTS = ("out", "export_only", "store")  # (a batch re-run computes every item anew, in a store of its own)
 
 
 def _absolute(value: Any, inputs: dict[str, Path], cwd: Path) -> Any:
@@ -474,6 +475,8 @@ def _new_call(meta: dict[str, Any], run_json: Path, folder: Path, inputs: dict[s
             and not kwargs.get("export_only") and not kwargs.get("measured"):
         recorded = meta["results"].get("data_file")
         kwargs["out"] = mapping.get(recorded if isinstance(recorded, str) else "", str(folder / "record.csv"))
+    if meta["command"] == "batch" and kwargs.get("store") is None:  # (not the batch folder's own store)
+        kwargs["store"] = str(folder / "nanocal-batch.sqlite")
     kwargs["report_dir"] = str(folder / "report")  # every command with a run.json writes a report
     kwargs["argv"] = ["nanocal", *argv]
     try:

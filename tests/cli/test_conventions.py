@@ -98,7 +98,7 @@ def test_errors_stay_on_stderr(tmp_path):
 
 # ---- --no-report -----------------------------------------------------------------------------
 
-REPORT_COMMANDS = ["range", "simulate", "step", "tune-pid", "tune-feedforward", "cross-coupling", "chirp-test",
+REPORT_COMMANDS = ["range", "simulate", "step", "tune-pid", "tune-feedforward", "cross-coupling", "chirp-test", "batch",
                    "prbs-test", "identify", "diagnose", "calibrate", "bench", "compare"]
 
 

@@ -177,3 +177,18 @@ def test_a_folder_without_items_is_refused(tmp_path):
     p = subprocess.run([sys.executable, "-m", "nanocal", "batch", str(tmp_path), "--no-report"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "sub-folder" in p.stderr, p.stderr
+
+
+def test_rerun_replays_a_batch_with_a_store_of_its_own(fleet, tmp_path):
+    d0, _, _ = fleet
+    d = tmp_path / "f"
+    shutil.copytree(d0, d, ignore=shutil.ignore_patterns("stage_03", "stage_04", "stage_05", "stage_06"))
+    run = lambda *a: subprocess.run([sys.executable, "-m", "nanocal", *a], capture_output=True, text=True,
+                                    timeout=600, cwd=tmp_path)
+    p = run("batch", str(d), "--workers", "1", "--report-dir", "rep")
+    assert p.returncode == 0, p.stderr
+    p = run("rerun", "rep/run.json", "--report-dir", "again", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["identical"] is True, out
+    assert (tmp_path / "again" / "nanocal-batch.sqlite").is_file()  # computed anew: not the folder's store
