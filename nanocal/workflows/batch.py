@@ -233,12 +233,13 @@ def fleet_figures(items: list[dict], fleet: dict) -> list:
         if p in fleet.get("median", {}):
             med, sp = fleet["median"][p] * scale, fleet["spread"][p] * scale
             ax.axhline(med, color="0.3", lw=1, label="median")
-            if sp > 0:
+            if sp > 0 and fleet.get("parameter_outliers_tested"):  # (too few items: no band, no outliers)
                 ax.axhspan(med - ROBUST_Z_OUTLIER * sp, med + ROBUST_Z_OUTLIER * sp, color="0.85", zorder=0,
                            label=f"median ± {ROBUST_Z_OUTLIER:g} robust spread")
         ax.set_ylabel(f"{name} [{unit}]")
         ax.grid(True, alpha=0.3)
-    axes[0].set_title("The fleet: identified m, c, k per item")
+    axes[0].set_title("The fleet: each item's m, c, k" + ("" if fleet.get("parameter_outliers_tested") else
+                      f" (under {MIN_SPREAD_FLEET} items: no parameter outliers tested)"))
     axes[-1].set_xticks(x, [it["id"] for it in ok], rotation=60, ha="right", fontsize=8)
     legend(axes[0], loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return [FigureItem("fleet_spread", "The fleet's spread",
