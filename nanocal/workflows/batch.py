@@ -60,15 +60,17 @@ def _sha256(files) -> str:
 
 
 def find_items(folder) -> list[BatchItem]:
-    """The items of ``folder``: each sub-folder (not hidden) in name order, with what it holds of
-    identify.csv and measured.csv (an item without identify.csv fails when it runs, with its name)."""
+    """The items of ``folder``: each sub-folder (not hidden) that holds a record, in name order, with what it
+    holds of identify.csv and measured.csv (an item without identify.csv fails when it runs, with its name)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder (a batch is a folder with one sub-folder per stage or record)")
-    subs = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith((".", "_")))
+    # (a sub-folder holding no record at all is not an item: the reports/ folder of runs started inside FOLDER)
+    subs = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith((".", "_"))
+                  and any(f.name.endswith((".csv", ".csv.gz")) for f in p.iterdir() if f.is_file()))
     if not subs:
-        raise InputError(f"{folder}: holds no sub-folder (a batch is one sub-folder per stage, each with "
-                         f"{IDENTIFY_FILE} and optionally {MEASURED_FILE})")
+        raise InputError(f"{folder}: holds no sub-folder with a record (a batch is one sub-folder per stage, each "
+                         f"with {IDENTIFY_FILE} and optionally {MEASURED_FILE})")
     items = []
     for d in subs:
         files = tuple(d / n for n in (IDENTIFY_FILE, MEASURED_FILE) if (d / n).is_file())

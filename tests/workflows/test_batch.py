@@ -192,3 +192,17 @@ def test_rerun_replays_a_batch_with_a_store_of_its_own(fleet, tmp_path):
     out = json.loads(p.stdout)
     assert out["identical"] is True, out
     assert (tmp_path / "again" / "nanocal-batch.sqlite").is_file()  # computed anew: not the folder's store
+
+
+def test_a_sub_folder_without_records_is_not_an_item(tmp_path):
+    """(the reports/ folder of runs started inside the batch folder, a notes folder)"""
+    from nanocal.workflows.batch import find_items
+
+    shutil.copytree(FLEET / "stage_01", tmp_path / "stage_01")
+    (tmp_path / "reports" / "20261222T000000Z-batch-ab12").mkdir(parents=True)
+    (tmp_path / "reports" / "20261222T000000Z-batch-ab12" / "run.json").write_text("{}")
+    (tmp_path / "stage_02").mkdir()
+    (tmp_path / "stage_02" / "measured.csv").write_text("time_s,voltage_V,position_m\n")
+    items = find_items(tmp_path)
+    assert [(it.id, [f.name for f in it.files]) for it in items] == [
+        ("stage_01", ["identify.csv", "measured.csv"]), ("stage_02", ["measured.csv"])]
