@@ -90,4 +90,4 @@ def candidates(generic: bool, ev, kit) -> list:
                 f"{lo:.4g} and {hi:.4g} times its value at x = 0 at x = -{xs:.3g} and +{xs:.3g}")
 
     return [kit.Candidate(SPEC.name, 5, build, starts, lambda b, z: params_of(z), precondition, 3, contrast,
-                          "the force constant's relative change over the stroke", 1e-6, signature, state_force=True)]
+                          "the force constant's relative change over the stroke", 1e-6, signature)]

@@ -154,5 +154,4 @@ def candidates(generic: bool, ev, kit) -> list:
                 f"last reversal (an initial stiffness {params['alpha_N_per_m']:.4g}{tail})")
 
     return [kit.Candidate(SPEC.name, 6, build, starts, params_of, precondition, 3,
-                          lambda p, ev: p["alpha_N_per_m"], "the hysteretic stiffness alpha", 1e-6, signature,
-                          state_force=True)]
+                          lambda p, ev: p["alpha_N_per_m"], "the hysteretic stiffness alpha", 1e-6, signature)]
