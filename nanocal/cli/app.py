@@ -17,7 +17,7 @@ import typer
 from nanocal.cli.options import (AcceptLowSnrOpt, GenericOpt, Intersample, IntersampleOpt, JsonOpt, MatColumnsOpt, ModelOpt,
                                  NoReportOpt, ObserverForce, ObserverForceOpt, ReportDirOpt, SeedOpt, _argv, _emit,
                                  _finite, _floats, reading_options)
-from nanocal.errors import InputError, NanocalError
+from nanocal.errors import NanocalError
 
 __all__ = ["app", "LawChoice", "range_cmd", "Direction",
            "SignalChoice", "simulate_cmd", "KindChoice", "check_cmd", "FeedforwardChoice", "VelocityChoice",
@@ -554,8 +554,6 @@ def batch_cmd(
     from nanocal.cli.progress import progress_bar
     from nanocal.commands import batch as cmd
 
-    if workers is not None and scheduler is not None:
-        raise InputError("--workers and --scheduler exclude each other: a local cluster of N workers, or an existing cluster")
     with progress_bar("batch") as progress:
         results = cmd.run(folder=folder, task=task.value, workers=workers, scheduler=scheduler, store=store,
                           generic=generic, report_dir=report_dir, no_report=no_report, argv=_argv(), reading=reading,

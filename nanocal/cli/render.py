@@ -388,8 +388,10 @@ def render_batch(console, r: dict) -> None:
                           markup=False)
     n = {s: sum(1 for it in r["items"] if it["status"] == s) for s in ("done", "stored", "failed")}
     eng = r["engine"]
-    where = ("; nothing computed (no cluster started)" if not n["done"] and not eng.get("address") and not eng.get("workers")
-             else f"; on {eng.get('address') or 'a local cluster of %s worker(s)' % eng.get('workers')}")
+    if not eng.get("workers") and not eng.get("address"):  # (every item from the store)
+        where = "; nothing computed (no cluster started)"
+    else:
+        where = f"; on {eng.get('address') or 'a local cluster of %s worker(s)' % eng.get('workers')}"
     console.print(f"{n['done']} done, {n['stored']} from the store, {n['failed']} failed{where}"
                   + (f"; store: {r['store']}" if r.get("store") else "")
                   + f"; {r.get('wall_s', 0.0):.1f} s", markup=False)

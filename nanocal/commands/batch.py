@@ -58,7 +58,7 @@ def run(*, folder: Path, task: str, workers: int | None, scheduler: str | None, 
     from nanocal.report.run import Run
     from nanocal.workflows.batch import check_workers, find_items
 
-    check_workers(workers)
+    check_workers(workers, scheduler)
     folder = Path(folder)
     items = find_items(folder)  # (a folder that is not a batch is refused before anything starts)
     store = Path(store) if store is not None else folder / DEFAULT_STORE

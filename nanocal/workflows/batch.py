@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -190,9 +190,7 @@ class BatchResult:
     engine: dict
     store: str | None
     task: str = "identify-diagnose"
-    interrupted: bool = False
     wall_s: float = 0.0
-    options: dict = field(default_factory=dict)
 
     @property
     def failed(self) -> list[dict]:
@@ -200,7 +198,7 @@ class BatchResult:
 
     def to_dict(self) -> dict:
         return {"items": self.items, "fleet": self.fleet, "engine": self.engine, "store": self.store,
-                "task": self.task, "interrupted": self.interrupted, "wall_s": self.wall_s}
+                "task": self.task, "wall_s": self.wall_s}
 
     def figures(self) -> list:
         """The fleet's spread: each of m, c, k per item, the median and the outlier limits, the outliers
@@ -273,10 +271,14 @@ def _engine(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster, {"kind": "local", "workers": n, "address": None}
 
 
-def check_workers(workers) -> None:
+def check_workers(workers, scheduler=None) -> None:
+    """Refuse a worker count that is not 1 to 512, and a worker count beside a scheduler."""
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1
                                 or workers > 512):
         raise InputError(f"workers must be a whole number from 1 to 512, got {workers!r}", parameter="workers")
+    if workers is not None and scheduler is not None:
+        raise InputError("workers and scheduler both given: a local cluster of that many workers, or an existing "
+                         "cluster, not both", parameter=("workers", "scheduler"))
 
 
 def run_batch(folder, *, reading: dict | None = None, generic: bool = False, workers: int | None = None,
@@ -295,10 +297,7 @@ def run_batch(folder, *, reading: dict | None = None, generic: bool = False, wor
     finished was handed to ``keep`` already."""
     if task not in TASKS:
         raise InputError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
-    check_workers(workers)
-    if workers is not None and scheduler is not None:
-        raise InputError("workers and scheduler both given: a local cluster of that many workers, or an existing "
-                         "cluster, not both")
+    check_workers(workers, scheduler)
     t0 = time.perf_counter()
     reading = dict(reading or {})
     items = find_items(folder)
@@ -315,8 +314,7 @@ def run_batch(folder, *, reading: dict | None = None, generic: bool = False, wor
     if todo:
         engine = _map(todo, results, reading, generic, task, workers, scheduler, keep, progress, len(items))
     ordered = [_public(it.id, results[it.id]) for it in items]
-    return BatchResult(ordered, fleet_view(ordered), engine, store, task, wall_s=time.perf_counter() - t0,
-                       options={"generic": generic, "reading": reading, "task": task})
+    return BatchResult(ordered, fleet_view(ordered), engine, store, task, wall_s=time.perf_counter() - t0)
 
 
 def _map(todo, results, reading, generic, task, workers, scheduler, keep, progress, n_items) -> dict:
